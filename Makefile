@@ -1,0 +1,61 @@
+# Set-up and entry points. `make demo` and `make test` work on a fresh clone: they create .venv,
+# install the project with its extras and the Debian packages it needs (when run as root), then run.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+# open3d needs libusb; off-screen rendering through EGL needs Mesa's EGL/GL; LightGBM needs libgomp.
+DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2
+STAMP  := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: all setup system-packages test test-all demo bench clean help
+
+help:
+	@echo "make demo      run the whole pipeline on sample_data/ and print where the report is"
+	@echo "make test      run the fast test suite (set-up included)"
+	@echo "make test-all  also the slow cases"
+	@echo "make bench     run lt-bench"
+
+setup: $(STAMP)
+
+system-packages:
+	@missing=""; for p in $(DEB_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    (apt-get install -y -q --no-install-recommends $$missing >/dev/null 2>&1 || \
+	     (apt-get update -q >/dev/null && apt-get install -y -q --no-install-recommends $$missing >/dev/null)) || \
+	     { echo "error: apt-get could not install:$$missing"; exit 1; }; \
+	  else \
+	    echo "error: missing Debian packages:$$missing"; \
+	    echo "       install them with: sudo apt-get install$$missing"; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-packages
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q -e '.[all]'
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" -n 2 $(PYTEST_ARGS)
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q -n 2 $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	@if $(PY) -c "import tools.pipeline" 2>/dev/null; then \
+	  $(VENV)/bin/lt-pipeline sample_data/demo.toml; \
+	else echo "make demo: not yet — the pipeline (lt-pipeline) is not built yet; try lt-info or make test"; fi
+
+bench: $(STAMP)
+	$(VENV)/bin/lt-bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info demo_out

@@ -1,0 +1,375 @@
+"""The dataset model: a directory described by one TOML manifest.
+
+Example ``dataset.toml`` (paths are relative to the manifest's directory)::
+
+    [dataset]
+    name = "my-street"
+    format_version = 1
+    label_set = "cityscapes"
+
+    [crs]
+    epsg = 25832                      # coordinates of strips and trajectories
+    origin = [550000.0, 5800000.0, 0.0]   # local offset subtracted for float32 work
+
+    [cameras.rear_left]
+    width = 2452
+    height = 2056
+    fx = 2560.0
+    fy = 2560.0
+    cx = 1226.0
+    cy = 1028.0
+    distortion = [-0.12, 0.08, 0.0, 0.0, 0.0]   # OpenCV k1, k2, p1, p2, k3
+    lever_arm = [-0.9, 0.6, 1.9]      # camera centre in the body frame [m]
+    rotation = [[0, 0, -1], [-1, 0, 0], [0, 1, 0]]   # body_from_camera (3x3), or
+    # rotation_quaternion = [x, y, z, w]              # the same as a quaternion
+    time_offset = 0.0                 # [s] added to every exposure time of this camera
+
+    [[campaigns]]
+    name = "2017-03"
+    trajectory = "2017-03/trajectory.csv"   # CSV (t,x,y,z,roll,pitch,yaw) or .tum
+    images = "2017-03/images.csv"           # columns: image,camera,time[,label]
+    labels_dir = "2017-03/labels"           # optional: label PNGs named like the images
+    strips = ["2017-03/strip_000.laz", "2017-03/strip_001.laz"]
+    ground_truth = "field:gt_label"         # optional: a field of the strips, or a directory
+                                            # of LAS files with the strips' names
+
+Frames: see :mod:`toolkit.geometry`. Body x forward, y left, z up; camera x right, y down,
+z forward (OpenCV). ``rotation`` maps camera-frame vectors into the body frame.
+
+:func:`open_dataset` validates everything it can without reading point data and raises one
+:class:`~toolkit.errors.ManifestError` listing every problem with its manifest key.
+"""
+
+from __future__ import annotations
+
+import csv
+import tomllib
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError, ManifestError
+from .geometry import Camera, Pose, Trajectory
+from .labels import LabelSet, get_label_set
+
+MANIFEST_NAME = "dataset.toml"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    """One exposure: the image file, the camera that took it and when."""
+
+    path: Path
+    camera: str
+    time: float
+    label_path: Path | None = None
+    index: int = 0
+
+
+@dataclass
+class Campaign:
+    index: int
+    name: str
+    root: Path
+    trajectory_path: Path
+    images_path: Path | None
+    strips: list[Path]
+    labels_dir: Path | None = None
+    ground_truth: str | None = None
+    trajectory_format: str | None = None
+    max_gap: float = 1.0
+
+    @cached_property
+    def trajectory(self) -> Trajectory:
+        return Trajectory.read(self.trajectory_path, self.trajectory_format, self.max_gap)
+
+    @cached_property
+    def images(self) -> list[ImageRecord]:
+        if self.images_path is None:
+            return []
+        return read_image_list(self.images_path, self.root, self.labels_dir)
+
+    def label_path_for(self, image: ImageRecord) -> Path:
+        """Where the label image of ``image`` lives (explicit column, else labels_dir/<stem>.png)."""
+        if image.label_path is not None:
+            return image.label_path
+        if self.labels_dir is None:
+            raise InputError(f"campaigns[{self.index}]", f"no label image for {image.path.name}",
+                             "add a 'label' column to the image list or set labels_dir (lt-segment writes there)")
+        return self.labels_dir / (image.path.stem + ".png")
+
+    def ground_truth_path(self, strip: Path) -> Path | None:
+        if not self.ground_truth or self.ground_truth.startswith("field:"):
+            return None
+        return self.root / self.ground_truth / strip.name
+
+    @property
+    def ground_truth_field(self) -> str | None:
+        if self.ground_truth and self.ground_truth.startswith("field:"):
+            return self.ground_truth.split(":", 1)[1]
+        return None
+
+
+@dataclass
+class Dataset:
+    path: Path                    # the manifest file
+    name: str
+    label_set: LabelSet
+    epsg: int | None
+    origin: np.ndarray
+    cameras: dict[str, Camera]
+    campaigns: list[Campaign]
+    raw: dict = field(repr=False, default_factory=dict)
+
+    @property
+    def root(self) -> Path:
+        return self.path.parent
+
+    def campaign(self, key) -> Campaign:
+        for c in self.campaigns:
+            if c.name == key or c.index == key:
+                return c
+        raise InputError(self.path, f"no campaign {key!r}", f"use one of {[c.name for c in self.campaigns]}")
+
+    def check_files(self) -> list[tuple[str, str]]:
+        """Deep check: every listed image and label exists, exposure times lie inside the trajectory."""
+        problems = []
+        for c in self.campaigns:
+            try:
+                traj = c.trajectory
+            except InputError as exc:
+                problems.append((f"campaigns[{c.index}].trajectory", exc.what))
+                traj = None
+            try:
+                images = c.images
+            except InputError as exc:
+                problems.append((f"campaigns[{c.index}].images", exc.what))
+                continue
+            for im in images:
+                key = f"campaigns[{c.index}].images row {im.index + 2}"
+                if not im.path.is_file():
+                    problems.append((key, f"image {im.path} not found"))
+                if im.camera not in self.cameras:
+                    problems.append((key, f"camera {im.camera!r} is not defined under [cameras]"))
+                elif traj is not None and not traj.covers(im.time + self.cameras[im.camera].time_offset)[0]:
+                    problems.append((key, f"exposure time {im.time} s is outside the trajectory "
+                                          f"({traj.start:.3f}..{traj.end:.3f} s)"))
+        return problems
+
+
+def _vec(value, n: int, key: str, problems: list) -> np.ndarray | None:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        problems.append((key, f"expected {n} numbers, got {value!r}"))
+        return None
+    if arr.shape != (n,) or not np.isfinite(arr).all():
+        problems.append((key, f"expected {n} finite numbers, got {value!r}"))
+        return None
+    return arr
+
+
+def _camera(name: str, table: dict, problems: list) -> Camera | None:
+    key = f"cameras.{name}"
+    start = len(problems)
+    vals = {}
+    for k in ("width", "height"):
+        v = table.get(k)
+        if not isinstance(v, int) or v <= 0:
+            problems.append((f"{key}.{k}", f"expected a positive integer, got {v!r}"))
+        vals[k] = v
+    for k in ("fx", "fy", "cx", "cy"):
+        v = table.get(k)
+        if not isinstance(v, (int, float)) or not np.isfinite(v):
+            problems.append((f"{key}.{k}", f"expected a number, got {v!r}"))
+        vals[k] = v
+    if vals.get("fx") is not None and isinstance(vals["fx"], (int, float)) and vals["fx"] <= 0:
+        problems.append((f"{key}.fx", "must be > 0"))
+    dist = table.get("distortion", [0.0] * 5)
+    dist_arr = _vec(dist, 5, f"{key}.distortion", problems) if len(np.atleast_1d(dist)) == 5 else None
+    if dist_arr is None and len(np.atleast_1d(dist)) != 5:
+        problems.append((f"{key}.distortion", "expected 5 OpenCV coefficients k1, k2, p1, p2, k3"))
+    lever = _vec(table.get("lever_arm", [0.0, 0.0, 0.0]), 3, f"{key}.lever_arm", problems)
+    R = None
+    if "rotation" in table and "rotation_quaternion" in table:
+        problems.append((key, "give either rotation or rotation_quaternion, not both"))
+    elif "rotation_quaternion" in table:
+        q = _vec(table["rotation_quaternion"], 4, f"{key}.rotation_quaternion", problems)
+        if q is not None:
+            R = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    else:
+        try:
+            R = np.asarray(table.get("rotation", np.eye(3).tolist()), dtype=np.float64)
+        except (TypeError, ValueError):
+            R = None
+        if R is None or R.shape != (3, 3) or not np.isfinite(R).all():
+            problems.append((f"{key}.rotation", "expected a 3x3 matrix (body_from_camera)"))
+            R = None
+        elif not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            problems.append((f"{key}.rotation", "is not a rotation matrix (orthonormal, det +1)"))
+            R = None
+    offset = table.get("time_offset", 0.0)
+    if not isinstance(offset, (int, float)):
+        problems.append((f"{key}.time_offset", f"expected seconds, got {offset!r}"))
+    known = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "lever_arm", "rotation",
+             "rotation_quaternion", "time_offset", "model"}
+    for k in table:
+        if k not in known:
+            problems.append((f"{key}.{k}", f"unknown key (known: {', '.join(sorted(known))})"))
+    if len(problems) > start or R is None or lever is None or dist_arr is None:
+        return None
+    return Camera(name, int(vals["width"]), int(vals["height"]), float(vals["fx"]), float(vals["fy"]),
+                  float(vals["cx"]), float(vals["cy"]), tuple(dist_arr), Pose(R, lever), float(offset))
+
+
+def read_image_list(path: Path, root: Path, labels_dir: Path | None = None) -> list[ImageRecord]:
+    """Read an image list CSV: ``image,camera,time[,label]`` (paths relative to the manifest)."""
+    if not path.is_file():
+        raise InputError(path, "image list not found", "check the 'images' path in the manifest")
+    out = []
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        cols = reader.fieldnames or []
+        missing = [c for c in ("image", "camera", "time") if c not in cols]
+        if missing:
+            raise InputError(path, f"header lacks columns {missing} (has {cols})",
+                             "the first line must be image,camera,time[,label]")
+        for i, row in enumerate(reader):
+            try:
+                t = float(row["time"])
+            except (TypeError, ValueError):
+                raise InputError(f"{path} row {i + 2}", f"time {row['time']!r} is not a number", "") from None
+            if not np.isfinite(t):
+                raise InputError(f"{path} row {i + 2}", "time is not finite", "")
+            label = row.get("label") or None
+            out.append(ImageRecord(root / row["image"], row["camera"], t,
+                                   root / label if label else None, i))
+    return out
+
+
+def open_dataset(path, deep: bool = False) -> Dataset:
+    """Open and validate a dataset manifest (a ``dataset.toml`` file or its directory)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise InputError(path, "dataset manifest not found", f"pass a directory holding {MANIFEST_NAME} or the file itself")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid TOML ({exc})", "fix the manifest's syntax") from None
+    root = path.parent
+    problems: list[tuple[str, str]] = []
+    meta = raw.get("dataset", {})
+    if not isinstance(meta, dict):
+        problems.append(("dataset", "must be a table"))
+        meta = {}
+    version = meta.get("format_version", FORMAT_VERSION)
+    if version != FORMAT_VERSION:
+        problems.append(("dataset.format_version", f"this toolkit reads version {FORMAT_VERSION}, got {version!r}"))
+    label_set = None
+    try:
+        label_set = get_label_set(meta.get("label_set", "cityscapes"))
+    except InputError as exc:
+        problems.append(("dataset.label_set", exc.what))
+    crs = raw.get("crs", {})
+    epsg = crs.get("epsg")
+    if epsg is not None and not isinstance(epsg, int):
+        problems.append(("crs.epsg", f"expected an integer EPSG code, got {epsg!r}"))
+    origin = _vec(crs.get("origin", [0.0, 0.0, 0.0]), 3, "crs.origin", problems)
+    cameras = {}
+    cam_tables = raw.get("cameras", {})
+    if not isinstance(cam_tables, dict) or not cam_tables:
+        problems.append(("cameras", "no cameras defined; add a [cameras.NAME] table per camera"))
+        cam_tables = {}
+    for name, table in cam_tables.items():
+        cam = _camera(name, table, problems)
+        if cam is not None:
+            cameras[name] = cam
+    campaigns = []
+    tables = raw.get("campaigns", [])
+    if not isinstance(tables, list) or not tables:
+        problems.append(("campaigns", "no campaigns; add at least one [[campaigns]] table"))
+        tables = []
+    names = set()
+    for i, table in enumerate(tables):
+        key = f"campaigns[{i}]"
+        name = str(table.get("name", f"campaign_{i}"))
+        if name in names:
+            problems.append((f"{key}.name", f"duplicate campaign name {name!r}"))
+        names.add(name)
+        traj = table.get("trajectory")
+        if not isinstance(traj, str):
+            problems.append((f"{key}.trajectory", "missing; name the campaign's trajectory file"))
+        elif not (root / traj).is_file():
+            problems.append((f"{key}.trajectory", f"file {root / traj} not found"))
+        images = table.get("images")
+        if images is not None and not (root / images).is_file():
+            problems.append((f"{key}.images", f"file {root / images} not found"))
+        strips = table.get("strips", [])
+        if not isinstance(strips, list) or not strips:
+            problems.append((f"{key}.strips", "no LiDAR strips listed"))
+            strips = []
+        for j, s in enumerate(strips):
+            if not (root / s).is_file():
+                problems.append((f"{key}.strips[{j}]", f"file {root / s} not found"))
+        labels_dir = table.get("labels_dir")
+        gt = table.get("ground_truth")
+        if gt is not None and not str(gt).startswith("field:") and not (root / gt).is_dir():
+            problems.append((f"{key}.ground_truth", f"directory {root / gt} not found (or use 'field:NAME')"))
+        max_gap = table.get("max_gap", 1.0)
+        if not isinstance(max_gap, (int, float)) or max_gap <= 0:
+            problems.append((f"{key}.max_gap", f"expected a positive number of seconds, got {max_gap!r}"))
+            max_gap = 1.0
+        campaigns.append(Campaign(i, name, root, root / traj if isinstance(traj, str) else root,
+                                  root / images if images else None, [root / s for s in strips],
+                                  root / labels_dir if labels_dir else None, gt,
+                                  table.get("trajectory_format"), float(max_gap)))
+    if problems:
+        raise ManifestError(str(path), problems)
+    ds = Dataset(path, str(meta.get("name", root.name)), label_set, epsg, origin, cameras, campaigns, raw)
+    if deep:
+        deep_problems = ds.check_files()
+        if deep_problems:
+            raise ManifestError(str(path), deep_problems)
+    return ds
+
+
+def camera_table(cam: Camera) -> dict:
+    """The manifest table for a camera (inverse of the reader)."""
+    return {
+        "width": int(cam.width), "height": int(cam.height),
+        "fx": float(cam.fx), "fy": float(cam.fy), "cx": float(cam.cx), "cy": float(cam.cy),
+        "distortion": [float(d) for d in cam.distortion],
+        "lever_arm": [float(v) for v in cam.mounting.t],
+        "rotation": [[float(v) for v in row] for row in cam.mounting.R],
+        "time_offset": float(cam.time_offset),
+    }
+
+
+def write_manifest(path, manifest: dict, overwrite: bool = False) -> Path:
+    """Write a manifest dict as TOML (atomically)."""
+    import tomli_w
+    from .io.atomic import write_text_atomic
+
+    path = Path(path)
+    write_text_atomic(path, tomli_w.dumps(manifest), overwrite=overwrite)
+    return path
+
+
+def write_image_list(path, rows: list[dict], overwrite: bool = True) -> None:
+    """Write an image list CSV (columns image,camera,time[,label])."""
+    import io
+    from .io.atomic import write_text_atomic
+
+    cols = ["image", "camera", "time"] + (["label"] if any("label" in r for r in rows) else [])
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{r[k]:.9f}" if k == "time" else r.get(k, "")) for k in cols})
+    write_text_atomic(path, buf.getvalue(), overwrite=overwrite)

@@ -1,0 +1,1 @@
+"""Reading and writing points, label images and sensor files; every write is atomic."""

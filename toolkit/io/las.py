@@ -1,0 +1,383 @@
+"""LAS / LAZ 1.4 reading and writing through laspy (+ lazrs), streamed in chunks.
+
+Reading is careful: the header is checked against the file before any point is decoded, so a
+header whose point count the file cannot hold, a truncated point block, an undecodable
+compressor or a count that disagrees with the data is refused with one clear line — memory stays
+bounded by one chunk whatever the header claims.
+
+Writing produces LAS 1.4 (point format 6, 7 with colour, 8 with NIR); every non-standard field
+of the :class:`~toolkit.records.PointCloud` becomes one scalar extra-byte field (PDAL, laspy and
+CloudCompare show them by name). Writes go to a temporary name and are renamed when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..errors import PointFileError
+from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud
+from .atomic import atomic_path
+
+DEFAULT_CHUNK = 1_000_000
+# A LAZ point never compresses below about half a byte; a header claiming more points than this
+# allows is lying (and would make laspy allocate for the claimed count).
+_MIN_LAZ_BYTES_PER_POINT = 0.5
+_EXTRA_TYPES = {"u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"}
+
+
+def _laspy():
+    import laspy
+    return laspy
+
+
+@dataclass(frozen=True)
+class LasSummary:
+    """What a LAS/LAZ header (plus a scan for time and field ranges, when asked) says."""
+
+    path: str
+    version: str
+    point_format: int
+    point_count: int
+    compressed: bool
+    bounds_min: tuple
+    bounds_max: tuple
+    scales: tuple
+    offsets: tuple
+    standard_fields: tuple
+    extra_fields: tuple
+    crs: str | None
+    vlr_count: int
+    time_span: tuple | None = None
+    non_finite_times: int = 0
+    field_ranges: dict = field(default_factory=dict)
+
+
+class LasSource:
+    """An opened LAS/LAZ file: header parsed and validated, points not yet read.
+
+    >>> src = LasSource("strip.laz")            # doctest: +SKIP
+    >>> for chunk in src.chunks(500_000): ...   # doctest: +SKIP
+    """
+
+    def __init__(self, path, campaign_id: int | None = None):
+        self.path = Path(path)
+        self.campaign_id = campaign_id
+        where = str(self.path)
+        if not self.path.is_file():
+            raise PointFileError(where, "file not found", "check the path")
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as fh:
+            head = fh.read(375)
+        if len(head) < 227 or head[:4] != b"LASF":
+            raise PointFileError(where, "not a LAS/LAZ file (no 'LASF' signature or header too short)",
+                                 "pass a LAS 1.0-1.4 or LAZ file")
+        laspy = _laspy()
+        try:
+            with laspy.open(str(self.path), read_evlrs=False) as reader:
+                self.header = reader.header
+        except Exception as exc:  # laspy raises many types for broken headers
+            raise PointFileError(where, f"unreadable LAS header ({_short(exc)})",
+                                 "the file is corrupt; re-export it from the source software") from None
+        h = self.header
+        self.point_count = int(h.point_count)
+        self.compressed = bool(h.are_points_compressed)
+        self.record_size = int(h.point_format.size)
+        data_start = int(h.offset_to_point_data)
+        evlr_start = int(getattr(h, "start_of_first_evlr", 0) or 0)
+        # Point data ends where the first EVLR (1.4) or the internal waveform block (1.3) begins.
+        wave_start = int(getattr(h, "start_of_waveform_data_packet_record", 0) or 0)
+        ends = [size]
+        if evlr_start and int(getattr(h, "number_of_evlrs", 0) or 0) > 0:
+            ends.append(evlr_start)
+        if wave_start > data_start:
+            ends.append(wave_start)
+        data_end = min(ends)
+        if data_start > size:
+            raise PointFileError(where, f"header puts point data at byte {data_start} but the file has {size} bytes",
+                                 "the file is truncated; copy it again")
+        available = max(0, min(data_end, size) - data_start)
+        if not self.compressed:
+            needed = self.point_count * self.record_size
+            if needed > available:
+                holds = available // self.record_size
+                raise PointFileError(where, f"header says {self.point_count} points ({needed} bytes) but the "
+                                     f"point block holds only {holds} ({available} bytes): truncated or wrong count",
+                                     "copy the file again or repair its header (e.g. pdal translate)")
+            spare = available - needed
+            if spare >= self.record_size and data_end == size:
+                raise PointFileError(where, f"header says {self.point_count} points but the point block holds "
+                                     f"{available // self.record_size}: the header's point count disagrees with the data",
+                                     "repair the header (e.g. pdal translate or lasinfo -repair)")
+        else:
+            if self.point_count > max(available, 1) / _MIN_LAZ_BYTES_PER_POINT + 50_000:
+                raise PointFileError(where, f"header claims {self.point_count} points but the compressed block has only "
+                                     f"{available} bytes: the count cannot be right", "the file is truncated or corrupt")
+        self._check_extra_dims()
+
+    def _check_extra_dims(self) -> None:
+        self.extra_names = []
+        for dim in self.header.point_format.extra_dimensions:
+            self.extra_names.append(dim.name)
+
+    # -- reading --------------------------------------------------------------------------------
+    def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
+        """Yield the points as :class:`PointCloud` blocks of at most ``chunk_size`` points."""
+        laspy = _laspy()
+        where = str(self.path)
+        seen = 0
+        try:
+            with laspy.open(str(self.path), read_evlrs=False) as reader:
+                remaining = self.point_count
+                while remaining > 0:
+                    n = min(chunk_size, remaining)
+                    try:
+                        rec = reader.read_points(n)
+                    except Exception as exc:
+                        raise PointFileError(where, f"cannot decode points {seen}..{seen + n} ({_short(exc)})",
+                                             "the point data is corrupt or its compressor is not supported "
+                                             "(LAZ needs lazrs: pip install lazrs)") from None
+                    got = len(rec)
+                    if got == 0:
+                        break
+                    seen += got
+                    remaining -= got
+                    yield self._to_cloud(rec)
+        except PointFileError:
+            raise
+        except Exception as exc:
+            raise PointFileError(where, f"read failed after {seen} points ({_short(exc)})",
+                                 "the file is corrupt or truncated") from None
+        if seen != self.point_count:
+            raise PointFileError(where, f"header says {self.point_count} points but only {seen} could be decoded",
+                                 "the file is truncated; copy it again or repair its header")
+
+    def read(self, max_points: int | None = None) -> PointCloud:
+        """All points as one cloud (refuses files larger than ``max_points``)."""
+        if max_points is not None and self.point_count > max_points:
+            raise PointFileError(str(self.path), f"{self.point_count} points exceed the limit of {max_points}",
+                                 "stream it with chunks() or raise the limit")
+        parts = list(self.chunks())
+        if not parts:
+            return PointCloud.empty(0, self._extra_descr())
+        return PointCloud.concatenate(parts)
+
+    def _extra_descr(self) -> list[tuple[str, str]]:
+        dims = set(self.header.point_format.dimension_names)
+        out = [(f.name, f.dtype) for f in PASSTHROUGH_FIELDS if f.las_dimension in dims]
+        for dim in self.header.point_format.extra_dimensions:
+            if dim.name == "campaign_id":
+                continue
+            base = np.dtype(dim.dtype).base if dim.dtype is not None else np.dtype("f8")
+            if dim.num_elements > 1:
+                out += [(f"{_clean(dim.name)}_{i}", base.str) for i in range(dim.num_elements)]
+            else:
+                kind = "f8" if (dim.scales is not None or dim.offsets is not None) else base.str
+                out.append((_clean(dim.name), kind))
+        return out
+
+    def _to_cloud(self, rec) -> PointCloud:
+        n = len(rec)
+        pc = PointCloud.empty(n, self._extra_descr())
+        d = pc.data
+        d["x"], d["y"], d["z"] = rec.x, rec.y, rec.z
+        dims = set(self.header.point_format.dimension_names)
+        d["gps_time"] = rec.gps_time if "gps_time" in dims else np.nan
+        d["intensity"] = rec.intensity
+        d["strip_id"] = rec.point_source_id
+        extra = set(self.extra_names)
+        if "campaign_id" in extra:
+            d["campaign_id"] = rec["campaign_id"]
+        elif self.campaign_id is not None:
+            d["campaign_id"] = self.campaign_id
+        for f in PASSTHROUGH_FIELDS:
+            if f.las_dimension in dims:
+                d[f.name] = rec[f.las_dimension]
+        for dim in self.header.point_format.extra_dimensions:
+            if dim.name == "campaign_id":
+                continue
+            values = np.asarray(rec[dim.name])
+            if dim.num_elements > 1:
+                for i in range(dim.num_elements):
+                    d[f"{_clean(dim.name)}_{i}"] = values[:, i]
+            else:
+                d[_clean(dim.name)] = values
+        return pc
+
+    def summary(self, scan: bool = False) -> LasSummary:
+        """Header facts; with ``scan`` also the time span and per-extra-field ranges (reads all points)."""
+        h = self.header
+        fmt = h.point_format
+        crs = None
+        try:
+            parsed = h.parse_crs()
+            if parsed is not None:
+                epsg = parsed.to_epsg()
+                crs = f"EPSG:{epsg}" if epsg else parsed.name
+        except Exception:
+            crs = None
+        time_span, non_finite, ranges = None, 0, {}
+        if scan:
+            tmin, tmax = np.inf, -np.inf
+            for chunk in self.chunks():
+                t = chunk["gps_time"]
+                fin = np.isfinite(t)
+                non_finite += int((~fin).sum())
+                if fin.any():
+                    tmin, tmax = min(tmin, float(t[fin].min())), max(tmax, float(t[fin].max()))
+                for name in chunk.field_names:
+                    if name in CORE_DTYPE.names:
+                        continue
+                    col = chunk[name]
+                    lo, hi = (float(np.nanmin(col)), float(np.nanmax(col))) if len(col) else (np.nan, np.nan)
+                    if name in ranges:
+                        lo, hi = min(lo, ranges[name][0]), max(hi, ranges[name][1])
+                    ranges[name] = (lo, hi)
+            time_span = (tmin, tmax) if np.isfinite(tmin) else None
+        return LasSummary(
+            path=str(self.path), version=f"{h.version.major}.{h.version.minor}", point_format=fmt.id,
+            point_count=self.point_count, compressed=self.compressed,
+            bounds_min=tuple(float(v) for v in h.mins), bounds_max=tuple(float(v) for v in h.maxs),
+            scales=tuple(float(v) for v in h.scales), offsets=tuple(float(v) for v in h.offsets),
+            standard_fields=tuple(fmt.standard_dimension_names), extra_fields=tuple(self.extra_names),
+            crs=crs, vlr_count=len(h.vlrs), time_span=time_span, non_finite_times=non_finite, field_ranges=ranges)
+
+
+def read_points(path, campaign_id: int | None = None, max_points: int | None = None) -> PointCloud:
+    """Read a whole LAS/LAZ file (validated; see :class:`LasSource`)."""
+    return LasSource(path, campaign_id).read(max_points)
+
+
+class LasWriter:
+    """Stream :class:`PointCloud` chunks into a LAS/LAZ 1.4 file, atomically.
+
+    The layout (point format, extra bytes) is fixed by the first chunk's fields; every later
+    chunk must have the same fields. ``.laz`` compresses with lazrs. On error nothing appears
+    under the final name.
+    """
+
+    def __init__(self, path, overwrite: bool = False, offset=None, scale: float = 0.001,
+                 epsg: int | None = None, fields: tuple[str, ...] | None = None):
+        self.path = Path(path)
+        self.overwrite = overwrite
+        self.offset = offset
+        self.scale = scale
+        self.epsg = epsg
+        self.fields = fields
+        self._ctx = None
+        self._writer = None
+        self._names = None
+        self.count = 0
+
+    def __enter__(self) -> "LasWriter":
+        self._ctx = atomic_path(self.path, self.overwrite)
+        self._tmp = self._ctx.__enter__()
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if self._writer is None and exc_type is None:
+                self._open(PointCloud.empty(0))
+            if self._writer is not None:
+                self._writer.close()
+        finally:
+            if exc_type is None:
+                return self._ctx.__exit__(None, None, None)
+            self._ctx.__exit__(exc_type, exc, tb)
+        return False
+
+    def _open(self, chunk: PointCloud) -> None:
+        laspy = _laspy()
+        names = chunk.field_names if self.fields is None else tuple(self.fields)
+        std = {f.name: f.las_dimension for f in PASSTHROUGH_FIELDS}
+        fmt_id = 6
+        if {"red", "green", "blue"} <= set(names):
+            fmt_id = 7
+        if fmt_id == 7 and "nir" in names:
+            fmt_id = 8
+        header = laspy.LasHeader(point_format=fmt_id, version="1.4")
+        if self.offset is None:
+            if len(chunk):
+                offset = np.floor(np.array([chunk["x"].min(), chunk["y"].min(), chunk["z"].min()]))
+            else:
+                offset = np.zeros(3)
+        else:
+            offset = np.asarray(self.offset, dtype=np.float64)
+        header.offsets = offset
+        header.scales = np.array([self.scale] * 3)
+        fmt_dims = set(header.point_format.dimension_names)
+        extras = []
+        self._std = []
+        for name in names:
+            if name in CORE_DTYPE.names and name != "campaign_id":
+                continue
+            if name in std and std[name] in fmt_dims:
+                self._std.append(name)
+                continue
+            dt = np.dtype(chunk.data.dtype[name]) if name in chunk.field_names else np.dtype(FIELDS[name].dtype)
+            kind = dt.str.lstrip("<>|=")
+            if dt.kind == "b":
+                kind = "u1"
+            if kind not in _EXTRA_TYPES:
+                raise PointFileError(str(self.path), f"field {name!r} has dtype {dt} that LAS extra bytes cannot hold",
+                                     "cast it to an integer or float type")
+            desc = FIELDS[name].description[:31] if name in FIELDS else name[:31]
+            extras.append(laspy.ExtraBytesParams(name=name, type=np.dtype(kind), description=desc))
+        if extras:
+            header.add_extra_dims(extras)
+        if self.epsg:
+            try:
+                import pyproj
+                header.add_crs(pyproj.CRS.from_epsg(int(self.epsg)))
+            except ImportError:
+                pass  # CRS is recorded in the manifest; pyproj is optional for the LAS VLR
+        self._extras = [e.name for e in extras]
+        self._names = names
+        self._header = header
+        compress = self.path.suffix.lower() == ".laz"
+        self._writer = laspy.open(str(self._tmp), mode="w", header=header, do_compress=compress)
+
+    def write(self, chunk: PointCloud) -> None:
+        if self._writer is None:
+            self._open(chunk)
+        if self.fields is None and chunk.field_names != self._names:
+            raise PointFileError(str(self.path), "chunks have different fields", "write chunks of one layout")
+        chunk.check_finite(str(self.path))
+        laspy = _laspy()
+        n = len(chunk)
+        if n == 0:
+            return
+        rec = laspy.ScaleAwarePointRecord.zeros(n, header=self._header)
+        rec.x, rec.y, rec.z = chunk["x"], chunk["y"], chunk["z"]
+        t = chunk["gps_time"]
+        rec.gps_time = np.where(np.isfinite(t), t, 0.0)
+        rec.intensity = chunk["intensity"]
+        rec.point_source_id = chunk["strip_id"]
+        std = {f.name: f.las_dimension for f in PASSTHROUGH_FIELDS}
+        for name in self._std:
+            rec[std[name]] = chunk[name]
+        for name in self._extras:
+            rec[name] = chunk[name]
+        self._writer.write_points(rec)
+        self.count += n
+
+
+def write_points(path, cloud: PointCloud, overwrite: bool = False, **kwargs) -> Path:
+    """Write one cloud to LAS/LAZ 1.4 atomically; returns the path."""
+    with LasWriter(path, overwrite=overwrite, **kwargs) as w:
+        w.write(cloud)
+    return Path(path)
+
+
+def _clean(name: str) -> str:
+    return re.sub(r"\W+", "_", name.strip()).strip("_") or "extra"
+
+
+def _short(exc: Exception) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text[:160]

@@ -1,0 +1,34 @@
+"""Progress bars and log verbosity shared by every stage.
+
+Library code calls :func:`progress` around long loops; command tools set the verbosity once
+(``-q`` hides bars, ``-v`` adds debug logging). Bars go to stderr so stdout stays parseable.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from tqdm.auto import tqdm
+
+_state = {"verbosity": 0}
+log = logging.getLogger("toolkit")
+
+
+def set_verbosity(level: int) -> None:
+    """-1 quiet, 0 normal, 1 verbose, 2 debug."""
+    _state["verbosity"] = level
+    logging.basicConfig(stream=sys.stderr, format="%(levelname)s: %(message)s",
+                        level={-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO}.get(level, logging.DEBUG))
+    log.setLevel({-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO}.get(level, logging.DEBUG))
+
+
+def verbosity() -> int:
+    return _state["verbosity"]
+
+
+def progress(iterable=None, total=None, desc: str = "", unit: str = "it", **kwargs):
+    """A tqdm bar on stderr, hidden in quiet mode (and when stderr is not a terminal, unless verbose)."""
+    disable = _state["verbosity"] < 0 or (not sys.stderr.isatty() and _state["verbosity"] < 1)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, disable=disable, leave=False,
+                dynamic_ncols=True, file=sys.stderr, **kwargs)

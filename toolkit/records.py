@@ -1,0 +1,227 @@
+"""The one point-record type that travels through the pipeline, and the table of its fields.
+
+:class:`PointCloud` wraps a numpy structured array. The core fields (x, y, z as float64 world
+coordinates, gps_time, intensity, strip_id, campaign_id) are always there; every stage adds its
+results as further named fields (``hist_road`` ... ``hist_void``, ``label``, ``n_views``,
+``entropy``, ``v_count``, ...). :data:`FIELDS` says, for each known field, its dtype, what it means
+and how it is stored in LAS (a standard dimension or an extra-byte field), so every reader and
+writer uses the same schema. Fields read from a file that the table does not know are kept and
+written back as extra bytes, so nothing a user brought is dropped.
+
+>>> pc = PointCloud.empty(3)
+>>> pc = pc.with_fields(label=np.array([0, 13, 255], dtype=np.uint8))
+>>> pc.field_names[:3], int(pc["label"][1])
+(('x', 'y', 'z'), 13)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .errors import InputError
+from .labels import CITYSCAPES
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    name: str
+    dtype: str
+    description: str
+    las_dimension: str | None = None   # standard LAS dimension name, or None for an extra-byte field
+
+
+CORE_FIELDS = (
+    FieldSpec("x", "f8", "world easting [m] (CRS of the manifest)", "x"),
+    FieldSpec("y", "f8", "world northing [m]", "y"),
+    FieldSpec("z", "f8", "world height [m]", "z"),
+    FieldSpec("gps_time", "f8", "time of measurement [s], the trajectory's time base", "gps_time"),
+    FieldSpec("intensity", "u2", "return intensity", "intensity"),
+    FieldSpec("strip_id", "u2", "scan strip / scanner id (LAS point_source_id)", "point_source_id"),
+    FieldSpec("campaign_id", "u2", "index of the campaign in the manifest"),
+)
+
+# Standard LAS dimensions we carry through unchanged when a file has them.
+PASSTHROUGH_FIELDS = (
+    FieldSpec("return_number", "u1", "LAS return number", "return_number"),
+    FieldSpec("number_of_returns", "u1", "LAS number of returns", "number_of_returns"),
+    FieldSpec("classification", "u1", "LAS (ASPRS) classification", "classification"),
+    FieldSpec("scan_angle", "i2", "LAS 1.4 scan angle (0.006 deg units)", "scan_angle"),
+    FieldSpec("user_data", "u1", "LAS user data", "user_data"),
+    FieldSpec("red", "u2", "colour red", "red"),
+    FieldSpec("green", "u2", "colour green", "green"),
+    FieldSpec("blue", "u2", "colour blue", "blue"),
+    FieldSpec("nir", "u2", "near infrared", "nir"),
+)
+
+HIST_FIELDS = tuple(FieldSpec(name, "u2", f"votes for {cls} (saturates at 65535)")
+                    for name, cls in zip(CITYSCAPES.field_names, CITYSCAPES.names))
+
+RESULT_FIELDS = HIST_FIELDS + (
+    FieldSpec("n_views", "u2", "number of images whose label was transferred to the point"),
+    FieldSpec("label", "u1", "majority trainId (255 = void / never seen)"),
+    FieldSpec("entropy", "f4", "Shannon entropy of the normalised histogram [bits]"),
+    FieldSpec("never_seen", "u1", "1 if no image ever saw the point"),
+    FieldSpec("gt_label", "u1", "ground-truth trainId (255 = void / unknown)"),
+    FieldSpec("gt_instance", "u4", "ground-truth object instance id (0 = stuff)"),
+    FieldSpec("v_count", "u2", "number of distinct campaigns that measured the point's voxel"),
+    FieldSpec("v_norm", "f4", "v_count / number of campaigns, 0 (dynamic) .. 1 (static)"),
+    FieldSpec("cluster", "u2", "histogram k-means cluster id"),
+    FieldSpec("clean_label", "u1", "label after cleaning (255 = removed)"),
+    FieldSpec("keep", "u1", "1 if the point survives cleaning"),
+    FieldSpec("clean_action", "u1", "0 keep, 1 flipped, 2 removed"),
+)
+
+FIELDS: Mapping[str, FieldSpec] = {f.name: f for f in CORE_FIELDS + PASSTHROUGH_FIELDS + RESULT_FIELDS}
+CORE_DTYPE = np.dtype([(f.name, f.dtype) for f in CORE_FIELDS])
+
+
+def field_dtype(name: str, default: str | np.dtype | None = None) -> np.dtype:
+    if name in FIELDS:
+        return np.dtype(FIELDS[name].dtype)
+    if default is None:
+        raise InputError(name, "unknown point field and no dtype given", "pass an array with the dtype you want")
+    return np.dtype(default)
+
+
+class PointCloud:
+    """A block of points as one numpy structured array.
+
+    Indexing by a field name returns that column (a view); indexing by a mask, slice or index
+    array returns a new :class:`PointCloud`. Fields are added with :meth:`with_fields`, which
+    rebuilds the array (structured arrays cannot grow in place).
+    """
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: np.ndarray):
+        if data.dtype.names is None:
+            raise TypeError("PointCloud needs a structured array")
+        missing = [n for n in CORE_DTYPE.names if n not in data.dtype.names]
+        if missing:
+            raise InputError("point record", f"missing core fields {missing}", "build it with PointCloud.from_fields")
+        self.data = data
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def empty(cls, n: int = 0, extra: Iterable[tuple[str, str]] = ()) -> "PointCloud":
+        dtype = np.dtype(CORE_DTYPE.descr + [(n_, np.dtype(d).str) for n_, d in extra])
+        return cls(np.zeros(n, dtype=dtype))
+
+    @classmethod
+    def from_fields(cls, **columns: np.ndarray) -> "PointCloud":
+        """Build from columns; x, y, z are required, other core fields default to 0."""
+        for key in ("x", "y", "z"):
+            if key not in columns:
+                raise InputError("point record", f"column {key!r} is required", "pass x, y and z")
+        n = len(np.asarray(columns["x"]))
+        extra = [(k, np.asarray(v).dtype if k not in FIELDS else FIELDS[k].dtype)
+                 for k, v in columns.items() if k not in CORE_DTYPE.names]
+        pc = cls.empty(n, extra)
+        for key, values in columns.items():
+            values = np.asarray(values)
+            if len(values) != n:
+                raise InputError("point record", f"column {key!r} has {len(values)} values, x has {n}",
+                                 "give every column one value per point")
+            pc.data[key] = values
+        return pc
+
+    @classmethod
+    def concatenate(cls, clouds: Iterable["PointCloud"]) -> "PointCloud":
+        clouds = list(clouds)
+        if not clouds:
+            return cls.empty(0)
+        names = clouds[0].field_names
+        for c in clouds[1:]:
+            if c.field_names != names:
+                raise InputError("point record", "cannot concatenate clouds with different fields",
+                                 "add the same fields to every part first")
+        return cls(np.concatenate([c.data for c in clouds]))
+
+    # -- access ---------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return self.data[key]
+        return PointCloud(np.atleast_1d(self.data[key]))
+
+    def __setitem__(self, key: str, values) -> None:
+        if key not in self.data.dtype.names:
+            raise KeyError(f"no field {key!r}; add it with with_fields()")
+        self.data[key] = values
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.data.dtype.names
+
+    def __repr__(self) -> str:
+        return f"PointCloud({len(self)} points, fields={list(self.field_names)})"
+
+    @property
+    def field_names(self) -> tuple[str, ...]:
+        return self.data.dtype.names
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(n, 3) float64 copy of the coordinates."""
+        return np.stack([self.data["x"], self.data["y"], self.data["z"]], axis=1)
+
+    def histogram(self) -> np.ndarray:
+        """(n, 20) uint16 label histogram assembled from the ``hist_*`` fields."""
+        names = CITYSCAPES.field_names
+        missing = [n for n in names if n not in self]
+        if missing:
+            raise InputError("point record", f"no label histogram (missing {missing[0]} ...)",
+                             "run lt-transfer first")
+        return np.stack([self.data[n] for n in names], axis=1)
+
+    # -- modification ---------------------------------------------------------------------------
+    def with_fields(self, **columns: np.ndarray) -> "PointCloud":
+        """New cloud with fields added or replaced (dtype from :data:`FIELDS` where known)."""
+        n = len(self)
+        new = []
+        for key, values in columns.items():
+            values = np.asarray(values)
+            if values.shape[:1] != (n,):
+                raise InputError("point record", f"field {key!r} has shape {values.shape}, need ({n},)",
+                                 "give one value per point")
+            if key not in self.data.dtype.names:
+                new.append((key, field_dtype(key, values.dtype).str))
+        if new:
+            out = np.zeros(n, dtype=np.dtype(self.data.dtype.descr + new))
+            for name in self.data.dtype.names:
+                out[name] = self.data[name]
+        else:
+            out = self.data.copy()
+        for key, values in columns.items():
+            out[key] = values
+        return PointCloud(out)
+
+    def with_histogram(self, hist: np.ndarray) -> "PointCloud":
+        hist = np.asarray(hist)
+        return self.with_fields(**{name: hist[:, i] for i, name in enumerate(CITYSCAPES.field_names)})
+
+    def drop_fields(self, *names: str) -> "PointCloud":
+        keep = [n for n in self.field_names if n not in names]
+        missing = set(CORE_DTYPE.names) - set(keep)
+        if missing:
+            raise InputError("point record", f"cannot drop core fields {sorted(missing)}", "")
+        out = np.zeros(len(self), dtype=np.dtype([(n, self.data.dtype[n]) for n in keep]))
+        for n in keep:
+            out[n] = self.data[n]
+        return PointCloud(out)
+
+    def check_finite(self, where: str, fields: Iterable[str] = ("x", "y", "z")) -> None:
+        """Raise a clear :class:`InputError` if any of ``fields`` holds NaN or infinity."""
+        for name in fields:
+            col = self.data[name]
+            if col.dtype.kind == "f":
+                bad = ~np.isfinite(col)
+                if bad.any():
+                    first = int(np.flatnonzero(bad)[0])
+                    raise InputError(where, f"{int(bad.sum())} point(s) have a non-finite {name} "
+                                     f"(first at index {first})",
+                                     "remove or repair those points (e.g. pdal filters.expression)")

@@ -1,0 +1,1 @@
+"""Command-line tools ``lt-<task>``: one module per command, each a thin face over :mod:`toolkit`."""
