@@ -112,3 +112,12 @@ def run_tool(main: Callable[[argparse.Namespace], int], parser: argparse.Argumen
             raise
         print(f"error: internal error {type(exc).__name__}: {exc}; rerun with -vv and report it", file=sys.stderr)
         return EXIT_FAILURE
+
+
+def add_execution_options(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler`` / ``--workers`` for stages that run on Dask (see toolkit.parallel)."""
+    group = parser.add_argument_group("execution")
+    group.add_argument("--scheduler", default="auto",
+                       help="'auto' (in-process for 1 worker, else an embedded LocalCluster), 'sync', 'local', "
+                            "or the address of an existing Dask scheduler (tcp://host:8786)")
+    group.add_argument("--workers", type=int, default=1, help="worker processes for an embedded cluster")

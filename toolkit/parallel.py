@@ -1,0 +1,125 @@
+"""Running independent units of work — strips, tiles, chunks — in one process or on Dask.
+
+Heavy stages are written as a pure function over one unit with plain, serialisable arguments
+(paths, numbers, small dataclasses); :class:`Executor` maps it over the units:
+
+* ``scheduler=None`` / ``"auto"``: in-process when ``workers`` is 1, else an embedded
+  ``distributed.LocalCluster`` of ``workers`` single-threaded processes;
+* ``"sync"``: always in-process (debugging, tests);
+* ``"local"``: an embedded LocalCluster;
+* an address (``tcp://host:8786`` or ``host:8786``): an existing Dask cluster.
+
+Results come back in the order of the inputs, so a stage gives the same output however many
+workers run it. Tasks should write their own outputs and return small summaries: nothing
+gathers all points on one worker.
+
+>>> with Executor("sync") as ex:
+...     ex.map(abs, [-1, 2, -3])
+[1, 2, 3]
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, Iterable, Sequence
+
+from .errors import InputError
+from .progress import log, progress
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Executor:
+    """Maps a function over independent work items (see module docstring)."""
+
+    def __init__(self, scheduler: str | None = None, workers: int | None = None, memory_limit: str = "auto"):
+        self.scheduler = (scheduler or "auto").strip()
+        self.workers = int(workers) if workers else None
+        self.memory_limit = memory_limit
+        self._client = None
+        self._cluster = None
+
+    @property
+    def mode(self) -> str:
+        if self.scheduler == "sync":
+            return "sync"
+        if self.scheduler == "auto":
+            return "sync" if (self.workers or 1) <= 1 else "local"
+        if self.scheduler == "local":
+            return "local"
+        return "remote"
+
+    def __enter__(self) -> "Executor":
+        mode = self.mode
+        if mode == "sync":
+            return self
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:  # pragma: no cover - dask is a dependency
+            raise InputError("--scheduler", "dask.distributed is not installed", "pip install 'dask[distributed]'") from None
+        if mode == "local":
+            n = self.workers or default_workers()
+            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                         memory_limit=self.memory_limit, dashboard_address=":0",
+                                         silence_logs=40)
+            self._client = Client(self._cluster)
+        else:
+            address = self.scheduler if "://" in self.scheduler else f"tcp://{self.scheduler}"
+            try:
+                self._client = Client(address, timeout="10s")
+            except (OSError, TimeoutError) as exc:
+                raise InputError("--scheduler", f"cannot reach the Dask scheduler at {address} ({exc})",
+                                 "start it (dask scheduler) or check the address") from None
+        link = getattr(self._client, "dashboard_link", None)
+        if link:
+            log.warning("Dask dashboard: %s", link)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    @property
+    def dashboard_link(self) -> str | None:
+        return getattr(self._client, "dashboard_link", None) if self._client else None
+
+    def map(self, func: Callable, items: Iterable, desc: str = "", unit: str = "task", **kwargs) -> list:
+        """``[func(item, **kwargs) for item in items]``, possibly on Dask, in input order."""
+        items = list(items)
+        if self._client is None:
+            if self.mode != "sync":
+                with self:
+                    return self.map(func, items, desc, unit, **kwargs)
+            return [func(item, **kwargs) for item in progress(items, desc=desc, unit=unit)]
+        from distributed import as_completed
+
+        futures = self._client.map(func, items, pure=False, **kwargs)
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: list = [None] * len(items)
+        bar = progress(total=len(items), desc=desc, unit=unit)
+        try:
+            for fut in as_completed(futures):
+                results[index[fut.key]] = fut.result()  # re-raises the task's own exception
+                bar.update(1)
+        finally:
+            bar.close()
+            for f in futures:
+                f.release()
+        return results
+
+
+def executor_from_args(args) -> Executor:
+    """An :class:`Executor` from a tool's ``--scheduler`` / ``--workers`` options."""
+    return Executor(getattr(args, "scheduler", None), getattr(args, "workers", None))
