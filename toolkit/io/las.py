@@ -61,8 +61,7 @@ class LasSummary:
 class LasSource:
     """An opened LAS/LAZ file: header parsed and validated, points not yet read.
 
-    >>> src = LasSource("strip.laz")            # doctest: +SKIP
-    >>> for chunk in src.chunks(500_000): ...   # doctest: +SKIP
+    Typical use: ``for chunk in LasSource("strip.laz").chunks(500_000): ...``
     """
 
     def __init__(self, path, campaign_id: int | None = None):
@@ -88,12 +87,19 @@ class LasSource:
         self.point_count = int(h.point_count)
         self.compressed = bool(h.are_points_compressed)
         self.record_size = int(h.point_format.size)
+        scales, offsets = np.asarray(h.scales, dtype=np.float64), np.asarray(h.offsets, dtype=np.float64)
+        if not (np.isfinite(scales).all() and np.isfinite(offsets).all()) or (scales == 0).any():
+            # Coordinates are integers times scale plus offset: a non-finite or zero scale makes
+            # every coordinate NaN/inf or zero, so refuse here rather than per point.
+            raise PointFileError(where, f"header scale {scales.tolist()} / offset {offsets.tolist()} is not finite "
+                                 "and non-zero: coordinates would be NaN, infinite or all equal",
+                                 "repair the header (e.g. pdal translate)")
         data_start = int(h.offset_to_point_data)
         evlr_start = int(getattr(h, "start_of_first_evlr", 0) or 0)
         # Point data ends where the first EVLR (1.4) or the internal waveform block (1.3) begins.
         wave_start = int(getattr(h, "start_of_waveform_data_packet_record", 0) or 0)
         ends = [size]
-        if evlr_start and int(getattr(h, "number_of_evlrs", 0) or 0) > 0:
+        if evlr_start > data_start and int(getattr(h, "number_of_evlrs", 0) or 0) > 0:
             ends.append(evlr_start)
         if wave_start > data_start:
             ends.append(wave_start)
@@ -101,7 +107,7 @@ class LasSource:
         if data_start > size:
             raise PointFileError(where, f"header puts point data at byte {data_start} but the file has {size} bytes",
                                  "the file is truncated; copy it again")
-        available = max(0, min(data_end, size) - data_start)
+        available = max(0, data_end - data_start)
         if not self.compressed:
             needed = self.point_count * self.record_size
             if needed > available:
@@ -110,7 +116,9 @@ class LasSource:
                                      f"point block holds only {holds} ({available} bytes): truncated or wrong count",
                                      "copy the file again or repair its header (e.g. pdal translate)")
             spare = available - needed
-            if spare >= self.record_size and data_end == size:
+            # Whole spare records after the points (up to the file's end or the first EVLR) mean the
+            # header's count is smaller than the data: reading it would silently drop points.
+            if spare >= self.record_size:
                 raise PointFileError(where, f"header says {self.point_count} points but the point block holds "
                                      f"{available // self.record_size}: the header's point count disagrees with the data",
                                      "repair the header (e.g. pdal translate or lasinfo -repair)")
@@ -118,12 +126,104 @@ class LasSource:
             if self.point_count > max(available, 1) / _MIN_LAZ_BYTES_PER_POINT + 50_000:
                 raise PointFileError(where, f"header claims {self.point_count} points but the compressed block has only "
                                      f"{available} bytes: the count cannot be right", "the file is truncated or corrupt")
+            self._check_chunk_table(data_start, data_end)
         self._check_extra_dims()
 
+    def _check_chunk_table(self, data_start: int, data_end: int) -> None:
+        """Check the LAZ chunk table against the header before decoding anything.
+
+        A LAZ point block starts with the byte offset of its chunk table; the table lists each
+        chunk's compressed size (and, for variable-size chunks, its point count). A truncated
+        file loses the table, a corrupt one has sizes that do not add up, and a header count
+        that disagrees with the data needs a different number of chunks. A count that differs
+        by less than one chunk (fixed-size chunks) is caught when decoding (see :meth:`chunks`).
+        """
+        where = str(self.path)
+        vlr_data = next((v.record_data for v in self.header.vlrs
+                         if getattr(v, "record_id", None) == 22204 and hasattr(v, "record_data")), None)
+        if vlr_data is None:
+            raise PointFileError(where, "compressed points but no LASzip VLR", "the file is corrupt; re-export it")
+        import lazrs
+        try:
+            laz_vlr = lazrs.LazVlr(bytes(vlr_data))
+        except Exception as exc:
+            raise PointFileError(where, f"unreadable LASzip VLR ({_short(exc)})", "the file is corrupt") from None
+        with open(self.path, "rb") as fh:
+            fh.seek(data_start)
+            raw = fh.read(8)
+            if len(raw) < 8:
+                raise PointFileError(where, "the compressed point block is missing", "the file is truncated; copy it again")
+            table_at = int.from_bytes(raw, "little", signed=True)
+            if table_at == -1:
+                return  # written by a streaming writer without a table; decoding checks the count
+            if not data_start + 8 <= table_at <= data_end - 8:
+                raise PointFileError(where, f"LAZ chunk table offset {table_at} lies outside the point block "
+                                     f"({data_start}..{data_end})", "the file is truncated or corrupt; copy it again")
+            fh.seek(table_at)
+            version, n_chunks = np.frombuffer(fh.read(8), dtype="<u4")
+            # Every chunk holds at least one byte of compressed data: bounds what the table may claim
+            # before lazrs allocates for it.
+            if int(n_chunks) > table_at - data_start - 8 or version != 0:
+                raise PointFileError(where, f"LAZ chunk table (version {int(version)}, {int(n_chunks)} chunks) "
+                                     "is corrupt", "the file is corrupt; re-export it")
+            fh.seek(data_start)
+            try:
+                table = lazrs.read_chunk_table(fh, laz_vlr)
+            except Exception as exc:
+                raise PointFileError(where, f"unreadable LAZ chunk table ({_short(exc)})", "the file is corrupt") from None
+        if table is None:
+            return
+        sizes = np.array([c[1] for c in table], dtype=np.int64)
+        counts = np.array([c[0] for c in table], dtype=np.int64)
+        if int(sizes.sum()) != table_at - data_start - 8 or (sizes <= 0).any():
+            raise PointFileError(where, f"LAZ chunk sizes add up to {int(sizes.sum())} bytes but the compressed "
+                                 f"block has {table_at - data_start - 8}", "the file is corrupt; re-export it")
+        if laz_vlr.uses_variable_size_chunks():
+            if int(counts.sum()) != self.point_count:
+                raise PointFileError(where, f"header says {self.point_count} points but the LAZ chunks hold "
+                                     f"{int(counts.sum())}: the header's point count disagrees with the data",
+                                     "repair the header (e.g. pdal translate)")
+        else:
+            per = int(laz_vlr.chunk_size())
+            expected = -(-self.point_count // per)
+            if len(table) != expected:
+                lo, hi = max(0, (len(table) - 1) * per + 1), len(table) * per
+                raise PointFileError(where, f"header says {self.point_count} points but the LAZ data has "
+                                     f"{len(table)} chunk(s) of {per} ({lo}..{hi} points): the header's point count "
+                                     "disagrees with the data", "repair the header (e.g. pdal translate)")
+
     def _check_extra_dims(self) -> None:
+        """Map each extra-byte dimension to record field names, unique and valid identifiers.
+
+        ``campaign_id`` fills the core field; an array dimension (e.g. 3 x float) becomes one
+        field per element (``name_0``, ``name_1``, ...); a name that clashes with a core or
+        standard field, or with another extra dimension after cleaning, gets a numeric suffix
+        so nothing the file holds is dropped or overwritten.
+        """
         self.extra_names = []
+        self._extra_map = []          # (dimension name, element index or None, field name, dtype)
+        dims = set(self.header.point_format.dimension_names)
+        taken = set(CORE_DTYPE.names) | {f.name for f in PASSTHROUGH_FIELDS if f.las_dimension in dims}
+
+        def unique(name: str) -> str:
+            out, k = name, 2
+            while out in taken:
+                out, k = f"{name}_{k}", k + 1
+            taken.add(out)
+            return out
+
         for dim in self.header.point_format.extra_dimensions:
             self.extra_names.append(dim.name)
+            if dim.name == "campaign_id" and dim.num_elements == 1:
+                continue
+            base = np.dtype(dim.dtype).base if dim.dtype is not None else np.dtype("u1")
+            scaled = dim.scales is not None or dim.offsets is not None
+            kind = "f8" if scaled else base.str
+            if dim.num_elements > 1:
+                for i in range(dim.num_elements):
+                    self._extra_map.append((dim.name, i, unique(f"{_clean(dim.name)}_{i}"), kind))
+            else:
+                self._extra_map.append((dim.name, None, unique(_clean(dim.name)), kind))
 
     # -- reading --------------------------------------------------------------------------------
     def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
@@ -170,16 +270,7 @@ class LasSource:
     def _extra_descr(self) -> list[tuple[str, str]]:
         dims = set(self.header.point_format.dimension_names)
         out = [(f.name, f.dtype) for f in PASSTHROUGH_FIELDS if f.las_dimension in dims]
-        for dim in self.header.point_format.extra_dimensions:
-            if dim.name == "campaign_id":
-                continue
-            base = np.dtype(dim.dtype).base if dim.dtype is not None else np.dtype("f8")
-            if dim.num_elements > 1:
-                out += [(f"{_clean(dim.name)}_{i}", base.str) for i in range(dim.num_elements)]
-            else:
-                kind = "f8" if (dim.scales is not None or dim.offsets is not None) else base.str
-                out.append((_clean(dim.name), kind))
-        return out
+        return out + [(name, kind) for _, _, name, kind in self._extra_map]
 
     def _to_cloud(self, rec) -> PointCloud:
         n = len(rec)
@@ -190,23 +281,16 @@ class LasSource:
         d["gps_time"] = rec.gps_time if "gps_time" in dims else np.nan
         d["intensity"] = rec.intensity
         d["strip_id"] = rec.point_source_id
-        extra = set(self.extra_names)
-        if "campaign_id" in extra:
+        if "campaign_id" in self.extra_names and all(m[0] != "campaign_id" for m in self._extra_map):
             d["campaign_id"] = rec["campaign_id"]
         elif self.campaign_id is not None:
             d["campaign_id"] = self.campaign_id
         for f in PASSTHROUGH_FIELDS:
             if f.las_dimension in dims:
                 d[f.name] = rec[f.las_dimension]
-        for dim in self.header.point_format.extra_dimensions:
-            if dim.name == "campaign_id":
-                continue
-            values = np.asarray(rec[dim.name])
-            if dim.num_elements > 1:
-                for i in range(dim.num_elements):
-                    d[f"{_clean(dim.name)}_{i}"] = values[:, i]
-            else:
-                d[_clean(dim.name)] = values
+        for dim_name, element, name, _ in self._extra_map:
+            values = np.asarray(rec[dim_name])
+            d[name] = values if element is None else values[:, element]
         return pc
 
     def summary(self, scan: bool = False) -> LasSummary:
@@ -280,14 +364,23 @@ class LasWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            try:
+                if self._writer is None:
+                    self._open(PointCloud.empty(0))
+                self._writer.close()
+            except BaseException as close_exc:
+                # Finishing the file failed: discard the temporary file, keep what was there.
+                self._ctx.__exit__(type(close_exc), close_exc, close_exc.__traceback__)
+                raise
+            self._ctx.__exit__(None, None, None)
+            return False
         try:
-            if self._writer is None and exc_type is None:
-                self._open(PointCloud.empty(0))
             if self._writer is not None:
                 self._writer.close()
+        except Exception:
+            pass  # the block's own exception is the one to report
         finally:
-            if exc_type is None:
-                return self._ctx.__exit__(None, None, None)
             self._ctx.__exit__(exc_type, exc, tb)
         return False
 
