@@ -1,0 +1,61 @@
+import json
+
+import pytest
+
+from toolkit.pipeline import Stage, run_stages
+from toolkit.pipeline.runner import MARKER
+
+CALLS = []
+
+
+def _write(ctx):
+    CALLS.append("write")
+    (ctx.out_dir / "a.txt").write_text(f"value={ctx.options['value']}")
+    return {"n": 1}
+
+
+def _double(ctx):
+    CALLS.append("double")
+    src = (ctx.input_dir("write") / "a.txt").read_text()
+    (ctx.out_dir / "b.txt").write_text(src * 2)
+    return {}
+
+
+def _boom(ctx):
+    (ctx.out_dir / "half.txt").write_text("partial")
+    raise RuntimeError("killed")
+
+
+def stages(value=1, second=_double):
+    return [Stage("write", _write, options={"value": value}), Stage("double", second, reads_stages=("write",))]
+
+
+def test_rerun_skips_unchanged_and_reruns_changed(tmp_path):
+    CALLS.clear()
+    recs = run_stages(stages(), tmp_path, {})
+    assert [r.status for r in recs] == ["ran", "ran"]
+    recs = run_stages(stages(), tmp_path, {})
+    assert [r.status for r in recs] == ["skipped", "skipped"]
+    assert CALLS == ["write", "double"]
+    # A changed option reruns that stage and everything downstream of its changed output.
+    recs = run_stages(stages(value=2), tmp_path, {})
+    assert [r.status for r in recs] == ["ran", "ran"]
+    assert (tmp_path / "02_double" / "b.txt").read_text() == "value=2value=2"
+    # An edited output is detected by its hash, not by a timestamp.
+    (tmp_path / "02_double" / "b.txt").write_text("tampered")
+    recs = run_stages(stages(value=2), tmp_path, {})
+    assert [r.status for r in recs] == ["skipped", "ran"]
+
+
+def test_a_crashed_stage_leaves_no_finished_marker(tmp_path):
+    run_stages(stages(), tmp_path, {})
+    before = (tmp_path / "02_double" / "b.txt").read_text()
+    with pytest.raises(RuntimeError):
+        run_stages(stages(value=3, second=_boom), tmp_path, {})
+    # The old finished output of stage 2 is untouched; the partial output is not in its place.
+    assert (tmp_path / "02_double" / "b.txt").read_text() == before
+    assert not (tmp_path / "02_double" / "half.txt").exists()
+    recs = run_stages(stages(value=3), tmp_path, {})
+    assert [r.status for r in recs] == ["skipped", "ran"]
+    marker = json.loads((tmp_path / "02_double" / MARKER).read_text())
+    assert marker["stage"] == "double" and len(marker["outputs_hash"]) == 40

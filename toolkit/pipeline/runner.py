@@ -1,0 +1,176 @@
+"""Resumable stage runner.
+
+Each stage writes into ``<out>/<NN_name>/``. It runs in a scratch directory
+``<out>/.<NN_name>.partial`` that is renamed into place only when the stage function returned;
+then a marker ``<out>/<NN_name>/.stage.json`` is written atomically. The marker holds the
+stage's *key* — a content hash of its options and of everything it reads (files given by path
+and the outputs of earlier stages) — and a hash of what it wrote.
+
+On a rerun a stage is skipped when its marker exists, its key is unchanged and its outputs still
+hash to what the marker says. Anything else — no marker (the run was killed, even with
+``kill -9``), a changed option, a changed upstream output, a deleted or edited output file —
+makes it run again from an empty scratch directory. Hence a half-written file is never taken for
+a finished one, and a rerun after a crash gives the same outputs as an uninterrupted run
+(stages are deterministic for a fixed seed).
+
+Timings are kept in the marker and the provenance record, never in the hashed outputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from ..errors import InputError
+from ..io.atomic import TMP_PREFIX, write_text_atomic
+from ..progress import log
+
+MARKER = ".stage.json"
+_BLOCK = 1 << 20
+
+
+def hash_file(path: Path, h=None) -> str:
+    h = h or hashlib.blake2b(digest_size=20)
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(_BLOCK)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def hash_tree(path: Path, exclude: Sequence[str] = (MARKER,)) -> str:
+    """Content hash of a file or directory tree (relative names + bytes; no timestamps)."""
+    path = Path(path)
+    h = hashlib.blake2b(digest_size=20)
+    if path.is_file():
+        h.update(b"F")
+        hash_file(path, h)
+        return h.hexdigest()
+    if not path.is_dir():
+        return "missing"
+    for p in sorted(path.rglob("*")):
+        if not p.is_file() or p.name in exclude or p.name.startswith(TMP_PREFIX):
+            continue
+        rel = p.relative_to(path).as_posix()
+        h.update(rel.encode() + b"\0")
+        h.update(hash_file(p).encode())
+    return h.hexdigest()
+
+
+def _json_default(obj):
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+@dataclass
+class StageContext:
+    """What a stage function gets: its scratch output dir, its options, earlier stages' dirs."""
+
+    out_dir: Path
+    options: dict
+    stage_dirs: dict[str, Path]
+    config: dict
+    executor: Any = None
+
+    def input_dir(self, stage: str) -> Path:
+        if stage not in self.stage_dirs:
+            raise InputError(f"pipeline stage {stage!r}", "is switched off or has not run",
+                             "enable it in the config, or point the stage that needs it at a directory")
+        return self.stage_dirs[stage]
+
+
+@dataclass
+class Stage:
+    """A pipeline stage: ``func(ctx) -> dict`` (a small JSON-able summary)."""
+
+    name: str
+    func: Callable[[StageContext], dict]
+    reads_stages: tuple[str, ...] = ()
+    reads_paths: tuple[Path, ...] = ()
+    options: dict = field(default_factory=dict)
+    enabled: bool = True
+
+
+@dataclass
+class StageRecord:
+    name: str
+    status: str              # "ran", "skipped" (up to date), "off"
+    seconds: float
+    key: str = ""
+    outputs_hash: str = ""
+    summary: dict = field(default_factory=dict)
+
+
+def _stage_key(stage: Stage, upstream: dict[str, str]) -> str:
+    h = hashlib.blake2b(digest_size=20)
+    h.update(stage.name.encode())
+    h.update(json.dumps(stage.options, sort_keys=True, default=_json_default).encode())
+    for name in stage.reads_stages:
+        h.update(f"{name}={upstream.get(name, 'off')}".encode())
+    for p in stage.reads_paths:
+        h.update(f"{Path(p).name}={hash_tree(Path(p))}".encode())
+    return h.hexdigest()
+
+
+def _read_marker(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=None,
+               force: Sequence[str] = ()) -> list[StageRecord]:
+    """Run (or skip) each stage in order; returns one record per stage."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    upstream: dict[str, str] = {}
+    dirs: dict[str, Path] = {}
+    records = []
+    for number, stage in enumerate(stages, start=1):
+        folder = f"{number:02d}_{stage.name}"
+        final = out_dir / folder
+        if not stage.enabled:
+            records.append(StageRecord(stage.name, "off", 0.0))
+            continue
+        key = _stage_key(stage, upstream)
+        marker = _read_marker(final / MARKER)
+        if (stage.name not in force and marker and marker.get("key") == key
+                and marker.get("outputs_hash") == hash_tree(final)):
+            log.info("stage %s: up to date, skipped", stage.name)
+            upstream[stage.name] = marker["outputs_hash"]
+            dirs[stage.name] = final
+            records.append(StageRecord(stage.name, "skipped", 0.0, key, marker["outputs_hash"],
+                                       marker.get("summary", {})))
+            continue
+        scratch = out_dir / f".{folder}.partial"
+        if scratch.exists():
+            shutil.rmtree(scratch)
+        scratch.mkdir(parents=True)
+        ctx = StageContext(scratch, dict(stage.options), dict(dirs), config, executor)
+        log.warning("stage %s: running", stage.name)
+        t0 = time.perf_counter()
+        summary = stage.func(ctx) or {}
+        seconds = time.perf_counter() - t0
+        # Swap the finished scratch directory into place; a crash in between leaves no marker.
+        if final.exists():
+            shutil.rmtree(final)
+        scratch.rename(final)
+        outputs_hash = hash_tree(final)
+        write_text_atomic(final / MARKER, json.dumps(
+            {"stage": stage.name, "key": key, "outputs_hash": outputs_hash, "seconds": round(seconds, 3),
+             "summary": summary}, indent=2, sort_keys=True, default=_json_default))
+        upstream[stage.name] = outputs_hash
+        dirs[stage.name] = final
+        records.append(StageRecord(stage.name, "ran", seconds, key, outputs_hash, summary))
+    return records
