@@ -1,0 +1,137 @@
+"""Export the cleaned training set the way ML engineers load it.
+
+Two forms, both cut into fixed-origin square tiles of ``tile_size`` metres (a point belongs to
+tile ``floor((x, y) / tile_size)``, so tiles line up across runs and campaigns):
+
+* ``laz/tile_<ix>_<iy>.laz`` — every point with all its fields, ``train_label`` (the final
+  trainId, 255 = removed / void) and ``keep`` (1 = usable for training);
+* ``npy/tile_<ix>_<iy>/`` — ``points.npy`` (n, 3) float32 relative to the tile's ``origin`` (in
+  ``meta.json``; float64 world coordinates would waste precision and memory in a network),
+  ``features.npy`` (n, F) float32, ``labels.npy`` (n,) uint8 (255 = ignore), plus one
+  ``class_map.json`` at the top (trainId -> name, colour; ignore index; feature names).
+  Plain ``.npy`` files load with ``np.load(..., mmap_mode="r")`` and are byte-identical between
+  runs (``.npz`` archives carry timestamps).
+
+Streaming: points are bucketed by tile into scratch pieces chunk by chunk, then each tile is
+assembled on its own, so memory is bounded by one tile.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.atomic import atomic_path, write_text_atomic
+from ..io.las import LasSource, LasWriter
+from ..labels import CITYSCAPES, VOID_TRAIN_ID
+from ..progress import progress
+from ..records import PointCloud
+
+DEFAULT_FEATURES = ("intensity",)
+
+
+def final_labels(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+    """(train_label, keep) of each point from the cleaning fields, else the majority label."""
+    if "clean_label" in cloud:
+        label = cloud["clean_label"].astype(np.uint8)
+        keep = cloud["keep"].astype(bool) if "keep" in cloud else label != VOID_TRAIN_ID
+    elif "label" in cloud:
+        label = cloud["label"].astype(np.uint8)
+        keep = label != VOID_TRAIN_ID
+    else:
+        raise InputError("export", "points have neither clean_label nor label", "run lt-transfer (and lt-clean) first")
+    label = np.where(keep, label, VOID_TRAIN_ID).astype(np.uint8)
+    return label, keep & (label != VOID_TRAIN_ID)
+
+
+def _feature_matrix(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
+    cols = []
+    for name in names:
+        if name not in cloud:
+            raise InputError("export.features", f"points have no field {name!r}",
+                             f"choose from {', '.join(cloud.field_names)}")
+        col = cloud[name].astype(np.float32)
+        if name == "intensity":
+            col = col / 65535.0
+        cols.append(col)
+    return np.stack(cols, axis=1) if cols else np.zeros((len(cloud), 0), np.float32)
+
+
+def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float = 50.0,
+                        formats: Sequence[str] = ("laz", "npy"), features: Sequence[str] = DEFAULT_FEATURES,
+                        chunk_size: int = 1_000_000) -> dict:
+    out_dir = Path(out_dir)
+    if not tile_size > 0:
+        raise InputError("export.tile_size", f"must be > 0 metres, got {tile_size}", "")
+    unknown = set(formats) - {"laz", "las", "npy"}
+    if unknown:
+        raise InputError("export.formats", f"unknown formats {sorted(unknown)}", "use laz, las and/or npy")
+    scratch = out_dir / ".tiles.scratch"
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    scratch.mkdir(parents=True)
+    piece = 0
+    tiles: dict[tuple[int, int], list[Path]] = {}
+    for strip in progress(list(strips), desc="export: bucket", unit="strip"):
+        for chunk in LasSource(strip).chunks(chunk_size):
+            label, keep = final_labels(chunk)
+            chunk = chunk.with_fields(train_label=label, keep=keep.astype(np.uint8))
+            ix = np.floor(chunk["x"] / tile_size).astype(np.int64)
+            iy = np.floor(chunk["y"] / tile_size).astype(np.int64)
+            order = np.lexsort((iy, ix))
+            keys = np.stack([ix[order], iy[order]], axis=1)
+            starts = np.flatnonzero(np.r_[True, (np.diff(keys, axis=0) != 0).any(axis=1)])
+            ends = np.r_[starts[1:], len(order)]
+            for s, e in zip(starts, ends):
+                key = (int(keys[s, 0]), int(keys[s, 1]))
+                path = scratch / f"{piece:08d}.npy"
+                np.save(path, chunk.data[order[s:e]], allow_pickle=False)
+                tiles.setdefault(key, []).append(path)
+                piece += 1
+    summary = {"tile_size": tile_size, "tiles": len(tiles), "points": 0, "kept": 0, "features": list(features),
+               "class_counts": {}}
+    counts = np.zeros(256, dtype=np.int64)
+    for key in progress(sorted(tiles), desc="export: tiles", unit="tile"):
+        data = np.concatenate([np.load(p, allow_pickle=False) for p in tiles[key]])
+        cloud = PointCloud(data)
+        name = f"tile_{key[0]}_{key[1]}"
+        summary["points"] += len(cloud)
+        summary["kept"] += int(cloud["keep"].sum())
+        counts += np.bincount(cloud["train_label"], minlength=256)
+        for fmt in formats:
+            if fmt in ("laz", "las"):
+                with LasWriter(out_dir / fmt / f"{name}.{fmt}", overwrite=True) as w:
+                    w.write(cloud)
+        if "npy" in formats:
+            tile_dir = out_dir / "npy" / name
+            origin = np.array([key[0] * tile_size, key[1] * tile_size, float(np.floor(cloud["z"].min()))])
+            arrays = {
+                "points": (cloud.xyz - origin).astype(np.float32),
+                "features": _feature_matrix(cloud, features),
+                "labels": cloud["train_label"].astype(np.uint8),
+            }
+            for arr_name, arr in arrays.items():
+                with atomic_path(tile_dir / f"{arr_name}.npy") as tmp:
+                    with open(tmp, "wb") as fh:
+                        np.save(fh, arr, allow_pickle=False)
+            write_text_atomic(tile_dir / "meta.json", json.dumps(
+                {"origin": origin.tolist(), "tile": list(key), "tile_size": tile_size, "points": len(cloud)},
+                indent=2))
+    shutil.rmtree(scratch)
+    summary["class_counts"] = {CITYSCAPES.names[CITYSCAPES.bins_from_train_ids(np.array([t]))[0]]: int(counts[t])
+                               for t in range(256) if counts[t] and (t < 19 or t == VOID_TRAIN_ID)}
+    if "npy" in formats:
+        class_map = {
+            "ignore_index": VOID_TRAIN_ID,
+            "classes": [{"train_id": int(t), "name": n, "color": [int(c) for c in col]}
+                        for t, n, col in zip(CITYSCAPES.train_ids[:19], CITYSCAPES.names[:19], CITYSCAPES.colors[:19])],
+            "features": list(features),
+            "points": "float32 metres relative to meta.json origin (world CRS)",
+        }
+        write_text_atomic(out_dir / "npy" / "class_map.json", json.dumps(class_map, indent=2))
+    return summary
