@@ -20,11 +20,13 @@ gathers all points on one worker.
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from typing import Callable, Iterable, Sequence
 
 from .errors import InputError
-from .progress import log, progress
+from .progress import progress, verbosity
 
 
 def default_workers() -> int:
@@ -62,6 +64,9 @@ class Executor:
             from distributed import Client, LocalCluster
         except ImportError:  # pragma: no cover - dask is a dependency
             raise InputError("--scheduler", "dask.distributed is not installed", "pip install 'dask[distributed]'") from None
+        # distributed logs every worker start and a heartbeat traceback on shutdown; users see
+        # them only when debugging (-vv).
+        logging.getLogger("distributed").setLevel(logging.INFO if verbosity() >= 2 else logging.CRITICAL)
         if mode == "local":
             n = self.workers or default_workers()
             self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
@@ -76,8 +81,8 @@ class Executor:
                 raise InputError("--scheduler", f"cannot reach the Dask scheduler at {address} ({exc})",
                                  "start it (dask scheduler) or check the address") from None
         link = getattr(self._client, "dashboard_link", None)
-        if link:
-            log.warning("Dask dashboard: %s", link)
+        if link and verbosity() >= 0:
+            print(f"Dask dashboard: {link}", file=sys.stderr)
         return self
 
     def __exit__(self, *exc) -> None:
