@@ -1,0 +1,160 @@
+"""The pipeline's configuration file (TOML): one table per stage, each with ``enabled``.
+
+:data:`EXAMPLE` is the commented example that ``lt-pipeline --example`` prints; :func:`load_config`
+fills in defaults and reports unknown keys with their table, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+from ..errors import InputError
+
+STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
+               "clean", "evaluate_clean", "export", "render", "report")
+
+DEFAULTS: dict = {
+    "out_dir": "pipeline_out",
+    "dataset": "",                 # an existing dataset directory; empty when `simulate` makes one
+    "seed": 0,
+    "execution": {"scheduler": "auto", "workers": 1},
+    "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
+    "segment": {"enabled": False, "model": "espnet", "weights": "", "variant": "decoder", "device": "cpu",
+                "batch": 1, "probabilities": False},
+    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False},
+    "align": {"enabled": True, "reference": 0},
+    "occupancy": {"enabled": True, "voxel_size": 0.05},
+    "cluster": {"enabled": True, "k": 32},
+    "evaluate": {"enabled": True},
+    "clean": {"enabled": True, "methods": ["entropy", "remove", "flip", "remove-or-flip"], "apply": "remove-or-flip",
+              "test_size": 0.15, "n_iter": 8},
+    "evaluate_clean": {"enabled": True},
+    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
+    "render": {"enabled": True, "width": 960, "height": 600},
+    "report": {"enabled": True},
+}
+
+EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
+out_dir = "pipeline_out"        # every stage writes into out_dir/NN_stage/
+dataset = ""                    # an existing dataset (directory with dataset.toml) ...
+seed = 0                        # ... or let the simulator make one (enable [simulate])
+
+[execution]
+scheduler = "auto"              # auto | sync | local | tcp://host:8786 (an existing Dask cluster)
+workers = 1                     # processes of the embedded cluster
+
+[simulate]                      # a virtual campaign set with exact ground truth
+enabled = false
+preset = "small"                # tiny | small | benchmark
+campaigns = 3
+noise = "all"                   # none | all | name=strength,...
+
+[segment]                       # off: use the label images the dataset lists
+enabled = false
+model = "espnet"                # espnet | torchscript | onnx | passthrough
+weights = ""                    # e.g. ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
+variant = "decoder"             # decoder (ESPNet) | encoder (ESPNet-C)
+device = "cpu"
+batch = 1
+probabilities = false           # also write per-class probabilities (for transfer.soft)
+
+[transfer]                      # pixel labels -> per-point 20-bin histograms
+enabled = true
+occlusion = "raytrace"          # raytrace | zbuffer | none
+voxel_size = 0.10               # metres, the occlusion grid
+tracer = "pyramid"              # pyramid (ours) | open3d
+soft = false                    # sum probabilities instead of votes
+
+[align]                         # ICP of every campaign onto the reference campaign
+enabled = true
+reference = 0
+
+[occupancy]                     # in how many campaigns was each voxel seen
+enabled = true
+voxel_size = 0.05
+
+[cluster]                       # k-means on the histograms (paper fig. 4)
+enabled = true
+k = 32
+
+[evaluate]                      # IoU against ground truth (datasets that have it)
+enabled = true
+
+[clean]                         # label-noise cleaning, trained on the ground-truth subset
+enabled = true
+methods = ["entropy", "remove", "flip", "remove-or-flip"]
+apply = "remove-or-flip"        # the method whose labels go into the training set
+test_size = 0.15
+n_iter = 8                      # random-search iterations per learned method
+
+[evaluate_clean]                # IoU again, after cleaning
+enabled = true
+
+[export]                        # the training set: tiles as LAZ and as .npy arrays
+enabled = true
+tile_size = 50.0                # metres
+formats = ["laz", "npy"]
+features = ["intensity"]
+
+[render]                        # off-screen pictures for the report
+enabled = true
+width = 960
+height = 600
+
+[report]                        # report.html + report.md
+enabled = true
+'''
+
+
+def _merge(defaults: dict, given: dict, where: str, problems: list) -> dict:
+    out = copy.deepcopy(defaults)
+    for key, value in given.items():
+        if key not in defaults:
+            problems.append((f"{where}{key}", f"unknown key (known: {', '.join(sorted(defaults))})"))
+            continue
+        if isinstance(defaults[key], dict):
+            if not isinstance(value, dict):
+                problems.append((f"{where}{key}", "must be a table"))
+                continue
+            out[key] = _merge(defaults[key], value, f"{where}{key}.", problems)
+        else:
+            want = type(defaults[key])
+            if want is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, want) or (want is int and isinstance(value, bool)):
+                problems.append((f"{where}{key}", f"expected {want.__name__}, got {value!r}"))
+                continue
+            out[key] = value
+    return out
+
+
+def load_config(path) -> dict:
+    """Read and validate a pipeline config; relative paths resolve against the file's directory."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "pipeline config not found", "write one with `lt-pipeline --example > pipeline.toml`")
+    try:
+        given = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid TOML ({exc})", "fix the syntax (see lt-pipeline --example)") from None
+    problems: list = []
+    cfg = _merge(DEFAULTS, given, "", problems)
+    if problems:
+        key, msg = problems[0]
+        more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise InputError(f"{path}: {key}", msg + more, "see lt-pipeline --example")
+    base = path.parent
+    cfg["out_dir"] = str((base / cfg["out_dir"]).resolve())
+    if cfg["dataset"]:
+        cfg["dataset"] = str((base / cfg["dataset"]).resolve())
+    if cfg["segment"]["weights"]:
+        cfg["segment"]["weights"] = str((base / cfg["segment"]["weights"]).resolve())
+    if not cfg["dataset"] and not cfg["simulate"]["enabled"]:
+        raise InputError(f"{path}: dataset", "no dataset given and [simulate] is off",
+                         "set dataset = \"DIR\" or enable [simulate]")
+    if cfg["clean"]["apply"] not in cfg["clean"]["methods"]:
+        raise InputError(f"{path}: clean.apply", f"{cfg['clean']['apply']!r} is not among clean.methods",
+                         "add it to methods or choose one of them")
+    return cfg
