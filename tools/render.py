@@ -1,0 +1,324 @@
+"""lt-render: pictures of labelled point clouds, off screen — renders, photo overlays, voxel slices, figures.
+
+    lt-render out/transfer --color label --out label.png                      # bird's-eye, Cityscapes colours
+    lt-render out/cluster --color cluster label --out clusters.png             # two panels side by side
+    lt-render out/transfer --compare out/clean --color label --out before_after.png
+    lt-render out/transfer --dataset sim/ --image cam_rear_left_000012 --color label --out cam.png
+    lt-render out/transfer --dataset sim/ --image cam_rear_left_000012 --overlay --color depth --out overlay.png
+    lt-render out/transfer --dataset sim/ --image cam_rear_left_000012 --overlay --color occlusion --out occ.png
+    lt-render out/transfer --slice z=1.5 --voxel 0.1 --color label --out slice.png
+    lt-render out/evaluate/evaluation.json --figures --out figures/
+
+Inputs: LAS/LAZ strips (files or directories), KITTI ``.bin`` or nuScenes ``.pcd.bin`` scans.
+Views: ``--view birdseye`` (default), ``exposure`` (the camera of ``--image``, so the render can
+be laid over the photo), ``trajectory`` (chase view at ``--time``), ``look-at`` (``--eye``,
+``--target``). Backends: ``--backend auto|splat|open3d|filament``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.errors import InputError
+from toolkit.io.atomic import check_writable
+from toolkit.progress import log
+
+from ._options import make_parser, run_tool
+
+CLOUD_MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "rgb")
+EXTRA_MODES = ("depth", "occlusion", "residual")
+
+
+def build_parser():
+    p = make_parser("lt-render", "Render labelled point clouds off screen (no display needed), draw them over "
+                    "photos, slice the voxel grid, or draw the paper's evaluation figures.")
+    p.add_argument("inputs", nargs="+", help="LAS/LAZ strips or directories; KITTI .bin / nuScenes .pcd.bin scans; "
+                   "with --figures: evaluation.json files")
+    p.add_argument("--out", required=True, help="output PNG (a directory with --figures)")
+    p.add_argument("--color", nargs="+", default=["label"], metavar="MODE",
+                   help=f"colour mode(s), one panel each: {', '.join(CLOUD_MODES + EXTRA_MODES)}")
+    p.add_argument("--compare", nargs="+", default=None, metavar="INPUT",
+                   help="a second cloud (e.g. after cleaning) drawn in its own panel(s) with the same view")
+    p.add_argument("--label-field", default="label", help="label field for --color label/error (e.g. clean_label)")
+    g = p.add_argument_group("view")
+    g.add_argument("--view", choices=("birdseye", "exposure", "trajectory", "look-at"), default=None,
+                   help="default: exposure with --image, look-at with --eye, else birdseye")
+    g.add_argument("--dataset", type=Path, default=None, help="dataset manifest/directory (for --image, --time)")
+    g.add_argument("--image", default=None, help="image name or stem from the dataset's image list")
+    g.add_argument("--campaign", default=None, help="campaign name (for --time; default the first)")
+    g.add_argument("--time", type=float, default=None, help="trajectory time [s] of a chase view (default: middle)")
+    g.add_argument("--eye", default=None, help="x,y,z of the eye (look-at view)")
+    g.add_argument("--target", default=None, help="x,y,z the eye looks at (look-at view)")
+    g.add_argument("--fov", type=float, default=60.0, help="field of view [deg] of look-at and chase views")
+    g.add_argument("--width", type=int, default=960, help="image width [px]")
+    g.add_argument("--height", type=int, default=None, help="image height [px] (default from the view)")
+    d = p.add_argument_group("drawing")
+    d.add_argument("--backend", choices=("auto", "splat", "open3d", "filament"), default="auto",
+                   help="renderer: splat (numpy, always works), open3d (EGL), filament (Vulkan)")
+    d.add_argument("--point-size", type=float, default=2.0, help="point size [px]")
+    d.add_argument("--world-size", type=float, default=None,
+                   help="point size [m] instead: near points drawn bigger (splat backend)")
+    d.add_argument("--background", default=None, help="r,g,b background (default suits the colour mode)")
+    d.add_argument("--no-legend", action="store_true", help="leave the legend out")
+    d.add_argument("--columns", type=int, default=None, help="panels per row")
+    d.add_argument("--max-points", type=int, default=5_000_000,
+                   help="render a uniform random subset of at most this many points")
+    d.add_argument("--seed", type=int, default=0, help="subset sampling and cluster colours")
+    o = p.add_argument_group("overlays, slices, figures")
+    o.add_argument("--overlay", action="store_true", help="draw the points over the photo of --image")
+    o.add_argument("--max-depth", type=float, default=None, help="overlay: only points nearer than this [m]")
+    o.add_argument("--voxel", type=float, default=0.1, help="voxel size [m] for --slice and --color occlusion")
+    o.add_argument("--slice", default=None, metavar="AXIS=LEVEL", help="voxel-grid slice, e.g. z=1.5")
+    o.add_argument("--thickness", type=float, default=None, help="slice thickness [m] (default one voxel)")
+    o.add_argument("--reference", nargs="+", default=None, help="reference cloud for --color residual (ICP check)")
+    o.add_argument("--figures", action="store_true", help="inputs are evaluation.json files: draw figures 7-13")
+    return p
+
+
+# -- input --------------------------------------------------------------------------------------
+
+def _is_scan(path: Path) -> bool:
+    return path.suffix.lower() == ".bin"
+
+
+def read_scan(path: Path):
+    """A KITTI (.bin, float32 x 4) or nuScenes (.pcd.bin, float32 x 5) scan as a PointCloud."""
+    from toolkit.records import PointCloud
+
+    raw = np.fromfile(path, dtype="<f4")
+    cols = 5 if path.name.endswith(".pcd.bin") else 4
+    if raw.size == 0 or raw.size % cols:
+        raise InputError(path, f"{raw.size} floats do not form rows of {cols} (x, y, z, intensity{', ring' if cols == 5 else ''})",
+                         "pass an unmodified KITTI velodyne .bin or nuScenes .pcd.bin")
+    pts = raw.reshape(-1, cols).astype(np.float64)
+    inten = pts[:, 3] * (65535.0 if cols == 4 else 257.0)     # KITTI reflectance 0..1, nuScenes 0..255
+    return PointCloud.from_fields(x=pts[:, 0], y=pts[:, 1], z=pts[:, 2],
+                                  intensity=np.clip(inten, 0, 65535).astype(np.uint16))
+
+
+def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000):
+    """Every input point, or a uniform random subset of about ``max_points`` (memory bounded)."""
+    from toolkit.io.las import LasSource
+    from toolkit.io.strips import find_strips
+    from toolkit.records import PointCloud
+
+    scans = [Path(p) for p in inputs if _is_scan(Path(p))]
+    others = [p for p in inputs if not _is_scan(Path(p))]
+    parts = []
+    rng = np.random.default_rng(seed)
+    for s in scans:
+        if not s.is_file():
+            raise InputError(s, "not found", "pass a KITTI .bin or nuScenes .pcd.bin file")
+        parts.append(read_scan(s))
+    if others:
+        strips = find_strips(others, "inputs")
+        total = sum(LasSource(p).point_count for _, p in strips)
+        rate = 1.0 if total <= max_points else max_points / total
+        for _, path in strips:
+            for chunk in LasSource(path).chunks(chunk_size):
+                parts.append(chunk if rate >= 1.0 else chunk[rng.random(len(chunk)) < rate])
+    if not parts:
+        raise InputError(", ".join(map(str, inputs)), "no points", "pass strips or scans with points")
+    names = parts[0].field_names
+    if any(p.field_names != names for p in parts[1:]):        # mixed layouts: keep the common fields
+        common = [n for n in names if all(n in p for p in parts)]
+        parts = [PointCloud(p.data[common].copy()) if p.field_names != tuple(common) else p for p in parts]
+    cloud = PointCloud.concatenate(parts)
+    if len(cloud) > max_points:
+        cloud = cloud[np.sort(rng.choice(len(cloud), max_points, replace=False))]
+    if len(cloud) == 0:
+        raise InputError(", ".join(map(str, inputs)), "no points", "pass strips or scans with points")
+    return cloud
+
+
+# -- views ----------------------------------------------------------------------------------------
+
+def make_view(args, cloud):
+    from viz import views
+
+    kind = args.view or ("exposure" if args.image else "look-at" if args.eye else "birdseye")
+    width = args.width
+    if width < 16 or (args.height is not None and args.height < 16):
+        raise InputError("--width/--height", "images must be at least 16 px", "")
+    record = None
+    if kind == "exposure":
+        if not args.image or args.dataset is None:
+            raise InputError("--view exposure", "needs --dataset and --image", "name an image of the dataset")
+        from toolkit.dataset import open_dataset
+        view, record = views.from_image(open_dataset(args.dataset), args.image, args.campaign)
+        if args.width != 960 or args.height is not None:
+            h = args.height or round(view.height * width / view.width)
+            view = view.resized(width, h)
+        return view, record
+    if kind == "trajectory":
+        if args.dataset is None:
+            raise InputError("--view trajectory", "needs --dataset (for the trajectory)", "")
+        from toolkit.dataset import open_dataset
+        ds = open_dataset(args.dataset)
+        camp = ds.campaign(args.campaign) if args.campaign is not None else ds.campaigns[0]
+        traj = camp.trajectory
+        t = args.time if args.time is not None else 0.5 * (traj.start + traj.end)
+        return views.from_trajectory(traj, t, width=width, height=args.height or width * 9 // 16,
+                                     fov_deg=args.fov), None
+    if kind == "look-at":
+        if not (args.eye and args.target):
+            raise InputError("--view look-at", "needs --eye and --target", "e.g. --eye 0,-20,10 --target 0,0,0")
+        eye = views.parse_vector(args.eye, "--eye")
+        target = views.parse_vector(args.target, "--target")
+        return views.look_at(eye, target, width=width, height=args.height or width * 9 // 16, fov_deg=args.fov), None
+    return views.birds_eye(cloud.xyz, width=width, height=args.height), None
+
+
+# -- colours --------------------------------------------------------------------------------------
+
+def colors_for(mode: str, cloud, args, view=None):
+    from viz import colors as vc
+    from viz import overlay as vo
+
+    if mode in CLOUD_MODES:
+        return vc.colorize(cloud, mode, seed=args.seed, label_field=args.label_field)
+    if mode == "occlusion":
+        if view is None or args.image is None:
+            raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")
+        return vo.occlusion_colors(vo.occlusion_decisions(cloud.xyz, view, args.voxel))
+    if mode == "residual":
+        if not args.reference:
+            raise InputError("--color residual", "needs --reference (the cloud aligned to)", "")
+        ref = load_points(args.reference, args.max_points, args.seed + 1)
+        return vo.residual_colors(vo.icp_residuals(cloud.xyz, ref.xyz, max_distance=1.0))
+    if mode == "depth":
+        raise InputError("--color depth", "is for --overlay only", "add --overlay, or choose another mode")
+    raise InputError("--color", f"unknown colour mode {mode!r}", f"use one of {', '.join(CLOUD_MODES + EXTRA_MODES)}")
+
+
+def _background(args, legend):
+    if args.background:
+        from viz.views import parse_vector
+        return tuple(int(np.clip(v, 0, 255)) for v in parse_vector(args.background, "--background"))
+    return legend.background
+
+
+# -- the kinds of picture ---------------------------------------------------------------------------
+
+def _figures(args) -> int:
+    from viz.figures import load_evaluations, paper_figures
+
+    written, skipped = paper_figures(load_evaluations(args.inputs), args.out, overwrite=args.overwrite)
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    for name, why in skipped.items():
+        print(f"{name}: skipped ({why})")
+    return 0
+
+
+def _panel(cloud, mode, args, view, title):
+    from viz.render import draw_legend, draw_title, render_points
+
+    rgb, legend = colors_for(mode, cloud, args, view)
+    t0 = time.perf_counter()
+    img = render_points(cloud.xyz, rgb, view, args.backend, args.point_size, args.world_size,
+                        background=_background(args, legend))
+    log.info("rendered %d points with %s in %.2f s", len(cloud), args.backend, time.perf_counter() - t0)
+    if not args.no_legend:
+        img = draw_legend(img, legend)
+    return draw_title(img, title)
+
+
+def _overlay_panel(cloud, mode, args, view, record, title):
+    from toolkit.io.images import read_rgb
+    from viz import overlay as vo
+    from viz.render import draw_legend, draw_title
+
+    photo = read_rgb(record.path)
+    if photo.shape[:2] != (view.height, view.width):
+        import cv2
+        photo = cv2.resize(photo, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    if mode == "depth":
+        out = vo.overlay_on_photo(photo, cloud.xyz, view.camera, view.pose, point_size=int(args.point_size),
+                                  max_depth=args.max_depth)
+    else:
+        rgb, legend = colors_for(mode, cloud, args, view)
+        out = vo.overlay_on_photo(photo, cloud.xyz, view.camera, view.pose, rgb, legend,
+                                  point_size=int(args.point_size), max_depth=args.max_depth)
+    img = out.image if args.no_legend or out.legend is None else draw_legend(out.image, out.legend)
+    return draw_title(img, f"{title} ({out.drawn:,} points)")
+
+
+def _slice(cloud, args):
+    from viz import overlay as vo
+    from viz.colors import majority_of
+    from viz.render import draw_legend
+
+    axis, _, level = args.slice.partition("=")
+    axis = axis.strip().lower()
+    try:
+        lvl = float(level) if level.strip() else None
+    except ValueError:
+        raise InputError("--slice", f"level {level!r} is not a number", "e.g. --slice z=1.5") from None
+    mode = args.color[0]
+    labels = values = None
+    if mode in ("label", "gt", "clean"):
+        field = {"label": None, "gt": "gt_label", "clean": "clean_label"}[mode]
+        labels = majority_of(cloud) if field is None else cloud[field] if field in cloud else None
+        if labels is None:
+            raise InputError(f"--color {mode}", f"the points have no {field!r} field", "")
+    elif mode in ("v_norm", "entropy", "intensity") and mode in cloud:
+        values = cloud[mode]
+    img, legend, info = vo.voxel_slice(cloud.xyz, args.voxel, axis, lvl, args.thickness, values, labels)
+    log.info("slice %s", info)
+    return img if args.no_legend else draw_legend(img, legend)
+
+
+def main(args) -> int:
+    from viz.render import save_png, side_by_side
+
+    if args.figures:
+        return _figures(args)
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise InputError("--out", f"{out} is not a .png file", "name the output like picture.png")
+    check_writable(out, args.overwrite)
+    if args.max_points < 1:
+        raise InputError("--max-points", f"must be positive, got {args.max_points}", "")
+    if args.backend in ("open3d", "filament"):
+        from viz.render import available_backends
+        problem = available_backends()[args.backend]
+        if problem:
+            where, _, rest = problem.partition(": ")
+            what, _, fix = rest.partition("; ")
+            raise InputError(f"--backend {args.backend}", what, (fix + ", or use --backend splat").lstrip(", "))
+    clouds = [("", load_points(args.inputs, args.max_points, args.seed))]
+    if args.compare:
+        clouds = [(Path(args.inputs[0]).name, clouds[0][1]),
+                  (Path(args.compare[0]).name, load_points(args.compare, args.max_points, args.seed))]
+    if args.slice:
+        panels = [_slice(c, args) for _, c in clouds]
+        save_png(out, side_by_side(panels, columns=args.columns), overwrite=args.overwrite)
+        print(f"wrote {out}")
+        return 0
+    view, record = make_view(args, clouds[0][1])
+    if args.overlay and record is None:
+        raise InputError("--overlay", "needs the photo of an image", "add --dataset and --image")
+    panels = []
+    for name, cloud in clouds:
+        for mode in args.color:
+            title = " · ".join(t for t in (name, mode) if t)
+            if args.overlay:
+                panels.append(_overlay_panel(cloud, mode, args, view, record, title))
+            else:
+                panels.append(_panel(cloud, mode, args, view, title))
+    image = panels[0] if len(panels) == 1 else side_by_side(panels, columns=args.columns)
+    save_png(out, image, overwrite=args.overwrite)
+    print(f"wrote {out} ({image.shape[1]}x{image.shape[0]}, {sum(len(c) for _, c in clouds):,} points)")
+    return 0
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "render")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())

@@ -1,0 +1,139 @@
+"""The paper's evaluation figures (7–13) from ``lt-evaluate`` output.
+
+``evaluation.json`` (written by :func:`toolkit.evaluation.write_report`) maps an evaluation name
+(``original``, ``entropy``, ``remove``, ``flip``, ...) to its IoUs, confusion matrix and counts.
+:func:`paper_figures` draws, from one or more such files, the figures in the paper's order with
+the plotting functions of :mod:`toolkit.evaluation` (one implementation of each plot):
+
+========================== ===================================================================
+fig07_distribution.png     class shares of the data set and of the ground truth (fig. 7)
+fig08a_iou.png             IoU of the majority label, next to the paper's (fig. 8a)
+fig08b_best_case.png       "best case" IoU — any vote for the true class counts (fig. 8b)
+fig09a_confusion_col.png   confusion normalised per column: precision on the diagonal (fig. 9a)
+fig09b_confusion_row.png   confusion normalised per row: recall on the diagonal (fig. 9b)
+fig10_entropy.png          original vs entropy filtering (fig. 10)
+fig11_removed.png          original vs learned removal (fig. 11)
+fig13_entropy_vs_learned.png entropy filtering vs learned removal (fig. 13)
+fig_methods.png            every evaluation side by side (Table 1 as bars)
+========================== ===================================================================
+
+A figure whose evaluations are missing is skipped and listed with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from toolkit.errors import InputError
+
+# Names an evaluation may have in evaluation.json, per role (first match wins).
+ROLES = {
+    "original": ("original", "transfer", "majority", "before"),
+    "entropy": ("entropy",),
+    "remove": ("remove", "removed", "gbdt", "gbdt-remove", "learned"),
+    "flip": ("flip", "flipped", "gbdt-flip"),
+}
+PAPER_COLUMN = {"original": 0, "entropy": 1, "remove": 2, "flip": 3, "pspnet": 4}
+
+
+def load_evaluations(paths) -> dict[str, dict]:
+    """Merge evaluation.json files (or directories holding one) into {name: evaluation dict}."""
+    out: dict[str, dict] = {}
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            p = p / "evaluation.json"
+        if not p.is_file():
+            raise InputError(p, "evaluation file not found", "run lt-evaluate first and pass its evaluation.json")
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(p, f"not valid JSON ({exc})", "pass the evaluation.json that lt-evaluate wrote") from None
+        if not isinstance(data, dict) or not data:
+            raise InputError(p, "holds no evaluations", "pass the evaluation.json that lt-evaluate wrote")
+        if "iou" in data:                       # a single evaluation, not a {name: evaluation} map
+            data = {p.parent.name or "evaluation": data}
+        for name, ev in data.items():
+            if not isinstance(ev, dict) or "iou" not in ev or "confusion" not in ev:
+                raise InputError(f"{p}: {name}", "is not an evaluation (no 'iou'/'confusion')",
+                                 "pass the evaluation.json that lt-evaluate wrote")
+            key = name if name not in out else f"{name} ({p.parent.name})"
+            out[key] = ev
+    return out
+
+
+def find_role(evaluations: dict, role: str) -> str | None:
+    lowered = {k.lower(): k for k in evaluations}
+    for alias in ROLES[role]:
+        if alias in lowered:
+            return lowered[alias]
+    return None
+
+
+def paper_series(classes, column: str) -> dict:
+    """The paper's Table 1 column as {class: IoU fraction} for the classes it has."""
+    from toolkit.evaluation import PAPER_TABLE1
+
+    i = PAPER_COLUMN[column]
+    return {c: PAPER_TABLE1[c][i] / 100.0 if c in PAPER_TABLE1 else None for c in classes}
+
+
+def paper_figures(evaluations: dict[str, dict], out_dir, overwrite: bool = False,
+                  with_paper: bool = True) -> tuple[dict[str, Path], dict[str, str]]:
+    """Draw figures 7–13 into ``out_dir``; returns ({figure: path}, {figure: why skipped})."""
+    import numpy as np
+
+    from toolkit.evaluation import Counts, plot_confusion, plot_distributions, plot_iou_bars
+    from toolkit.io.atomic import check_writable
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    skipped: dict[str, str] = {}
+    if not evaluations:
+        raise InputError("evaluations", "none given", "pass evaluation.json files")
+    roles = {r: find_role(evaluations, r) for r in ROLES}
+    base_key = roles["original"] or next(iter(evaluations))
+    base = evaluations[base_key]
+    classes = list(base["iou"])
+
+    def target(name: str) -> Path:
+        return check_writable(out_dir / f"{name}.png", overwrite)
+
+    def bars(name: str, series: dict, title: str) -> None:
+        written[name] = plot_iou_bars(series, target(name), title)
+
+    if "counts" in base:
+        written["fig07_distribution"] = plot_distributions(Counts.from_dict(base["counts"]), target("fig07_distribution"))
+    else:
+        skipped["fig07_distribution"] = f"{base_key} has no counts"
+    series = {base_key: base["iou"]}
+    if with_paper:
+        series["paper: original"] = paper_series(classes, "original")
+        series["paper: PSPNet"] = paper_series(classes, "pspnet")
+    bars("fig08a_iou", series, f"IoU of the majority label (mean {100 * base['mean_iou']:.1f} %)")
+    if base.get("best_iou"):
+        bars("fig08b_best_case", {base_key: base["iou"], "best case": base["best_iou"]},
+             f"best case: any vote for the true class (mean {100 * (base.get('best_mean_iou') or 0):.1f} %)")
+    else:
+        skipped["fig08b_best_case"] = f"{base_key} has no best-case IoU (no histograms)"
+    cm = np.asarray(base["confusion"]["counts"])
+    ids = [i for i, n in enumerate(base["confusion"]["rows_truth_cols_pred"]) if n in classes]
+    written["fig09a_confusion_col"] = plot_confusion(cm, ids, target("fig09a_confusion_col"), 0,
+                                                     "normalised per column: precision on the diagonal")
+    written["fig09b_confusion_row"] = plot_confusion(cm, ids, target("fig09b_confusion_row"), 1,
+                                                     "normalised per row: recall on the diagonal")
+    for name, a, b, title in (("fig10_entropy", "original", "entropy", "after entropy filtering"),
+                              ("fig11_removed", "original", "remove", "after learned removal (GBDT)"),
+                              ("fig13_entropy_vs_learned", "entropy", "remove", "entropy filter vs learned removal")):
+        ka, kb = roles[a], roles[b]
+        if ka and kb:
+            bars(name, {ka: evaluations[ka]["iou"], kb: evaluations[kb]["iou"]}, title)
+        else:
+            missing = [r for r, k in ((a, ka), (b, kb)) if not k]
+            skipped[name] = f"no evaluation named like {' or '.join(ROLES[missing[0]])}"
+    if len(evaluations) > 1:
+        bars("fig_methods", {k: ev["iou"] for k, ev in evaluations.items()},
+             "IoU per class, every evaluation (Table 1)")
+    return written, skipped
