@@ -346,8 +346,9 @@ class LasWriter:
     """
 
     def __init__(self, path, overwrite: bool = False, offset=None, scale: float = 0.001,
-                 epsg: int | None = None, fields: tuple[str, ...] | None = None):
+                 epsg: int | None = None, fields: tuple[str, ...] | None = None, creation_date=None):
         self.path = Path(path)
+        self.creation_date = creation_date   # datetime.date for the header (default: today)
         self.overwrite = overwrite
         self.offset = offset
         self.scale = scale
@@ -394,6 +395,8 @@ class LasWriter:
         if fmt_id == 7 and "nir" in names:
             fmt_id = 8
         header = laspy.LasHeader(point_format=fmt_id, version="1.4")
+        if self.creation_date is not None:
+            header.creation_date = self.creation_date
         if self.offset is None:
             if len(chunk):
                 offset = np.floor(np.array([chunk["x"].min(), chunk["y"].min(), chunk["z"].min()]))

@@ -1,0 +1,75 @@
+"""Two full-circle profile scanners with inclined scan planes (Riegl VMX-250 style).
+
+Each scanner spins its beam in a vertical plane that contains the body's z axis and a horizontal
+direction at ``plane_yaw`` (about +-45 deg from the driving direction), so on the ground the two
+scanners' profiles cross like an X. Pulse i of a scanner fires at ``t0 + i / pulse_rate`` with
+scan angle ``2 pi line_rate (t - t0)``; every pulse is cast at its own time with the van at its
+exact pose then (:meth:`Drive.body_pose`), against the world as it is at that time.
+
+>>> s = Scanner("left", (-0.9, 0.45, 1.4), 45.0, line_rate=10.0, pulse_rate=1000.0)
+>>> d = s.directions_body(np.array([0.0, 0.025]))        # straight up, then a quarter turn
+>>> np.round(d, 3).tolist()
+[[0.0, 0.0, 1.0], [0.707, 0.707, 0.0]]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .motion import Drive
+from .raycast import World
+
+
+@dataclass(frozen=True)
+class Scanner:
+    """One profile scanner: lever arm in the body frame, scan-plane yaw, rates and range limits."""
+
+    name: str
+    lever_arm: tuple
+    plane_yaw_deg: float
+    line_rate: float = 100.0          # profiles per second
+    pulse_rate: float = 300_000.0     # pulses per second
+    max_range: float = 120.0
+    min_range: float = 1.5
+    phase: float = 0.0                # scan angle at t0 [rad]
+
+    def directions_body(self, t: np.ndarray) -> np.ndarray:
+        """Beam directions (body frame) at campaign time ``t`` (the scan angle runs continuously)."""
+        theta = 2 * np.pi * self.line_rate * np.asarray(t, dtype=np.float64) + self.phase
+        yaw = np.radians(self.plane_yaw_deg)
+        h = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        return np.cos(theta)[:, None] * np.array([0.0, 0.0, 1.0]) + np.sin(theta)[:, None] * h
+
+
+def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: float,
+         porosity: float, range_noise: float, rng: np.random.Generator, chunk: int = 250_000):
+    """Simulate every pulse of ``scanner`` in campaign time [t_begin, t_end).
+
+    Yields per chunk a dict of street-frame points and attributes (only pulses that hit within
+    range): ``xyz`` (n, 3), ``time`` (campaign time), ``label``, ``instance``, ``intensity``,
+    ``passed_crown``, ``origin`` (the scanner centre at the pulse's time).
+    """
+    n_total = int(np.floor((t_end - t_begin) * scanner.pulse_rate))
+    lever = np.asarray(scanner.lever_arm, dtype=np.float64)
+    for start in range(0, n_total, chunk):
+        i = np.arange(start, min(start + chunk, n_total), dtype=np.float64)
+        dt = i / scanner.pulse_rate
+        t = t_begin + dt
+        body = drive.body_pose(t)
+        origin = body.apply(np.broadcast_to(lever, (len(t), 3)))
+        dirs = np.einsum("nij,nj->ni", body.R, scanner.directions_body(t))
+        hits = world.cast(origin, dirs, t, porosity=porosity, rng=rng, max_range=scanner.max_range)
+        ok = hits.hit & (hits.t >= scanner.min_range)
+        rng_t = hits.t[ok]
+        if range_noise > 0:
+            rng_t = rng_t + rng.normal(0.0, range_noise, len(rng_t))
+        xyz = origin[ok] + dirs[ok] * rng_t[:, None]
+        cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal[ok].astype(np.float64), dirs[ok]))
+        falloff = 1.0 / (1.0 + (hits.t[ok] / 60.0) ** 2)
+        raw = hits.reflectance[ok] * (0.25 + 0.75 * cos_inc) * falloff
+        raw = raw * rng.uniform(0.9, 1.1, len(raw))
+        intensity = np.clip(raw * 60_000.0, 0, 65_535).astype(np.uint16)
+        yield {"xyz": xyz, "time": t[ok], "label": hits.label[ok], "instance": hits.instance[ok],
+               "intensity": intensity, "passed_crown": hits.passed_crown[ok], "origin": origin[ok]}

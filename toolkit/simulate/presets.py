@@ -1,0 +1,74 @@
+"""Simulator configurations: one frozen dataclass, three presets.
+
+========== ============ ========= ============ =================== ===================================
+preset     street       campaigns laser        cameras             meant for
+========== ============ ========= ============ =================== ===================================
+tiny       50 m         2         2 x 12 kHz   2 x 256x192, 5 m    tests (seconds)
+small      200 m + 1 x  3         2 x 60 kHz   2 x 512x384, 4 m    the demo (under a minute, 2 cores)
+benchmark  900 m + 3 x  14        2 x 125 kHz  2 x 800x600, 3 m    ~1e7 points per campaign (minutes)
+========== ============ ========= ============ =================== ===================================
+
+>>> PRESETS["tiny"].campaigns, PRESETS["small"].layout.crossings
+(2, (100.0,))
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from ..errors import InputError
+from .motion import StreetFrame
+from .noise import NoiseConfig
+from .scene import StreetLayout, Traffic
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that determines a simulated dataset (with the seed)."""
+
+    name: str = "tiny"
+    layout: StreetLayout = field(default_factory=lambda: StreetLayout(length=50.0))
+    traffic: Traffic = field(default_factory=Traffic)
+    frame: StreetFrame = field(default_factory=StreetFrame)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    campaigns: int = 2
+    speed: float = 8.0                  # m/s, the van's mean speed
+    pulse_rate: float = 12_000.0        # per scanner [Hz]
+    line_rate: float = 25.0             # profiles per second per scanner
+    max_range: float = 80.0             # m
+    strip_seconds: float = 30.0         # a strip holds one scanner's pulses of this long a span
+    image_size: tuple = (256, 192)
+    focal: float = 170.0                # px
+    trigger_distance: float = 5.0       # m
+    trajectory_rate: float = 200.0      # Hz
+    epsg: int = 25832
+    first_gps_time: float = 1_172_000_000.0   # adjusted GPS time of the first campaign's start
+    campaign_interval: float = 1_296_000.0    # s between campaigns (two weeks)
+    truth_labels: bool = True           # also write the noise-free label images (truth_labels/)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "tiny": SimConfig(),
+    "small": SimConfig(name="small", layout=StreetLayout(length=200.0, crossings=(100.0,)), campaigns=3,
+                       speed=10.0, pulse_rate=60_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
+                       focal=340.0, trigger_distance=4.0),
+    "benchmark": SimConfig(name="benchmark", layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0)),
+                           campaigns=14, speed=10.0, pulse_rate=125_000.0, line_rate=100.0, max_range=120.0,
+                           strip_seconds=20.0, image_size=(800, 600), focal=530.0, trigger_distance=3.0),
+}
+
+
+def get_preset(name: str, campaigns: int | None = None, noise: NoiseConfig | None = None) -> SimConfig:
+    if name not in PRESETS:
+        raise InputError("--preset", f"unknown preset {name!r}", f"use one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]
+    if campaigns is not None:
+        if not 1 <= int(campaigns) <= 64:
+            raise InputError("--campaigns", f"{campaigns} is outside 1..64", "choose 1 to 64 campaigns")
+        cfg = replace(cfg, campaigns=int(campaigns))
+    if noise is not None:
+        cfg = replace(cfg, noise=noise)
+    return cfg

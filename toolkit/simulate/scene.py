@@ -1,0 +1,549 @@
+"""A procedural street as triangle meshes with a class and an instance id per triangle.
+
+Everything here lives in the **street frame**: x along the street (metres from its start), y to
+the left of the driving direction, z up, the road surface at z = 0. :mod:`.campaign` maps it to
+the manifest's world (UTM-like) coordinates.
+
+Cross-section of one side of the street (mirrored on the other side)::
+
+    |y| 0 .. 3.5    road, two lanes (the van drives in the right lane at y = -1.75)
+    |y| 3.5 .. 5.5  road, parking strip (parked cars at |y| = 4.5, cyclists near y = +-3)
+    |y| 5.5         curb (0.12 m, part of the sidewalk)
+    |y| 5.5 .. 8    sidewalk (poles and signs near the curb, pedestrians)
+    |y| 8 .. 11.5+  terrain (front gardens with trees), fences and low walls at |y| = 10.5
+    |y| >= 11.5     building facades (with set-back ground floors), walls in the gaps
+
+A :class:`Mesh` is plain arrays (vertices, triangles, per-triangle trainId, instance, albedo,
+laser reflectance and a crown flag), so scenes are cheap to rebuild from a seed in any worker.
+
+>>> scene = build_static_scene(StreetLayout(length=40.0), seed=1)
+>>> bool((scene.label == 5).any()), bool(scene.crown.any())     # poles and tree crowns exist
+(True, True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Cityscapes trainIds used by the simulator (the label table itself lives in toolkit.labels).
+ROAD, SIDEWALK, BUILDING, WALL, FENCE, POLE, LIGHT, SIGN, VEGETATION, TERRAIN, SKY = range(11)
+PERSON, RIDER, CAR, BICYCLE = 11, 12, 13, 18
+
+# Base albedo (RGB 0..255) of each class for the photos and laser reflectance (0..1).
+ALBEDO = {
+    ROAD: (88, 86, 90), SIDEWALK: (160, 152, 146), BUILDING: (186, 160, 128), WALL: (150, 138, 120),
+    FENCE: (120, 96, 70), POLE: (110, 112, 118), LIGHT: (40, 40, 36), SIGN: (230, 230, 235),
+    VEGETATION: (62, 112, 40), TERRAIN: (120, 160, 70), PERSON: (70, 60, 110), RIDER: (150, 50, 40),
+    CAR: (140, 20, 30), BICYCLE: (30, 30, 30),
+}
+REFLECTANCE = {
+    ROAD: 0.18, SIDEWALK: 0.35, BUILDING: 0.45, WALL: 0.40, FENCE: 0.30, POLE: 0.50, LIGHT: 0.25,
+    SIGN: 0.95, VEGETATION: 0.30, TERRAIN: 0.38, PERSON: 0.30, RIDER: 0.30, CAR: 0.55, BICYCLE: 0.35,
+}
+
+
+@dataclass
+class Mesh:
+    """Triangles with per-triangle attributes (street or object frame, float64 vertices)."""
+
+    vertices: np.ndarray                 # (n, 3) float64
+    triangles: np.ndarray                # (m, 3) int64
+    label: np.ndarray                    # (m,) uint8 trainId
+    instance: np.ndarray                 # (m,) uint32 (0 = stuff)
+    albedo: np.ndarray                   # (m, 3) uint8
+    reflectance: np.ndarray              # (m,) float32
+    crown: np.ndarray                    # (m,) bool: porous to the laser (tree crowns)
+
+    @property
+    def n_triangles(self) -> int:
+        return len(self.triangles)
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        return centre, float(np.linalg.norm(self.vertices - centre, axis=1).max())
+
+    def subset(self, mask: np.ndarray) -> "Mesh":
+        """The triangles where ``mask`` holds (vertices are kept whole)."""
+        return Mesh(self.vertices, self.triangles[mask], self.label[mask], self.instance[mask],
+                    self.albedo[mask], self.reflectance[mask], self.crown[mask])
+
+    @staticmethod
+    def concatenate(meshes: list["Mesh"]) -> "Mesh":
+        offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
+        return Mesh(np.concatenate([m.vertices for m in meshes]),
+                    np.concatenate([m.triangles + o for m, o in zip(meshes, offsets)]),
+                    np.concatenate([m.label for m in meshes]), np.concatenate([m.instance for m in meshes]),
+                    np.concatenate([m.albedo for m in meshes]), np.concatenate([m.reflectance for m in meshes]),
+                    np.concatenate([m.crown for m in meshes]))
+
+
+class MeshBuilder:
+    """Collects primitives; :meth:`build` returns one :class:`Mesh`."""
+
+    def __init__(self):
+        self._v, self._f, self._attr = [], [], []
+        self._nv = 0
+
+    def add(self, vertices: np.ndarray, triangles: np.ndarray, label: int, instance: int = 0,
+            albedo=None, crown: bool = False, reflectance: float | None = None) -> None:
+        vertices = np.asarray(vertices, dtype=np.float64)
+        triangles = np.asarray(triangles, dtype=np.int64)
+        self._v.append(vertices)
+        self._f.append(triangles + self._nv)
+        self._nv += len(vertices)
+        alb = ALBEDO.get(label, (128, 128, 128)) if albedo is None else albedo
+        refl = REFLECTANCE.get(label, 0.3) if reflectance is None else reflectance
+        self._attr.append((len(triangles), label, instance, tuple(int(c) for c in alb), refl, crown))
+
+    def box(self, centre, size, label, instance=0, yaw=0.0, **kw) -> None:
+        """An oriented box: ``size`` = (length along its x, width, height), rotated by ``yaw``."""
+        sx, sy, sz = (0.5 * np.asarray(size, dtype=np.float64))
+        corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+        self.add(_yaw(corners, yaw) + np.asarray(centre, dtype=np.float64), _BOX_FACES, label, instance, **kw)
+
+    def quad(self, corners, label, instance=0, **kw) -> None:
+        """A planar quad from 4 corners given in order around it."""
+        self.add(np.asarray(corners, dtype=np.float64), [[0, 1, 2], [0, 2, 3]], label, instance, **kw)
+
+    def rect_z(self, x0, x1, y0, y1, z, label, instance=0, **kw) -> None:
+        """A horizontal rectangle at height z."""
+        self.quad([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], label, instance, **kw)
+
+    def cylinder(self, base, radius, height, label, instance=0, segments=8, **kw) -> None:
+        a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+        ring = np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros(segments)], axis=1)
+        v = np.concatenate([ring, ring + [0, 0, height], [[0, 0, 0], [0, 0, height]]]) + np.asarray(base, float)
+        i = np.arange(segments)
+        j = (i + 1) % segments
+        side = np.concatenate([np.stack([i, j, j + segments], 1), np.stack([i, j + segments, i + segments], 1)])
+        caps = np.concatenate([np.stack([np.full(segments, 2 * segments), j, i], 1),
+                               np.stack([np.full(segments, 2 * segments + 1), i + segments, j + segments], 1)])
+        self.add(v, np.concatenate([side, caps]), label, instance, **kw)
+
+    def ellipsoid(self, centre, radii, label, instance=0, rings=6, segments=10, rng=None, **kw) -> None:
+        """A closed low-poly ellipsoid; ``rng`` jitters its radius per vertex (lumpy crowns)."""
+        th = np.linspace(0.0, np.pi, rings + 1)[1:-1]
+        ph = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+        T, P = np.meshgrid(th, ph, indexing="ij")
+        unit = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1).reshape(-1, 3)
+        unit = np.concatenate([unit, [[0, 0, 1], [0, 0, -1]]])
+        scale = 1.0 if rng is None else rng.uniform(0.85, 1.1, size=(len(unit), 1))
+        v = unit * scale * np.asarray(radii, float) + np.asarray(centre, float)
+        faces = []
+        nr = rings - 1
+        for r in range(nr - 1):
+            for s in range(segments):
+                a, b = r * segments + s, r * segments + (s + 1) % segments
+                c, d = a + segments, b + segments
+                faces += [[a, b, d], [a, d, c]]
+        top, bottom = nr * segments, nr * segments + 1
+        for s in range(segments):
+            faces.append([top, (s + 1) % segments, s])
+            faces.append([bottom, (nr - 1) * segments + s, (nr - 1) * segments + (s + 1) % segments])
+        self.add(v, np.asarray(faces), label, instance, **kw)
+
+    def build(self) -> Mesh:
+        if not self._v:
+            return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint8),
+                        np.zeros(0, np.uint32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32),
+                        np.zeros(0, bool))
+        counts = np.array([a[0] for a in self._attr])
+        rep = lambda k, dt: np.repeat(np.array([a[k] for a in self._attr], dtype=dt), counts, axis=0)
+        return Mesh(np.concatenate(self._v), np.concatenate(self._f), rep(1, np.uint8), rep(2, np.uint32),
+                    rep(3, np.uint8), rep(4, np.float32), rep(5, bool))
+
+
+_BOX_FACES = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+
+
+def _yaw(points: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return points @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+
+
+# -- the static street -------------------------------------------------------------------------
+
+ROAD_HALF = 5.5
+LANE = 1.75
+PARKING = 4.5
+CURB = 0.12
+SIDEWALK_OUT = 8.0
+GARDEN_EDGE = 10.5
+FACADE = 11.5
+SIDE_ROAD_LENGTH = 40.0
+
+
+@dataclass(frozen=True)
+class StreetLayout:
+    """Shape of the street: length, crossings and how densely it is furnished."""
+
+    length: float = 200.0            # m
+    crossings: tuple = ()            # x positions of side streets (7 m wide), e.g. (100.0,)
+    tree_spacing: float = 14.0       # m between trees (per side, jittered)
+    pole_spacing: float = 25.0       # m between street lamps
+    sign_spacing: float = 45.0       # m between traffic signs
+    fence_fraction: float = 0.4      # share of garden edges with a fence (the rest: walls or open)
+    margin: float = 30.0             # extra road beyond both ends (the van starts inside the street)
+
+    def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
+        """True where x lies within ``half`` metres of a crossing's centre line."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.zeros(x.shape, bool)
+        for xc in self.crossings:
+            out |= np.abs(x - xc) < half
+        return out
+
+
+def _intervals(x0: float, x1: float, cuts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """[x0, x1] minus the given (a, b) intervals."""
+    parts = [(x0, x1)]
+    for a, b in cuts:
+        nxt = []
+        for p, q in parts:
+            if b <= p or a >= q:
+                nxt.append((p, q))
+                continue
+            if a > p:
+                nxt.append((p, a))
+            if b < q:
+                nxt.append((b, q))
+        parts = nxt
+    return [(p, q) for p, q in parts if q - p > 1e-6]
+
+
+class _Ids:
+    def __init__(self, start: int):
+        self.next = start
+
+    def __call__(self) -> int:
+        self.next += 1
+        return self.next
+
+
+def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
+    """The part of the street that is the same in every campaign (deterministic in ``seed``)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5CE7E]))
+    b = MeshBuilder()
+    ids = _Ids(0)
+    x0, x1 = -layout.margin, layout.length + layout.margin
+    cross_cut = [(xc - ROAD_HALF, xc + ROAD_HALF) for xc in layout.crossings]
+    corner_cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
+    # Road (with faint lane markings painted in the photos, see cameras.py).
+    b.rect_z(x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, ROAD)
+    for side in (-1.0, 1.0):
+        for p, q in _intervals(x0, x1, cross_cut):
+            yi, yo = side * ROAD_HALF, side * SIDEWALK_OUT
+            # Curb face (sidewalk class, as in Cityscapes) and the sidewalk surface.
+            b.quad([[p, yi, 0.0], [q, yi, 0.0], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
+            b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
+        for p, q in _intervals(x0, x1, corner_cut):
+            yi, yo = side * SIDEWALK_OUT, side * (FACADE + 6.0)
+            b.rect_z(p, q, min(yi, yo), max(yi, yo), 0.10, TERRAIN)
+        for xc in layout.crossings:
+            # Side road and its sidewalks, running away from the main street.
+            ya, yb = side * ROAD_HALF, side * SIDE_ROAD_LENGTH
+            b.rect_z(xc - ROAD_HALF, xc + ROAD_HALF, min(ya, yb), max(ya, yb), 0.0, ROAD)
+            for s0, s1 in ((xc - ROAD_HALF - 2.5, xc - ROAD_HALF), (xc + ROAD_HALF, xc + ROAD_HALF + 2.5)):
+                ys = side * SIDEWALK_OUT
+                b.rect_z(s0, s1, min(ya, yb), max(ya, yb), CURB, SIDEWALK)
+                xe = s1 if s1 <= xc else s0
+                b.quad([[xe, ys, 0.0], [xe, yb, 0.0], [xe, yb, CURB], [xe, ys, CURB]], SIDEWALK)
+            # Traffic lights at the corners.
+            for xl in (xc - ROAD_HALF - 0.6, xc + ROAD_HALF + 0.6):
+                inst = ids()
+                base = [xl, side * (ROAD_HALF + 0.6), CURB]
+                b.cylinder(base, 0.07, 3.4, POLE, inst)
+                b.box([xl, side * (ROAD_HALF + 0.6) - side * 0.0, CURB + 3.0], [0.3, 0.3, 0.9], LIGHT, ids())
+        _buildings(b, ids, rng, layout, side, x0, x1)
+        _garden_edges(b, ids, rng, layout, side, x0, x1)
+        _trees(b, ids, rng, layout, side)
+        _poles_and_signs(b, ids, rng, layout, side)
+    return b.build()
+
+
+def _buildings(b, ids, rng, layout, side, x0, x1):
+    x = x0
+    keep_out = [(xc - ROAD_HALF - 3.0, xc + ROAD_HALF + 3.0) for xc in layout.crossings]
+    while x < x1:
+        width = rng.uniform(9.0, 22.0)
+        gap = rng.choice([0.0, 0.0, rng.uniform(2.0, 6.0)])
+        parts = _intervals(x, min(x + width, x1), keep_out)
+        for p, q in parts:
+            inst = ids()
+            recess = rng.choice([0.0, 0.0, rng.uniform(0.3, 1.5)])
+            height = rng.uniform(8.0, 20.0)
+            depth = 10.0
+            yf = side * (FACADE + recess)
+            albedo = tuple(int(c) for c in np.clip(np.array(ALBEDO[BUILDING]) + rng.integers(-40, 40, 3), 20, 240))
+            arcade = rng.random() < 0.3
+            ground = 3.2 if arcade else 0.0
+            if arcade:
+                # Set-back ground floor (an arcade / shop front recess).
+                b.box([(p + q) / 2, yf + side * (depth / 2 + 1.2), ground / 2], [q - p, depth, ground],
+                      BUILDING, inst, albedo=albedo)
+            b.box([(p + q) / 2, yf + side * depth / 2, ground + (height - ground) / 2],
+                  [q - p, depth, height - ground], BUILDING, inst, albedo=albedo)
+        x += width
+        if gap > 0 and x < x1 and not layout.occupied(np.array([x + gap / 2]), ROAD_HALF + 3.0 + gap)[0]:
+            # A garden wall closes the gap between two buildings.
+            b.box([x + gap / 2, side * (FACADE + 0.15), 1.0], [gap, 0.3, 2.0], WALL, ids())
+        x += gap
+
+
+def _garden_edges(b, ids, rng, layout, side, x0, x1):
+    x = x0
+    corner_cut = [(xc - ROAD_HALF - 3.0, xc + ROAD_HALF + 3.0) for xc in layout.crossings]
+    while x < x1:
+        run = rng.uniform(6.0, 20.0)
+        kind = rng.random()
+        for p, q in _intervals(x, min(x + run, x1), corner_cut):
+            if kind < layout.fence_fraction:
+                b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + 0.6], [q - p, 0.05, 1.2], FENCE, ids())
+            elif kind < layout.fence_fraction + 0.2:
+                b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + 0.4], [q - p, 0.25, 0.8], WALL, ids())
+        x += run + rng.uniform(1.0, 4.0)
+
+
+def _trees(b, ids, rng, layout, side):
+    x = rng.uniform(0.0, layout.tree_spacing)
+    while x < layout.length:
+        if not layout.occupied(np.array([x]), ROAD_HALF + 4.0)[0]:
+            y = side * rng.uniform(8.5, 9.0)
+            stem_h = rng.uniform(2.6, 3.6)
+            r = rng.uniform(1.8, 2.4)
+            inst = ids()
+            b.cylinder([x, y, 0.1], rng.uniform(0.12, 0.2), stem_h + 0.6 * r, VEGETATION, inst, segments=7)
+            b.ellipsoid([x, y, 0.1 + stem_h + r * 0.9], [r, r, r * 0.9], VEGETATION, inst, rng=rng, crown=True)
+        x += layout.tree_spacing * rng.uniform(0.7, 1.3)
+
+
+def _poles_and_signs(b, ids, rng, layout, side):
+    y = side * (ROAD_HALF + 0.45)
+    x = rng.uniform(2.0, layout.pole_spacing)
+    while x < layout.length:
+        if not layout.occupied(np.array([x]), ROAD_HALF + 2.0)[0]:
+            inst = ids()
+            b.cylinder([x, y, CURB], 0.09, 6.5, POLE, inst)
+            # Lamp arm reaching over the road (pole class, as in Cityscapes).
+            b.box([x, y - side * 0.8, CURB + 6.4], [0.12, 1.6, 0.12], POLE, inst)
+        x += layout.pole_spacing * rng.uniform(0.85, 1.15)
+    x = rng.uniform(5.0, layout.sign_spacing)
+    while x < layout.length:
+        if not layout.occupied(np.array([x]), ROAD_HALF + 2.0)[0]:
+            b.cylinder([x, y, CURB], 0.04, 2.3, POLE, ids(), segments=6)
+            facing = rng.choice([0.0, np.pi])
+            b.box([x, y, CURB + 2.55], [0.03, 0.65, 0.65], SIGN, ids(), yaw=facing)
+        x += layout.sign_spacing * rng.uniform(0.8, 1.2)
+
+
+# -- objects that differ between campaigns ---------------------------------------------------
+
+def car_mesh(instance: int, rng, length: float | None = None) -> Mesh:
+    """A car in its own frame (x forward, origin on the ground below its centre)."""
+    b = MeshBuilder()
+    L = length or rng.uniform(3.9, 4.9)
+    W, H = rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
+    colour = tuple(int(c) for c in rng.integers(20, 230, 3))
+    b.box([0, 0, 0.25 + 0.35], [L, W, 0.7], CAR, instance, albedo=colour)
+    b.box([-0.1 * L, 0, 0.95 + (H - 0.95) / 2], [0.55 * L, W * 0.92, H - 0.95], CAR, instance, albedo=colour)
+    for sx in (-0.32 * L, 0.32 * L):
+        for sy in (-W / 2 + 0.1, W / 2 - 0.1):
+            b.box([sx, sy, 0.3], [0.6, 0.22, 0.6], CAR, instance, albedo=(25, 25, 25))
+    return b.build()
+
+
+def person_mesh(instance: int, rng) -> Mesh:
+    """A standing person facing +x (legs, torso, arms, head)."""
+    b = MeshBuilder()
+    h = rng.uniform(1.6, 1.9)
+    colour = tuple(int(c) for c in rng.integers(30, 200, 3))
+    legs = (60, 60, 80)
+    for sy in (-0.1, 0.1):
+        b.box([0, sy, 0.24 * h], [0.18, 0.15, 0.48 * h], PERSON, instance, albedo=legs)
+    b.box([0, 0, 0.64 * h], [0.25, 0.42, 0.34 * h], PERSON, instance, albedo=colour)
+    for sy in (-0.26, 0.26):
+        b.box([0, sy, 0.62 * h], [0.12, 0.1, 0.32 * h], PERSON, instance, albedo=colour)
+    b.ellipsoid([0, 0, 0.9 * h], [0.11, 0.1, 0.12], PERSON, instance, rings=4, segments=6,
+                albedo=(200, 160, 130))
+    return b.build()
+
+
+def rider_mesh(rider_instance: int, bicycle_instance: int, rng) -> Mesh:
+    """A cyclist: bicycle (its own instance) and the rider seated on it, facing +x."""
+    b = MeshBuilder()
+    for sx in (-0.52, 0.52):
+        b.cylinder([sx, 0.0, 0.0], 0.34, 0.04, BICYCLE, bicycle_instance, segments=10)
+    # Frame and wheels (thin, roughly vertical discs modelled as flat boxes).
+    for sx in (-0.52, 0.52):
+        b.box([sx, 0, 0.34], [0.68, 0.04, 0.68], BICYCLE, bicycle_instance)
+    b.box([0, 0, 0.62], [1.0, 0.05, 0.06], BICYCLE, bicycle_instance)
+    b.box([0.45, 0, 0.85], [0.06, 0.5, 0.04], BICYCLE, bicycle_instance)
+    colour = tuple(int(c) for c in rng.integers(30, 220, 3))
+    b.box([-0.15, 0, 1.15], [0.3, 0.4, 0.55], RIDER, rider_instance, albedo=colour)
+    for sy in (-0.1, 0.1):
+        b.box([0.0, sy, 0.72], [0.45, 0.13, 0.15], RIDER, rider_instance, albedo=(50, 50, 70))
+    b.box([0.2, 0, 1.25], [0.45, 0.38, 0.1], RIDER, rider_instance, albedo=colour)
+    b.ellipsoid([-0.05, 0, 1.58], [0.11, 0.1, 0.12], RIDER, rider_instance, rings=4, segments=6,
+                albedo=(200, 160, 130))
+    return b.build()
+
+
+def place(mesh: Mesh, x: float, y: float, yaw: float, z: float = 0.0) -> Mesh:
+    """The mesh moved from its own frame into the street frame."""
+    return Mesh(_yaw(mesh.vertices, yaw) + [x, y, z], mesh.triangles, mesh.label, mesh.instance,
+                mesh.albedo, mesh.reflectance, mesh.crown)
+
+
+@dataclass(frozen=True)
+class MovingObject:
+    """An object moving at constant velocity: pose(t) = (yaw, p0 + v (t - t0)) in the street frame."""
+
+    mesh: Mesh                    # in the object's own frame
+    instances: tuple              # instance ids it carries
+    p0: tuple                     # street-frame position at time t0
+    velocity: tuple               # m/s, street frame
+    yaw: float
+    t0: float
+    kind: str = "car"
+
+    def positions(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        return np.asarray(self.p0)[None, :] + (t - self.t0)[:, None] * np.asarray(self.velocity)[None, :]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class CampaignObjects:
+    """What one campaign adds to the static street: parked cars (static in it) and movers."""
+
+    parked: Mesh
+    moving: list = field(default_factory=list)
+    table: dict = field(default_factory=dict)     # instance id -> {"class", "kind", ...}
+
+
+@dataclass(frozen=True)
+class Traffic:
+    """How many campaign-specific objects the street holds (per 100 m of street)."""
+
+    parking_spacing: float = 6.5     # m between parking spots (both sides)
+    parked_occupancy: float = 0.6    # share of spots with a car
+    parked_kept: float = 0.5         # share of spots that hold the same car as in the first campaign
+    oncoming_cars: float = 1.5       # per 100 m
+    cars_ahead: float = 0.3          # per 100 m, in the van's lane, driving away from it
+    persons: float = 4.0             # per 100 m
+    standing_share: float = 0.2      # persons that stand still
+    riders: float = 1.0              # per 100 m
+
+
+SCENE_INSTANCE_LIMIT = 50_000        # static street: ids 1 .. 49 999
+POOL_BASE = 50_000                   # parked cars shared by campaigns: 50 000 + spot
+CAMPAIGN_BASE = 100_000              # campaign k: (k + 1) * 100 000 + j
+
+
+def parking_spots(layout: StreetLayout, traffic: Traffic) -> np.ndarray:
+    """(n, 2) street-frame x, y of the parking spots (both sides, none at crossings)."""
+    xs = np.arange(4.0, layout.length - 4.0, traffic.parking_spacing)
+    xs = xs[~layout.occupied(xs, ROAD_HALF + 6.0)]
+    return np.concatenate([np.stack([xs, np.full(len(xs), -PARKING)], 1),
+                           np.stack([xs, np.full(len(xs), PARKING)], 1)])
+
+
+def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign: int,
+                     meet_time, speed_factor: float) -> CampaignObjects:
+    """Parked cars and moving objects of one campaign (deterministic in seed and campaign).
+
+    ``meet_time(x)`` gives the campaign time at which the van passes street position x; movers are
+    placed so that they meet the van near a random x (they are in view while it passes).
+    ``speed_factor`` scales every mover's speed (0 freezes them: no capture-time difference).
+    """
+    spots = parking_spots(layout, traffic)
+    pool_rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA5, 0]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA5, int(campaign) + 1]))
+    table: dict[int, dict] = {}
+    parked = []
+    base_present = pool_rng.random(len(spots)) < traffic.parked_occupancy
+    base_seeds = pool_rng.integers(0, 2**31, len(spots))
+    base_flip = pool_rng.random(len(spots)) < 0.5
+    base_jitter = pool_rng.uniform(-0.3, 0.3, len(spots))
+    keep = rng.random(len(spots)) < traffic.parked_kept
+    present = rng.random(len(spots)) < traffic.parked_occupancy
+    new_seeds = rng.integers(0, 2**31, len(spots))
+    new_flip = rng.random(len(spots)) < 0.5
+    new_jitter = rng.uniform(-0.3, 0.3, len(spots))
+    j = 0
+    for i, (x, y) in enumerate(spots):
+        if campaign == 0 or keep[i]:
+            if not base_present[i]:
+                continue
+            inst, car_rng, flip, dx = POOL_BASE + i, np.random.default_rng(int(base_seeds[i])), base_flip[i], base_jitter[i]
+            status = "parked (same in every campaign that keeps it)"
+        else:
+            if not present[i]:
+                continue
+            j += 1
+            inst = (campaign + 1) * CAMPAIGN_BASE + 50_000 + j
+            car_rng, flip, dx = np.random.default_rng(int(new_seeds[i])), new_flip[i], new_jitter[i]
+            status = "parked (this campaign only)"
+        parked.append(place(car_mesh(inst, car_rng), x + dx, y + 0.05 * np.sign(y), np.pi if flip else 0.0))
+        table[inst] = {"class": "car", "kind": "parked", "note": status}
+    moving = []
+    next_id = (campaign + 1) * CAMPAIGN_BASE
+    length = layout.length
+
+    def count(rate):
+        return int(rng.poisson(rate * length / 100.0))
+
+    def add(mesh, instances, classes, x_meet, y, vx, kind):
+        t0 = float(meet_time(x_meet))
+        v = (vx * speed_factor, 0.0, 0.0)
+        moving.append(MovingObject(mesh, tuple(instances), (float(x_meet), float(y), 0.0), v,
+                                   0.0 if vx >= 0 else np.pi, t0, kind))
+        for inst, cls in zip(instances, classes):
+            table[inst] = {"class": cls, "kind": "moving" if vx * speed_factor != 0 else "standing",
+                           "speed": abs(vx * speed_factor), "mover": kind}
+
+    for _ in range(count(traffic.oncoming_cars)):
+        next_id += 1
+        add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), LANE + rng.uniform(-0.3, 0.3),
+            -rng.uniform(7.0, 13.0), "car")
+    for _ in range(count(traffic.cars_ahead)):
+        next_id += 1
+        add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), -LANE + rng.uniform(-0.2, 0.2),
+            rng.uniform(13.0, 16.0), "car")
+    for _ in range(count(traffic.persons)):
+        next_id += 1
+        side = rng.choice([-1.0, 1.0])
+        speed = 0.0 if rng.random() < traffic.standing_share else rng.uniform(0.8, 1.7) * rng.choice([-1.0, 1.0])
+        add(person_mesh(next_id, rng), [next_id], ["person"], rng.uniform(0, length),
+            side * rng.uniform(ROAD_HALF + 0.8, SIDEWALK_OUT - 0.5), speed, "person")
+    for _ in range(count(traffic.riders)):
+        rider_id, bike_id = next_id + 1, next_id + 2
+        next_id += 2
+        side = rng.choice([-1.0, 1.0])
+        add(rider_mesh(rider_id, bike_id, rng), [rider_id, bike_id], ["rider", "bicycle"], rng.uniform(0, length),
+            side * rng.uniform(2.9, 3.2), -side * rng.uniform(3.5, 6.0), "rider")
+    parked_mesh = Mesh.concatenate(parked) if parked else MeshBuilder().build()
+    return CampaignObjects(parked_mesh, moving, table)
+
+
+def static_instance_table(scene: Mesh) -> dict[int, dict]:
+    """instance id -> class for the static street's objects."""
+    from ..labels import CITYSCAPES
+
+    ids, first = np.unique(scene.instance, return_index=True)
+    out = {}
+    for inst, i in zip(ids.tolist(), first.tolist()):
+        if inst == 0:
+            continue
+        labels = np.unique(scene.label[scene.instance == inst])
+        out[inst] = {"class": CITYSCAPES.names[int(labels[0])] if len(labels) == 1 else
+                     "+".join(CITYSCAPES.names[int(l)] for l in labels), "kind": "static"}
+    return out

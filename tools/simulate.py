@@ -1,0 +1,58 @@
+"""lt-simulate: write a simulated mobile-mapping dataset with exact ground truth.
+
+    lt-simulate --preset tiny --seed 1 --out /tmp/tiny
+    lt-simulate --preset small --seed 7 --out sample_data/small --noise none,label_policy=0.7
+    lt-simulate --preset benchmark --campaigns 4 --out bench/ --noise all,capture_time=off
+
+``--noise`` items (comma-separated, applied left to right on the defaults): ``none``, ``all``,
+``NAME=VALUE``, ``NAME=on``, ``NAME=off``; names: confusion, boundary, small_objects,
+small_pixels, label_policy, occlusion, capture_time, boresight, time_offset, trajectory, range,
+georef; groups: segmenter, calibration. See toolkit/simulate/noise.py for what each does.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from toolkit.simulate import PRESETS, get_preset, parse_noise, simulate_dataset
+
+from ._options import make_parser, run_tool
+
+
+def build_parser():
+    p = make_parser("lt-simulate", "Simulate mobile-mapping campaigns (strips, trajectory, images, label images, "
+                    "ground truth) over one procedural street and write them as a dataset directory.")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="size of the simulation")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory to write (must be empty or new)")
+    p.add_argument("--campaigns", type=int, default=None, help="number of campaigns (default: the preset's)")
+    p.add_argument("--noise", default="all",
+                   help="noise sources, e.g. 'none', 'all', 'none,label_policy=0.7', 'capture_time=off,boundary=3'")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return p
+
+
+def main(args) -> int:
+    noise = parse_noise(args.noise)
+    cfg = get_preset(args.preset, args.campaigns, noise)
+    t0 = time.perf_counter()
+    summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite)
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif not args.quiet:
+        pts = sum(c["points"] for c in summary["campaigns"])
+        imgs = sum(c["images"] for c in summary["campaigns"])
+        print(f"wrote {args.out}: {len(summary['campaigns'])} campaigns, {pts:,} points, {imgs} images "
+              f"in {summary['seconds']:.1f} s (noise: {noise.describe()})")
+    return 0
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "simulate")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())
