@@ -17,6 +17,7 @@ precision in float32. :func:`backend_problem` says, without crashing, why a back
 
 from __future__ import annotations
 
+import atexit
 import ctypes.util
 import glob
 import os
@@ -77,6 +78,23 @@ def _require(name: str) -> None:
         raise BackendUnavailable(f"--backend {where}", what, fix or "use --backend splat")
 
 
+def _release_renderers() -> None:
+    """Destroy cached Filament renderers before interpreter teardown (else Filament aborts at exit)."""
+    import gc
+
+    for key in [k for k in _cache if isinstance(k, tuple) and k[0] == "filament"]:
+        renderer = _cache.pop(key)
+        try:
+            renderer.scene.clear_geometry()
+        except Exception:  # pragma: no cover - best effort at exit
+            pass
+        del renderer
+    gc.collect()
+
+
+atexit.register(_release_renderers)
+
+
 def _point_cloud(o3d, xyz: np.ndarray, rgb: np.ndarray, origin: np.ndarray):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64) - origin))
     pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, dtype=np.float64) / 255.0)
@@ -95,6 +113,19 @@ def render_legacy(xyz: np.ndarray, rgb: np.ndarray, view, point_size: float = 2.
                   background=(255, 255, 255)) -> np.ndarray:
     """(h, w, 3) uint8 through the legacy Visualizer on EGL."""
     _require("open3d")
+    if _cache.get("filament_started"):
+        # Once Filament has set GLFW up headless in this process, the legacy Visualizer cannot get
+        # an EGL window any more: render in a fresh process instead.
+        import concurrent.futures
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            return pool.submit(_render_legacy_here, np.asarray(xyz), np.asarray(rgb), view, point_size,
+                               tuple(background)).result()
+    return _render_legacy_here(xyz, rgb, view, point_size, background)
+
+
+def _render_legacy_here(xyz, rgb, view, point_size, background) -> np.ndarray:
     o3d = _open3d()
     w, h = view.width, view.height
     key = ("legacy", w, h)
@@ -139,12 +170,16 @@ def render_filament(xyz: np.ndarray, rgb: np.ndarray, view, point_size: float = 
     key = ("filament", w, h)
     renderer = _cache.get(key)
     if renderer is None:
+        # Two live OffscreenRenderers make Filament abort the process at exit: keep one.
+        _release_renderers()
+        _cache["filament_started"] = True
         try:
             renderer = rendering.OffscreenRenderer(w, h)
         except RuntimeError as exc:
             raise BackendUnavailable("--backend filament", f"Open3D could not start Filament ({exc})",
                                      f"install the Debian packages {_DEB_VULKAN}, or use --backend splat") from None
         _cache[key] = renderer
+        _cache["filament_started"] = True
     scene = renderer.scene
     scene.clear_geometry()
     scene.set_background(list(np.asarray(background, dtype=np.float64) / 255.0) + [1.0])
@@ -157,5 +192,9 @@ def render_filament(xyz: np.ndarray, rgb: np.ndarray, view, point_size: float = 
     c = view.camera
     K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
     renderer.setup_camera(K, _shifted_extrinsic(view, origin), w, h)
-    img = np.asarray(renderer.render_to_image())
+    try:
+        img = np.asarray(renderer.render_to_image())
+    finally:
+        # Filament aborts the process at exit if a material is still bound to geometry.
+        scene.clear_geometry()
     return np.ascontiguousarray(img[..., :3]).astype(np.uint8)
