@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -76,6 +77,7 @@ class LasSource:
         if len(head) < 227 or head[:4] != b"LASF":
             raise PointFileError(where, "not a LAS/LAZ file (no 'LASF' signature or header too short)",
                                  "pass a LAS 1.0-1.4 or LAZ file")
+        _check_raw_header(head, size, where)
         laspy = _laspy()
         try:
             with laspy.open(str(self.path), read_evlrs=False) as reader:
@@ -330,6 +332,37 @@ class LasSource:
             scales=tuple(float(v) for v in h.scales), offsets=tuple(float(v) for v in h.offsets),
             standard_fields=tuple(fmt.standard_dimension_names), extra_fields=tuple(self.extra_names),
             crs=crs, vlr_count=len(h.vlrs), time_span=time_span, non_finite_times=non_finite, field_ranges=ranges)
+
+
+_VLR_HEADER_BYTES = 54
+
+
+def _check_raw_header(head: bytes, size: int, where: str) -> None:
+    """Check the fixed LAS header fields that bound what laspy will read, before laspy reads.
+
+    laspy trusts the VLR count and reads that many VLR headers even past the end of the file, so
+    random bytes after a 'LASF' signature can keep it busy for hours; every count and offset is
+    checked against the file size here (LAS 1.4 R15, table 3: header size at byte 94, offset to
+    point data at 96, number of VLRs at 100, point format at 104).
+    """
+    major, minor = head[24], head[25]
+    header_size, data_offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+    point_format = head[104] & 0x3F      # bits 6-7 flag LAZ compression
+    problem = None
+    if major != 1 or minor > 4:
+        problem = f"LAS version {major}.{minor} is not 1.0-1.4"
+    elif not 227 <= header_size <= size:
+        problem = f"header size {header_size} is impossible (file has {size} bytes)"
+    elif not header_size <= data_offset <= size:
+        problem = f"offset to point data {data_offset} lies outside {header_size}..{size}"
+    elif n_vlrs * _VLR_HEADER_BYTES > data_offset - header_size:
+        problem = (f"header lists {n_vlrs} VLRs but only {data_offset - header_size} bytes lie between "
+                   "header and points")
+    elif point_format > 10:
+        problem = f"point format {point_format} does not exist"
+    if problem:
+        raise PointFileError(where, f"corrupt LAS header: {problem}",
+                             "the file is damaged or not LAS; copy or export it again")
 
 
 def read_points(path, campaign_id: int | None = None, max_points: int | None = None) -> PointCloud:
