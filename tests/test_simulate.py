@@ -1,0 +1,332 @@
+"""The simulator: datasets a reader accepts, exact truth, each noise source doing what it claims.
+
+The label checks project every point into every image with toolkit.geometry.Camera (the way a
+naive label transfer would, without occlusion handling) and compare the label found there with
+the point's gt_label. With every noise source off that transfer is exact; each test then switches
+on one source and checks that wrong labels appear, and only where that source says.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from toolkit.dataset import open_dataset
+from toolkit.errors import InputError
+from toolkit.geometry import Camera, Pose, Trajectory
+from toolkit.io.las import read_points
+from toolkit.simulate import PRESETS, parse_noise, simulate_dataset
+from toolkit.simulate import scene as S
+from toolkit.simulate.campaign import setup_campaign, _pixel_rays, _world_dirs
+from toolkit.simulate.noise import CONFUSIONS, OBJECT_CONFUSIONS, SMALL_CLASSES, NoiseConfig, segmenter
+from toolkit.simulate.presets import SimConfig
+
+MOVER_CLASSES = (S.PERSON, S.RIDER, S.CAR, S.BICYCLE)
+
+# A small street with dense traffic: a dataset in about a second.
+MICRO = replace(PRESETS["tiny"], name="micro", layout=S.StreetLayout(length=32.0), campaigns=1,
+                pulse_rate=5000.0, image_size=(160, 120), focal=106.0, trigger_distance=6.0,
+                traffic=S.Traffic(persons=18.0, riders=8.0, oncoming_cars=6.0, standing_share=0.0))
+
+
+def make(tmp_path_factory, name: str, noise: str, cfg: SimConfig = MICRO, seed: int = 3) -> Path:
+    out = tmp_path_factory.mktemp(name)
+    simulate_dataset(replace(cfg, noise=parse_noise(noise)), seed, out, overwrite=True)
+    return out
+
+
+def naive_transfer(root: Path, labels: str = "labels", cameras: dict | None = None, trajectory: str | None = None):
+    """(point index, label, image index) for every point projected into every image of campaign 0."""
+    ds = open_dataset(root, deep=True)
+    c = ds.campaigns[0]
+    pts = [read_points(p) for p in c.strips]
+    xyz = np.concatenate([p.xyz for p in pts])
+    gt = np.concatenate([p["gt_label"] for p in pts])
+    inst = np.concatenate([p["gt_instance"] for p in pts])
+    traj = Trajectory.read(root / trajectory) if trajectory else c.trajectory
+    cams = cameras or ds.cameras
+    out_p, out_l, out_i, out_truth_px = [], [], [], []
+    for k, im in enumerate(c.images):
+        cam = cams[im.camera]
+        proj = cam.project(xyz, cam.pose_at(traj, im.time))
+        idx = np.flatnonzero(proj.valid)
+        with np.errstate(invalid="ignore"):              # NaN pixels of invalid points
+            r, col = proj.pixel_indices()
+        lab = cv2.imread(str(root / c.name / labels / (im.path.stem + ".png")), cv2.IMREAD_UNCHANGED)
+        truth = cv2.imread(str(root / c.name / "truth_labels" / (im.path.stem + ".png")), cv2.IMREAD_UNCHANGED)
+        out_p.append(idx)
+        out_l.append(lab[r[idx], col[idx]])
+        out_truth_px.append(truth[r[idx], col[idx]])
+        out_i.append(np.full(len(idx), k))
+    return dict(xyz=xyz, gt=gt, inst=inst, p=np.concatenate(out_p), label=np.concatenate(out_l),
+                truth_px=np.concatenate(out_truth_px), image=np.concatenate(out_i), ds=ds)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    return make(tmp_path_factory, "clean", "none")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    simulate_dataset(PRESETS["tiny"], 1, out)
+    return out
+
+
+# -- the dataset is a real one -------------------------------------------------------------------
+
+def test_tiny_opens_deep_and_has_everything(tiny):
+    ds = open_dataset(tiny, deep=True)
+    assert ds.epsg == 25832 and len(ds.cameras) >= 2 and len(ds.campaigns) == 2
+    for c in ds.campaigns:
+        assert c.labels_dir is not None and c.ground_truth_field == "gt_label"
+        traj = c.trajectory
+        assert (len(traj) - 1) / (traj.end - traj.start) >= 100.0
+        assert len(c.images) >= 10
+        for im in c.images[:3]:
+            rgb = cv2.imread(str(im.path), cv2.IMREAD_UNCHANGED)
+            lab = cv2.imread(str(c.label_path_for(im)), cv2.IMREAD_UNCHANGED)
+            assert rgb.ndim == 3 and rgb.shape[2] == 3 and lab.dtype == np.uint8 and lab.shape == rgb.shape[:2]
+        pc = read_points(c.strips[0])
+        for f in ("gps_time", "intensity", "strip_id", "campaign_id", "gt_label", "gt_instance"):
+            assert f in pc.field_names
+        # UTM-like float64 coordinates near the origin; times inside the trajectory.
+        assert 5.4e5 < pc["x"].mean() < 5.6e5 and 5.7e6 < pc["y"].mean() < 5.9e6
+        assert traj.covers(pc["gps_time"]).all()
+        assert (pc["campaign_id"] == c.index).all()
+    truth = json.loads((tiny / "truth.json").read_text())
+    assert truth["seed"] == 1 and truth["preset"] == "tiny" and len(truth["campaigns"]) == 2
+    assert np.asarray(truth["campaigns"][1]["georef"]).shape == (4, 4)
+    assert {"car", "person"} <= {v["class"] for v in truth["instances"].values()}
+
+
+def test_ground_truth_classes_present(tiny):
+    ds = open_dataset(tiny)
+    gt = np.concatenate([read_points(p)["gt_label"] for c in ds.campaigns for p in c.strips])
+    present = set(np.unique(gt).tolist())
+    for cls in (S.ROAD, S.SIDEWALK, S.BUILDING, S.POLE, S.VEGETATION, S.TERRAIN, S.CAR, S.PERSON):
+        assert cls in present, cls
+    assert S.SKY not in present          # the laser never measures sky
+    labels = np.concatenate([cv2.imread(str(ds.campaigns[0].label_path_for(im)), 0).ravel()
+                             for im in ds.campaigns[0].images])
+    assert S.SKY in set(np.unique(labels).tolist())
+
+
+def test_lt_info_reads_it(tiny, capsys):
+    from tools.info import run
+    assert run([str(tiny), "--deep"]) == 0
+    assert "campaign_01" in capsys.readouterr().out
+
+
+def test_same_seed_byte_identical(tmp_path):
+    cfg = replace(MICRO, traffic=S.Traffic())
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    simulate_dataset(cfg, 5, a)
+    simulate_dataset(cfg, 5, b)
+    simulate_dataset(cfg, 6, c)
+
+    def hashes(root):
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file()}
+    ha, hb, hc = hashes(a), hashes(b), hashes(c)
+    assert len(ha) > 20 and ha == hb
+    assert ha["dataset.toml"] != hc["dataset.toml"] or ha != hc
+    assert ha["campaign_00/strips/strip_000.laz"] != hc["campaign_00/strips/strip_000.laz"]
+
+
+def test_tool_refuses_to_overwrite(tmp_path, capsys):
+    from tools.simulate import run
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    assert run(["--preset", "tiny", "--campaigns", "1", "--out", str(out), "-q"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert run(["--preset", "tiny", "--noise", "bogus=1", "--out", str(tmp_path / "n"), "-q"]) == 2
+    assert "unknown noise source" in capsys.readouterr().err
+
+
+def test_noise_syntax():
+    cfg = parse_noise("none,label_policy=0.7,capture_time=on")
+    assert cfg.label_policy == 0.7 and cfg.capture_time == 1.0 and cfg.confusion == 0.0
+    assert parse_noise("segmenter=off").boundary == 0.0 and parse_noise("segmenter=off").label_policy > 0
+    assert parse_noise("all") == NoiseConfig()
+    for bad in ("label_policy=2", "range=-1", "georef=abc", "segmenter=0.3", "what"):
+        with pytest.raises(InputError):
+            parse_noise(bad)
+
+
+# -- noise sources, one at a time ------------------------------------------------------------------
+
+def test_all_noise_off_transfer_is_exact(clean):
+    t = naive_transfer(clean)
+    assert len(t["p"]) > 10_000
+    assert np.array_equal(t["label"], t["gt"][t["p"]])          # every point, every image
+    # Label images are the truth images, the georeferencing is the identity.
+    ds = t["ds"]
+    for im in ds.campaigns[0].images:
+        a = cv2.imread(str(ds.campaigns[0].label_path_for(im)), 0)
+        b = cv2.imread(str(clean / "campaign_00" / "truth_labels" / (im.path.stem + ".png")), 0)
+        assert np.array_equal(a, b)
+    truth = json.loads((clean / "truth.json").read_text())
+    assert np.array_equal(np.asarray(truth["campaigns"][0]["georef"]), np.eye(4))
+    # Movers are frozen: every instance is "standing" or static.
+    assert not any(v["kind"] == "moving" for v in truth["instances"].values())
+
+
+def test_label_policy_wrong_only_behind_crowns(tmp_path_factory):
+    root = make(tmp_path_factory, "policy", "none,label_policy=0.9")
+    t = naive_transfer(root)
+    wrong = t["label"] != t["gt"][t["p"]]
+    assert wrong.sum() > 20
+    # Every wrong label is a crown in the image on a point that is not vegetation: a point seen
+    # by the laser through a crown, labelled "tree" by the camera.
+    assert (t["label"][wrong] == S.VEGETATION).all()
+    assert (t["gt"][t["p"][wrong]] != S.VEGETATION).all()
+
+
+def test_capture_time_wrong_only_on_moving_objects(tmp_path_factory):
+    root = make(tmp_path_factory, "capture", "none,capture_time=1")
+    t = naive_transfer(root)
+    truth = json.loads((root / "truth.json").read_text())
+    moving = np.array(sorted(int(k) for k, v in truth["instances"].items() if v["kind"] == "moving"))
+    assert len(moving) > 3
+    wrong = t["label"] != t["gt"][t["p"]]
+    assert wrong.sum() > 20
+    on_mover = np.isin(t["inst"][t["p"][wrong]], moving)
+    # A wrong label is a moving object's point labelled with what is there at exposure time,
+    # or a static point covered at exposure time by a moving object.
+    assert (on_mover | np.isin(t["label"][wrong], MOVER_CLASSES)).all()
+    assert on_mover.mean() > 0.3
+
+
+def test_occlusion_on_gives_wrong_labels_that_the_filter_removes(tmp_path_factory, clean):
+    root = make(tmp_path_factory, "occlusion", "none,occlusion=1")
+    t = naive_transfer(root)
+    wrong = t["label"] != t["gt"][t["p"]]
+    assert wrong.mean() > 0.005
+    n_on = len(t["xyz"])
+    n_off = len(naive_transfer(clean)["xyz"])
+    assert n_off < n_on                               # occlusion=0 removed the affected points
+    # The points that remain with occlusion off are exactly the points that are never wrong
+    # here: every point wrong in some image is gone there.
+    bad_points = np.unique(t["p"][wrong])
+    clean_xyz = {tuple(v) for v in np.round(naive_transfer(clean)["xyz"], 3).tolist()}
+    assert not any(tuple(v) in clean_xyz for v in np.round(t["xyz"][bad_points], 3).tolist())
+
+
+def test_calibration_error_is_the_one_in_truth(tmp_path_factory):
+    root = make(tmp_path_factory, "calib", "none,boresight=0.3,time_offset=0.01")
+    t = naive_transfer(root)
+    assert (t["label"] != t["gt"][t["p"]]).mean() > 0.002      # nominal calibration: wrong labels
+    truth = json.loads((root / "truth.json").read_text())
+    true_cams = {}
+    for name, cam in t["ds"].cameras.items():
+        cal = truth["calibration"][name]
+        R = np.asarray(cal["true_rotation"])
+        assert np.allclose(R, cam.mounting.R @ np.asarray(cal["boresight_error"]))
+        assert cal["boresight_error_deg"] > 0.01 and abs(cal["time_offset"]) == pytest.approx(0.01)
+        true_cams[name] = replace(cam, mounting=Pose(R, cam.mounting.t), time_offset=cal["time_offset"])
+    fixed = naive_transfer(root, cameras=true_cams)
+    assert np.array_equal(fixed["label"], fixed["gt"][fixed["p"]])
+
+
+def test_trajectory_noise_only_in_written_trajectory(tmp_path_factory):
+    root = make(tmp_path_factory, "traj", "none,trajectory=0.05")
+    ds = open_dataset(root)
+    written = ds.campaigns[0].trajectory
+    clean_traj = Trajectory.read(root / "campaign_00" / "truth_trajectory.csv")
+    err = np.linalg.norm(written.positions - clean_traj.positions, axis=1)
+    assert 0.003 < np.sqrt((err ** 2).mean()) < 0.3
+    t = naive_transfer(root, trajectory="campaign_00/truth_trajectory.csv")
+    assert np.array_equal(t["label"], t["gt"][t["p"]])          # the truth trajectory is exact
+
+
+def test_georef_moves_strips_and_trajectory_together(tmp_path_factory):
+    import open3d as o3d
+
+    root = make(tmp_path_factory, "georef", "none,georef=0.2")
+    truth = json.loads((root / "truth.json").read_text())
+    G = np.asarray(truth["campaigns"][0]["georef"])
+    assert np.linalg.norm(G[:3, 3] - 0) > 0 and not np.allclose(G, np.eye(4))
+    # Label transfer inside the campaign stays exact.
+    t = naive_transfer(root)
+    assert np.array_equal(t["label"], t["gt"][t["p"]])
+    # Static points mapped with G lie on the true street surface; unmapped they do not.
+    from toolkit.simulate.campaign import _static_scene
+    from toolkit.simulate.motion import StreetFrame
+    mesh = _static_scene(MICRO.layout, 3)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    static = t["inst"] < S.POOL_BASE
+    xyz = t["xyz"][static][::7]
+    frame = StreetFrame(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["street_frame"].items() if k != "note"})
+
+    def dist(p):
+        q = frame.to_street(p).astype(np.float32)
+        return scene.compute_distance(o3d.core.Tensor(q)).numpy()
+    mapped = xyz @ G[:3, :3].T + G[:3, 3]
+    assert np.percentile(dist(mapped), 99) < 0.003        # LAS millimetre grid + float32
+    assert np.median(dist(xyz)) > 0.01
+
+
+# -- the segmenter model on rendered truth images ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rendered():
+    cfg = replace(MICRO, noise=NoiseConfig().off())
+    setup = setup_campaign(cfg, 3, 0)
+    out = []
+    for ex in setup.exposures[:6]:
+        cam = setup.cameras[ex.camera].true
+        d = _world_dirs(_pixel_rays(cam), ex.pose_street.R).reshape(-1, 3)
+        hits = setup.world.cast(np.broadcast_to(ex.pose_street.t, d.shape), d, np.full(len(d), ex.time))
+        out.append((hits.label.reshape(cam.height, cam.width), hits.instance.reshape(cam.height, cam.width)))
+    return out
+
+
+def _diff(noise: NoiseConfig, rendered, seed=0):
+    rng = np.random.default_rng(seed)
+    return [(truth, segmenter(truth, inst, noise, rng), inst) for truth, inst in rendered]
+
+
+def test_confusions_only_between_listed_pairs(rendered):
+    allowed = {(a, b) for a, b, _ in CONFUSIONS + OBJECT_CONFUSIONS}
+    changed = 0
+    for truth, noisy, _ in _diff(replace(NoiseConfig().off(), confusion=0.8), rendered):
+        m = truth != noisy
+        changed += int(m.sum())
+        assert set(zip(truth[m].tolist(), noisy[m].tolist())) <= allowed
+    assert changed > 100
+
+
+def test_small_objects_missed_only_small_classes(rendered):
+    changed = 0
+    for truth, noisy, inst in _diff(replace(NoiseConfig().off(), small_objects=1.0, small_pixels=400), rendered):
+        m = truth != noisy
+        changed += int(m.sum())
+        assert np.isin(truth[m], SMALL_CLASSES).all()
+        ids, counts = np.unique(inst[m], return_counts=True)
+        sizes = {i: int((inst == i).sum()) for i in ids.tolist()}
+        assert all(sizes[i] < 400 for i in ids.tolist())
+    assert changed > 0
+
+
+def test_boundary_noise_stays_near_boundaries(rendered):
+    from scipy import ndimage
+    changed = 0
+    for truth, noisy, _ in _diff(replace(NoiseConfig().off(), boundary=2.0), rendered):
+        m = truth != noisy
+        changed += int(m.sum())
+        edge = np.zeros_like(m)
+        edge[:, 1:] |= truth[:, 1:] != truth[:, :-1]
+        edge[1:, :] |= truth[1:, :] != truth[:-1, :]
+        dist = ndimage.distance_transform_edt(~edge)
+        assert (dist[m] <= 2.0 + 2.5).all()
+    assert changed > 50
