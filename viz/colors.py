@@ -71,7 +71,7 @@ def ramp_colors(values: np.ndarray, vmin: float, vmax: float, cmap: str = "virid
     t = np.clip((np.nan_to_num(values, nan=vmin) - vmin) / span, 0.0, 1.0)
     lut = ramp_lut(cmap)
     rgb = lut[np.round(t * 255).astype(np.intp)]
-    labels = labels or (f"{vmin:g}", f"{vmax:g}")
+    labels = labels or (f"{vmin:.3g}", f"{vmax:.3g}")
     return rgb, Legend(title, ramp=lut, ramp_labels=labels, background=background)
 
 

@@ -61,8 +61,8 @@ def overlay_on_photo(photo: np.ndarray, xyz: np.ndarray, camera, pose, colors: n
         cols = np.asarray(colors, dtype=np.uint8)[idx]
     order = np.argsort(-proj.depth[idx], kind="stable")          # far first; near points end on top
     idx, cols = idx[order], cols[order]
-    row, col = proj.pixel_indices()
-    row, col = row[idx], col[idx]
+    row = np.floor(proj.v[idx] + 0.5).astype(np.intp)
+    col = np.floor(proj.u[idx] + 0.5).astype(np.intp)
     out = photo.astype(np.float32) * (1.0 - dim_photo)
     h, w = photo.shape[:2]
     s = max(1, int(point_size))

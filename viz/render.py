@@ -63,7 +63,17 @@ def draw_legend(image: np.ndarray, legend: Legend, corner: str = "top-right", sc
 
     img = np.ascontiguousarray(image.copy())
     h, w = img.shape[:2]
-    scale = scale or float(np.clip(min(h, w) / 900.0, 0.35, 0.8))
+    scale = scale or float(np.clip(min(h, w) / 900.0, 0.3, 0.8))
+    # Shrink the text until the entries fit the image height, then drop the rarest entries.
+    n_rows = (1 if legend.title else 0) + len(legend.entries) + (2 if legend.ramp is not None else 0)
+    while scale > 0.3 and n_rows * (max(_text_size("Ag", scale)[1], 18 * scale) + 4 * scale) > 0.9 * h:
+        scale -= 0.05
+    fit = int((0.9 * h) // (max(_text_size("Ag", scale)[1], 18 * scale) + 4 * scale))
+    if n_rows > fit and legend.entries:
+        keep = max(1, fit - (n_rows - len(legend.entries)) - 1)
+        extra = len(legend.entries) - keep
+        legend = Legend(legend.title, tuple(legend.entries[:keep]) + ((f"+{extra} more", (255, 255, 255)),),
+                        legend.ramp, legend.ramp_labels, legend.background)
     pad = max(3, int(8 * scale))
     sw = max(8, int(18 * scale))                      # swatch size
     lines = [legend.title] if legend.title else []

@@ -1,0 +1,167 @@
+"""lt-render end to end: strips in, PNGs out, on the synthetic scene, the simulator and the real scans."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from test_viz import BUILDING, CAR, CAR_CENTRE, VEG, WALL_X, color, make_scene, pixel_of
+from toolkit.io.las import read_points, write_points
+from tools.render import run
+from viz import views
+from viz.splat import render_splat
+
+
+def _png(path):
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, path
+    return img[..., ::-1]
+
+
+@pytest.fixture(scope="module")
+def strip(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scene")
+    pc = make_scene(density=0.3)
+    pc = pc.with_fields(cluster=(pc["label"] // 2).astype(np.uint16),
+                        gt_label=np.where(np.arange(len(pc)) % 10 == 0, VEG, pc["label"]).astype(np.uint8))
+    write_points(d / "c0" / "s0.laz", pc)
+    return d
+
+
+def test_birds_eye_label_render(strip, tmp_path):
+    out = tmp_path / "bev.png"
+    assert run([str(strip), "--color", "label", "--width", "400", "--out", str(out), "-q"]) == 0
+    img = _png(out)
+    cloud = read_points(strip / "c0" / "s0.laz")
+    view = views.birds_eye(cloud.xyz, width=400)            # the tool's own view of the same points
+    assert img.shape[:2] == (view.height, view.width)
+    r, c = pixel_of(view, CAR_CENTRE + [0, 0, 0.8])
+    assert img[r, c].tolist() == color(CAR)
+    r, c = pixel_of(view, (WALL_X, -5.0, 8.0))
+    assert img[r, c].tolist() == color(BUILDING)
+    legend_box = img[:60, -120:]
+    assert (np.abs(legend_box.astype(int) - color(CAR)).max(axis=2) < 3).any()    # car swatch in the legend
+
+
+def test_panels_compare_and_modes(strip, tmp_path):
+    out = tmp_path / "panels.png"
+    args = [str(strip), "--compare", str(strip), "--color", "label", "cluster", "error", "--width", "200",
+            "--view", "look-at", "--eye", "0,0,1.5", "--target", "20,0,1", "--height", "150", "--out", str(out), "-q"]
+    assert run(args) == 0
+    img = _png(out)
+    assert img.shape == (150, 6 * 200 + 5 * 4, 3)
+    # the error panel: the planted 10 % wrong points are red somewhere, correct ones green
+    err = img[:, 2 * 204:2 * 204 + 200]
+    assert (np.abs(err.astype(int) - (213, 0, 0)).max(axis=2) < 3).sum() > 20
+    assert (np.abs(err.astype(int) - (0, 158, 115)).max(axis=2) < 3).sum() > 1000
+
+
+def test_slice_and_errors(strip, tmp_path, capsys):
+    out = tmp_path / "slice.png"
+    assert run([str(strip), "--slice", "z=0.05", "--voxel", "0.5", "--color", "label", "--out", str(out), "-q"]) == 0
+    img = _png(out)
+    assert (np.abs(img.astype(int) - color(CAR)).max(axis=2) == 0).sum() > 0
+    assert run([str(strip), "--out", str(out), "-q"]) == 2                          # exists, no --overwrite
+    assert "--overwrite" in capsys.readouterr().err
+    assert run([str(strip), "--color", "v_norm", "--out", str(tmp_path / "v.png"), "-q"]) == 2
+    assert "lt-occupancy" in capsys.readouterr().err
+    assert run([str(tmp_path / "missing"), "--out", str(tmp_path / "m.png"), "-q"]) == 2
+    assert run([str(strip), "--out", str(tmp_path / "x.jpg"), "-q"]) == 2
+    assert run([str(strip), "--view", "exposure", "--out", str(tmp_path / "e.png"), "-q"]) == 2
+    assert "--image" in capsys.readouterr().err
+
+
+def test_figures_mode(tmp_path):
+    from toolkit.evaluation import Evaluation, count_labels, write_report
+
+    truth = np.repeat(np.array([0, 2, 13], np.uint8), 100)
+    pred = truth.copy()
+    pred[::7] = 0
+    write_report(tmp_path / "ev", {"original": Evaluation.from_counts(count_labels(truth, pred))}, figures=False)
+    assert run([str(tmp_path / "ev" / "evaluation.json"), "--figures", "--out", str(tmp_path / "figs"), "-q"]) == 0
+    assert (tmp_path / "figs" / "fig08a_iou.png").stat().st_size > 1000
+    assert (tmp_path / "figs" / "fig09b_confusion_row.png").is_file()
+
+
+# -- the simulator ------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    simulate = pytest.importorskip("tools.simulate")
+    out = tmp_path_factory.mktemp("sim") / "tiny"
+    assert simulate.run(["--preset", "tiny", "--seed", "0", "--out", str(out), "-q"]) == 0
+    return out
+
+
+def test_exposure_render_lines_up_with_the_label_image(sim):
+    from toolkit.dataset import open_dataset
+    from toolkit.records import PointCloud
+
+    ds = open_dataset(sim)
+    camp = ds.campaigns[0]
+    cloud = PointCloud.concatenate([read_points(p) for p in camp.strips])
+    rec = camp.images[len(camp.images) // 2]
+    view, rec = views.from_image(ds, rec.path.stem)
+    truth_path = rec.path.parent.parent / "truth_labels" / rec.path.name
+    if not truth_path.is_file():
+        pytest.skip(f"the simulator wrote no truth label image {truth_path}")
+    truth = cv2.imread(str(truth_path), cv2.IMREAD_UNCHANGED)
+    res = render_splat(cloud.xyz, np.zeros((len(cloud), 3), np.uint8), view, point_size=1)
+    seen = res.covered
+    agree = np.mean(cloud["gt_label"][res.index[seen]] == truth[seen])
+    # the same points from another exposure's pose agree much less: the pose is what lines them up
+    other = camp.images[0] if camp.images[0].path != rec.path else camp.images[-1]
+    wrong_view, _ = views.from_image(ds, other.path.stem)
+    res2 = render_splat(cloud.xyz, np.zeros((len(cloud), 3), np.uint8), wrong_view, point_size=1)
+    agree_wrong = np.mean(cloud["gt_label"][res2.index[res2.covered]] == truth[res2.covered])
+    assert seen.mean() > 0.05 and agree > 0.75 and agree > agree_wrong + 0.1, (agree, agree_wrong)
+
+
+def test_overlay_and_occlusion_on_the_simulator(sim, tmp_path):
+    from toolkit.dataset import open_dataset
+
+    ds = open_dataset(sim)
+    camp = ds.campaigns[0]
+    rec = camp.images[len(camp.images) // 2]
+    strips = str(sim / camp.strips[0].relative_to(sim).parent)
+    out = tmp_path / "overlay.png"
+    assert run([strips, "--dataset", str(sim), "--image", rec.path.stem, "--overlay", "--color", "depth", "gt",
+                "--out", str(out), "-q"]) == 0
+    img = _png(out)
+    cam = ds.cameras[rec.camera]
+    assert img.shape == (cam.height, 2 * cam.width + 4, 3)
+    photo = cv2.imread(str(rec.path))[..., ::-1]
+    # points were drawn: the panel differs from the photo in many pixels
+    assert (np.abs(img[:, :cam.width].astype(int) - photo).max(axis=2) > 40).mean() > 0.03
+    occ = tmp_path / "occ.png"
+    assert run([strips, "--dataset", str(sim), "--image", rec.path.stem, "--color", "occlusion",
+                "--out", str(occ), "-q"]) == 0
+    img = _png(occ)
+    kept = (np.abs(img.astype(int) - (0, 158, 115)).max(axis=2) < 3).sum()
+    hidden = (np.abs(img.astype(int) - (213, 0, 0)).max(axis=2) < 3).sum()
+    assert kept > 100 and hidden > 10
+
+
+# -- real scans -----------------------------------------------------------------------------------------
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("scan", ["kitti", "nuscenes"])
+def test_real_scan_birds_eye(scan, tmp_path):
+    if scan == "kitti":
+        path = shared_path("kitti_object", "training", "velodyne", "000000.bin")
+    else:
+        base = shared_path("nuscenes_sample")
+        path = next(base.glob("*LIDAR_TOP*.pcd.bin"))
+    out = tmp_path / f"{scan}.png"
+    assert run([str(path), "--color", "intensity", "--width", "400", "--height", "400", "--out", str(out),
+                "--no-legend", "-q"]) == 0
+    img = _png(out)
+    background = np.array([48, 48, 56])
+    drawn = np.abs(img.astype(int) - background).max(axis=2) > 0
+    n = np.fromfile(path, dtype="<f4").size // (4 if scan == "kitti" else 5)
+    assert drawn.mean() > 0.02, drawn.mean()          # a 360° scan from above is not blank
+    assert n > 10_000
