@@ -1,0 +1,280 @@
+"""Compiled inference of LightGBM tree ensembles: the trees as flat arrays, walked by numba.
+
+``Booster.predict`` spends most of its time outside the trees for the small feature vectors we
+have (about 45 floats per point). :class:`CompiledForest` reads the model once from
+``Booster.dump_model()`` into arrays (feature, threshold, children, missing-value rule per node;
+one value per leaf) and evaluates them with a parallel numba kernel over blocks of points, tree
+by tree, so a block's rows stay in cache. Trees of depth <= :data:`MAX_COMPLETE_DEPTH` are also
+stored as *complete* binary trees (short leaves padded with splits that always go left): every
+point then takes exactly ``depth`` steps with implicit child indices ``2 i + 1 + (x > t)``, no
+branch to mispredict, and groups of points walk a tree in lockstep. That kernel serves inputs
+without NaN when no node treats zero as missing; the general kernel serves the rest.
+
+The predictions are the same as LightGBM's: thresholds are compared exactly as LightGBM does
+(``double(x) <= threshold``; on float32 input this equals ``x <= t32`` with ``t32`` the largest
+float32 not above the threshold, which is what the kernel stores), missing values follow each
+node's ``missing_type`` / ``default_left``, and trees are summed in LightGBM's order in float64.
+:func:`benchmark` measures both and checks that they agree.
+
+>>> import lightgbm as lgb
+>>> rng = np.random.default_rng(0)
+>>> X = rng.random((500, 4)).astype(np.float32); y = (X[:, 0] > 0.5).astype(int)
+>>> b = lgb.train({"objective": "binary", "verbose": -1, "num_leaves": 7}, lgb.Dataset(X, y), 5)
+>>> bool(np.allclose(CompiledForest.from_booster(b).predict(X), b.predict(X), rtol=0, atol=1e-12))
+True
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ..errors import InputError
+
+_MISSING_NONE, _MISSING_ZERO, _MISSING_NAN = 0, 1, 2
+_ZERO_THRESHOLD = 1e-35
+_BLOCK = 512
+_LANES = 16
+MAX_COMPLETE_DEPTH = 10
+
+
+def _f32_floor(t: np.ndarray) -> np.ndarray:
+    """Largest float32 <= t (elementwise), so that ``x32 <= result`` iff ``double(x32) <= t``."""
+    t = np.asarray(t, dtype=np.float64)
+    with np.errstate(over="ignore"):
+        f = t.astype(np.float32)
+    above = f.astype(np.float64) > t
+    f[above] = np.nextafter(f[above], np.float32(-np.inf))
+    return f
+
+
+@dataclass(frozen=True)
+class CompiledForest:
+    """A LightGBM model as arrays (build with :meth:`from_booster`)."""
+
+    feature: np.ndarray       # (nodes,) int32
+    threshold: np.ndarray     # (nodes,) float32, see module docstring
+    left: np.ndarray          # (nodes,) int32: >= 0 node index, < 0 leaf -(i + 1)
+    right: np.ndarray         # (nodes,) int32
+    missing: np.ndarray       # (nodes,) int8: 0 none, 1 zero, 2 NaN
+    default_left: np.ndarray  # (nodes,) bool
+    leaf_value: np.ndarray    # (leaves,) float64
+    root: np.ndarray          # (trees,) int32, encoded like left/right
+    tree_class: np.ndarray    # (trees,) int32
+    num_class: int
+    num_features: int
+    objective: str
+    sigmoid: float
+    depth: int = 0                                 # depth of the complete trees (0: none)
+    complete_feature: np.ndarray | None = None     # (trees, 2**depth - 1) int32
+    complete_threshold: np.ndarray | None = None   # (trees, 2**depth - 1) float32 (+inf pads)
+    complete_leaf: np.ndarray | None = None        # (trees, 2**depth) float64
+
+    @classmethod
+    def from_booster(cls, booster) -> "CompiledForest":
+        model = booster.dump_model()
+        objective = str(model.get("objective", "")).split()
+        name = objective[0] if objective else ""
+        sigmoid = 1.0
+        for part in objective[1:]:
+            if part.startswith("sigmoid:"):
+                sigmoid = float(part.split(":", 1)[1])
+        if name not in ("binary", "multiclass", "regression", "multiclassova", ""):
+            raise InputError("model", f"objective {name!r} is not supported by the compiled inference",
+                             "use a binary, multiclass or regression model")
+        if name == "multiclassova":
+            raise InputError("model", "multiclassova models are not supported", "train with objective=multiclass")
+        k = int(model.get("num_tree_per_iteration", 1))
+        feature, threshold, left, right, missing, dleft, leaves, roots, classes = [], [], [], [], [], [], [], [], []
+        missing_code = {"None": _MISSING_NONE, "Zero": _MISSING_ZERO, "NaN": _MISSING_NAN}
+
+        def add(node) -> int:
+            if "leaf_value" in node or "split_feature" not in node:
+                leaves.append(float(node.get("leaf_value", 0.0)))
+                return -len(leaves)
+            if node.get("decision_type", "<=") != "<=":
+                raise InputError("model", "categorical splits are not supported by the compiled inference",
+                                 "train without categorical features")
+            i = len(feature)
+            feature.append(int(node["split_feature"]))
+            threshold.append(float(node["threshold"]))
+            missing.append(missing_code.get(node.get("missing_type", "None"), _MISSING_NONE))
+            dleft.append(bool(node.get("default_left", True)))
+            left.append(0)
+            right.append(0)
+            left[i] = add(node["left_child"])
+            right[i] = add(node["right_child"])
+            return i
+
+        for t, tree in enumerate(model["tree_info"]):
+            roots.append(add(tree["tree_structure"]))
+            classes.append(t % k)
+        forest = dict(feature=np.asarray(feature, np.int32), threshold=_f32_floor(np.asarray(threshold, np.float64)),
+                      left=np.asarray(left, np.int32), right=np.asarray(right, np.int32),
+                      missing=np.asarray(missing, np.int8), default_left=np.asarray(dleft, np.bool_),
+                      leaf_value=np.asarray(leaves, np.float64), root=np.asarray(roots, np.int32),
+                      tree_class=np.asarray(classes, np.int32), num_class=k,
+                      num_features=int(model.get("max_feature_idx", -1)) + 1, objective=name, sigmoid=sigmoid)
+        forest.update(_complete_trees(forest))
+        return cls(**forest)
+
+    @property
+    def num_trees(self) -> int:
+        return len(self.root)
+
+    def raw_score(self, X: np.ndarray, kernel: str = "auto") -> np.ndarray:
+        """(n, num_class) summed leaf values (LightGBM's ``raw_score=True``).
+
+        ``kernel``: "auto", "complete" (lockstep over complete trees) or "general".
+        """
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.num_features:
+            raise InputError("features", f"got {X.shape[1] if X.ndim == 2 else X.shape} feature columns, "
+                             f"the model needs {self.num_features}", "compute the features named in the model's sidecar")
+        out = np.zeros((X.shape[0], self.num_class), np.float64)
+        use_complete = (self.depth > 0 and not (self.missing == _MISSING_ZERO).any()
+                        and not np.isnan(X).any())
+        if kernel == "general" or (kernel == "auto" and not use_complete):
+            _forest_kernel(X, self.feature, self.threshold, self.left, self.right, self.missing, self.default_left,
+                           self.leaf_value, self.root, self.tree_class, out)
+        elif use_complete:
+            _complete_kernel(X, self.complete_feature, self.complete_threshold, self.complete_leaf,
+                             self.tree_class, self.depth, out)
+        else:
+            raise InputError("kernel", "the complete-tree kernel cannot serve this model or input",
+                             "use kernel='auto' or 'general'")
+        return out
+
+    def predict(self, X: np.ndarray, kernel: str = "auto") -> np.ndarray:
+        """Like ``Booster.predict``: probability of class 1 (binary), (n, k) probabilities (multiclass)."""
+        raw = self.raw_score(X, kernel)
+        if self.objective == "binary":
+            return 1.0 / (1.0 + np.exp(-self.sigmoid * raw[:, 0]))
+        if self.objective == "multiclass":
+            e = np.exp(raw - raw.max(axis=1, keepdims=True))
+            return e / e.sum(axis=1, keepdims=True)
+        return raw[:, 0] if self.num_class == 1 else raw
+
+
+def _complete_trees(f: dict) -> dict:
+    """The trees as complete binary trees of one depth (empty when a tree is too deep)."""
+    left, right = f["left"], f["right"]
+    n_trees = len(f["root"])
+    depth_of = np.zeros(len(left), np.int32)
+    for i in range(len(left) - 1, -1, -1):  # children always come after their parent
+        dl = depth_of[left[i]] if left[i] >= 0 else 0
+        dr = depth_of[right[i]] if right[i] >= 0 else 0
+        depth_of[i] = 1 + max(dl, dr)
+    tree_depth = [int(depth_of[r]) if r >= 0 else 0 for r in f["root"]]
+    depth = max(tree_depth + [1])
+    if depth > MAX_COMPLETE_DEPTH or n_trees == 0:
+        return {}
+    inner = (1 << depth) - 1
+    feat = np.zeros((n_trees, inner), np.int32)
+    thr = np.full((n_trees, inner), np.inf, np.float32)  # x <= inf: padding always goes left
+    leaf = np.zeros((n_trees, 1 << depth), np.float64)
+    for t in range(n_trees):
+        stack = [(int(f["root"][t]), 0, 0)]
+        while stack:
+            node, pos, d = stack.pop()
+            if node < 0:
+                # a leaf at depth d covers the 2**(depth - d) complete leaves below pos (all left turns pad)
+                first = ((pos + 1) << (depth - d)) - 1 - inner
+                leaf[t, first:first + (1 << (depth - d))] = f["leaf_value"][-node - 1]
+                continue
+            feat[t, pos] = f["feature"][node]
+            thr[t, pos] = f["threshold"][node]
+            stack.append((int(left[node]), 2 * pos + 1, d + 1))
+            stack.append((int(right[node]), 2 * pos + 2, d + 1))
+    return {"depth": depth, "complete_feature": feat, "complete_threshold": thr, "complete_leaf": leaf}
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _complete_kernel(X, feat, thr, leaf, tree_class, depth, out):
+    n = X.shape[0]
+    n_trees = feat.shape[0]
+    inner = feat.shape[1]
+    n_blocks = (n + _BLOCK - 1) // _BLOCK
+    for b in numba.prange(n_blocks):
+        start = b * _BLOCK
+        stop = min(n, start + _BLOCK)
+        pos = np.empty(_LANES, np.int64)
+        for t in range(n_trees):
+            c = tree_class[t]
+            for g in range(start, stop, _LANES):
+                m = min(_LANES, stop - g)
+                for j in range(m):
+                    pos[j] = 0
+                for _ in range(depth):
+                    for j in range(m):
+                        p = pos[j]
+                        pos[j] = 2 * p + 1 + np.int64(X[g + j, feat[t, p]] > thr[t, p])
+                for j in range(m):
+                    out[g + j, c] += leaf[t, pos[j] - inner]
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _forest_kernel(X, feature, threshold, left, right, missing, default_left, leaf_value, root, tree_class, out):
+    n = X.shape[0]
+    n_trees = root.shape[0]
+    n_blocks = (n + _BLOCK - 1) // _BLOCK
+    for b in numba.prange(n_blocks):
+        start = b * _BLOCK
+        stop = min(n, start + _BLOCK)
+        for t in range(n_trees):
+            r = root[t]
+            c = tree_class[t]
+            for i in range(start, stop):
+                node = r
+                while node >= 0:
+                    x = X[i, feature[node]]
+                    m = missing[node]
+                    if np.isnan(x) and m != 2:
+                        x = np.float32(0.0)
+                    if (m == 1 and -_ZERO_THRESHOLD <= x <= _ZERO_THRESHOLD) or (m == 2 and np.isnan(x)):
+                        node = left[node] if default_left[node] else right[node]
+                    elif x <= threshold[node]:
+                        node = left[node]
+                    else:
+                        node = right[node]
+                out[i, c] += leaf_value[-node - 1]
+
+
+def benchmark(booster, X: np.ndarray, repeats: int = 3, threads: int = 1) -> dict:
+    """Points/s of :class:`CompiledForest` vs ``Booster.predict`` on the same rows (medians).
+
+    Both run with ``threads`` threads; the result says whether the predictions agree (max
+    absolute difference, identical argmax / 0.5-threshold decisions). A later ``lt-bench``
+    calls this.
+    """
+    forest = CompiledForest.from_booster(booster)
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        forest.predict(X[:64])  # compile / load from cache
+        ours, theirs = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            p_ours = forest.predict(X)
+            ours.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            p_lgb = booster.predict(X, num_threads=threads)
+            theirs.append(time.perf_counter() - t0)
+    finally:
+        numba.set_num_threads(old)
+    diff = float(np.max(np.abs(p_ours - p_lgb))) if len(X) else 0.0
+    if p_ours.ndim == 2:
+        same = bool((p_ours.argmax(1) == p_lgb.argmax(1)).all())
+    else:
+        same = bool(((p_ours >= 0.5) == (p_lgb >= 0.5)).all())
+    n = len(X)
+    t_ours, t_lgb = float(np.median(ours)), float(np.median(theirs))
+    return {"points": n, "trees": forest.num_trees, "classes": forest.num_class, "threads": threads,
+            "compiled_points_per_s": n / t_ours if t_ours else float("inf"),
+            "lightgbm_points_per_s": n / t_lgb if t_lgb else float("inf"),
+            "speedup": t_lgb / t_ours if t_ours else float("inf"),
+            "max_abs_difference": diff, "same_decisions": same}

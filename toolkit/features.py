@@ -1,0 +1,209 @@
+"""Per-point features for the label-noise cleaners.
+
+A :class:`FeatureSpec` says which features a model uses; :func:`point_features` builds them as one
+float32 matrix with named columns, so a saved model can be applied to any strip that carries the
+same fields. The features (the paper's section 5 plus its future work):
+
+* ``h_<class>``: the normalised 20-bin label histogram (:func:`toolkit.histogram.normalize`);
+* ``n_views`` and ``entropy`` of the histogram;
+* ``v_norm``: in how many campaigns the point's voxel was seen, normalised (``lt-occupancy``);
+* neighbourhood aggregates over the points of the same strip in a cube of 3 x 3 x 3 voxels of
+  ``cell`` metres around the point: the mean normalised histogram ``nb_h_<class>``, the mean
+  ``nb_v_norm``, the neighbour count ``nb_log_count``, the entropy of the mean histogram
+  ``nb_entropy`` and ``nb_agree``, the neighbourhood's share of the point's own majority class.
+  With ``exclude_self`` the point's own histogram is left out of its neighbourhood (the
+  ground-truth-free cleaner needs features that do not simply repeat the point's label).
+
+Neighbourhoods come from voxel hashing: points are binned into ``cell``-sized voxels (packed
+int64 keys, ``np.unique``), per-voxel sums are formed once, and each voxel adds up its 27
+neighbours with ``np.searchsorted``, so the cost is O(n log n) per block with no tree to build.
+
+>>> spec = FeatureSpec(v_norm=False)
+>>> spec.names()[:2], len(spec.names())
+(('h_road', 'h_sidewalk'), 22)
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .histogram import entropy as hist_entropy
+from .histogram import majority_label, normalize
+from .labels import CITYSCAPES, NUM_BINS, VOID_BIN
+from .records import PointCloud
+
+_CLASS_KEYS = tuple(n.replace(" ", "_") for n in CITYSCAPES.names)
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """Which per-point features a cleaner uses (stored in a model's JSON sidecar)."""
+
+    histogram: bool = True        # own normalised histogram h_*
+    n_views: bool = True
+    entropy: bool = True
+    v_norm: bool = True           # needs lt-occupancy's v_norm field
+    neighbourhood: bool = False   # nb_* aggregates
+    cell: float = 0.5             # neighbourhood voxel edge [m]; the neighbourhood is 3x3x3 voxels
+    exclude_self: bool = False    # leave the point's own histogram out of its neighbourhood
+
+    def names(self) -> tuple[str, ...]:
+        out: list[str] = []
+        if self.histogram:
+            out += [f"h_{k}" for k in _CLASS_KEYS]
+        if self.n_views:
+            out.append("n_views")
+        if self.entropy:
+            out.append("entropy")
+        if self.v_norm:
+            out.append("v_norm")
+        if self.neighbourhood:
+            out += [f"nb_h_{k}" for k in _CLASS_KEYS]
+            out += ["nb_entropy", "nb_agree", "nb_log_count"]
+            if self.v_norm:
+                out.append("nb_v_norm")
+        return tuple(out)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeatureSpec":
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        return cls(**known)
+
+    def required_fields(self) -> tuple[str, ...]:
+        return CITYSCAPES.field_names + (("v_norm",) if self.v_norm else ())
+
+
+def check_fields(pc: PointCloud, spec: FeatureSpec, where: str = "point record") -> None:
+    """Clear errors for the fields a spec needs but the points lack."""
+    missing = [n for n in CITYSCAPES.field_names if n not in pc]
+    if missing:
+        raise InputError(where, f"no label histogram (missing {missing[0]} ...)", "run lt-transfer first")
+    if spec.v_norm and "v_norm" not in pc:
+        raise InputError(where, "no v_norm field (campaign occupancy) but the model uses it",
+                         "run lt-occupancy first, or train a model without v_norm (--no-v)")
+
+
+def voxel_keys(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """Packed int64 keys of the ``cell``-sized voxels (21 bits per axis, one voxel margin)."""
+    idx = np.floor(np.asarray(xyz, dtype=np.float64) / cell).astype(np.int64)
+    lo = idx.min(axis=0) - 1
+    idx -= lo
+    if (idx.max(axis=0) >= (1 << 21) - 1).any():
+        raise InputError("neighbourhood", f"block spans more than {(1 << 21) - 2} voxels of {cell} m on one axis",
+                         "use a larger cell or smaller chunks")
+    return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+
+
+_OFFSETS = np.array([(dx << 42) + (dy << 21) + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)],
+                    dtype=np.int64)
+
+
+def neighbourhood_sums(xyz: np.ndarray, values: np.ndarray, cell: float,
+                       query: slice | np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sums of ``values`` (n, k) and point counts over each point's 3x3x3-voxel neighbourhood.
+
+    All n points contribute; results are returned for the points selected by ``query`` (default
+    all), so a block can be given with a halo of context points that only contribute.
+
+    >>> xyz = np.array([[0.1, 0, 0], [0.2, 0, 0], [5.0, 0, 0]])
+    >>> s, c = neighbourhood_sums(xyz, np.ones((3, 1)), cell=0.5)
+    >>> c.tolist()
+    [2, 2, 1]
+    """
+    values = np.asarray(values, dtype=np.float64)
+    n, k = values.shape
+    if n == 0:
+        return np.zeros((0, k)), np.zeros(0, np.int64)
+    keys = voxel_keys(xyz, cell)
+    uniq, inv = np.unique(keys, return_inverse=True)
+    m = len(uniq)
+    vsum = np.zeros((m, k))
+    order = np.argsort(inv, kind="stable")
+    starts = np.searchsorted(inv[order], np.arange(m))
+    vsum[:] = np.add.reduceat(values[order], starts, axis=0)
+    vcount = np.bincount(inv, minlength=m).astype(np.int64)
+    qinv = inv if query is None else inv[query]
+    need = np.unique(qinv)
+    acc = np.zeros((len(need), k))
+    cnt = np.zeros(len(need), np.int64)
+    base = uniq[need]
+    for off in _OFFSETS:
+        nk = base + off
+        pos = np.searchsorted(uniq, nk)
+        pos = np.minimum(pos, m - 1)
+        hit = uniq[pos] == nk
+        acc[hit] += vsum[pos[hit]]
+        cnt[hit] += vcount[pos[hit]]
+    where = np.searchsorted(need, qinv)
+    return acc[where], cnt[where]
+
+
+def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None = None,
+                   where: str = "point record") -> np.ndarray:
+    """(n, len(spec.names())) float32 features of ``pc``.
+
+    ``context`` (optional) holds further points of the same strip (e.g. the neighbouring chunks)
+    that count as neighbours but get no features themselves.
+    """
+    check_fields(pc, spec, where)
+    hist = pc.histogram()
+    cols: list[np.ndarray] = []
+    hn = normalize(hist)
+    if spec.histogram:
+        cols.append(hn)
+    if spec.n_views:
+        cols.append(hist.sum(axis=1, dtype=np.int64).astype(np.float32)[:, None])
+    if spec.entropy:
+        cols.append(hist_entropy(hist)[:, None])
+    if spec.v_norm:
+        cols.append(np.asarray(pc["v_norm"], dtype=np.float32)[:, None])
+    if spec.neighbourhood:
+        cols.append(neighbourhood_features(pc, spec, context, hn, where))
+    if not cols:
+        return np.zeros((len(pc), 0), np.float32)
+    return np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)
+
+
+def neighbourhood_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None,
+                           hn: np.ndarray | None = None, where: str = "point record") -> np.ndarray:
+    """The ``nb_*`` columns of :func:`point_features`."""
+    if hn is None:
+        hn = normalize(pc.histogram())
+    n = len(pc)
+    xyz, vals = pc.xyz, [hn]
+    if spec.v_norm:
+        vals.append(np.asarray(pc["v_norm"], np.float32)[:, None])
+    vals = np.concatenate(vals, axis=1)
+    if context is not None and len(context):
+        check_fields(context, spec, where)
+        cv = [normalize(context.histogram())]
+        if spec.v_norm:
+            cv.append(np.asarray(context["v_norm"], np.float32)[:, None])
+        xyz = np.concatenate([xyz, context.xyz])
+        all_vals = np.concatenate([vals, np.concatenate(cv, axis=1)])
+    else:
+        all_vals = vals
+    sums, counts = neighbourhood_sums(xyz, all_vals, spec.cell, query=slice(0, n))
+    if spec.exclude_self:
+        sums = sums - vals
+        counts = counts - 1
+    denom = np.maximum(counts, 1)[:, None].astype(np.float64)
+    mean = sums / denom
+    nb_h = mean[:, :NUM_BINS]
+    total = nb_h.sum(axis=1, keepdims=True)
+    p = np.divide(nb_h, total, out=np.zeros_like(nb_h), where=total > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nb_ent = np.where(p > 0, -p * np.log2(np.where(p > 0, p, 1.0)), 0.0).sum(axis=1)
+    own = majority_label(pc.histogram()).astype(np.intp)
+    own_bin = np.where(own < VOID_BIN, own, VOID_BIN)
+    agree = p[np.arange(n), own_bin]
+    out = [nb_h, nb_ent[:, None], agree[:, None], np.log1p(counts)[:, None]]
+    if spec.v_norm:
+        out.append(mean[:, NUM_BINS:NUM_BINS + 1])
+    return np.concatenate(out, axis=1).astype(np.float32)
