@@ -1,0 +1,115 @@
+"""A small report writer: the same content as one self-contained HTML page and as Markdown.
+
+Content is a list of blocks (headings, paragraphs, tables, images). HTML embeds every image as a
+base64 data URI so the page can be mailed or archived as one file; Markdown links the PNGs,
+which are written beside it.
+
+>>> r = Report("Demo")
+>>> r.table(["class", "IoU"], [["road", 0.9]])
+>>> "<td>0.900</td>" in r.html()
+True
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.io.atomic import write_text_atomic
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+h1{border-bottom:2px solid #444}h2{margin-top:1.8em;border-bottom:1px solid #bbb}
+table{border-collapse:collapse;margin:0.8em 0;font-size:0.92em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
+figure{display:inline-block;margin:0.5em;vertical-align:top;max-width:100%}img{max-width:100%;border:1px solid #ddd}
+figcaption{font-size:0.85em;color:#555}code,pre{background:#f6f6f6;padding:1px 4px}
+"""
+
+
+def _cell(value) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "–" if not np.isfinite(value) else f"{value:.3f}"
+    return str(value)
+
+
+class Report:
+    def __init__(self, title: str):
+        self.title = title
+        self.blocks: list[tuple] = []
+
+    def heading(self, text: str, level: int = 2) -> None:
+        self.blocks.append(("h", level, text))
+
+    def paragraph(self, text: str) -> None:
+        self.blocks.append(("p", text))
+
+    def code(self, text: str) -> None:
+        self.blocks.append(("code", text))
+
+    def table(self, header, rows) -> None:
+        self.blocks.append(("table", list(header), [list(r) for r in rows]))
+
+    def image(self, path, caption: str = "") -> None:
+        """Add a PNG by path (it must exist when the report is written)."""
+        self.blocks.append(("img", Path(path), caption))
+
+    # -- output -----------------------------------------------------------------------------------
+    def markdown(self, relative_to: Path | None = None) -> str:
+        """Markdown text; image links relative to ``relative_to`` where possible."""
+        return "\n".join(self._lines(relative_to)) + "\n"
+
+    def _lines(self, relative_to):
+        lines = [f"# {self.title}", ""]
+        for block in self.blocks:
+            kind = block[0]
+            if kind == "h":
+                lines += ["#" * block[1] + " " + block[2], ""]
+            elif kind == "p":
+                lines += [block[1], ""]
+            elif kind == "code":
+                lines += ["```", block[1], "```", ""]
+            elif kind == "table":
+                header, rows = block[1], block[2]
+                lines.append("| " + " | ".join(map(str, header)) + " |")
+                lines.append("|" + "|".join("---" for _ in header) + "|")
+                lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in rows]
+                lines.append("")
+            elif kind == "img":
+                path = block[1]
+                rel = path.relative_to(relative_to) if relative_to and path.is_relative_to(relative_to) else path
+                lines += [f"![{block[2]}]({rel.as_posix()})", f"*{block[2]}*" if block[2] else "", ""]
+        return lines
+
+    def html(self) -> str:
+        parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(self.title)}</title>"
+                 f"<style>{_CSS}</style></head><body><h1>{html.escape(self.title)}</h1>"]
+        for block in self.blocks:
+            kind = block[0]
+            if kind == "h":
+                parts.append(f"<h{block[1]}>{html.escape(block[2])}</h{block[1]}>")
+            elif kind == "p":
+                parts.append(f"<p>{html.escape(block[1])}</p>")
+            elif kind == "code":
+                parts.append(f"<pre>{html.escape(block[1])}</pre>")
+            elif kind == "table":
+                head = "".join(f"<th>{html.escape(str(h))}</th>" for h in block[1])
+                body = "".join("<tr>" + "".join(f"<td>{html.escape(_cell(v))}</td>" for v in row) + "</tr>"
+                               for row in block[2])
+                parts.append(f"<table><tr>{head}</tr>{body}</table>")
+            elif kind == "img":
+                data = base64.b64encode(Path(block[1]).read_bytes()).decode("ascii")
+                parts.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(block[2])}'>"
+                             f"<figcaption>{html.escape(block[2])}</figcaption></figure>")
+        parts.append("</body></html>")
+        return "\n".join(parts)
+
+    def write(self, out_dir, stem: str = "report") -> tuple[Path, Path]:
+        out_dir = Path(out_dir)
+        html_path, md_path = out_dir / f"{stem}.html", out_dir / f"{stem}.md"
+        write_text_atomic(html_path, self.html())
+        write_text_atomic(md_path, self.markdown(out_dir))
+        return html_path, md_path
