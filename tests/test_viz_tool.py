@@ -165,3 +165,26 @@ def test_real_scan_birds_eye(scan, tmp_path):
     n = np.fromfile(path, dtype="<f4").size // (4 if scan == "kitti" else 5)
     assert drawn.mean() > 0.02, drawn.mean()          # a 360° scan from above is not blank
     assert n > 10_000
+
+
+@pytest.mark.shared_data
+def test_real_frame_overlay_kitti(tmp_path):
+    root = shared_path("kitti_object", "training")
+    kitti = pytest.importorskip("toolkit.io.kitti")
+    calib = kitti.read_calib(root / "calib" / "000000.txt")
+    scan = kitti.read_velodyne(root / "velodyne" / "000000.bin")
+    proj = calib.camera.project(scan.xyz, calib.pose)
+    out = tmp_path / "kitti.png"
+    assert run([str(root / "velodyne" / "000000.bin"), "--calib", str(root / "calib" / "000000.txt"), "--overlay",
+                "--color", "depth", "--no-legend", "--point-size", "1", "--out", str(out), "-q"]) == 0
+    img = _png(out)
+    photo = cv2.imread(str(root / "image_2" / "000000.png"))[..., ::-1]
+    assert img.shape == photo.shape
+    changed = np.abs(img.astype(int) - photo.astype(int)).max(axis=2) > 0
+    # every changed pixel (below the title strip) is one a point projects to, and most such pixels changed
+    rows, cols = proj.pixel_indices()
+    hit = np.zeros(changed.shape, bool)
+    hit[rows[proj.valid], cols[proj.valid]] = True
+    body = slice(30, None)
+    assert not (changed[body] & ~hit[body]).any()
+    assert changed[body][hit[body]].mean() > 0.9

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -48,6 +49,10 @@ def build_parser():
                    help="default: exposure with --image, look-at with --eye, else birdseye")
     g.add_argument("--dataset", type=Path, default=None, help="dataset manifest/directory (for --image, --time)")
     g.add_argument("--image", default=None, help="image name or stem from the dataset's image list")
+    g.add_argument("--calib", type=Path, default=None,
+                   help="real-data camera instead of --image: a KITTI calib/NNNNNN.txt or a nuScenes calib.json")
+    g.add_argument("--camera", default="CAM_FRONT", help="camera of a nuScenes calib.json")
+    g.add_argument("--photo", type=Path, default=None, help="photo for --overlay (default: the calibration's image)")
     g.add_argument("--campaign", default=None, help="campaign name (for --time; default the first)")
     g.add_argument("--time", type=float, default=None, help="trajectory time [s] of a chase view (default: middle)")
     g.add_argument("--eye", default=None, help="x,y,z of the eye (look-at view)")
@@ -75,6 +80,8 @@ def build_parser():
     o.add_argument("--thickness", type=float, default=None, help="slice thickness [m] (default one voxel)")
     o.add_argument("--reference", nargs="+", default=None, help="reference cloud for --color residual (ICP check)")
     o.add_argument("--figures", action="store_true", help="inputs are evaluation.json files: draw figures 7-13")
+    o.add_argument("--benchmark", type=int, default=None, metavar="N",
+                   help="time every backend on N random points (inputs and --out are ignored); prints JSON")
     return p
 
 
@@ -88,6 +95,14 @@ def read_scan(path: Path):
     """A KITTI (.bin, float32 x 4) or nuScenes (.pcd.bin, float32 x 5) scan as a PointCloud."""
     from toolkit.records import PointCloud
 
+    try:
+        if path.name.endswith(".pcd.bin"):
+            from toolkit.io.nuscenes import read_sweep
+            return read_sweep(path)
+        from toolkit.io.kitti import read_velodyne
+        return read_velodyne(path)
+    except ImportError:   # the real-data readers are optional here: read the plain float32 rows
+        pass
     raw = np.fromfile(path, dtype="<f4")
     cols = 5 if path.name.endswith(".pcd.bin") else 4
     if raw.size == 0 or raw.size % cols:
@@ -139,11 +154,18 @@ def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000)
 def make_view(args, cloud):
     from viz import views
 
-    kind = args.view or ("exposure" if args.image else "look-at" if args.eye else "birdseye")
+    kind = args.view or ("exposure" if (args.image or args.calib) else "look-at" if args.eye else "birdseye")
     width = args.width
     if width < 16 or (args.height is not None and args.height < 16):
         raise InputError("--width/--height", "images must be at least 16 px", "")
     record = None
+    if kind == "exposure" and args.calib is not None:
+        view, photo = view_from_calib(args.calib, args.camera)
+        if args.photo is not None:
+            photo = args.photo
+        if args.width != 960 or args.height is not None:
+            view = view.resized(width, args.height or round(view.height * width / view.width))
+        return view, (None if photo is None else SimpleNamespace(path=Path(photo)))
     if kind == "exposure":
         if not args.image or args.dataset is None:
             raise InputError("--view exposure", "needs --dataset and --image", "name an image of the dataset")
@@ -172,6 +194,25 @@ def make_view(args, cloud):
     return views.birds_eye(cloud.xyz, width=width, height=args.height), None
 
 
+def view_from_calib(path: Path, camera: str):
+    """(view, photo path) of a real frame's camera: KITTI calib .txt or nuScenes calib.json."""
+    from viz.views import View
+
+    if not path.is_file():
+        raise InputError(path, "calibration file not found", "pass a KITTI calib/NNNNNN.txt or a nuScenes calib.json")
+    if path.suffix.lower() == ".json":
+        from toolkit.io.nuscenes import read_calib
+        cams = read_calib(path)
+        if camera not in cams:
+            raise InputError("--camera", f"no camera {camera!r} in {path}", f"use one of {', '.join(cams)}")
+        cam = cams[camera]
+        return View(cam.camera, cam.pose, camera), cam.image
+    from toolkit.io.kitti import read_calib
+    calib = read_calib(path)
+    photo = path.parent.parent / "image_2" / (path.stem + ".png")
+    return View(calib.camera, calib.pose, f"kitti {path.stem}"), (photo if photo.is_file() else None)
+
+
 # -- colours --------------------------------------------------------------------------------------
 
 def colors_for(mode: str, cloud, args, view=None):
@@ -181,7 +222,7 @@ def colors_for(mode: str, cloud, args, view=None):
     if mode in CLOUD_MODES:
         return vc.colorize(cloud, mode, seed=args.seed, label_field=args.label_field)
     if mode == "occlusion":
-        if view is None or args.image is None:
+        if view is None or not (args.image or args.calib):
             raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")
         return vo.occlusion_colors(vo.occlusion_decisions(cloud.xyz, view, args.voxel))
     if mode == "residual":
@@ -275,6 +316,13 @@ def _slice(cloud, args):
 def main(args) -> int:
     from viz.render import save_png, side_by_side
 
+    if args.benchmark is not None:
+        import json
+
+        from viz.render import benchmark_backends
+        print(json.dumps(benchmark_backends(args.benchmark, args.width if args.width != 960 else 640,
+                                            args.height or 480), indent=2))
+        return 0
     if args.figures:
         return _figures(args)
     out = Path(args.out)
@@ -301,7 +349,8 @@ def main(args) -> int:
         return 0
     view, record = make_view(args, clouds[0][1])
     if args.overlay and record is None:
-        raise InputError("--overlay", "needs the photo of an image", "add --dataset and --image")
+        raise InputError("--overlay", "needs the photo of an image",
+                         "add --dataset and --image, or --calib (and --photo)")
     panels = []
     for name, cloud in clouds:
         for mode in args.color:

@@ -164,3 +164,36 @@ def save_png(path, image: np.ndarray, overwrite: bool = True) -> None:
         ok = cv2.imwrite(str(tmp), np.ascontiguousarray(image[..., ::-1]), params)
         if not ok:
             raise InputError(path, "could not write the PNG", "check the directory is writable and ends in .png")
+
+
+def benchmark_backends(n_points: int = 1_000_000, width: int = 640, height: int = 480, repeats: int = 3,
+                       seed: int = 0) -> dict:
+    """Median seconds per frame of each backend that runs here, on ``n_points`` random coloured points.
+
+    The first frame of an OpenGL backend (context start-up) is timed separately as ``first_s``.
+    """
+    import time
+
+    from .views import look_at
+
+    rng = np.random.default_rng(seed)
+    xyz = np.c_[rng.uniform(5, 60, n_points), rng.uniform(-20, 20, n_points), rng.uniform(0, 10, n_points)]
+    rgb = rng.integers(0, 256, (n_points, 3)).astype(np.uint8)
+    view = look_at((0.0, 0.0, 2.0), (30.0, 0.0, 3.0), width=width, height=height, fov_deg=70)
+    out = {"points": n_points, "size": [width, height], "repeats": repeats, "backends": {}}
+    for name, problem in available_backends().items():
+        if problem:
+            out["backends"][name] = {"unavailable": problem}
+            continue
+        t0 = time.perf_counter()
+        img = render_points(xyz, rgb, view, backend=name)
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            img = render_points(xyz, rgb, view, backend=name)
+            times.append(time.perf_counter() - t0)
+        out["backends"][name] = {"first_s": round(first, 3), "median_s": round(float(np.median(times)), 3),
+                                 "points_per_s": round(n_points / float(np.median(times))),
+                                 "covered": round(float((img != 255).any(axis=2).mean()), 3)}
+    return out
