@@ -1,0 +1,5 @@
+"""pytest: collect this package's doctests only where their optional dependency is installed."""
+
+import importlib.util
+
+collect_ignore = [] if importlib.util.find_spec("torch") else ["espnet.py", "bench.py"]

@@ -1,0 +1,303 @@
+"""Segment every image of a dataset (or of a folder) and write what later stages read.
+
+Outputs per image, all written atomically (a killed run leaves whole files or none):
+
+* ``<label>.png`` — 8-bit trainIds, 255 = void, at the photo's size, where the manifest expects
+  it (:meth:`toolkit.dataset.Campaign.label_path_for`); written last, so its presence with the
+  other requested outputs means the image is done;
+* ``<label>.npy`` (``probabilities=True``) — float16 (H, W, 20) per-class probabilities in
+  histogram-bin order (bins 0..18 = trainIds, 19 = void), rows summing to ~1, ``np.save`` format
+  (read with ``np.load(path, allow_pickle=False)``), for soft voting in the transfer;
+* ``<label dir>/preview/<label name>`` (``previews=True``) — the map in Cityscapes colours.
+
+:func:`segment_jobs` is a pure function over a list of :class:`SegmentJob` and a serialisable
+:class:`~toolkit.segment.models.ModelSpec`, so a scheduler can map it over chunks of images.
+An image that cannot be read (missing, corrupt, wrong size) is reported and skipped; the others
+go on.
+
+>>> probability_path("labels/0001.png").as_posix(), preview_path("labels/0001.png").as_posix()
+('labels/0001.npy', 'labels/preview/0001.png')
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from ..dataset import open_dataset
+from ..errors import InputError, ToolkitError
+from ..io.atomic import atomic_path
+from ..io.images import colorize, write_label_image, write_rgb
+from ..progress import log, progress
+from .models import Frame, ModelSpec, Segmentation, Segmenter
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+PROBABILITY_DTYPE = np.float16
+PREVIEW_DIR = "preview"
+
+
+def probability_path(label_path) -> Path:
+    """Where the probabilities of a label PNG go: same directory and stem, ``.npy``."""
+    return Path(label_path).with_suffix(".npy")
+
+
+def preview_path(label_path) -> Path:
+    """Where the colour preview of a label PNG goes: ``preview/`` beside it, same name."""
+    label_path = Path(label_path)
+    return label_path.parent / PREVIEW_DIR / label_path.name
+
+
+def read_probabilities(path) -> np.ndarray:
+    """Load a probability file written by lt-segment: (H, W, 20) float16, no pickles."""
+    path = Path(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"cannot read probabilities ({exc})", "rerun lt-segment --probabilities --overwrite") from None
+    if arr.ndim != 3 or arr.shape[2] != 20:
+        raise InputError(path, f"probabilities have shape {arr.shape}, expected (H, W, 20)", "rerun lt-segment")
+    return arr
+
+
+@dataclass(frozen=True)
+class SegmentJob:
+    """One image to segment: the photo, where its label PNG goes, its camera's focal length [px]
+    and the size (width, height) the manifest's camera says it has (checked when given)."""
+
+    image: str
+    label: str
+    focal: float | None = None
+    expected_size: tuple[int, int] | None = None
+    camera: str | None = None
+
+
+@dataclass
+class SegmentReport:
+    """What a run did: counts, the images that failed with their one-line reasons, timings."""
+
+    model: dict
+    total: int = 0
+    segmented: int = 0
+    skipped: int = 0
+    failed: list[tuple[str, str]] = field(default_factory=list)
+    seconds: float = 0.0
+    outputs: dict = field(default_factory=dict)
+
+    @property
+    def images_per_second(self) -> float:
+        return self.segmented / self.seconds if self.seconds > 0 else 0.0
+
+    def merge(self, other: "SegmentReport") -> "SegmentReport":
+        self.total += other.total
+        self.segmented += other.segmented
+        self.skipped += other.skipped
+        self.failed += other.failed
+        self.seconds += other.seconds
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["failed"] = [{"image": p, "error": e} for p, e in self.failed]
+        d["images_per_second"] = round(self.images_per_second, 4)
+        return d
+
+    def summary(self) -> str:
+        line = (f"{self.segmented} segmented, {self.skipped} already done, {len(self.failed)} failed "
+                f"of {self.total} images in {self.seconds:.1f} s")
+        if self.segmented:
+            line += f" ({self.images_per_second:.2f} images/s)"
+        return line
+
+
+# ---------------------------------------------------------------------------------------------
+# Jobs
+# ---------------------------------------------------------------------------------------------
+
+def jobs_for_dataset(dataset, campaigns: Sequence[str] | None = None) -> list[SegmentJob]:
+    """One job per listed image of the dataset's campaigns (all, or those named)."""
+    ds = open_dataset(dataset) if not hasattr(dataset, "campaigns") else dataset
+    chosen = [ds.campaign(c) for c in campaigns] if campaigns else ds.campaigns
+    jobs = []
+    for c in chosen:
+        if c.images_path is None:
+            raise InputError(f"{ds.path}: campaigns[{c.index}].images", "this campaign lists no images",
+                             "add an image list (image,camera,time) to segment it")
+        for im in c.images:
+            cam = ds.cameras.get(im.camera)
+            if cam is None:
+                raise InputError(f"{c.images_path} row {im.index + 2}", f"camera {im.camera!r} is not in the manifest",
+                                 f"use one of {', '.join(ds.cameras)}")
+            jobs.append(SegmentJob(str(im.path), str(c.label_path_for(im)), float(cam.fx),
+                                   (int(cam.width), int(cam.height)), im.camera))
+    _check_unique_labels(jobs)
+    return jobs
+
+
+def _is_under(path: Path, root: Path) -> bool:
+    try:
+        path.relative_to(root)
+        return True
+    except ValueError:
+        return False
+
+
+def jobs_for_folder(images_dir, out_dir, focal: float | None = None) -> list[SegmentJob]:
+    """One job per photo under ``images_dir`` (recursive); labels mirror the tree under ``out_dir``."""
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    if not images_dir.is_dir():
+        raise InputError(images_dir, "image directory not found", "pass --images with a directory of photos")
+    root, out_root = images_dir.resolve(), out_dir.resolve()
+    jobs = []
+    for path in sorted(images_dir.rglob("*")):
+        if not path.is_file() or path.suffix.lower() not in IMAGE_SUFFIXES or path.name.startswith("."):
+            continue
+        resolved = path.resolve()
+        if out_root != root and _is_under(resolved, out_root):
+            continue   # our own outputs, when --out lies inside --images
+        label = out_dir / path.relative_to(images_dir).with_suffix(".png")
+        if label.resolve() == resolved:
+            raise InputError(path, "the label PNG would replace the photo itself", "pass an --out directory other than --images")
+        jobs.append(SegmentJob(str(path), str(label), focal))
+    if not jobs:
+        raise InputError(images_dir, f"holds no images ({', '.join(IMAGE_SUFFIXES)})", "check --images")
+    _check_unique_labels(jobs)
+    return jobs
+
+
+def _check_unique_labels(jobs: Sequence[SegmentJob]) -> None:
+    seen: dict[str, str] = {}
+    for j in jobs:
+        key = str(Path(j.label).resolve())
+        if key in seen and seen[key] != j.image:
+            raise InputError(j.label, f"two images would write this label: {seen[key]} and {j.image}",
+                             "give the images distinct stems, or a 'label' column in the image list")
+        seen[key] = j.image
+
+
+def is_done(job: SegmentJob, probabilities: bool = False, previews: bool = False) -> bool:
+    """Every requested output of ``job`` exists (the label PNG is written last)."""
+    label = Path(job.label)
+    return (label.is_file() and (not probabilities or probability_path(label).is_file())
+            and (not previews or preview_path(label).is_file()))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading and writing
+# ---------------------------------------------------------------------------------------------
+
+def read_photo(job: SegmentJob) -> Frame:
+    """The photo of ``job`` as a :class:`Frame`; InputError if missing, corrupt or not the camera's size."""
+    import cv2
+
+    path = Path(job.image)
+    if not path.is_file():
+        raise InputError(path, "image not found", "check the image list / --images")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise InputError(path, "cannot decode image (corrupt, truncated or unsupported format)", "re-export it as PNG or JPEG")
+    if job.expected_size is not None and (img.shape[1], img.shape[0]) != tuple(job.expected_size):
+        raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]}, but camera {job.camera!r} is "
+                         f"{job.expected_size[0]}x{job.expected_size[1]}", "fix the camera's size in the manifest")
+    return Frame(img, job.focal, str(path))
+
+
+def write_probabilities(path, probs: np.ndarray, overwrite: bool = True) -> None:
+    """Save (H, W, 20) probabilities as float16 .npy, atomically."""
+    probs = np.asarray(probs)
+    if probs.ndim != 3 or probs.shape[2] != 20:
+        raise ValueError(f"probabilities must be (H, W, 20), got {probs.shape}")
+    buf = io.BytesIO()
+    np.save(buf, probs.astype(PROBABILITY_DTYPE), allow_pickle=False)
+    with atomic_path(path, overwrite) as tmp:
+        Path(tmp).write_bytes(buf.getvalue())
+
+
+def write_outputs(job: SegmentJob, result: Segmentation, probabilities: bool, previews: bool) -> None:
+    """Write the outputs of one image (the label PNG last)."""
+    label = Path(job.label)
+    if probabilities:
+        if result.probabilities is None:
+            raise AssertionError("segmenter returned no probabilities")
+        write_probabilities(probability_path(label), result.probabilities)
+    if previews:
+        write_rgb(preview_path(label), colorize(result.labels))
+    write_label_image(label, result.labels)
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------------------------
+
+def _batches(items: Sequence, n: int) -> Iterable[Sequence]:
+    for i in range(0, len(items), n):
+        yield items[i:i + n]
+
+
+def _segment_isolating(segmenter: Segmenter, ready, probabilities: bool, fail):
+    """Segment a batch; if it raises a user-caused error, retry one by one so only the image at fault fails."""
+    try:
+        return list(zip([j for j, _ in ready], segmenter.segment([f for _, f in ready], probabilities)))
+    except ToolkitError as exc:
+        if len(ready) == 1:
+            fail(ready[0][0], exc)
+            return []
+    pairs = []
+    for job, frame in ready:
+        try:
+            pairs.append((job, segmenter.segment([frame], probabilities)[0]))
+        except ToolkitError as exc:
+            fail(job, exc)
+    return pairs
+
+
+def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch: int = 1,
+                 probabilities: bool = False, previews: bool = False, overwrite: bool = False,
+                 show_progress: bool = True) -> SegmentReport:
+    """Segment ``jobs`` with ``model`` (a built segmenter, or a spec to build one in this process).
+
+    Images already done are skipped unless ``overwrite``. Per-image problems (unreadable photo,
+    missing pass-through label, ...) are logged as one line and listed in the report.
+    """
+    if batch < 1:
+        raise InputError("--batch", f"must be >= 1, got {batch}", "")
+    segmenter = model.build() if isinstance(model, ModelSpec) else model
+    report = SegmentReport(segmenter.describe(), total=len(jobs),
+                           outputs={"labels": True, "probabilities": probabilities, "previews": previews})
+    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews)]
+    report.skipped = len(jobs) - len(pending)
+    start = time.perf_counter()
+    bar = progress(total=len(pending), desc="segment", unit="img") if show_progress else None
+
+    def fail(job: SegmentJob, exc: ToolkitError) -> None:
+        line = exc.line() if hasattr(exc, "line") else str(exc)
+        log.warning("skipped %s: %s", job.image, line)
+        report.failed.append((job.image, line))
+
+    try:
+        for chunk in _batches(pending, batch):
+            ready: list[tuple[SegmentJob, Frame]] = []
+            for job in chunk:
+                try:
+                    ready.append((job, read_photo(job)))
+                except ToolkitError as exc:
+                    fail(job, exc)
+            if ready:
+                for job, result in _segment_isolating(segmenter, ready, probabilities, fail):
+                    try:
+                        write_outputs(job, result, probabilities, previews)
+                        report.segmented += 1
+                    except ToolkitError as exc:
+                        fail(job, exc)
+            if bar is not None:
+                bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+        report.seconds = time.perf_counter() - start
+        report.model = segmenter.describe()
+    return report

@@ -1,0 +1,135 @@
+"""lt-segment: segment every image of a dataset (or a folder) into Cityscapes trainId label PNGs.
+
+    lt-segment --dataset DIR --model espnet --weights espnet_p_2_q_8.pth          # labels where the manifest expects them
+    lt-segment --dataset DIR --weights decoder/espnet_p_2_q_8.pth --probabilities --previews
+    lt-segment --dataset DIR --weights W.pth --input-scale focal     # keep aspect, Cityscapes pixel scale
+    lt-segment --images photos/ --out labels/ --model torchscript --weights model.pt   # model.json sidecar
+    lt-segment --images photos/ --out labels/ --model onnx --weights model.onnx --input-size 1024x512
+    lt-segment --dataset DIR --model labels --labels-from cityscapes_style_pngs/ --label-kind label_ids
+
+Images already done are skipped unless --overwrite; an unreadable image is reported and skipped;
+the exit status is 2 when any image failed.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from toolkit.errors import InputError
+from toolkit.io.atomic import write_text_atomic
+from toolkit.segment.models import (CHANNEL_ORDERS, INPUT_SCALES, LABEL_KINDS, MODEL_KINDS, OUTPUT_KINDS,
+                                    ModelSpec)
+from toolkit.segment.run import jobs_for_dataset, jobs_for_folder, segment_jobs
+
+from ._options import EXIT_BAD_INPUT, make_parser, run_tool
+
+
+def _size(text: str) -> list[int]:
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise InputError("--input-size", f"expected WIDTHxHEIGHT, got {text!r}", "e.g. --input-size 1024x512") from None
+    return [w, h]
+
+
+def build_parser():
+    p = make_parser("lt-segment", "Segment a dataset's images (or a folder) into trainId label PNGs (255 = void).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--dataset", type=Path, help="dataset directory or dataset.toml: labels go where its manifest expects them")
+    src.add_argument("--images", type=Path, help="a folder of photos (recursive); needs --out")
+    p.add_argument("--out", type=Path, help="with --images: output folder (mirrors the photo tree)")
+    p.add_argument("--campaign", action="append", default=None, help="with --dataset: only this campaign (repeatable)")
+    p.add_argument("--model", choices=MODEL_KINDS, default="espnet",
+                   help="espnet: ESPNet/ESPNet-C weights; torchscript / onnx: a model file; labels: pass-through")
+    p.add_argument("--weights", type=Path, help="ESPNet checkpoint (.pth) or the TorchScript / ONNX model file")
+    p.add_argument("--variant", choices=("decoder", "encoder"), default=None,
+                   help="ESPNet (decoder) or ESPNet-C (encoder); checked against the checkpoint, read from it if omitted")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (torch models)")
+    p.add_argument("--batch", type=int, default=1, help="images per network call")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--input-scale", choices=INPUT_SCALES, default=None,
+                   help="train: resize to the model's input size (ESPNet 1024x512, default); focal: keep the aspect "
+                        "ratio at Cityscapes' pixel scale (uses the camera's fx); fit: keep the aspect ratio inside the "
+                        "input size; native: as is")
+    p.add_argument("--focal", type=float, default=None, help="with --images and --input-scale focal: the photos' fx [px]")
+    p.add_argument("--probabilities", action="store_true",
+                   help="also write <label>.npy: float16 (H, W, 20) class probabilities in histogram-bin order")
+    p.add_argument("--previews", action="store_true", help="also write preview/<label>.png in Cityscapes colours")
+    p.add_argument("--report", type=Path, default=None, help="write the run's JSON report here")
+    g = p.add_argument_group("TorchScript / ONNX conventions (override the model's JSON sidecar)")
+    g.add_argument("--model-config", type=Path, default=None, help="JSON sidecar (default: the model file with .json)")
+    g.add_argument("--channel-order", choices=CHANNEL_ORDERS, default=None)
+    g.add_argument("--pixel-scale", type=float, default=None, help="x = (pixel * scale - mean) / std, pixels 0..255")
+    g.add_argument("--mean", type=float, nargs=3, default=None)
+    g.add_argument("--std", type=float, nargs=3, default=None)
+    g.add_argument("--input-size", type=str, default=None, help="WIDTHxHEIGHT the model expects")
+    g.add_argument("--output-kind", choices=OUTPUT_KINDS, default=None)
+    g.add_argument("--classes", choices=("train_ids", "label_ids"), default=None,
+                   help="what the output channels are (a list of trainIds goes in the sidecar)")
+    g = p.add_argument_group("pass-through (--model labels)")
+    g.add_argument("--labels-from", type=Path, default=None, help="folder of label PNGs named like the photos")
+    g.add_argument("--label-kind", choices=LABEL_KINDS, default="auto",
+                   help="train_ids / label_ids (8-bit grey or palette) or color (Cityscapes colours)")
+    return p
+
+
+def model_spec(args) -> ModelSpec:
+    if args.model == "labels":
+        if args.labels_from is None:
+            raise InputError("--labels-from", "--model labels needs the folder of label images", "pass --labels-from DIR")
+        return ModelSpec("labels", str(args.labels_from), label_kind=args.label_kind)
+    if args.weights is None:
+        what = "an ESPNet checkpoint (.pth)" if args.model == "espnet" else f"the {args.model} model file"
+        raise InputError("--weights", f"--model {args.model} needs {what}", "pass --weights FILE")
+    overrides = {"channel_order": args.channel_order, "scale": args.pixel_scale, "mean": args.mean, "std": args.std,
+                 "input_size": _size(args.input_size) if args.input_size else None, "output": args.output_kind,
+                 "classes": args.classes}
+    if args.model == "espnet" and (any(v is not None for v in overrides.values()) or args.model_config):
+        raise InputError("--model espnet", "takes its conventions from the ESPNet specification",
+                         "drop the TorchScript/ONNX convention options")
+    return ModelSpec(args.model, str(args.weights), args.variant, args.device, args.input_scale,
+                     {k: v for k, v in overrides.items() if v is not None},
+                     str(args.model_config) if args.model_config else None)
+
+
+def main(args) -> int:
+    if args.batch < 1:
+        raise InputError("--batch", f"must be >= 1, got {args.batch}", "")
+    if args.images is not None:
+        if args.out is None:
+            raise InputError("--images", "needs --out, the folder for the label PNGs", "pass --out DIR")
+        jobs = jobs_for_folder(args.images, args.out, args.focal)
+    else:
+        if args.out is not None or args.focal is not None:
+            raise InputError("--dataset", "labels go where the manifest says and fx comes from its cameras",
+                             "drop --out / --focal, or use --images")
+        jobs = jobs_for_dataset(args.dataset, args.campaign)
+    if args.input_scale == "focal" and any(j.focal is None for j in jobs):
+        raise InputError("--input-scale focal", "needs the photos' focal length", "pass --focal PX (the camera's fx)")
+    if args.report is not None and args.report.exists() and not args.overwrite:
+        raise InputError(args.report, "report exists already", "pass --overwrite or another --report path")
+    spec = model_spec(args)
+    if args.threads is not None and spec.kind in ("espnet", "torchscript"):
+        from toolkit.segment._deps import require_torch
+
+        require_torch().set_num_threads(max(1, args.threads))
+    report = segment_jobs(spec, jobs, batch=args.batch, probabilities=args.probabilities,
+                          previews=args.previews, overwrite=args.overwrite)
+    if args.report is not None:
+        write_text_atomic(args.report, json.dumps(report.to_dict(), indent=2, default=str) + "\n", overwrite=True)
+    print(report.summary())
+    if report.failed:
+        print(f"error: {len(report.failed)} image(s) failed, e.g. {report.failed[0][1]}; "
+              "fix or remove them and rerun (finished images are kept)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "segment")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())
