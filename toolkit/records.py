@@ -74,7 +74,12 @@ RESULT_FIELDS = HIST_FIELDS + (
     FieldSpec("clean_action", "u1", "0 keep, 1 flipped, 2 removed"),
 )
 
-FIELDS: Mapping[str, FieldSpec] = {f.name: f for f in CORE_FIELDS + PASSTHROUGH_FIELDS + RESULT_FIELDS}
+# Per-point sensor attributes some readers provide (stored as extra bytes).
+SENSOR_FIELDS = (
+    FieldSpec("ring", "u1", "laser beam / ring index of a multi-beam scanner (nuScenes, KITTI raw)"),
+)
+
+FIELDS: Mapping[str, FieldSpec] = {f.name: f for f in CORE_FIELDS + PASSTHROUGH_FIELDS + RESULT_FIELDS + SENSOR_FIELDS}
 CORE_DTYPE = np.dtype([(f.name, f.dtype) for f in CORE_FIELDS])
 
 

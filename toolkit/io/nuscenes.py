@@ -1,0 +1,177 @@
+"""nuScenes keyframe: LiDAR sweep (``.pcd.bin``), six-camera calibration, annotated 3D boxes.
+
+Reads the plain-JSON export used in ``../shared/data/nuscenes_sample`` (``calib.json``,
+``boxes.json``; see its README). Frames: **lidar** = LIDAR_TOP (x right, y forward, z up), the
+"world" of one keyframe; every camera is OpenCV-oriented (x right, y down, z forward).
+``lidar2cam`` maps LiDAR -> camera and already contains the ego motion between the LiDAR and
+camera time stamps, so one pose per camera suffices: :func:`read_calib` returns cameras whose
+pose (camera -> lidar) makes ``camera.project(lidar_points, pose)`` equal
+``K · (lidar2cam · [x y z 1])[:3] / depth``. As for KITTI, the pose keeps the calibrated rotation
+exactly (``pose.R.T`` is ``lidar2cam[:3, :3]``) rather than re-orthonormalising it.
+
+The sweep has no per-point time (``gps_time`` is NaN); ``intensity`` keeps nuScenes' 0..255 scale
+and the beam index goes to the ``ring`` field.
+
+Boxes: ``[x, y, z, l, w, h, yaw]`` with (x, y, z) the gravity centre in the LiDAR frame, l along
+the heading, yaw about +z; :meth:`NuscenesBox.contains` tests points against the closed box.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, PointFileError
+from ..geometry import Camera, Pose
+from ..records import PointCloud
+
+NUSCENES_IMAGE_SIZE = (1600, 900)
+CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+_MAX_SWEEP_BYTES = 256 * 2 ** 20
+
+
+def read_sweep(path, features: int = 5) -> PointCloud:
+    """Read a ``.pcd.bin`` sweep (float32 x, y, z, intensity, ring) as a :class:`PointCloud`."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise PointFileError(where, "file not found", "check the path")
+    size = path.stat().st_size
+    record = 4 * features
+    if size % record:
+        raise PointFileError(where, f"{size} bytes is not a whole number of {features} x float32 points",
+                             "the file is truncated, or pass the right number of features per point")
+    if size > _MAX_SWEEP_BYTES:
+        raise PointFileError(where, f"{size} bytes is far larger than one LiDAR sweep", "pass one .pcd.bin sweep")
+    raw = np.fromfile(path, dtype="<f4").reshape(-1, features)
+    columns = dict(x=raw[:, 0].astype(np.float64), y=raw[:, 1].astype(np.float64), z=raw[:, 2].astype(np.float64),
+                   gps_time=np.full(len(raw), np.nan))
+    if features >= 4:
+        columns["intensity"] = np.round(np.clip(np.nan_to_num(raw[:, 3]), 0, 65535)).astype(np.uint16)
+    if features >= 5:
+        columns["ring"] = np.clip(np.nan_to_num(raw[:, 4]), 0, 255).astype(np.uint8)
+    cloud = PointCloud.from_fields(**columns)
+    cloud.check_finite(where)
+    return cloud
+
+
+@dataclass(frozen=True)
+class NuscenesCamera:
+    """One camera of the rig: the toolkit camera, its pose camera -> lidar, its image file."""
+
+    camera: Camera
+    pose: Pose
+    image: Path | None
+    timestamp: float | None
+
+
+def _matrix(value, shape, key: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != shape or not np.isfinite(arr).all():
+        raise InputError(key, f"expected a {shape[0]}x{shape[1]} matrix of finite numbers", "use an unmodified calib.json")
+    return arr
+
+
+def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, NuscenesCamera]:
+    """Read ``calib.json`` -> {camera name: :class:`NuscenesCamera`}, poses in the LiDAR frame.
+
+    ``image_size`` (width, height) defaults to each camera's image file when it is present.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "calibration file not found", "check the path")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid JSON ({exc})", "") from None
+    cams = data.get("cameras") if isinstance(data, dict) else None
+    if not isinstance(cams, dict) or not cams:
+        raise InputError(f"{path}: cameras", "missing or empty", "use an unmodified calib.json")
+    out = {}
+    for name, table in cams.items():
+        key = f"{path}: cameras.{name}"
+        if not isinstance(table, dict):
+            raise InputError(key, "must be an object", "")
+        K = _matrix(table.get("cam2img"), (3, 3), f"{key}.cam2img")
+        T = _matrix(table.get("lidar2cam"), (4, 4), f"{key}.lidar2cam")
+        image = path.parent / table["file"] if isinstance(table.get("file"), str) else None
+        size = image_size
+        if size is None and image is not None and image.is_file():
+            from PIL import Image   # reads only the header
+            with Image.open(image) as img:
+                size = img.size
+        size = size or NUSCENES_IMAGE_SIZE
+        camera = Camera(name, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        A, b = T[:3, :3], T[:3, 3]
+        pose = Pose(A.T.copy(), -np.linalg.solve(A, b))
+        out[name] = NuscenesCamera(camera, pose, image, table.get("timestamp"))
+    return out
+
+
+@dataclass(frozen=True)
+class NuscenesBox:
+    """An annotated 3D box in the LiDAR frame."""
+
+    label: str
+    center: tuple[float, float, float]     # gravity centre [m]
+    size: tuple[float, float, float]       # l (along heading), w, h [m]
+    yaw: float                             # about +z [rad]
+    num_lidar_pts: int
+    valid: bool = True
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask of the (n, 3) LiDAR-frame points inside the closed box."""
+        pts = np.asarray(points, dtype=np.float64) - np.asarray(self.center)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        lx = c * pts[:, 0] + s * pts[:, 1]        # rotate by -yaw into the box frame
+        ly = -s * pts[:, 0] + c * pts[:, 1]
+        l, w, h = self.size
+        return (np.abs(lx) <= l / 2) & (np.abs(ly) <= w / 2) & (np.abs(pts[:, 2]) <= h / 2)
+
+
+def read_boxes(path) -> list[NuscenesBox]:
+    """Read ``boxes.json`` (``boxes`` list of ``label``, ``bbox_3d_lidar_xyz_lwh_yaw``, ``num_lidar_pts``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "box file not found", "check the path")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid JSON ({exc})", "") from None
+    rows = data.get("boxes") if isinstance(data, dict) else None
+    if not isinstance(rows, list):
+        raise InputError(f"{path}: boxes", "missing", "use an unmodified boxes.json")
+    out = []
+    for i, row in enumerate(rows):
+        key = f"{path}: boxes[{i}]"
+        try:
+            v = np.asarray(row["bbox_3d_lidar_xyz_lwh_yaw"], dtype=np.float64)
+            if v.shape != (7,) or not np.isfinite(v).all() or (v[3:6] <= 0).any():
+                raise ValueError
+            out.append(NuscenesBox(str(row["label"]), tuple(v[:3]), tuple(v[3:6]), float(v[6]),
+                                   int(row.get("num_lidar_pts", -1)), bool(row.get("valid", True))))
+        except (KeyError, TypeError, ValueError):
+            raise InputError(key, "needs label and bbox_3d_lidar_xyz_lwh_yaw (7 finite numbers, positive size)",
+                             "use an unmodified boxes.json") from None
+    return out
+
+
+def points_in_boxes(points: np.ndarray, boxes: list[NuscenesBox]) -> np.ndarray:
+    """(n_boxes,) number of points inside each box."""
+    return np.array([int(b.contains(points).sum()) for b in boxes], dtype=np.int64)
+
+
+def sweep_path(calib_path) -> Path:
+    """The LiDAR sweep named by ``calib.json`` (``lidar.file``)."""
+    calib_path = Path(calib_path)
+    data = json.loads(calib_path.read_text(encoding="utf-8"))
+    try:
+        return calib_path.parent / data["lidar"]["file"]
+    except (KeyError, TypeError):
+        raise InputError(f"{calib_path}: lidar.file", "missing", "use an unmodified calib.json") from None
