@@ -1,0 +1,695 @@
+"""Multi-campaign alignment: every campaign onto a reference campaign, tile by tile, with ICP.
+
+The paper aligns all campaigns (strip adjustment) before counting voxel occupancy (section 3.2.3).
+Here each campaign is registered to a reference campaign by Open3D's point-to-plane ICP with a
+Tukey robust kernel, coarse to fine, separately in every fixed-origin x/y tile, so a georeferencing
+error that drifts along a long trajectory is followed tile by tile.
+
+The work is three maps over independent units (each a module-level function with plain arguments
+that writes its own output, so :class:`toolkit.parallel.Executor` can run them anywhere):
+
+1. :func:`sample_strip` (per strip): streams the strip, drops points whose label is a dynamic class
+   (when a label field exists), and keeps one centroid per ``sample_voxel`` voxel, written per tile;
+2. :func:`align_tile` (per campaign and tile): merges the samples, keeps planar-looking ones
+   (ground, facades: static structure), runs multi-scale ICP against the reference's samples of the
+   tile and its neighbours, and checks the result: enough overlap (fitness), convergence, a
+   well-constrained solution (no sliding along a plain wall or road) and a plausible size. A tile
+   that fails is reported with the reason and left unaligned (identity), never silently mis-aligned;
+3. :func:`write_aligned_strip` (per strip, on request): applies the tile transforms.
+
+Transforms map a campaign's world coordinates onto the reference's: ``p_ref = T @ p``.
+
+>>> T = np.eye(4); T[:3, 3] = [0.1, 0.0, 0.0]
+>>> tiles = TileTransforms(50.0, (0.0, 0.0), {(0, 0): T})
+>>> tiles.apply(np.array([[1.0, 2.0, 3.0], [60.0, 2.0, 3.0]])).round(3).tolist()
+[[1.1, 2.0, 3.0], [60.0, 2.0, 3.0]]
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, MissingDependencyError
+from .io.atomic import TMP_PREFIX, write_text_atomic
+from .io.las import LasSource, LasWriter
+from .io.strips import find_strips, output_path
+from .labels import CITYSCAPES
+from .occupancy.grid import Grid
+from .progress import log
+
+# Classes whose objects move between (or during) campaigns: their points are no static structure.
+DYNAMIC_CLASSES = ("person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle")
+TRANSFORMS_FORMAT = "lt-align-transforms/1"
+# Campaign bounding boxes farther apart than this are taken for different coordinate systems.
+FAR_APART_M = 1000.0
+
+
+def dynamic_train_ids() -> np.ndarray:
+    """trainIds of :data:`DYNAMIC_CLASSES` (from the one label table)."""
+    return np.array([CITYSCAPES.train_ids[CITYSCAPES.index(n)] for n in DYNAMIC_CLASSES], dtype=np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs: strips with their campaign
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class StripRef:
+    """One input strip: its index in the run, its campaign, its file and its path relative to the input."""
+
+    index: int
+    campaign: str
+    campaign_index: int
+    path: str
+    relative: str
+
+
+def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str], int | None]:
+    """Strips of every campaign, the campaign names (in index order) and the manifest's EPSG.
+
+    From a dataset manifest (campaign names and strips from it), from stage-output directories
+    (``<dir>/<campaign>/<strip>.laz``: the campaign is the first directory; a strip directly under
+    ``<dir>`` takes its ``campaign_id`` field), or both (strips from the directories, campaign order
+    and EPSG from the manifest).
+    """
+    epsg = None
+    manifest_names: list[str] = []
+    pairs: list[tuple[str, Path, Path]] = []
+    if dataset is not None:
+        from .dataset import open_dataset
+
+        ds = open_dataset(dataset)
+        epsg = ds.epsg
+        manifest_names = [c.name for c in ds.campaigns]
+        if not inputs:
+            for c in ds.campaigns:
+                for s in c.strips:
+                    pairs.append((c.name, Path(c.name) / s.name, s))
+    if inputs:
+        for rel, path in find_strips(inputs):
+            if len(rel.parts) >= 2:
+                name = rel.parts[0]
+            else:
+                name = _campaign_from_field(path)
+            pairs.append((name, rel, path))
+    if not pairs:
+        raise InputError("--in/--dataset", "no input strips", "pass --dataset DIR and/or --in DIR")
+    found = sorted({name for name, _, _ in pairs})
+    if manifest_names:
+        unknown = [n for n in found if n not in manifest_names]
+        if unknown:
+            raise InputError(unknown[0], f"campaign directory {unknown[0]!r} is not a campaign of the manifest",
+                             f"name the directories after the manifest's campaigns {manifest_names}")
+        names = [n for n in manifest_names if n in found]
+    else:
+        names = found
+    if len(names) < 2:
+        raise InputError("--in/--dataset", f"only {len(names)} campaign(s) found ({names})",
+                         "give strips of at least two campaigns as <dir>/<campaign>/<strip>.laz")
+    index = {n: i for i, n in enumerate(names)}
+    pairs.sort(key=lambda p: (index[p[0]], str(p[1])))
+    strips = [StripRef(i, name, index[name], str(path), str(rel)) for i, (name, rel, path) in enumerate(pairs)]
+    return strips, names, epsg
+
+
+def _campaign_from_field(path: Path) -> str:
+    src = LasSource(path)
+    if "campaign_id" not in src.extra_names:
+        raise InputError(path, "strip lies directly in the input directory and has no campaign_id field",
+                         "lay strips out as <dir>/<campaign>/<strip>.laz")
+    first = next(src.chunks(1), None)
+    return f"campaign_{int(first['campaign_id'][0]) if first is not None and len(first) else 0}"
+
+
+@dataclass(frozen=True)
+class CampaignExtent:
+    campaign: str
+    points: int
+    bounds_min: tuple
+    bounds_max: tuple
+    crs: str | None
+
+
+def campaign_extents(strips: list[StripRef], names: list[str]) -> list[CampaignExtent]:
+    """Bounding box, point count and CRS of every campaign from the strip headers (no points read)."""
+    lo = {n: np.full(3, np.inf) for n in names}
+    hi = {n: np.full(3, -np.inf) for n in names}
+    count = {n: 0 for n in names}
+    crs: dict[str, set] = {n: set() for n in names}
+    for s in strips:
+        src = LasSource(s.path)
+        if src.point_count:
+            lo[s.campaign] = np.minimum(lo[s.campaign], np.asarray(src.header.mins, dtype=float))
+            hi[s.campaign] = np.maximum(hi[s.campaign], np.asarray(src.header.maxs, dtype=float))
+        count[s.campaign] += src.point_count
+        crs[s.campaign].add(src.summary().crs)
+    out = []
+    for n in names:
+        known = sorted(c for c in crs[n] if c)
+        if len(known) > 1:
+            raise InputError(n, f"strips of campaign {n!r} are in different coordinate systems ({', '.join(known)})",
+                             "reproject them to one CRS first (e.g. pdal translate with filters.reprojection)")
+        out.append(CampaignExtent(n, count[n], tuple(lo[n]), tuple(hi[n]), known[0] if known else None))
+    return out
+
+
+def check_common_frame(extents: list[CampaignExtent], reference: str, margin: float) -> None:
+    """Refuse campaigns in another CRS or without any overlap with the reference (one clear line)."""
+    ref = next(e for e in extents if e.campaign == reference)
+    for e in extents:
+        if e.points == 0:
+            raise InputError(e.campaign, "campaign has no points", "leave it out or check its strips")
+        if e.crs and ref.crs and e.crs != ref.crs:
+            raise InputError(e.campaign, f"campaign is in {e.crs} but the reference {reference!r} is in {ref.crs}",
+                             "reproject the campaigns into one coordinate system first")
+        if e is ref:
+            continue
+        gap = np.maximum(0.0, np.maximum(np.subtract(e.bounds_min[:2], ref.bounds_max[:2]),
+                                         np.subtract(ref.bounds_min[:2], e.bounds_max[:2])))
+        dist = float(np.hypot(*gap))
+        if dist > FAR_APART_M:
+            raise InputError(e.campaign, f"campaign lies {dist / 1000:.1f} km from the reference {reference!r} "
+                             "(bounding boxes): different coordinate systems?",
+                             "check the campaigns' CRS / EPSG and reproject them into one")
+        if dist > margin:
+            raise InputError(e.campaign, f"campaign does not overlap the reference {reference!r} "
+                             f"(bounding boxes {dist:.1f} m apart)",
+                             "align only campaigns that cover the same route, or choose another --reference")
+
+
+# ---------------------------------------------------------------------------------------------
+# Transforms per tile
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TileTransforms:
+    """One campaign's transforms: a 4x4 matrix per aligned tile; other tiles stay as they are."""
+
+    tile_size: float
+    tile_origin: tuple
+    matrices: dict = field(default_factory=dict)   # (tx, ty) -> (4, 4) array
+
+    def tiles_of(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xyz = np.asarray(xyz, dtype=np.float64)
+        return (np.floor((xyz[:, 0] - self.tile_origin[0]) / self.tile_size).astype(np.int64),
+                np.floor((xyz[:, 1] - self.tile_origin[1]) / self.tile_size).astype(np.int64))
+
+    def apply(self, xyz: np.ndarray) -> np.ndarray:
+        """Each point moved by the transform of the tile it lies in (identity where none)."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        out = xyz.copy()
+        if not self.matrices or not len(xyz):
+            return out
+        tx, ty = self.tiles_of(xyz)
+        for (a, b), T in self.matrices.items():
+            sel = (tx == a) & (ty == b)
+            if sel.any():
+                T = np.asarray(T, dtype=np.float64)
+                out[sel] = xyz[sel] @ T[:3, :3].T + T[:3, 3]
+        return out
+
+    def to_json(self) -> dict:
+        return {"tiles": [{"tile": [int(a), int(b)], "matrix": np.asarray(T).tolist()}
+                          for (a, b), T in sorted(self.matrices.items())]}
+
+
+def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
+    """Read ``transforms.json`` written by lt-align: (reference name, campaign -> TileTransforms)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "transforms file not found", "run lt-align first and pass its transforms.json")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not valid JSON ({exc})", "pass the transforms.json written by lt-align") from None
+    if not isinstance(data, dict) or data.get("format") != TRANSFORMS_FORMAT:
+        raise InputError(path, f"not an lt-align transforms file (format {data.get('format') if isinstance(data, dict) else None!r})",
+                         "pass the transforms.json written by lt-align")
+    size = float(data["tile_size"])
+    origin = tuple(float(v) for v in data["tile_origin"])
+    out = {}
+    for name, entry in data["campaigns"].items():
+        mats = {}
+        for t in entry["tiles"]:
+            T = np.asarray(t["matrix"], dtype=np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise InputError(f"{path}: campaigns.{name}", f"tile {t['tile']} has no finite 4x4 matrix", "")
+            mats[tuple(int(v) for v in t["tile"])] = T
+        out[name] = TileTransforms(size, origin, mats)
+    return str(data.get("reference")), out
+
+
+# ---------------------------------------------------------------------------------------------
+# Pass 1: per-strip samples
+# ---------------------------------------------------------------------------------------------
+
+_SAMPLE_DTYPE = np.dtype([("x", "f8"), ("y", "f8"), ("z", "f8"), ("n", "u4")])
+
+
+@dataclass(frozen=True)
+class SampleSummary:
+    strip: int
+    campaign: str
+    points: int
+    dynamic_dropped: int
+    samples: int
+    tiles: tuple
+
+
+def _label_column(chunk, label_field: str | None):
+    if label_field in (None, "", "none"):
+        return None
+    if label_field == "auto":
+        for name in ("label", "gt_label"):
+            if name in chunk:
+                return chunk[name]
+        return None
+    if label_field not in chunk:
+        raise InputError(label_field, "label field not in the strips", "pass --label-field auto, none or an existing field")
+    return chunk[label_field]
+
+
+def _voxel_centroids(xyz: np.ndarray, grid: Grid, weights: np.ndarray | None = None):
+    """(tile x, tile y, centroid xyz, weight) of the occupied voxels of ``xyz``."""
+    ix, iy, iz = grid.voxel_indices(xyz)
+    tx, ty = grid.tile_of(ix, iy)
+    keys = grid.pack_local(ix, iy, iz)
+    order = np.lexsort((keys, ty, tx))
+    tx, ty, keys = tx[order], ty[order], keys[order]
+    w = np.ones(len(xyz)) if weights is None else np.asarray(weights, dtype=np.float64)[order]
+    pts = xyz[order] * w[:, None]
+    new = np.ones(len(keys), dtype=bool)
+    new[1:] = (keys[1:] != keys[:-1]) | (tx[1:] != tx[:-1]) | (ty[1:] != ty[:-1])
+    starts = np.flatnonzero(new)
+    wsum = np.add.reduceat(w, starts) if len(starts) else np.zeros(0)
+    cent = (np.add.reduceat(pts, starts, axis=0) / wsum[:, None]) if len(starts) else np.zeros((0, 3))
+    return tx[starts], ty[starts], cent, wsum
+
+
+def sample_strip(strip: StripRef, work_dir: str, sample_voxel: float, tile_size: float, tile_origin: tuple,
+                 label_field: str | None = "auto", chunk_size: int = 1_000_000) -> SampleSummary:
+    """Pass 1: one centroid per occupied ``sample_voxel`` voxel, written per tile under ``work_dir``."""
+    grid = Grid(sample_voxel, tile_size, (tile_origin[0], tile_origin[1], 0.0))
+    dyn = dynamic_train_ids()
+    parts = []
+    points = dropped = 0
+    for chunk in LasSource(strip.path).chunks(chunk_size):
+        chunk.check_finite(strip.path)
+        points += len(chunk)
+        labels = _label_column(chunk, label_field)
+        if labels is not None:
+            keep = ~np.isin(labels, dyn)
+            dropped += int((~keep).sum())
+            chunk = chunk[keep]
+        if len(chunk):
+            parts.append(_voxel_centroids(chunk.xyz, grid))
+    tiles = []
+    n_samples = 0
+    if parts:
+        tx = np.concatenate([p[0] for p in parts])
+        ty = np.concatenate([p[1] for p in parts])
+        cent = np.concatenate([p[2] for p in parts])
+        w = np.concatenate([p[3] for p in parts])
+        # Voxels cut by chunk borders appear more than once: merge them (weighted centroids).
+        tx, ty, cent, w = _voxel_centroids(cent, grid, w)
+        order = np.lexsort((ty, tx))
+        tx, ty, cent, w = tx[order], ty[order], cent[order], w[order]
+        bounds = np.flatnonzero(np.r_[True, (tx[1:] != tx[:-1]) | (ty[1:] != ty[:-1]), True])
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            rec = np.zeros(b - a, dtype=_SAMPLE_DTYPE)
+            rec["x"], rec["y"], rec["z"] = cent[a:b, 0], cent[a:b, 1], cent[a:b, 2]
+            rec["n"] = w[a:b].astype(np.uint32)
+            tile = (int(tx[a]), int(ty[a]))
+            d = Path(work_dir) / f"c{strip.campaign_index}" / f"{tile[0]}_{tile[1]}"
+            d.mkdir(parents=True, exist_ok=True)
+            np.save(d / f"s{strip.index}.npy", rec, allow_pickle=False)
+            tiles.append(tile)
+            n_samples += b - a
+    return SampleSummary(strip.index, strip.campaign, points, dropped, n_samples, tuple(tiles))
+
+
+def _load_samples(work_dir: str, campaign_index: int, tiles) -> np.ndarray:
+    parts = []
+    for a, b in tiles:
+        d = Path(work_dir) / f"c{campaign_index}" / f"{a}_{b}"
+        if d.is_dir():
+            for f in sorted(d.glob("s*.npy")):
+                rec = np.load(f, allow_pickle=False)
+                parts.append(np.stack([rec["x"], rec["y"], rec["z"], rec["n"].astype(np.float64)], axis=1))
+    return np.concatenate(parts) if parts else np.zeros((0, 4))
+
+
+# ---------------------------------------------------------------------------------------------
+# Pass 2: ICP per tile
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """How tiles are aligned and when a tile's result is accepted."""
+
+    tile_size: float = 50.0
+    sample_voxel: float = 0.1        # finest ICP scale [m]; the coarser scales are 2x and 4x
+    max_offset: float = 1.0          # largest offset searched for [m] (coarsest correspondence distance)
+    min_points: int = 500            # static samples needed in both campaigns of a tile
+    min_fitness: float = 0.3         # fraction of source samples with a partner at the finest scale
+    min_planarity: float = 0.5       # (l2 - l3) / l1 of the local covariance: planar structure only
+    min_constraint: float = 0.002    # weakest direction's share of the point-to-plane information
+    max_iterations: int = 60
+    neighbours: int = 16
+    label_field: str | None = "auto"
+
+
+@dataclass(frozen=True)
+class TileAlignment:
+    """One campaign's alignment in one tile, as data (JSON-ready)."""
+
+    campaign: str
+    tile: tuple
+    status: str                      # reference | aligned | too_little_overlap | not_converged | degenerate | implausible
+    message: str
+    source_samples: int
+    target_samples: int
+    fitness: float
+    inlier_rmse: float
+    point_to_plane_rmse: float
+    converged: bool
+    iterations: int
+    constraint: float
+    translation_m: float
+    rotation_deg: float
+    matrix: tuple                    # 4x4, row-major; identity unless status == aligned
+
+    @property
+    def aligned(self) -> bool:
+        return self.status == "aligned"
+
+
+def _rotation_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _o3d():
+    try:
+        import open3d as o3d
+    except ImportError:
+        raise MissingDependencyError("open3d", "ICP alignment (lt-align)", "open3d") from None
+    except OSError as exc:  # libusb missing on Debian
+        raise MissingDependencyError("open3d", f"ICP alignment ({exc}; apt-get install libusb-1.0-0)", "open3d") from None
+    return o3d
+
+
+def _local_structure(xyz: np.ndarray, k: int):
+    """Normals and planarity from the covariance of each point's k nearest neighbours."""
+    from scipy.spatial import cKDTree
+
+    k = int(min(k, len(xyz)))
+    _, idx = cKDTree(xyz).query(xyz, k=k)
+    nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb) / k
+    evals, evecs = np.linalg.eigh(cov)            # ascending
+    l3, l2, l1 = evals[:, 0], evals[:, 1], evals[:, 2]
+    planarity = (l2 - l3) / np.maximum(l1, 1e-18)
+    return evecs[:, :, 0], planarity
+
+
+def _icp_levels(opt: AlignOptions) -> list[tuple[float, float]]:
+    s = opt.sample_voxel
+    coarse = max(4 * s, opt.max_offset / 2)
+    return [(coarse, max(opt.max_offset, 2 * coarse)), (2 * s, 4 * s), (s, 2 * s)]
+
+
+def _constraint(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, max_dist: float) -> tuple[float, float, int]:
+    """(weakest-direction information share, point-to-plane RMSE, pairs) of the final pairing."""
+    from scipy.spatial import cKDTree
+
+    d, j = cKDTree(tgt).query(src, k=1, distance_upper_bound=max_dist)
+    ok = np.isfinite(d)
+    if ok.sum() < 6:
+        return 0.0, float("nan"), int(ok.sum())
+    p, n = src[ok], normals[j[ok]]
+    residual = np.einsum("ij,ij->i", p - tgt[j[ok]], n)
+    c = p.mean(axis=0)
+    L = np.sqrt(((p - c) ** 2).sum(axis=1).mean())
+    J = np.hstack([np.cross(p - c, n) / max(L, 1e-9), n])
+    evals = np.linalg.eigvalsh(J.T @ J / len(J))
+    return float(max(evals[0], 0.0)), float(np.sqrt(np.mean(residual ** 2))), int(ok.sum())
+
+
+def _identity_tuple():
+    return tuple(tuple(float(v) for v in row) for row in np.eye(4))
+
+
+def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, campaign: str = "",
+                  tile: tuple = (0, 0)) -> TileAlignment:
+    """ICP of one tile's source samples onto the target samples (both (n, 3) world coordinates)."""
+    o3d = _o3d()
+    reg = o3d.t.pipelines.registration
+    kernel_mod = reg.robust_kernel
+
+    def result(status, message, **kw):
+        base = dict(campaign=campaign, tile=tuple(tile), status=status, message=message,
+                    source_samples=len(source), target_samples=len(target), fitness=0.0, inlier_rmse=float("nan"),
+                    point_to_plane_rmse=float("nan"), converged=False, iterations=0, constraint=0.0,
+                    translation_m=0.0, rotation_deg=0.0, matrix=_identity_tuple())
+        base.update(kw)
+        return TileAlignment(**base)
+
+    if len(source) < opt.min_points or len(target) < opt.min_points:
+        return result("too_little_overlap", f"{len(source)} source / {len(target)} reference samples "
+                      f"(need {opt.min_points} each)")
+    centre = np.floor(np.median(target, axis=0))  # local frame keeps float32-free precision in ICP
+    src_l, tgt_l = source - centre, target - centre
+    tgt_normals, tgt_planarity = _local_structure(tgt_l, opt.neighbours)
+    _, src_planarity = _local_structure(src_l, opt.neighbours)
+    src_l = src_l[src_planarity >= opt.min_planarity]
+    keep_t = tgt_planarity >= opt.min_planarity
+    tgt_l, tgt_normals = tgt_l[keep_t], tgt_normals[keep_t]
+    if len(src_l) < opt.min_points or len(tgt_l) < opt.min_points:
+        return result("too_little_overlap", f"only {len(src_l)} source / {len(tgt_l)} reference samples are "
+                      f"planar (need {opt.min_points} each)", source_samples=len(src_l), target_samples=len(tgt_l))
+    core = o3d.core
+    src_pc = o3d.t.geometry.PointCloud(core.Tensor(np.ascontiguousarray(src_l)))
+    tgt_pc = o3d.t.geometry.PointCloud(core.Tensor(np.ascontiguousarray(tgt_l)))
+    tgt_pc.point.normals = core.Tensor(np.ascontiguousarray(tgt_normals))
+    T = core.Tensor(np.eye(4))
+    res = None
+    iterations = 0
+    levels = _icp_levels(opt)
+    for i, (voxel, dist) in enumerate(levels):
+        last = i == len(levels) - 1
+        s = src_pc if last else src_pc.voxel_down_sample(voxel)
+        t = tgt_pc if last else tgt_pc.voxel_down_sample(voxel)
+        method = reg.TransformationEstimationPointToPlane(
+            kernel_mod.RobustKernel(kernel_mod.RobustKernelMethod.TukeyLoss, dist))
+        res = reg.icp(s, t, dist, T, method, reg.ICPConvergenceCriteria(1e-7, 1e-7, opt.max_iterations))
+        T = res.transformation
+        iterations += int(res.num_iterations)
+    M_local = T.numpy()
+    fitness, rmse, converged = float(res.fitness), float(res.inlier_rmse), bool(res.converged)
+    moved = src_l @ M_local[:3, :3].T + M_local[:3, 3]
+    constraint, p2p, _ = _constraint(moved, tgt_l, tgt_normals, levels[-1][1])
+    C = np.eye(4)
+    C[:3, 3] = centre
+    M = C @ M_local @ np.linalg.inv(C)
+    trans = float(np.linalg.norm(M_local[:3, 3]))   # the shift at the tile's centre
+    rot = _rotation_angle_deg(M_local[:3, :3])
+    stats = dict(source_samples=len(src_l), target_samples=len(tgt_l), fitness=fitness, inlier_rmse=rmse,
+                 point_to_plane_rmse=p2p, converged=converged, iterations=iterations, constraint=constraint,
+                 translation_m=trans, rotation_deg=rot)
+    if fitness < opt.min_fitness:
+        return result("too_little_overlap", f"fitness {fitness:.3f} < {opt.min_fitness}", **stats)
+    if constraint < opt.min_constraint:
+        return result("degenerate", f"structure constrains one direction too weakly ({constraint:.2e} < "
+                      f"{opt.min_constraint}): e.g. only road or one plain wall", **stats)
+    if not converged:
+        return result("not_converged", f"ICP did not converge in {opt.max_iterations} iterations at the finest scale",
+                      **stats)
+    if trans > opt.max_offset:
+        return result("implausible", f"offset {trans:.3f} m exceeds --max-offset {opt.max_offset} m", **stats)
+    return result("aligned", "", matrix=tuple(tuple(float(v) for v in row) for row in M), **stats)
+
+
+def align_tile(task: dict) -> TileAlignment:
+    """Pass 2: align one campaign's tile to the reference (samples from pass 1).
+
+    ``task``: campaign, campaign_index, reference_index, tile (tx, ty), work_dir, tile_origin, options.
+    """
+    opt: AlignOptions = task["options"]
+    a, b = task["tile"]
+    src = _load_samples(task["work_dir"], task["campaign_index"], [(a, b)])
+    neighbourhood = [(a + i, b + j) for i in (-1, 0, 1) for j in (-1, 0, 1)]
+    tgt = _load_samples(task["work_dir"], task["reference_index"], neighbourhood)
+    if len(tgt):
+        # Reference samples of the tile and a margin around it, for source points near the edge.
+        m = opt.max_offset + 2 * opt.sample_voxel
+        x0 = task["tile_origin"][0] + opt.tile_size * a - m
+        y0 = task["tile_origin"][1] + opt.tile_size * b - m
+        x1, y1 = x0 + opt.tile_size + 2 * m, y0 + opt.tile_size + 2 * m
+        tgt = tgt[(tgt[:, 0] >= x0) & (tgt[:, 0] < x1) & (tgt[:, 1] >= y0) & (tgt[:, 1] < y1)]
+    return register_tile(src[:, :3], tgt[:, :3], opt, task["campaign"], (a, b))
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole run
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CampaignSummary:
+    campaign: str
+    tiles: int
+    aligned: int
+    by_status: dict
+    median_translation_m: float
+    median_rotation_deg: float
+
+
+@dataclass(frozen=True)
+class AlignmentReport:
+    reference: str
+    campaigns: tuple
+    options: dict
+    tile_origin: tuple
+    summaries: tuple                 # CampaignSummary per campaign
+    tiles: tuple                     # TileAlignment per (campaign, tile)
+    strips: tuple                    # SampleSummary per strip
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def transforms(self) -> dict[str, TileTransforms]:
+        out = {}
+        for c in self.campaigns:
+            mats = {t.tile: np.asarray(t.matrix) for t in self.tiles if t.campaign == c and t.aligned}
+            out[c] = TileTransforms(self.options["tile_size"], self.tile_origin, mats)
+        return out
+
+    def transforms_json(self) -> dict:
+        return {"format": TRANSFORMS_FORMAT, "reference": self.reference, "tile_size": self.options["tile_size"],
+                "tile_origin": list(self.tile_origin),
+                "campaigns": {c: tt.to_json() for c, tt in self.transforms().items()}}
+
+    def markdown(self) -> str:
+        lines = [f"# Alignment onto `{self.reference}`", "",
+                 f"Tiles of {self.options['tile_size']} m; ICP point-to-plane (Tukey), scales "
+                 f"{', '.join(f'{v:g}' for v, _ in _icp_levels(AlignOptions(**self.options)))} m.", "",
+                 "| campaign | tiles | aligned | median shift [m] | median rotation [deg] | other |",
+                 "|---|---|---|---|---|---|"]
+        for s in self.summaries:
+            other = ", ".join(f"{k}: {v}" for k, v in sorted(s.by_status.items()) if k not in ("aligned", "reference"))
+            lines.append(f"| {s.campaign} | {s.tiles} | {s.aligned} | {s.median_translation_m:.4f} | "
+                         f"{s.median_rotation_deg:.5f} | {other or '-'} |")
+        bad = [t for t in self.tiles if t.status not in ("aligned", "reference")]
+        if bad:
+            lines += ["", "## Tiles left unaligned", "", "| campaign | tile | status | why |", "|---|---|---|---|"]
+            lines += [f"| {t.campaign} | {t.tile[0]},{t.tile[1]} | {t.status} | {t.message} |" for t in bad]
+        return "\n".join(lines) + "\n"
+
+
+def _summaries(campaigns, tiles) -> tuple:
+    out = []
+    for c in campaigns:
+        ts = [t for t in tiles if t.campaign == c]
+        status: dict[str, int] = {}
+        for t in ts:
+            status[t.status] = status.get(t.status, 0) + 1
+        al = [t for t in ts if t.aligned]
+        out.append(CampaignSummary(c, len(ts), len(al), status,
+                                   float(np.median([t.translation_m for t in al])) if al else float("nan"),
+                                   float(np.median([t.rotation_deg for t in al])) if al else float("nan")))
+    return tuple(out)
+
+
+def align_campaigns(strips: list[StripRef], campaigns: list[str], reference: str | None, opt: AlignOptions,
+                    work_root, executor=None, tile_origin: tuple = (0.0, 0.0)) -> AlignmentReport:
+    """Align every campaign to ``reference`` (default: the first); returns the report (nothing written)."""
+    from .parallel import Executor
+
+    reference = reference or campaigns[0]
+    if reference not in campaigns:
+        raise InputError("--reference", f"no campaign {reference!r}", f"use one of {campaigns}")
+    ref_index = campaigns.index(reference)
+    extents = campaign_extents(strips, campaigns)
+    check_common_frame(extents, reference, opt.max_offset)
+    Grid(opt.sample_voxel, opt.tile_size)  # validates the sizes before any work
+    work = Path(work_root) / f"{TMP_PREFIX}align-{uuid.uuid4().hex[:8]}"
+    work.mkdir(parents=True)
+    ex = executor or Executor("sync")
+    try:
+        samples = ex.map(sample_strip, strips, desc="sample strips", unit="strip", work_dir=str(work),
+                         sample_voxel=opt.sample_voxel, tile_size=opt.tile_size, tile_origin=tile_origin,
+                         label_field=opt.label_field)
+        tiles_of: dict[int, set] = {i: set() for i in range(len(campaigns))}
+        for s, ref in zip(samples, strips):
+            tiles_of[ref.campaign_index].update(s.tiles)
+        results: list[TileAlignment] = []
+        for t in sorted(tiles_of[ref_index]):
+            results.append(TileAlignment(reference, t, "reference", "", 0, 0, 1.0, 0.0, 0.0, True, 0, 1.0, 0.0, 0.0,
+                                         _identity_tuple()))
+        tasks = [dict(campaign=c, campaign_index=i, reference_index=ref_index, tile=t, work_dir=str(work),
+                      tile_origin=tile_origin, options=opt)
+                 for i, c in enumerate(campaigns) if i != ref_index for t in sorted(tiles_of[i])]
+        results += ex.map(align_tile, tasks, desc="align tiles", unit="tile")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return AlignmentReport(reference, tuple(campaigns), asdict(opt), tuple(tile_origin),
+                           _summaries(campaigns, results), tuple(results), tuple(samples))
+
+
+def check_every_campaign_aligned(report: AlignmentReport, report_path) -> None:
+    """A campaign with no aligned tile at all is an input problem: say so (after the report is written)."""
+    for s in report.summaries:
+        if s.campaign != report.reference and s.aligned == 0:
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(s.by_status.items())) or "no tiles"
+            raise InputError(s.campaign, f"no tile could be aligned to the reference {report.reference!r} ({why})",
+                             f"see {report_path}; the campaign may not overlap the reference")
+
+
+def write_report(report: AlignmentReport, out_dir, overwrite: bool = False) -> dict[str, Path]:
+    out_dir = Path(out_dir)
+    paths = {"transforms": out_dir / "transforms.json", "report": out_dir / "align_report.json",
+             "markdown": out_dir / "align_report.md"}
+    write_text_atomic(paths["transforms"], json.dumps(report.transforms_json(), indent=1), overwrite=overwrite)
+    write_text_atomic(paths["report"], json.dumps(report.as_dict(), indent=1, default=_json_default),
+                      overwrite=overwrite)
+    write_text_atomic(paths["markdown"], report.markdown(), overwrite=overwrite)
+    return paths
+
+
+def _json_default(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(type(v).__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pass 3: aligned strips
+# ---------------------------------------------------------------------------------------------
+
+def write_aligned_strip(strip: StripRef, out_dir: str, transforms: TileTransforms, overwrite: bool = False,
+                        chunk_size: int = 1_000_000) -> str:
+    """Write ``strip`` with every point moved by its tile's transform; all fields kept."""
+    dst = output_path(out_dir, Path(strip.relative))
+    src = LasSource(strip.path)
+    with LasWriter(dst, overwrite=overwrite, epsg=_epsg_of(src)) as w:
+        for chunk in src.chunks(chunk_size):
+            xyz = transforms.apply(chunk.xyz)
+            chunk["x"], chunk["y"], chunk["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            w.write(chunk)
+    return str(dst)
+
+
+def _epsg_of(src: LasSource) -> int | None:
+    crs = src.summary().crs
+    if crs and crs.startswith("EPSG:"):
+        return int(crs.split(":")[1])
+    return None

@@ -1,0 +1,313 @@
+"""Counting distinct campaigns per voxel: the compiled kernel, its reference and its benchmark.
+
+Each point carries a packed voxel key (int64, see :class:`toolkit.occupancy.grid.Grid`) and the
+index of its campaign. :func:`count_distinct_campaigns` answers, for every point, in how many
+distinct campaigns its voxel was measured. It is one linear pass over the points into an open-
+addressing hash table whose slots hold the key and a bitmask of campaigns (``ceil(N / 64)``
+64-bit words, so any number of campaigns works), then one pass that looks every point up again.
+Consecutive points of a scan usually fall into the same voxel, so the last key is remembered and
+most points skip the probe. No sort is needed: the cost is linear in the number of points.
+
+:func:`count_distinct_reference` does the same with ``np.unique`` (sort-based); tests compare the
+two and :func:`benchmark_counting` times them against each other on one synthetic tile.
+
+>>> keys = np.array([5, 5, 7, 5, 7, 9], dtype=np.int64)
+>>> camps = np.array([0, 1, 1, 1, 1, 2], dtype=np.uint16)
+>>> count_distinct_campaigns(keys, camps, 3).tolist()
+[2, 2, 1, 2, 1, 1]
+"""
+
+from __future__ import annotations
+
+import time
+import tracemalloc
+from dataclasses import asdict, dataclass
+
+import numba as nb
+import numpy as np
+
+from ..errors import InputError
+
+_EMPTY = np.int64(-1)          # packed keys are never negative
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIN_TABLE_BITS = 12
+_SUB_TILE_BITS = 6            # sub-tiles of 64 x 64 voxel columns (3.2 m at 5 cm)
+
+
+@nb.njit(cache=True, inline="always")
+def _popcount64(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@nb.njit(cache=True, inline="always")
+def _slot_of(table_keys, key, shift, mask):
+    # Fibonacci hashing spreads neighbouring voxel keys over the table; linear probing after.
+    s = np.int64((np.uint64(key) * _GOLDEN) >> shift)
+    while True:
+        t = table_keys[s]
+        if t == key or t == _EMPTY:
+            return s
+        s = (s + 1) & mask
+
+
+@nb.njit(cache=True)
+def _grow(table_keys, table_masks, bits):
+    new_bits = bits + 1
+    size = np.int64(1) << new_bits
+    new_keys = np.full(size, _EMPTY, dtype=np.int64)
+    new_masks = np.zeros((size, table_masks.shape[1]), dtype=np.uint64)
+    shift = np.uint64(64 - new_bits)
+    mask = size - 1
+    for s in range(table_keys.shape[0]):
+        k = table_keys[s]
+        if k != _EMPTY:
+            d = _slot_of(new_keys, k, shift, mask)
+            new_keys[d] = k
+            new_masks[d, :] = table_masks[s, :]
+    return new_keys, new_masks, new_bits
+
+
+_LOCAL_MASK = np.int64((1 << 20) - 1)
+
+
+@nb.njit(cache=True)
+def _count_kernel(keys, campaigns, n_words, sub_bits, out):
+    """Fill ``out`` with distinct-campaign counts; returns (largest table slots, distinct voxels).
+
+    The points are first partitioned by sub-tile (a counting sort on the upper bits of the local
+    x/y voxel index) so that each sub-tile's hash table stays small enough for the core's cache;
+    then each sub-tile is counted on its own, reusing (and only clearing the used slots of) one
+    table.
+    """
+    n = keys.shape[0]
+    if n == 0:
+        return 0, 0
+    max_sx = 0
+    max_sy = 0
+    for i in range(n):
+        sx = (keys[i] >> 43) >> sub_bits
+        sy = ((keys[i] >> 23) & _LOCAL_MASK) >> sub_bits
+        if sx > max_sx:
+            max_sx = sx
+        if sy > max_sy:
+            max_sy = sy
+    nsy = max_sy + 1
+    n_sub = (max_sx + 1) * nsy
+    start = np.zeros(n_sub + 1, dtype=np.int64)
+    for i in range(n):
+        s = ((keys[i] >> 43) >> sub_bits) * nsy + (((keys[i] >> 23) & _LOCAL_MASK) >> sub_bits)
+        start[s + 1] += 1
+    for s in range(n_sub):
+        start[s + 1] += start[s]
+    fill = start[:-1].copy()
+    part_keys = np.empty(n, dtype=np.int64)
+    part_camps = np.empty(n, dtype=campaigns.dtype)
+    part_index = np.empty(n, dtype=np.int32)   # a tile holds < 2**31 points
+    for i in range(n):
+        s = ((keys[i] >> 43) >> sub_bits) * nsy + (((keys[i] >> 23) & _LOCAL_MASK) >> sub_bits)
+        p = fill[s]
+        fill[s] = p + 1
+        part_keys[p] = keys[i]
+        part_camps[p] = campaigns[i]
+        part_index[p] = i
+    bits = _MIN_TABLE_BITS
+    size = np.int64(1) << bits
+    table_keys = np.full(size, _EMPTY, dtype=np.int64)
+    table_masks = np.zeros((size, n_words), dtype=np.uint64)
+    used_slots = np.empty(size, dtype=np.int64)
+    total_voxels = 0
+    largest = size
+    for b in range(n_sub):
+        lo = start[b]
+        hi = start[b + 1]
+        if lo == hi:
+            continue
+        shift = np.uint64(64 - bits)
+        mask = size - 1
+        used = 0
+        last_key = _EMPTY
+        last_slot = np.int64(0)
+        for p in range(lo, hi):
+            k = part_keys[p]
+            if k != last_key:
+                s = _slot_of(table_keys, k, shift, mask)
+                if table_keys[s] == _EMPTY:
+                    table_keys[s] = k
+                    used_slots[used] = s
+                    used += 1
+                    if 2 * used > size:  # keep the load factor <= 1/2 so probes stay short
+                        table_keys, table_masks, bits = _grow(table_keys, table_masks, bits)
+                        size = np.int64(1) << bits
+                        shift = np.uint64(64 - bits)
+                        mask = size - 1
+                        used_slots = np.empty(size, dtype=np.int64)
+                        used = 0
+                        for t in range(size):
+                            if table_keys[t] != _EMPTY:
+                                used_slots[used] = t
+                                used += 1
+                        s = _slot_of(table_keys, k, shift, mask)
+                last_key = k
+                last_slot = s
+            c = np.int64(part_camps[p])
+            table_masks[last_slot, c >> 6] |= np.uint64(1) << np.uint64(c & 63)
+        last_key = _EMPTY
+        cnt = np.uint16(0)
+        for p in range(lo, hi):
+            k = part_keys[p]
+            if k != last_key:
+                s = _slot_of(table_keys, k, shift, mask)
+                tot = np.uint64(0)
+                for w in range(n_words):
+                    tot += _popcount64(table_masks[s, w])
+                cnt = np.uint16(tot)
+                last_key = k
+            out[part_index[p]] = cnt
+        total_voxels += used
+        for u in range(used):  # clear only what this sub-tile used
+            s = used_slots[u]
+            table_keys[s] = _EMPTY
+            table_masks[s, :] = 0
+        if size > largest:
+            largest = size
+    return largest, total_voxels
+
+
+@dataclass(frozen=True)
+class CountStats:
+    """What one counting call used: points, distinct voxels, hash-table slots, bytes of its arrays."""
+
+    points: int
+    voxels: int
+    table_slots: int
+    n_words: int
+    peak_bytes: int
+
+
+def count_distinct_campaigns(keys: np.ndarray, campaigns: np.ndarray, n_campaigns: int,
+                             return_stats: bool = False):
+    """Per point: in how many distinct campaigns its voxel (``keys``) was measured (uint16).
+
+    ``campaigns`` holds campaign indices ``0 .. n_campaigns-1``. The result does not depend on the
+    order of the points. With ``return_stats`` also a :class:`CountStats`.
+    """
+    keys = np.ascontiguousarray(keys, dtype=np.int64)
+    campaigns = np.ascontiguousarray(campaigns)
+    if keys.shape != campaigns.shape or keys.ndim != 1:
+        raise InputError("occupancy", f"keys {keys.shape} and campaigns {campaigns.shape} differ",
+                         "give one campaign index per key")
+    if len(keys) >= 2**31:
+        raise InputError("occupancy", f"{len(keys)} points in one tile", "use smaller tiles (--tile-size)")
+    if n_campaigns < 1 or n_campaigns > 65535:
+        raise InputError("occupancy", f"{n_campaigns} campaigns; need 1..65535", "")
+    if len(campaigns) and (int(campaigns.min()) < 0 or int(campaigns.max()) >= n_campaigns):
+        raise InputError("occupancy", f"campaign indices outside 0..{n_campaigns - 1}", "")
+    if len(keys) and int(keys.min()) < 0:
+        raise InputError("occupancy", "negative voxel keys", "pack keys with Grid.pack_local")
+    n_words = (n_campaigns + 63) // 64
+    out = np.empty(len(keys), dtype=np.uint16)
+    size, used = _count_kernel(keys, campaigns, n_words, _SUB_TILE_BITS, out)
+    if not return_stats:
+        return out
+    # The kernel's own arrays (table keys + masks + per-slot counts) on top of inputs and output.
+    # Inputs, output, the partitioned copies (key, campaign, index, sub-tile id) and the table.
+    peak = (keys.nbytes + campaigns.nbytes + out.nbytes + len(keys) * (8 + campaigns.itemsize + 4)
+            + int(size) * (8 + 8 * n_words + 8))
+    return out, CountStats(len(keys), int(used), int(size), n_words, int(peak))
+
+
+def count_distinct_reference(keys: np.ndarray, campaigns: np.ndarray, n_campaigns: int) -> np.ndarray:
+    """The same answer through ``np.unique`` (sort-based; the independent check and the baseline)."""
+    keys = np.asarray(keys, dtype=np.int64)
+    voxels, voxel_of_point = np.unique(keys, return_inverse=True)
+    pairs = np.unique(voxel_of_point.astype(np.int64) * n_campaigns + np.asarray(campaigns, dtype=np.int64))
+    per_voxel = np.bincount(pairs // n_campaigns, minlength=len(voxels))
+    return per_voxel[voxel_of_point].astype(np.uint16)
+
+
+def synthetic_scan_keys(n_points: int, n_campaigns: int, voxel: float = 0.05, tile: float = 50.0,
+                        seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Packed voxel keys and campaign indices of a street tile scanned ``n_campaigns`` times.
+
+    Each campaign sweeps scan profiles (ground across the street, two facades) along the tile in
+    scan order, with a random shift per campaign and centimetre noise, so the key stream has the
+    locality and the voxel sharing of real mobile-mapping strips.
+    """
+    from .grid import Grid
+
+    rng = np.random.default_rng(seed)
+    grid = Grid(voxel=voxel, tile=tile)
+    per_campaign = n_points // n_campaigns
+    pts_per_profile = 2000
+    keys, camps = [], []
+    for c in range(n_campaigns):
+        m = per_campaign if c < n_campaigns - 1 else n_points - per_campaign * (n_campaigns - 1)
+        n_prof = max(1, m // pts_per_profile + 1)
+        xs = np.sort(rng.uniform(0.0, tile, n_prof))
+        u = np.tile(np.linspace(0.0, 40.0, pts_per_profile, endpoint=False), n_prof)[:m]
+        x = np.repeat(xs, pts_per_profile)[:m] + rng.normal(0, 0.01, m)
+        # Profile coordinate u: 0..10 left facade (z up), 10..30 ground (y across), 30..40 right facade.
+        y = np.where(u < 10, -10.0, np.where(u < 30, u - 20.0, 10.0)) + rng.normal(0, 0.01, m)
+        z = np.where(u < 10, 10.0 - u, np.where(u < 30, 0.0, u - 30.0)) + rng.normal(0, 0.01, m)
+        xyz = np.stack([x, np.clip(y + 15.0, 0, tile - 1e-6), z], axis=1)
+        ix, iy, iz = grid.voxel_indices(xyz)
+        keys.append(grid.pack_local(ix, iy, iz))
+        camps.append(np.full(m, c, dtype=np.uint8 if n_campaigns <= 255 else np.uint16))
+    return np.concatenate(keys), np.concatenate(camps)
+
+
+@dataclass(frozen=True)
+class CountingBenchmark:
+    """Counting throughput on one core, against np.unique in the same run (points per second)."""
+
+    points: int
+    campaigns: int
+    voxels: int
+    kernel_points_per_s: float
+    np_unique_keys_points_per_s: float        # np.unique(keys) alone: the least a unique-based count needs
+    np_unique_count_points_per_s: float       # the full per-point answer through np.unique
+    speedup_vs_np_unique_keys: float
+    peak_bytes_per_tile: int                  # kernel call, measured with tracemalloc
+    peak_bytes_per_point: float
+    results_identical: bool
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _best_time(func, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        func()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeats: int = 3,
+                       seed: int = 0) -> CountingBenchmark:
+    """Time :func:`count_distinct_campaigns` against ``np.unique`` on one synthetic tile.
+
+    Single-threaded (numba kernel, numpy sort), so points/s is per core. Best of ``repeats``.
+    """
+    keys, camps = synthetic_scan_keys(n_points, n_campaigns, seed=seed)
+    count_distinct_campaigns(keys[:1000], camps[:1000], n_campaigns)  # compile outside the timing
+    t_kernel = _best_time(lambda: count_distinct_campaigns(keys, camps, n_campaigns), repeats)
+    t_unique = _best_time(lambda: np.unique(keys), repeats)
+    t_ref = _best_time(lambda: count_distinct_reference(keys, camps, n_campaigns), 1)
+    ours, stats = count_distinct_campaigns(keys, camps, n_campaigns, return_stats=True)
+    same = bool(np.array_equal(ours, count_distinct_reference(keys, camps, n_campaigns)))
+    # tracemalloc sees numpy's allocations; the kernel's table is allocated inside numba, so add
+    # its size (from the stats) to what tracemalloc saw around the call.
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    count_distinct_campaigns(keys, camps, n_campaigns)
+    _, traced = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    peak = keys.nbytes + camps.nbytes + traced + stats.peak_bytes - keys.nbytes - camps.nbytes - len(keys) * 2
+    n = len(keys)
+    return CountingBenchmark(n, n_campaigns, stats.voxels, n / t_kernel, n / t_unique, n / t_ref,
+                             t_unique / t_kernel, int(peak), peak / n, same)
