@@ -57,6 +57,9 @@ from .labels import LabelSet, get_label_set
 
 MANIFEST_NAME = "dataset.toml"
 FORMAT_VERSION = 1
+CAMPAIGN_KEYS = frozenset({"name", "trajectory", "trajectory_format", "images", "labels_dir", "strips",
+                           "ground_truth", "max_gap"})
+IMAGE_LIST_COLUMNS = ("image", "camera", "time")
 
 
 @dataclass(frozen=True)
@@ -136,9 +139,17 @@ class Dataset:
         raise InputError(self.path, f"no campaign {key!r}", f"use one of {[c.name for c in self.campaigns]}")
 
     def check_files(self) -> list[tuple[str, str]]:
-        """Deep check: every listed image and label exists, exposure times lie inside the trajectory."""
+        """Deep check: strip headers are valid, every listed image and label exists, exposure
+        times lie inside the trajectory."""
+        from .io.las import LasSource   # header + chunk-table checks only, no points decoded
+
         problems = []
         for c in self.campaigns:
+            for j, strip in enumerate(c.strips):
+                try:
+                    LasSource(strip)
+                except InputError as exc:
+                    problems.append((f"campaigns[{c.index}].strips[{j}]", f"{strip.name}: {exc.what}"))
             try:
                 traj = c.trajectory
             except InputError as exc:
@@ -153,6 +164,8 @@ class Dataset:
                 key = f"campaigns[{c.index}].images row {im.index + 2}"
                 if not im.path.is_file():
                     problems.append((key, f"image {im.path} not found"))
+                if im.label_path is not None and not im.label_path.is_file():
+                    problems.append((key, f"label image {im.label_path} not found"))
                 if im.camera not in self.cameras:
                     problems.append((key, f"camera {im.camera!r} is not defined under [cameras]"))
                 elif traj is not None and not traj.covers(im.time + self.cameras[im.camera].time_offset)[0]:
@@ -187,19 +200,25 @@ def _camera(name: str, table: dict, problems: list) -> Camera | None:
         if not isinstance(v, (int, float)) or not np.isfinite(v):
             problems.append((f"{key}.{k}", f"expected a number, got {v!r}"))
         vals[k] = v
-    if vals.get("fx") is not None and isinstance(vals["fx"], (int, float)) and vals["fx"] <= 0:
-        problems.append((f"{key}.fx", "must be > 0"))
+    for k in ("fx", "fy"):
+        v = vals.get(k)
+        if isinstance(v, (int, float)) and np.isfinite(v) and v <= 0:
+            problems.append((f"{key}.{k}", f"focal length must be > 0, got {v!r}"))
     dist = table.get("distortion", [0.0] * 5)
-    dist_arr = _vec(dist, 5, f"{key}.distortion", problems) if len(np.atleast_1d(dist)) == 5 else None
-    if dist_arr is None and len(np.atleast_1d(dist)) != 5:
-        problems.append((f"{key}.distortion", "expected 5 OpenCV coefficients k1, k2, p1, p2, k3"))
+    if isinstance(dist, (list, tuple)) and len(dist) != 5:
+        problems.append((f"{key}.distortion", f"expected 5 OpenCV coefficients k1, k2, p1, p2, k3, got {len(dist)}"))
+        dist_arr = None
+    else:
+        dist_arr = _vec(dist, 5, f"{key}.distortion", problems)
     lever = _vec(table.get("lever_arm", [0.0, 0.0, 0.0]), 3, f"{key}.lever_arm", problems)
     R = None
     if "rotation" in table and "rotation_quaternion" in table:
         problems.append((key, "give either rotation or rotation_quaternion, not both"))
     elif "rotation_quaternion" in table:
         q = _vec(table["rotation_quaternion"], 4, f"{key}.rotation_quaternion", problems)
-        if q is not None:
+        if q is not None and not np.linalg.norm(q) > 1e-12:
+            problems.append((f"{key}.rotation_quaternion", "is zero; give a unit quaternion [x, y, z, w]"))
+        elif q is not None:
             R = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
     else:
         try:
@@ -224,6 +243,13 @@ def _camera(name: str, table: dict, problems: list) -> Camera | None:
         return None
     return Camera(name, int(vals["width"]), int(vals["height"]), float(vals["fx"]), float(vals["fy"]),
                   float(vals["cx"]), float(vals["cy"]), tuple(dist_arr), Pose(R, lever), float(offset))
+
+
+def image_list_missing_columns(path: Path) -> list[str]:
+    """Required columns the image list's header line lacks (reads only that line)."""
+    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
+        header = next(csv.reader([fh.readline()]), [])
+    return [c for c in IMAGE_LIST_COLUMNS if c not in [h.strip() for h in header]]
 
 
 def read_image_list(path: Path, root: Path, labels_dir: Path | None = None) -> list[ImageRecord]:
@@ -277,6 +303,9 @@ def open_dataset(path, deep: bool = False) -> Dataset:
     except InputError as exc:
         problems.append(("dataset.label_set", exc.what))
     crs = raw.get("crs", {})
+    if not isinstance(crs, dict):
+        problems.append(("crs", "must be a table with epsg and origin"))
+        crs = {}
     epsg = crs.get("epsg")
     if epsg is not None and not isinstance(epsg, int):
         problems.append(("crs.epsg", f"expected an integer EPSG code, got {epsg!r}"))
@@ -287,6 +316,9 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         problems.append(("cameras", "no cameras defined; add a [cameras.NAME] table per camera"))
         cam_tables = {}
     for name, table in cam_tables.items():
+        if not isinstance(table, dict):
+            problems.append((f"cameras.{name}", "must be a table ([cameras.NAME] with width, height, fx, ...)"))
+            continue
         cam = _camera(name, table, problems)
         if cam is not None:
             cameras[name] = cam
@@ -298,6 +330,12 @@ def open_dataset(path, deep: bool = False) -> Dataset:
     names = set()
     for i, table in enumerate(tables):
         key = f"campaigns[{i}]"
+        if not isinstance(table, dict):
+            problems.append((key, "must be a table ([[campaigns]] with name, trajectory, images, strips)"))
+            continue
+        for k in table:
+            if k not in CAMPAIGN_KEYS:
+                problems.append((f"{key}.{k}", f"unknown key (known: {', '.join(sorted(CAMPAIGN_KEYS))})"))
         name = str(table.get("name", f"campaign_{i}"))
         if name in names:
             problems.append((f"{key}.name", f"duplicate campaign name {name!r}"))
@@ -308,16 +346,30 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         elif not (root / traj).is_file():
             problems.append((f"{key}.trajectory", f"file {root / traj} not found"))
         images = table.get("images")
-        if images is not None and not (root / images).is_file():
+        if images is not None and not isinstance(images, str):
+            problems.append((f"{key}.images", f"expected a path, got {images!r}"))
+            images = None
+        elif images is not None and not (root / images).is_file():
             problems.append((f"{key}.images", f"file {root / images} not found"))
+        elif images is not None:
+            missing = image_list_missing_columns(root / images)
+            if missing:
+                problems.append((f"{key}.images", f"{root / images} lacks column(s) {', '.join(missing)}; "
+                                 "the first line must be image,camera,time[,label]"))
         strips = table.get("strips", [])
         if not isinstance(strips, list) or not strips:
             problems.append((f"{key}.strips", "no LiDAR strips listed"))
             strips = []
         for j, s in enumerate(strips):
-            if not (root / s).is_file():
+            if not isinstance(s, str):
+                problems.append((f"{key}.strips[{j}]", f"expected a path, got {s!r}"))
+            elif not (root / s).is_file():
                 problems.append((f"{key}.strips[{j}]", f"file {root / s} not found"))
+        strips = [s for s in strips if isinstance(s, str)]
         labels_dir = table.get("labels_dir")
+        if labels_dir is not None and not isinstance(labels_dir, str):
+            problems.append((f"{key}.labels_dir", f"expected a path, got {labels_dir!r}"))
+            labels_dir = None
         gt = table.get("ground_truth")
         if gt is not None and not str(gt).startswith("field:") and not (root / gt).is_dir():
             problems.append((f"{key}.ground_truth", f"directory {root / gt} not found (or use 'field:NAME')"))
