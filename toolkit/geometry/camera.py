@@ -211,7 +211,10 @@ class Camera:
         pix = np.stack([cc.ravel(), rr.ravel()], axis=1).astype(np.float64).reshape(-1, 1, 2)
         if self.is_distorted:
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-            norm = cv2.undistortPointsIter(pix, self.K, self.dist_coeffs, None, None, crit).reshape(-1, 2)
+            if hasattr(cv2, "undistortPointsIter"):   # OpenCV 4.x; 5.x folded it into undistortPoints
+                norm = cv2.undistortPointsIter(pix, self.K, self.dist_coeffs, None, None, crit).reshape(-1, 2)
+            else:
+                norm = cv2.undistortPoints(pix, self.K, self.dist_coeffs, R=None, P=None, criteria=crit).reshape(-1, 2)
         else:
             norm = np.stack([(pix[:, 0, 0] - self.cx) / self.fx, (pix[:, 0, 1] - self.cy) / self.fy], axis=1)
         d = np.column_stack([norm, np.ones(len(norm))])

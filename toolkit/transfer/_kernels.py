@@ -1,0 +1,276 @@
+"""Compiled kernels of the transfer, kept in one module on purpose.
+
+numba's on-disk cache is keyed by the source file of each function: a kernel that inlines a
+function from another file would keep a stale copy after that file changes. So the hash set,
+the voxel-pyramid tracer, the z-buffer and the vote kernels all live here.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+COORD_BITS = 19                     # cell index range per axis: -2**19 .. 2**19 - 1
+COORD_BIAS = 1 << COORD_BITS
+COORD_MASK = (1 << (COORD_BITS + 1)) - 1
+MAX_LEVELS = 7                      # levels 0..7 fit the 3 level bits of a key
+EMPTY_KEY = -1
+# Multipliers of a murmur-style finaliser, as signed 64-bit ints (numba keeps int64 arithmetic,
+# which wraps like unsigned; the masks make the right shifts logical).
+_HASH_M1 = np.int64(-49064778989728563)      # 0xFF51AFD7ED558CCD
+_HASH_M2 = np.int64(-4265267296055464877)    # 0xC4CEB9FE1A85EC53
+
+
+@numba.njit(cache=True, inline="always")
+def pack_key(level, i, j, k):
+    """(level, i, j, k) -> one non-negative int64 (level in bits 60..62, 20 bits per axis)."""
+    return ((np.int64(level) << 60) | ((np.int64(i) + COORD_BIAS) << 40)
+            | ((np.int64(j) + COORD_BIAS) << 20) | (np.int64(k) + COORD_BIAS))
+
+
+@numba.njit(cache=True, inline="always")
+def _slot(key, mask):
+    h = key ^ ((key >> 33) & 0x7FFFFFFF)
+    h = h * _HASH_M1
+    h = h ^ ((h >> 33) & 0x7FFFFFFF)
+    h = h * _HASH_M2
+    h = h ^ ((h >> 33) & 0x7FFFFFFF)
+    return h & mask
+
+
+@numba.njit(cache=True)
+def _insert_all(table, keys):
+    mask = np.int64(len(table) - 1)
+    for n in range(len(keys)):
+        key = keys[n]
+        s = _slot(key, mask)
+        while True:
+            cur = table[s]
+            if cur == key:
+                break
+            if cur == EMPTY_KEY:
+                table[s] = key
+                break
+            s = (s + 1) & mask
+
+
+@numba.njit(cache=True, inline="always")
+def table_contains(table, mask, key):
+    s = _slot(key, mask)
+    while True:
+        cur = table[s]
+        if cur == key:
+            return True
+        if cur == EMPTY_KEY:
+            return False
+        s = (s + 1) & mask
+
+
+@numba.njit(cache=True)
+def _contains_many(table, keys, out):
+    mask = np.int64(len(table) - 1)
+    for n in range(len(keys)):
+        out[n] = table_contains(table, mask, keys[n])
+
+
+@numba.njit(cache=True)
+def _cell_indices(pts, origin, inv_size, out):
+    """floor((p - origin) / size) per axis; returns False when an index leaves the key range."""
+    ok = True
+    lim = COORD_BIAS
+    for n in range(pts.shape[0]):
+        for a in range(3):
+            c = np.floor((pts[n, a] - origin[a]) * inv_size)
+            if not (c >= -lim and c < lim):
+                ok = False
+                c = 0.0
+            out[n, a] = np.int64(c)
+    return ok
+
+
+@numba.njit(cache=True)
+def _pack_level(ijk, level, out):
+    for n in range(ijk.shape[0]):
+        out[n] = pack_key(level, ijk[n, 0] >> level, ijk[n, 1] >> level, ijk[n, 2] >> level)
+
+
+@numba.njit(cache=True, inline="always")
+def _exit_t(ci, cj, ck, s, ax, ay, az, dx, dy, dz, ix, iy, iz):
+    """Segment parameter where it leaves cell (ci, cj, ck) of edge ``s`` (voxel units)."""
+    inf = np.inf
+    if dx > 0.0:
+        tx = ((ci + 1) * s - ax) * ix
+    elif dx < 0.0:
+        tx = (ci * s - ax) * ix
+    else:
+        tx = inf
+    if dy > 0.0:
+        ty = ((cj + 1) * s - ay) * iy
+    elif dy < 0.0:
+        ty = (cj * s - ay) * iy
+    else:
+        ty = inf
+    if dz > 0.0:
+        tz = ((ck + 1) * s - az) * iz
+    elif dz < 0.0:
+        tz = (ck * s - az) * iz
+    else:
+        tz = inf
+    return min(tx, min(ty, tz))
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level, near):
+    """True if the segment a->b (voxel units, relative to the grid origin) meets an occupied voxel.
+
+    Farther than ``near`` voxels from ``a``, an occupied cell of level ``far_level`` already
+    blocks (coarser occupancy closes the gaps between sparse scan lines); 0 disables that.
+    """
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if length == 0.0:
+        return False
+    inf = np.inf
+    ix = 1.0 / dx if dx != 0.0 else inf
+    iy = 1.0 / dy if dy != 0.0 else inf
+    iz = 1.0 / dz if dz != 0.0 else inf
+    # Step past a cell boundary by 1e-7 voxel: far above float64 rounding at any index the keys
+    # allow, far below anything that could skip a voxel a ray really crosses.
+    eps = 1e-7 / length
+    t_near = near / length
+    t = 0.0
+    lvl = top
+    while t <= 1.0:
+        px = ax + t * dx
+        py = ay + t * dy
+        pz = az + t * dz
+        # Descend from the current level while the cell around the position is occupied.
+        while True:
+            s = float(1 << lvl)
+            ci = np.int64(np.floor(px / s))
+            cj = np.int64(np.floor(py / s))
+            ck = np.int64(np.floor(pz / s))
+            if table_contains(table, mask, pack_key(lvl, ci, cj, ck)):
+                if lvl == 0:
+                    return True
+                # An occupied coarse cell blocks if the segment is still inside it beyond `near`.
+                if lvl <= far_level and t_near < 1.0 and \
+                        _exit_t(ci, cj, ck, s, ax, ay, az, dx, dy, dz, ix, iy, iz) > t_near:
+                    return True
+                lvl -= 1
+            else:
+                break
+        # Leave that empty cell through the nearest of its exit planes.
+        tn = _exit_t(ci, cj, ck, s, ax, ay, az, dx, dy, dz, ix, iy, iz)
+        if tn < t:
+            tn = t
+        t = tn + eps
+        if lvl < top:
+            lvl += 1     # try one level coarser at the next cell
+    return False
+
+
+@numba.njit(cache=True, parallel=True)
+def _trace_segments(table, top, starts, end, far_level, near, out):
+    mask = np.int64(len(table) - 1)
+    for n in numba.prange(starts.shape[0]):
+        out[n] = _segment_blocked(table, mask, top, starts[n, 0], starts[n, 1], starts[n, 2],
+                                  end[0], end[1], end[2], far_level, near)
+
+
+@numba.njit(cache=True, parallel=True)
+def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, far_level, near, out):
+    """Fused pull-back + trace for points (world) towards one centre (world)."""
+    mask = np.int64(len(table) - 1)
+    bx = (centre[0] - origin[0]) * inv_v
+    by = (centre[1] - origin[1]) * inv_v
+    bz = (centre[2] - origin[2]) * inv_v
+    for n in numba.prange(pts.shape[0]):
+        dx = centre[0] - pts[n, 0]
+        dy = centre[1] - pts[n, 1]
+        dz = centre[2] - pts[n, 2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        skip = margin + margin_rel * length
+        if not length > skip:
+            out[n] = False
+            continue
+        f = skip / length
+        ax = (pts[n, 0] + dx * f - origin[0]) * inv_v
+        ay = (pts[n, 1] + dy * f - origin[1]) * inv_v
+        az = (pts[n, 2] + dz * f - origin[2]) * inv_v
+        out[n] = _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level, near * inv_v)
+
+
+@numba.njit(cache=True)
+def _splat_min_depth(u, v, depth, sel, focal, footprint, max_radius, zbuf):
+    h, w = zbuf.shape
+    for n in range(sel.shape[0]):
+        i = sel[n]
+        z = depth[i]
+        if not z > 0.0:
+            continue
+        r = int(0.5 * focal * footprint / z)
+        if r > max_radius:
+            r = max_radius
+        col = int(np.floor(u[i] + 0.5))
+        row = int(np.floor(v[i] + 0.5))
+        if col + r < 0 or col - r >= w or row + r < 0 or row - r >= h:
+            continue
+        r0 = max(row - r, 0)
+        r1 = min(row + r, h - 1)
+        c0 = max(col - r, 0)
+        c1 = min(col + r, w - 1)
+        for rr in range(r0, r1 + 1):
+            for cc in range(c0, c1 + 1):
+                if z < zbuf[rr, cc]:
+                    zbuf[rr, cc] = z
+
+
+@numba.njit(cache=True)
+def _depth_test(u, v, depth, sel, zbuf, tol_abs, tol_rel, out):
+    for n in range(sel.shape[0]):
+        i = sel[n]
+        col = int(np.floor(u[i] + 0.5))
+        row = int(np.floor(v[i] + 0.5))
+        z = depth[i]
+        out[n] = z <= zbuf[row, col] + max(tol_abs, tol_rel * z)
+
+
+@numba.njit(cache=True)
+def _pack_rows_kernel(ijk, level, out):
+    for n in range(ijk.shape[0]):
+        out[n] = pack_key(level, ijk[n, 0], ijk[n, 1], ijk[n, 2])
+
+
+@numba.njit(cache=True)
+def _vote(hist, idx, u, v, labels):
+    """One saturating vote per index: the bin of the pixel the point falls in."""
+    for n in range(idx.shape[0]):
+        i = idx[n]
+        b = labels[int(np.floor(v[i] + 0.5)), int(np.floor(u[i] + 0.5))]
+        if hist[i, b] < 65535:
+            hist[i, b] += 1
+
+
+
+
+@numba.njit(cache=True)
+def _unpack_keys(keys, out):
+    for n in range(keys.shape[0]):
+        key = keys[n]
+        out[n, 0] = ((key >> 40) & COORD_MASK) - COORD_BIAS
+        out[n, 1] = ((key >> 20) & COORD_MASK) - COORD_BIAS
+        out[n, 2] = (key & COORD_MASK) - COORD_BIAS
+
+
+@numba.njit(cache=True)
+def _parent_keys(keys, level, out):
+    """Keys of cells at ``level - 1`` -> the keys of their parent cells at ``level``."""
+    for n in range(keys.shape[0]):
+        key = keys[n]
+        i = ((key >> 40) & COORD_MASK) - COORD_BIAS
+        j = ((key >> 20) & COORD_MASK) - COORD_BIAS
+        k = (key & COORD_MASK) - COORD_BIAS
+        out[n] = pack_key(level, i >> 1, j >> 1, k >> 1)

@@ -1,0 +1,326 @@
+"""Label transfer: image labels -> per-point 20-bin histograms (the paper's sections 3.1, 3.2.2).
+
+For every view (a calibrated camera, its camera -> world pose at the exposure and the label
+image) the candidate points are projected with lens distortion; those inside the image, deeper
+than ``min_depth`` and nearer than ``max_range`` that pass the occlusion test get one vote in
+their histogram: the bin of the pixel they fall in. Votes saturate at 65535.
+
+Two layers:
+
+* :func:`transfer_labels` works on any geometry — an (n, 3) array or a
+  :class:`~toolkit.records.PointCloud` plus any views — and returns the histograms. The real
+  KITTI / nuScenes frames use it directly.
+* :func:`transfer_strip` is the dataset driver for one strip of one campaign: a pure function of
+  a small serialisable :class:`StripTask` that streams the strip in time order, keeps only the
+  points inside the time window of the images still to come (memory bounded by the window, not
+  by the strip's length), writes the strip with its new fields and returns a summary.
+
+>>> from toolkit.geometry import Camera, Pose
+>>> cam = Camera("c", 4, 4, 4.0, 4.0, 1.5, 1.5)
+>>> labels = np.full((4, 4), 13, dtype=np.uint8)            # every pixel "car"
+>>> hist = transfer_labels(np.array([[0.0, 0.0, 5.0], [0.0, 0.0, -5.0]]),
+...                        [(cam, Pose.identity(), labels)], occlusion="none")
+>>> hist[:, 13].tolist()                                   # the point behind the camera gets none
+[1, 0]
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Iterable
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import Camera, Pose
+from ..histogram import HIST_MAX, summary_fields
+from ..labels import CITYSCAPES, NUM_BINS
+from ..records import PointCloud
+from ._kernels import _vote
+from .occlusion import TRACERS, occluded, zbuffer_visible
+from .views import frustum_bounds, frustum_mask, time_slice
+from .voxels import VoxelGrid
+
+OCCLUSION_MODES = ("raytrace", "zbuffer", "none")
+SOFT_FIELD_NAMES = tuple("p" + n for n in CITYSCAPES.field_names)   # phist_road ... phist_void
+
+
+@dataclass(frozen=True)
+class TransferOptions:
+    """Everything that decides a transfer; plain values so a task can travel to a worker.
+
+    occlusion : 'raytrace' (the paper), 'zbuffer' (fast) or 'none'.
+    tracer : 'pyramid' (our numba voxel-pyramid DDA) or 'open3d' (RaycastingScene, the reference).
+    voxel_size : grid cell edge [m] (10 cm as in the paper); levels: pyramid levels above it.
+    margin, margin_rel : the segment from a point to the camera starts ``margin + margin_rel * range``
+        metres away from the point (its own voxel and grazing neighbours excluded); ``margin``
+        None means two voxels.
+    far_level, near : beyond ``near`` metres from that start, an occupied cell of pyramid level
+        ``far_level`` (20 cm for level 1) already blocks: it closes the gaps between sparse scan
+        lines through which rays would slip into hollow objects; 0 traces level 0 all the way.
+    min_depth, max_range : depth limits [m] of a vote (max_range also bounds each view's grid).
+    time_window : half-width [s] of the time window around an exposure from which candidate
+        points come; None uses the whole strip for every image (memory then grows with the strip).
+    zbuffer_* : footprint [m] of a splatted point (None: the voxel size), largest splat radius
+        [px], absolute [m] and relative depth tolerances.
+    soft : also sum per-class probabilities (``<label stem>.npy``, float16 (H, W, 20)).
+    chunk_size : points read / written per block.
+    """
+
+    occlusion: str = "raytrace"
+    tracer: str = "pyramid"
+    voxel_size: float = 0.10
+    levels: int = 5
+    margin: float | None = None
+    margin_rel: float = 0.03
+    min_depth: float = 0.5
+    max_range: float = 80.0
+    far_level: int = 1
+    near: float = 1.0
+    time_window: float | None = 10.0
+    zbuffer_footprint: float | None = None
+    zbuffer_radius: int = 4
+    zbuffer_tol: float = 0.2
+    zbuffer_tol_rel: float = 0.02
+    soft: bool = False
+    chunk_size: int = 1_000_000
+
+    def __post_init__(self):
+        if self.occlusion not in OCCLUSION_MODES:
+            raise InputError("--occlusion", f"unknown mode {self.occlusion!r}", f"use one of {', '.join(OCCLUSION_MODES)}")
+        if self.tracer not in TRACERS:
+            raise InputError("--tracer", f"unknown tracer {self.tracer!r}", f"use one of {', '.join(TRACERS)}")
+        for key in ("voxel_size", "max_range"):
+            if not getattr(self, key) > 0:
+                raise InputError(f"--{key.replace('_', '-')}", f"must be > 0, got {getattr(self, key)}", "")
+        for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel"):
+            if not getattr(self, key) >= 0:
+                raise InputError(f"--{key.replace('_', '-')}", f"must be >= 0, got {getattr(self, key)}", "")
+        if self.margin is not None and not self.margin >= 0:
+            raise InputError("--margin", f"must be >= 0, got {self.margin}", "")
+        if self.time_window is not None and not self.time_window > 0:
+            raise InputError("--time-window", f"must be > 0 seconds, got {self.time_window}",
+                             "omit it to use the whole strip for every image")
+        if not 0 <= int(self.levels) <= 7:
+            raise InputError("--levels", f"must be 0..7, got {self.levels}", "")
+        if int(self.chunk_size) < 1:
+            raise InputError("--chunk-size", f"must be >= 1, got {self.chunk_size}", "")
+
+    @property
+    def margin_m(self) -> float:
+        return 2.0 * self.voxel_size if self.margin is None else float(self.margin)
+
+    @property
+    def footprint_m(self) -> float:
+        return self.voxel_size if self.zbuffer_footprint is None else float(self.zbuffer_footprint)
+
+
+@dataclass
+class View:
+    """One exposure: camera, camera -> world pose, label bins (H, W) uint8 0..19, optional
+    probabilities (H, W, 20) in bin order, optional exposure time (for time windows)."""
+
+    camera: Camera
+    pose: Pose
+    labels: np.ndarray
+    probs: np.ndarray | None = None
+    time: float | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        lab = np.asarray(self.labels)
+        where = self.name or f"view of {self.camera.name}"
+        if lab.ndim == 3:           # a probability image: the vote is its argmax
+            if self.probs is None:
+                self.probs = lab
+            lab = np.argmax(lab, axis=2).astype(np.uint8)
+        if lab.shape != (self.camera.height, self.camera.width):
+            raise InputError(where, f"label image is {lab.shape[1]}x{lab.shape[0]}, the camera's images are "
+                             f"{self.camera.width}x{self.camera.height}", "segment the images at their own size")
+        if lab.dtype != np.uint8:
+            if lab.size and (lab.min() < 0 or lab.max() >= NUM_BINS):
+                raise InputError(where, f"label bins must be 0..{NUM_BINS - 1}", "convert trainIds with "
+                                 "CITYSCAPES.bins_from_train_ids")
+            lab = lab.astype(np.uint8)
+        elif lab.size and lab.max() >= NUM_BINS:
+            raise InputError(where, f"label bin {int(lab.max())} is outside 0..{NUM_BINS - 1}",
+                             "convert trainIds (255 = void) with CITYSCAPES.bins_from_train_ids")
+        self.labels = np.ascontiguousarray(lab)
+        if self.probs is not None:
+            p = self.probs
+            if p.shape != (self.camera.height, self.camera.width, NUM_BINS):
+                raise InputError(where, f"probabilities have shape {p.shape}, need "
+                                 f"({self.camera.height}, {self.camera.width}, {NUM_BINS})", "write (H, W, 20) in bin order")
+
+
+def as_view(item) -> View:
+    if isinstance(item, View):
+        return item
+    item = tuple(item)
+    if len(item) == 3:
+        return View(item[0], item[1], item[2])
+    if len(item) == 4:
+        return View(item[0], item[1], item[2], time=item[3])
+    raise InputError("views", "each view is a View or a (camera, pose, labels[, time]) tuple", "")
+
+
+def add_pixel_votes(hist: np.ndarray, idx: np.ndarray, u: np.ndarray, v: np.ndarray, labels: np.ndarray) -> None:
+    """Compiled, saturating equivalent of ``toolkit.histogram.add_votes`` for pixel lookups."""
+    _vote(hist, np.ascontiguousarray(idx, dtype=np.int64), u, v, labels)
+
+
+@dataclass
+class ViewStats:
+    candidates: int = 0       # points offered to the view (its time window)
+    in_image: int = 0         # inside the image and the depth limits
+    occluded: int = 0
+    votes: int = 0
+    occluders: int = 0        # points in the view's voxel grid / depth buffer
+    grid_bytes: int = 0
+    seconds: dict = field(default_factory=lambda: {"project": 0.0, "occlusion": 0.0, "vote": 0.0})
+
+    def add(self, other: "ViewStats") -> None:
+        for k in ("candidates", "in_image", "occluded", "votes", "occluders"):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+        self.grid_bytes = max(self.grid_bytes, other.grid_bytes)
+        for k, v in other.seconds.items():
+            self.seconds[k] = self.seconds.get(k, 0.0) + v
+
+
+_BOUNDS_CACHE: dict = {}
+
+
+def _bounds(camera: Camera) -> np.ndarray:
+    key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.distortion)
+    b = _BOUNDS_CACHE.get(key)
+    if b is None:
+        b = _BOUNDS_CACHE[key] = frustum_bounds(camera)
+    return b
+
+
+def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np.ndarray,
+                    phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None) -> ViewStats:
+    """Add one view's votes to ``hist`` (and probabilities to ``phist``) for the points ``xyz``."""
+    st = ViewStats(candidates=len(xyz))
+    if not len(xyz):
+        return st
+    cam, pose = view.camera, view.pose
+    t0 = time.perf_counter()
+    proj = cam.project(xyz, pose)
+    query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
+    qidx = np.flatnonzero(query)
+    st.in_image = len(qidx)
+    t1 = time.perf_counter()
+    st.seconds["project"] += t1 - t0
+    if opts.occlusion != "none" and len(qidx):
+        # Occluders: everything whose voxel can reach into the frustum up to the farthest query.
+        far = float(proj.depth[qidx].max())
+        diag = np.sqrt(3.0) * opts.voxel_size
+        occ = frustum_mask(xyz, cam, pose, far=far, margin=diag, bounds=_bounds(cam))
+        occ |= query
+        st.occluders = int(occ.sum())
+        if opts.occlusion == "raytrace":
+            grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
+            st.grid_bytes = grid.nbytes
+            blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
+                               opts.far_level, opts.near)
+        else:
+            visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
+                                      0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
+                                      opts.zbuffer_tol, opts.zbuffer_tol_rel)
+            blocked = ~visible
+        st.occluded = int(blocked.sum())
+        qidx = qidx[~blocked]
+    t2 = time.perf_counter()
+    st.seconds["occlusion"] += t2 - t1
+    add_pixel_votes(hist, qidx, proj.u, proj.v, view.labels)
+    if phist is not None and view.probs is not None and len(qidx):
+        rows = np.floor(proj.v[qidx] + 0.5).astype(np.intp)
+        cols = np.floor(proj.u[qidx] + 0.5).astype(np.intp)
+        phist[qidx] += np.asarray(view.probs[rows, cols], dtype=np.float32)   # indices are unique per view
+    st.votes = len(qidx)
+    st.seconds["vote"] += time.perf_counter() - t2
+    return st
+
+
+def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_size: float = 0.10,
+                    times: np.ndarray | None = None, options: TransferOptions | None = None,
+                    soft: bool = False, return_stats: bool = False, **overrides):
+    """Label histograms of ``points`` from ``views``.
+
+    Parameters
+    ----------
+    points : (n, 3) world coordinates or a :class:`PointCloud`.
+    views : iterable of :class:`View` or ``(camera, pose camera->world, labels[, time])``;
+        labels are bins (H, W) 0..19 or probabilities (H, W, 20).
+    occlusion, voxel_size, **overrides : fields of :class:`TransferOptions` (or pass ``options``).
+    times : per-point times; with views that carry a time and ``time_window`` set, each view only
+        considers the points within the window (``points`` need not be sorted).
+    soft : also return the summed probabilities (n, 20) float32.
+
+    Returns the (n, 20) uint16 histogram; ``(hist, phist)`` with ``soft``; plus a
+    :class:`ViewStats` total with ``return_stats``.
+    """
+    if options is None:
+        options = TransferOptions(occlusion=occlusion, voxel_size=voxel_size, **overrides)
+    elif overrides:
+        options = replace(options, **overrides)
+    if isinstance(points, PointCloud):
+        if times is None and options.time_window is not None:
+            times = points["gps_time"]
+        xyz = points.xyz
+    else:
+        xyz = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(xyz)
+    hist = np.zeros((n, NUM_BINS), dtype=np.uint16)
+    phist = np.zeros((n, NUM_BINS), dtype=np.float32) if soft else None
+    total = ViewStats()
+    order = None
+    if times is not None and options.time_window is not None:
+        times = np.asarray(times, dtype=np.float64)
+        order = np.argsort(times, kind="stable")
+        times_sorted = times[order]
+        xyz_sorted = np.ascontiguousarray(xyz[order])
+        hist_s = np.zeros_like(hist)
+        phist_s = np.zeros_like(phist) if soft else None
+    top = options.voxel_size * (1 << options.levels)
+    origin = np.floor(xyz.min(axis=0) / top) * top if n else np.zeros(3)
+    for item in views:
+        view = as_view(item)
+        if order is not None and view.time is not None:
+            lo, hi = time_slice(times_sorted, view.time, options.time_window)
+            st = accumulate_view(xyz_sorted[lo:hi], view, options, hist_s[lo:hi],
+                                 None if phist_s is None else phist_s[lo:hi], origin)
+        elif order is not None:
+            st = accumulate_view(xyz_sorted, view, options, hist_s, phist_s, origin)
+        else:
+            st = accumulate_view(xyz, view, options, hist, phist, origin)
+        total.add(st)
+    if order is not None:
+        _add_saturating(hist, order, hist_s)
+        if soft:
+            phist[order] += phist_s
+    out = (hist, phist) if soft else hist
+    if return_stats:
+        return (*out, total) if soft else (out, total)
+    return out
+
+
+def _add_saturating(hist, order, part):
+    total = hist[order].astype(np.int64) + part
+    hist[order] = np.minimum(total, HIST_MAX).astype(np.uint16)
+
+
+def result_fields(hist: np.ndarray, phist: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The per-point output fields of a transfer: hist_*, n_views, label, entropy, never_seen (+ phist_*)."""
+    out = {name: hist[:, i] for i, name in enumerate(CITYSCAPES.field_names)}
+    out.update(summary_fields(hist))
+    if phist is not None:
+        out.update({name: phist[:, i] for i, name in enumerate(SOFT_FIELD_NAMES)})
+    return out
+
+
+def options_dict(opts: TransferOptions) -> dict:
+    return asdict(opts)
+

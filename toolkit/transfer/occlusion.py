@@ -1,0 +1,231 @@
+"""Occlusion tests for the label transfer: voxel ray tracing (two tracers) and a z-buffer.
+
+Ray tracing (the paper's section 3.2.2): a point ``P`` is *occluded* for a camera centred at
+``C`` when the segment from ``P`` to ``C`` meets an occupied voxel of the strip's grid. The
+point's own voxel and its immediate surroundings must not count, or every surface would hide
+itself; so the segment starts at ``P' = P + s (C - P) / |C - P|``, pulled back towards the
+camera by ``s = margin + margin_rel * |C - P|`` metres. The absolute part (default 2 voxels, more
+than a voxel's diagonal) leaves the point's own voxel behind; the relative part covers grazing
+views, where a ray from a road point stays inside the one-voxel-thick road layer for
+``voxel / tan(elevation)`` metres — a distance that grows with the range. Segments shorter than
+``s`` are never occluded. Both tracers answer the same question, "does the closed segment
+``[P', C]`` meet an occupied voxel", so they agree except on rays that graze a voxel edge:
+
+* :func:`occluded_pyramid` — our own tracer: a 3-D DDA (Amanatides & Woo) over the voxel
+  pyramid of :class:`~toolkit.transfer.voxels.VoxelGrid`. At each step it takes the coarsest
+  level whose cell around the current position is empty and jumps to that cell's exit, so the
+  empty space between a camera and the scene costs a few steps; only near surfaces does it walk
+  single voxels. A compiled numba kernel, parallel over rays.
+* :class:`Open3DTracer` — the reference: Open3D's ``RaycastingScene`` over a triangle mesh of the
+  grid's *exposed* faces (faces between an occupied and an empty voxel). Rays are cast from
+  ``C`` with the unnormalised direction ``P' - C`` and ``tfar = 1``, so one scalar ``tfar``
+  serves every ray. (``compute_occupancy`` would be wrong on a mesh of closed boxes; exposed faces
+  form closed surfaces and the hit test does not care.)
+
+The z-buffer (:func:`zbuffer_visible`) is the fast alternative: the same points splatted into a
+per-image depth buffer (square footprints of about one voxel), a point is visible when its depth
+is within a tolerance of the nearest depth in its pixel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import MissingDependencyError
+from ._kernels import _depth_test, _pack_rows_kernel, _splat_min_depth, _trace_pulled, _trace_segments
+from .voxels import VoxelGrid, cell_indices, unpack_keys
+
+TRACERS = ("pyramid", "open3d")
+
+
+# -- pull-back of the segment start --------------------------------------------------------------
+def pulled_back(points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float):
+    """Segment starts ``P'`` and a mask of the points whose segment is long enough to trace."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(centre, dtype=np.float64)[None, :] - pts
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    skip = margin + margin_rel * length
+    ok = length > skip
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(ok, skip / length, 0.0)
+    return pts + d * f[:, None], ok
+
+
+# -- our pyramid DDA -------------------------------------------------------------------------------
+def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray,
+                     margin: float, margin_rel: float = 0.0, far_level: int = 0, near: float = 0.0) -> np.ndarray:
+    """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?"""
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
+    cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
+    out = np.empty(len(pts), dtype=np.bool_)
+    if len(pts):
+        _trace_pulled(grid.table, grid.levels, pts, centre, grid.origin, 1.0 / grid.voxel_size,
+                      float(margin), float(margin_rel), int(min(far_level, grid.levels)), float(near), out)
+    return out
+
+
+def segments_blocked_pyramid(grid: VoxelGrid, starts: np.ndarray, end: np.ndarray, far_level: int = 0,
+                             near: float = 0.0) -> np.ndarray:
+    """(n,) bool for segments ``starts[i] -> end`` given in world coordinates (no pull-back)."""
+    inv = 1.0 / grid.voxel_size
+    a = (np.ascontiguousarray(starts, dtype=np.float64).reshape(-1, 3) - grid.origin) * inv
+    b = (np.asarray(end, dtype=np.float64).reshape(3) - grid.origin) * inv
+    out = np.empty(len(a), dtype=np.bool_)
+    if len(a):
+        _trace_segments(grid.table, grid.levels, np.ascontiguousarray(a), np.ascontiguousarray(b),
+                        int(min(far_level, grid.levels)), float(near) * inv, out)
+    return out
+
+
+# -- Open3D reference over exposed voxel faces ------------------------------------------------------
+# For each of the six face directions: the neighbour offset and the face's four corners, as
+# offsets from the voxel's minimum corner.
+_FACES = []
+for _axis in range(3):
+    for _side in (0, 1):
+        _nb = np.zeros(3, dtype=np.int64)
+        _nb[_axis] = 1 if _side else -1
+        _u, _w = [a for a in range(3) if a != _axis]
+        _corners = np.zeros((4, 3))
+        _corners[:, _axis] = _side
+        for _c, (_du, _dw) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
+            _corners[_c, _u] = _du
+            _corners[_c, _w] = _dw
+        _FACES.append((_nb, _corners))
+
+
+def exposed_faces(grid: VoxelGrid, offset: np.ndarray | None = None, level: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle mesh of the faces between occupied and empty cells of one pyramid level.
+
+    Returns (vertices (4F, 3) float32 in metres relative to ``offset`` (default: the grid origin),
+    triangles (2F, 3) uint32). Vertices are not shared between faces.
+    """
+    keys = grid.level_keys(level)
+    cells = unpack_keys(keys)
+    size = grid.voxel_size * (1 << int(level))
+    base = (grid.origin if offset is None else grid.origin - np.asarray(offset, dtype=np.float64))
+    verts, tris = [], []
+    count = 0
+    for nb, corners in _FACES:
+        packed = _pack_rows(cells + nb, level)
+        pos = np.searchsorted(keys, packed)
+        present = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == packed)
+        faces = cells[~present]
+        if not len(faces):
+            continue
+        v = (faces[:, None, :] + corners[None, :, :]) * size + base
+        verts.append(v.reshape(-1, 3))
+        first = count + 4 * np.arange(len(faces), dtype=np.int64)
+        t = np.stack([np.stack([first, first + 1, first + 2], 1), np.stack([first, first + 2, first + 3], 1)], 1)
+        tris.append(t.reshape(-1, 3))
+        count += 4 * len(faces)
+    if not verts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return (np.concatenate(verts).astype(np.float32), np.concatenate(tris).astype(np.uint32))
+
+
+def _pack_rows(ijk: np.ndarray, level: int = 0) -> np.ndarray:
+    out = np.empty(len(ijk), dtype=np.int64)
+    _pack_rows_kernel(np.ascontiguousarray(ijk, dtype=np.int64), int(level), out)
+    return out
+
+
+def _open3d():
+    try:
+        import open3d as o3d
+    except ImportError:  # pragma: no cover - open3d is an optional extra
+        raise MissingDependencyError("open3d", "the open3d occlusion tracer", "open3d") from None
+    return o3d
+
+
+class Open3DTracer:
+    """Open3D ``RaycastingScene`` over the exposed faces of a :class:`VoxelGrid`.
+
+    ``offset`` (default: the grid origin) is subtracted from all coordinates so that float32
+    keeps millimetres; pass a point near the queries (e.g. the camera centre). With
+    ``far_level`` > 0 a second scene holds the exposed faces of that pyramid level, used for the
+    part of each segment farther than ``near`` metres from its start (as the pyramid tracer does).
+    """
+
+    def __init__(self, grid: VoxelGrid, offset: np.ndarray | None = None, far_level: int = 0):
+        self.grid = grid
+        self.offset = np.asarray(grid.origin if offset is None else offset, dtype=np.float64)
+        self.far_level = int(min(far_level, grid.levels))
+        self.scene, self.n_triangles = self._scene(0)
+        self.far_scene, self.n_far_triangles = self._scene(self.far_level) if self.far_level else (None, 0)
+
+    def _scene(self, level: int):
+        o3d = _open3d()
+        vertices, triangles = exposed_faces(self.grid, self.offset, level)
+        scene = o3d.t.geometry.RaycastingScene()
+        if len(triangles):
+            scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        return scene, len(triangles)
+
+    @staticmethod
+    def _test(scene, n_triangles, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Segments a[i] -> b[i] (offset coordinates): any hit with 0 <= t <= 1."""
+        if not len(a) or n_triangles == 0:
+            return np.zeros(len(a), dtype=np.bool_)
+        o3d = _open3d()
+        rays = np.empty((len(a), 6), dtype=np.float32)
+        rays[:, :3] = a
+        rays[:, 3:] = b - a
+        return scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(np.bool_)
+
+    def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near: float = 0.0) -> np.ndarray:
+        """(n,) bool: does the segment from each start to ``end`` meet an occupied cell?"""
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3) - self.offset
+        c = np.broadcast_to(np.asarray(end, dtype=np.float64).reshape(3) - self.offset, starts.shape)
+        if self.far_scene is None:
+            return self._test(self.scene, self.n_triangles, c, starts)   # cast from the camera centre
+        d = c - starts
+        length = np.sqrt(np.einsum("ij,ij->i", d, d))
+        f = np.minimum(1.0, np.divide(near, length, out=np.ones_like(length), where=length > 0))
+        split = starts + d * f[:, None]
+        hit = self._test(self.scene, self.n_triangles, split, starts)
+        far = (f < 1.0) & ~hit
+        hit[far] = self._test(self.far_scene, self.n_far_triangles, c[far], split[far])
+        return hit
+
+    def occluded(self, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
+                 near: float = 0.0) -> np.ndarray:
+        starts, ok = pulled_back(points, centre, margin, margin_rel)
+        out = np.zeros(len(starts), dtype=np.bool_)
+        if ok.any():
+            out[ok] = self.segments_blocked(starts[ok], centre, near)
+        return out
+
+
+def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
+             tracer: str = "pyramid", far_level: int = 0, near: float = 0.0) -> np.ndarray:
+    """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring)."""
+    if tracer == "pyramid":
+        return occluded_pyramid(grid, points, centre, margin, margin_rel, far_level, near)
+    if tracer == "open3d":
+        return Open3DTracer(grid, offset=centre, far_level=far_level).occluded(points, centre, margin, margin_rel, near)
+    raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
+
+
+# -- z-buffer --------------------------------------------------------------------------------------
+def zbuffer_visible(u: np.ndarray, v: np.ndarray, depth: np.ndarray, occluders: np.ndarray, queries: np.ndarray,
+                    width: int, height: int, focal: float, footprint: float = 0.10, max_radius: int = 4,
+                    tol_abs: float = 0.2, tol_rel: float = 0.02) -> np.ndarray:
+    """(len(queries),) bool: which query points are visible in a depth buffer of the occluders.
+
+    ``u, v, depth`` are the projections of all points; ``occluders`` and ``queries`` are index
+    arrays into them (queries must lie inside the image). Each occluder covers a square of about
+    ``footprint`` metres (at most ``2 max_radius + 1`` pixels wide); a query is visible when its
+    depth exceeds the buffer's by no more than ``max(tol_abs, tol_rel * depth)``.
+    """
+    zbuf = np.full((int(height), int(width)), np.inf, dtype=np.float64)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    depth = np.ascontiguousarray(depth, dtype=np.float64)
+    occ = np.ascontiguousarray(occluders, dtype=np.int64)
+    q = np.ascontiguousarray(queries, dtype=np.int64)
+    _splat_min_depth(u, v, depth, occ, float(focal), float(footprint), int(max_radius), zbuf)
+    out = np.empty(len(q), dtype=np.bool_)
+    _depth_test(u, v, depth, q, zbuf, float(tol_abs), float(tol_rel), out)
+    return out
