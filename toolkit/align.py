@@ -361,6 +361,7 @@ class AlignOptions:
     min_planarity: float = 0.5       # (l2 - l3) / l1 of the local covariance: planar structure only
     min_constraint: float = 0.002    # weakest direction's share of the point-to-plane information
     max_iterations: int = 60
+    support: float | None = None     # margin [m] around a tile whose samples also inform it (None: tile_size / 2)
     neighbours: int = 16
     label_field: str | None = "auto"
 
@@ -449,6 +450,7 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
                   tile: tuple = (0, 0)) -> TileAlignment:
     """ICP of one tile's source samples onto the target samples (both (n, 3) world coordinates)."""
     o3d = _o3d()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     reg = o3d.t.pipelines.registration
     kernel_mod = reg.robust_kernel
 
@@ -522,16 +524,25 @@ def align_tile(task: dict) -> TileAlignment:
     """
     opt: AlignOptions = task["options"]
     a, b = task["tile"]
-    src = _load_samples(task["work_dir"], task["campaign_index"], [(a, b)])
-    neighbourhood = [(a + i, b + j) for i in (-1, 0, 1) for j in (-1, 0, 1)]
-    tgt = _load_samples(task["work_dir"], task["reference_index"], neighbourhood)
-    if len(tgt):
-        # Reference samples of the tile and a margin around it, for source points near the edge.
-        m = opt.max_offset + 2 * opt.sample_voxel
-        x0 = task["tile_origin"][0] + opt.tile_size * a - m
-        y0 = task["tile_origin"][1] + opt.tile_size * b - m
-        x1, y1 = x0 + opt.tile_size + 2 * m, y0 + opt.tile_size + 2 * m
-        tgt = tgt[(tgt[:, 0] >= x0) & (tgt[:, 0] < x1) & (tgt[:, 1] >= y0) & (tgt[:, 1] < y1)]
+    support = opt.tile_size / 2 if opt.support is None else opt.support
+    reach = int(np.ceil((support + opt.max_offset + 2 * opt.sample_voxel) / opt.tile_size))
+    neighbourhood = [(a + i, b + j) for i in range(-reach, reach + 1) for j in range(-reach, reach + 1)]
+    x0 = task["tile_origin"][0] + opt.tile_size * a
+    y0 = task["tile_origin"][1] + opt.tile_size * b
+
+    def crop(pts, m):
+        return pts[(pts[:, 0] >= x0 - m) & (pts[:, 0] < x0 + opt.tile_size + m)
+                   & (pts[:, 1] >= y0 - m) & (pts[:, 1] < y0 + opt.tile_size + m)]
+
+    # The tile's transform is estimated from the tile plus a support margin: partial tiles at the
+    # ends of a street stay well constrained and neighbouring transforms agree where they meet.
+    own = _load_samples(task["work_dir"], task["campaign_index"], [(a, b)])
+    if len(own) < opt.min_points:
+        return register_tile(own[:, :3], np.zeros((0, 3)), opt, task["campaign"], (a, b))
+    src = crop(_load_samples(task["work_dir"], task["campaign_index"], neighbourhood), support)
+    # Reference samples reach a little farther, for source points near the edge.
+    tgt = crop(_load_samples(task["work_dir"], task["reference_index"], neighbourhood),
+               support + opt.max_offset + 2 * opt.sample_voxel)
     return register_tile(src[:, :3], tgt[:, :3], opt, task["campaign"], (a, b))
 
 
@@ -598,7 +609,7 @@ def _summaries(campaigns, tiles) -> tuple:
         status: dict[str, int] = {}
         for t in ts:
             status[t.status] = status.get(t.status, 0) + 1
-        al = [t for t in ts if t.aligned]
+        al = [t for t in ts if t.aligned or t.status == "reference"]
         out.append(CampaignSummary(c, len(ts), len(al), status,
                                    float(np.median([t.translation_m for t in al])) if al else float("nan"),
                                    float(np.median([t.rotation_deg for t in al])) if al else float("nan")))

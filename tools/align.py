@@ -43,6 +43,8 @@ def build_parser():
     p.add_argument("--reference", default=None, help="campaign to align onto (default: the first)")
     p.add_argument("--tile-size", type=float, default=d.tile_size, help="tile edge [m]; one transform per tile")
     p.add_argument("--tile-origin", type=_pair, default=(0.0, 0.0), help="x,y of a tile corner [m]")
+    p.add_argument("--support", type=float, default=None,
+                   help="margin [m] around a tile whose samples also inform its transform (default: half a tile)")
     p.add_argument("--sample-voxel", type=float, default=d.sample_voxel, help="finest ICP scale [m]")
     p.add_argument("--max-offset", type=float, default=d.max_offset, help="largest offset searched for [m]")
     p.add_argument("--min-points", type=int, default=d.min_points, help="static samples needed per tile and campaign")
@@ -71,7 +73,8 @@ def main(args) -> int:
             check_writable(output_path(out, Path(s.relative)), args.overwrite)
     opt = AlignOptions(tile_size=args.tile_size, sample_voxel=args.sample_voxel, max_offset=args.max_offset,
                        min_points=args.min_points, min_fitness=args.min_fitness, min_planarity=args.min_planarity,
-                       min_constraint=args.min_constraint, label_field=args.label_field)
+                       min_constraint=args.min_constraint, label_field=args.label_field,
+                       support=args.support)
     out.mkdir(parents=True, exist_ok=True)
     with executor_from_args(args) as ex:
         report = align_campaigns(strips, campaigns, args.reference, opt, out, ex, tuple(args.tile_origin))
