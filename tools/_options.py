@@ -31,7 +31,6 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # argparse's own usage errors are bad input too: exit 2, one line
-        self.print_usage(sys.stderr)
         print(f"error: {self.prog}: {message}; see {self.prog} --help", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT)
 
@@ -80,9 +79,9 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None, section: 
     pre.add_argument("--config", type=Path, default=None)
     known, _ = pre.parse_known_args(argv)
     if known.config is not None:
-        parser.set_defaults(**_config_defaults(parser, known.config, section))
-        # Required options may come from the config file.
         given = _config_defaults(parser, known.config, section)
+        parser.set_defaults(**given)
+        # Required options may come from the config file.
         for action in parser._actions:
             if action.required and action.dest in given:
                 action.required = False

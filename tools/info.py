@@ -2,6 +2,11 @@
 
     lt-info sample_data/small/dataset.toml
     lt-info strip.laz --scan        # also read the points: time span, field ranges
+    lt-info -q dataset.toml --deep  # no output: exit 0 if valid, 2 (one error line) if not
+
+A manifest with problems prints every problem on stdout (``problem   KEY: MESSAGE``) and the
+first one as the error line on stderr. GPS times that are NaN (some files store them so) are
+counted by ``--scan`` and left out of the time span (``time none (1 non-finite)``).
 """
 
 from __future__ import annotations
@@ -103,13 +108,22 @@ def print_text(rep: dict) -> None:
 def main(args) -> int:
     path: Path = args.path
     if path.is_dir() or path.suffix.lower() == ".toml":
-        rep = dataset_report(path, args.deep)
+        try:
+            rep = dataset_report(path, args.deep)
+        except ManifestError as exc:
+            # The error line names the first problem; the full list goes to stdout, one per line.
+            if not args.quiet:
+                for key, message in exc.problems:
+                    print(f"problem   {key}: {message}")
+            raise
     elif path.suffix.lower() in (".las", ".laz"):
         rep = las_report(path, args.scan)
     elif not path.exists():
         raise InputError(path, "not found", "pass a dataset directory, dataset.toml or a LAS/LAZ file")
     else:
         raise InputError(path, f"unknown file type {path.suffix!r}", "pass a dataset directory, dataset.toml or .las/.laz")
+    if args.quiet:
+        return 0   # -q: a silent check; the exit status says whether the input is valid
     if args.json:
         print(json.dumps(rep, indent=2, default=str))
     else:
