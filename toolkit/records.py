@@ -91,6 +91,19 @@ def field_dtype(name: str, default: str | np.dtype | None = None) -> np.dtype:
     return np.dtype(default)
 
 
+def _check_fits(key: str, values: np.ndarray, target: np.dtype) -> None:
+    """Refuse values an integer field cannot hold (numpy would wrap 300 to 44 in a uint8 silently)."""
+    if target.kind not in "iu" or values.dtype.kind not in "iuf" or values.size == 0:
+        return
+    info = np.iinfo(target)
+    lo, hi = values.min(), values.max()
+    if values.dtype.kind == "f" and not (np.isfinite(lo) and np.isfinite(hi)):
+        raise InputError("point record", f"field {key!r} ({target}) got non-finite values", "")
+    if lo < info.min or hi > info.max:
+        raise InputError("point record", f"field {key!r} holds {lo}..{hi}, outside {target}'s {info.min}..{info.max}",
+                         "clip or saturate the values first (see toolkit.histogram for votes)")
+
+
 class PointCloud:
     """A block of points as one numpy structured array.
 
@@ -130,6 +143,7 @@ class PointCloud:
             if len(values) != n:
                 raise InputError("point record", f"column {key!r} has {len(values)} values, x has {n}",
                                  "give every column one value per point")
+            _check_fits(key, values, pc.data.dtype[key])
             pc.data[key] = values
         return pc
 
@@ -202,6 +216,8 @@ class PointCloud:
         else:
             out = self.data.copy()
         for key, values in columns.items():
+            values = np.asarray(values)
+            _check_fits(key, values, out.dtype[key])
             out[key] = values
         return PointCloud(out)
 
