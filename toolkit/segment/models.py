@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -488,7 +489,9 @@ class TorchScriptSegmenter(_TorchForward, NetworkSegmenter):
             raise InputError(path, "TorchScript model not found", "pass --weights with the model file")
         self.device = _torch_device(self._torch, device)
         try:
-            self.module = self._torch.jit.load(str(path), map_location=self.device).eval()
+            with warnings.catch_warnings():   # torch >= 2.10 deprecates TorchScript; users still have such files
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self.module = self._torch.jit.load(str(path), map_location=self.device).eval()
         except Exception as exc:  # torch raises RuntimeError / ValueError variants for foreign files
             raise InputError(path, f"cannot load as TorchScript ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})",
                              "save the model with torch.jit.script/trace + torch.jit.save") from None
