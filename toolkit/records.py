@@ -59,7 +59,10 @@ PASSTHROUGH_FIELDS = (
 HIST_FIELDS = tuple(FieldSpec(name, "u2", f"votes for {cls} (saturates at 65535)")
                     for name, cls in zip(CITYSCAPES.field_names, CITYSCAPES.names))
 
-RESULT_FIELDS = HIST_FIELDS + (
+SOFT_HIST_FIELDS = tuple(FieldSpec("p" + name, "f4", f"summed probability of {cls} (lt-transfer --soft)")
+                         for name, cls in zip(CITYSCAPES.field_names, CITYSCAPES.names))
+
+RESULT_FIELDS = HIST_FIELDS + SOFT_HIST_FIELDS + (
     FieldSpec("n_views", "u2", "number of images whose label was transferred to the point"),
     FieldSpec("label", "u1", "majority trainId (255 = void / never seen)"),
     FieldSpec("entropy", "f4", "Shannon entropy of the normalised histogram [bits]"),

@@ -1,0 +1,127 @@
+"""lt-transfer: transfer the segmented images' labels to the LiDAR strips (label histograms).
+
+    lt-transfer --dataset sim/ --out transfer/                         # raytrace, pyramid tracer
+    lt-transfer --dataset sim/ --out t_zb/ --occlusion zbuffer
+    lt-transfer --dataset sim/ --out t_o3d/ --tracer open3d --voxel-size 0.1 --workers 2
+
+Writes ``<out>/<campaign>/<strip stem>.laz`` (all input fields + hist_road .. hist_void, n_views,
+label, entropy, never_seen, campaign_id, gt_label where the dataset has ground truth, phist_* with
+--soft) and ``<out>/transfer.json`` / ``transfer.md`` (per strip: points, images used, votes, seen
+share, timings, occlusion mode; the accuracy on seen points where ground truth exists).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from toolkit.dataset import open_dataset
+from toolkit.errors import InputError, OutputExistsError
+from toolkit.io.atomic import write_text_atomic
+from toolkit.parallel import executor_from_args
+from toolkit.progress import log
+from toolkit.transfer.core import OCCLUSION_MODES, TransferOptions
+from toolkit.transfer.occlusion import TRACERS
+from toolkit.transfer.strip import check_campaign, strip_tasks, transfer_strip
+
+from ._options import add_execution_options, make_parser, run_tool
+
+
+def build_parser():
+    p = make_parser("lt-transfer", "Transfer image labels to the strips' points: per-point 20-bin label histograms, "
+                    "majority label, entropy, with occlusion by voxel ray tracing (or a z-buffer).")
+    p.add_argument("--dataset", type=Path, required=True, help="dataset directory or dataset.toml")
+    p.add_argument("--out", type=Path, required=True, help="output directory (<out>/<campaign>/<strip>.laz)")
+    p.add_argument("--occlusion", choices=OCCLUSION_MODES, default="raytrace",
+                   help="raytrace: voxel ray tracing (the paper); zbuffer: per-image depth buffer; none")
+    p.add_argument("--tracer", choices=TRACERS, default="pyramid",
+                   help="raytrace implementation: our voxel-pyramid DDA or Open3D RaycastingScene (reference)")
+    p.add_argument("--voxel-size", type=float, default=0.10, help="voxel edge [m]")
+    p.add_argument("--levels", type=int, default=5, help="voxel pyramid levels above the voxels")
+    p.add_argument("--margin", type=float, default=None, help="segment start pulled back from the point [m] "
+                   "(default: 2 voxels)")
+    p.add_argument("--margin-rel", type=float, default=0.03, help="plus this fraction of the point's range "
+                   "(grazing views)")
+    p.add_argument("--far-level", type=int, default=1, help="beyond --near, an occupied cell of this pyramid "
+                   "level blocks (closes gaps between scan lines; 0: voxels only)")
+    p.add_argument("--near", type=float, default=1.0, help="[m] see --far-level")
+    p.add_argument("--min-depth", type=float, default=0.5, help="minimum depth of a vote [m]")
+    p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
+    p.add_argument("--time-window", type=float, default=10.0,
+                   help="candidate points lie within +- this many seconds of an exposure; 0: the whole strip")
+    p.add_argument("--zbuffer-tolerance", type=float, default=0.2, help="zbuffer: depth tolerance [m]")
+    p.add_argument("--soft", action="store_true", help="also sum per-class probabilities (<label stem>.npy, "
+                   "float16 H x W x 20) into phist_* fields")
+    p.add_argument("--campaign", action="append", default=None, help="only this campaign (name; repeatable)")
+    p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per read/write block")
+    add_execution_options(p)
+    return p
+
+
+def options_from_args(args) -> TransferOptions:
+    return TransferOptions(occlusion=args.occlusion, tracer=args.tracer, voxel_size=args.voxel_size,
+                           levels=args.levels, margin=args.margin, margin_rel=args.margin_rel,
+                           far_level=args.far_level, near=args.near, min_depth=args.min_depth,
+                           max_range=args.max_range, time_window=args.time_window or None,
+                           zbuffer_tol=args.zbuffer_tolerance, soft=args.soft, chunk_size=args.chunk_size)
+
+
+def markdown(report: dict) -> str:
+    lines = [f"# lt-transfer: {report['dataset']}", "",
+             f"occlusion `{report['options']['occlusion']}`"
+             + (f", tracer `{report['options']['tracer']}`" if report['options']['occlusion'] == "raytrace" else "")
+             + f", voxel {report['options']['voxel_size']} m", "",
+             "| campaign | strip | points | images used | votes | seen | accuracy (seen, gt) | seconds |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for s in report["strips"]:
+        acc = f"{100 * s['gt_accuracy_seen']:.2f} %" if "gt_accuracy_seen" in s else "–"
+        lines.append(f"| {s['campaign']} | {s['strip']} | {s['points']:,} | {s['images_used']} | {s['votes']:,} | "
+                     f"{100 * s['seen_share']:.1f} % | {acc} | {s['seconds']['total']:.1f} |")
+    t = report["total"]
+    acc = f"{100 * t['gt_accuracy_seen']:.2f} %" if "gt_accuracy_seen" in t else "–"
+    lines.append(f"| **all** | | {t['points']:,} | {t['images_used']} | {t['votes']:,} | "
+                 f"{100 * t['seen_share']:.1f} % | {acc} | {t['seconds']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(args) -> int:
+    opts = options_from_args(args)
+    ds = open_dataset(args.dataset)
+    campaigns = ds.campaigns
+    if args.campaign:
+        campaigns = [ds.campaign(name) for name in args.campaign]
+    for c in campaigns:                      # every problem with images, labels, times before any work
+        check_campaign(ds, c, opts.soft)
+    keep = {c.index for c in campaigns}
+    tasks = [t for t in strip_tasks(ds, args.out, opts, args.overwrite) if t.campaign in keep]
+    report_path = args.out / "transfer.json"
+    if not args.overwrite:
+        for path in [report_path] + [Path(t.out_path) for t in tasks]:
+            if path.exists():
+                raise OutputExistsError(str(path))
+    with executor_from_args(args) as ex:
+        results = ex.map(transfer_strip, tasks, desc="transfer", unit="strip")
+    total = {k: sum(r[k] for r in results) for k in ("points", "images_used", "votes", "seen", "occluded")}
+    total["seen_share"] = total["seen"] / total["points"] if total["points"] else 0.0
+    total["seconds"] = sum(r["seconds"]["total"] for r in results)
+    gt_n = sum(r.get("gt_points_seen", 0) for r in results)
+    if gt_n:
+        total["gt_points_seen"] = gt_n
+        total["gt_accuracy_seen"] = sum(r["gt_accuracy_seen"] * r["gt_points_seen"] for r in results if "gt_points_seen" in r) / gt_n
+    report = {"dataset": str(ds.path), "options": results[0]["options"] if results else vars(opts),
+              "strips": results, "total": total}
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(report_path, json.dumps(report, indent=2, default=str) + "\n", overwrite=True)
+    write_text_atomic(args.out / "transfer.md", markdown(report), overwrite=True)
+    acc = f", accuracy on seen points {100 * total['gt_accuracy_seen']:.2f} %" if gt_n else ""
+    log.warning("lt-transfer: %d strips, %d points, %.1f %% seen%s -> %s", len(results), total["points"],
+                100 * total["seen_share"], acc, args.out)
+    return 0
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "transfer")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())
