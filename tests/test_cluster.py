@@ -57,15 +57,33 @@ def test_matches_scikit_learn_assignment(rng):
     assert np.array_equal(nearest_center(normalize(hist), km.cluster_centers_, chunk_size=7), expect)
 
 
-def test_minibatch_on_large_sample_and_canonical_order(rng):
+def test_minibatch_on_large_sample_and_canonical_order(rng, monkeypatch):
+    import toolkit.cluster
+
     hist, truth = planted_histograms(rng, 400)
-    big = np.repeat(hist, 50, axis=0)          # 60 000 voted points > exact limit
+    big = np.repeat(hist, 50, axis=0)
+    monkeypatch.setattr(toolkit.cluster, "EXACT_LIMIT", 20)      # more distinct rows: mini-batch path
     km = HistogramKMeans(n_clusters=3, max_sample=60_000, random_state=0).fit(big)
     assert km.algorithm_ == "minibatch"
     dominant = np.argmax(km.cluster_centers_, axis=1)
     assert list(dominant) == sorted(dominant)
     ids = km.predict(hist)
     assert len({np.bincount(ids[truth == t]).argmax() for t in range(3)}) == 3
+
+
+def test_weighted_distinct_rows_fit_as_well_as_plain_kmeans(rng):
+    from sklearn.cluster import KMeans
+
+    hist, _ = planted_histograms(rng, 300)
+    hist = np.vstack([hist, hist[:200]])               # duplicates, as real vote histograms have
+    x = normalize(hist).astype(np.float64)
+    km = HistogramKMeans(3, random_state=0, n_init=5).fit(hist)
+    assert km.n_distinct_fit_ < len(hist)
+    ref = KMeans(3, n_init=5, random_state=0).fit(x)
+    ours = ((x - km.cluster_centers_[km.predict(hist)]) ** 2).sum()
+    assert ours <= ref.inertia_ * (1 + 1e-6)           # same optimum as plain k-means on every row
+    assert np.isclose(ours, km.inertia_, rtol=1e-6)     # the weighted inertia is the plain one
+    assert (np.bincount(km.predict(hist), minlength=3) > 0).all()   # no empty cluster
 
 
 def test_same_seed_same_model(rng):

@@ -43,7 +43,7 @@ from .labels import CITYSCAPES, NUM_BINS
 
 NO_CLUSTER = 65535          # cluster id of points with no votes (the ``cluster`` field is uint16)
 MAX_CLUSTERS = 65535
-EXACT_LIMIT = 50_000        # up to this many fitted samples, exact KMeans; above, MiniBatchKMeans
+EXACT_LIMIT = 50_000        # up to this many distinct fitted histograms, exact KMeans; above, MiniBatchKMeans
 
 
 def _features(hist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +101,8 @@ class HistogramKMeans:
     inertia_ : float, sum of squared distances of the fitted sample to their centres
     n_iter_ : int
     n_samples_fit_ : int, voted histograms actually used to fit
-    algorithm_ : "exact" or "minibatch"
+    n_distinct_fit_ : int, distinct normalised histograms among them (k-means runs on these, weighted)
+    algorithm_ : "exact" or "minibatch" (exact k-means up to 50 000 distinct histograms)
     """
 
     def __init__(self, n_clusters: int = 32, *, max_sample: int = 200_000, batch_size: int = 4096,
@@ -132,19 +133,22 @@ class HistogramKMeans:
         x = x[voted]
         if len(x) > self.max_sample:
             x = x[np.sort(rs.choice(len(x), size=int(self.max_sample), replace=False))]
-        distinct = len(np.unique(np.round(x, 6), axis=0)) if len(x) else 0
-        if distinct < self.n_clusters:
-            raise InputError("histograms", f"only {distinct} distinct voted histograms for k={self.n_clusters} clusters",
+        # Vote histograms are very discrete (few views, small counts): many points share one
+        # normalised histogram. Weighted k-means on the distinct rows is the same problem, smaller.
+        rows, weight = (np.unique(x, axis=0, return_counts=True) if len(x) else (x, np.zeros(0, np.int64)))
+        if len(rows) < self.n_clusters:
+            raise InputError("histograms", f"only {len(rows)} distinct voted histograms for k={self.n_clusters} clusters",
                              "lower --k, or cluster more points (did the transfer see these points?)")
         seed = int(rs.randint(0, 2 ** 31 - 1))
-        if len(x) <= EXACT_LIMIT:
+        if len(rows) <= EXACT_LIMIT:
             km = KMeans(self.n_clusters, n_init=self.n_init, max_iter=max(self.max_iter, 300), random_state=seed)
             self.algorithm_ = "exact"
         else:
             km = MiniBatchKMeans(self.n_clusters, batch_size=self.batch_size, n_init=self.n_init,
                                  max_iter=self.max_iter, random_state=seed)
             self.algorithm_ = "minibatch"
-        km.fit(x)
+        km.fit(rows, sample_weight=weight.astype(np.float64))
+        self.n_distinct_fit_ = int(len(rows))
         order = _canonical_order(km.cluster_centers_)
         self.cluster_centers_ = np.asarray(km.cluster_centers_, dtype=np.float64)[order]
         self.inertia_ = float(km.inertia_)
