@@ -220,7 +220,11 @@ def colors_for(mode: str, cloud, args, view=None):
     from viz import overlay as vo
 
     if mode in CLOUD_MODES:
-        return vc.colorize(cloud, mode, seed=args.seed, label_field=args.label_field)
+        names = None
+        if mode == "cluster":
+            report = next((Path(p) / "clusters.json" for p in args.inputs if (Path(p) / "clusters.json").is_file()), None)
+            names = vc.cluster_names_from_report(report) if report else None
+        return vc.colorize(cloud, mode, seed=args.seed, label_field=args.label_field, cluster_names=names)
     if mode == "occlusion":
         if view is None or not (args.image or args.calib):
             raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")

@@ -35,6 +35,7 @@ from toolkit.histogram import majority_label
 from toolkit.labels import CITYSCAPES, VOID_TRAIN_ID
 
 REMOVED_GREY = (170, 170, 170)
+VOID_GREY = (215, 215, 215)      # no class vote: light grey rather than Cityscapes' black, so it recedes
 NO_CLUSTER_GREY = (200, 200, 200)
 # Okabe-Ito colours: distinguishable with colour-blindness.
 KEPT, FLIPPED, REMOVED = (190, 190, 190), (0, 114, 178), (213, 94, 0)
@@ -80,13 +81,16 @@ def label_colors(train_ids: np.ndarray, title: str = "label", max_entries: int =
     """Cityscapes colours of trainIds; the legend lists the classes present, most frequent first."""
     ids = np.asarray(train_ids, dtype=np.uint8)
     rgb = CITYSCAPES.palette()[ids]
+    rgb[ids == VOID_TRAIN_ID] = VOID_GREY
     bins = CITYSCAPES.bins_from_train_ids(ids, where=title)
     counts = np.bincount(bins, minlength=CITYSCAPES.num_bins)
     if removed is not None:
         rgb[removed] = REMOVED_GREY
         counts = np.bincount(bins[~removed], minlength=CITYSCAPES.num_bins)
     order = [int(b) for b in np.argsort(-counts, kind="stable") if counts[b] > 0][:max_entries]
-    entries = [(CITYSCAPES.names[b], tuple(int(c) for c in CITYSCAPES.colors[b])) for b in order]
+    void_bin = CITYSCAPES.num_bins - 1
+    entries = [(CITYSCAPES.names[b] if b != void_bin else "void / no votes",
+                tuple(int(c) for c in CITYSCAPES.colors[b]) if b != void_bin else VOID_GREY) for b in order]
     if removed is not None and removed.any():
         entries.append(("removed", REMOVED_GREY))
     return rgb, Legend(title, tuple(entries), background=WHITE)
@@ -103,7 +107,23 @@ def distinct_colors(n: int, seed: int = 0) -> np.ndarray:
     return (cols * 255 + 0.5).astype(np.uint8)
 
 
-def cluster_colors(cluster_ids: np.ndarray, seed: int = 0, max_entries: int = 12) -> tuple[np.ndarray, Legend]:
+def cluster_names_from_report(path) -> dict:
+    """{cluster id: "building 58% + vegetation 41%"} from an lt-cluster ``clusters.json``."""
+    import json
+    from pathlib import Path
+
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    out = {}
+    for c in data.get("clusters", []):
+        mixes = c.get("mixes") or []
+        if mixes:
+            out[int(c["cluster"])] = " + ".join(f"{name} {share:.0%}" for name, share in mixes[:2])
+    return out
+
+
+def cluster_colors(cluster_ids: np.ndarray, seed: int = 0, max_entries: int = 12,
+                   names: dict | None = None) -> tuple[np.ndarray, Legend]:
+    """Distinct colours per cluster; ``names`` ({id: text}, e.g. the classes a cluster mixes) label the legend."""
     from toolkit.cluster import NO_CLUSTER
 
     ids = np.asarray(cluster_ids).astype(np.int64)
@@ -115,7 +135,9 @@ def cluster_colors(cluster_ids: np.ndarray, seed: int = 0, max_entries: int = 12
     rgb[~none] = pal[ids[~none]]
     counts = np.bincount(ids[~none], minlength=k) if k else np.zeros(0, np.int64)
     order = [int(c) for c in np.argsort(-counts, kind="stable") if counts[c] > 0]
-    entries = [(f"cluster {c}", tuple(int(v) for v in pal[c])) for c in order[:max_entries]]
+    names = names or {}
+    entries = [(f"{c}: {names[c]}" if c in names else f"cluster {c}", tuple(int(v) for v in pal[c]))
+               for c in order[:max_entries]]
     if len(order) > max_entries:
         entries.append((f"+{len(order) - max_entries} more", NO_CLUSTER_GREY))
     if none.any():
@@ -136,7 +158,8 @@ def majority_of(cloud) -> np.ndarray:
     return majority_label(cloud.histogram())
 
 
-def colorize(cloud, mode: str, *, seed: int = 0, label_field: str = "label") -> tuple[np.ndarray, Legend]:
+def colorize(cloud, mode: str, *, seed: int = 0, label_field: str = "label",
+             cluster_names: dict | None = None) -> tuple[np.ndarray, Legend]:
     """(n, 3) uint8 colours and a :class:`Legend` for a :class:`~toolkit.records.PointCloud`."""
     if mode == "label":
         if label_field != "label":
@@ -155,7 +178,7 @@ def colorize(cloud, mode: str, *, seed: int = 0, label_field: str = "label") -> 
             removed = removed | (np.asarray(cloud["keep"]) == 0)
         return label_colors(np.where(removed, 0, lab).astype(np.uint8), "cleaned label", removed=removed)
     if mode == "cluster":
-        return cluster_colors(_need(cloud, "cluster", mode, "run lt-cluster first"), seed)
+        return cluster_colors(_need(cloud, "cluster", mode, "run lt-cluster first"), seed, names=cluster_names)
     if mode == "v_norm":
         if "v_norm" in cloud:
             v = np.asarray(cloud["v_norm"], dtype=np.float64)
