@@ -69,7 +69,8 @@ def make_campaigns(root: Path, n_campaigns: int = 3, n_points: int = 120_000, se
         name = f"c{c}"
         T = np.eye(4) if offsets is None and c == 0 else (offset_matrix(rng) if offsets is None else offsets[c])
         static = street(rng, n_points, length)
-        car_centre = (rng.uniform(10, length - 10), rng.uniform(-6, 6), 0.75)
+        # Floating 0.45 m above the road so that its voxels never share the road's.
+        car_centre = (rng.uniform(10, length - 10), rng.uniform(-6, 6), 1.2)
         car = box(rng, n_points // 30, car_centre, (4.0, 1.8, 1.5))
         pts = np.concatenate([static, car])
         labels = np.r_[np.full(len(static), 0, np.uint8), np.full(len(car), CAR, np.uint8)]

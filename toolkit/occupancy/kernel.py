@@ -209,7 +209,13 @@ def count_distinct_campaigns(keys: np.ndarray, campaigns: np.ndarray, n_campaign
         raise InputError("occupancy", "negative voxel keys", "pack keys with Grid.pack_local")
     n_words = (n_campaigns + 63) // 64
     out = np.empty(len(keys), dtype=np.uint16)
-    size, used = _count_kernel(keys, campaigns, n_words, _SUB_TILE_BITS, out)
+    # Keys from one tile make few sub-tiles; arbitrary keys would make too many: coarsen them.
+    sub_bits = _SUB_TILE_BITS
+    if len(keys):
+        span_x, span_y = int(keys.max() >> 43), int(((keys >> 23) & ((1 << 20) - 1)).max())
+        while ((span_x >> sub_bits) + 1) * ((span_y >> sub_bits) + 1) > max(4096, len(keys) // 64):
+            sub_bits += 1
+    size, used = _count_kernel(keys, campaigns, n_words, sub_bits, out)
     if not return_stats:
         return out
     # The kernel's own arrays (table keys + masks + per-slot counts) on top of inputs and output.
