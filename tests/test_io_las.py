@@ -201,6 +201,9 @@ def test_non_finite_scale_is_refused(tmp_path, las14):
     path = tmp_path / "nan_scale.las"
     path.write_bytes(bytes(data))
     assert "scale" in _refused(path)
+    data[131:139] = struct.pack("<d", 1e306)          # finite, but X * scale overflows to inf
+    path.write_bytes(bytes(data))
+    assert "non-finite x" in _refused(path)
 
 
 # -- writing --------------------------------------------------------------------------------------

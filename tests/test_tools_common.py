@@ -146,3 +146,13 @@ def test_real_file_summary(capsys):
     path = shared_path("las_samples", "pdal", "laz_autzen_trim.laz")
     code, out, _ = _run(capsys, [path])
     assert code == 0 and "points    110,000" in out and "LAS 1.2, point format 3" in out
+
+
+def test_nan_gps_time_is_reported_not_fatal(capsys):
+    path = shared_path("las_samples", "pdal", "las_gps-time-nan.las")
+    code, out, err = _run(capsys, [path, "--scan"])
+    assert code == 0 and err == ""
+    assert "time      none  (1 non-finite)" in out
+    code, out, _ = _run(capsys, [path, "--scan", "--json"])
+    rep = json.loads(out)
+    assert rep["time_span"] is None and rep["non_finite_times"] == 1

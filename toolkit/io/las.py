@@ -249,7 +249,9 @@ class LasSource:
                         break
                     seen += got
                     remaining -= got
-                    yield self._to_cloud(rec)
+                    cloud = self._to_cloud(rec)
+                    cloud.check_finite(where)   # a huge scale can still overflow to inf
+                    yield cloud
         except PointFileError:
             raise
         except Exception as exc:
@@ -278,7 +280,8 @@ class LasSource:
         n = len(rec)
         pc = PointCloud.empty(n, self._extra_descr())
         d = pc.data
-        d["x"], d["y"], d["z"] = rec.x, rec.y, rec.z
+        with np.errstate(over="ignore", invalid="ignore"):   # overflow is reported by check_finite
+            d["x"], d["y"], d["z"] = rec.x, rec.y, rec.z
         dims = set(self.header.point_format.dimension_names)
         d["gps_time"] = rec.gps_time if "gps_time" in dims else np.nan
         d["intensity"] = rec.intensity
