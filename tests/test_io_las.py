@@ -302,3 +302,15 @@ def test_clashing_extra_byte_names_are_kept(tmp_path, rng):
     np.testing.assert_array_equal(cloud["my_value_2"], 2.0)
     np.testing.assert_array_equal(cloud["strip_id"], 9)            # our core field: point_source_id
     np.testing.assert_array_equal(cloud["strip_id_2"], np.arange(5))  # the file's own extra field
+
+
+@pytest.mark.parametrize("n", [0, 50_000, 100_001])
+def test_highly_compressible_laz_reads(tmp_path, n):
+    # Regular points compress to ~0.02 bytes each: no bytes-per-point bound may refuse them, and
+    # counts on and just past a 50 000-point chunk boundary must agree with the chunk table.
+    cloud = PointCloud.from_fields(x=np.arange(n) * 0.01, y=np.zeros(n), z=np.zeros(n))
+    path = write_points(tmp_path / "regular.laz", cloud)
+    assert path.stat().st_size < 2000 + n // 20
+    back = read_points(path)
+    assert len(back) == n
+    np.testing.assert_allclose(back["x"], cloud["x"], atol=1e-9)

@@ -26,9 +26,6 @@ from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud
 from .atomic import atomic_path
 
 DEFAULT_CHUNK = 1_000_000
-# A LAZ point never compresses below about half a byte; a header claiming more points than this
-# allows is lying (and would make laspy allocate for the claimed count).
-_MIN_LAZ_BYTES_PER_POINT = 0.5
 _EXTRA_TYPES = {"u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"}
 
 
@@ -125,9 +122,6 @@ class LasSource:
                                      f"{available // self.record_size}: the header's point count disagrees with the data",
                                      "repair the header (e.g. pdal translate or lasinfo -repair)")
         else:
-            if self.point_count > max(available, 1) / _MIN_LAZ_BYTES_PER_POINT + 50_000:
-                raise PointFileError(where, f"header claims {self.point_count} points but the compressed block has only "
-                                     f"{available} bytes: the count cannot be right", "the file is truncated or corrupt")
             self._check_chunk_table(data_start, data_end)
         self._check_extra_dims()
 
@@ -150,6 +144,15 @@ class LasSource:
             laz_vlr = lazrs.LazVlr(bytes(vlr_data))
         except Exception as exc:
             raise PointFileError(where, f"unreadable LASzip VLR ({_short(exc)})", "the file is corrupt") from None
+        # Regular data compresses to a few bytes per thousand points, so bytes per point bound
+        # nothing; but every chunk starts with one raw point record, which bounds the chunk count.
+        if not laz_vlr.uses_variable_size_chunks():
+            per = int(laz_vlr.chunk_size())
+            most = (max(0, data_end - data_start - 8) // max(self.record_size, 1) + 1) * per
+            if self.point_count > most:
+                raise PointFileError(where, f"header claims {self.point_count} points but {data_end - data_start} "
+                                     f"compressed bytes hold at most {most}: the count cannot be right",
+                                     "the file is truncated or corrupt")
         with open(self.path, "rb") as fh:
             fh.seek(data_start)
             raw = fh.read(8)
