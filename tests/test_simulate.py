@@ -23,7 +23,8 @@ from toolkit.geometry import Camera, Pose, Trajectory
 from toolkit.io.las import read_points
 from toolkit.simulate import PRESETS, parse_noise, simulate_dataset
 from toolkit.simulate import scene as S
-from toolkit.simulate.campaign import setup_campaign, _pixel_rays, _world_dirs
+from toolkit.simulate.campaign import setup_campaign, _pixel_rays
+from toolkit.simulate.cameras import world_dirs
 from toolkit.simulate.noise import CONFUSIONS, OBJECT_CONFUSIONS, SMALL_CLASSES, NoiseConfig, segmenter
 from toolkit.simulate.presets import SimConfig
 
@@ -129,7 +130,7 @@ def test_same_seed_byte_identical(tmp_path):
     cfg = replace(MICRO, traffic=S.Traffic())
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     simulate_dataset(cfg, 5, a)
-    simulate_dataset(cfg, 5, b)
+    simulate_dataset(cfg, 5, b, workers=2)          # worker processes write the same bytes
     simulate_dataset(cfg, 6, c)
 
     def hashes(root):
@@ -285,7 +286,7 @@ def rendered():
     out = []
     for ex in setup.exposures[:6]:
         cam = setup.cameras[ex.camera].true
-        d = _world_dirs(_pixel_rays(cam), ex.pose_street.R).reshape(-1, 3)
+        d = world_dirs(_pixel_rays(cam), ex.pose_street.R).reshape(-1, 3)
         hits = setup.world.cast(np.broadcast_to(ex.pose_street.t, d.shape), d, np.full(len(d), ex.time))
         out.append((hits.label.reshape(cam.height, cam.width), hits.instance.reshape(cam.height, cam.width)))
     return out

@@ -13,9 +13,11 @@ georef; groups: segmenter, calibration. See toolkit/simulate/noise.py for what e
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
+from toolkit.errors import InputError
 from toolkit.simulate import PRESETS, get_preset, parse_noise, simulate_dataset
 
 from ._options import make_parser, run_tool
@@ -30,15 +32,21 @@ def build_parser():
     p.add_argument("--campaigns", type=int, default=None, help="number of campaigns (default: the preset's)")
     p.add_argument("--noise", default="all",
                    help="noise sources, e.g. 'none', 'all', 'none,label_policy=0.7', 'capture_time=off,boundary=3'")
+    p.add_argument("--workers", type=int, default=0,
+                   help="processes for strips and image batches (0: one per core, at most 4); any number "
+                        "gives the same files")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
 
 def main(args) -> int:
     noise = parse_noise(args.noise)
+    if args.workers < 0:
+        raise InputError("--workers", f"{args.workers} is negative", "use 0 (automatic) or a positive number")
+    workers = args.workers or min(4, os.cpu_count() or 1)
     cfg = get_preset(args.preset, args.campaigns, noise)
     t0 = time.perf_counter()
-    summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite)
+    summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite, workers=workers)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -79,10 +79,16 @@ class Render:
     rgb: np.ndarray        # (h, w, 3) uint8
 
 
+def world_dirs(pixel_rays: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Camera-frame rays -> street-frame directions, elementwise (the same bits for any subset of
+    pixels, so a single pixel's ray re-cast later is exactly the rendered one)."""
+    return pixel_rays[..., 0:1] * R[:, 0] + pixel_rays[..., 1:2] * R[:, 1] + pixel_rays[..., 2:3] * R[:, 2]
+
+
 def render(world: World, pose_street: Pose, pixel_rays: np.ndarray, time: float, seed_seq) -> Render:
-    """Ray-cast one image: camera pose in the street frame, pixel rays in the camera frame."""
+    """Ray-cast one image at ``time``: camera pose in the street frame, pixel rays in the camera frame."""
     h, w, _ = pixel_rays.shape
-    d = pixel_rays.reshape(-1, 3) @ pose_street.R.T
+    d = world_dirs(pixel_rays, pose_street.R).reshape(-1, 3)
     o = np.broadcast_to(pose_street.t, d.shape)
     hits = world.cast(o, d, np.full(len(d), time))
     rgb = shade(hits, o, d, np.random.default_rng(seed_seq))
@@ -105,38 +111,41 @@ def shade(hits: Hits, origins: np.ndarray, dirs: np.ndarray, rng: np.random.Gene
     """(n, 3) uint8 RGB for the rays: albedo x sun light x texture, haze, sky gradient, sensor noise."""
     n = len(dirs)
     hit = hits.hit
-    p = origins + dirs * np.where(hit, hits.t, 0.0)[:, None]
-    col = hits.albedo.astype(np.float64)
     lab = hits.label
-    tex = np.ones(n)
-    fr = lambda v, s: np.mod(v / s, 1.0)
+    col = hits.albedo.astype(np.float32)
+    tex = np.ones(n, dtype=np.float32)
+    t_hit = np.where(hit, hits.t, 0.0)
+
+    def at(mask):
+        i = np.flatnonzero(mask)
+        return i, origins[i] + dirs[i] * t_hit[i, None]
+
+    def fr(v, s):
+        return np.mod(v / s, 1.0)
+
     # Facade windows (faces looking across the street).
-    facade = hit & (lab == S.BUILDING) & (np.abs(hits.normal[:, 1]) > 0.7)
-    win = facade & (fr(p[:, 0], 3.0) > 0.3) & (fr(p[:, 0], 3.0) < 0.7) & (fr(p[:, 2], 3.2) > 0.35) \
-        & (fr(p[:, 2], 3.2) < 0.8) & (p[:, 2] > 1.0)
-    col[win] = (55, 66, 84)
-    # Lane markings: dashed centre line, solid lines at the parking strips.
-    road = hit & (lab == S.ROAD)
-    mark = road & (((np.abs(p[:, 1]) < 0.07) & (fr(p[:, 0], 6.0) < 0.5)) | (np.abs(np.abs(p[:, 1]) - 3.5) < 0.06))
-    col[mark] = (225, 225, 220)
+    i, p = at(hit & (lab == S.BUILDING) & (np.abs(hits.normal[:, 1]) > 0.7))
+    fx, fz = fr(p[:, 0], 3.0), fr(p[:, 2], 3.2)
+    col[i[(fx > 0.3) & (fx < 0.7) & (fz > 0.35) & (fz < 0.8) & (p[:, 2] > 1.0)]] = (55, 66, 84)
+    # Lane markings: dashed centre line, solid lines along the parking strips.
+    i, p = at(hit & (lab == S.ROAD))
+    ay = np.abs(p[:, 1])
+    col[i[((ay < 0.07) & (fr(p[:, 0], 6.0) < 0.5)) | (np.abs(ay - 3.5) < 0.06)]] = (225, 225, 220)
     # Paving joints on sidewalks.
-    side = hit & (lab == S.SIDEWALK)
-    joint = side & ((fr(p[:, 0], 0.6) < 0.06) | (fr(p[:, 1], 0.6) < 0.06))
-    tex[joint] *= 0.75
-    # Foliage and grass: blotchy value noise.
+    i, p = at(hit & (lab == S.SIDEWALK))
+    tex[i[(fr(p[:, 0], 0.6) < 0.06) | (fr(p[:, 1], 0.6) < 0.06)]] *= 0.75
+    # Foliage and grass: blotchy value noise; everything else a fine grain.
     green = hit & ((lab == S.VEGETATION) | (lab == S.TERRAIN))
-    if green.any():
-        cells = np.floor(p[green] * 5.0)
-        tex[green] *= 0.7 + 0.6 * _hash01(cells)
-    rough = hit & ~green
-    if rough.any():
-        tex[rough] *= 0.92 + 0.16 * _hash01(np.floor(p[rough] * 12.0))
-    light = 0.45 + 0.55 * np.clip(hits.normal.astype(np.float64) @ _SUN, 0.0, 1.0)
-    col = col * (light * tex)[:, None]
-    # Sky: brighter near the horizon.
-    elev = np.clip(dirs[:, 2], -1.0, 1.0)
-    sky = np.array([140.0, 185.0, 235.0])[None, :] * (1 - elev[:, None]) + np.array([60.0, 110.0, 200.0]) * elev[:, None]
-    haze = np.where(hit, 1.0 - np.exp(-np.where(hit, hits.t, 0.0) / 350.0), 1.0)[:, None]
+    i, p = at(green)
+    tex[i] *= 0.7 + 0.6 * _hash01(np.floor(p * 5.0)).astype(np.float32)
+    i, p = at(hit & ~green)
+    tex[i] *= 0.92 + 0.16 * _hash01(np.floor(p * 12.0)).astype(np.float32)
+    light = 0.45 + 0.55 * np.clip(hits.normal @ _SUN.astype(np.float32), 0.0, 1.0)
+    col *= (light * tex)[:, None]
+    # Sky: brighter near the horizon; haze with distance.
+    elev = np.clip(dirs[:, 2], -1.0, 1.0).astype(np.float32)[:, None]
+    sky = np.array([140.0, 185.0, 235.0], np.float32) * (1 - elev) + np.array([60.0, 110.0, 200.0], np.float32) * elev
+    haze = np.where(hit, 1.0 - np.exp(-t_hit / 350.0), 1.0).astype(np.float32)[:, None]
     col = col * (1 - haze) + sky * haze
-    col += rng.normal(0.0, 2.5, col.shape)
+    col += rng.standard_normal(col.shape, dtype=np.float32) * 1.5
     return np.clip(np.rint(col), 0, 255).astype(np.uint8)

@@ -41,7 +41,7 @@ from ..labels import CITYSCAPES
 from ..progress import log, progress
 from ..records import PointCloud
 from . import scene as S
-from .cameras import boresight_error, render, rig
+from .cameras import boresight_error, render, rig, world_dirs
 from .lidar import Scanner, scan
 from .motion import Drive, georef_error, sampled_trajectory, trajectory_noise
 from .noise import segmenter
@@ -88,13 +88,22 @@ class CampaignSetup:
     drive: Drive
     t_start: float           # GPS time of campaign time 0
     G: np.ndarray            # 4x4: maps this campaign's coordinates to the true frame
-    world: World
+    static: S.Mesh
     objects: S.CampaignObjects
     trajectory_clean: Trajectory   # body -> campaign frame, no trajectory noise
     trajectory_written: Trajectory
     cameras: dict
     exposures: list
     scanners: tuple
+
+    _world: World | None = None
+
+    @property
+    def world(self) -> World:
+        """The ray-casting world (built on first use, so a parent process never touches Open3D)."""
+        if self._world is None:
+            self._world = World(S.Mesh.concatenate([self.static, self.objects.parked]), self.objects.moving)
+        return self._world
 
     @property
     def duration(self) -> float:
@@ -112,13 +121,18 @@ class CampaignSetup:
 
     def to_campaign_frame(self, street_xyz: np.ndarray) -> np.ndarray:
         """Street frame -> this campaign's (slightly wrong) world frame: inv(G) (frame(p))."""
-        world = self.cfg.frame.to_world(street_xyz)
-        Gi = np.linalg.inv(self.G)
-        return world @ Gi[:3, :3].T + Gi[:3, 3]
+        M = np.linalg.inv(self.G) @ self.cfg.frame.pose.matrix()
+        return affine(street_xyz, M)
 
     def to_street(self, campaign_xyz: np.ndarray) -> np.ndarray:
-        world = campaign_xyz @ self.G[:3, :3].T + self.G[:3, 3]
-        return self.cfg.frame.to_street(world)
+        M = self.cfg.frame.pose.inverse().matrix() @ self.G
+        return affine(campaign_xyz, M)
+
+
+def affine(p: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(n, 3) points through a 4x4 transform, elementwise (no BLAS threads; float64 exact enough)."""
+    p = np.asarray(p, dtype=np.float64)
+    return (M[:3, 3] + p[:, 0:1] * M[:3, 0] + p[:, 1:2] * M[:3, 1] + p[:, 2:3] * M[:3, 2])
 
 
 @lru_cache(maxsize=4)
@@ -156,7 +170,6 @@ def setup_campaign(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
     G = georef_error(rng, cfg.noise.georef, centre)
     objects = S.campaign_objects(cfg.layout, cfg.traffic, seed, k, drive.time_at, cfg.noise.capture_time)
     static = _static_scene(cfg.layout, seed)
-    world = World(S.Mesh.concatenate([static, objects.parked]), objects.moving)
     true_traj = sampled_trajectory(drive, cfg.frame, t_start, cfg.trajectory_rate)
     Gi = Pose.from_matrix(np.linalg.inv(G))
     clean_R = Gi.R @ true_traj.rotations.as_matrix()
@@ -182,16 +195,11 @@ def setup_campaign(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
             exposures.append(Exposure(i, name, f"{name}_{i // len(cams):05d}", float(t_e), listed,
                                       street_from_campaign @ pose_c))
             i += 1
-    return CampaignSetup(cfg, seed, k, campaign_name(k), drive, t_start, G, world, objects, clean, written,
+    return CampaignSetup(cfg, seed, k, campaign_name(k), drive, t_start, G, static, objects, clean, written,
                          cams, exposures, scanners(cfg))
 
 
 # -- images -------------------------------------------------------------------------------------
-
-def _world_dirs(pixel_rays: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Camera-frame rays -> street-frame directions, elementwise (identical for any subset of pixels)."""
-    return (pixel_rays[..., 0:1] * R[:, 0] + pixel_rays[..., 1:2] * R[:, 1] + pixel_rays[..., 2:3] * R[:, 2])
-
 
 _RAYS: dict = {}
 
@@ -212,20 +220,15 @@ def simulate_images(setup: CampaignSetup, out_dir: Path, indices=None, truth_lab
     rows = []
     cdir = Path(out_dir) / setup.name
     exps = setup.exposures if indices is None else [setup.exposures[i] for i in indices]
-    for ex in progress(exps, desc=f"{setup.name} images", unit="img"):
+    for ex in exps:
         cam = setup.cameras[ex.camera].true
-        rays = _pixel_rays(cam)
-        d = _world_dirs(rays, ex.pose_street.R).reshape(-1, 3)
-        h, w = cam.height, cam.width
-        o = np.broadcast_to(ex.pose_street.t, d.shape)
-        hits = setup.world.cast(o, d, np.full(len(d), ex.time))
-        from .cameras import shade
-        rgb = shade(hits, o, d, np.random.default_rng(_seq(setup.seed, 0x1A, setup.index, ex.index))).reshape(h, w, 3)
-        truth = hits.label.reshape(h, w)
-        inst = hits.instance.reshape(h, w)
+        img = render(setup.world, ex.pose_street, _pixel_rays(cam), ex.time,
+                     _seq(setup.seed, 0x1A, setup.index, ex.index))
+        rgb, truth = img.rgb, img.label
         noisy = truth
         if cfg.noise.segmenter_on:
-            noisy = segmenter(truth, inst, cfg.noise, np.random.default_rng(_seq(setup.seed, 0x5E, setup.index, ex.index)))
+            noisy = segmenter(truth, img.instance, cfg.noise,
+                              np.random.default_rng(_seq(setup.seed, 0x5E, setup.index, ex.index)))
         write_rgb(cdir / "images" / f"{ex.stem}.png", rgb)
         write_label_image(cdir / "labels" / f"{ex.stem}.png", noisy)
         if truth_labels:
@@ -252,8 +255,6 @@ def occlusion_affected(setup: CampaignSetup, xyz_campaign: np.ndarray, times: np
     label policy, calibration, segmenter).
     """
     affected = np.zeros(len(xyz_campaign), dtype=bool)
-    street_xyz = setup.to_street(xyz_campaign)
-    del street_xyz
     for ex in setup.exposures:
         cam = setup.cameras[ex.camera].true
         pose = cam.pose_at(setup.trajectory_clean, ex.listed_gps)
@@ -261,9 +262,10 @@ def occlusion_affected(setup: CampaignSetup, xyz_campaign: np.ndarray, times: np
         idx = np.flatnonzero(proj.valid & ~affected)
         if not len(idx):
             continue
-        r, c = proj.pixel_indices()
+        with np.errstate(invalid="ignore"):          # NaN pixels of points behind the camera
+            r, c = proj.pixel_indices()
         rays = _pixel_rays(cam)[r[idx], c[idx]]
-        d = _world_dirs(rays, ex.pose_street.R)
+        d = world_dirs(rays, ex.pose_street.R)
         o = np.broadcast_to(ex.pose_street.t, d.shape)
         hits = setup.world.cast(o, d, times[idx], crown_transparent=passed_crown[idx])
         affected[idx[hits.label != labels[idx]]] = True
@@ -330,20 +332,61 @@ def _matrix(M: np.ndarray) -> list:
     return [[float(v) for v in row] for row in np.asarray(M)]
 
 
-def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False) -> dict:
-    """Simulate ``cfg.campaigns`` campaigns and write the dataset; returns a summary dict."""
+@lru_cache(maxsize=2)
+def _cached_setup(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
+    return setup_campaign(cfg, seed, k)
+
+
+def run_unit(cfg: SimConfig, seed: int, k: int, kind: str, arg, out_dir: str):
+    """One unit of work (a strip, or a batch of exposures) of campaign k; pure in its arguments."""
+    setup = _cached_setup(cfg, seed, k)
+    if kind == "strip":
+        return simulate_strip(setup, arg, Path(out_dir))
+    return simulate_images(setup, Path(out_dir), indices=arg, truth_labels=cfg.truth_labels)
+
+
+def _map_units(units, workers: int):
+    """Run (fn args) units, in worker processes when workers > 1; results in submission order."""
+    if workers <= 1 or len(units) <= 1:
+        return [run_unit(*u) for u in progress(units, desc="simulating", unit="unit")]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method)) as pool:
+        futures = [pool.submit(run_unit, *u) for u in units]
+        for f in progress(futures, desc="simulating", unit="unit"):
+            f.result()
+        return [f.result() for f in futures]
+
+
+def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False, workers: int = 1) -> dict:
+    """Simulate ``cfg.campaigns`` campaigns and write the dataset; returns a summary dict.
+
+    ``workers`` > 1 runs strips and image batches in that many processes (same files as 1).
+    """
     out = Path(out_dir)
     _clear(out, overwrite)
     manifest_campaigns, truth_campaigns, summary = [], [], []
     instances = {str(i): v for i, v in S.static_instance_table(_static_scene(cfg.layout, seed)).items()}
-    cams = None
-    for k in progress(range(cfg.campaigns), desc="campaigns", unit="campaign"):
-        setup = setup_campaign(cfg, seed, k)
-        cams = setup.cameras
+    setups = [setup_campaign(cfg, seed, k) for k in range(cfg.campaigns)]
+    units, owners = [], []
+    batch = 8
+    for setup in setups:
+        for s in setup.strip_spans():
+            units.append((cfg, seed, setup.index, "strip", s[0], str(out)))
+            owners.append((setup.index, "strip"))
+        n = len(setup.exposures)
+        for a in range(0, n, batch):
+            units.append((cfg, seed, setup.index, "images", tuple(range(a, min(a + batch, n))), str(out)))
+            owners.append((setup.index, "images"))
+    results = _map_units(units, workers)
+    cams = setups[0].cameras
+    for setup in setups:
+        k = setup.index
+        strips = [r for r, (o, kind) in zip(results, owners) if o == k and kind == "strip"]
+        rows = [row for r, (o, kind) in zip(results, owners) if o == k and kind == "images" for row in r]
         cdir = out / setup.name
-        strips = [simulate_strip(setup, s[0], out) for s in
-                  progress(setup.strip_spans(), desc=f"{setup.name} strips", unit="strip")]
-        rows = simulate_images(setup, out, truth_labels=cfg.truth_labels)
         setup.trajectory_written.write_csv(cdir / "trajectory.csv")
         setup.trajectory_clean.write_csv(cdir / "truth_trajectory.csv")
         write_image_list(cdir / "images.csv", rows)

@@ -58,8 +58,11 @@ def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: fl
         dt = i / scanner.pulse_rate
         t = t_begin + dt
         body = drive.body_pose(t)
-        origin = body.apply(np.broadcast_to(lever, (len(t), 3)))
-        dirs = np.einsum("nij,nj->ni", body.R, scanner.directions_body(t))
+        R = body.R
+        # Per-pulse rotations applied elementwise (faster than a batched einsum).
+        origin = body.t + R[:, :, 0] * lever[0] + R[:, :, 1] * lever[1] + R[:, :, 2] * lever[2]
+        db = scanner.directions_body(t)
+        dirs = R[:, :, 0] * db[:, 0:1] + R[:, :, 1] * db[:, 1:2] + R[:, :, 2] * db[:, 2:3]
         hits = world.cast(origin, dirs, t, porosity=porosity, rng=rng, max_range=scanner.max_range)
         ok = hits.hit & (hits.t >= scanner.min_range)
         rng_t = hits.t[ok]

@@ -66,6 +66,25 @@ class Hits:
         return np.isfinite(self.t)
 
 
+def _dot(v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return v[:, 0] * u[0] + v[:, 1] * u[1] + v[:, 2] * u[2]
+
+
+def _times_matrix(v: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Row vectors times M (v @ M), elementwise: the same bits for a ray whatever batch it is in
+    (a BLAS product may round differently for different batch sizes)."""
+    return v[:, 0:1] * M[0] + v[:, 1:2] * M[1] + v[:, 2:3] * M[2]
+
+
+def _sphere_candidates(oc: np.ndarray, d: np.ndarray, radius: float, t: np.ndarray) -> np.ndarray:
+    """Indices of unit rays (origin - centre = oc) that meet the sphere before their current hit t."""
+    b = np.einsum("ij,ij->i", oc, d)
+    c = np.einsum("ij,ij->i", oc, oc) - radius * radius
+    disc = b * b - c
+    root = np.sqrt(np.maximum(disc, 0.0))
+    return np.flatnonzero((disc > 0) & (root - b > 0) & (-b - root < t))
+
+
 def _cast(scene, o: np.ndarray, d: np.ndarray):
     o3d = _o3d()
     rays = np.empty((len(o), 6), dtype=np.float32)
@@ -114,6 +133,7 @@ class World:
         passed = np.zeros(n, dtype=bool)
         if n == 0:
             return self._hits(t, prim, nrm, passed, np.full(0, -1, np.int32), np.zeros(0, np.int64), d)
+        times = np.broadcast_to(np.asarray(times, dtype=np.float64), (n,))
         transparent = (np.zeros(n, bool) if crown_transparent is None or not self._has_crowns
                        else np.asarray(crown_transparent, bool))
         # Rays for which crowns do not exist: the solid-only scene.
@@ -129,14 +149,36 @@ class World:
             self._cast_porous(o, d, idx, porosity, rng, t, prim, nrm, passed)
         mover = np.full(n, -1, dtype=np.int32)
         mprim = np.zeros(n, dtype=np.int64)
-        times = np.broadcast_to(np.asarray(times, dtype=np.float64), (n,))
-        reach = max_range if np.isfinite(max_range) else 1e4
+        # Per block of rays, the box they stay in (origins +- their reach) and their time span,
+        # to skip objects far from a block's rays.
+        box = None
+        if self.movers and not (times[0] == times[-1] and (times == times[0]).all()):
+            reach = np.where(np.isfinite(t), t, max_range if np.isfinite(max_range) else 1e4)[:, None]
+            starts = np.arange(0, n, 4096)
+            box = (starts, np.minimum.reduceat(o - reach, starts), np.maximum.reduceat(o + reach, starts),
+                   np.minimum.reduceat(times, starts), np.maximum.reduceat(times, starts))
+        cone = None
+        one_origin = o.strides[0] == 0 or ((o[0] == o[-1]).all() and (o == o[0]).all())
+        if self.movers and one_origin:
+            # All rays from one point (a camera): the cone that holds their directions.
+            axis = d.mean(axis=0)
+            axis /= np.linalg.norm(axis)
+            cone = (axis, float((d @ axis).min()))
         for k, m in enumerate(self.movers):
-            self._cast_mover(k, m, o, d, times, t, nrm, mover, mprim, reach)
+            self._cast_mover(k, m, o, d, times, t, nrm, mover, mprim, box, cone)
         t[t > max_range] = np.inf
         return self._hits(t, prim, nrm, passed, mover, mprim, d)
 
     def _cast_porous(self, o, d, idx, porosity, rng, t, prim, nrm, passed):
+        if porosity <= 0:
+            # Solid crowns: one cast.
+            th, pid, pn = _cast(self._full, o[idx], d[idx])
+            ok = pid != INVALID
+            t[idx] = np.where(ok, th, np.inf)
+            prim[idx] = np.where(ok, pid, 0).astype(np.int64)
+            prim[idx[~ok]] = -1
+            nrm[idx] = pn
+            return
         travelled = np.zeros(len(idx))
         cur_o = o[idx].copy()
         cur_d = d[idx]
@@ -177,48 +219,56 @@ class World:
             g = idx[active]
             t[g] = travelled[active]
 
-    def _cast_mover(self, k, m: MovingObject, o, d, times, t, nrm, mover, mprim, reach_limit):
+    def _cast_mover(self, k, m: MovingObject, o, d, times, t, nrm, mover, mprim, box, cone=None):
+        """Nearest hits of the rays with moving object k (updates t, nrm, mover, mprim in place)."""
         centre_local, radius = self._spheres[k]
         R = m.rotation
-        if times[0] == times[-1] and (times == times[0]).all():
-            # One time for every ray (a camera exposure): one object pose, a cheap sphere test.
-            pos1 = m.positions(times[:1])[0]
-            centre = pos1 + R @ centre_local
-            if (o == o[0]).all():
-                oc0 = o[0] - centre
-                b = d @ oc0
-                c = float(oc0 @ oc0) - radius * radius
+        c_off = R @ centre_local
+        if box is None:
+            # One time for every ray (a camera exposure): one object pose.
+            pos = m.positions(times[:1])[0]
+            if cone is not None:
+                # One origin too: skip objects outside the rays' cone, keep rays in the sphere's cone.
+                u = pos + c_off - o[0]
+                dist = float(np.linalg.norm(u))
+                if dist > radius:
+                    ang_sphere = np.arcsin(radius / dist)
+                    axis, cos_half = cone
+                    if np.arccos(np.clip(float(u @ axis) / dist, -1.0, 1.0)) - ang_sphere > np.arccos(cos_half):
+                        return
+                    cand = np.flatnonzero((_dot(d, u / dist) > np.cos(ang_sphere)) & (t > dist - radius))
+                else:
+                    cand = np.flatnonzero(t > 0)
             else:
-                oc = o - centre
-                b = np.einsum("ij,ij->i", oc, d)
-                c = np.einsum("ij,ij->i", oc, oc) - radius * radius
-            pos = None
-        else:
-            # Pre-cull: the object's path over these times against the rays' origins and reach.
-            p_a, p_b = m.positions(np.array([times.min(), times.max()]))
-            lo = np.minimum(p_a, p_b) + R @ centre_local - radius
-            hi = np.maximum(p_a, p_b) + R @ centre_local + radius
-            reach = np.where(np.isfinite(t), t, reach_limit)
-            o_lo, o_hi = (o - reach[:, None]).min(axis=0), (o + reach[:, None]).max(axis=0)
-            if (lo > o_hi).any() or (hi < o_lo).any():
+                cand = _sphere_candidates(o - (pos + c_off), d, radius, t)
+            if not len(cand):
                 return
-            pos = m.positions(times)
-            oc = o - (pos + R @ centre_local)
-            b = np.einsum("ij,ij->i", oc, d)
-            c = np.einsum("ij,ij->i", oc, oc) - radius * radius
-        disc = b * b - c
-        root = np.sqrt(np.maximum(disc, 0.0))
-        cand = np.flatnonzero((disc > 0) & (root - b > 0) & (-b - root < t))
-        if not len(cand):
-            return
-        p_c = pos1[None, :] if pos is None else pos[cand]
-        o_obj = (o[cand] - p_c) @ R          # R^T (o - p) for row vectors
-        d_obj = d[cand] @ R
+            o_obj = _times_matrix(o[cand] - pos, R)
+        else:
+            # Rays at their own times: per block of rays, the object's path over the block's time
+            # span against the box the block's rays can reach; only rays of overlapping blocks
+            # get the exact sphere test at their own time.
+            starts, o_lo, o_hi, t_lo, t_hi = box
+            p_a, p_b = m.positions(t_lo), m.positions(t_hi)
+            lo = np.minimum(p_a, p_b) + c_off - radius
+            hi = np.maximum(p_a, p_b) + c_off + radius
+            near_blocks = np.flatnonzero(~((lo > o_hi) | (hi < o_lo)).any(axis=1))
+            if not len(near_blocks):
+                return
+            ends = np.append(starts[1:], len(o))
+            rays = np.concatenate([np.arange(starts[j], ends[j]) for j in near_blocks])
+            pos_r = m.positions(times[rays])
+            sub = _sphere_candidates(o[rays] - (pos_r + c_off), d[rays], radius, t[rays])
+            if not len(sub):
+                return
+            cand = rays[sub]
+            o_obj = _times_matrix(o[cand] - pos_r[sub], R)
+        d_obj = _times_matrix(d[cand], R)
         th, pid, pn = _cast(self._mover_scenes[k], o_obj, d_obj)
         better = (pid != INVALID) & (th < t[cand])
         sel = cand[better]
         t[sel] = th[better]
-        nrm[sel] = (pn[better].astype(np.float64) @ R.T).astype(np.float32)
+        nrm[sel] = _times_matrix(pn[better].astype(np.float64), R.T).astype(np.float32)
         mover[sel] = k
         mprim[sel] = pid[better].astype(np.int64)
 
