@@ -188,6 +188,15 @@ def test_laz_header_counts_that_disagree(tmp_path, laz_autzen):
         assert str(count) in line or count == 110_100
 
 
+def test_laz_14_count_off_by_one_is_refused(tmp_path):
+    # Point formats 6-10 store each chunk's count: even one point too many or too few is seen.
+    data = shared_path("las_samples", "laspy", "1_4_w_evlr.laz").read_bytes()   # 1000 points, format 6
+    for count in (999, 1001):
+        path = tmp_path / f"c{count}.laz"
+        path.write_bytes(_set_count(data, count, version_14=True))
+        assert "chunks hold 1000" in _refused(path)
+
+
 def test_laz_14_header_claiming_1e11_points(tmp_path):
     data = shared_path("las_samples", "laspy", "1_4_w_evlr.laz").read_bytes()
     path = tmp_path / "huge.laz"

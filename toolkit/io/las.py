@@ -26,6 +26,7 @@ from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud
 from .atomic import atomic_path
 
 DEFAULT_CHUNK = 1_000_000
+_LAZ_LAYERED = 3   # LASzip compressor id of layered chunked compression (point formats 6-10)
 _EXTRA_TYPES = {"u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"}
 
 
@@ -131,8 +132,11 @@ class LasSource:
         A LAZ point block starts with the byte offset of its chunk table; the table lists each
         chunk's compressed size (and, for variable-size chunks, its point count). A truncated
         file loses the table, a corrupt one has sizes that do not add up, and a header count
-        that disagrees with the data needs a different number of chunks. A count that differs
-        by less than one chunk (fixed-size chunks) is caught when decoding (see :meth:`chunks`).
+        that disagrees with the data needs a different number of chunks. Within the last chunk,
+        point formats 6-10 (layered compression) store the chunk's count, so the total is exact;
+        for formats 0-5 a count larger than the data fails while decoding (see :meth:`chunks`)
+        and a count smaller by less than one chunk (50 000 points) cannot be seen without
+        decoding past it, so those files read as many points as the header says.
         """
         where = str(self.path)
         vlr_data = next((v.record_data for v in self.header.vlrs
@@ -196,6 +200,19 @@ class LasSource:
                 raise PointFileError(where, f"header says {self.point_count} points but the LAZ data has "
                                      f"{len(table)} chunk(s) of {per} ({lo}..{hi} points): the header's point count "
                                      "disagrees with the data", "repair the header (e.g. pdal translate)")
+            compressor = int.from_bytes(bytes(vlr_data)[:2], "little")
+            if compressor == _LAZ_LAYERED and len(table):
+                # Layered chunks (point formats 6-10) store their point count right after the
+                # chunk's first, raw record: the last chunk tells the exact total.
+                with open(self.path, "rb") as fh:
+                    fh.seek(data_start + 8 + int(sizes[:-1].sum()) + self.record_size)
+                    raw = fh.read(4)
+                in_last = int.from_bytes(raw, "little") if len(raw) == 4 else -1
+                total = (len(table) - 1) * per + in_last
+                if in_last != self.point_count - (len(table) - 1) * per:
+                    raise PointFileError(where, f"header says {self.point_count} points but the LAZ chunks hold "
+                                         f"{total}: the header's point count disagrees with the data",
+                                         "repair the header (e.g. pdal translate)")
 
     def _check_extra_dims(self) -> None:
         """Map each extra-byte dimension to record field names, unique and valid identifiers.
