@@ -42,9 +42,9 @@ def build_parser():
                    "(default: 2 voxels)")
     p.add_argument("--margin-rel", type=float, default=0.03, help="plus this fraction of the point's range "
                    "(grazing views)")
-    p.add_argument("--far-level", type=int, default=1, help="beyond --near, an occupied cell of this pyramid "
+    p.add_argument("--far-level", type=int, default=2, help="beyond --near, an occupied cell of this pyramid "
                    "level blocks (closes gaps between scan lines; 0: voxels only)")
-    p.add_argument("--near", type=float, default=1.0, help="[m] see --far-level")
+    p.add_argument("--near", type=float, default=2.0, help="[m] see --far-level")
     p.add_argument("--min-depth", type=float, default=0.5, help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=10.0,

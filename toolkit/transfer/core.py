@@ -39,7 +39,7 @@ from ..labels import CITYSCAPES, NUM_BINS
 from ..records import PointCloud
 from ._kernels import _vote
 from .occlusion import TRACERS, occluded, zbuffer_visible
-from .views import frustum_bounds, frustum_mask, time_slice
+from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask, time_slice
 from .voxels import VoxelGrid
 
 OCCLUSION_MODES = ("raytrace", "zbuffer", "none")
@@ -57,7 +57,7 @@ class TransferOptions:
         metres away from the point (its own voxel and grazing neighbours excluded); ``margin``
         None means two voxels.
     far_level, near : beyond ``near`` metres from that start, an occupied cell of pyramid level
-        ``far_level`` (20 cm for level 1) already blocks: it closes the gaps between sparse scan
+        ``far_level`` (40 cm for level 2) already blocks: it closes the gaps between sparse scan
         lines through which rays would slip into hollow objects; 0 traces level 0 all the way.
     min_depth, max_range : depth limits [m] of a vote (max_range also bounds each view's grid).
     time_window : half-width [s] of the time window around an exposure from which candidate
@@ -76,8 +76,8 @@ class TransferOptions:
     margin_rel: float = 0.03
     min_depth: float = 0.5
     max_range: float = 80.0
-    far_level: int = 1
-    near: float = 1.0
+    far_level: int = 2
+    near: float = 2.0
     time_window: float | None = 10.0
     zbuffer_footprint: float | None = None
     zbuffer_radius: int = 4
@@ -172,7 +172,8 @@ def add_pixel_votes(hist: np.ndarray, idx: np.ndarray, u: np.ndarray, v: np.ndar
 
 @dataclass
 class ViewStats:
-    candidates: int = 0       # points offered to the view (its time window)
+    window: int = 0           # points in the view's time window
+    candidates: int = 0       # of those, in blocks whose boxes meet the frustum (projected)
     in_image: int = 0         # inside the image and the depth limits
     occluded: int = 0
     votes: int = 0
@@ -181,7 +182,7 @@ class ViewStats:
     seconds: dict = field(default_factory=lambda: {"project": 0.0, "occlusion": 0.0, "vote": 0.0})
 
     def add(self, other: "ViewStats") -> None:
-        for k in ("candidates", "in_image", "occluded", "votes", "occluders"):
+        for k in ("window", "candidates", "in_image", "occluded", "votes", "occluders"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.grid_bytes = max(self.grid_bytes, other.grid_bytes)
         for k, v in other.seconds.items():
@@ -202,7 +203,7 @@ def _bounds(camera: Camera) -> np.ndarray:
 def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np.ndarray,
                     phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None) -> ViewStats:
     """Add one view's votes to ``hist`` (and probabilities to ``phist``) for the points ``xyz``."""
-    st = ViewStats(candidates=len(xyz))
+    st = ViewStats(window=len(xyz), candidates=len(xyz))
     if not len(xyz):
         return st
     cam, pose = view.camera, view.pose
@@ -241,6 +242,48 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
         phist[qidx] += np.asarray(view.probs[rows, cols], dtype=np.float32)   # indices are unique per view
     st.votes = len(qidx)
     st.seconds["vote"] += time.perf_counter() - t2
+    return st
+
+
+class Blocks:
+    """Bounding boxes of consecutive blocks of points (time order makes them small), for culling."""
+
+    def __init__(self, xyz: np.ndarray | None = None, block: int = BLOCK):
+        self.block = block
+        self.lo = np.zeros((0, 3))
+        self.hi = np.zeros((0, 3))
+        self.start = np.zeros(0, dtype=np.int64)
+        if xyz is not None:
+            self.extend(xyz, 0)
+
+    def extend(self, xyz: np.ndarray, offset: int) -> None:
+        lo, hi = block_bounds(xyz, self.block)
+        self.lo = np.concatenate([self.lo, lo])
+        self.hi = np.concatenate([self.hi, hi])
+        self.start = np.concatenate([self.start, offset + self.block * np.arange(len(lo), dtype=np.int64)])
+
+    def drop_before(self, n: int) -> None:
+        """Forget the points before index n (a whole number of leading blocks) and renumber."""
+        keep = self.start >= n
+        self.lo, self.hi, self.start = self.lo[keep], self.hi[keep], self.start[keep] - n
+
+
+def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, view: View, opts: TransferOptions,
+                     hist: np.ndarray, phist: np.ndarray | None = None,
+                     grid_origin: np.ndarray | None = None) -> ViewStats:
+    """:func:`accumulate_view` for the points [lo, hi) of time-sorted arrays, after block culling."""
+    if blocks is None:
+        return accumulate_view(xyz[lo:hi], view, opts, hist[lo:hi], None if phist is None else phist[lo:hi], grid_origin)
+    bounds = _bounds(view.camera)
+    widen = np.sqrt(3.0) * opts.voxel_size * float(np.sqrt(1.0 + np.max(np.abs(bounds)) ** 2)) + 1e-6
+    idx = candidates(blocks.lo, blocks.hi, blocks.start, lo, hi, view.camera, view.pose, opts.max_range, widen, bounds)
+    sub_h = hist[idx]
+    sub_p = None if phist is None else phist[idx]
+    st = accumulate_view(xyz[idx], view, opts, sub_h, sub_p, grid_origin)
+    st.window = hi - lo
+    hist[idx] = sub_h
+    if phist is not None:
+        phist[idx] = sub_p
     return st
 
 
@@ -286,16 +329,14 @@ def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_
         phist_s = np.zeros_like(phist) if soft else None
     top = options.voxel_size * (1 << options.levels)
     origin = np.floor(xyz.min(axis=0) / top) * top if n else np.zeros(3)
+    blocks = Blocks(xyz_sorted if order is not None else xyz)
     for item in views:
         view = as_view(item)
-        if order is not None and view.time is not None:
-            lo, hi = time_slice(times_sorted, view.time, options.time_window)
-            st = accumulate_view(xyz_sorted[lo:hi], view, options, hist_s[lo:hi],
-                                 None if phist_s is None else phist_s[lo:hi], origin)
-        elif order is not None:
-            st = accumulate_view(xyz_sorted, view, options, hist_s, phist_s, origin)
+        if order is not None:
+            lo, hi = time_slice(times_sorted, view.time, options.time_window) if view.time is not None else (0, n)
+            st = accumulate_range(xyz_sorted, lo, hi, blocks, view, options, hist_s, phist_s, origin)
         else:
-            st = accumulate_view(xyz, view, options, hist, phist, origin)
+            st = accumulate_range(xyz, 0, n, blocks, view, options, hist, phist, origin)
         total.add(st)
     if order is not None:
         _add_saturating(hist, order, hist_s)

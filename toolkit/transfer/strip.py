@@ -33,7 +33,7 @@ from ..io.images import read_label_image
 from ..io.las import LasSource, LasWriter
 from ..labels import NUM_BINS, VOID_TRAIN_ID
 from ..records import PointCloud
-from .core import TransferOptions, View, ViewStats, accumulate_view, result_fields
+from .core import Blocks, TransferOptions, View, ViewStats, accumulate_range, result_fields
 from .views import time_slice
 
 
@@ -159,6 +159,7 @@ class _Window:
         self.t = np.zeros(0)
         self.hist = np.zeros((0, NUM_BINS), dtype=np.uint16)
         self.phist = np.zeros((0, NUM_BINS), dtype=np.float32) if soft else None
+        self.blocks = Blocks()
         self.peak_points = 0
 
     def __len__(self) -> int:
@@ -167,7 +168,9 @@ class _Window:
     def append(self, cloud: PointCloud) -> None:
         n = len(cloud)
         self.clouds.append(cloud)
-        self.xyz = np.concatenate([self.xyz, cloud.xyz])
+        xyz = cloud.xyz
+        self.blocks.extend(xyz, len(self.t))
+        self.xyz = np.concatenate([self.xyz, xyz])
         self.t = np.concatenate([self.t, cloud["gps_time"]])
         self.hist = np.concatenate([self.hist, np.zeros((n, NUM_BINS), dtype=np.uint16)])
         if self.soft:
@@ -181,6 +184,7 @@ class _Window:
             n = len(cloud)
             part = (cloud, self.hist[:n], None if self.phist is None else self.phist[:n])
             self.xyz, self.t, self.hist = self.xyz[n:], self.t[n:], self.hist[n:]
+            self.blocks.drop_before(n)
             if self.phist is not None:
                 self.phist = self.phist[n:]
             yield part
@@ -231,7 +235,7 @@ def transfer_strip(task: StripTask) -> dict:
     summary = {
         "campaign": campaign.name, "strip": strip.name, "output": str(out_path), "points": tally.points,
         "images_considered": stats["images_considered"], "images_used": stats["images_used"],
-        "candidates": stats["view"].candidates, "in_image": stats["view"].in_image,
+        "window": stats["view"].window, "candidates": stats["view"].candidates, "in_image": stats["view"].in_image,
         "occluded": stats["view"].occluded, "votes": stats["view"].votes,
         "seen": tally.seen, "seen_share": tally.seen / tally.points if tally.points else 0.0,
         "occlusion": opts.occlusion, "tracer": opts.tracer if opts.occlusion == "raytrace" else None,
@@ -260,8 +264,7 @@ def _run_image(ds, campaign, im, t, window: _Window, opts, origin, stats, lo_hi=
     t0 = time.perf_counter()
     view = _load_view(ds, campaign, im, opts.soft)
     stats["labels_io"] += time.perf_counter() - t0
-    st = accumulate_view(window.xyz[lo:hi], view, opts, window.hist[lo:hi],
-                         None if window.phist is None else window.phist[lo:hi], origin)
+    st = accumulate_range(window.xyz, lo, hi, window.blocks, view, opts, window.hist, window.phist, origin)
     stats["view"].add(st)
     stats["images_used"] += int(st.votes > 0)
 

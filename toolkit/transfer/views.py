@@ -87,3 +87,81 @@ def frustum_mask(points: np.ndarray, camera: Camera, pose: Pose, far: float, mar
                     float(b[0]), float(b[1]), float(b[2]), float(b[3]), float(near), float(far) + margin,
                     margin, out)
     return out
+
+
+# -- block culling: time-ordered points are spatially coherent, so blocks of consecutive points
+# have small bounding boxes; a view skips every block whose box misses its frustum. ------------
+BLOCK = 2048
+
+
+@numba.njit(cache=True)
+def _block_bounds_kernel(pts, block, lo, hi):
+    for b in range(lo.shape[0]):
+        s = b * block
+        e = min(s + block, pts.shape[0])
+        for a in range(3):
+            lo[b, a] = np.inf
+            hi[b, a] = -np.inf
+        for i in range(s, e):
+            for a in range(3):
+                v = pts[i, a]
+                if v < lo[b, a]:
+                    lo[b, a] = v
+                if v > hi[b, a]:
+                    hi[b, a] = v
+
+
+def block_bounds(points: np.ndarray, block: int = BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned boxes (lo, hi), each (B, 3), of consecutive blocks of ``block`` points."""
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    nb = (len(pts) + block - 1) // block
+    lo = np.empty((nb, 3))
+    hi = np.empty((nb, 3))
+    _block_bounds_kernel(pts, int(block), lo, hi)
+    return lo, hi
+
+
+def frustum_planes(camera: Camera, pose: Pose, far: float, margin: float = 0.0, near: float = 0.0,
+                   bounds: np.ndarray | None = None) -> np.ndarray:
+    """(6, 4) world planes (n, d), unit n, inside where n . x + d >= -margin: 4 sides, near, far."""
+    b = frustum_bounds(camera) if bounds is None else bounds
+    xmin, xmax, ymin, ymax = (float(v) for v in b)
+    normals = np.array([[1.0, 0.0, -xmin], [-1.0, 0.0, xmax], [0.0, 1.0, -ymin], [0.0, -1.0, ymax],
+                        [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    d = np.array([0.0, 0.0, 0.0, 0.0, -near, far]) + margin
+    n_world = normals @ np.asarray(pose.R).T
+    return np.column_stack([n_world, d - n_world @ np.asarray(pose.t)])
+
+
+def boxes_in_frustum(lo: np.ndarray, hi: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """(B,) bool: boxes that may intersect the frustum (conservative: never drops one that does)."""
+    n = planes[:, :3]
+    # For each plane, the box corner farthest along its normal.
+    far_corner = np.where(n[None, :, :] > 0, hi[:, None, :], lo[:, None, :])
+    return (np.einsum("bpk,pk->bp", far_corner, n) + planes[None, :, 3] >= 0).all(axis=1)
+
+
+def candidates(block_lo: np.ndarray, block_hi: np.ndarray, block_start: np.ndarray, lo: int, hi: int,
+               camera: Camera, pose: Pose, far: float, margin: float, bounds: np.ndarray | None = None) -> np.ndarray:
+    """Indices in [lo, hi) of the points in blocks whose boxes meet the view's frustum (up to ``far``)."""
+    if hi <= lo or not len(block_start):
+        return np.zeros(0, dtype=np.int64)
+    b0 = max(int(np.searchsorted(block_start, lo, side="right")) - 1, 0)
+    b1 = int(np.searchsorted(block_start, hi, side="left"))
+    sel = b0 + np.flatnonzero(boxes_in_frustum(block_lo[b0:b1], block_hi[b0:b1],
+                                               frustum_planes(camera, pose, far, margin, 0.0, bounds)))
+    if not len(sel):
+        return np.zeros(0, dtype=np.int64)
+    starts = np.maximum(block_start[sel], lo)
+    ends = np.minimum(np.append(block_start, np.iinfo(np.int64).max)[sel + 1], hi)
+    return _ranges(starts, ends)
+
+
+def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    lengths = np.maximum(ends - starts, 0)
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return np.arange(total, dtype=np.int64) + offsets
