@@ -260,3 +260,31 @@ def test_viz_docstring_examples(module):
 
     result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_palette_png_keeps_label_colours_exact(scene, tmp_path):
+    import cv2
+
+    from viz.render import save_png
+
+    view = street_view(200, 150)
+    rgb, legend = vc.colorize(scene, "label")
+    img = draw_legend(render_splat(scene.xyz, rgb, view).image, legend)
+    noise = np.random.default_rng(0).integers(0, 256, (150, 200, 3)).astype(np.uint8)
+    panel = side_by_side([img, noise])                  # many other colours compete for the palette
+    save_png(tmp_path / "p.png", panel, palette=True)
+    back = cv2.imread(str(tmp_path / "p.png"))[..., ::-1]
+    left = back[:, :200]
+    for b in (ROAD, BUILDING, CAR):
+        was = (img == color(b)).all(axis=2)
+        assert was.any() and (left[was] == color(b)).all()
+
+
+def test_cluster_legend_names_from_report(tmp_path):
+    report = {"clusters": [{"cluster": 3, "mixes": [["building", 0.58], ["vegetation", 0.41]]},
+                           {"cluster": 65535, "mixes": []}]}
+    (tmp_path / "clusters.json").write_text(json.dumps(report))
+    names = vc.cluster_names_from_report(tmp_path / "clusters.json")
+    assert names == {3: "building 58% + vegetation 41%"}
+    _, legend = vc.cluster_colors(np.array([3, 3, 1, 65535]), names=names)
+    assert legend.entries[0][0] == "3: building 58% + vegetation 41%" and legend.entries[-1][0] == "no votes"

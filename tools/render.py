@@ -68,6 +68,7 @@ def build_parser():
                    help="point size [m] instead: near points drawn bigger (splat backend)")
     d.add_argument("--background", default=None, help="r,g,b background (default suits the colour mode)")
     d.add_argument("--no-legend", action="store_true", help="leave the legend out")
+    d.add_argument("--palette", action="store_true", help="write an 8-bit palette PNG (several times smaller; for documents)")
     d.add_argument("--columns", type=int, default=None, help="panels per row")
     d.add_argument("--max-points", type=int, default=5_000_000,
                    help="render a uniform random subset of at most this many points")
@@ -228,7 +229,8 @@ def colors_for(mode: str, cloud, args, view=None):
     if mode == "occlusion":
         if view is None or not (args.image or args.calib):
             raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")
-        return vo.occlusion_colors(vo.occlusion_decisions(cloud.xyz, view, args.voxel))
+        xyz = cloud.xyz
+        return vo.occlusion_colors(vo.occlusion_decisions(xyz, view, args.voxel), view.project(xyz).valid)
     if mode == "residual":
         if not args.reference:
             raise InputError("--color residual", "needs --reference (the cloud aligned to)", "")
@@ -348,7 +350,7 @@ def main(args) -> int:
                   (Path(args.compare[0]).name, load_points(args.compare, args.max_points, args.seed))]
     if args.slice:
         panels = [_slice(c, args) for _, c in clouds]
-        save_png(out, side_by_side(panels, columns=args.columns), overwrite=args.overwrite)
+        save_png(out, side_by_side(panels, columns=args.columns), overwrite=args.overwrite, palette=args.palette)
         print(f"wrote {out}")
         return 0
     view, record = make_view(args, clouds[0][1])
@@ -364,7 +366,7 @@ def main(args) -> int:
             else:
                 panels.append(_panel(cloud, mode, args, view, title))
     image = panels[0] if len(panels) == 1 else side_by_side(panels, columns=args.columns)
-    save_png(out, image, overwrite=args.overwrite)
+    save_png(out, image, overwrite=args.overwrite, palette=args.palette)
     print(f"wrote {out} ({image.shape[1]}x{image.shape[0]}, {sum(len(c) for _, c in clouds):,} points)")
     return 0
 

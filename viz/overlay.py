@@ -79,9 +79,17 @@ def label_overlay_colors(train_ids: np.ndarray) -> np.ndarray:
     return CITYSCAPES.palette()[np.asarray(train_ids, dtype=np.uint8)]
 
 
-def occlusion_colors(occluded: np.ndarray) -> tuple[np.ndarray, Legend]:
-    """Green = kept (the camera sees the point), red = occluded, for one image's decisions."""
-    return mask_colors(np.asarray(occluded, dtype=bool), ("kept", "occluded"), title="occlusion test")
+def occlusion_colors(occluded: np.ndarray, in_view: np.ndarray | None = None) -> tuple[np.ndarray, Legend]:
+    """Green = kept (the camera sees the point), red = occluded, for one image's decisions.
+
+    With ``in_view`` the legend counts only the points inside the image (the others were not tested).
+    """
+    occluded = np.asarray(occluded, dtype=bool)
+    rgb, legend = mask_colors(occluded if in_view is None else occluded[in_view], ("kept", "occluded"),
+                              title="occlusion test" + ("" if in_view is None else " (points in view)"))
+    if in_view is not None:
+        rgb, _ = mask_colors(occluded)
+    return rgb, legend
 
 
 def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level: float | None = None,

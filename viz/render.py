@@ -153,12 +153,29 @@ def side_by_side(panels: list[np.ndarray], gap: int = 4, color=(255, 255, 255), 
     return out
 
 
-def save_png(path, image: np.ndarray, overwrite: bool = True) -> None:
-    """Write an RGB image as PNG atomically (compressed; small enough for a README)."""
+def save_png(path, image: np.ndarray, overwrite: bool = True, palette: bool = False) -> None:
+    """Write an RGB image as PNG atomically; ``palette`` quantises to 256 colours (for documents)."""
     import cv2
 
     from toolkit.io.atomic import atomic_path
 
+    if palette:
+        from PIL import Image
+
+        from toolkit.labels import CITYSCAPES
+
+        from .colors import CORRECT, FLIPPED, KEPT, REMOVED, REMOVED_GREY, UNKNOWN, VOID_GREY, WRONG
+        # The label and decision colours stay exact; the photo and ramps share the other entries.
+        fixed = np.unique(np.vstack([CITYSCAPES.colors, [CORRECT, WRONG, UNKNOWN, KEPT, FLIPPED, REMOVED,
+                                                         REMOVED_GREY, VOID_GREY, (255, 255, 255)]]), axis=0)
+        img = Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8))
+        rest = img.quantize(256 - len(fixed), method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+        pal = np.asarray(rest.getpalette()[: 3 * (256 - len(fixed))], dtype=np.uint8).reshape(-1, 3)
+        pal_img = Image.new("P", (1, 1))
+        pal_img.putpalette(np.vstack([fixed.astype(np.uint8), pal]).ravel().tolist())
+        with atomic_path(path, overwrite) as tmp:
+            img.quantize(palette=pal_img, dither=Image.Dither.NONE).save(tmp, format="PNG", optimize=True)
+        return
     with atomic_path(path, overwrite) as tmp:
         params = [cv2.IMWRITE_PNG_COMPRESSION, 9] if tmp.suffix.lower() == ".png" else []
         ok = cv2.imwrite(str(tmp), np.ascontiguousarray(image[..., ::-1]), params)
