@@ -15,11 +15,24 @@ _state = {"verbosity": 0}
 log = logging.getLogger("toolkit")
 
 
+class _Formatter(logging.Formatter):
+    """Stage messages (warning level: shown by default) read as plain lines; debug is marked."""
+
+    def format(self, record):
+        text = super().format(record)
+        if record.levelno >= logging.ERROR:
+            return "error: " + text
+        return ("debug: " + text) if record.levelno < logging.INFO else text
+
+
 def set_verbosity(level: int) -> None:
     """-1 quiet, 0 normal, 1 verbose, 2 debug."""
     _state["verbosity"] = level
-    logging.basicConfig(stream=sys.stderr, format="%(levelname)s: %(message)s",
-                        level={-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO}.get(level, logging.DEBUG))
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_Formatter("%(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
     log.setLevel({-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO}.get(level, logging.DEBUG))
 
 

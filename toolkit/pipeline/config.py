@@ -24,7 +24,7 @@ DEFAULTS: dict = {
     "segment": {"enabled": False, "model": "espnet", "weights": "", "variant": "decoder", "device": "cpu",
                 "batch": 1, "probabilities": False},
     "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False},
-    "align": {"enabled": True, "reference": 0},
+    "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
     "evaluate": {"enabled": True},
@@ -69,7 +69,7 @@ soft = false                    # sum probabilities instead of votes
 
 [align]                         # ICP of every campaign onto the reference campaign
 enabled = true
-reference = 0
+reference = ""                  # campaign name; empty: the first campaign
 
 [occupancy]                     # in how many campaigns was each voxel seen
 enabled = true

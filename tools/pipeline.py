@@ -1,0 +1,242 @@
+"""lt-pipeline: one command from campaigns to a clean, evaluated training set.
+
+    lt-pipeline --example > pipeline.toml     # a commented configuration
+    lt-pipeline pipeline.toml                 # run (or resume) it
+    lt-pipeline pipeline.toml --force clean   # rerun one stage and what depends on it
+
+Stages (each switchable in the config): simulate -> segment -> transfer -> align -> occupancy ->
+cluster -> evaluate -> clean -> evaluate_clean -> export -> render -> report. Each writes into
+``<out_dir>/NN_<stage>/``; a stage whose inputs and options are unchanged (content hashes) is
+skipped, and a run killed at any moment resumes where it stopped (toolkit.pipeline.runner).
+Every stage runs the same library code as its own ``lt-<stage>`` command, with the same checks.
+This module is the one place that knows both toolkit stages and viz (renders, report).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import platform
+import sys
+import time
+from importlib import import_module, metadata
+from pathlib import Path
+
+from toolkit import __version__
+from toolkit.errors import InputError
+from toolkit.io.atomic import write_text_atomic
+from toolkit.io.strips import find_strips
+from toolkit.pipeline import Stage, run_stages
+from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
+from toolkit.pipeline.export import export_training_set
+from toolkit.pipeline.runner import hash_tree
+
+from ._options import make_parser, run_tool
+
+LIBRARIES = ("numpy", "scipy", "open3d-cpu", "open3d", "torch", "lightgbm", "laspy", "lazrs", "scikit-learn",
+             "opencv-python-headless", "dask", "distributed", "numba")
+
+
+def build_parser():
+    p = make_parser("lt-pipeline", "Run the whole chain from campaigns to a clean, evaluated training set; "
+                    "resumable (unchanged stages are skipped).", overwrite=False)
+    p.add_argument("config_file", nargs="?", type=Path, help="pipeline TOML (see --example)")
+    p.add_argument("--example", action="store_true", help="print a commented example configuration and exit")
+    p.add_argument("--force", nargs="*", default=[], choices=STAGE_ORDER, metavar="STAGE",
+                   help="rerun these stages even if up to date")
+    return p
+
+
+# -- running the stage tools in-process ----------------------------------------------------------
+
+def call_tool(name: str, argv: list[str], log_dir: Path) -> None:
+    """Run ``lt-<name>``'s own parse + main in-process; its stdout goes to <out>/logs/<name>.log."""
+    module = import_module(f"tools.{name}")
+    args = module.build_parser().parse_args([str(a) for a in argv])
+    args.verbose, args.quiet = 0, False
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh, contextlib.redirect_stdout(fh):
+        print(f"$ lt-{name} " + " ".join(str(a) for a in argv))
+        code = module.main(args)
+    if code:
+        raise InputError(f"lt-{name}", f"stage failed with exit code {code}", f"see {log_dir / (name + '.log')}")
+
+
+def _execution(cfg: dict) -> list[str]:
+    return ["--scheduler", cfg["execution"]["scheduler"], "--workers", cfg["execution"]["workers"]]
+
+
+def _dataset_dir(ctx) -> Path:
+    if "segment" in ctx.stage_dirs:
+        return ctx.stage_dirs["segment"] / "dataset.toml"
+    if "simulate" in ctx.stage_dirs:
+        return ctx.stage_dirs["simulate"] / "dataset"
+    return Path(ctx.config["dataset"])
+
+
+def stage_simulate(ctx) -> dict:
+    o = ctx.options
+    call_tool("simulate", ["--preset", o["preset"], "--seed", ctx.config["seed"], "--campaigns", o["campaigns"],
+                           "--noise", o["noise"], "--out", ctx.out_dir / "dataset", "-q"], ctx.config["_logs"])
+    return {"dataset": "dataset"}
+
+
+def stage_segment(ctx) -> dict:
+    """Segment every image into this stage's directory, through a derived manifest pointing here."""
+    import tomli_w
+    from toolkit.dataset import open_dataset
+
+    source = ctx.stage_dirs.get("simulate")
+    ds = open_dataset(source / "dataset" if source else Path(ctx.config["dataset"]))
+    raw = json.loads(json.dumps(ds.raw))
+    for i, table in enumerate(raw["campaigns"]):
+        for key in ("trajectory", "images"):
+            if key in table:
+                table[key] = str((ds.root / table[key]).resolve())
+        table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
+        if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
+            table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
+        table["labels_dir"] = f"labels/{ds.campaigns[i].name}"
+    write_text_atomic(ctx.out_dir / "dataset.toml", tomli_w.dumps(raw))
+    o = ctx.options
+    argv = ["--dataset", ctx.out_dir / "dataset.toml", "--model", o["model"], "--device", o["device"],
+            "--batch", o["batch"]]
+    if o["weights"]:
+        argv += ["--weights", o["weights"]]
+    if o["model"] == "espnet":
+        argv += ["--variant", o["variant"]]
+    if o["probabilities"]:
+        argv += ["--probabilities"]
+    call_tool("segment", argv, ctx.config["_logs"])
+    return {}
+
+
+def stage_transfer(ctx) -> dict:
+    o = ctx.options
+    argv = ["--dataset", _dataset_dir(ctx), "--out", ctx.out_dir, "--occlusion", o["occlusion"],
+            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"]] + _execution(ctx.config)
+    if o["soft"]:
+        argv.append("--soft")
+    call_tool("transfer", argv, ctx.config["_logs"])
+    return _read_json(ctx.out_dir / "transfer.json", "total")
+
+
+def stage_align(ctx) -> dict:
+    argv = ["--dataset", _dataset_dir(ctx), "--in", ctx.input_dir("transfer"), "--out", ctx.out_dir]
+    if ctx.options["reference"]:
+        argv += ["--reference", ctx.options["reference"]]
+    call_tool("align", argv, ctx.config["_logs"])
+    return {}
+
+
+def stage_occupancy(ctx) -> dict:
+    argv = ["--in", ctx.input_dir("transfer"), "--out", ctx.out_dir, "--voxel", ctx.options["voxel_size"]]
+    if "align" in ctx.stage_dirs:
+        argv += ["--transforms", ctx.stage_dirs["align"] / "transforms.json"]
+    call_tool("occupancy", argv + _execution(ctx.config), ctx.config["_logs"])
+    return {}
+
+
+def _latest_points(ctx, *order: str) -> Path:
+    for name in order:
+        if name in ctx.stage_dirs:
+            return ctx.stage_dirs[name]
+    raise InputError("pipeline", f"no point stage ran before this one (needs one of {order})",
+                     "enable [transfer] in the config")
+
+
+def stage_cluster(ctx) -> dict:
+    src = _latest_points(ctx, "occupancy", "transfer")
+    call_tool("cluster", ["--in", src, "--out", ctx.out_dir, "--k", ctx.options["k"], "--seed", ctx.config["seed"]]
+              + _execution(ctx.config), ctx.config["_logs"])
+    return {}
+
+
+def stage_export(ctx) -> dict:
+    src = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
+    strips = [p for _, p in find_strips(src)]
+    o = ctx.options
+    return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
+                               features=o["features"])
+
+
+def _read_json(path: Path, key: str | None = None) -> dict:
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data.get(key, {}) if key else data
+
+
+STAGE_FUNCS = {
+    "simulate": (stage_simulate, ()),
+    "segment": (stage_segment, ("simulate",)),
+    "transfer": (stage_transfer, ("simulate", "segment")),
+    "align": (stage_align, ("transfer",)),
+    "occupancy": (stage_occupancy, ("transfer", "align")),
+    "cluster": (stage_cluster, ("occupancy", "transfer")),
+    "export": (stage_export, ("clean", "cluster", "occupancy", "transfer")),
+}
+
+
+def build_stages(cfg: dict) -> list[Stage]:
+    stages = []
+    for name in STAGE_ORDER:
+        if name not in STAGE_FUNCS:  # keeps the fixed NN_ numbering of the output layout
+            stages.append(Stage(name, lambda ctx: {}, enabled=False))
+            continue
+        func, reads = STAGE_FUNCS[name]
+        options = dict(cfg[name])
+        enabled = options.pop("enabled", True)
+        paths = ()
+        if name in ("segment", "transfer") and cfg["dataset"] and not cfg["simulate"]["enabled"]:
+            paths = (Path(cfg["dataset"]),)
+        if name == "segment" and options.get("weights"):
+            paths = paths + (Path(options["weights"]),)
+        if name in ("simulate", "cluster"):
+            options["seed"] = cfg["seed"]
+        stages.append(Stage(name, func, reads_stages=reads, reads_paths=paths, options=options, enabled=enabled))
+    return stages
+
+
+def provenance(cfg: dict, records, started: float) -> dict:
+    versions = {}
+    for lib in LIBRARIES:
+        try:
+            versions[lib] = metadata.version(lib)
+        except metadata.PackageNotFoundError:
+            pass
+    return {
+        "toolkit": __version__, "python": platform.python_version(), "platform": platform.platform(),
+        "libraries": versions, "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
+        "started_unix": round(started, 3), "wall_seconds": round(time.time() - started, 3),
+        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3), "key": r.key,
+                    "outputs_hash": r.outputs_hash} for r in records],
+    }
+
+
+def main(args) -> int:
+    if args.example:
+        sys.stdout.write(EXAMPLE)
+        return 0
+    if args.config_file is None:
+        raise InputError("lt-pipeline", "no configuration file given", "pass CONFIG (see lt-pipeline --example)")
+    cfg = load_config(args.config_file)
+    out = Path(cfg["out_dir"])
+    cfg["_logs"] = out / "logs"
+    started = time.time()
+    records = run_stages(build_stages(cfg), out, cfg, force=args.force)
+    write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
+    for r in records:
+        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s")
+    report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
+    print(f"report: {report}" if report.exists() else f"outputs: {out}")
+    return 0
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "pipeline")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())
