@@ -5,8 +5,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
-# open3d needs libusb; off-screen rendering through EGL needs Mesa's EGL/GL; LightGBM needs libgomp.
-DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2
+# open3d needs libusb; off-screen rendering needs Mesa EGL/GL (legacy visualizer) and Vulkan (Filament); LightGBM needs libgomp.
+DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libvulkan1 mesa-vulkan-drivers
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
