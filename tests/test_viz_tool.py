@@ -188,3 +188,56 @@ def test_real_frame_overlay_kitti(tmp_path):
     body = slice(30, None)
     assert not (changed[body] & ~hit[body]).any()
     assert changed[body][hit[body]].mean() > 0.9
+
+
+def _real_transferred_strip(tmp_path, which: str):
+    """A real scan with labels transferred from the ESPNet reference segmentation of its photo(s)."""
+    from toolkit.io.images import read_label_image
+    from toolkit.transfer import View, result_fields, transfer_labels
+
+    ref = shared_path("espnet_cityscapes", "reference")
+    if which == "kitti":
+        kitti = pytest.importorskip("toolkit.io.kitti")
+        root = shared_path("kitti_object", "training")
+        calib = kitti.read_calib(root / "calib" / "000000.txt")
+        cloud = kitti.read_velodyne(root / "velodyne" / "000000.bin")
+        views_ = [View(calib.camera, calib.pose, read_label_image(ref / "kitti_000000__decoder_q8.png",
+                                                                  (calib.camera.width, calib.camera.height)))]
+    else:
+        nus = pytest.importorskip("toolkit.io.nuscenes")
+        base = shared_path("nuscenes_sample")
+        cams = nus.read_calib(base / "calib.json")
+        cloud = nus.read_sweep(next(base.glob("*LIDAR_TOP*.pcd.bin")))
+        views_ = [View(cams[n].camera, cams[n].pose,
+                       read_label_image(ref / f"nuscenes_{n}__decoder_q8.png", (cams[n].camera.width, cams[n].camera.height)))
+                  for n in ("CAM_FRONT", "CAM_BACK")]
+    # z-buffer occlusion: the cheap test is enough here (the transfer's own tests cover ray tracing)
+    hist = transfer_labels(cloud.xyz, views_, occlusion="zbuffer", time_window=None)
+    cloud = cloud.with_fields(**result_fields(hist))
+    if "ring" in cloud:
+        cloud = cloud.drop_fields("ring")
+    path = tmp_path / "in" / which / "scan.laz"
+    write_points(path, cloud)
+    return path, int((cloud["n_views"] > 0).sum())
+
+
+@pytest.mark.shared_data
+@pytest.mark.parametrize("which", ["kitti", "nuscenes"])
+def test_cluster_and_render_real_frames(which, tmp_path):
+    from tools.cluster import run as cluster
+
+    path, seen = _real_transferred_strip(tmp_path, which)
+    assert seen > 5000
+    out = tmp_path / "cluster"
+    assert cluster(["--in", str(tmp_path / "in"), "--out", str(out), "--k", "4", "-q"]) == 0
+    rep = json.loads((out / "clusters.json").read_text())
+    assert sum(c["points"] for c in rep["clusters"]) == len(read_points(path))
+    png = tmp_path / "real.png"
+    assert run([str(out), "--color", "label", "cluster", "--width", "300", "--height", "300", "--out", str(png), "-q"]) == 0
+    img = _png(png)
+    assert img.shape == (300, 604, 3)
+    # the points the camera saw carry Cityscapes class colours in the label panel
+    from toolkit.labels import CITYSCAPES
+    panel = img[:, :300].reshape(-1, 3)
+    classes = (panel[:, None, :] == CITYSCAPES.colors[None, :19, :]).all(axis=2).any(axis=1)
+    assert classes.sum() > 500, classes.sum()
