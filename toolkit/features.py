@@ -10,7 +10,8 @@ same fields. The features (the paper's section 5 plus its future work):
 * neighbourhood aggregates over the points of the same strip in a cube of 3 x 3 x 3 voxels of
   ``cell`` metres around the point: the mean normalised histogram ``nb_h_<class>``, the mean
   ``nb_v_norm``, the neighbour count ``nb_log_count``, the entropy of the mean histogram
-  ``nb_entropy`` and ``nb_agree``, the neighbourhood's share of the point's own majority class.
+  ``nb_entropy`` and ``nb_agree``, the neighbourhood's share of the point's own majority class
+  (left out with ``exclude_self``).
   With ``exclude_self`` the point's own histogram is left out of its neighbourhood (the
   ground-truth-free cleaner needs features that do not simply repeat the point's label).
 
@@ -62,7 +63,8 @@ class FeatureSpec:
             out.append("v_norm")
         if self.neighbourhood:
             out += [f"nb_h_{k}" for k in _CLASS_KEYS]
-            out += ["nb_entropy", "nb_agree", "nb_log_count"]
+            # nb_agree is a function of the point's own label: left out when the label must not leak
+            out += ["nb_entropy"] + ([] if self.exclude_self else ["nb_agree"]) + ["nb_log_count"]
             if self.v_norm:
                 out.append("nb_v_norm")
         return tuple(out)
@@ -200,10 +202,12 @@ def neighbourhood_features(pc: PointCloud, spec: FeatureSpec, context: PointClou
     p = np.divide(nb_h, total, out=np.zeros_like(nb_h), where=total > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         nb_ent = np.where(p > 0, -p * np.log2(np.where(p > 0, p, 1.0)), 0.0).sum(axis=1)
-    own = majority_label(pc.histogram()).astype(np.intp)
-    own_bin = np.where(own < VOID_BIN, own, VOID_BIN)
-    agree = p[np.arange(n), own_bin]
-    out = [nb_h, nb_ent[:, None], agree[:, None], np.log1p(counts)[:, None]]
+    out = [nb_h, nb_ent[:, None]]
+    if not spec.exclude_self:
+        own = majority_label(pc.histogram()).astype(np.intp)
+        own_bin = np.where(own < VOID_BIN, own, VOID_BIN)
+        out.append(p[np.arange(n), own_bin][:, None])
+    out.append(np.log1p(counts)[:, None])
     if spec.v_norm:
         out.append(mean[:, NUM_BINS:NUM_BINS + 1])
     return np.concatenate(out, axis=1).astype(np.float32)

@@ -1,0 +1,223 @@
+"""Training the cleaners on strips with ground truth: gather a sample, split, fit, score.
+
+:func:`collect_strip` is a pure function over one strip (map it over strips): it streams the
+strip with a neighbourhood halo, computes the features of one or more :class:`FeatureSpec` and
+keeps a seeded random sample of the points (by default only those with ground truth), so the
+training set is bounded by ``max_points`` whatever the data set's size. :func:`fit_cleaner`
+fits one method on the 85 % training split and scores it on both splits (the paper separates
+15 % of the ground truth at random as its test set).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..evaluation import Evaluation, count_labels
+from ..features import FeatureSpec, point_features
+from ..histogram import majority_label
+from ..io.las import LasSource
+from ..labels import CITYSCAPES
+from . import ACTION_FLIP, ACTION_REMOVE
+from .confident import ConfidentCleaner
+from .entropy import EntropyFilter
+from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
+from .model_io import CleaningModel
+from .neighbourhood import chunks_with_context
+
+VOID = 255
+
+
+@dataclass
+class Sample:
+    """Sampled training points: features per spec, histograms, majority labels, truth."""
+
+    X: list            # one (n, k) float32 array per spec
+    hist: np.ndarray   # (n, 20) uint16
+    label: np.ndarray  # (n,) majority trainId
+    truth: np.ndarray | None
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def take(self, idx) -> "Sample":
+        return Sample([x[idx] for x in self.X], self.hist[idx], self.label[idx],
+                      None if self.truth is None else self.truth[idx])
+
+    @classmethod
+    def concatenate(cls, parts: list["Sample"]) -> "Sample":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            raise InputError("training data", "no points were sampled", "check that the strips have ground truth (gt_label)")
+        truth = None if any(p.truth is None for p in parts) else np.concatenate([p.truth for p in parts])
+        return cls([np.concatenate([p.X[i] for p in parts]) for i in range(len(parts[0].X))],
+                   np.concatenate([p.hist for p in parts]), np.concatenate([p.label for p in parts]), truth)
+
+
+def strip_fields(path) -> set[str]:
+    return set(LasSource(path).extra_names)
+
+
+def check_training_fields(path, need_truth: bool) -> set[str]:
+    names = strip_fields(path)
+    missing = [n for n in CITYSCAPES.field_names if n not in names]
+    if missing:
+        raise InputError(path, f"no label histogram (missing {missing[0]} ...)", "run lt-transfer first")
+    if need_truth and "gt_label" not in names:
+        raise InputError(path, "no gt_label field: the learned cleaners need ground truth",
+                         "use strips with ground truth, or the GT-free method (--method confident)")
+    return names
+
+
+def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, seed: int,
+                  chunk_size: int = 1_000_000, need_truth: bool = True) -> Sample:
+    """A seeded random sample of one strip's points with their features for each spec."""
+    index, path = item
+    specs_ = [FeatureSpec.from_dict(s) for s in specs]
+    rng = np.random.default_rng([int(seed), int(index)])
+    src = LasSource(path)
+    has_truth = "gt_label" in src.extra_names
+    need_context = any(s.neighbourhood for s in specs_)
+    parts = []
+    for pc, ctx in chunks_with_context(src, chunk_size, context=need_context):
+        hist = pc.histogram()
+        sel = rng.random(len(pc)) < fraction
+        truth = pc["gt_label"] if has_truth else None
+        if need_truth:
+            if truth is None:
+                raise InputError(path, "no gt_label field", "use strips with ground truth")
+            sel &= truth != VOID
+        if not sel.any():
+            continue
+        X = [point_features(pc, s, context=ctx, where=str(path))[sel] for s in specs_]
+        parts.append(Sample(X, hist[sel], majority_label(hist[sel]), None if truth is None else truth[sel].copy()))
+    if not parts:
+        return Sample([np.zeros((0, len(s.names())), np.float32) for s in specs_], np.zeros((0, 20), np.uint16),
+                      np.zeros(0, np.uint8), np.zeros(0, np.uint8) if has_truth else None)
+    return Sample.concatenate(parts)
+
+
+def collect(paths: list, specs: list[FeatureSpec], max_points: int, seed: int, executor=None,
+            chunk_size: int = 1_000_000, need_truth: bool = True) -> Sample:
+    """Sample at most about ``max_points`` points over all strips (uniformly, seeded)."""
+    from ..parallel import Executor
+    paths = [str(p) for p in paths]
+    for p in paths:
+        check_training_fields(p, need_truth)
+    total = sum(LasSource(p).point_count for p in paths)
+    fraction = min(1.0, max_points / max(total, 1))
+    executor = executor or Executor("sync")
+    parts = executor.map(collect_strip, list(enumerate(paths)), desc="sampling", unit="strip",
+                         specs=[s.to_dict() for s in specs], fraction=fraction, seed=seed,
+                         chunk_size=chunk_size, need_truth=need_truth)
+    return Sample.concatenate(parts)
+
+
+def split(n: int, test_size: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random train/test indices (the paper: 15 % of the ground truth as the test set)."""
+    if not 0.0 < test_size < 1.0:
+        raise InputError("--test-size", f"{test_size} is not in (0, 1)", "use e.g. 0.15")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)
+    n_test = max(1, int(round(test_size * n)))
+    return np.sort(order[n_test:]), np.sort(order[:n_test])
+
+
+def evaluate_decision(truth, label, hist, clean, keep, classes=None) -> dict:
+    """Summary of one decision on points with ground truth (mIoU, per class, shares)."""
+    ev = Evaluation.from_counts(count_labels(truth, clean, hist=hist, keep=keep, original=label), classes)
+    orig = Evaluation.from_counts(count_labels(truth, label, hist=hist), classes)
+    return {"mean_iou": ev.mean_iou, "iou": ev.iou, "original_mean_iou": orig.mean_iou,
+            "removed_share": float(np.mean(~keep)) if len(keep) else 0.0,
+            "flipped_share": float(np.mean(keep & (clean != label))) if len(keep) else 0.0,
+            "evaluation": ev}
+
+
+def make_estimator(method: str, n_iter: int, seed: int, threshold: float | None = None, per_class: bool = False,
+                   classes=None, action: str = "remove"):
+    if method == "entropy":
+        return EntropyFilter(0.0 if threshold is None else threshold, per_class=per_class, classes=classes)
+    if method == "remove":
+        return NoiseRemover(n_iter=n_iter, threshold=0.5 if threshold is None else threshold, random_state=seed)
+    if method == "flip":
+        return LabelFlipper(n_iter=n_iter, random_state=seed)
+    if method == "remove-or-flip":
+        return RemoveOrFlip(n_iter=n_iter, random_state=seed)
+    if method == "confident":
+        return ConfidentCleaner(action=action, random_state=seed)
+    raise InputError("--method", f"unknown method {method!r}", "use entropy, remove, flip, remove-or-flip or confident")
+
+
+def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int = 0, test_size: float = 0.15,
+                seed: int = 0, n_iter: int = 10, classes=None, estimator=None, **kwargs) -> tuple[CleaningModel, dict]:
+    """Fit ``method`` on the training split of ``sample`` and score it on both splits.
+
+    Returns (model, report) where report holds ``train`` and ``test`` summaries (see
+    :func:`evaluate_decision`, without the Evaluation objects) and method-specific scores.
+    The GT-free method trains on every point (it needs no truth) and is scored on both splits.
+    """
+    X = sample.X[spec_index] if method != "entropy" else None
+    tr, te = split(len(sample), test_size, seed)
+    est = estimator or make_estimator(method, n_iter, seed, classes=classes, **kwargs)
+    truth = sample.truth
+    if method != "confident" and truth is None:
+        raise InputError("training data", "no ground truth", "the learned methods need gt_label")
+    if method == "entropy":
+        est.fit(sample.hist[tr], truth[tr])
+    elif method == "remove":
+        est.fit(X[tr], sample.label[tr], truth[tr])
+    elif method == "flip":
+        est.fit(X[tr], truth[tr])
+    elif method == "remove-or-flip":
+        if not hasattr(est, "remover_"):
+            est.fit(X[tr], sample.label[tr], truth[tr])
+    elif method == "confident":
+        est.fit(X, sample.label)
+    input_classes = tuple(int(c) for c in np.unique(sample.label[tr]) if c != VOID)
+    out_classes = ()
+    if method == "flip":
+        out_classes = tuple(int(c) for c in est.classes_)
+    elif method == "remove-or-flip":
+        out_classes = tuple(int(c) for c in est.flipper_.classes_)
+    elif method == "confident":
+        out_classes = tuple(int(c) for c in est.classes_)
+        input_classes = tuple(sorted(set(input_classes) | set(out_classes)))
+    model = CleaningModel(method, spec, est, input_classes, out_classes,
+                          params=_params(est), info={"seed": seed, "test_size": test_size, "points": len(sample),
+                                                     "train_points": len(tr), "test_points": len(te)})
+    report = {}
+    if truth is not None:
+        for name, idx in (("train", tr), ("test", te)):
+            Xi = None if X is None else X[idx]
+            clean, keep, action = model.decide(sample.hist[idx], Xi, unknown="keep")
+            r = evaluate_decision(truth[idx], sample.label[idx], sample.hist[idx], clean, keep, classes)
+            r.update(_method_scores(method, est, Xi, sample.label[idx], truth[idx]))
+            report[name] = r
+    model.scores = {k: {kk: vv for kk, vv in v.items() if kk != "evaluation"} for k, v in report.items()}
+    if hasattr(est, "cv_score_"):
+        model.scores["cv_score"] = est.cv_score_
+    return model, report
+
+
+def _params(est) -> dict:
+    out = {}
+    for name in ("best_params_",):
+        if hasattr(est, name):
+            out["best"] = getattr(est, name)
+    if hasattr(est, "remover_"):
+        out["remove"] = est.remover_.best_params_ if hasattr(est.remover_, "best_params_") else {}
+        out["flip"] = est.flipper_.best_params_ if hasattr(est.flipper_, "best_params_") else {}
+    return out
+
+
+def _method_scores(method, est, X, label, truth) -> dict:
+    from sklearn.metrics import f1_score, roc_auc_score
+    out = {}
+    if method == "remove" and len(np.unique(label == truth)) == 2:
+        out["roc_auc"] = float(roc_auc_score(label == truth, est.score(X)))
+    if method == "flip":
+        out["f1_weighted"] = float(f1_score(truth, est.predict(X), average="weighted"))
+    return out
