@@ -239,3 +239,56 @@ def test_lt_align_tool_writes_transforms_and_strips(campaigns3, tmp_path, capsys
     assert run(["--in", str(root), "--out", str(out), "-q"]) == 2
     assert "exists" in capsys.readouterr().err
     assert run(["--in", str(tmp_path / "nope"), "--out", str(tmp_path / "o2"), "-q"]) == 2
+
+
+# --- on the simulator: planted georeferencing errors G_k (truth.json) come back ------------------
+
+def simulate(out: Path, campaigns: int, seed: int = 1, preset: str = "tiny") -> dict:
+    from toolkit.simulate import get_preset, simulate_dataset
+
+    simulate_dataset(get_preset(preset, campaigns=campaigns), seed, out)
+    return json.loads((out / "truth.json").read_text())
+
+
+def check_against_truth(report, dataset: Path, truth: dict, max_m: float = 0.01, max_deg: float = 0.01) -> int:
+    """Every aligned tile maps the campaign's own points onto the reference frame within limits."""
+    G = {c["name"]: np.asarray(c["georef"]) for c in truth["campaigns"]}
+    size, origin = report.options["tile_size"], report.tile_origin
+    checked = 0
+    for t in report.tiles:
+        if not t.aligned:
+            continue
+        pts = np.concatenate([read_points(p).xyz[::10] for p in sorted((dataset / t.campaign / "strips").glob("*.laz"))])
+        inside = ((np.floor((pts[:, 0] - origin[0]) / size) == t.tile[0])
+                  & (np.floor((pts[:, 1] - origin[1]) / size) == t.tile[1]))
+        expected = np.linalg.inv(G[report.reference]) @ G[t.campaign]
+        err_m, err_deg = transform_error(np.asarray(t.matrix), expected, pts[inside])
+        assert err_m < max_m and err_deg < max_deg, (t.campaign, t.tile, err_m, err_deg)
+        checked += 1
+    return checked
+
+
+@pytest.mark.slow
+def test_simulator_offsets_recovered(tmp_path):
+    # ~1 min on 2 busy cores; the default run checks the same on synthetic campaigns above.
+    ds = tmp_path / "sim"
+    truth = simulate(ds, 2)
+    strips, names, _ = collect_strips(dataset=ds)
+    report = align_campaigns(strips, names, None, AlignOptions(), tmp_path)
+    # The planted error is decimetres: without alignment the campaigns disagree by far more than 1 cm.
+    G = [np.asarray(c["georef"]) for c in truth["campaigns"]]
+    centre = np.asarray(truth["street_frame"]["origin"])
+    assert np.linalg.norm((np.linalg.inv(G[0]) @ G[1])[:3, :3] @ centre + (np.linalg.inv(G[0]) @ G[1])[:3, 3] - centre) > 0.02
+    summary = report.summaries[1]
+    assert summary.aligned >= 2, summary
+    assert check_against_truth(report, ds, truth) == summary.aligned
+
+
+@pytest.mark.slow
+def test_simulator_five_campaigns_recovered(tmp_path):
+    ds = tmp_path / "sim"
+    truth = simulate(ds, 5, seed=3)
+    strips, names, _ = collect_strips(dataset=ds)
+    report = align_campaigns(strips, names, "campaign_02", AlignOptions(), tmp_path)
+    assert all(s.aligned >= 2 for s in report.summaries)
+    assert check_against_truth(report, ds, truth) >= 8

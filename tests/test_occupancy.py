@@ -183,3 +183,23 @@ def test_campaigns_km_apart_are_refused(tmp_path):
         (tmp_path / "in" / name).mkdir(parents=True)
         write_points(tmp_path / "in" / name / "s.laz", PointCloud.from_fields(x=p[:, 0], y=p[:, 1], z=p[:, 2]))
     assert run(["--in", str(tmp_path / "in"), "--out", str(tmp_path / "o"), "-q"]) == 2
+
+
+@pytest.mark.slow
+def test_simulator_moving_objects_score_low_and_alignment_helps(tmp_path):
+    from test_align import simulate
+    from toolkit.align import AlignOptions, align_campaigns
+    from toolkit.occupancy.measure import separation
+
+    ds = tmp_path / "sim"
+    simulate(ds, 5, seed=1)
+    strips, names, _ = collect_strips(dataset=ds)
+    report = align_campaigns(strips, names, None, AlignOptions(), tmp_path)
+    compute_occupancy(strips, names, tmp_path / "al", OccupancyOptions(), transforms=report.transforms())
+    compute_occupancy(strips, names, tmp_path / "raw", OccupancyOptions())
+    aligned = separation(tmp_path / "al", ds / "truth.json")
+    raw = separation(tmp_path / "raw", ds / "truth.json")
+    assert aligned.points["moving"] > 500
+    assert aligned.mean_v_norm["moving"] < aligned.mean_v_norm["static"] - 0.1
+    # Offsets left in smear static structure over neighbouring voxels: the separation shrinks.
+    assert aligned.static_minus_moving > raw.static_minus_moving + 0.05

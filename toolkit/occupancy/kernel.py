@@ -317,3 +317,17 @@ def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeat
     n = len(keys)
     return CountingBenchmark(n, n_campaigns, stats.voxels, n / t_kernel, n / t_unique, n / t_ref,
                              t_unique / t_kernel, int(peak), peak / n, same)
+
+
+def bench_counting(scale: float = 1.0):
+    """lt-bench case ``occupancy_counting``: kernel vs np.unique on packed voxel keys, points/s per core."""
+    from ..bench import Measurement
+
+    b = benchmark_counting(n_points=max(100_000, int(10_000_000 * scale)), n_campaigns=14, repeats=1)
+    return Measurement("occupancy_counting", "points/s", b.kernel_points_per_s, b.np_unique_keys_points_per_s,
+                       "np.unique on the packed voxel keys", "≥ 40 M points/s per core",
+                       extra={"np_unique_full_count_points_per_s": b.np_unique_count_points_per_s,
+                              "voxels": b.voxels, "campaigns": b.campaigns,
+                              "peak_bytes_per_tile": b.peak_bytes_per_tile,
+                              "peak_bytes_per_point": b.peak_bytes_per_point,
+                              "identical_results": b.results_identical})
