@@ -241,3 +241,21 @@ def test_cluster_and_render_real_frames(which, tmp_path):
     panel = img[:, :300].reshape(-1, 3)
     classes = (panel[:, None, :] == CITYSCAPES.colors[None, :19, :]).all(axis=2).any(axis=1)
     assert classes.sum() > 500, classes.sum()
+
+
+def test_residual_colours_against_a_reference(strip, tmp_path):
+    """An ICP check: a copy shifted by 20 cm shows large residuals, the cloud against itself none."""
+    cloud = read_points(strip / "c0" / "s0.laz")
+    shifted = cloud.with_fields(x=cloud["x"] + 0.2)
+    write_points(tmp_path / "moved" / "s0.laz", shifted)
+    same, moved = tmp_path / "same.png", tmp_path / "moved.png"
+    common = ["--color", "residual", "--reference", str(strip), "--residual-max", "0.3", "--width", "200",
+              "--no-legend", "-q"]
+    assert run([str(strip), "--out", str(same)] + common) == 0
+    assert run([str(tmp_path / "moved"), "--out", str(moved)] + common) == 0
+    a, b = _png(same).astype(int), _png(moved).astype(int)
+    bg = np.array([48, 48, 56])
+    drawn_a, drawn_b = (a != bg).any(axis=2), (b != bg).any(axis=2)
+    assert drawn_a.mean() > 0.3 and drawn_b.mean() > 0.3
+    # magma: zero residual is nearly black; 20 cm against a ~5 cm point spacing is much brighter
+    assert a[drawn_a].sum(axis=1).mean() < 60 < b[drawn_b].sum(axis=1).mean()

@@ -80,6 +80,8 @@ def build_parser():
     o.add_argument("--slice", default=None, metavar="AXIS=LEVEL", help="voxel-grid slice, e.g. z=1.5")
     o.add_argument("--thickness", type=float, default=None, help="slice thickness [m] (default one voxel)")
     o.add_argument("--reference", nargs="+", default=None, help="reference cloud for --color residual (ICP check)")
+    o.add_argument("--residual-max", type=float, default=None,
+                   help="residual [m] drawn brightest (default: the 95th percentile); fix it to compare pictures")
     o.add_argument("--figures", action="store_true", help="inputs are evaluation.json files: draw figures 7-13")
     o.add_argument("--benchmark", type=int, default=None, metavar="N",
                    help="time every backend on N random points (inputs and --out are ignored); prints JSON")
@@ -235,7 +237,7 @@ def colors_for(mode: str, cloud, args, view=None):
         if not args.reference:
             raise InputError("--color residual", "needs --reference (the cloud aligned to)", "")
         ref = load_points(args.reference, args.max_points, args.seed + 1)
-        return vo.residual_colors(vo.icp_residuals(cloud.xyz, ref.xyz, max_distance=1.0))
+        return vo.residual_colors(vo.icp_residuals(cloud.xyz, ref.xyz, max_distance=1.0), args.residual_max)
     if mode == "depth":
         raise InputError("--color depth", "is for --overlay only", "add --overlay, or choose another mode")
     raise InputError("--color", f"unknown colour mode {mode!r}", f"use one of {', '.join(CLOUD_MODES + EXTRA_MODES)}")

@@ -44,6 +44,7 @@ def _open3d():
         hint = ("install the Debian package libusb-1.0-0" if "libusb" in msg
                 else "pip install 'lidar-label-transfer[open3d]' (open3d-cpu)")
         raise BackendUnavailable("open3d", f"cannot import open3d ({msg.splitlines()[0][:120]})", hint) from None
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)   # its EGL fallback notes are not news
     return o3d
 
 
