@@ -1,0 +1,171 @@
+"""lt-clean: learn the label noise from a ground-truth subset and clean every point.
+
+    lt-clean train --in gt_strips/ --method remove --model models/remove     # + models/remove.remove.txt
+    lt-clean train --in gt_strips/ --method flip --neighbourhood --model models/flip_nb
+    lt-clean train --in strips/ --method confident --model models/cl          # needs no ground truth
+    lt-clean train --in gt_strips/ --method entropy --per-class --model models/entropy
+    lt-clean apply --model models/flip.json --in occ/ --out cleaned/ --workers 2
+    lt-clean table --in occ/ --out table/                                   # the paper's Table 1 layout
+    lt-clean calibrate --in occ/                                            # our start vs the paper's
+
+Methods: entropy (threshold, 0 = single-peak histograms only; --per-class: only where it raises
+the IoU on the training split), remove (LightGBM binary: is the majority right?), flip (LightGBM
+multiclass: the true class), remove-or-flip (one decision per point), confident (no ground truth:
+confident learning on out-of-fold probabilities). Training holds out ``--test-size`` (15 %) of the
+sampled ground truth at random and reports train and test figures; ``--seed`` makes runs repeat.
+``apply`` writes the strips again (same layout) with clean_label, keep and clean_action.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from toolkit.errors import InputError
+from toolkit.io.atomic import check_writable
+from toolkit.io.strips import find_strips, output_path
+from toolkit.parallel import executor_from_args
+
+from ._options import add_execution_options, make_parser, run_tool
+
+COMMANDS = ("train", "apply", "table", "calibrate")
+METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident")
+
+
+def build_parser():
+    p = make_parser("lt-clean", "Train label-noise cleaners on ground truth, apply them to strips, or produce the "
+                                "paper's Table 1 layout.")
+    p.add_argument("command", choices=COMMANDS, help="train a model, apply one, make Table 1, or print the calibration")
+    p.add_argument("--in", dest="inputs", type=Path, nargs="+", required=True, help="strips or directories of strips")
+    p.add_argument("--out", type=Path, default=None, help="apply: output strip directory; table: report directory")
+    p.add_argument("--model", type=Path, default=None, help="model prefix (train writes PREFIX.json + PREFIX.<role>.txt)")
+    p.add_argument("--method", choices=METHODS, default="remove", help="train: the cleaning method")
+    p.add_argument("--no-v", action="store_true", help="train: leave v_norm out of the features")
+    p.add_argument("--neighbourhood", action="store_true", help="train: add neighbourhood features")
+    p.add_argument("--cell", type=float, default=0.5, help="neighbourhood voxel edge [m] (3x3x3 voxels)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="entropy: max entropy [bits] kept (default 0); remove: min probability kept (default 0.5)")
+    p.add_argument("--per-class", action="store_true", help="entropy: filter only classes where it raises the IoU")
+    p.add_argument("--action", choices=("remove", "flip"), default="remove", help="confident: what to do with issues")
+    p.add_argument("--max-points", type=int, default=200_000, help="train/table: sampled points at most")
+    p.add_argument("--test-size", type=float, default=0.15, help="train/table: share held out for testing")
+    p.add_argument("--n-iter", type=int, default=10, help="random-search candidates (3-fold CV each; 0: defaults)")
+    p.add_argument("--seed", type=int, default=0, help="seed of sampling, split, search and LightGBM")
+    p.add_argument("--classes", nargs="+", default=None, help="classes of the mean IoU (default: the paper's 14)")
+    p.add_argument("--unknown", choices=("error", "keep", "remove"), default="error",
+                   help="apply: points whose majority class the model never saw")
+    p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
+    p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
+    p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk")
+    add_execution_options(p)
+    return p
+
+
+def _strips(inputs):
+    found = []
+    for item in inputs:
+        found += find_strips(item)
+    return found
+
+
+def _train(args, ex) -> int:
+    from toolkit.cleaning.train import collect, fit_cleaner, strip_fields
+    from toolkit.features import FeatureSpec
+    if args.model is None:
+        raise InputError("--model", "no model prefix given", "pass --model models/NAME")
+    json_path = args.model.with_name(args.model.name + ".json") if args.model.suffix != ".json" else args.model
+    check_writable(json_path, args.overwrite)
+    paths = [p for _, p in _strips(args.inputs)]
+    need_truth = args.method != "confident"
+    has_v = all("v_norm" in strip_fields(p) for p in paths)
+    if not args.no_v and not has_v and args.method != "entropy":
+        raise InputError(paths[0], "no v_norm field (campaign occupancy)",
+                         "run lt-occupancy first, or pass --no-v to train on the histogram only")
+    use_v = not args.no_v and args.method != "entropy"
+    if args.method == "confident":
+        spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True)
+    else:
+        spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell)
+    sample = collect(paths, [spec], args.max_points, args.seed, ex, args.chunk_size, need_truth=need_truth)
+    kwargs = {}
+    if args.method == "entropy":
+        kwargs = {"threshold": args.threshold, "per_class": args.per_class}
+    elif args.method == "remove" and args.threshold is not None:
+        kwargs = {"threshold": args.threshold}
+    elif args.method == "confident":
+        kwargs = {"action": args.action}
+    model, report = fit_cleaner(args.method, sample, spec, 0, args.test_size, args.seed, args.n_iter,
+                                args.classes, **kwargs)
+    model.info["strips"] = [str(p) for p in paths]
+    path = model.save(args.model, overwrite=args.overwrite)
+    for split_name, r in report.items():
+        extra = "".join(f", {k} {r[k]:.4f}" for k in ("roc_auc", "f1_weighted") if k in r)
+        print(f"{split_name}: mean IoU {100 * r['original_mean_iou']:.2f} % -> {100 * r['mean_iou']:.2f} %, "
+              f"removed {100 * r['removed_share']:.2f} %, flipped {100 * r['flipped_share']:.2f} %{extra}")
+    if not report:
+        print(f"trained on {len(sample):,} points without ground truth (no scores)")
+    print(f"model: {path}")
+    return 0
+
+
+def _apply(args, ex) -> int:
+    from toolkit.cleaning.model_io import apply_strip, load_model
+    if args.model is None or args.out is None:
+        raise InputError("--model/--out", "apply needs --model and --out", "pass both")
+    model_path = args.model if args.model.suffix == ".json" else args.model.with_name(args.model.name + ".json")
+    load_model(model_path)  # validate before any work
+    items = []
+    for rel, path in _strips(args.inputs):
+        out = output_path(args.out, rel)
+        check_writable(out, args.overwrite)
+        items.append((str(path), str(out)))
+    results = ex.map(apply_strip, items, desc="cleaning", unit="strip", model_path=str(model_path),
+                     chunk_size=args.chunk_size, overwrite=args.overwrite, unknown=args.unknown)
+    total = {k: sum(r[k] for r in results) for k in ("points", "unchanged", "flipped", "removed")}
+    n = max(total["points"], 1)
+    print(f"{total['points']:,} points in {len(results)} strips: {100 * total['flipped'] / n:.2f} % flipped, "
+          f"{100 * total['removed'] / n:.2f} % removed; written under {args.out}")
+    return 0
+
+
+def _table(args, ex) -> int:
+    from toolkit.cleaning.table import make_table
+    if args.out is None:
+        raise InputError("--out", "table needs --out", "pass a report directory")
+    paths = [p for _, p in _strips(args.inputs)]
+    result = make_table(paths, args.out, args.max_points, args.test_size, args.seed, args.n_iter, args.cell,
+                        args.classes, ex, args.overwrite, args.chunk_size, not args.no_neighbourhood,
+                        not args.no_gt_free)
+    for name, col in result["columns"].items():
+        print(f"{name:<36} mIoU {100 * col['mean_iou']:6.2f} %  (train {100 * col['train_mean_iou']:6.2f} %)  "
+              f"removed {100 * col['removed_share']:5.2f} %  flipped {100 * col['flipped_share']:5.2f} %")
+    print(f"table: {result['written'][0]}")
+    return 0
+
+
+def _calibrate(args, ex) -> int:
+    from toolkit.cleaning.calibrate import calibration_report
+    from toolkit.evaluation import Evaluation, evaluate_strip, sum_counts
+    paths = [str(p) for _, p in _strips(args.inputs)]
+    parts = ex.map(evaluate_strip, paths, desc="evaluating", unit="strip", chunk_size=args.chunk_size)
+    ev = Evaluation.from_counts(sum_counts(p["original"] for p in parts), args.classes)
+    print(calibration_report(ev))
+    if args.out is not None:
+        from toolkit.io.atomic import write_text_atomic
+        out = args.out / "calibration.json"
+        check_writable(out, args.overwrite)
+        write_text_atomic(out, json.dumps(ev.to_dict(), indent=1), overwrite=True)
+    return 0
+
+
+def main(args) -> int:
+    with executor_from_args(args) as ex:
+        return {"train": _train, "apply": _apply, "table": _table, "calibrate": _calibrate}[args.command](args, ex)
+
+
+def run(argv=None) -> int:
+    return run_tool(main, build_parser(), argv, "clean")
+
+
+if __name__ == "__main__":
+    raise SystemExit(run())
