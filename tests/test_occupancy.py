@@ -203,3 +203,19 @@ def test_simulator_moving_objects_score_low_and_alignment_helps(tmp_path):
     assert aligned.mean_v_norm["moving"] < aligned.mean_v_norm["static"] - 0.1
     # Offsets left in smear static structure over neighbouring voxels: the separation shrinks.
     assert aligned.static_minus_moving > raw.static_minus_moving + 0.05
+
+
+def test_transfer_outputs_keep_their_histograms(tmp_path):
+    from toolkit.labels import CITYSCAPES
+
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0, 5, (2000, 3)) + [E0, N0, 0]
+    hist = rng.integers(0, 9, (2000, CITYSCAPES.num_bins)).astype(np.uint16)
+    for name in ("2017-03", "2017-04"):
+        pc = PointCloud.from_fields(x=p[:, 0], y=p[:, 1], z=p[:, 2]).with_histogram(hist)
+        write_points(tmp_path / "transfer" / name / "strip_000.laz", pc.with_fields(label=hist.argmax(1).astype(np.uint8)))
+    strips, names, _ = collect_strips(inputs=[tmp_path / "transfer"])
+    compute_occupancy(strips, names, tmp_path / "occ", OccupancyOptions())
+    out = read_points(tmp_path / "occ" / "2017-04" / "strip_000.laz")
+    assert np.array_equal(out.histogram(), hist) and "label" in out
+    assert (out["v_count"] == 2).all() and np.allclose(out["v_norm"], 1.0)   # the same points twice

@@ -538,7 +538,11 @@ def align_tile(task: dict) -> TileAlignment:
     # ends of a street stay well constrained and neighbouring transforms agree where they meet.
     own = _load_samples(task["work_dir"], task["campaign_index"], [(a, b)])
     if len(own) < opt.min_points:
-        return register_tile(own[:, :3], np.zeros((0, 3)), opt, task["campaign"], (a, b))
+        ref_own = _load_samples(task["work_dir"], task["reference_index"], [(a, b)])
+        return TileAlignment(task["campaign"], (a, b), "too_little_overlap",
+                             f"{len(own)} samples of this campaign in the tile (need {opt.min_points})",
+                             len(own), len(ref_own), 0.0, float("nan"), float("nan"), False, 0, 0.0, 0.0, 0.0,
+                             _identity_tuple())
     src = crop(_load_samples(task["work_dir"], task["campaign_index"], neighbourhood), support)
     # Reference samples reach a little farther, for source points near the edge.
     tgt = crop(_load_samples(task["work_dir"], task["reference_index"], neighbourhood),

@@ -134,7 +134,7 @@ def count_tile(tile: tuple, work_dir: str, strip_campaigns: dict, n_campaigns: i
         f.unlink()   # the keys are no longer needed: keep the work directory small
         start += n
     hist = np.bincount(counts, minlength=n_campaigns + 1)
-    return TileSummary(tuple(tile), len(keys), stats.voxels, int(len(np.unique(camps))), stats.peak_bytes,
+    return TileSummary(tuple(tile), len(keys), stats.voxels, int(np.count_nonzero(np.bincount(camps, minlength=n_campaigns))), stats.peak_bytes,
                        tuple(int(v) for v in hist))
 
 
