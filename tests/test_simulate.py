@@ -108,6 +108,22 @@ def test_tiny_opens_deep_and_has_everything(tiny):
     assert {"car", "person"} <= {v["class"] for v in truth["instances"].values()}
 
 
+def test_campaigns_share_the_street_but_not_everything(tiny):
+    truth = json.loads((tiny / "truth.json").read_text())
+    parked = {int(k): v for k, v in truth["instances"].items() if v["kind"] == "parked"}
+    shared = [k for k, v in parked.items() if len(v["campaigns"]) == 2]
+    own = [k for k, v in parked.items() if len(v["campaigns"]) == 1]
+    assert shared and own                          # some parked cars stay, some change
+    movers = [v for v in truth["instances"].values() if v["kind"] == "moving"]
+    assert all(len(v["campaigns"]) == 1 for v in movers)
+    G = [np.asarray(c["georef"]) for c in truth["campaigns"]]
+    shifts = [np.linalg.norm(g[:3, 3] + g[:3, :3] @ [550000.0, 5800000.0, 50.0] - [550000.0, 5800000.0, 50.0]) for g in G]
+    assert all(0.005 < s_ < 1.0 for s_ in shifts) and not np.allclose(G[0], G[1])
+    ds = open_dataset(tiny)
+    static_ids = [set(np.unique(read_points(p)["gt_instance"]).tolist()) for c in ds.campaigns for p in c.strips[:1]]
+    assert len(static_ids[0] & static_ids[1]) > 10  # the same static objects are measured in both
+
+
 def test_ground_truth_classes_present(tiny):
     ds = open_dataset(tiny)
     gt = np.concatenate([read_points(p)["gt_label"] for c in ds.campaigns for p in c.strips])

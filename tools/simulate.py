@@ -33,7 +33,7 @@ def build_parser():
     p.add_argument("--noise", default="all",
                    help="noise sources, e.g. 'none', 'all', 'none,label_policy=0.7', 'capture_time=off,boundary=3'")
     p.add_argument("--workers", type=int, default=0,
-                   help="processes for strips and image batches (0: one per core, at most 4); any number "
+                   help="processes for strips and image batches (0: one per core, at most 4; tiny: 1); any number "
                         "gives the same files")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
@@ -43,7 +43,8 @@ def main(args) -> int:
     noise = parse_noise(args.noise)
     if args.workers < 0:
         raise InputError("--workers", f"{args.workers} is negative", "use 0 (automatic) or a positive number")
-    workers = args.workers or min(4, os.cpu_count() or 1)
+    # Automatic: one process per core (at most 4); tiny is done before workers would have started.
+    workers = args.workers or (1 if args.preset == "tiny" else min(4, os.cpu_count() or 1))
     cfg = get_preset(args.preset, args.campaigns, noise)
     t0 = time.perf_counter()
     summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite, workers=workers)

@@ -139,7 +139,7 @@ def shade(hits: Hits, origins: np.ndarray, dirs: np.ndarray, rng: np.random.Gene
     i, p = at(green)
     tex[i] *= 0.7 + 0.6 * _hash01(np.floor(p * 5.0)).astype(np.float32)
     i, p = at(hit & ~green)
-    tex[i] *= 0.92 + 0.16 * _hash01(np.floor(p * 12.0)).astype(np.float32)
+    tex[i] *= 0.94 + 0.12 * _hash01(np.floor(p * 4.0)).astype(np.float32)
     light = 0.45 + 0.55 * np.clip(hits.normal @ _SUN.astype(np.float32), 0.0, 1.0)
     col *= (light * tex)[:, None]
     # Sky: brighter near the horizon; haze with distance.
@@ -147,5 +147,7 @@ def shade(hits: Hits, origins: np.ndarray, dirs: np.ndarray, rng: np.random.Gene
     sky = np.array([140.0, 185.0, 235.0], np.float32) * (1 - elev) + np.array([60.0, 110.0, 200.0], np.float32) * elev
     haze = np.where(hit, 1.0 - np.exp(-t_hit / 350.0), 1.0).astype(np.float32)[:, None]
     col = col * (1 - haze) + sky * haze
-    col += rng.standard_normal(col.shape, dtype=np.float32) * 1.5
+    # A little sensor noise, quantised to whole levels in rare pixels only: photos stay a few
+    # hundred kB as PNG instead of incompressible.
+    col += np.where(rng.random(n, dtype=np.float32) < 0.1, 2.0, 0.0).astype(np.float32)[:, None]
     return np.clip(np.rint(col), 0, 255).astype(np.uint8)

@@ -352,7 +352,10 @@ def _map_units(units, workers: int):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    import sys
+
+    # Forking is fast and safe while this process has not started Open3D's threads; otherwise spawn.
+    method = "fork" if "fork" in mp.get_all_start_methods() and "open3d" not in sys.modules else "spawn"
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method)) as pool:
         futures = [pool.submit(run_unit, *u) for u in units]
         for f in progress(futures, desc="simulating", unit="unit"):
@@ -396,7 +399,8 @@ def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False
             "strips": [f"{setup.name}/strips/strip_{s['strip']:03d}.laz" for s in strips],
             "ground_truth": "field:gt_label"})
         for inst, v in setup.objects.table.items():
-            instances[str(inst)] = dict(v, campaign=setup.name)
+            entry = instances.setdefault(str(inst), dict(v, campaigns=[]))
+            entry["campaigns"].append(setup.name)
         truth_campaigns.append({
             "name": setup.name, "index": k, "gps_start": setup.t_start, "duration_s": setup.duration,
             "georef": _matrix(setup.G),

@@ -56,8 +56,9 @@ PRESETS = {
                        speed=10.0, pulse_rate=60_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
                        focal=340.0, trigger_distance=4.0),
     "benchmark": SimConfig(name="benchmark", layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0)),
-                           campaigns=14, speed=10.0, pulse_rate=125_000.0, line_rate=100.0, max_range=120.0,
-                           strip_seconds=20.0, image_size=(800, 600), focal=530.0, trigger_distance=3.0),
+                           campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
+                           strip_seconds=20.0, image_size=(640, 480), focal=425.0, trigger_distance=5.0,
+                           truth_labels=True),
 }
 
 
