@@ -509,3 +509,17 @@ def test_missing_torch_raises_with_install_hint(monkeypatch):
         require_torch()
     with pytest.raises(MissingDependencyError):
         ModelSpec("espnet", "w.pth").build()
+
+
+def test_throughput_function_and_input_scale_copy(tmp_path):
+    from toolkit.segment.bench import segmenter_throughput
+
+    path = save_torchscript(tiny_net(), tmp_path / "b.pt")
+    write_sidecar(path, size_multiple=2)
+    seg = TorchScriptSegmenter(path)
+    rep = segmenter_throughput(seg, size=(64, 40), batch=2, repeats=1, warmup=0)
+    assert rep["images_per_second"] > 0 and rep["cpu_seconds_per_image"] >= 0 and rep["batch"] == 2
+    native = seg.with_input_scale("native")
+    assert native.module is seg.module and (native.input_scale, seg.input_scale) == ("native", "train")
+    frame = Frame(scene_photo(w=90, h=60))
+    assert native.geometry(frame).padded == (90, 60) and seg.geometry(frame).padded == (64, 40)

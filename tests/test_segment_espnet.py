@@ -30,6 +30,16 @@ IMAGES = {
 FAST = {"kitti_000000", "nuscenes_CAM_FRONT"}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    # `make test` runs two workers on two cores; torch's default of one thread per core would
+    # oversubscribe them, and its spinning threads are slow on busy cores.
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def weights(variant: str, q: int):
     return shared_path("espnet_cityscapes", variant, f"espnet_p_2_q_{q}.pth")
 

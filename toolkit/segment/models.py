@@ -41,6 +41,7 @@ A TorchScript / ONNX model file ``model.pt`` may carry its conventions in a JSON
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import warnings
@@ -289,6 +290,12 @@ class NetworkSegmenter(Segmenter):
         self.label_set = label_set
         self._mean = np.asarray(config.mean, dtype=np.float32)
         self._std = np.asarray(config.std, dtype=np.float32)
+
+    def with_input_scale(self, input_scale: str) -> "NetworkSegmenter":
+        """The same model (weights shared, not copied) run at another input scale."""
+        other = copy.copy(self)
+        NetworkSegmenter.__init__(other, self.config, input_scale, self.where, self.label_set)
+        return other
 
     # -- pre-processing ------------------------------------------------------------------
     def geometry(self, frame: Frame) -> _Geometry:

@@ -1,0 +1,90 @@
+"""Segmentation throughput, for ``lt-bench`` and for reports.
+
+:func:`segmenter_throughput` times a built segmenter end to end (pre-processing, network, argmax,
+resize back, optionally probabilities) on synthetic photos of a given size;
+:func:`espnet_throughput` does that for an ESPNet checkpoint at the training size (1024 x 512)
+and also times the bare network forward. Medians over ``repeats`` after ``warmup`` runs, wall
+and process CPU time; the machine's load average is recorded because shared CPUs make wall
+numbers noisy (and torch's spinning worker threads make multi-threaded runs on busy cores slow:
+compare ``threads=1``).
+
+    python -m toolkit.segment.bench ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import cv2
+import numpy as np
+
+from .models import ESPNetSegmenter, Frame, Segmenter
+
+
+def _median_seconds(fn, repeats: int, warmup: int) -> tuple[float, float]:
+    """Median (wall seconds, process CPU seconds) of ``fn()``."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def _photo(size: tuple[int, int], seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    w, h = size
+    # Smooth blobs plus a little noise: a photo-like input (the network's cost does not depend on content).
+    base = cv2.resize(rng.integers(0, 256, (h // 16 + 1, w // 16 + 1, 3)).astype(np.uint8), (w, h))
+    return np.clip(base.astype(np.int16) + rng.integers(-8, 9, base.shape), 0, 255).astype(np.uint8)
+
+
+def segmenter_throughput(segmenter: Segmenter, size: tuple[int, int] = (1024, 512), batch: int = 1,
+                         repeats: int = 3, warmup: int = 1, probabilities: bool = False) -> dict:
+    """Images per second of ``segmenter.segment`` on ``batch`` photos of ``size`` (width, height)."""
+    frames = [Frame(_photo(size, i), focal=1131.26, name=f"synthetic_{i}") for i in range(batch)]
+    wall, cpu = _median_seconds(lambda: segmenter.segment(frames, probabilities), repeats, warmup)
+    return {"size": list(size), "batch": batch, "probabilities": probabilities, "seconds_per_batch": wall,
+            "images_per_second": batch / wall, "cpu_seconds_per_image": cpu / batch}
+
+
+def espnet_throughput(weights, size: tuple[int, int] = (1024, 512), batch: int = 1, repeats: int = 3,
+                      warmup: int = 1, threads: int | None = None, device: str = "cpu") -> dict:
+    """ESPNet / ESPNet-C images per second at ``size``: network forward alone and end to end."""
+    seg = ESPNetSegmenter(weights, device=device)
+    torch = seg._torch
+    x = torch.zeros(batch, 3, size[1], size[0], device=seg.device)
+
+    def forward():
+        with torch.inference_mode():
+            seg.module(x)
+            if seg.device != "cpu":
+                torch.cuda.synchronize()
+
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        net, net_cpu = _median_seconds(forward, repeats, warmup)
+        end_to_end = segmenter_throughput(seg, size, batch, repeats, warmup)
+        used = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(previous)
+    return {"model": f"espnet {seg.info.variant} p={seg.info.p} q={seg.info.q}", "weights": str(weights),
+            "parameters": seg.info.parameters, "device": seg.device, "threads": used,
+            "size": list(size), "batch": batch, "network_images_per_second": batch / net,
+            "network_cpu_seconds_per_image": net_cpu / batch,
+            "end_to_end_images_per_second": end_to_end["images_per_second"],
+            "end_to_end_cpu_seconds_per_image": end_to_end["cpu_seconds_per_image"],
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+if __name__ == "__main__":
+    # On a shared machine torch's default thread count spins on busy cores: compare with 1 thread.
+    print(json.dumps([espnet_throughput(w, threads=t) for w in sys.argv[1:] for t in (1, None)], indent=1))
