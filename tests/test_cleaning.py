@@ -1,0 +1,335 @@
+"""Label-noise cleaners on planted noise with exact truth; compiled inference; models on disk; lt-clean."""
+
+from __future__ import annotations
+
+import json
+
+import lightgbm as lgb
+import numpy as np
+import pytest
+
+from toolkit.cleaning import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from toolkit.cleaning.confident import ConfidentCleaner, confident_issues
+from toolkit.cleaning.entropy import EntropyFilter
+from toolkit.cleaning.inference import CompiledForest, benchmark
+from toolkit.cleaning.learned import LabelFlipper, NoiseRemover, RemoveOrFlip
+from toolkit.cleaning.model_io import CleaningModel, apply_strip, load_model
+from toolkit.cleaning.neighbourhood import strip_features
+from toolkit.cleaning.synthetic import planted_noise
+from toolkit.errors import InputError
+from toolkit.evaluation import Evaluation, count_labels, iou_from_confusion
+from toolkit.features import FeatureSpec, neighbourhood_sums, point_features
+from toolkit.histogram import entropy
+from toolkit.io.las import LasSource, write_points
+from toolkit.labels import CITYSCAPES
+
+FAST = {"n_estimators": 40, "num_leaves": 15, "max_depth": 6, "learning_rate": 0.15}
+DYNAMIC = ("person", "rider", "bicycle")
+
+
+@pytest.fixture(scope="module")
+def planted():
+    d = planted_noise(8000, seed=3)
+    order = np.random.default_rng(0).permutation(len(d.label))
+    return d, order[:6800], order[6800:]
+
+
+def _miou(truth, clean, keep=None):
+    return Evaluation.from_counts(count_labels(truth, clean, keep=keep))
+
+
+# -- compiled inference ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("objective,params", [("binary", {"max_depth": 6}), ("multiclass", {"max_depth": 5}),
+                                              ("binary", {"num_leaves": 63}),  # deeper than complete trees allow
+                                              ("binary", {"max_depth": 4, "zero_as_missing": True})])
+def test_compiled_forest_equals_booster_predict(rng, objective, params):
+    X = rng.random((3000, 12)).astype(np.float32)
+    X[::13, 2] = 0.0
+    y = (X[:, 0] * 4).astype(int) if objective == "multiclass" else (X[:, 0] + X[:, 1] > 1).astype(int)
+    extra = {"num_class": 4} if objective == "multiclass" else {}
+    b = lgb.train({"objective": objective, "verbose": -1, "num_threads": 1, **extra, **params},
+                  lgb.Dataset(X, y), num_boost_round=30)
+    forest = CompiledForest.from_booster(b)
+    for data in (X, np.where(np.arange(12) == 3, np.nan, X).astype(np.float32)):
+        ours, theirs = forest.predict(data), b.predict(data)
+        assert np.allclose(ours, theirs, rtol=0, atol=1e-12)
+        general = forest.predict(data, kernel="general")
+        assert np.allclose(general, theirs, rtol=0, atol=1e-12)
+        if ours.ndim == 2:
+            assert np.array_equal(ours.argmax(1), theirs.argmax(1))
+    # raw scores are the very same sums
+    assert np.allclose(forest.raw_score(X)[:, 0], b.predict(X, raw_score=True).reshape(len(X), -1)[:, 0],
+                       rtol=0, atol=1e-12)
+
+
+def test_benchmark_reports_agreement(rng):
+    X = rng.random((2000, 8)).astype(np.float32)
+    b = lgb.train({"objective": "binary", "verbose": -1, "max_depth": 5, "num_threads": 1},
+                  lgb.Dataset(X, (X[:, 0] > 0.4).astype(int)), 20)
+    r = benchmark(b, X, repeats=1)
+    assert r["same_decisions"] and r["max_abs_difference"] < 1e-12 and r["compiled_points_per_s"] > 0
+
+
+def test_compiled_forest_refuses_wrong_width(rng):
+    X = rng.random((200, 5)).astype(np.float32)
+    b = lgb.train({"objective": "binary", "verbose": -1}, lgb.Dataset(X, (X[:, 0] > 0.5).astype(int)), 3)
+    with pytest.raises(InputError, match="feature columns"):
+        CompiledForest.from_booster(b).predict(X[:, :4])
+
+
+# -- features --------------------------------------------------------------------------------
+
+def test_neighbourhood_sums_equal_brute_force(rng):
+    xyz = rng.uniform(0, 4, (600, 3))
+    vals = rng.random((600, 2))
+    sums, counts = neighbourhood_sums(xyz, vals, cell=0.5)
+    vox = np.floor(xyz / 0.5).astype(int)
+    near = (np.abs(vox[:, None, :] - vox[None, :, :]) <= 1).all(axis=2)
+    assert np.array_equal(counts, near.sum(1))
+    assert np.allclose(sums, near.astype(float) @ vals)
+
+
+def test_features_by_chunk_equal_whole_strip(tmp_path):
+    d = planted_noise(3000, seed=5)
+    path = tmp_path / "s.las"
+    write_points(path, d.cloud)
+    spec = FeatureSpec(neighbourhood=True)
+    whole = point_features(LasSource(path).read(), spec)
+    chunked = np.concatenate([X for _, X in strip_features(path, spec, chunk_size=700)])
+    assert np.allclose(whole, chunked, atol=1e-5)
+    assert whole.shape[1] == len(spec.names())
+    gt_free = FeatureSpec(histogram=False, neighbourhood=True, exclude_self=True)
+    assert "nb_agree" not in gt_free.names() and not any(n.startswith("h_") for n in gt_free.names())
+
+
+def test_missing_fields_give_clear_errors():
+    d = planted_noise(200, seed=0)
+    with pytest.raises(InputError, match="run lt-occupancy first"):
+        point_features(d.cloud.drop_fields("v_norm"), FeatureSpec())
+    with pytest.raises(InputError, match="run lt-transfer first"):
+        point_features(d.cloud.drop_fields("hist_road"), FeatureSpec(v_norm=False))
+
+
+# -- entropy -----------------------------------------------------------------------------------
+
+def test_entropy_filter_keeps_single_peak_histograms(planted):
+    d, tr, te = planted
+    hist = d.cloud.histogram()
+    clean, keep, action = EntropyFilter().decide(hist)
+    assert np.array_equal(keep, entropy(hist) == 0)
+    assert np.array_equal(action == ACTION_REMOVE, ~keep) and (clean[~keep] == 255).all()
+
+
+def test_entropy_per_class_picks_the_classes_it_helps(planted):
+    d, tr, te = planted
+    hist = d.cloud.histogram()[tr]
+    f = EntropyFilter(per_class=True).fit(hist, d.truth[tr])
+    high = entropy(hist) > 0
+    before = iou_from_confusion(count_labels(d.truth[tr], d.label[tr]).confusion)
+    after = iou_from_confusion(count_labels(d.truth[tr], d.label[tr], keep=~high).confusion)
+    from toolkit.evaluation import class_ids
+    expect = [int(c) for c in class_ids(None) if np.nan_to_num(after[c]) > np.nan_to_num(before[c])]
+    assert 0 < len(expect) < 14
+    assert sorted(int(c) for c in f.filtered_classes_) == sorted(expect)
+    # filtering only those classes is at least as good on the training split as filtering all
+    _, keep, _ = f.decide(hist)
+    assert _miou(d.truth[tr], d.label[tr], keep).mean_iou >= _miou(d.truth[tr], d.label[tr], ~high).mean_iou
+
+
+# -- learned cleaners ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def fitted(planted):
+    d, tr, te = planted
+    rem = NoiseRemover(n_iter=0, params=FAST, random_state=0).fit(d.X[tr], d.label[tr], d.truth[tr])
+    flip = LabelFlipper(n_iter=0, params=FAST, random_state=0).fit(d.X[tr], d.truth[tr])
+    return rem, flip
+
+
+def test_learned_cleaners_beat_original_and_entropy(planted, fitted):
+    d, tr, te = planted
+    rem, flip = fitted
+    truth, label, hist = d.truth[te], d.label[te], d.cloud.histogram()[te]
+    original = _miou(truth, label).mean_iou
+    _, ekeep, _ = EntropyFilter().decide(hist)
+    ent = _miou(truth, label, ekeep).mean_iou
+    clean, keep, action = rem.decide(d.X[te], label)
+    removed = _miou(truth, clean, keep).mean_iou
+    assert set(np.unique(action)) <= {ACTION_KEEP, ACTION_REMOVE}
+    fclean, fkeep, faction = flip.decide(d.X[te], label)
+    flipped = _miou(truth, fclean, fkeep).mean_iou
+    assert fkeep.all() and np.array_equal(faction == ACTION_FLIP, fclean != label)
+    rof = RemoveOrFlip.from_models(rem, flip)
+    rclean, rkeep, raction = rof.decide(d.X[te], label)
+    both = _miou(truth, rclean, rkeep).mean_iou
+    assert removed > max(original, ent) + 0.1
+    assert flipped > max(original, ent) + 0.1
+    assert both > max(original, ent) + 0.1
+    assert set(np.unique(raction)) == {ACTION_KEEP, ACTION_FLIP, ACTION_REMOVE}
+    # the removed points are mostly the planted wrong labels
+    wrong = label != truth
+    assert wrong[~keep].mean() > 0.7 and (~keep)[wrong].mean() > 0.6
+
+
+def test_v_norm_helps_with_moving_objects(planted, fitted):
+    d, tr, te = planted
+    _, flip = fitted
+    spec = FeatureSpec(v_norm=False)
+    Xh = point_features(d.cloud, spec)
+    flip_h = LabelFlipper(n_iter=0, params=FAST, random_state=0).fit(Xh[tr], d.truth[tr])
+    with_v = _miou(d.truth[te], flip.decide(d.X[te], d.label[te])[0])
+    without = _miou(d.truth[te], flip_h.decide(Xh[te], d.label[te])[0])
+    assert np.mean([with_v.iou[c] for c in DYNAMIC]) > np.mean([without.iou[c] for c in DYNAMIC]) + 0.05
+
+
+def test_random_search_is_repeatable_and_tunes_on_roc_auc(planted):
+    d, tr, _ = planted
+    sub = tr[:2500]
+    a = NoiseRemover(n_iter=2, random_state=7).fit(d.X[sub], d.label[sub], d.truth[sub])
+    b = NoiseRemover(n_iter=2, random_state=7).fit(d.X[sub], d.label[sub], d.truth[sub])
+    assert a.best_params_ == b.best_params_ and a.cv_score_ == b.cv_score_
+    assert np.array_equal(a.score(d.X[:500]), b.score(d.X[:500]))
+    assert 0.5 < a.cv_score_ <= 1.0
+    assert a.best_params_["max_depth"] <= 8  # the compiled kernel's fast path stays available
+
+
+def test_training_errors(planted):
+    d, tr, _ = planted
+    with pytest.raises(InputError, match="labels for"):
+        NoiseRemover(n_iter=0).fit(d.X[:100], d.label[:50], d.truth[:100])
+    with pytest.raises(InputError, match="nothing to learn"):
+        NoiseRemover(n_iter=0).fit(d.X[:100], d.truth[:100], d.truth[:100])
+
+
+# -- confident learning ----------------------------------------------------------------------
+
+def test_confident_rule_equals_cleanlab(rng):
+    import cleanlab.filter
+    n, k = 4000, 5
+    y = rng.integers(0, k, n)
+    logits = rng.normal(0, 1, (n, k))
+    logits[np.arange(n), y] += 2
+    noisy = np.where(rng.random(n) < 0.15, rng.integers(0, k, n), y)
+    p = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    t = np.array([p[noisy == c, c].mean() for c in range(k)])
+    mine, _ = confident_issues(noisy, p, t)
+    assert np.array_equal(mine, cleanlab.filter.find_label_issues(noisy, p, filter_by="confident_learning"))
+
+
+def test_confident_cleaner_finds_isolated_wrong_labels(rng):
+    # spatially coherent objects; 10 % of points carry a random wrong single-peak histogram
+    d = planted_noise(6000, seed=11)
+    hist = np.zeros((len(d.truth), 20), np.uint16)
+    hist[np.arange(len(d.truth)), d.truth] = 4
+    wrong = rng.random(len(d.truth)) < 0.1
+    other = (d.truth.astype(int) + rng.integers(1, 18, len(d.truth))) % 19
+    hist[wrong] = 0
+    hist[np.flatnonzero(wrong), other[wrong]] = 4
+    cloud = d.cloud.with_histogram(hist)
+    spec = FeatureSpec(histogram=False, neighbourhood=True, exclude_self=True)
+    X = point_features(cloud, spec)
+    label = hist[:, :19].argmax(1).astype(np.uint8)
+    cl = ConfidentCleaner(params={"n_estimators": 40}, random_state=0).fit(X, label)
+    assert (cl.issues_ & wrong).sum() / wrong.sum() > 0.5          # recall
+    assert wrong[cl.issues_].mean() > 0.5                             # precision
+    clean, keep, action = cl.decide(X, label)
+    assert wrong[~keep].mean() > 0.5
+    assert _miou(d.truth, clean, keep).mean_iou > _miou(d.truth, label).mean_iou
+
+
+# -- models on disk and lt-clean -------------------------------------------------------------
+
+def test_model_roundtrip_and_unknown_classes(tmp_path, planted, fitted):
+    d, tr, te = planted
+    rem, flip = fitted
+    model = CleaningModel("remove-or-flip", d.spec, RemoveOrFlip.from_models(rem, flip),
+                          tuple(int(c) for c in np.unique(d.label[tr]) if c != 255),
+                          tuple(int(c) for c in flip.classes_), scores={"x": 1.0})
+    path = model.save(tmp_path / "m")
+    side = json.loads(path.read_text())
+    assert side["features"] == list(d.spec.names()) and side["boosters"] == {"remove": "m.remove.txt", "flip": "m.flip.txt"}
+    assert (tmp_path / "m.flip.txt").read_text().startswith("tree")
+    back = load_model(path)
+    hist = d.cloud.histogram()[te]
+    a, b = model.decide(hist, d.X[te]), back.decide(hist, d.X[te])
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    with pytest.raises(InputError, match="output exists"):
+        model.save(tmp_path / "m")
+    # a class the model never saw
+    narrow = CleaningModel("remove", d.spec, rem, (0, 1, 2), ())
+    with pytest.raises(InputError, match="unknown to the model"):
+        narrow.decide(hist, d.X[te])
+    clean, keep, action = narrow.decide(hist, d.X[te], unknown="remove")
+    assert not keep[~np.isin(d.label[te], [0, 1, 2, 255])].any()
+    # a sidecar whose booster is gone, or whose features do not match
+    (tmp_path / "m.flip.txt").unlink()
+    with pytest.raises(InputError, match="not found"):
+        load_model(path)
+    side["features"] = side["features"][:-1]
+    (tmp_path / "bad.json").write_text(json.dumps(side))
+    with pytest.raises(InputError, match="feature list"):
+        load_model(tmp_path / "bad.json")
+
+
+def _write_planted(root, n=4000, seeds=(0, 1)):
+    for s in seeds:
+        write_points(root / "c0" / f"s{s}.las", planted_noise(n, seed=s).cloud, overwrite=True)
+
+
+def test_lt_clean_train_apply_evaluate(tmp_path, capsys):
+    from tools.clean import run as clean
+    from tools.evaluate import run as evaluate
+    _write_planted(tmp_path / "in")
+    assert clean(["train", "--in", str(tmp_path / "in"), "--method", "remove", "--n-iter", "0",
+                  "--model", str(tmp_path / "m" / "flip"), "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "train: mean IoU" in out and "test: mean IoU" in out
+    side = json.loads((tmp_path / "m" / "flip.json").read_text())
+    assert side["scores"]["test"]["mean_iou"] > side["scores"]["test"]["original_mean_iou"]
+    assert clean(["apply", "--model", str(tmp_path / "m" / "flip.json"), "--in", str(tmp_path / "in"),
+                  "--out", str(tmp_path / "clean"), "-q"]) == 0
+    cleaned = LasSource(tmp_path / "clean" / "c0" / "s1.las").read()
+    assert {"clean_label", "keep", "clean_action"} <= set(cleaned.field_names)
+    assert len(cleaned) == 4000 and np.array_equal(cleaned["keep"] == 0, cleaned["clean_action"] == ACTION_REMOVE)
+    assert 0 < (cleaned["keep"] == 0).mean() < 0.6
+    assert evaluate(["--in", str(tmp_path / "clean"), "--out", str(tmp_path / "ev"), "-q", "--no-figures"]) == 0
+    rep = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert rep["cleaned"]["mean_iou"] > rep["original"]["mean_iou"] + 0.1
+    # bad input: strips without v_norm for a model that uses it; no ground truth for training
+    nov = tmp_path / "nov" / "c0" / "s.las"
+    write_points(nov, planted_noise(500, seed=4).cloud.drop_fields("v_norm"))
+    assert clean(["apply", "--model", str(tmp_path / "m" / "flip.json"), "--in", str(nov.parent.parent),
+                  "--out", str(tmp_path / "c2"), "-q"]) == 2
+    assert "run lt-occupancy first" in capsys.readouterr().err
+    nogt = tmp_path / "nogt" / "c0" / "s.las"
+    write_points(nogt, planted_noise(500, seed=4).cloud.drop_fields("gt_label"))
+    assert clean(["train", "--in", str(nogt.parent.parent), "--model", str(tmp_path / "m" / "x"), "-q"]) == 2
+    assert "no gt_label" in capsys.readouterr().err
+
+
+def test_apply_strip_entropy_model_and_missing_histogram(tmp_path):
+    d = planted_noise(1000, seed=2)
+    model = CleaningModel("entropy", FeatureSpec(), EntropyFilter().fit(d.cloud.histogram(), d.truth),
+                          tuple(range(19)))
+    path = model.save(tmp_path / "ent")
+    write_points(tmp_path / "s.las", d.cloud)
+    r = apply_strip((str(tmp_path / "s.las"), str(tmp_path / "o.las")), str(path))
+    assert r["removed"] == int((entropy(d.cloud.histogram()) > 0).sum())
+    write_points(tmp_path / "nh.las", d.cloud.drop_fields(*CITYSCAPES.field_names))
+    with pytest.raises(InputError, match="run lt-transfer first"):
+        apply_strip((str(tmp_path / "nh.las"), str(tmp_path / "o2.las")), str(path))
+
+
+@pytest.mark.slow
+def test_lt_clean_table(tmp_path, capsys):
+    from tools.clean import run as clean
+    _write_planted(tmp_path / "in", n=5000)
+    assert clean(["table", "--in", str(tmp_path / "in"), "--out", str(tmp_path / "t"), "--n-iter", "1",
+                  "--max-points", "8000", "-q"]) == 0
+    res = json.loads((tmp_path / "t" / "table1.json").read_text())
+    cols = res["columns"]
+    for learned in ("Removed", "Flipped", "Remove-or-flip"):
+        assert cols[learned]["mean_iou"] > max(cols["Original"]["mean_iou"], cols["Entropy"]["mean_iou"])
+    assert "| **Avg. IoU** |" in (tmp_path / "t" / "table1.md").read_text()
+    assert (tmp_path / "t" / "models" / "flipped.json").is_file()
