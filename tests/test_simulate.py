@@ -281,7 +281,7 @@ def test_georef_moves_strips_and_trajectory_together(tmp_path_factory):
     mesh = _static_scene(MICRO.layout, 3)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
-    static = t["inst"] < S.POOL_BASE
+    static = (t["inst"] < S.POOL_BASE) & (t["gt"] != S.VEGETATION)     # foliage returns lie inside crowns
     xyz = t["xyz"][static][::7]
     frame = StreetFrame(**{k: tuple(v) if isinstance(v, list) else v for k, v in truth["street_frame"].items() if k != "note"})
 

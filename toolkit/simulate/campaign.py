@@ -229,11 +229,12 @@ def simulate_images(setup: CampaignSetup, out_dir: Path, indices=None, truth_lab
         if cfg.noise.segmenter_on:
             noisy = segmenter(truth, img.instance, cfg.noise,
                               np.random.default_rng(_seq(setup.seed, 0x5E, setup.index, ex.index)))
-        write_rgb(cdir / "images" / f"{ex.stem}.png", rgb)
+        photo = f"{ex.stem}.{cfg.photo_format}"
+        write_rgb(cdir / "images" / photo, rgb)
         write_label_image(cdir / "labels" / f"{ex.stem}.png", noisy)
         if truth_labels:
             write_label_image(cdir / "truth_labels" / f"{ex.stem}.png", truth)
-        rows.append({"image": f"{setup.name}/images/{ex.stem}.png", "camera": ex.camera, "time": ex.listed_gps})
+        rows.append({"image": f"{setup.name}/images/{photo}", "camera": ex.camera, "time": ex.listed_gps})
     return rows
 
 

@@ -34,6 +34,7 @@ class Scanner:
     max_range: float = 120.0
     min_range: float = 1.5
     phase: float = 0.0                # scan angle at t0 [rad]
+    crown_depth: float = 0.4          # mean depth [m] at which a return comes from inside a crown
 
     def directions_body(self, t: np.ndarray) -> np.ndarray:
         """Beam directions (body frame) at campaign time ``t`` (the scan angle runs continuously)."""
@@ -64,7 +65,14 @@ def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: fl
         db = scanner.directions_body(t)
         dirs = R[:, :, 0] * db[:, 0:1] + R[:, :, 1] * db[:, 1:2] + R[:, :, 2] * db[:, 2:3]
         hits = world.cast(origin, dirs, t, porosity=porosity, rng=rng, max_range=scanner.max_range)
-        ok = hits.hit & (hits.t >= scanner.min_range)
+        if scanner.crown_depth > 0 and hits.crown.any():
+            # Foliage: a pulse stopped by a crown returns from inside it, not from its hull.
+            c = np.flatnonzero(hits.crown & np.isfinite(hits.t))
+            start = origin[c] + dirs[c] * (hits.t[c] + 1e-3)[:, None]
+            inner = world.cast(start, dirs[c], t[c]).t
+            depth = np.minimum(rng.exponential(scanner.crown_depth, len(c)), 0.9 * np.where(np.isfinite(inner), inner, 1.0))
+            hits.t[c] += depth
+        ok = hits.hit & (hits.t >= scanner.min_range) & (hits.t <= scanner.max_range)
         rng_t = hits.t[ok]
         if range_noise > 0:
             rng_t = rng_t + rng.normal(0.0, range_noise, len(rng_t))

@@ -4,8 +4,8 @@
 preset     street       campaigns laser        cameras             meant for
 ========== ============ ========= ============ =================== ===================================
 tiny       50 m         2         2 x 12 kHz   2 x 256x192, 5 m    tests (seconds)
-small      200 m + 1 x  3         2 x 60 kHz   2 x 512x384, 4 m    the demo (under a minute, 2 cores)
-benchmark  900 m + 3 x  14        2 x 125 kHz  2 x 800x600, 3 m    ~1e7 points per campaign (minutes)
+small      200 m + 1 x  3         2 x 60 kHz   2 x 512x384, 4 m    the demo (about a minute, 2 cores)
+benchmark  900 m + 3 x  14        2 x 80 kHz   2 x 640x480, 5 m    ~1e7 points per campaign (minutes)
 ========== ============ ========= ============ =================== ===================================
 
 >>> PRESETS["tiny"].campaigns, PRESETS["small"].layout.crossings
@@ -45,6 +45,7 @@ class SimConfig:
     first_gps_time: float = 1_172_000_000.0   # adjusted GPS time of the first campaign's start
     campaign_interval: float = 1_296_000.0    # s between campaigns (two weeks)
     truth_labels: bool = True           # also write the noise-free label images (truth_labels/)
+    photo_format: str = "png"           # "png" or "jpg" (the benchmark's photos would be GBs as PNG)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -58,7 +59,7 @@ PRESETS = {
     "benchmark": SimConfig(name="benchmark", layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0)),
                            campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
                            strip_seconds=20.0, image_size=(640, 480), focal=425.0, trigger_distance=5.0,
-                           truth_labels=True),
+                           photo_format="jpg"),
 }
 
 
