@@ -293,6 +293,24 @@ def test_georef_moves_strips_and_trajectory_together(tmp_path_factory):
     assert np.median(dist(xyz)) > 0.01
 
 
+def test_range_noise_scatters_points_off_the_surfaces(tmp_path_factory):
+    import open3d as o3d
+    from toolkit.simulate.campaign import _static_scene
+    from toolkit.simulate.motion import StreetFrame
+
+    root = make(tmp_path_factory, "range", "none,range=0.02")
+    t = naive_transfer(root)
+    assert np.array_equal(t["label"], t["gt"][t["p"]])       # labels unaffected
+    mesh = _static_scene(MICRO.layout, 3)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    keep = (t["inst"] < S.POOL_BASE) & (t["gt"] != S.VEGETATION)
+    q = StreetFrame().to_street(t["xyz"][keep][::5]).astype(np.float32)
+    d = scene.compute_distance(o3d.core.Tensor(q)).numpy()
+    # |N(0, 0.02)| along the ray has median 0.0135; grazing rays shorten the distance to the plane.
+    assert 0.004 < np.median(d) < 0.016 and np.percentile(d, 99) < 0.1
+
+
 # -- the segmenter model on rendered truth images ---------------------------------------------------
 
 @pytest.fixture(scope="module")
