@@ -59,7 +59,8 @@ def test_box_check_with_known_answers():
         assert road["hits"] == 0 and road["labels"] == {"road": road["points"]}
     summary = summarise(rows, ["painted", "road"])
     assert summary["painted"]["all"]["share"] >= 0.95 and summary["road"]["all"]["share"] == 0.0
-    assert summary["painted"]["Car"]["boxes"] == 2
+    assert summary["painted"]["Car"]["boxes"] == 2 and summary["painted"]["all"]["mean_box_share"] >= 0.95
+    assert summary["road"]["Pedestrian"]["mean_box_share"] == 0.0
     table = to_markdown({"summary": summary, "objects": rows})
     assert table.count("\n") == 2 + 4 + len(rows) and "| Cyclist | " in table
 
@@ -72,7 +73,7 @@ def test_label_points_uses_the_cameras_pixel_convention():
     w, h = calib.camera.width, calib.camera.height
     # A map whose label is the pixel column modulo 19: each point must get its own column's label.
     labels = np.tile((np.arange(w) % 19).astype(np.uint8), (h, 1))
-    ids, ok = label_points(labels, xyz, calib)
+    ids, ok = label_points(labels, xyz, calib.camera, calib.pose)
     u, _, depth = calib.project_matrix(xyz)      # KITTI's own formula
     assert ok.sum() > 10_000
     assert np.array_equal(ids[ok], (np.floor(u[ok] + 0.5).astype(int) % 19).astype(np.uint8))

@@ -1,4 +1,5 @@
-"""How well a segmenter's labels land on real LiDAR objects: the KITTI box check (a report, not a gate).
+"""How well a segmenter's labels land on real LiDAR objects: the KITTI box check (a report, not a gate);
+:func:`nuscenes_box_check` does the same on the nuScenes keyframe's six cameras.
 
 For every KITTI object frame: segment ``image_2`` at each input scale, project the Velodyne scan
 with the frame's calibration (:mod:`toolkit.io.kitti`), look up each point's pixel label, and for
@@ -9,6 +10,7 @@ aspect ratio at Cityscapes' pixel scale helps.
 
     python -m toolkit.segment.kitti_check --weights ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth \\
         --kitti ../shared/data/kitti_object/training --out kitti_check.json
+    python -m toolkit.segment.kitti_check --weights ... --nuscenes ../shared/data/nuscenes_sample
 """
 
 from __future__ import annotations
@@ -31,14 +33,17 @@ from .models import Frame, ModelSpec, NetworkSegmenter, Segmenter
 EXPECTED = {"Car": ("car",), "Pedestrian": ("person",), "Cyclist": ("rider", "bicycle")}
 
 
-def label_points(labels: np.ndarray, velodyne_xyz: np.ndarray, calib: kitti.KittiCalib) -> tuple[np.ndarray, np.ndarray]:
-    """(trainId per point, in-image mask): each Velodyne point's pixel label in a trainId map."""
-    proj = calib.camera.project(velodyne_xyz, calib.pose)
+def label_points(labels: np.ndarray, xyz: np.ndarray, camera, pose) -> tuple[np.ndarray, np.ndarray]:
+    """(trainId per point, in-image mask): each LiDAR point's pixel label in a trainId map.
+
+    ``camera`` is a :class:`~toolkit.geometry.Camera`, ``pose`` its camera -> LiDAR pose.
+    """
+    proj = camera.project(xyz, pose)
     ok = proj.valid
     # The camera's pixel convention (pixel centres at integers), only for points in the image.
     rows = np.floor(proj.v[ok] + 0.5).astype(np.intp)
     cols = np.floor(proj.u[ok] + 0.5).astype(np.intp)
-    ids = np.full(len(velodyne_xyz), 255, dtype=np.uint8)
+    ids = np.full(len(xyz), 255, dtype=np.uint8)
     ids[ok] = labels[rows, cols]
     return ids, ok
 
@@ -67,26 +72,29 @@ def check_frame(frame: kitti.KittiFrame, segmenters: dict[str, Segmenter]) -> li
     rows = [{"frame": frame.frame, "type": o.type, "box_points": int(m.sum()), "scales": {}} for o, m in zip(objects, masks)]
     for scale, seg in segmenters.items():
         labels = seg.segment([Frame(bgr, float(calib.camera.fx), str(frame.image))])[0].labels
-        ids, in_image = label_points(labels, xyz, calib)
+        ids, in_image = label_points(labels, xyz, calib.camera, calib.pose)
         for row, o, m in zip(rows, objects, masks):
             row["scales"][scale] = box_shares(ids, in_image, m, EXPECTED[o.type])
     return rows
 
 
-def summarise(rows: Sequence[dict], scales: Sequence[str]) -> dict:
-    """Per input scale and object type (and "all"): boxes, points and the pooled hit share."""
+def summarise(rows: Sequence[dict], scales: Sequence[str], types: Sequence[str] = tuple(EXPECTED)) -> dict:
+    """Per input scale and object type (and "all"): boxes, points, the hit share pooled over points
+    (big near boxes dominate it) and the mean of the boxes' shares (every object counts once)."""
     summary = {}
     for scale in scales:
         per_type = {}
-        for t in EXPECTED:
+        for t in types:
             sel = [r["scales"][scale] for r in rows if r["type"] == t and r["scales"][scale]["points"]]
             pts = sum(s["points"] for s in sel)
             per_type[t] = {"boxes": len(sel), "points": pts,
-                           "share": sum(s["hits"] for s in sel) / pts if pts else None}
-        all_pts = sum(v["points"] for v in per_type.values())
-        hits = sum(r["scales"][scale]["hits"] for r in rows)
-        per_type["all"] = {"boxes": sum(v["boxes"] for v in per_type.values()), "points": all_pts,
-                           "share": hits / all_pts if all_pts else None}
+                           "share": sum(s["hits"] for s in sel) / pts if pts else None,
+                           "mean_box_share": float(np.mean([s["share"] for s in sel])) if sel else None}
+        every = [r["scales"][scale] for r in rows if r["scales"][scale]["points"]]
+        all_pts = sum(s["points"] for s in every)
+        per_type["all"] = {"boxes": len(every), "points": all_pts,
+                           "share": sum(s["hits"] for s in every) / all_pts if all_pts else None,
+                           "mean_box_share": float(np.mean([s["share"] for s in every])) if every else None}
         summary[scale] = per_type
     return summary
 
@@ -106,15 +114,56 @@ def kitti_box_check(kitti_root, spec: ModelSpec, scales: Sequence[str] = ("train
             "expected": {k: list(v) for k, v in EXPECTED.items()}, "objects": rows, "summary": summary}
 
 
+# nuScenes box label -> the Cityscapes classes that count as right (barriers and cones have none).
+NUSCENES_EXPECTED = {"car": ("car",), "truck": ("truck",), "bus": ("bus",), "pedestrian": ("person",),
+                     "bicycle": ("bicycle", "rider"), "motorcycle": ("motorcycle", "rider")}
+
+
+def nuscenes_box_check(sample_dir, spec: ModelSpec, scales: Sequence[str] = ("train", "focal")) -> dict:
+    """The same check on a nuScenes keyframe (six cameras, ``calib.json``, ``boxes.json``): one row
+    per (camera, box) with in-image points; a point seen by two cameras counts in both views."""
+    from ..io import nuscenes
+
+    sample_dir = Path(sample_dir)
+    calib_path = sample_dir / "calib.json"
+    cams = nuscenes.read_calib(calib_path)
+    xyz = nuscenes.read_sweep(nuscenes.sweep_path(calib_path)).xyz
+    boxes = [b for b in nuscenes.read_boxes(sample_dir / "boxes.json") if b.label in NUSCENES_EXPECTED]
+    masks = [b.contains(xyz) for b in boxes]
+    base = spec.build()
+    if not isinstance(base, NetworkSegmenter):
+        raise InputError("--model", "the box check compares input scales of a network model", "use espnet/torchscript/onnx")
+    segmenters = {s: base.with_input_scale(s) for s in scales}
+    rows = []
+    for name, cam in sorted(cams.items()):
+        bgr = cv2.imread(str(cam.image), cv2.IMREAD_COLOR) if cam.image else None
+        if bgr is None:
+            raise InputError(cam.image or calib_path, f"cannot read the {name} image", "")
+        in_view = cam.camera.project(xyz, cam.pose).valid
+        cam_rows = [{"frame": name, "type": b.label, "box_points": int(m.sum()), "scales": {}}
+                    for b, m in zip(boxes, masks) if (m & in_view).any()]
+        cam_masks = [(b, m) for b, m in zip(boxes, masks) if (m & in_view).any()]
+        for scale, seg in segmenters.items():
+            labels = seg.segment([Frame(bgr, float(cam.camera.fx), str(cam.image))])[0].labels
+            ids, in_image = label_points(labels, xyz, cam.camera, cam.pose)
+            for row, (b, m) in zip(cam_rows, cam_masks):
+                row["scales"][scale] = box_shares(ids, in_image, m, NUSCENES_EXPECTED[b.label])
+        rows += cam_rows
+    return {"model": base.describe(), "nuscenes": str(sample_dir), "frames": sorted(cams),
+            "expected": {k: list(v) for k, v in NUSCENES_EXPECTED.items()}, "objects": rows,
+            "summary": summarise(rows, scales, tuple(NUSCENES_EXPECTED))}
+
+
 def to_markdown(report: dict) -> str:
     """A small table: share of box points with the right class, per object type and input scale."""
     scales = list(report["summary"])
     lines = ["| object | " + " | ".join(scales) + " |", "|---|" + "---|" * len(scales)]
-    for t in list(EXPECTED) + ["all"]:
+    for t in report["summary"][scales[0]]:
         cells = []
         for s in scales:
             v = report["summary"][s][t]
-            cells.append("–" if v["share"] is None else f"{v['share']:.1%} ({v['points']} pts, {v['boxes']} boxes)")
+            cells.append("–" if v["share"] is None else f"{v['share']:.1%} of {v['points']} pts; "
+                         f"box mean {v['mean_box_share']:.1%} of {v['boxes']}")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     for r in report["objects"]:
         cells = []
@@ -130,12 +179,17 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m toolkit.segment.kitti_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, type=Path, help="ESPNet checkpoint (or a model file with --model)")
     p.add_argument("--model", default="espnet", choices=("espnet", "torchscript", "onnx"))
-    p.add_argument("--kitti", required=True, type=Path, help="KITTI object training directory")
+    p.add_argument("--kitti", type=Path, help="KITTI object training directory")
+    p.add_argument("--nuscenes", type=Path, help="a nuScenes keyframe directory (calib.json, boxes.json)")
     p.add_argument("--scales", default="train,focal", help="comma-separated input scales")
     p.add_argument("--out", type=Path, default=None, help="write the JSON report here")
     args = p.parse_args(argv)
     try:
-        report = kitti_box_check(args.kitti, ModelSpec(args.model, str(args.weights)), args.scales.split(","))
+        spec, scales = ModelSpec(args.model, str(args.weights)), args.scales.split(",")
+        if (args.kitti is None) == (args.nuscenes is None):
+            raise InputError("--kitti/--nuscenes", "give exactly one of them", "")
+        report = (kitti_box_check(args.kitti, spec, scales) if args.kitti is not None
+                  else nuscenes_box_check(args.nuscenes, spec, scales))
     except ToolkitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
