@@ -238,6 +238,14 @@ def test_occlusion_on_gives_wrong_labels_that_the_filter_removes(tmp_path_factor
     assert not any(tuple(v) in clean_xyz for v in np.round(t["xyz"][bad_points], 3).tolist())
 
 
+def test_occlusion_strength_keeps_that_share_of_affected_points(tmp_path_factory):
+    root = make(tmp_path_factory, "occl_half", "none,occlusion=0.5")
+    strips = json.loads((root / "truth.json").read_text())["campaigns"][0]["strips"]
+    affected = sum(s["occlusion_affected"] for s in strips)
+    removed = sum(s["removed"] for s in strips)
+    assert affected > 500 and 0.4 < removed / affected < 0.6
+
+
 def test_calibration_error_is_the_one_in_truth(tmp_path_factory):
     root = make(tmp_path_factory, "calib", "none,boresight=0.3,time_offset=0.01")
     t = naive_transfer(root)
