@@ -473,6 +473,9 @@ def test_lt_segment_folder_and_pass_through(tmp_path, model_file, rng, capsys):
     assert run(argv) == 0
     assert (out / "a.png").is_file() and (out / "sub" / "b.png").is_file()
     assert run(argv) == 0 and "2 already done" in capsys.readouterr().out
+    assert run(["--images", str(photos), "--out", str(photos), "--weights", str(model_file[1]),
+                "--model", "torchscript"]) == 2
+    assert "other than --images" in capsys.readouterr().err
 
     # Pass-through: Cityscapes labelIds made elsewhere become our trainIds.
     ds = make_dataset(tmp_path / "ds", n=2)

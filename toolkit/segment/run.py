@@ -152,16 +152,17 @@ def jobs_for_folder(images_dir, out_dir, focal: float | None = None) -> list[Seg
     if not images_dir.is_dir():
         raise InputError(images_dir, "image directory not found", "pass --images with a directory of photos")
     root, out_root = images_dir.resolve(), out_dir.resolve()
+    if out_root == root:
+        raise InputError(out_dir, "is the photo folder itself: label PNGs would be taken for photos on the next run",
+                         "pass an --out directory other than --images (a subfolder is fine)")
     jobs = []
     for path in sorted(images_dir.rglob("*")):
         if not path.is_file() or path.suffix.lower() not in IMAGE_SUFFIXES or path.name.startswith("."):
             continue
         resolved = path.resolve()
-        if out_root != root and _is_under(resolved, out_root):
+        if _is_under(resolved, out_root):
             continue   # our own outputs, when --out lies inside --images
         label = out_dir / path.relative_to(images_dir).with_suffix(".png")
-        if label.resolve() == resolved:
-            raise InputError(path, "the label PNG would replace the photo itself", "pass an --out directory other than --images")
         jobs.append(SegmentJob(str(path), str(label), focal))
     if not jobs:
         raise InputError(images_dir, f"holds no images ({', '.join(IMAGE_SUFFIXES)})", "check --images")
