@@ -11,7 +11,6 @@ fits one method on the 85 % training split and scores it on both splits (the pap
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -21,7 +20,6 @@ from ..features import FeatureSpec, point_features
 from ..histogram import majority_label
 from ..io.las import LasSource
 from ..labels import CITYSCAPES
-from . import ACTION_FLIP, ACTION_REMOVE
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
 from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
