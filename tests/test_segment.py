@@ -526,3 +526,12 @@ def test_throughput_function_and_input_scale_copy(tmp_path):
     assert native.module is seg.module and (native.input_scale, seg.input_scale) == ("native", "train")
     frame = Frame(scene_photo(w=90, h=60))
     assert native.geometry(frame).padded == (90, 60) and seg.geometry(frame).padded == (64, 40)
+
+
+@pytest.mark.slow
+def test_lt_bench_segmentation_case():
+    from toolkit.segment.bench import bench_segmentation
+
+    m = bench_segmentation(0.3)       # real weights when ../shared/data is there, random ones otherwise
+    assert m.name == "segmentation" and m.ours > 0 and m.baseline > 0
+    assert m.extra["decoder_cpu_seconds_per_image"] > m.extra["encoder_cpu_seconds_per_image"] * 0.5

@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -83,6 +84,54 @@ def espnet_throughput(weights, size: tuple[int, int] = (1024, 512), batch: int =
             "end_to_end_images_per_second": end_to_end["images_per_second"],
             "end_to_end_cpu_seconds_per_image": end_to_end["cpu_seconds_per_image"],
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def default_weights(variant: str = "decoder", q: int = 8) -> Path | None:
+    """The authors' checkpoint in ``$LT_ESPNET_DIR`` or ``../shared/data/espnet_cityscapes`` beside the checkout."""
+    roots = [Path(os.environ["LT_ESPNET_DIR"])] if os.environ.get("LT_ESPNET_DIR") else []
+    roots.append(Path(__file__).resolve().parents[3] / "shared" / "data" / "espnet_cityscapes")
+    for root in roots:
+        path = root / variant / f"espnet_p_2_q_{q}.pth"
+        if path.is_file():
+            return path
+    return None
+
+
+def _random_weights(variant: str, directory: Path) -> Path:
+    """A checkpoint of a randomly initialised network (same cost per image as the trained one)."""
+    from . import espnet
+
+    torch = espnet.torch
+    torch.manual_seed(0)
+    model = espnet.ESPNet(2, 8) if variant == "decoder" else espnet.ESPNetC(2, 8)
+    path = directory / f"random_{variant}_p_2_q_8.pth"
+    torch.save(model.state_dict(), path)
+    return path
+
+
+def bench_segmentation(scale: float = 1.0):
+    """lt-bench case ``segmentation``: ESPNet (q = 8) end to end at 1024 x 512 on one thread, images/s
+    per core, against the bare network forward in the same run (the ratio is the pre/post-processing
+    overhead); ESPNet-C and torch's default thread count in ``extra``."""
+    import tempfile
+
+    from ..bench import Measurement
+
+    repeats = max(1, round(3 * scale))
+    with tempfile.TemporaryDirectory() as tmp:
+        found = {v: default_weights(v) for v in ("decoder", "encoder")}
+        paths = {v: w or _random_weights(v, Path(tmp)) for v, w in found.items()}
+        dec = espnet_throughput(paths["decoder"], repeats=repeats, threads=1)
+        enc = espnet_throughput(paths["encoder"], repeats=repeats, threads=1)
+        dec_default = espnet_throughput(paths["decoder"], repeats=repeats)
+    return Measurement("segmentation", "images/s", dec["end_to_end_images_per_second"],
+                       dec["network_images_per_second"], "ESPNet network forward alone", "",
+                       extra={"weights": "authors' Cityscapes" if found["decoder"] else "random (same cost)",
+                              "decoder_cpu_seconds_per_image": dec["end_to_end_cpu_seconds_per_image"],
+                              "encoder_images_per_second": enc["end_to_end_images_per_second"],
+                              "encoder_cpu_seconds_per_image": enc["end_to_end_cpu_seconds_per_image"],
+                              "decoder_images_per_second_default_threads": dec_default["end_to_end_images_per_second"],
+                              "default_threads": dec_default["threads"], "load_average": dec["load_average"]})
 
 
 if __name__ == "__main__":
