@@ -286,15 +286,16 @@ class World:
         albedo[st] = self.static.albedo[p]
         refl[st] = self.static.reflectance[p]
         crown[st] = self.static.crown[p]
-        for k, m in enumerate(self.movers):
-            sel = np.isfinite(t) & (mover == k)
-            if sel.any():
-                q = mprim[sel]
-                label[sel] = m.mesh.label[q]
-                instance[sel] = m.mesh.instance[q]
-                albedo[sel] = m.mesh.albedo[q]
-                refl[sel] = m.mesh.reflectance[q]
+        on_mover = np.flatnonzero(np.isfinite(t) & (mover >= 0))
+        for k in np.unique(mover[on_mover]).tolist():
+            sel = on_mover[mover[on_mover] == k]
+            m = self.movers[k]
+            q = mprim[sel]
+            label[sel] = m.mesh.label[q]
+            instance[sel] = m.mesh.instance[q]
+            albedo[sel] = m.mesh.albedo[q]
+            refl[sel] = m.mesh.reflectance[q]
         # Normals facing the ray's origin (Open3D's follow the triangle winding).
-        flip = np.einsum("ij,ij->i", nrm.astype(np.float64), d) > 0
+        flip = (nrm[:, 0] * d[:, 0] + nrm[:, 1] * d[:, 1] + nrm[:, 2] * d[:, 2]) > 0
         nrm[flip] *= -1
         return Hits(t, label, instance, nrm, albedo, refl, crown, passed & np.isfinite(t), mover)
