@@ -36,9 +36,9 @@ EXTRA_MODES = ("depth", "occlusion", "residual")
 def build_parser():
     p = make_parser("lt-render", "Render labelled point clouds off screen (no display needed), draw them over "
                     "photos, slice the voxel grid, or draw the paper's evaluation figures.")
-    p.add_argument("inputs", nargs="+", help="LAS/LAZ strips or directories; KITTI .bin / nuScenes .pcd.bin scans; "
+    p.add_argument("inputs", nargs="*", help="LAS/LAZ strips or directories; KITTI .bin / nuScenes .pcd.bin scans; "
                    "with --figures: evaluation.json files")
-    p.add_argument("--out", required=True, help="output PNG (a directory with --figures)")
+    p.add_argument("--out", default=None, help="output PNG (a directory with --figures); required except with --benchmark")
     p.add_argument("--color", nargs="+", default=["label"], metavar="MODE",
                    help=f"colour mode(s), one panel each: {', '.join(CLOUD_MODES + EXTRA_MODES)}")
     p.add_argument("--compare", nargs="+", default=None, metavar="INPUT",
@@ -84,7 +84,7 @@ def build_parser():
                    help="residual [m] drawn brightest (default: the 95th percentile); fix it to compare pictures")
     o.add_argument("--figures", action="store_true", help="inputs are evaluation.json files: draw figures 7-13")
     o.add_argument("--benchmark", type=int, default=None, metavar="N",
-                   help="time every backend on N random points (inputs and --out are ignored); prints JSON")
+                   help="time every backend on N random points (no inputs needed); prints JSON")
     return p
 
 
@@ -331,6 +331,10 @@ def main(args) -> int:
         print(json.dumps(benchmark_backends(args.benchmark, args.width if args.width != 960 else 640,
                                             args.height or 480), indent=2))
         return 0
+    if not args.inputs:
+        raise InputError("inputs", "nothing to render", "pass strips, scans or (with --figures) evaluation.json files")
+    if args.out is None:
+        raise InputError("--out", "no output given", "name the PNG (or the figures directory) with --out")
     if args.figures:
         return _figures(args)
     out = Path(args.out)
