@@ -119,6 +119,9 @@ def test_campaigns_share_the_street_but_not_everything(tiny):
     G = [np.asarray(c["georef"]) for c in truth["campaigns"]]
     shifts = [np.linalg.norm(g[:3, 3] + g[:3, :3] @ [550000.0, 5800000.0, 50.0] - [550000.0, 5800000.0, 50.0]) for g in G]
     assert all(0.005 < s_ < 1.0 for s_ in shifts) and not np.allclose(G[0], G[1])
+    summary = truth["campaigns"][1]["georef_at_centre"]
+    c = np.asarray(summary["centre"])
+    assert np.allclose(G[1][:3, :3] @ c + G[1][:3, 3] - c, summary["shift_m"])
     ds = open_dataset(tiny)
     static_ids = [set(np.unique(read_points(p)["gt_instance"]).tolist()) for c in ds.campaigns for p in c.strips[:1]]
     assert len(static_ids[0] & static_ids[1]) > 10  # the same static objects are measured in both

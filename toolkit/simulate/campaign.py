@@ -329,6 +329,16 @@ def _clear(out: Path, overwrite: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _georef_summary(G: np.ndarray, centre: np.ndarray) -> dict:
+    """G in words: the shift it applies at the street's centre and its rotation angles."""
+    from ..geometry import rpy_from_rotation
+
+    shift = G[:3, :3] @ centre + G[:3, 3] - centre
+    rpy = np.degrees(rpy_from_rotation(G[:3, :3]))
+    return {"centre": [float(v) for v in centre], "shift_m": [float(v) for v in shift],
+            "roll_pitch_yaw_deg": [float(v) for v in rpy]}
+
+
 def _matrix(M: np.ndarray) -> list:
     return [[float(v) for v in row] for row in np.asarray(M)]
 
@@ -406,6 +416,7 @@ def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False
             "name": setup.name, "index": k, "gps_start": setup.t_start, "duration_s": setup.duration,
             "georef": _matrix(setup.G),
             "georef_note": "maps this campaign's coordinates (strips, trajectory) to the true frame",
+            "georef_at_centre": _georef_summary(setup.G, cfg.frame.to_world(np.array([[cfg.layout.length / 2, 0, 0]]))[0]),
             "truth_trajectory": f"{setup.name}/truth_trajectory.csv",
             "truth_labels_dir": f"{setup.name}/truth_labels" if cfg.truth_labels else None,
             "strips": strips, "images": len(rows)})

@@ -138,8 +138,10 @@ def sampled_trajectory(drive: Drive, frame: StreetFrame, t_start: float, rate: f
 def georef_error(rng: np.random.Generator, sigma: float, centre: np.ndarray) -> np.ndarray:
     """A small rigid error G (4x4, world): translation ~ sigma per axis (half in z), yaw ~ sigma / 200 m.
 
-    The rotation is about ``centre`` (the scene centre in world coordinates), so a UTM-sized
-    translation never appears.
+    The rotation is about ``centre`` (the scene centre in world coordinates), so points near the
+    street move by about sigma; the matrix's translation column still holds c - R c + t, which
+    is large (a rotation of 1e-4 rad about a UTM origin's axis moves the centre by hundreds of
+    metres) — apply G as a whole, in float64.
     """
     if sigma <= 0:
         return np.eye(4)
