@@ -535,3 +535,23 @@ def test_lt_bench_segmentation_case():
     m = bench_segmentation(0.3)       # real weights when ../shared/data is there, random ones otherwise
     assert m.name == "segmentation" and m.ours > 0 and m.baseline > 0
     assert m.extra["decoder_cpu_seconds_per_image"] > m.extra["encoder_cpu_seconds_per_image"] * 0.5
+
+
+def test_without_torch_pass_through_works_and_espnet_says_how_to_install(tmp_path, rng):
+    import subprocess
+
+    ds = make_dataset(tmp_path / "ds", n=1)
+    made = tmp_path / "made"
+    made.mkdir()
+    cv2.imwrite(str(made / "0000.png"), rng.integers(0, 19, (40, 64)).astype(np.uint8))
+    script = (
+        "import sys; sys.modules['torch'] = None\n"          # as if torch were not installed
+        "from tools.segment import run\n"
+        f"a = run(['--dataset', {str(ds)!r}, '--model', 'labels', '--labels-from', {str(made)!r}, '-q'])\n"
+        f"b = run(['--dataset', {str(ds)!r}, '--weights', 'w.pth', '--overwrite', '-q'])\n"
+        "print(a, b)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert out.stdout.splitlines()[-1].split() == ["0", "2"], out.stderr
+    assert "pip install 'lidar-label-transfer[segment]'" in out.stderr
+    assert (ds / "c1" / "labels" / "0000.png").is_file()
