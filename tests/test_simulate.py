@@ -170,6 +170,9 @@ def test_tool_refuses_to_overwrite(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert run(["--preset", "tiny", "--noise", "bogus=1", "--out", str(tmp_path / "n"), "-q"]) == 2
     assert "unknown noise source" in capsys.readouterr().err
+    assert run(["--seed", "-1", "--out", str(tmp_path / "n"), "-q"]) == 2
+    assert run(["--campaigns", "0", "--out", str(tmp_path / "n"), "-q"]) == 2
+    assert not (tmp_path / "n").exists()
 
 
 def test_noise_syntax():

@@ -40,7 +40,10 @@ def build_parser():
 
 
 def main(args) -> int:
-    noise = parse_noise(args.noise)
+    # --noise items apply on top of the preset's own default strengths.
+    noise = parse_noise(args.noise, base=get_preset(args.preset).noise)
+    if args.seed < 0:
+        raise InputError("--seed", f"{args.seed} is negative", "use a seed >= 0")
     if args.workers < 0:
         raise InputError("--workers", f"{args.workers} is negative", "use 0 (automatic) or a positive number")
     # Automatic: one process per core (at most 4); tiny is done before workers would have started.

@@ -31,7 +31,9 @@ georef             0.05       per-campaign georeferencing error, sigma [m] (stri
                               trajectory move together; only cross-campaign alignment sees it)
 =================  =========  ==================================================================
 
-``--noise`` syntax: comma-separated items applied left to right, starting from the defaults:
+Each preset carries its own defaults (``SimConfig.noise``; tune them there, e.g. for the
+benchmark). ``--noise`` syntax: comma-separated items applied left to right, starting from the
+preset's defaults:
 ``none`` (everything off), ``all`` (the defaults), ``NAME=VALUE``, ``NAME=on`` (its default),
 ``NAME=off``; groups ``segmenter`` (confusion, boundary, small_objects) and ``calibration``
 (boresight, time_offset) take ``on``/``off``.
