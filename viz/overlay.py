@@ -94,13 +94,14 @@ def occlusion_colors(occluded: np.ndarray, in_view: np.ndarray | None = None) ->
 
 def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level: float | None = None,
                 thickness: float | None = None, values: np.ndarray | None = None, labels: np.ndarray | None = None,
-                scale: int = 4, max_cells: int = 4_000_000) -> tuple[np.ndarray, Legend, dict]:
+                scale: int | None = None, max_cells: int = 4_000_000, max_side: int = 1600) -> tuple[np.ndarray, Legend, dict]:
     """An image of the occupied cells of one slab of a voxel grid.
 
     The slab is ``thickness`` (default one voxel) around ``level`` along ``axis`` (default the
     median). Cells are coloured by their most frequent trainId when ``labels`` are given, by
     the mean of ``values`` when given, else by their point count. Image rows run along the
-    other two axes in increasing order, north (or z) up; each cell is ``scale`` pixels.
+    other two axes in increasing order, north (or z) up; each cell is ``scale`` pixels (default:
+    as many as keep the longer side within ``max_side``).
     Returns (image, legend, info with the grid origin, size and occupied count).
     """
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -135,10 +136,14 @@ def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level
         votes = np.zeros((nu * nv, CITYSCAPES.num_bins), np.int64)
         np.add.at(votes, (flat, lab), 1)
         cell_bin = np.argmax(votes, axis=1)
-        rgb = CITYSCAPES.colors[cell_bin]
+        from .colors import VOID_GREY
+
+        palette = CITYSCAPES.colors.copy()
+        palette[-1] = VOID_GREY
+        rgb = palette[cell_bin]
         present = np.unique(cell_bin[occupied])
         legend = Legend(f"{axis} = {level:.2f} m, {voxel_size * 100:g} cm voxels",
-                        tuple((CITYSCAPES.names[b], tuple(int(c) for c in CITYSCAPES.colors[b])) for b in present))
+                        tuple((CITYSCAPES.names[b], tuple(int(c) for c in palette[b])) for b in present))
     else:
         if values is not None:
             sums = np.bincount(flat, weights=np.asarray(values, dtype=np.float64)[sel], minlength=nu * nv)
@@ -152,6 +157,8 @@ def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level
     img = np.full((nu * nv, 3), 255, np.uint8)
     img[occupied] = rgb[occupied]
     img = img.reshape(nu, nv, 3).transpose(1, 0, 2)[::-1]   # rows = v axis (up = increasing), cols = u axis
+    if scale is None:
+        scale = int(np.clip(max_side // max(nu, nv), 1, 8))
     img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
     info = {"axis": axis, "level": level, "thickness": thickness, "voxel_size": voxel_size,
             "origin": [u0 * voxel_size, v0 * voxel_size], "cells": [nu, nv], "occupied": int(occupied.sum())}
