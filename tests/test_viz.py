@@ -288,3 +288,15 @@ def test_cluster_legend_names_from_report(tmp_path):
     assert names == {3: "building 58% + vegetation 41%"}
     _, legend = vc.cluster_colors(np.array([3, 3, 1, 65535]), names=names)
     assert legend.entries[0][0] == "3: building 58% + vegetation 41%" and legend.entries[-1][0] == "no votes"
+
+
+def test_render_panel_has_legend_and_title(scene):
+    from viz.render import render_panel
+
+    view = street_view(320, 240)
+    img = render_panel(scene, "label", view, point_size=2)
+    plain = render_panel(scene, "label", view, point_size=2, legend=False, title="")
+    r, c = pixel_of(view, (8.0, -3.0, 0.0))
+    assert img[r, c].tolist() == color(ROAD)
+    differ = (img != plain).any(axis=2)
+    assert differ[:20, :60].any() and differ[:80, -100:].any() and not differ[120:, 60:200].any()

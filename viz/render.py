@@ -45,6 +45,23 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray, view, backend: str = "auto",
     raise InputError("--backend", f"unknown backend {backend!r}", f"use one of {', '.join(BACKENDS)}")
 
 
+def render_panel(cloud, mode: str, view, backend: str = "auto", point_size: float = 2.0,
+                 world_size: float | None = None, background=None, legend: bool = True, title: str | None = None,
+                 **color_options) -> np.ndarray:
+    """One picture of a :class:`~toolkit.records.PointCloud` in a colour mode, with legend and title.
+
+    ``color_options`` go to :func:`viz.colors.colorize` (``seed``, ``label_field``, ``cluster_names``).
+    """
+    from .colors import colorize
+
+    rgb, leg = colorize(cloud, mode, **color_options)
+    img = render_points(cloud.xyz, rgb, view, backend, point_size, world_size,
+                        background=leg.background if background is None else background)
+    if legend:
+        img = draw_legend(img, leg)
+    return draw_title(img, mode if title is None else title)
+
+
 # -- annotation ---------------------------------------------------------------------------------
 
 _FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
