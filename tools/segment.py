@@ -48,7 +48,8 @@ def build_parser():
                    help="ESPNet (decoder) or ESPNet-C (encoder); checked against the checkpoint, read from it if omitted")
     p.add_argument("--device", default="cpu", help="cpu or cuda (torch models)")
     p.add_argument("--batch", type=int, default=1, help="images per network call")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's, one per core; on cores busy with other work 1 is often faster)")
     p.add_argument("--input-scale", choices=INPUT_SCALES, default=None,
                    help="train: resize to the model's input size (ESPNet 1024x512, default); focal: keep the aspect "
                         "ratio at Cityscapes' pixel scale (uses the camera's fx); fit: keep the aspect ratio inside the "
