@@ -77,134 +77,386 @@ def bench_laz_io(scale: float = 1.0) -> Measurement:
                               "points": n})
 
 
-def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
-    """Peak RSS of a process that streams a strip chunk by chunk, vs the strip's in-memory size.
+_STREAM_WRITE = """
+import sys, numpy as np, pathlib
+from toolkit.io.las import LasWriter
+from toolkit.records import PointCloud
+path, n = pathlib.Path(sys.argv[1]), int(sys.argv[2])
+rng = np.random.default_rng(1)
+with LasWriter(path, overwrite=True, offset=[5e5, 5.8e6, 0]) as w:
+    for i in range(0, n, 1_000_000):
+        m = min(1_000_000, n - i)
+        w.write(PointCloud.from_fields(x=rng.uniform(5e5, 5e5 + 1000, m), y=rng.uniform(5.8e6, 5.8e6 + 30, m),
+                z=rng.uniform(0, 30, m), gps_time=np.arange(i, i + m, dtype=float),
+                intensity=rng.integers(0, 4000, m).astype(np.uint16)))
+"""
 
-    Writing and reading run in separate processes so the reader's peak is its own.
-    """
+# A stage pass: stream the strip in chunks, add per-point fields, write it again.
+_STREAM_PASS = """
+import resource, sys, numpy as np
+from toolkit.io.las import LasSource, LasWriter
+from toolkit.labels import CITYSCAPES
+src = LasSource(sys.argv[1])
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+total = 0
+with LasWriter(sys.argv[2], overwrite=True) as w:
+    for c in src.chunks(1_000_000):
+        hist = np.zeros((len(c), 20), np.uint16)
+        hist[np.arange(len(c)), c["intensity"] % 20] = 1
+        w.write(c.with_histogram(hist).with_fields(label=(c["intensity"] % 19).astype(np.uint8)))
+        total += len(c)
+print(total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, base)
+"""
+
+
+def _stream_peak(n: int, tmp: Path) -> dict:
     import subprocess
     import sys
 
-    n = int(10_000_000 * scale)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "s.laz"
-        write = f"""
-import numpy as np, pathlib
-from toolkit.io.las import LasWriter
-from toolkit.records import PointCloud
-rng = np.random.default_rng(1)
-with LasWriter(pathlib.Path({str(path)!r}), overwrite=True, offset=[5e5, 5.8e6, 0]) as w:
-    for i in range(0, {n}, 1_000_000):
-        m = min(1_000_000, {n} - i)
-        w.write(PointCloud.from_fields(x=rng.uniform(5e5, 5e5 + 1000, m), y=rng.uniform(5.8e6, 5.8e6 + 30, m),
-                z=rng.uniform(0, 30, m), gps_time=np.arange(i, i + m, dtype=float)))
-"""
-        read = f"""
-import resource
-from toolkit.io.las import LasSource
-src = LasSource({str(path)!r})
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-total = sum(len(c) for c in src.chunks(1_000_000))
-print(total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, base)
-"""
-        subprocess.run([sys.executable, "-c", write], check=True)
-        out = subprocess.run([sys.executable, "-c", read], capture_output=True, text=True, check=True).stdout.split()
+    src, dst = tmp / f"in{n}.laz", tmp / f"out{n}.laz"
+    subprocess.run([sys.executable, "-c", _STREAM_WRITE, str(src), str(n)], check=True)
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _STREAM_PASS, str(src), str(dst)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    seconds = time.perf_counter() - t0
+    src.unlink()
+    dst.unlink()
     total, peak, base = int(out[0]), float(out[1]) / 1024, float(out[2]) / 1024
-    in_memory = total * 44 / 1e6  # bytes of the core PointCloud fields per point
-    return Measurement("streamed_strip_peak_rss", "MB", peak, in_memory, "the whole strip as a PointCloud",
-                       goal="a 1e8-point strip streams in <= 4 GB RSS",
-                       extra={"points": total, "rss_after_imports_mb": base, "growth_mb": peak - base})
+    return {"points": total, "peak_mb": peak, "rss_after_imports_mb": base, "growth_mb": peak - base,
+            "seconds": seconds}
 
 
-def _dask_task(seed: int) -> float:
-    rng = np.random.default_rng(seed)
-    a = rng.normal(size=(4_000_000,))
-    return float(np.sort(a)[::1000].sum())
+def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
+    """Peak RSS of one stage pass over a LAZ strip (read in 1 M chunks, add hist_* and label,
+    write), at two strip sizes; the peak is extrapolated linearly to 1e8 points.
+
+    Writing the input and the pass run in separate processes so the pass's peak is its own.
+    Baseline: the whole strip as an in-memory PointCloud with the same fields (62 bytes a point).
+    """
+    n = max(200_000, int(10_000_000 * scale))
+    with tempfile.TemporaryDirectory() as tmp:
+        small = _stream_peak(n // 5, Path(tmp))
+        large = _stream_peak(n, Path(tmp))
+    slope = max(0.0, (large["peak_mb"] - small["peak_mb"]) / (large["points"] - small["points"]))
+    projected = large["peak_mb"] + slope * (1e8 - large["points"])
+    in_memory = large["points"] * 62 / 1e6
+    return Measurement("streamed_strip_peak_rss", "MB", large["peak_mb"], in_memory,
+                       "the whole strip as one PointCloud", goal="a 1e8-point strip streams in <= 4 GB RSS",
+                       extra={"small": small, "large": large, "mb_per_million_points": slope * 1e6,
+                              "projected_peak_mb_1e8_points": projected,
+                              "pass_points_per_s": large["points"] / large["seconds"]})
+
+
+def _same_strips(a: Path, b: Path) -> bool:
+    """Whether two stage outputs hold the same strips with the same fields, bit for bit."""
+    from .io.las import LasSource
+    from .io.strips import find_strips
+
+    sa, sb = find_strips(a), find_strips(b)
+    if [r for r, _ in sa] != [r for r, _ in sb]:
+        return False
+    for (_, pa), (_, pb) in zip(sa, sb):
+        ca, cb = LasSource(pa).read(), LasSource(pb).read()
+        if ca.field_names != cb.field_names:
+            return False
+        if any(np.ascontiguousarray(ca[f]).tobytes() != np.ascontiguousarray(cb[f]).tobytes() for f in ca.field_names):
+            return False
+    return True
+
+
+def _transfer_job(dataset: Path, out: Path, executor) -> dict:
+    """lt-transfer's map (one task per strip) of ``dataset`` into ``out``; returns the summed stats."""
+    from .dataset import open_dataset
+    from .transfer.core import TransferOptions
+    from .transfer.strip import strip_tasks, transfer_strip
+
+    tasks = strip_tasks(open_dataset(dataset), out, TransferOptions(chunk_size=50_000), True)
+    results = executor.map(transfer_strip, tasks, desc="transfer", unit="strip")
+    return {"strips": len(results), "points": sum(r["points"] for r in results),
+            "votes": sum(r["votes"] for r in results)}
+
+
+def simulated_dataset(root: Path, preset: str = "tiny", campaigns: int | None = None, seed: int = 5) -> Path:
+    """A simulator dataset for the benchmark jobs (exact truth, deterministic)."""
+    from .simulate import get_preset, parse_noise, simulate_dataset
+
+    simulate_dataset(get_preset(preset, campaigns, parse_noise("all")), seed, root, overwrite=True, workers=1)
+    return root
 
 
 def bench_dask_workers(scale: float = 1.0) -> Measurement:
-    """The same job on 1 and 2 embedded Dask workers (identical results required)."""
+    """A real stage job — lt-transfer of a simulated dataset, one task per strip — on a LocalCluster
+    of 1 and of 2 worker processes (identical strips required)."""
     from .parallel import Executor
 
-    items = list(range(max(2, int(16 * scale))))
-    with Executor("sync") as ex:
-        t1, r1 = timed(ex.map, _dask_task, items)
-    with Executor("local", workers=2) as ex:
-        ex.map(_dask_task, items[:2])  # warm the workers' imports
-        t2, r2 = timed(ex.map, _dask_task, items)
-    return Measurement("dask_2_workers", "tasks/s", len(items) / t2, len(items) / t1, "1 worker (in-process)",
-                       extra={"identical_results": r1 == r2, "tasks": len(items)})
+    campaigns = max(2, int(round(4 * scale)))
+    with tempfile.TemporaryDirectory() as tmp:
+        root = simulated_dataset(Path(tmp) / "sim", "tiny", campaigns)
+        seconds, stats = {}, {}
+        for workers in (1, 2):
+            with Executor("local", workers=workers) as ex:
+                ex.map(_warm_worker, range(workers))          # imports and compiled kernels outside the timing
+                out = Path(tmp) / f"w{workers}"
+                seconds[workers], stats[workers] = timed(_transfer_job, root, out, ex)
+        identical = _same_strips(Path(tmp) / "w1", Path(tmp) / "w2") and stats[1] == stats[2]
+    pts = stats[1]["points"]
+    return Measurement("dask_2_workers", "points/s", pts / seconds[2], pts / seconds[1],
+                       "the same job on 1 Dask worker", goal="identical strips for 1 and 2 workers",
+                       extra={"job": f"lt-transfer of the simulator's tiny preset, {campaigns} campaigns",
+                              "strips": stats[1]["strips"], "points": pts, "votes": stats[1]["votes"],
+                              "views_per_point": stats[1]["votes"] / max(pts, 1),
+                              "seconds_1_worker": seconds[1], "seconds_2_workers": seconds[2],
+                              "identical_results": identical})
 
 
-# (module, function) in pipeline order; stage modules add their own cases.
+def _warm_worker(_: int) -> bool:
+    from .transfer import strip  # noqa: F401  (imports numba kernels from their cache)
+    return True
+
+
+# -- adapters: stage modules' own benchmark functions as Measurements ----------------------------
+
+def bench_projection(scale: float = 1.0) -> Measurement:
+    """Camera projection with Brown distortion: the compiled kernel vs numpy (cv2 in extra)."""
+    from .geometry.bench import projection_throughput
+
+    r = projection_throughput(n=max(100_000, int(10_000_000 * scale)), repeats=1)
+    rate = {name.split(" ")[0]: v["mpoints_per_s"] * 1e6 for name, v in r["paths"].items()}
+    return Measurement("projection", "points/s", rate["numba"], rate["numpy"], "numpy (Camera.project_numpy)",
+                       extra={"points": r["points"], "cv2_points_per_s": rate["cv2.projectPoints"],
+                              "max_px_vs_cv2": r["max_px_vs_cv2"], "camera": r["camera"]})
+
+
+def bench_segmentation(scale: float = 1.0) -> Measurement:
+    """ESPNet (p=2, q=8) forward at its training size 1024 x 512, one image; no baseline.
+
+    Randomly initialised: the cost of a forward pass does not depend on the weights, and the
+    benchmark must run where the Cityscapes checkpoints are absent.
+    """
+    import torch
+
+    from .segment.espnet import ESPNet, TRAIN_SIZE
+
+    torch.manual_seed(0)
+    model = ESPNet(2, 8).eval()
+    x = torch.zeros(1, 3, TRAIN_SIZE[1], TRAIN_SIZE[0])
+    repeats = max(1, int(round(3 * scale)))
+    with torch.inference_mode():
+        model(x)
+        t, _ = timed(lambda: [model(x) for _ in range(repeats)])
+    return Measurement("segmentation", "images/s", repeats / t, None, "",
+                       extra={"model": "ESPNet p=2 q=8 (decoder)", "size": list(TRAIN_SIZE),
+                              "torch_threads": torch.get_num_threads(), "images": repeats})
+
+
+def bench_inference(scale: float = 1.0) -> Measurement:
+    """Cleaning inference: the compiled forest vs LightGBM's own predict, same rows, same threads."""
+    import lightgbm as lgb
+    import numba
+
+    from .cleaning.inference import benchmark
+    from .cleaning.synthetic import planted_noise
+
+    train = planted_noise(40_000, seed=0)
+    d = (train.label == train.truth).astype(int)
+    booster = lgb.train({"objective": "binary", "num_leaves": 63, "max_depth": 8, "learning_rate": 0.1,
+                         "verbose": -1, "num_threads": 1, "seed": 0}, lgb.Dataset(train.X, d), 150)
+    test = planted_noise(max(20_000, int(1_000_000 * scale)), seed=1)
+    r = benchmark(booster, test.X, repeats=1, threads=numba.get_num_threads())
+    return Measurement("cleaning_inference", "points/s", r["compiled_points_per_s"], r["lightgbm_points_per_s"],
+                       "LightGBM Booster.predict", goal=">= 1 M points/s per core",
+                       extra={k: r[k] for k in ("points", "trees", "threads", "max_abs_difference", "same_decisions")}
+                       | {"features": int(test.X.shape[1])})
+
+
+# -- goals, cases, the run, the campaign projection ----------------------------------------------
+
+# case name -> (quantity, comparison, value): what the issue asks of each figure.
+GOALS = {
+    "projection_histogram": ("ours", ">=", 20e6),
+    "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
+    "occupancy_counting": ("ours", ">=", 40e6),
+    "cleaning_inference": ("ours", ">=", 1e6),
+    "streamed_strip_peak_rss": ("extra.projected_peak_mb_1e8_points", "<=", 4096.0),
+    "dask_2_workers": ("extra.identical_results", "==", True),
+}
+
+# (module, function) in pipeline order; each returns a Measurement.
 CASES = [
-    ("toolkit.geometry.bench", "bench_projection"),
-    ("toolkit.segment.bench", "bench_segmentation"),
+    ("toolkit.bench", "bench_projection"),
+    ("toolkit.bench", "bench_segmentation"),
     ("toolkit.transfer.bench", "bench_projection_histogram"),
     ("toolkit.transfer.bench", "bench_transfer_vs_naive"),
     ("toolkit.transfer.bench", "bench_tracer_vs_open3d"),
     ("toolkit.transfer.bench", "bench_zbuffer_vs_raytrace"),
     ("toolkit.occupancy", "bench_counting"),
-    ("toolkit.cleaning.inference", "bench_inference"),
+    ("toolkit.bench", "bench_inference"),
     ("toolkit.bench", "bench_laz_io"),
     ("toolkit.bench", "bench_dask_workers"),
     ("toolkit.bench", "bench_streamed_strip_memory"),
+    ("toolkit.transfer.bench", "bench_transfer_memory"),
 ]
 
 
-def run_cases(names=None, repeats: int = 3, scale: float = 1.0) -> list[dict]:
-    """Run the selected cases ``repeats`` times; medians of ours/baseline/ratio per case."""
+def case_key(func_name: str) -> str:
+    return func_name.removeprefix("bench_")
+
+
+def _value(result: dict, quantity: str):
+    if quantity.startswith("extra."):
+        return result.get("extra", {}).get(quantity[len("extra."):])
+    return result.get(quantity)
+
+
+def goal_met(result: dict, goal=None) -> bool | None:
+    """Whether a summarised case meets its goal from :data:`GOALS` (None: no goal or no value).
+
+    >>> goal_met({"case": "occupancy_counting", "ours": 5e7})
+    True
+    >>> goal_met({"case": "tracer_pyramid_vs_open3d", "ratio": 1.5})
+    False
+    """
+    goal = goal or GOALS.get(result.get("case"))
+    if goal is None:
+        return None
+    quantity, op, target = goal
+    value = _value(result, quantity)
+    if value is None:
+        return None
+    return {">=": value >= target, "<=": value <= target, "==": value == target}[op]
+
+
+class threads_per_core:
+    """Run the enclosed block with ``n`` numba and torch threads, so that rates are per core."""
+
+    def __init__(self, n: int = 1):
+        self.n = n
+
+    def __enter__(self):
+        import numba
+        self._numba = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(self.n, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            import torch
+            self._torch = torch.get_num_threads()
+            torch.set_num_threads(self.n)
+        except ImportError:  # pragma: no cover - torch is an optional extra
+            self._torch = None
+        return self
+
+    def __exit__(self, *exc):
+        import numba
+        numba.set_num_threads(self._numba)
+        if self._torch is not None:
+            import torch
+            torch.set_num_threads(self._torch)
+
+
+def summarize_runs(runs: list[Measurement]) -> dict:
+    """Medians over repeats of one case (``extra`` from the run whose ``ours`` is the median).
+
+    >>> r = summarize_runs([Measurement("c", "x/s", v, 2.0 * v) for v in (1.0, 3.0, 2.0)])
+    >>> r["ours"], r["baseline"], r["ratio"], r["ours_runs"]
+    (2.0, 4.0, 0.5, [1.0, 3.0, 2.0])
+    """
+    first = runs[0]
+    ours = [float(r.ours) for r in runs]
+    bases = [float(r.baseline) for r in runs if r.baseline is not None]
+    ratios = [r.ratio for r in runs if r.ratio is not None]
+    mid = sorted(range(len(runs)), key=lambda i: ours[i])[(len(runs) - 1) // 2]
+    return {"case": first.name, "unit": first.unit, "ours": statistics.median(ours),
+            "baseline": statistics.median(bases) if bases else None, "baseline_name": first.baseline_name,
+            "ratio": statistics.median(ratios) if ratios else None, "goal": first.goal,
+            "repeats": len(runs), "ours_runs": ours, "baseline_runs": bases, "extra": runs[mid].extra,
+            "status": "ok"}
+
+
+def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, threads: int = 1) -> list[dict]:
+    """Run the selected cases ``repeats`` times each with ``threads`` threads; one summary per case.
+
+    A case whose module is missing or that fails is reported with its reason, not raised: one
+    stage's problem leaves the rest of the table.
+    """
     results = []
-    for module_name, func_name in progress(CASES, desc="bench", unit="case"):
-        if names and func_name not in names and func_name.removeprefix("bench_") not in names:
-            continue
+    selected = [(m, f) for m, f in (cases or CASES)
+                if not names or f in names or case_key(f) in names]
+    for module_name, func_name in progress(selected, desc="bench", unit="case"):
         try:
             func = getattr(importlib.import_module(module_name), func_name)
         except (ImportError, AttributeError) as exc:
-            results.append({"case": func_name, "status": f"unavailable ({exc})"})
+            results.append({"case": case_key(func_name), "status": f"unavailable ({exc})"})
             continue
-        runs = [func(scale) for _ in range(repeats)]
-        first = runs[0]
-        ours = statistics.median(r.ours for r in runs)
-        base = statistics.median(r.baseline for r in runs) if first.baseline else None
-        ratios = [r.ratio for r in runs if r.ratio is not None]
-        results.append({
-            "case": first.name, "unit": first.unit, "ours": ours, "baseline": base,
-            "baseline_name": first.baseline_name,
-            "ratio": statistics.median(ratios) if ratios else None,
-            "goal": first.goal, "repeats": repeats, "extra": first.extra, "status": "ok",
-        })
+        t0 = time.perf_counter()
+        try:
+            with threads_per_core(threads):
+                runs = [func(scale) for _ in range(repeats)]
+        except Exception as exc:  # noqa: BLE001 - reported in the table
+            results.append({"case": case_key(func_name), "status": f"failed ({type(exc).__name__}: {exc})"})
+            continue
+        summary = summarize_runs(runs)
+        summary["function"] = f"{module_name}:{func_name}"
+        summary["seconds"] = time.perf_counter() - t0
+        summary["threads"] = threads
+        met = goal_met(summary)
+        if met is not None:
+            summary["goal_met"] = met
+        results.append(summary)
     return results
 
 
 def projected_campaign_hours(results: list[dict], points: float = 1e9, images: float = 1e4,
-                             views_per_point: float = 4.0, cores: int = 16) -> dict:
-    """Projected wall time of one campaign on ``cores`` cores from the measured per-core rates."""
+                             views_per_point: float | None = None, cores: int = 16,
+                             laz_reads: int = 5, laz_writes: int = 4) -> dict:
+    """Projected wall time of one campaign on ``cores`` cores from the measured per-core rates.
+
+    Core-seconds per part: segmentation ``images / images_per_s``; transfer
+    ``points * views_per_point / point_views_per_s`` (the end-to-end rate: culling, projection,
+    ray tracing, votes); occupancy counting ``points / rate``; cleaning inference ``points / rate``;
+    LAZ ``points * (reads / read_rate + writes / write_rate)`` over the stages' passes (transfer
+    1 read + 1 write, occupancy 2 + 1, cluster 1 + 1, clean 1 + 1). ``views_per_point``: measured
+    by the Dask job on the simulator (votes per point) unless given. Linear in cores: every stage
+    is a map over independent strips / tiles / chunks.
+
+    >>> r = [{"case": "segmentation", "status": "ok", "ours": 10.0},
+    ...      {"case": "occupancy_counting", "status": "ok", "ours": 1e8}]
+    >>> p = projected_campaign_hours(r, points=1e9, images=1e4, views_per_point=4, cores=10)
+    >>> p["core_seconds"], round(p["hours_on_cores"] * 3600, 6)
+    ({'segment': 1000.0, 'occupancy': 10.0}, 101.0)
+    """
     rate = {r["case"]: r for r in results if r.get("status") == "ok"}
-    parts, assumptions = {}, {
-        "points": points, "images": images, "views_per_point": views_per_point, "cores": cores,
-        "scaling": "linear in cores (stages are independent per strip / tile / chunk)",
+    measured_views = rate.get("dask_2_workers", {}).get("extra", {}).get("views_per_point")
+    if views_per_point is None:
+        views_per_point = measured_views if measured_views else 4.0
+    assumptions = {
+        "points": points, "images": images, "views_per_point": views_per_point,
+        "views_per_point_source": "given" if measured_views is None or views_per_point != measured_views
+        else "measured (simulator, votes per point)",
+        "cores": cores, "laz_reads": laz_reads, "laz_writes": laz_writes,
+        "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks)",
+        "not_included": ["lt-align (ICP on a sample per tile)", "feature computation before inference",
+                         "k-means assignment", "occupancy bucketing passes beyond their LAZ I/O"],
     }
-    def per_core(case, key="ours"):
+    parts, rates = {}, {}
+
+    def use(part, case, quantity):
         r = rate.get(case)
-        return r[key] if r else None
-    seg = per_core("segmentation")
-    if seg:
-        parts["segment"] = images / seg
-    tr = per_core("transfer_end_to_end") or per_core("projection_histogram")
-    if tr:
-        parts["transfer"] = points * views_per_point / tr
-    occ = per_core("occupancy_counting")
-    if occ:
-        parts["occupancy"] = points / occ
-    inf = per_core("cleaning_inference")
-    if inf:
-        parts["clean_inference"] = points / inf
-    laz = per_core("laz_read")
-    if laz:
-        extra = rate["laz_read"]["extra"]
-        # Each stage reads and writes the strips once (transfer, occupancy, clean).
-        parts["laz_io"] = 3 * points * (1 / laz + 1 / extra["laz_write_points_per_s"])
-    total_core_s = sum(parts.values())
-    return {"assumptions": assumptions, "core_seconds": parts,
-            "hours_on_cores": total_core_s / cores / 3600.0}
+        if r and r.get("ours"):
+            parts[part] = quantity / r["ours"]
+            rates[part] = f"{case}: {r['ours']:.4g} {r.get('unit', '')}".strip()
+
+    use("segment", "segmentation", images)
+    if "transfer_end_to_end" in rate:
+        use("transfer", "transfer_end_to_end", points * views_per_point)
+    else:
+        use("transfer", "projection_histogram", points * views_per_point)
+    use("occupancy", "occupancy_counting", points)
+    use("clean_inference", "cleaning_inference", points)
+    laz = rate.get("laz_read")
+    if laz and laz.get("ours") and laz["extra"].get("laz_write_points_per_s"):
+        parts["laz_io"] = points * (laz_reads / laz["ours"] + laz_writes / laz["extra"]["laz_write_points_per_s"])
+        rates["laz_io"] = (f"laz_read: {laz['ours']:.4g} points/s, write "
+                           f"{laz['extra']['laz_write_points_per_s']:.4g} points/s")
+    total = sum(parts.values())
+    hours = total / cores / 3600.0
+    return {"assumptions": assumptions, "rates": rates, "core_seconds": parts, "core_hours": total / 3600.0,
+            "hours_on_cores": hours, "goal": "< 1 hour on 16 cores", "goal_met": hours < 1.0 if parts else None}

@@ -97,6 +97,11 @@ class Executor:
             self._cluster = None
 
     @property
+    def client(self):
+        """The ``distributed.Client`` while a cluster is open (None in-process)."""
+        return self._client
+
+    @property
     def dashboard_link(self) -> str | None:
         return getattr(self._client, "dashboard_link", None) if self._client else None
 

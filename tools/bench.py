@@ -1,47 +1,115 @@
 """lt-bench: measure every stage against a baseline in the same run; print JSON.
 
-    lt-bench                      # all cases, 3 repeats each, medians
-    lt-bench --cases laz_io dask_workers --repeats 5 --out bench.json
+    lt-bench                                   # all cases, 3 repeats each, medians, 1 thread per case
+    lt-bench --cases laz_io dask_workers --repeats 5 --out bench.json    # also bench.md beside it
+    lt-bench --scale 0.1 --repeats 1           # a quick look (smaller workloads)
+
+Each case times our implementation and a baseline in the same process (the machine may be
+busy: compare ratios). Rates are per core (numba and torch run with ``--threads`` threads;
+Open3D and LightGBM's own predict use their defaults unless the case says otherwise). The
+``projection`` block extrapolates one campaign (``--points``, ``--images``) to ``--cores``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 
 from toolkit import __version__
-from toolkit.bench import CASES, projected_campaign_hours, run_cases
+from toolkit.bench import CASES, Measurement, case_key, projected_campaign_hours, run_cases
 from toolkit.io.atomic import check_writable, write_text_atomic
 
 from ._options import make_parser, run_tool
+
+# viz depends on toolkit, never the reverse: its case is added here, by the tool.
+TOOL_CASES = CASES + [("tools.bench", "bench_render")]
+
+
+def bench_render(scale: float = 1.0) -> Measurement:
+    """Rendering 1 M coloured points at 640 x 480: numba splat vs Open3D's legacy visualizer (when it runs)."""
+    from viz.render import benchmark_backends
+
+    r = benchmark_backends(n_points=max(10_000, int(1_000_000 * scale)), repeats=1)
+    b = r["backends"]
+    splat = b.get("splat", {}).get("points_per_s")
+    base_name = next((n for n in ("open3d", "filament") if "points_per_s" in b.get(n, {})), None)
+    return Measurement("render", "points/s", float(splat or 0.0),
+                       float(b[base_name]["points_per_s"]) if base_name else None,
+                       f"{base_name} backend" if base_name else "", extra={"backends": b, "size": r["size"]})
 
 
 def build_parser():
     p = make_parser("lt-bench", "Benchmark each stage against a baseline measured in the same run (JSON on stdout).")
     p.add_argument("--cases", nargs="*", default=None,
-                   help="case names (default: all): " + ", ".join(f.removeprefix("bench_") for _, f in CASES))
+                   help="case names (default: all): " + ", ".join(case_key(f) for _, f in TOOL_CASES))
     p.add_argument("--repeats", type=int, default=3, help="runs per case (medians reported)")
     p.add_argument("--scale", type=float, default=1.0, help="workload size factor")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    p.add_argument("--threads", type=int, default=1, help="numba / torch threads per case (1: per-core rates)")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here (and a Markdown table beside it)")
     p.add_argument("--cores", type=int, default=16, help="cores of the machine the campaign projection is for")
+    p.add_argument("--points", type=float, default=1e9, help="points of the projected campaign")
+    p.add_argument("--images", type=float, default=1e4, help="images of the projected campaign")
+    p.add_argument("--views-per-point", type=float, default=None,
+                   help="votes per point for the projection (default: measured by the dask_workers job)")
     return p
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.3e}"
+
+
+def markdown(report: dict) -> str:
+    lines = ["# lt-bench", "", f"toolkit {report['toolkit']}, {report['machine']['cores_seen']} cores seen, "
+             f"load average {report['machine']['load_average']}, {report['threads']} thread(s) per case", "",
+             "| case | unit | ours | baseline | ratio | goal | met |", "|---|---|---:|---:|---:|---|---|"]
+    for r in report["cases"]:
+        if r.get("status") != "ok":
+            lines.append(f"| {r['case']} | {r['status']} | | | | | |")
+            continue
+        lines.append(f"| {r['case']} | {r['unit']} | {_fmt(r['ours'])} | {_fmt(r['baseline'])} "
+                     f"({r['baseline_name']}) | {_fmt(r['ratio'])} | {r['goal']} | {_fmt(r.get('goal_met'))} |")
+    pr = report["projection"]
+    lines += ["", f"Projected campaign ({pr['assumptions']['points']:.0e} points, {pr['assumptions']['images']:.0e} "
+              f"images, {pr['assumptions']['views_per_point']:.2f} views per point) on {pr['assumptions']['cores']} "
+              f"cores: **{pr['hours_on_cores']:.2f} h** ({pr['core_hours']:.1f} core-hours).", "",
+              "| part | core-seconds | from |", "|---|---:|---|"]
+    lines += [f"| {k} | {v:,.0f} | {pr['rates'][k]} |" for k, v in pr["core_seconds"].items()]
+    return "\n".join(lines) + "\n"
 
 
 def main(args) -> int:
     if args.out is not None:
         check_writable(args.out, args.overwrite)
-    results = run_cases(args.cases, repeats=max(1, args.repeats), scale=args.scale)
+        check_writable(args.out.with_suffix(".md"), args.overwrite)
+    known = {case_key(f) for _, f in TOOL_CASES} | {f for _, f in TOOL_CASES}
+    unknown = [c for c in args.cases or [] if c not in known]
+    if unknown:
+        from toolkit.errors import InputError
+        raise InputError("--cases", f"unknown case(s) {unknown}",
+                         "use some of " + ", ".join(case_key(f) for _, f in TOOL_CASES))
+    results = run_cases(args.cases, repeats=max(1, args.repeats), scale=args.scale, cases=TOOL_CASES,
+                        threads=max(1, args.threads))
     report = {
-        "toolkit": __version__, "machine": {"python": platform.python_version(), "cpu": platform.processor(),
-                                            "cores_seen": __import__("os").cpu_count()},
+        "toolkit": __version__,
+        "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+                    "cores_seen": os.cpu_count(),
+                    "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None},
+        "threads": max(1, args.threads), "repeats": max(1, args.repeats), "scale": args.scale,
         "cases": results,
-        "projection": projected_campaign_hours(results, cores=args.cores),
+        "projection": projected_campaign_hours(results, points=args.points, images=args.images,
+                                               views_per_point=args.views_per_point, cores=args.cores),
     }
     text = json.dumps(report, indent=2, default=float)
     print(text)
     if args.out is not None:
-        write_text_atomic(args.out, text, overwrite=args.overwrite)
+        write_text_atomic(args.out, text + "\n", overwrite=args.overwrite)
+        write_text_atomic(args.out.with_suffix(".md"), markdown(report), overwrite=args.overwrite)
     return 0
 
 

@@ -1,0 +1,166 @@
+"""lt-bench's harness: medians, ratios, goals, the campaign projection and the JSON it prints.
+
+Timings are never asserted (the machine is shared); fake cases return fixed numbers so the
+arithmetic can be checked exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from toolkit.bench import (CASES, GOALS, Measurement, goal_met, projected_campaign_hours, run_cases,
+                           summarize_runs, threads_per_core)
+
+
+@pytest.fixture
+def fake_cases(monkeypatch):
+    """A module with cases whose numbers are known: each call returns the next of a sequence."""
+    mod = types.ModuleType("fake_bench_cases")
+    seq = iter([(10.0, 5.0), (30.0, 5.0), (20.0, 10.0)])
+
+    def bench_steady(scale=1.0):
+        ours, base = next(seq)
+        return Measurement("steady", "things/s", ours * scale, base * scale, "the old way", extra={"ours": ours})
+
+    def bench_broken(scale=1.0):
+        raise RuntimeError("kaput")
+
+    def bench_counting(scale=1.0):   # named like a real case so its goal applies
+        return Measurement("occupancy_counting", "points/s", 39e6, 1e6, "np.unique")
+
+    mod.bench_steady, mod.bench_broken, mod.bench_counting = bench_steady, bench_broken, bench_counting
+    monkeypatch.setitem(sys.modules, "fake_bench_cases", mod)
+    return [("fake_bench_cases", "bench_steady"), ("fake_bench_cases", "bench_broken"),
+            ("fake_bench_cases", "bench_counting"), ("no_such_module_here", "bench_x")]
+
+
+def test_medians_of_repeats_and_ratio_of_each_run(fake_cases):
+    res = {r["case"]: r for r in run_cases(repeats=3, cases=fake_cases)}
+    s = res["steady"]
+    assert s["status"] == "ok" and s["repeats"] == 3
+    assert s["ours"] == 20.0 and s["baseline"] == 5.0
+    # The ratio is the median of the per-run ratios (2, 6, 2), not ours / baseline of the medians (4).
+    assert s["ratio"] == 2.0
+    assert s["ours_runs"] == [10.0, 30.0, 20.0] and s["baseline_runs"] == [5.0, 5.0, 10.0]
+    assert s["extra"] == {"ours": 20.0}          # extra of the median run
+    assert s["threads"] == 1 and s["function"] == "fake_bench_cases:bench_steady"
+
+
+def test_failing_and_missing_cases_are_reported_not_raised(fake_cases):
+    res = {r["case"]: r for r in run_cases(repeats=1, cases=fake_cases)}
+    assert res["broken"]["status"].startswith("failed (RuntimeError: kaput")
+    assert res["x"]["status"].startswith("unavailable")
+    assert res["occupancy_counting"]["goal_met"] is False     # 39 M < 40 M points/s
+
+
+def test_selection_by_short_or_full_name(fake_cases):
+    assert [r["case"] for r in run_cases(["steady"], repeats=1, cases=fake_cases)] == ["steady"]
+    assert [r["case"] for r in run_cases(["bench_counting"], repeats=1, cases=fake_cases)] == ["occupancy_counting"]
+
+
+def test_scale_reaches_the_case(fake_cases):
+    r = run_cases(["steady"], repeats=1, scale=0.5, cases=fake_cases)[0]
+    assert r["ours"] == 5.0 and r["baseline"] == 2.5
+
+
+def test_summarize_without_baseline():
+    r = summarize_runs([Measurement("seg", "images/s", v) for v in (3.0, 1.0)])
+    assert r["ours"] == 2.0 and r["baseline"] is None and r["ratio"] is None
+
+
+def test_goals():
+    assert goal_met({"case": "tracer_pyramid_vs_open3d", "ratio": 2.0}) is True
+    assert goal_met({"case": "cleaning_inference", "ours": 0.9e6}) is False
+    assert goal_met({"case": "dask_2_workers", "extra": {"identical_results": True}}) is True
+    assert goal_met({"case": "streamed_strip_peak_rss", "extra": {"projected_peak_mb_1e8_points": 5000.0}}) is False
+    assert goal_met({"case": "laz_read", "ours": 1.0}) is None
+    assert goal_met({"case": "occupancy_counting"}) is None     # no value: unknown, not failed
+
+
+def test_every_goal_names_a_case_that_exists():
+    from tools.bench import TOOL_CASES
+    import importlib
+    for module, func in TOOL_CASES:
+        assert hasattr(importlib.import_module(module), func), (module, func)
+    # Goal keys are the Measurement names the cases return; check the ones we can name statically.
+    names = {"projection_histogram", "tracer_pyramid_vs_open3d", "occupancy_counting", "cleaning_inference",
+             "streamed_strip_peak_rss", "dask_2_workers"}
+    assert set(GOALS) == names
+    assert len(CASES) == len(set(CASES))
+
+
+def test_projection_arithmetic():
+    results = [
+        {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s"},
+        {"case": "transfer_end_to_end", "status": "ok", "ours": 1e7, "unit": "point-views/s"},
+        {"case": "projection_histogram", "status": "ok", "ours": 1e9, "unit": "point-views/s"},  # not used
+        {"case": "occupancy_counting", "status": "ok", "ours": 5e7, "unit": "points/s"},
+        {"case": "cleaning_inference", "status": "ok", "ours": 2e6, "unit": "points/s"},
+        {"case": "laz_read", "status": "ok", "ours": 2e6, "unit": "points/s",
+         "extra": {"laz_write_points_per_s": 1e6}},
+        {"case": "dask_2_workers", "status": "ok", "ours": 1.0, "unit": "points/s",
+         "extra": {"views_per_point": 3.0}},
+        {"case": "render", "status": "failed (x)"},
+    ]
+    p = projected_campaign_hours(results, points=1e9, images=1e4, cores=16)
+    cs = p["core_seconds"]
+    assert cs["segment"] == pytest.approx(1e4 / 2.0)
+    assert cs["transfer"] == pytest.approx(1e9 * 3.0 / 1e7)            # measured views per point
+    assert cs["occupancy"] == pytest.approx(1e9 / 5e7)
+    assert cs["clean_inference"] == pytest.approx(1e9 / 2e6)
+    assert cs["laz_io"] == pytest.approx(1e9 * (5 / 2e6 + 4 / 1e6))
+    total = 5000 + 300 + 20 + 500 + 6500
+    assert p["core_hours"] == pytest.approx(total / 3600)
+    assert p["hours_on_cores"] == pytest.approx(total / 16 / 3600)
+    assert p["goal_met"] is (total / 16 / 3600 < 1.0)
+    assert p["assumptions"]["views_per_point"] == 3.0
+    assert p["assumptions"]["views_per_point_source"].startswith("measured")
+    # Given views per point win; without the transfer's end-to-end rate the kernel rate is used.
+    q = projected_campaign_hours([r for r in results if r["case"] != "transfer_end_to_end"], views_per_point=4.0)
+    assert q["core_seconds"]["transfer"] == pytest.approx(1e9 * 4.0 / 1e9)
+    assert q["assumptions"]["views_per_point_source"] == "given"
+
+
+def test_projection_with_nothing_measured():
+    p = projected_campaign_hours([{"case": "laz_read", "status": "failed (x)"}])
+    assert p["core_seconds"] == {} and p["goal_met"] is None
+
+
+def test_threads_per_core_restores_the_setting():
+    import numba
+    before = numba.get_num_threads()
+    with threads_per_core(1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+
+
+def test_lt_bench_prints_json_and_writes_markdown(tmp_path, capsys):
+    from tools import bench
+    out = tmp_path / "bench.json"
+    assert bench.run(["--cases", "laz_io", "--scale", "0.01", "--repeats", "2", "--out", str(out), "-q"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(out.read_text())
+    assert printed["repeats"] == 2 and printed["threads"] == 1
+    (case,) = printed["cases"]
+    assert case["case"] == "laz_read" and case["status"] == "ok" and len(case["ours_runs"]) == 2
+    assert case["extra"]["points"] == 20_000 and case["ours"] > 0 and case["baseline"] > 0
+    assert case["ratio"] == pytest.approx(float(np.median([a / b for a, b in zip(case["ours_runs"],
+                                                                                   case["baseline_runs"])])))
+    proj = printed["projection"]
+    assert set(proj["core_seconds"]) == {"laz_io"} and proj["assumptions"]["cores"] == 16
+    md = out.with_suffix(".md").read_text()
+    assert "| laz_read | points/s |" in md and "Projected campaign" in md
+    # Refuses to overwrite without --overwrite.
+    assert bench.run(["--cases", "laz_io", "--scale", "0.01", "--out", str(out), "-q"]) == 2
+
+
+def test_unknown_case_is_one_line_error(capsys):
+    from tools import bench
+    assert bench.run(["--cases", "no_such_case"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown case" in err[0]

@@ -1,0 +1,264 @@
+"""The heavy stages give the same per-point outputs on one worker and on a Dask cluster.
+
+Each stage tool runs in-process (``tools.X.run([...])``) on the simulator's tiny preset, once
+with ``--scheduler sync`` and once on a cluster, and every field of every output strip is
+compared exactly (bit patterns, so NaN == NaN). The default run uses an existing
+LocalCluster of two worker processes started here (``--scheduler tcp://127.0.0.1:PORT``);
+the slow case runs every stage (with lt-align) on both and on the embedded cluster (``--workers 2``).
+Cleaning runs as lt-clean maps it: ``apply_strip`` per strip through the executor.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from toolkit.io.las import LasSource
+from toolkit.io.strips import find_strips
+from toolkit.parallel import Executor
+
+FAST_STAGES = ("transfer", "occupancy")
+ALL_STAGES = ("transfer", "align", "occupancy", "cluster", "clean")
+
+
+# -- fixtures ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    from tools import simulate
+    root = tmp_path_factory.mktemp("scale") / "tiny"
+    assert simulate.run(["--preset", "tiny", "--seed", "3", "--out", str(root), "-q", "--workers", "1"]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def cluster_address():
+    """An existing Dask cluster (what ``--scheduler ADDRESS`` is for): two single-threaded processes."""
+    from distributed import LocalCluster
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                           silence_logs=50)
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
+
+
+@pytest.fixture(scope="module")
+def sync_outputs(tiny, tmp_path_factory) -> dict:
+    """Every stage once with --scheduler sync (the reference the cluster runs are compared with)."""
+    return run_stages(tiny, tmp_path_factory.mktemp("sync"), ["--scheduler", "sync"])
+
+
+# -- helpers ----------------------------------------------------------------------------------
+
+def run_tool(name: str, argv: list[str]) -> None:
+    import importlib
+    tool = importlib.import_module(f"tools.{name}")
+    assert tool.run(argv + ["-q"]) == 0, f"lt-{name} {' '.join(argv)} failed"
+
+
+def train_clean_model(strips_dir: Path, out_prefix: Path) -> Path:
+    """A small LightGBM remover on the occupancy output (features with neighbourhood halos)."""
+    from toolkit.cleaning.train import collect, fit_cleaner
+    from toolkit.features import FeatureSpec
+    spec = FeatureSpec(neighbourhood=True)
+    sample = collect([p for _, p in find_strips(strips_dir)], [spec], max_points=20_000, seed=0)
+    model, _ = fit_cleaner("remove", sample, spec, n_iter=0, seed=0)
+    return model.save(out_prefix)
+
+
+def run_clean(strips_dir: Path, model: Path, out_dir: Path, scheduler: list[str]) -> None:
+    """lt-clean's per-strip map: ``apply_strip`` over the strips through the executor."""
+    from toolkit.cleaning.model_io import apply_strip
+    from toolkit.io.strips import output_path
+    jobs = [(str(src), str(output_path(out_dir, rel))) for rel, src in find_strips(strips_dir)]
+    opts = dict(zip(scheduler[::2], scheduler[1::2]))
+    with Executor(opts.get("--scheduler"), workers=int(opts.get("--workers", 1))) as ex:
+        ex.map(apply_strip, jobs, model_path=str(model), chunk_size=20_000)
+
+
+def run_stages(dataset: Path, out: Path, scheduler: list[str], stages=FAST_STAGES) -> dict:
+    """transfer -> align -> occupancy -> cluster, clean; returns each stage's output directory."""
+    d = {s: out / s for s in stages}
+    if "clean" in d:
+        assert "occupancy" in d, "the cleaner's features include v_norm"
+    run_tool("transfer", ["--dataset", str(dataset), "--out", str(d["transfer"]), "--chunk-size", "30000"]
+             + scheduler)
+    transforms = []
+    if "align" in d:
+        run_tool("align", ["--in", str(d["transfer"]), "--out", str(d["align"])] + scheduler)
+        transforms = ["--transforms", str(d["align"] / "transforms.json")]
+    if "occupancy" in d:
+        run_tool("occupancy", ["--in", str(d["transfer"]), "--out", str(d["occupancy"]), "--tile-size", "10"]
+                 + transforms + scheduler)
+    if "cluster" in d:
+        run_tool("cluster", ["--in", str(d["transfer"]), "--out", str(d["cluster"]), "--k", "6",
+                             "--chunk-size", "30000"] + scheduler)
+    if "clean" in d:
+        model = out / "model" / "remover"
+        model.parent.mkdir()
+        path = train_clean_model(d["occupancy"], model)
+        run_clean(d["occupancy"], path, d["clean"], scheduler)
+    return d
+
+
+def strip_fields(path: Path) -> dict[str, np.ndarray]:
+    """Every field of a strip, whole, as raw bytes-comparable arrays."""
+    pc = LasSource(path).read()
+    return {name: np.ascontiguousarray(pc[name]) for name in pc.field_names}
+
+
+def assert_same_strips(a: Path, b: Path) -> int:
+    """Every strip under ``a`` has a twin under ``b`` with the same fields, bit for bit; returns the count."""
+    sa, sb = find_strips(a), find_strips(b)
+    assert [r for r, _ in sa] == [r for r, _ in sb]
+    for (rel, pa), (_, pb) in zip(sa, sb):
+        fa, fb = strip_fields(pa), strip_fields(pb)
+        assert list(fa) == list(fb), rel
+        for name in fa:
+            assert fa[name].dtype == fb[name].dtype, (rel, name)
+            # Bit patterns: NaN == NaN, -0.0 != 0.0.
+            assert fa[name].tobytes() == fb[name].tobytes(), f"{rel}: field {name} differs"
+    return len(sa)
+
+
+def assert_same_transforms(a: Path, b: Path) -> None:
+    """The same tiles, statuses and transforms.
+
+    Open3D's tensor ICP is not bit-reproducible even between two runs in one process (its
+    parallel reductions sum in varying order): matrices agree to ~1e-10 m, the last bits of a
+    world coordinate. Everything else must be equal.
+    """
+    ta = json.loads((a / "transforms.json").read_text())
+    tb = json.loads((b / "transforms.json").read_text())
+    assert ta.keys() == tb.keys() and ta["campaigns"].keys() == tb["campaigns"].keys()
+    n = 0
+    for c in ta["campaigns"]:
+        tiles_a, tiles_b = ta["campaigns"][c]["tiles"], tb["campaigns"][c]["tiles"]
+        assert [t["tile"] for t in tiles_a] == [t["tile"] for t in tiles_b], c
+        for x, y in zip(tiles_a, tiles_b):
+            ma, mb = np.asarray(x["matrix"]), np.asarray(y["matrix"])
+            np.testing.assert_allclose(ma[:3, :3], mb[:3, :3], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(ma[:3, 3], mb[:3, 3], rtol=0, atol=1e-8)
+            n += 1
+    assert n > 0, "no aligned tile to compare"
+    ra = json.loads((a / "align_report.json").read_text())
+    rb = json.loads((b / "align_report.json").read_text())
+    status = lambda r: sorted((t["campaign"], tuple(t["tile"]), t["status"]) for t in r["tiles"])  # noqa: E731
+    assert status(ra) == status(rb)
+
+
+# -- tests ------------------------------------------------------------------------------------
+
+def test_transfer_and_occupancy_are_identical_on_an_existing_cluster(tiny, sync_outputs, cluster_address, tmp_path):
+    """--scheduler tcp://... (an existing cluster) gives the same strips as --scheduler sync."""
+    remote = run_stages(tiny, tmp_path, ["--scheduler", cluster_address])
+    for stage in FAST_STAGES:
+        assert assert_same_strips(sync_outputs[stage], remote[stage]) == 4, stage
+    fields = set(LasSource(next(remote["occupancy"].rglob("*.laz"))).extra_names)
+    assert {"hist_road", "label", "n_views", "v_count", "v_norm"} <= fields
+
+
+def test_outputs_are_not_trivially_equal(sync_outputs):
+    """The strips compared carry real results: votes, and voxels seen by one and by both campaigns."""
+    pc = LasSource(next((sync_outputs["occupancy"] / "campaign_00").glob("*.laz"))).read()
+    assert (pc["n_views"] > 0).mean() > 0.3
+    assert set(np.unique(pc["v_count"])) >= {1, 2}
+
+
+@pytest.mark.slow
+def test_all_stages_are_identical_on_the_embedded_and_an_existing_cluster(tiny, cluster_address, tmp_path):
+    """transfer, align, occupancy (aligned), cluster, clean: sync vs --workers 2 vs tcp://."""
+    runs = {name: run_stages(tiny, tmp_path / name, sched, ALL_STAGES) for name, sched in
+            (("sync", ["--scheduler", "sync"]), ("local", ["--scheduler", "local", "--workers", "2"]),
+             ("remote", ["--scheduler", cluster_address]))}
+    for other in ("local", "remote"):
+        assert_same_transforms(runs["sync"]["align"], runs[other]["align"])
+        for stage in ("transfer", "occupancy", "cluster", "clean"):
+            assert assert_same_strips(runs["sync"][stage], runs[other][stage]) == 4, (other, stage)
+    # The comparison covered each stage's own fields, and they carry real results.
+    fields = set()
+    for stage in ("transfer", "occupancy", "cluster", "clean"):
+        fields |= set(LasSource(next(runs["sync"][stage].rglob("*.laz"))).extra_names)
+    assert {"hist_road", "label", "n_views", "v_count", "v_norm", "cluster", "clean_label", "keep"} <= fields
+    cl = LasSource(next((runs["sync"]["cluster"] / "campaign_00").glob("*.laz"))).read()
+    assert len(np.unique(cl["cluster"][cl["cluster"] != 65535])) >= 3
+    cleaned = LasSource(next((runs["sync"]["clean"] / "campaign_00").glob("*.laz"))).read()
+    assert 0 < cleaned["keep"].mean() < 1
+
+
+def test_dashboard_address_is_printed_for_a_local_cluster(capsys):
+    from toolkit.progress import set_verbosity
+    set_verbosity(0)
+    with Executor("local", workers=1) as ex:
+        assert ex.map(abs, [-2, 3]) == [2, 3]
+        link = ex.dashboard_link
+    err = capsys.readouterr().err
+    assert link and f"Dask dashboard: {link}" in err
+    assert link.startswith("http://")
+
+
+@pytest.mark.slow   # waits for the connection timeout (10 s)
+def test_unreachable_scheduler_is_one_line_error(tiny, tmp_path, capsys):
+    from tools import transfer
+    code = transfer.run(["--dataset", str(tiny), "--out", str(tmp_path / "t"), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "cannot reach the Dask scheduler" in err[0]
+
+
+# -- LightGBM's own Dask estimators for the learned cleaners -----------------------------------
+
+@pytest.fixture(scope="module")
+def planted_strips(tmp_path_factory) -> list[Path]:
+    """Three strips with planted label noise and exact truth (toolkit.cleaning.synthetic)."""
+    from toolkit.cleaning.synthetic import planted_noise
+    from toolkit.io.las import write_points
+    d = tmp_path_factory.mktemp("planted")
+    return [write_points(d / f"strip_{i}.laz", planted_noise(6000, seed=20 + i).cloud) for i in range(3)]
+
+
+def _local_reference_accuracy(paths, method: str, params: dict, classes) -> float:
+    """The same training rows (same per-strip split) fitted by single-machine LightGBM."""
+    from lightgbm import LGBMClassifier
+    from toolkit.cleaning.train import collect_strip
+    from toolkit.features import FeatureSpec
+    from toolkit.scale import _split_part
+    parts = [_split_part(collect_strip((i, str(p)), [FeatureSpec().to_dict()], 1.0, 0), i, 0, 0.15, method, classes)
+             for i, p in enumerate(paths)]
+    cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
+    clf = LGBMClassifier(verbose=-1, random_state=0, n_jobs=1, **params).fit(cat("X"), cat("y"))
+    return float((clf.predict(cat("X_test")) == cat("y_test")).mean())
+
+
+@pytest.mark.parametrize("method", ["remove", pytest.param("flip", marks=pytest.mark.slow)])
+def test_dask_lightgbm_cleaner_trains_and_predicts(method, planted_strips, cluster_address, tmp_path):
+    from distributed import Client
+    from toolkit.cleaning.model_io import apply_strip, load_model
+    from toolkit.features import FeatureSpec
+    from toolkit.scale import dask_fit_cleaner
+    params = {"n_estimators": 30, "num_leaves": 15, "max_depth": 6}
+    with Client(cluster_address) as client:
+        model, report = dask_fit_cleaner(method, planted_strips, FeatureSpec(), client, params=params)
+    assert report["trained_with"] == "lightgbm.DaskLGBMClassifier" and report["workers"] == 2
+    assert report["partitions"] == 3 and report["train_points"] + report["test_points"] == 18_000
+    # As good as single-machine LightGBM on the same rows, and better than not cleaning at all.
+    classes = list(model.classes) if method == "flip" else None
+    reference = _local_reference_accuracy(planted_strips, method, params, classes)
+    acc = report["test"]["accuracy"]
+    assert abs(acc - reference) < 0.03, (acc, reference)
+    pc = LasSource(planted_strips[0]).read()
+    untouched = float((pc["label"] == pc["gt_label"]).mean())
+    assert acc > untouched + 0.05 if method == "flip" else acc > max(untouched, 1 - untouched) + 0.02
+    # The model is an ordinary cleaning model: saved as text + JSON, applied per chunk.
+    path = model.save(tmp_path / "dask_model")
+    assert load_model(path).info["trained_with"] == "lightgbm.DaskLGBMClassifier"
+    summary = apply_strip((str(planted_strips[0]), str(tmp_path / "clean.laz")), str(path), chunk_size=2000)
+    assert summary["points"] == 6000
+    out = LasSource(tmp_path / "clean.laz").read()
+    if method == "remove":
+        assert 0.3 < out["keep"].mean() < 1.0
+    else:
+        assert (out["clean_label"] == out["gt_label"]).mean() > untouched
