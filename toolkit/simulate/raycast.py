@@ -90,7 +90,7 @@ def _cast(scene, o: np.ndarray, d: np.ndarray):
     rays = np.empty((len(o), 6), dtype=np.float32)
     rays[:, :3] = o
     rays[:, 3:] = d
-    out = scene.cast_rays(o3d.core.Tensor(rays))
+    out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
     return (out["t_hit"].numpy().astype(np.float64), out["primitive_ids"].numpy(),
             out["primitive_normals"].numpy())
 
@@ -171,13 +171,13 @@ class World:
 
     def _cast_porous(self, o, d, idx, porosity, rng, t, prim, nrm, passed):
         if porosity <= 0:
-            # Solid crowns: one cast.
-            th, pid, pn = _cast(self._full, o[idx], d[idx])
+            # Solid crowns: one cast (no gathering when it is every ray, as for a camera).
+            sel = slice(None) if len(idx) == len(o) else idx
+            th, pid, pn = _cast(self._full, o[sel], d[sel])
             ok = pid != INVALID
-            t[idx] = np.where(ok, th, np.inf)
-            prim[idx] = np.where(ok, pid, 0).astype(np.int64)
-            prim[idx[~ok]] = -1
-            nrm[idx] = pn
+            t[sel] = np.where(ok, th, np.inf)
+            prim[sel] = np.where(ok, pid.astype(np.int64), -1)
+            nrm[sel] = pn
             return
         travelled = np.zeros(len(idx))
         cur_o = o[idx].copy()
