@@ -256,6 +256,11 @@ def test_model_roundtrip_and_unknown_classes(tmp_path, planted, fitted):
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     with pytest.raises(InputError, match="output exists"):
         model.save(tmp_path / "m")
+    # points without any class vote are left as they are
+    blank = hist.copy()
+    blank[:10] = 0
+    clean, keep, action = back.decide(blank, d.X[te])
+    assert (clean[:10] == 255).all() and keep[:10].all() and (action[:10] == ACTION_KEEP).all()
     # a class the model never saw
     narrow = CleaningModel("remove", d.spec, rem, (0, 1, 2), ())
     with pytest.raises(InputError, match="unknown to the model"):

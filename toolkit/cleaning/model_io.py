@@ -78,6 +78,12 @@ class CleaningModel:
             if X is None or X.shape[1] != len(self.features):
                 raise InputError(where, "feature matrix does not match the model", "compute the model's features")
             clean, keep, action = self.estimator.decide(X, label)
+        # Points without any class vote have no label to clean: they stay as they are.
+        none = label == VOID
+        if none.any():
+            clean = np.where(none, VOID, clean)
+            keep = keep | none
+            action = np.where(none, ACTION_KEEP, action)
         if not known.all():
             if unknown == "keep":
                 clean = np.where(known, clean, label)

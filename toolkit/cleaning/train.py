@@ -2,7 +2,7 @@
 
 :func:`collect_strip` is a pure function over one strip (map it over strips): it streams the
 strip with a neighbourhood halo, computes the features of one or more :class:`FeatureSpec` and
-keeps a seeded random sample of the points (by default only those with ground truth), so the
+keeps a seeded random sample of the labelled points (by default only those with ground truth), so the
 training set is bounded by ``max_points`` whatever the data set's size. :func:`fit_cleaner`
 fits one method on the 85 % training split and scores it on both splits (the paper separates
 15 % of the ground truth at random as its test set).
@@ -20,6 +20,7 @@ from ..features import FeatureSpec, point_features
 from ..histogram import majority_label
 from ..io.las import LasSource
 from ..labels import CITYSCAPES
+from ..records import PointCloud
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
 from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
@@ -82,7 +83,8 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
     parts = []
     for pc, ctx in chunks_with_context(src, chunk_size, context=need_context):
         hist = pc.histogram()
-        sel = rng.random(len(pc)) < fraction
+        # Points without any class vote carry no label to clean (evaluation leaves them out too).
+        sel = (rng.random(len(pc)) < fraction) & (majority_label(hist) != VOID)
         truth = pc["gt_label"] if has_truth else None
         if need_truth:
             if truth is None:
@@ -90,7 +92,13 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
             sel &= truth != VOID
         if not sel.any():
             continue
-        X = [point_features(pc, s, context=ctx, where=str(path))[sel] for s in specs_]
+        sub = pc[sel]
+        if need_context:  # the unsampled points still count as neighbours
+            rest = [c.data for c in (pc[~sel], ctx) if c is not None and len(c)]
+            context = PointCloud(np.concatenate(rest)) if rest else None
+        else:
+            context = None
+        X = [point_features(sub, s, context=context, where=str(path)) for s in specs_]
         parts.append(Sample(X, hist[sel], majority_label(hist[sel]), None if truth is None else truth[sel].copy()))
     if not parts:
         return Sample([np.zeros((0, len(s.names())), np.float32) for s in specs_], np.zeros((0, 20), np.uint16),
