@@ -379,3 +379,13 @@ def test_boundary_noise_stays_near_boundaries(rendered):
         dist = ndimage.distance_transform_edt(~edge)
         assert (dist[m] <= 2.0 + 2.5).all()
     assert changed > 50
+
+
+@pytest.mark.slow
+def test_small_preset_is_a_valid_dataset(tmp_path):
+    # About a minute of CPU: the demo's dataset, written by two worker processes.
+    from tools.info import dataset_report
+    simulate_dataset(PRESETS["small"], 7, tmp_path / "small", workers=2)
+    rep = dataset_report(tmp_path / "small", deep=True)
+    assert len(rep["campaigns"]) == 3
+    assert all(c["points"] > 1_000_000 and c["images"] >= 80 for c in rep["campaigns"])

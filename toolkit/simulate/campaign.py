@@ -8,7 +8,7 @@ Layout written under ``DIR``::
     campaign_00/trajectory.csv           GNSS/IMU trajectory (with trajectory noise, in campaign 0's frame)
     campaign_00/truth_trajectory.csv     the same without trajectory noise (truth, for tests)
     campaign_00/images.csv               image,camera,time  (listed exposure times)
-    campaign_00/images/rear_left_00000.png   photos (RGB)
+    campaign_00/images/rear_left_00000.png   photos (RGB; .jpg where photo_format says so)
     campaign_00/labels/rear_left_00000.png   simulated segmenter output (8-bit trainIds, 255 void)
     campaign_00/truth_labels/...png      the exact labels (every label-noise source off)
     campaign_00/strips/strip_000.laz     one scanner over ``strip_seconds``: gps_time, intensity,
