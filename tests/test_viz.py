@@ -300,3 +300,13 @@ def test_render_panel_has_legend_and_title(scene):
     assert img[r, c].tolist() == color(ROAD)
     differ = (img != plain).any(axis=2)
     assert differ[:20, :60].any() and differ[:80, -100:].any() and not differ[120:, 60:200].any()
+
+
+def test_point_to_plane_residuals_measure_the_offset():
+    rng = np.random.default_rng(5)
+    ref = np.c_[rng.uniform(0, 10, 20000), rng.uniform(0, 10, 20000), np.zeros(20000)]      # a plane z = 0
+    src = np.c_[rng.uniform(1, 9, 3000), rng.uniform(1, 9, 3000), np.full(3000, 0.03)]      # 3 cm above it
+    plane = vo.icp_residuals(src + 5e5, ref + 5e5, to_plane=True)
+    point = vo.icp_residuals(src, ref)
+    assert np.allclose(plane, 0.03, atol=1e-6)                  # exactly the offset along the normal
+    assert (point >= plane - 1e-9).all() and point.mean() > 0.035   # point-to-point adds the sampling gap

@@ -80,6 +80,8 @@ def build_parser():
     o.add_argument("--slice", default=None, metavar="AXIS=LEVEL", help="voxel-grid slice, e.g. z=1.5")
     o.add_argument("--thickness", type=float, default=None, help="slice thickness [m] (default one voxel)")
     o.add_argument("--reference", nargs="+", default=None, help="reference cloud for --color residual (ICP check)")
+    o.add_argument("--point-to-point", action="store_true",
+                   help="--color residual: distance to the nearest reference point instead of to its local plane")
     o.add_argument("--residual-max", type=float, default=None,
                    help="residual [m] drawn brightest (default: the 95th percentile); fix it to compare pictures")
     o.add_argument("--figures", action="store_true", help="inputs are evaluation.json files: draw figures 7-13")
@@ -237,7 +239,8 @@ def colors_for(mode: str, cloud, args, view=None):
         if not args.reference:
             raise InputError("--color residual", "needs --reference (the cloud aligned to)", "")
         ref = load_points(args.reference, args.max_points, args.seed + 1)
-        return vo.residual_colors(vo.icp_residuals(cloud.xyz, ref.xyz, max_distance=1.0), args.residual_max)
+        return vo.residual_colors(vo.icp_residuals(cloud.xyz, ref.xyz, max_distance=1.0,
+                                                   to_plane=not args.point_to_point), args.residual_max)
     if mode == "depth":
         raise InputError("--color depth", "is for --overlay only", "add --overlay, or choose another mode")
     raise InputError("--color", f"unknown colour mode {mode!r}", f"use one of {', '.join(CLOUD_MODES + EXTRA_MODES)}")
@@ -352,8 +355,9 @@ def main(args) -> int:
             raise InputError(f"--backend {args.backend}", what, (fix + ", or use --backend splat").lstrip(", "))
     clouds = [("", load_points(args.inputs, args.max_points, args.seed))]
     if args.compare:
-        clouds = [(Path(args.inputs[0]).name, clouds[0][1]),
-                  (Path(args.compare[0]).name, load_points(args.compare, args.max_points, args.seed))]
+        a, b = Path(args.inputs[0]).resolve(), Path(args.compare[0]).resolve()
+        names = (a.name, b.name) if a.name != b.name else (f"{a.parent.name}/{a.name}", f"{b.parent.name}/{b.name}")
+        clouds = [(names[0], clouds[0][1]), (names[1], load_points(args.compare, args.max_points, args.seed))]
     if args.slice:
         panels = [_slice(c, args) for _, c in clouds]
         save_png(out, side_by_side(panels, columns=args.columns), overwrite=args.overwrite, palette=args.palette)

@@ -166,14 +166,49 @@ def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level
 
 
 def icp_residuals(source: np.ndarray, reference: np.ndarray, max_distance: float | None = None,
-                  workers: int = 1) -> np.ndarray:
-    """Distance of each source point to its nearest reference point (inf beyond ``max_distance``)."""
+                  workers: int = 1, to_plane: bool = False, normal_neighbours: int = 12) -> np.ndarray:
+    """Distance of each source point to the reference (inf beyond ``max_distance``).
+
+    Point-to-point by default: to the nearest reference point. With ``to_plane``: along the
+    nearest reference point's normal (from its ``normal_neighbours`` nearest neighbours) — what
+    point-to-plane ICP minimises, and free of the scan-line spacing that point-to-point shows.
+    """
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(np.asarray(reference, dtype=np.float64))
-    d, _ = tree.query(np.asarray(source, dtype=np.float64), k=1,
-                      distance_upper_bound=np.inf if max_distance is None else float(max_distance), workers=workers)
-    return d
+    ref = np.asarray(reference, dtype=np.float64)
+    src = np.asarray(source, dtype=np.float64)
+    centre = ref.mean(axis=0) if len(ref) else np.zeros(3)     # keep UTM-sized numbers small
+    ref, src = ref - centre, src - centre
+    tree = cKDTree(ref)
+    d, idx = tree.query(src, k=1, distance_upper_bound=np.inf if max_distance is None else float(max_distance),
+                        workers=workers)
+    if not to_plane:
+        return d
+    found = np.isfinite(d)
+    normals = reference_normals(ref, tree, normal_neighbours, workers)
+    out = np.full(len(src), np.inf)
+    j = idx[found]
+    out[found] = np.abs(np.einsum("ij,ij->i", src[found] - ref[j], normals[j]))
+    return out
+
+
+def reference_normals(points: np.ndarray, tree=None, k: int = 12, workers: int = 1,
+                      chunk: int = 200_000) -> np.ndarray:
+    """(n, 3) unit normals: the smallest principal axis of each point's ``k`` nearest neighbours."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    tree = tree or cKDTree(pts)
+    k = int(min(max(3, k), len(pts)))
+    out = np.empty_like(pts)
+    for start in range(0, len(pts), chunk):
+        block = pts[start:start + chunk]
+        _, nn = tree.query(block, k=k, workers=workers)
+        nb = pts[nn] - pts[nn].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        out[start:start + chunk] = vecs[:, :, 0]
+    return out
 
 
 def residual_colors(residuals: np.ndarray, vmax: float | None = None) -> tuple[np.ndarray, Legend]:
