@@ -151,7 +151,7 @@ def test_exposed_faces_of_a_solid_block():
 
 def test_pull_back_excludes_own_voxel_and_short_segments():
     pts = np.array([[0.05, 0.05, 0.05], [0.0, 0.0, 0.1]])
-    starts, ok = pulled_back(pts, np.array([0.0, 0.0, 0.0]), 0.2, 0.0)
+    starts, ends, ok = pulled_back(pts, np.array([0.0, 0.0, 0.0]), 0.2, 0.0)
     assert ok.tolist() == [False, False]
     grid = VoxelGrid.from_points(np.array([[5.05, 0.05, 0.05]]), 0.1, origin=np.zeros(3))
     # A point on the only occupied voxel, seen from 3 m away: its own voxel never hides it.

@@ -45,6 +45,8 @@ def build_parser():
     p.add_argument("--far-level", type=int, default=2, help="beyond --near, an occupied cell of this pyramid "
                    "level blocks (closes gaps between scan lines; 0: voxels only)")
     p.add_argument("--near", type=float, default=2.0, help="[m] see --far-level")
+    p.add_argument("--camera-margin", type=float, default=0.0, help="[m] the traced segment stops this far short "
+                   "of the camera (when the scan holds the vehicle itself)")
     p.add_argument("--min-depth", type=float, default=0.5, help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=10.0,
@@ -61,7 +63,7 @@ def build_parser():
 def options_from_args(args) -> TransferOptions:
     return TransferOptions(occlusion=args.occlusion, tracer=args.tracer, voxel_size=args.voxel_size,
                            levels=args.levels, margin=args.margin, margin_rel=args.margin_rel,
-                           far_level=args.far_level, near=args.near, min_depth=args.min_depth,
+                           far_level=args.far_level, near=args.near, camera_margin=args.camera_margin, min_depth=args.min_depth,
                            max_range=args.max_range, time_window=args.time_window or None,
                            zbuffer_tol=args.zbuffer_tolerance, soft=args.soft, chunk_size=args.chunk_size)
 

@@ -181,25 +181,30 @@ def _trace_segments(table, top, starts, end, far_level, near, out):
 
 
 @numba.njit(cache=True, parallel=True)
-def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, far_level, near, out):
-    """Fused pull-back + trace for points (world) towards one centre (world)."""
+def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, camera_margin, far_level, near, out):
+    """Fused pull-back + trace for points (world) towards one centre (world).
+
+    The segment runs from ``margin + margin_rel * |C - P|`` metres off the point to
+    ``camera_margin`` metres off the camera centre.
+    """
     mask = np.int64(len(table) - 1)
-    bx = (centre[0] - origin[0]) * inv_v
-    by = (centre[1] - origin[1]) * inv_v
-    bz = (centre[2] - origin[2]) * inv_v
     for n in numba.prange(pts.shape[0]):
         dx = centre[0] - pts[n, 0]
         dy = centre[1] - pts[n, 1]
         dz = centre[2] - pts[n, 2]
         length = np.sqrt(dx * dx + dy * dy + dz * dz)
         skip = margin + margin_rel * length
-        if not length > skip:
+        if not length > skip + camera_margin:
             out[n] = False
             continue
         f = skip / length
+        g = 1.0 - camera_margin / length
         ax = (pts[n, 0] + dx * f - origin[0]) * inv_v
         ay = (pts[n, 1] + dy * f - origin[1]) * inv_v
         az = (pts[n, 2] + dz * f - origin[2]) * inv_v
+        bx = (pts[n, 0] + dx * g - origin[0]) * inv_v
+        by = (pts[n, 1] + dy * g - origin[1]) * inv_v
+        bz = (pts[n, 2] + dz * g - origin[2]) * inv_v
         out[n] = _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level, near * inv_v)
 
 

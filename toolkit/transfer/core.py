@@ -78,6 +78,7 @@ class TransferOptions:
     max_range: float = 80.0
     far_level: int = 2
     near: float = 2.0
+    camera_margin: float = 0.0
     time_window: float | None = 10.0
     zbuffer_footprint: float | None = None
     zbuffer_radius: int = 4
@@ -94,7 +95,7 @@ class TransferOptions:
         for key in ("voxel_size", "max_range"):
             if not getattr(self, key) > 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be > 0, got {getattr(self, key)}", "")
-        for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel"):
+        for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel", "camera_margin", "near"):
             if not getattr(self, key) >= 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be >= 0, got {getattr(self, key)}", "")
         if self.margin is not None and not self.margin >= 0:
@@ -225,7 +226,7 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
             grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
             st.grid_bytes = grid.nbytes
             blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
-                               opts.far_level, opts.near)
+                               opts.far_level, opts.near, opts.camera_margin)
         else:
             visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
                                       0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,

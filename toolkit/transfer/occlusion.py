@@ -8,7 +8,8 @@ camera by ``s = margin + margin_rel * |C - P|`` metres. The absolute part (defau
 than a voxel's diagonal) leaves the point's own voxel behind; the relative part covers grazing
 views, where a ray from a road point stays inside the one-voxel-thick road layer for
 ``voxel / tan(elevation)`` metres — a distance that grows with the range. Segments shorter than
-``s`` are never occluded. Both tracers answer the same question, "does the closed segment
+``s`` are never occluded. ``camera_margin`` likewise stops the segment short of the camera, for
+rigs whose scanner sees the vehicle the cameras sit on (nuScenes' LiDAR hits its own car). Both tracers answer the same question, "does the closed segment
 ``[P', C]`` meet an occupied voxel", so they agree except on rays that graze a voxel edge:
 
 * :func:`occluded_pyramid` — our own tracer: a 3-D DDA (Amanatides & Woo) over the voxel
@@ -39,21 +40,23 @@ TRACERS = ("pyramid", "open3d")
 
 
 # -- pull-back of the segment start --------------------------------------------------------------
-def pulled_back(points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float):
-    """Segment starts ``P'`` and a mask of the points whose segment is long enough to trace."""
+def pulled_back(points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float,
+                camera_margin: float = 0.0):
+    """Segment starts ``P'``, ends ``C'`` and a mask of the points whose segment is long enough to trace."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(centre, dtype=np.float64)[None, :] - pts
     length = np.sqrt(np.einsum("ij,ij->i", d, d))
     skip = margin + margin_rel * length
-    ok = length > skip
+    ok = length > skip + camera_margin
     with np.errstate(divide="ignore", invalid="ignore"):
         f = np.where(ok, skip / length, 0.0)
-    return pts + d * f[:, None], ok
+        g = np.where(ok, 1.0 - camera_margin / length, 1.0)
+    return pts + d * f[:, None], pts + d * g[:, None], ok
 
 
 # -- our pyramid DDA -------------------------------------------------------------------------------
-def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray,
-                     margin: float, margin_rel: float = 0.0, far_level: int = 0, near: float = 0.0) -> np.ndarray:
+def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
+                     far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
     """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?"""
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
@@ -61,7 +64,8 @@ def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray,
     out = np.empty(len(pts), dtype=np.bool_)
     if len(pts):
         _trace_pulled(grid.table, grid.levels, pts, centre, grid.origin, 1.0 / grid.voxel_size,
-                      float(margin), float(margin_rel), int(min(far_level, grid.levels)), float(near), out)
+                      float(margin), float(margin_rel), float(camera_margin), int(min(far_level, grid.levels)),
+                      float(near), out)
     return out
 
 
@@ -175,9 +179,10 @@ class Open3DTracer:
         return scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(np.bool_)
 
     def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near: float = 0.0) -> np.ndarray:
-        """(n,) bool: does the segment from each start to ``end`` meet an occupied cell?"""
+        """(n,) bool: does the segment from each start to ``end`` (one point or one per start) meet an occupied cell?"""
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3) - self.offset
-        c = np.broadcast_to(np.asarray(end, dtype=np.float64).reshape(3) - self.offset, starts.shape)
+        end = np.asarray(end, dtype=np.float64)
+        c = np.broadcast_to(end.reshape(-1, 3) - self.offset, starts.shape)
         if self.far_scene is None:
             return self._test(self.scene, self.n_triangles, c, starts)   # cast from the camera centre
         d = c - starts
@@ -190,21 +195,22 @@ class Open3DTracer:
         return hit
 
     def occluded(self, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-                 near: float = 0.0) -> np.ndarray:
-        starts, ok = pulled_back(points, centre, margin, margin_rel)
+                 near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
+        starts, ends, ok = pulled_back(points, centre, margin, margin_rel, camera_margin)
         out = np.zeros(len(starts), dtype=np.bool_)
         if ok.any():
-            out[ok] = self.segments_blocked(starts[ok], centre, near)
+            out[ok] = self.segments_blocked(starts[ok], ends[ok] if camera_margin > 0 else centre, near)
         return out
 
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-             tracer: str = "pyramid", far_level: int = 0, near: float = 0.0) -> np.ndarray:
+             tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring)."""
     if tracer == "pyramid":
-        return occluded_pyramid(grid, points, centre, margin, margin_rel, far_level, near)
+        return occluded_pyramid(grid, points, centre, margin, margin_rel, far_level, near, camera_margin)
     if tracer == "open3d":
-        return Open3DTracer(grid, offset=centre, far_level=far_level).occluded(points, centre, margin, margin_rel, near)
+        return Open3DTracer(grid, offset=centre, far_level=far_level).occluded(points, centre, margin, margin_rel, near,
+                                                                                camera_margin)
     raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
 
 

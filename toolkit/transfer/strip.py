@@ -82,9 +82,11 @@ def check_campaign(ds: Dataset, campaign: Campaign, soft: bool = False) -> list[
                              "run lt-segment with probabilities, or drop --soft")
         t = im.time + cam.time_offset
         if not traj.covers(t)[0]:
-            raise InputError(where, f"exposure time {im.time:.6f} s (+{cam.time_offset} s offset) is outside the "
-                             f"trajectory {traj.start:.6f}..{traj.end:.6f} s ({campaign.trajectory_path.name})",
-                             "use the trajectory of this campaign, or drop the image")
+            inside = traj.start <= t <= traj.end
+            what = (f"falls in a gap of more than {traj.max_gap} s of the trajectory" if inside else
+                    f"is outside the trajectory {traj.start:.6f}..{traj.end:.6f} s")
+            raise InputError(where, f"exposure time {im.time:.6f} s (+{cam.time_offset} s offset) {what} "
+                             f"({campaign.trajectory_path.name})", "use the trajectory of this campaign, or drop the image")
         out.append((t, im))
     out.sort(key=lambda x: x[0])
     return out
