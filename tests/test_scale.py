@@ -5,7 +5,7 @@ with ``--scheduler sync`` and once on a cluster, and every field of every output
 compared exactly (bit patterns, so NaN == NaN). The default run uses an existing
 LocalCluster of two worker processes started here (``--scheduler tcp://127.0.0.1:PORT``);
 the slow case runs every stage (with lt-align) on both and on the embedded cluster (``--workers 2``).
-Cleaning runs as lt-clean maps it: ``apply_strip`` per strip through the executor.
+lt-clean trains (sampling mapped over the strips) and applies (``apply_strip`` per strip).
 """
 
 from __future__ import annotations
@@ -60,24 +60,16 @@ def run_tool(name: str, argv: list[str]) -> None:
     assert tool.run(argv + ["-q"]) == 0, f"lt-{name} {' '.join(argv)} failed"
 
 
-def train_clean_model(strips_dir: Path, out_prefix: Path) -> Path:
-    """A small LightGBM remover on the occupancy output (features with neighbourhood halos)."""
-    from toolkit.cleaning.train import collect, fit_cleaner
-    from toolkit.features import FeatureSpec
-    spec = FeatureSpec(neighbourhood=True)
-    sample = collect([p for _, p in find_strips(strips_dir)], [spec], max_points=20_000, seed=0)
-    model, _ = fit_cleaner("remove", sample, spec, n_iter=0, seed=0)
-    return model.save(out_prefix)
-
-
-def run_clean(strips_dir: Path, model: Path, out_dir: Path, scheduler: list[str]) -> None:
-    """lt-clean's per-strip map: ``apply_strip`` over the strips through the executor."""
-    from toolkit.cleaning.model_io import apply_strip
-    from toolkit.io.strips import output_path
-    jobs = [(str(src), str(output_path(out_dir, rel))) for rel, src in find_strips(strips_dir)]
-    opts = dict(zip(scheduler[::2], scheduler[1::2]))
-    with Executor(opts.get("--scheduler"), workers=int(opts.get("--workers", 1))) as ex:
-        ex.map(apply_strip, jobs, model_path=str(model), chunk_size=20_000)
+def run_clean(strips_dir: Path, out: Path, scheduler: list[str]) -> Path:
+    """lt-clean train (a LightGBM remover with neighbourhood features) and lt-clean apply."""
+    prefix = out / "model" / "remover"
+    run_tool("clean", ["train", "--in", str(strips_dir), "--method", "remove", "--model", str(prefix),
+                       "--n-iter", "0", "--neighbourhood", "--max-points", "20000", "--chunk-size", "20000"]
+             + scheduler)
+    # Small chunks: the neighbourhood halo (previous and next chunk) is exercised on every strip.
+    run_tool("clean", ["apply", "--model", f"{prefix}.json", "--in", str(strips_dir), "--out", str(out / "clean"),
+                       "--chunk-size", "20000", "--unknown", "keep"] + scheduler)
+    return out / "clean"
 
 
 def run_stages(dataset: Path, out: Path, scheduler: list[str], stages=FAST_STAGES) -> dict:
@@ -98,10 +90,7 @@ def run_stages(dataset: Path, out: Path, scheduler: list[str], stages=FAST_STAGE
         run_tool("cluster", ["--in", str(d["transfer"]), "--out", str(d["cluster"]), "--k", "6",
                              "--chunk-size", "30000"] + scheduler)
     if "clean" in d:
-        model = out / "model" / "remover"
-        model.parent.mkdir()
-        path = train_clean_model(d["occupancy"], model)
-        run_clean(d["occupancy"], path, d["clean"], scheduler)
+        run_clean(d["occupancy"], out, scheduler)
     return d
 
 
@@ -190,15 +179,22 @@ def test_all_stages_are_identical_on_the_embedded_and_an_existing_cluster(tiny, 
     assert 0 < cleaned["keep"].mean() < 1
 
 
-def test_dashboard_address_is_printed_for_a_local_cluster(capsys):
+def _numba_threads(_) -> int:
+    import numba
+    return numba.get_num_threads()
+
+
+def test_local_cluster_prints_its_dashboard_and_shares_the_cores(capsys):
+    from toolkit.parallel import default_workers
     from toolkit.progress import set_verbosity
     set_verbosity(0)
-    with Executor("local", workers=1) as ex:
-        assert ex.map(abs, [-2, 3]) == [2, 3]
+    with Executor("local", workers=2) as ex:
+        threads = ex.map(_numba_threads, [0, 1])
         link = ex.dashboard_link
     err = capsys.readouterr().err
-    assert link and f"Dask dashboard: {link}" in err
-    assert link.startswith("http://")
+    assert link and link.startswith("http://") and f"Dask dashboard: {link}" in err
+    # numba kernels in each worker use its share of the cores, not all of them (no oversubscription).
+    assert threads == [max(1, default_workers() // 2)] * 2
 
 
 @pytest.mark.slow   # waits for the connection timeout (10 s)

@@ -69,9 +69,13 @@ class Executor:
         logging.getLogger("distributed").setLevel(logging.INFO if verbosity() >= 2 else logging.CRITICAL)
         if mode == "local":
             n = self.workers or default_workers()
+            # Workers are single-threaded processes, and Dask sets OMP/MKL threads to 1 in them;
+            # numba's parallel kernels would still start one thread per core in every worker
+            # (workers x cores threads): give each worker its share of the cores instead.
+            numba_threads = str(max(1, default_workers() // n))
             self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                          memory_limit=self.memory_limit, dashboard_address=":0",
-                                         silence_logs=40)
+                                         silence_logs=40, env={"NUMBA_NUM_THREADS": numba_threads})
             self._client = Client(self._cluster)
         else:
             address = self.scheduler if "://" in self.scheduler else f"tcp://{self.scheduler}"
