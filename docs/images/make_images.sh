@@ -1,6 +1,6 @@
 #!/bin/sh
 # Rebuilds the README pictures from the simulator (and the KITTI frame in ../shared/data, when present).
-# Usage: docs/images/make_images.sh [WORKDIR]   (about 15 minutes on 2 cores; WORKDIR defaults to /tmp/lt-images)
+# Usage: docs/images/make_images.sh [WORKDIR]   (about 30 minutes on 2 busy cores; WORKDIR defaults to /tmp/lt-images)
 set -e
 cd "$(dirname "$0")/../.."
 BIN=.venv/bin
@@ -9,16 +9,22 @@ D=docs/images
 mkdir -p "$W"
 [ -f "$W/sim/dataset.toml" ] || $BIN/lt-simulate --preset small --seed 0 --out "$W/sim" -q
 [ -d "$W/transfer" ] || $BIN/lt-transfer --dataset "$W/sim" --out "$W/transfer" -q
-[ -d "$W/occupancy" ] || $BIN/lt-occupancy --dataset "$W/sim" --in "$W/transfer" --out "$W/occupancy" -q
-[ -f "$W/cluster/clusters.json" ] || $BIN/lt-cluster --in "$W/occupancy/campaign_00" --out "$W/cluster" --k 32 -q
+[ -f "$W/align/transforms.json" ] || $BIN/lt-align --dataset "$W/sim" --in "$W/transfer" --out "$W/align" --write-strips -q
+[ -d "$W/occupancy_aligned" ] || $BIN/lt-occupancy --dataset "$W/sim" --in "$W/transfer" \
+    --transforms "$W/align/transforms.json" --out "$W/occupancy_aligned" -q
+[ -f "$W/cluster/clusters.json" ] || $BIN/lt-cluster --in "$W/occupancy_aligned/campaign_00" --out "$W/cluster" --k 32 -q
 R="$BIN/lt-render --palette --overwrite -q"
 # majority label and histogram clusters (paper figs. 2b and 4) from a chase view behind the van
 $R "$W/cluster" --view trajectory --dataset "$W/sim" --color label cluster --width 640 --height 400 --out $D/sim_label_cluster.png
 # points over the photo, by majority label; the ray tracer's decisions for that photo (paper fig. 5)
 $R "$W/transfer/campaign_00" --dataset "$W/sim" --image rear_left_00020 --overlay --color label --max-depth 40 --out $D/sim_overlay_label.png
 $R "$W/transfer/campaign_00" --dataset "$W/sim" --image rear_left_00020 --color occlusion --world-size 0.06 --out $D/sim_occlusion.png
-# voxel recurrence v over three campaigns (paper fig. 6c), bird's-eye
-$R "$W/occupancy/campaign_00" --color v_norm --width 900 --out $D/sim_v_norm.png
+# voxel recurrence v over three aligned campaigns (paper fig. 6c): parked cars seen once, the street always
+$R "$W/occupancy_aligned/campaign_00" --view trajectory --dataset "$W/sim" --color v_norm --width 560 --height 400 \
+    --out $D/sim_v_norm.png
+# ICP check: campaign_01 against campaign_00, point-to-plane residuals before and after lt-align
+$R "$W/transfer/campaign_01" --compare "$W/align/campaign_01" --reference "$W/transfer/campaign_00" --color residual \
+    --residual-max 0.1 --view trajectory --dataset "$W/sim" --width 560 --height 400 --out $D/sim_icp_residuals.png
 K=../shared/data/kitti_object/training
 if [ -f $K/velodyne/000000.bin ]; then
   $R $K/velodyne/000000.bin --calib $K/calib/000000.txt --overlay --color depth --max-depth 60 --out $D/kitti_000000_depth_overlay.png
