@@ -191,53 +191,60 @@ def test_real_frame_overlay_kitti(tmp_path):
 
 
 def _real_transferred_strip(tmp_path, which: str):
-    """A real scan with labels transferred from the ESPNet reference segmentation of its photo(s)."""
-    from toolkit.io.images import read_label_image
-    from toolkit.transfer import View, result_fields, transfer_labels
-
+    """A real scan labelled by lt-transfer from the ESPNet reference segmentation of its photo(s)."""
+    frames = pytest.importorskip("toolkit.transfer.frames")
+    transfer = pytest.importorskip("tools.transfer")
     ref = shared_path("espnet_cityscapes", "reference")
     if which == "kitti":
         kitti = pytest.importorskip("toolkit.io.kitti")
         root = shared_path("kitti_object", "training")
         calib = kitti.read_calib(root / "calib" / "000000.txt")
         cloud = kitti.read_velodyne(root / "velodyne" / "000000.bin")
-        views_ = [View(calib.camera, calib.pose, read_label_image(ref / "kitti_000000__decoder_q8.png",
-                                                                  (calib.camera.width, calib.camera.height)))]
+        cams = [("image_2", calib.camera, calib.pose, ref / "kitti_000000__decoder_q8.png", root / "image_2" / "000000.png")]
     else:
         nus = pytest.importorskip("toolkit.io.nuscenes")
         base = shared_path("nuscenes_sample")
-        cams = nus.read_calib(base / "calib.json")
+        rig = nus.read_calib(base / "calib.json")
         cloud = nus.read_sweep(next(base.glob("*LIDAR_TOP*.pcd.bin")))
-        views_ = [View(cams[n].camera, cams[n].pose,
-                       read_label_image(ref / f"nuscenes_{n}__decoder_q8.png", (cams[n].camera.width, cams[n].camera.height)))
-                  for n in ("CAM_FRONT", "CAM_BACK")]
-    # z-buffer occlusion: the cheap test is enough here (the transfer's own tests cover ray tracing)
-    hist = transfer_labels(cloud.xyz, views_, occlusion="zbuffer", time_window=None)
-    cloud = cloud.with_fields(**result_fields(hist))
-    if "ring" in cloud:
-        cloud = cloud.drop_fields("ring")
-    path = tmp_path / "in" / which / "scan.laz"
-    write_points(path, cloud)
-    return path, int((cloud["n_views"] > 0).sum())
+        cams = [(n, rig[n].camera, rig[n].pose, ref / f"nuscenes_{n}__decoder_q8.png", rig[n].image)
+                for n in ("CAM_FRONT", "CAM_BACK")]
+    ds = frames.write_frame_dataset(tmp_path / "ds", cloud, cams, name=which)
+    # the nuScenes sweep holds the ego car around its cameras: the transfer needs a camera margin there
+    margin = ["--camera-margin", "1.5"] if which == "nuscenes" else []
+    assert transfer.run(["--dataset", str(ds), "--out", str(tmp_path / "in"), "-q"] + margin) == 0
+    out = read_points(next((tmp_path / "in").rglob("*.laz")))
+    return ds, int((out["n_views"] > 0).sum()), len(out)
 
 
 @pytest.mark.shared_data
 @pytest.mark.parametrize("which", ["kitti", "nuscenes"])
 def test_cluster_and_render_real_frames(which, tmp_path):
+    from toolkit.labels import CITYSCAPES
     from tools.cluster import run as cluster
 
-    path, seen = _real_transferred_strip(tmp_path, which)
+    ds, seen, n = _real_transferred_strip(tmp_path, which)
     assert seen > 5000
     out = tmp_path / "cluster"
     assert cluster(["--in", str(tmp_path / "in"), "--out", str(out), "--k", "4", "-q"]) == 0
     rep = json.loads((out / "clusters.json").read_text())
-    assert sum(c["points"] for c in rep["clusters"]) == len(read_points(path))
+    assert sum(c["points"] for c in rep["clusters"]) == n
+    # the transferred labels over the photo they came from, through the frame dataset's camera
+    image = "image_2" if which == "kitti" else "CAM_FRONT"
+    over = tmp_path / "over.png"
+    assert run([str(out), "--dataset", str(ds), "--image", image, "--overlay", "--color", "label",
+                "--no-legend", "--out", str(over), "-q"]) == 0
+    from toolkit.dataset import open_dataset
+    cam = open_dataset(ds).cameras[image]
+    over_img = _png(over)
+    assert over_img.shape[:2] == (cam.height, cam.width)
+    palette = CITYSCAPES.colors[:19]
+    labelled = (over_img.reshape(-1, 1, 3) == palette[None]).all(axis=2).any(axis=1).sum()
+    assert labelled > 1000, labelled
     png = tmp_path / "real.png"
     assert run([str(out), "--color", "label", "cluster", "--width", "300", "--height", "300", "--out", str(png), "-q"]) == 0
     img = _png(png)
     assert img.shape == (300, 604, 3)
     # the points the camera saw carry Cityscapes class colours in the label panel
-    from toolkit.labels import CITYSCAPES
     panel = img[:, :300].reshape(-1, 3)
     classes = (panel[:, None, :] == CITYSCAPES.colors[None, :19, :]).all(axis=2).any(axis=1)
     assert classes.sum() > 500, classes.sum()
