@@ -26,7 +26,21 @@ $R "$W/occupancy_aligned/campaign_00" --view trajectory --dataset "$W/sim" --col
 $R "$W/transfer/campaign_01" --compare "$W/align/campaign_01" --reference "$W/transfer/campaign_00" --color residual \
     --residual-max 0.1 --view trajectory --dataset "$W/sim" --width 560 --height 400 --out $D/sim_icp_residuals.png
 K=../shared/data/kitti_object/training
+E=../shared/data/espnet_cityscapes/reference
 if [ -f $K/velodyne/000000.bin ]; then
-  $R $K/velodyne/000000.bin --calib $K/calib/000000.txt --overlay --color depth --max-depth 60 --out $D/kitti_000000_depth_overlay.png
+  # the real scan as a one-frame dataset, labelled by lt-transfer from the ESPNet reference segmentation
+  [ -f "$W/kitti/dataset.toml" ] || $BIN/python - "$W/kitti" <<'PY'
+import sys
+from toolkit.io import kitti
+from toolkit.transfer.frames import write_frame_dataset
+root = "../shared/data/kitti_object/training"
+cal = kitti.read_calib(f"{root}/calib/000000.txt")
+write_frame_dataset(sys.argv[1], kitti.read_velodyne(f"{root}/velodyne/000000.bin"),
+                    [("image_2", cal.camera, cal.pose, "../shared/data/espnet_cityscapes/reference/kitti_000000__decoder_q8.png",
+                      f"{root}/image_2/000000.png")], name="kitti_000000")
+PY
+  [ -d "$W/kitti_transfer" ] || $BIN/lt-transfer --dataset "$W/kitti" --out "$W/kitti_transfer" -q
+  $R "$W/kitti_transfer" --dataset "$W/kitti" --image image_2 --overlay --color depth label --columns 1 --max-depth 60 --width 816 \
+      --out $D/kitti_000000_depth_overlay.png
 fi
 ls -l $D/*.png
