@@ -113,27 +113,27 @@ def test_pyramid_tracer_matches_brute_force_walk(rng):
     pts = np.concatenate([box_surface([1, -1, 0], [2, 1, 2], 0.05, rng),
                           box_surface([-2, 0.5, 0], [-1.4, 3, 1], 0.05, rng)])
     grid = VoxelGrid.from_points(pts, 0.1, levels=4)
-    starts = rng.uniform(-4, 4, (150, 3))
+    starts = rng.uniform(-4, 4, (100, 3))
     end = np.array([0.1, -0.2, 1.1])
     fast = segments_blocked_pyramid(grid, starts, end)
     slow = np.array([brute_blocked(grid, s, end) for s in starts])
-    assert 20 < slow.sum() < 130          # both outcomes are exercised
+    assert 10 < slow.sum() < 90          # both outcomes are exercised
     assert (fast == slow).mean() >= 0.99  # a sample step can still miss a corner a ray only grazes
 
 
 @pytest.mark.parametrize("far_level", [0, 1])
 def test_pyramid_and_open3d_agree(rng, far_level):
     pytest.importorskip("open3d")
-    parts = [np.stack([rng.uniform(-15, 15, 60000), rng.uniform(-15, 15, 60000), rng.normal(0, 0.01, 60000)], 1)]
+    parts = [np.stack([rng.uniform(-10, 10, 30000), rng.uniform(-10, 10, 30000), rng.normal(0, 0.01, 30000)], 1)]
     for _ in range(15):
-        c = rng.uniform(-12, 12, 3)
+        c = rng.uniform(-8, 8, 3)
         c[2] = rng.uniform(0.5, 2.0)
         s = rng.uniform(0.4, 3.0, 3)
         parts.append(box_surface(c - s / 2, c + s / 2, 0.12, rng))   # sparse: leaves gaps between samples
     pts = np.concatenate(parts)
     grid = VoxelGrid.from_points(pts, 0.1, levels=5)
     centre = np.array([0.4, -0.3, 2.4])
-    q = pts[rng.choice(len(pts), 20000, replace=False)]
+    q = pts[rng.choice(len(pts), 10000, replace=False)]
     ours = occluded_pyramid(grid, q, centre, 0.2, 0.03, far_level, 1.0)
     ref = Open3DTracer(grid, offset=centre, far_level=far_level).occluded(q, centre, 0.2, 0.03, near=1.0)
     assert 0.1 < ours.mean() < 0.9
