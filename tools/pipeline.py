@@ -152,8 +152,104 @@ def stage_cluster(ctx) -> dict:
     return {}
 
 
+def stage_evaluate(ctx) -> dict:
+    src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    call_tool("evaluate", ["--in", src, "--out", ctx.out_dir] + _execution(ctx.config), ctx.config["_logs"])
+    return _summary_of_evaluation(ctx.out_dir / "evaluation.json")
+
+
+def stage_evaluate_clean(ctx) -> dict:
+    src = ctx.input_dir("clean") / "points"
+    call_tool("evaluate", ["--in", src, "--out", ctx.out_dir, "--unlabelled", "exclude"] + _execution(ctx.config),
+              ctx.config["_logs"])
+    return _summary_of_evaluation(ctx.out_dir / "evaluation.json")
+
+
+def _summary_of_evaluation(path: Path) -> dict:
+    data = _read_json(path)
+    keep = ("mean_iou", "best_case_mean_iou", "points", "removed", "removed_share")
+    return {k: data[k] for k in keep if k in data}
+
+
+def stage_clean(ctx) -> dict:
+    """Table 1 over every method (optional), then train the chosen method and apply it to every point."""
+    o, seed = ctx.options, ctx.config["seed"]
+    src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    common = ["--seed", seed, "--test-size", o["test_size"], "--n-iter", o["n_iter"], "--max-points", o["max_points"]]
+    logs = ctx.config["_logs"]
+    if o["table"]:
+        argv = ["table", "--in", src, "--out", ctx.out_dir / "table"] + common + _execution(ctx.config)
+        if not o["neighbourhood"]:
+            argv.append("--no-neighbourhood")
+        if not o["gt_free"]:
+            argv.append("--no-gt-free")
+        call_tool("clean", argv, logs)
+    model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
+    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common, logs)
+    call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]
+              + _execution(ctx.config), logs)
+    return {"method": o["apply"]}
+
+
+def stage_render(ctx) -> dict:
+    """The report's pictures: labelled, clusters, v, before/after cleaning, an overlay, evaluation figures."""
+    from toolkit.dataset import open_dataset
+
+    o, logs = ctx.options, ctx.config["_logs"]
+    ds_path = _dataset_dir(ctx)
+    ds = open_dataset(ds_path)
+    campaign = ds.campaigns[0]
+    points = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
+    if "clean" in ctx.stage_dirs:
+        points = points / "points"
+    first = points / campaign.name
+    base = ["--dataset", ds_path, "--backend", o["backend"], "--width", o["width"], "--height", o["height"],
+            "--seed", ctx.config["seed"]]
+    chase = base + ["--view", "trajectory", "--campaign", campaign.name]
+    made = {}
+
+    def render(name, argv):
+        call_tool("render", argv + ["--out", ctx.out_dir / f"{name}.png"], logs)
+        made[name] = f"{name}.png"
+
+    render("labels", [first, "--color", "label"] + chase)
+    names = set()
+    for _, strip in find_strips(first):
+        from toolkit.io.las import LasSource
+        names = set(LasSource(strip).header.point_format.dimension_names)
+        break
+    if "cluster" in names:
+        render("clusters", [first, "--color", "cluster"] + chase)
+    if "v_norm" in names:
+        render("v_norm", [first, "--color", "v_norm"] + chase)
+    if "clean_label" in names:
+        render("cleaning", [first, "--color", "label", "clean", "action", "--columns", "3"] + chase)
+    if "gt_label" in names:
+        render("errors", [first, "--color", "gt", "error"] + chase)
+    images = campaign.images
+    if images:
+        image = images[len(images) // 2]
+        render("overlay", [first, "--overlay", "--image", image.path.stem, "--color", "label"] + base)
+        made["overlay_image"] = image.path.name
+    evaluations = [ctx.stage_dirs[s] / "evaluation.json" for s in ("evaluate", "evaluate_clean")
+                   if s in ctx.stage_dirs and (ctx.stage_dirs[s] / "evaluation.json").exists()]
+    if evaluations:
+        call_tool("render", ["--figures", *evaluations, "--out", ctx.out_dir / "figures"], logs)
+        made["figures"] = "figures"
+    return made
+
+
+def stage_report(ctx) -> dict:
+    from viz.pipeline_report import build_report
+
+    html_path, md_path = build_report(ctx.out_dir, ctx.stage_dirs, ctx.config)
+    return {"html": html_path.name, "markdown": md_path.name}
+
+
 def stage_export(ctx) -> dict:
     src = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
+    if "clean" in ctx.stage_dirs:
+        src = src / "points"
     strips = [p for _, p in find_strips(src)]
     o = ctx.options
     return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
@@ -175,7 +271,13 @@ STAGE_FUNCS = {
     "align": (stage_align, ("transfer",)),
     "occupancy": (stage_occupancy, ("transfer", "align")),
     "cluster": (stage_cluster, ("occupancy", "transfer")),
+    "evaluate": (stage_evaluate, ("cluster", "occupancy", "transfer")),
+    "clean": (stage_clean, ("cluster", "occupancy", "transfer")),
+    "evaluate_clean": (stage_evaluate_clean, ("clean",)),
     "export": (stage_export, ("clean", "cluster", "occupancy", "transfer")),
+    "render": (stage_render, ("simulate", "segment", "transfer", "occupancy", "cluster", "clean", "evaluate",
+                              "evaluate_clean")),
+    "report": (stage_report, STAGE_ORDER[:-1]),
 }
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import html
+import re
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,57 @@ def _cell(value) -> str:
     return str(value)
 
 
+def _shift_headings(text: str, shift: int) -> str:
+    return "\n".join(("#" * shift + line) if line.startswith("#") else line for line in text.splitlines())
+
+
+def _inline(text: str) -> str:
+    out = html.escape(text)
+    out = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", out)
+    out = re.sub(r"`(.+?)`", r"<code>\1</code>", out)
+    return out
+
+
+def markdown_to_html(text: str) -> str:
+    """The Markdown our stages write — headings, pipe tables, paragraphs, lists, bold, code — as HTML."""
+    parts, para, rows = [], [], []
+
+    def flush():
+        if para:
+            parts.append("<p>" + _inline(" ".join(para)) + "</p>")
+            para.clear()
+        if rows:
+            body = [r for r in rows if not re.fullmatch(r"\|?[\s:|-]+\|?", r)]
+            cells = [[c.strip() for c in r.strip().strip("|").split("|")] for r in body]
+            head = "".join(f"<th>{_inline(c)}</th>" for c in cells[0])
+            rest = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>" for row in cells[1:])
+            parts.append(f"<table><tr>{head}</tr>{rest}</table>")
+            rows.clear()
+
+    for line in text.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("|"):
+            if para:
+                flush()
+            rows.append(stripped)
+            continue
+        if rows:
+            flush()
+        if not stripped:
+            flush()
+        elif stripped.startswith("#"):
+            flush()
+            level = min(6, len(stripped) - len(stripped.lstrip("#")))
+            parts.append(f"<h{level}>{_inline(stripped.lstrip('#').strip())}</h{level}>")
+        elif stripped.startswith(("- ", "* ")):
+            flush()
+            parts.append(f"<ul><li>{_inline(stripped[2:])}</li></ul>")
+        else:
+            para.append(stripped)
+    flush()
+    return "\n".join(parts)
+
+
 class Report:
     def __init__(self, title: str):
         self.title = title
@@ -49,6 +101,10 @@ class Report:
 
     def code(self, text: str) -> None:
         self.blocks.append(("code", text))
+
+    def markdown_text(self, text: str, shift: int = 1) -> None:
+        """A Markdown fragment written by a stage (headings shifted down ``shift`` levels)."""
+        self.blocks.append(("md", text, shift))
 
     def table(self, header, rows) -> None:
         self.blocks.append(("table", list(header), [list(r) for r in rows]))
@@ -72,6 +128,8 @@ class Report:
                 lines += [block[1], ""]
             elif kind == "code":
                 lines += ["```", block[1], "```", ""]
+            elif kind == "md":
+                lines += [_shift_headings(block[1], block[2]), ""]
             elif kind == "table":
                 header, rows = block[1], block[2]
                 lines.append("| " + " | ".join(map(str, header)) + " |")
@@ -95,6 +153,8 @@ class Report:
                 parts.append(f"<p>{html.escape(block[1])}</p>")
             elif kind == "code":
                 parts.append(f"<pre>{html.escape(block[1])}</pre>")
+            elif kind == "md":
+                parts.append(markdown_to_html(_shift_headings(block[1], block[2])))
             elif kind == "table":
                 head = "".join(f"<th>{html.escape(str(h))}</th>" for h in block[1])
                 body = "".join("<tr>" + "".join(f"<td>{html.escape(_cell(v))}</td>" for v in row) + "</tr>"

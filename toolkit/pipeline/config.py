@@ -28,11 +28,11 @@ DEFAULTS: dict = {
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
     "evaluate": {"enabled": True},
-    "clean": {"enabled": True, "methods": ["entropy", "remove", "flip", "remove-or-flip"], "apply": "remove-or-flip",
-              "test_size": 0.15, "n_iter": 8},
+    "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
+              "test_size": 0.15, "n_iter": 8, "max_points": 200000},
     "evaluate_clean": {"enabled": True},
     "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
-    "render": {"enabled": True, "width": 960, "height": 600},
+    "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
     "report": {"enabled": True},
 }
 
@@ -84,10 +84,14 @@ enabled = true
 
 [clean]                         # label-noise cleaning, trained on the ground-truth subset
 enabled = true
-methods = ["entropy", "remove", "flip", "remove-or-flip"]
-apply = "remove-or-flip"        # the method whose labels go into the training set
-test_size = 0.15
-n_iter = 8                      # random-search iterations per learned method
+apply = "remove-or-flip"        # the method whose labels go into the training set:
+                                # entropy | remove | flip | remove-or-flip | confident (needs no ground truth)
+table = true                    # also the paper's Table 1 over every method
+neighbourhood = true            # Table 1: the neighbourhood-feature columns
+gt_free = true                  # Table 1: the ground-truth-free column
+test_size = 0.15                # held-out share of the ground-truth points
+n_iter = 8                      # random-search candidates per learned method (3-fold CV each)
+max_points = 200000             # ground-truth points sampled for training
 
 [evaluate_clean]                # IoU again, after cleaning
 enabled = true
@@ -102,6 +106,7 @@ features = ["intensity"]
 enabled = true
 width = 960
 height = 600
+backend = "splat"               # splat (numpy; byte-identical reruns) | open3d | filament | auto
 
 [report]                        # report.html + report.md
 enabled = true
@@ -154,7 +159,8 @@ def load_config(path) -> dict:
     if not cfg["dataset"] and not cfg["simulate"]["enabled"]:
         raise InputError(f"{path}: dataset", "no dataset given and [simulate] is off",
                          "set dataset = \"DIR\" or enable [simulate]")
-    if cfg["clean"]["apply"] not in cfg["clean"]["methods"]:
-        raise InputError(f"{path}: clean.apply", f"{cfg['clean']['apply']!r} is not among clean.methods",
-                         "add it to methods or choose one of them")
+    methods = ("entropy", "remove", "flip", "remove-or-flip", "confident")
+    if cfg["clean"]["apply"] not in methods:
+        raise InputError(f"{path}: clean.apply", f"unknown method {cfg['clean']['apply']!r}",
+                         f"use one of {', '.join(methods)}")
     return cfg
