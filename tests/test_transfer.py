@@ -24,7 +24,7 @@ from toolkit.labels import CITYSCAPES, NUM_BINS
 from toolkit.transfer.core import TransferOptions, View, add_pixel_votes, transfer_labels
 from toolkit.transfer.occlusion import (Open3DTracer, exposed_faces, occluded_pyramid, pulled_back,
                                         segments_blocked_pyramid, zbuffer_visible)
-from toolkit.transfer.strip import StripTask, strip_tasks, transfer_strip
+from toolkit.transfer.strip import StripTask, transfer_strip
 from toolkit.transfer.synthetic import write_dataset
 from toolkit.transfer.views import frustum_mask, time_slice
 from toolkit.transfer.voxels import VoxelGrid, sorted_unique

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from toolkit.dataset import open_dataset
-from toolkit.errors import InputError, OutputExistsError
+from toolkit.errors import OutputExistsError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log

@@ -170,26 +170,32 @@ def bench_zbuffer_vs_raytrace(scale: float = 1.0) -> Measurement:
                        res["raytrace"]["in_image_per_s"], "raytrace (pyramid)", extra=res)
 
 
+_WRITE_SCRIPT = """
+import sys
+from toolkit.transfer.synthetic import write_dataset
+write_dataset(sys.argv[1], length=float(sys.argv[2]), points_per_line=600)
+"""
+
 _MEMORY_SCRIPT = """
 import resource, sys
-from toolkit.transfer.synthetic import write_dataset
 from toolkit.transfer.strip import StripTask, transfer_strip
 from toolkit.transfer.core import TransferOptions
-root = write_dataset(sys.argv[1], length=float(sys.argv[2]), points_per_line=600)
+import toolkit.transfer.occlusion, toolkit.io.las
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-s = transfer_strip(StripTask(str(root / "dataset.toml"), 0, 0, sys.argv[1] + "/out.laz",
+s = transfer_strip(StripTask(sys.argv[1] + "/dataset.toml", 0, 0, sys.argv[1] + "/out.laz",
                              TransferOptions(time_window=1.5, chunk_size=50_000)))
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, base, s["points"], s["window_peak_points"])
 """
 
 
 def bench_transfer_memory(scale: float = 1.0) -> Measurement:
-    """Peak RSS growth of a strip's transfer, for a strip and one twice as long (separate processes)."""
+    """Peak RSS growth of a strip's transfer, for a strip and one twice as long (fresh processes)."""
     length = max(40.0, 150.0 * scale)
     out = {}
     for name, ln in (("short", length), ("long", 2 * length)):
         with tempfile.TemporaryDirectory() as tmp:
-            r = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, tmp, str(ln)], capture_output=True, text=True,
+            subprocess.run([sys.executable, "-c", _WRITE_SCRIPT, tmp, str(ln)], check=True, capture_output=True)
+            r = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, tmp], capture_output=True, text=True,
                                check=True).stdout.split()
         peak, base, points, window = float(r[0]) / 1024, float(r[1]) / 1024, int(r[2]), int(r[3])
         out[name] = {"points": points, "window_peak_points": window, "growth_mb": peak - base, "peak_mb": peak}

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import InputError
 
-from ._kernels import (COORD_BIAS, COORD_BITS, COORD_MASK, EMPTY_KEY, MAX_LEVELS, _cell_indices,
+from ._kernels import (COORD_BIAS, EMPTY_KEY, MAX_LEVELS, _cell_indices,
                        _contains_many, _insert_all, _pack_level, _parent_keys, _unpack_keys)
 
 
