@@ -279,3 +279,16 @@ def _parent_keys(keys, level, out):
         j = ((key >> 20) & COORD_MASK) - COORD_BIAS
         k = (key & COORD_MASK) - COORD_BIAS
         out[n] = pack_key(level, i >> 1, j >> 1, k >> 1)
+
+
+@numba.njit(cache=True)
+def _vote_projected(hist, u, v, valid, depth, min_depth, max_depth, labels):
+    """Votes for every point that projects into the image within the depth limits (one pass)."""
+    n_votes = 0
+    for i in range(u.shape[0]):
+        if valid[i] and depth[i] >= min_depth and depth[i] <= max_depth:
+            b = labels[int(np.floor(v[i] + 0.5)), int(np.floor(u[i] + 0.5))]
+            if hist[i, b] < 65535:
+                hist[i, b] += 1
+            n_votes += 1
+    return n_votes

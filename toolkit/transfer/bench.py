@@ -28,7 +28,7 @@ from ..bench import Measurement, timed
 from ..geometry import Camera, Pose
 from ..histogram import add_votes, majority_label
 from ..labels import NUM_BINS
-from .core import TransferOptions, View, add_pixel_votes, transfer_labels
+from .core import TransferOptions, View, add_pixel_votes, add_projected_votes, transfer_labels
 from .occlusion import Open3DTracer, occluded_pyramid
 from .synthetic import camera_rig, render_labels, scan, street_scene, van_trajectory
 from .voxels import VoxelGrid
@@ -66,9 +66,7 @@ def bench_projection_histogram(scale: float = 1.0) -> Measurement:
     h2 = np.zeros((n, NUM_BINS), np.uint16)
 
     def ours(hist):
-        p = cam.project(pts, pose)
-        idx = np.flatnonzero(p.valid & (p.depth >= 0.5))
-        add_pixel_votes(hist, idx, p.u, p.v, labels)
+        add_projected_votes(hist, cam.project(pts, pose), labels, 0.5)
 
     def numpy_baseline(hist):
         p = cam.project_numpy(pts, pose)

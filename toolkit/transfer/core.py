@@ -37,7 +37,7 @@ from ..geometry import Camera, Pose
 from ..histogram import HIST_MAX, summary_fields
 from ..labels import CITYSCAPES, NUM_BINS
 from ..records import PointCloud
-from ._kernels import _vote
+from ._kernels import _vote, _vote_projected
 from .occlusion import TRACERS, occluded, zbuffer_visible
 from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask, time_slice
 from .voxels import VoxelGrid
@@ -166,6 +166,14 @@ def as_view(item) -> View:
     raise InputError("views", "each view is a View or a (camera, pose, labels[, time]) tuple", "")
 
 
+def add_projected_votes(hist: np.ndarray, proj, labels: np.ndarray, min_depth: float = 0.0,
+                        max_depth: float = np.inf) -> int:
+    """One vote per point of a :class:`~toolkit.geometry.Projection` inside the image and the depth
+    limits, in one compiled pass; returns the number of votes."""
+    return int(_vote_projected(hist, proj.u, proj.v, proj.valid, proj.depth, float(min_depth), float(max_depth),
+                               np.ascontiguousarray(labels)))
+
+
 def add_pixel_votes(hist: np.ndarray, idx: np.ndarray, u: np.ndarray, v: np.ndarray, labels: np.ndarray) -> None:
     """Compiled, saturating equivalent of ``toolkit.histogram.add_votes`` for pixel lookups."""
     _vote(hist, np.ascontiguousarray(idx, dtype=np.int64), u, v, labels)
@@ -210,6 +218,11 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
     cam, pose = view.camera, view.pose
     t0 = time.perf_counter()
     proj = cam.project(xyz, pose)
+    if opts.occlusion == "none" and phist is None:          # one fused pass: test and vote
+        st.in_image = st.votes = int(_vote_projected(hist, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
+                                                     float(opts.max_range), view.labels))
+        st.seconds["project"] += time.perf_counter() - t0
+        return st
     query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
     qidx = np.flatnonzero(query)
     st.in_image = len(qidx)
