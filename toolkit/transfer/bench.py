@@ -174,15 +174,25 @@ from toolkit.transfer.synthetic import write_dataset
 write_dataset(sys.argv[1], length=float(sys.argv[2]), points_per_line=600)
 """
 
+# Peak RSS from /proc (VmHWM starts afresh at exec; getrusage's ru_maxrss is inherited from the
+# parent across fork + exec on Linux and would report the benchmark process's own peak).
 _MEMORY_SCRIPT = """
 import resource, sys
+def peak_kb():
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1])
+    except OSError:
+        pass
+    return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 from toolkit.transfer.strip import StripTask, transfer_strip
 from toolkit.transfer.core import TransferOptions
 import toolkit.transfer.occlusion, toolkit.io.las
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+base = peak_kb()
 s = transfer_strip(StripTask(sys.argv[1] + "/dataset.toml", 0, 0, sys.argv[1] + "/out.laz",
                              TransferOptions(time_window=1.5, chunk_size=50_000)))
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, base, s["points"], s["window_peak_points"])
+print(peak_kb(), base, s["points"], s["window_peak_points"])
 """
 
 
