@@ -5,7 +5,15 @@ preset near the paper's figures: majority-label mean IoU about 35 % over the 14 
 case about 57 %, car often taken for road (precision 44 %, 43 % of the car predictions are road),
 person and bicycle often for sidewalk, static classes precise, fence and wall poor.
 :func:`calibration_report` computes the same figures from an :class:`~toolkit.evaluation.Evaluation`
-and prints them side by side; rerun it whenever the simulator changes.
+and prints them side by side; rerun it whenever the simulator changes (``lt-clean calibrate``).
+
+Measured (December 2026, ``small`` preset, seed 7, raytraced transfer): the simulator's default
+strengths give 63.2 % / 75.9 % (mean / best case), far cleaner than the paper;
+``--noise "all,confusion=0.6,boundary=4,boresight=0.3,time_offset=0.02,small_objects=0.8"``
+gives 37.5 % / 60.9 % (paper 34.9 % / ~57 %), with static classes precise (building 95 %,
+traffic light 99 %, sign 97 %) and wall, sidewalk and pole poor as in the paper, but car
+precision stays at 90 % (paper 44 %: the simulated traffic leaves few car votes on the road)
+and bicycles and riders are taken for road rather than sidewalk.
 """
 
 from __future__ import annotations
@@ -15,8 +23,9 @@ import numpy as np
 from ..evaluation import PAPER_BEST_CASE_MIOU, PAPER_TABLE1, Evaluation, normalise
 from ..labels import CITYSCAPES
 
-# (figure, paper value %, how to compute it from our evaluation)
-_PAIRS = [("car", "road"), ("person", "sidewalk"), ("bicycle", "sidewalk")]
+# (predicted class, true class): the confusions figure 9(a) points out; the paper gives numbers for car only.
+_PAIRS = [("person", "sidewalk"), ("bicycle", "sidewalk"), ("person", "road"), ("bicycle", "road"),
+          ("rider", "road"), ("sidewalk", "road")]
 
 
 def calibration_figures(ev: Evaluation) -> list[tuple[str, float | None, float | None]]:
@@ -28,7 +37,7 @@ def calibration_figures(ev: Evaluation) -> list[tuple[str, float | None, float |
              PAPER_BEST_CASE_MIOU),
             ("car precision", 100 * col[idx("car"), idx("car")], 44.0),
             ("car predictions that are road", 100 * col[idx("road"), idx("car")], 43.0)]
-    for a, b in _PAIRS[1:]:
+    for a, b in _PAIRS:
         rows.append((f"{a} predictions that are {b}", 100 * col[idx(b), idx(a)], None))
     for c in ev.classes:
         rows.append((f"IoU {c}", 100 * ev.iou[c] if ev.iou[c] is not None else None, PAPER_TABLE1[c][0]))
