@@ -59,7 +59,11 @@ PRESETS = {
     "benchmark": SimConfig(name="benchmark", layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0)),
                            campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
                            strip_seconds=20.0, image_size=(640, 480), focal=425.0, trigger_distance=5.0,
-                           photo_format="jpg"),
+                           photo_format="jpg",
+                           # stronger segmenter/calibration noise: the raytraced transfer then starts near
+                           # the paper's 35 % / 57 % mean IoU (majority / best case); see cleaning/calibrate.py
+                           noise=NoiseConfig(confusion=0.6, boundary=4.0, small_objects=0.8, boresight=0.3,
+                                             time_offset=0.02)),
 }
 
 
