@@ -49,13 +49,14 @@ def test_rerun_skips_unchanged_and_reruns_changed(tmp_path):
 
 def test_a_crashed_stage_leaves_no_finished_marker(tmp_path):
     run_stages(stages(), tmp_path, {})
-    before = (tmp_path / "02_double" / "b.txt").read_text()
     with pytest.raises(RuntimeError):
         run_stages(stages(value=3, second=_boom), tmp_path, {})
-    # The old finished output of stage 2 is untouched; the partial output is not in its place.
-    assert (tmp_path / "02_double" / "b.txt").read_text() == before
-    assert not (tmp_path / "02_double" / "half.txt").exists()
+    # The crashed stage's directory holds its partial output but no marker, so it is not
+    # taken for finished: the rerun empties it and runs the stage again.
+    assert (tmp_path / "02_double" / "half.txt").exists()
+    assert not (tmp_path / "02_double" / MARKER).exists()
     recs = run_stages(stages(value=3), tmp_path, {})
+    assert not (tmp_path / "02_double" / "half.txt").exists()
     assert [r.status for r in recs] == ["skipped", "ran"]
     marker = json.loads((tmp_path / "02_double" / MARKER).read_text())
     assert marker["stage"] == "double" and len(marker["outputs_hash"]) == 40

@@ -317,6 +317,19 @@ def provenance(cfg: dict, records, started: float) -> dict:
     }
 
 
+def _pin_output_date(out: Path, started: float) -> None:
+    """Stamp every file of this output directory with the date of its first run, so a run resumed
+    on another day writes the same bytes (LasWriter honours SOURCE_DATE_EPOCH)."""
+    import os
+
+    stamp = out / ".run_epoch"
+    if "SOURCE_DATE_EPOCH" in os.environ:
+        return
+    if not stamp.exists():
+        write_text_atomic(stamp, str(int(started)))
+    os.environ["SOURCE_DATE_EPOCH"] = stamp.read_text().strip()
+
+
 def main(args) -> int:
     if args.example:
         sys.stdout.write(EXAMPLE)
@@ -327,6 +340,7 @@ def main(args) -> int:
     out = Path(cfg["out_dir"])
     cfg["_logs"] = out / "logs"
     started = time.time()
+    _pin_output_date(out, started)
     records = run_stages(build_stages(cfg), out, cfg, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:

@@ -453,6 +453,12 @@ class LasWriter:
         header = laspy.LasHeader(point_format=fmt_id, version="1.4")
         if self.creation_date is not None:
             header.creation_date = self.creation_date
+        elif os.environ.get("SOURCE_DATE_EPOCH", "").isdigit():
+            # Reproducible outputs (the reproducible-builds convention): a resumed pipeline run
+            # stamps the same date as the run it continues.
+            import datetime
+            header.creation_date = datetime.datetime.fromtimestamp(
+                int(os.environ["SOURCE_DATE_EPOCH"]), datetime.timezone.utc).date()
         if self.offset is None:
             if len(chunk):
                 offset = np.floor(np.array([chunk["x"].min(), chunk["y"].min(), chunk["z"].min()]))

@@ -1,8 +1,10 @@
 """Resumable stage runner.
 
-Each stage writes into ``<out>/<NN_name>/``. It runs in a scratch directory
-``<out>/.<NN_name>.partial`` that is renamed into place only when the stage function returned;
-then a marker ``<out>/<NN_name>/.stage.json`` is written atomically. The marker holds the
+Each stage writes into ``<out>/<NN_name>/``. Before it runs, its marker is removed and the
+directory emptied; when the stage function has returned, a marker ``<out>/<NN_name>/.stage.json``
+is written atomically — the only sign that the directory is complete. (Stages run in their final
+directory rather than a scratch one so the paths their own reports record stay true.) The marker
+holds the
 stage's *key* — a content hash of its options and of everything it reads (files given by path
 and the outputs of earlier stages) — and a hash of what it wrote.
 
@@ -153,19 +155,18 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
             records.append(StageRecord(stage.name, "skipped", 0.0, key, marker["outputs_hash"],
                                        marker.get("summary", {})))
             continue
-        scratch = out_dir / f".{folder}.partial"
-        if scratch.exists():
-            shutil.rmtree(scratch)
-        scratch.mkdir(parents=True)
-        ctx = StageContext(scratch, dict(stage.options), dict(dirs), config, executor)
+        # The marker goes first: from here until the new one is written, the directory is
+        # "not finished" whatever else it holds.
+        if (final / MARKER).exists():
+            (final / MARKER).unlink()
+        if final.exists():
+            shutil.rmtree(final)
+        final.mkdir(parents=True)
+        ctx = StageContext(final, dict(stage.options), dict(dirs), config, executor)
         log.warning("stage %s: running", stage.name)
         t0 = time.perf_counter()
         summary = stage.func(ctx) or {}
         seconds = time.perf_counter() - t0
-        # Swap the finished scratch directory into place; a crash in between leaves no marker.
-        if final.exists():
-            shutil.rmtree(final)
-        scratch.rename(final)
         outputs_hash = hash_tree(final)
         write_text_atomic(final / MARKER, json.dumps(
             {"stage": stage.name, "key": key, "outputs_hash": outputs_hash, "seconds": round(seconds, 3),
