@@ -50,9 +50,7 @@ test-all: $(STAMP)
 	$(PY) -m pytest -q -n 2 $(PYTEST_ARGS)
 
 demo: $(STAMP)
-	@if $(PY) -c "import tools.pipeline" 2>/dev/null; then \
-	  $(VENV)/bin/lt-pipeline sample_data/demo.toml; \
-	else echo "make demo: not yet — the pipeline (lt-pipeline) is not built yet; try lt-info or make test"; fi
+	$(VENV)/bin/lt-pipeline sample_data/demo.toml
 
 bench: $(STAMP)
 	$(VENV)/bin/lt-bench
