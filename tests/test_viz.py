@@ -247,6 +247,12 @@ def test_figures_from_an_evaluation(tmp_path):
     import cv2
     img = cv2.imread(str(written["fig09a_confusion_col"]))
     assert img is not None and img.shape[0] > 100 and (img < 250).any()
+    # lt-evaluate on cleaned strips writes {original, cleaned}: NAME=PATH gives the cleaned one its role
+    write_report(tmp_path / "ev_rm", {"original": evals["original"], "cleaned": evals["entropy"]}, figures=False)
+    merged = load_evaluations([tmp_path / "ev_rm", f"remove={tmp_path / 'ev_rm'}"])
+    assert list(merged) == ["original", "cleaned", "remove"]
+    written, skipped = paper_figures(merged, tmp_path / "figs2")
+    assert {"fig11_removed", "fig_cleaned", "fig_methods"} <= set(written) and "fig10_entropy" in skipped
     from toolkit.errors import InputError
     (tmp_path / "bad.json").write_text(json.dumps({"x": {"foo": 1}}))
     with pytest.raises(InputError, match="not an evaluation"):

@@ -14,6 +14,7 @@ fig09b_confusion_row.png   confusion normalised per row: recall on the diagonal 
 fig10_entropy.png          original vs entropy filtering (fig. 10)
 fig11_removed.png          original vs learned removal (fig. 11)
 fig13_entropy_vs_learned.png entropy filtering vs learned removal (fig. 13)
+fig_cleaned.png            original vs an evaluation named ``cleaned`` (any method)
 fig_methods.png            every evaluation side by side (Table 1 as bars)
 ========================== ===================================================================
 
@@ -33,15 +34,25 @@ ROLES = {
     "entropy": ("entropy",),
     "remove": ("remove", "removed", "gbdt", "gbdt-remove", "learned"),
     "flip": ("flip", "flipped", "gbdt-flip"),
+    "cleaned": ("cleaned",),
 }
 PAPER_COLUMN = {"original": 0, "entropy": 1, "remove": 2, "flip": 3, "pspnet": 4}
 
 
 def load_evaluations(paths) -> dict[str, dict]:
-    """Merge evaluation.json files (or directories holding one) into {name: evaluation dict}."""
+    """Merge evaluation.json files (or directories holding one) into {name: evaluation dict}.
+
+    ``NAME=PATH`` names the cleaned evaluation of that file (``lt-evaluate`` on cleaned strips
+    writes ``original`` and ``cleaned``): ``entropy=eval_entropy/`` makes its ``cleaned`` the
+    ``entropy`` evaluation; ``original`` is taken from the first file that has it.
+    """
     out: dict[str, dict] = {}
-    for p in paths:
-        p = Path(p)
+    for item in paths:
+        label = None
+        text = str(item)
+        if "=" in text and not Path(text).exists():
+            label, text = text.split("=", 1)
+        p = Path(text)
         if p.is_dir():
             p = p / "evaluation.json"
         if not p.is_file():
@@ -58,7 +69,11 @@ def load_evaluations(paths) -> dict[str, dict]:
             if not isinstance(ev, dict) or "iou" not in ev or "confusion" not in ev:
                 raise InputError(f"{p}: {name}", "is not an evaluation (no 'iou'/'confusion')",
                                  "pass the evaluation.json that lt-evaluate wrote")
-            key = name if name not in out else f"{name} ({p.parent.name})"
+            if name == "original" and "original" in out:
+                continue                      # every evaluation of cleaned strips repeats the original
+            key = label if (label and name != "original") else name
+            if key in out:
+                key = f"{key} ({p.parent.name})"
             out[key] = ev
     return out
 
@@ -133,6 +148,10 @@ def paper_figures(evaluations: dict[str, dict], out_dir, overwrite: bool = False
         else:
             missing = [r for r, k in ((a, ka), (b, kb)) if not k]
             skipped[name] = f"no evaluation named like {' or '.join(ROLES[missing[0]])}"
+    if roles["cleaned"]:
+        kc = roles["cleaned"]
+        bars("fig_cleaned", {base_key: base["iou"], kc: evaluations[kc]["iou"]},
+             f"before and after cleaning (mean {100 * base['mean_iou']:.1f} % -> {100 * evaluations[kc]['mean_iou']:.1f} %)")
     if len(evaluations) > 1:
         bars("fig_methods", {k: ev["iou"] for k, ev in evaluations.items()},
              "IoU per class, every evaluation (Table 1)")
