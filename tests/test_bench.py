@@ -58,6 +58,14 @@ def test_failing_and_missing_cases_are_reported_not_raised(fake_cases):
     assert res["occupancy_counting"]["goal_met"] is False     # 39 M < 40 M points/s
 
 
+def test_each_case_is_reported_as_it_finishes(fake_cases):
+    seen = []
+    results = run_cases(repeats=1, cases=fake_cases, on_result=lambda r: seen.append([c["case"] for c in r]))
+    assert seen == [["steady"], ["steady", "broken"], ["steady", "broken", "occupancy_counting"],
+                    ["steady", "broken", "occupancy_counting", "x"]]
+    assert len(results) == 4
+
+
 def test_selection_by_short_or_full_name(fake_cases):
     assert [r["case"] for r in run_cases(["steady"], repeats=1, cases=fake_cases)] == ["steady"]
     assert [r["case"] for r in run_cases(["bench_counting"], repeats=1, cases=fake_cases)] == ["occupancy_counting"]
@@ -145,7 +153,7 @@ def test_lt_bench_prints_json_and_writes_markdown(tmp_path, capsys):
     assert bench.run(["--cases", "laz_io", "--scale", "0.01", "--repeats", "2", "--out", str(out), "-q"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads(out.read_text())
-    assert printed["repeats"] == 2 and printed["threads"] == 1
+    assert printed["repeats"] == 2 and printed["threads"] == 1 and printed["complete"] is True
     (case,) = printed["cases"]
     assert case["case"] == "laz_read" and case["status"] == "ok" and len(case["ours_runs"]) == 2
     assert case["extra"]["points"] == 20_000 and case["ours"] > 0 and case["baseline"] > 0

@@ -371,11 +371,13 @@ def summarize_runs(runs: list[Measurement]) -> dict:
             "status": "ok"}
 
 
-def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, threads: int = 1) -> list[dict]:
+def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, threads: int = 1,
+              on_result=None) -> list[dict]:
     """Run the selected cases ``repeats`` times each with ``threads`` threads; one summary per case.
 
     A case whose module is missing or that fails is reported with its reason, not raised: one
-    stage's problem leaves the rest of the table.
+    stage's problem leaves the rest of the table. ``on_result(results so far)`` is called after
+    each case (the tool saves partial tables with it, so an interrupted run keeps what it measured).
     """
     results = []
     selected = [(m, f) for m, f in (cases or CASES)
@@ -385,6 +387,8 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
             func = getattr(importlib.import_module(module_name), func_name)
         except (ImportError, AttributeError) as exc:
             results.append({"case": case_key(func_name), "status": f"unavailable ({exc})"})
+            if on_result:
+                on_result(results)
             continue
         t0 = time.perf_counter()
         try:
@@ -392,6 +396,8 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
                 runs = [func(scale) for _ in range(repeats)]
         except Exception as exc:  # noqa: BLE001 - reported in the table
             results.append({"case": case_key(func_name), "status": f"failed ({type(exc).__name__}: {exc})"})
+            if on_result:
+                on_result(results)
             continue
         summary = summarize_runs(runs)
         summary["function"] = f"{module_name}:{func_name}"
@@ -401,6 +407,8 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
         if met is not None:
             summary["goal_met"] = met
         results.append(summary)
+        if on_result:
+            on_result(results)
     return results
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from toolkit import __version__
 from toolkit.bench import CASES, Measurement, case_key, projected_campaign_hours, run_cases
 from toolkit.io.atomic import check_writable, write_text_atomic
+from toolkit.progress import log
 
 from ._options import make_parser, run_tool
 
@@ -65,7 +66,8 @@ def _fmt(v) -> str:
 
 
 def markdown(report: dict) -> str:
-    lines = ["# lt-bench", "", f"toolkit {report['toolkit']}, {report['machine']['cores_seen']} cores seen, "
+    lines = ["# lt-bench" + ("" if report.get("complete", True) else " (partial: run still going or interrupted)"), "",
+             f"toolkit {report['toolkit']}, {report['machine']['cores_seen']} cores seen, "
              f"load average {report['machine']['load_average']}, {report['threads']} thread(s) per case", "",
              "| case | unit | ours | baseline | ratio | goal | met |", "|---|---|---:|---:|---:|---|---|"]
     for r in report["cases"]:
@@ -93,23 +95,38 @@ def main(args) -> int:
         from toolkit.errors import InputError
         raise InputError("--cases", f"unknown case(s) {unknown}",
                          "use some of " + ", ".join(case_key(f) for _, f in TOOL_CASES))
+    machine = {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+               "cores_seen": os.cpu_count()}
+
+    def report(results: list[dict], complete: bool) -> dict:
+        load = [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None
+        return {"toolkit": __version__, "machine": machine | {"load_average": load},
+                "threads": max(1, args.threads), "repeats": max(1, args.repeats), "scale": args.scale,
+                "complete": complete, "cases": results,
+                "projection": projected_campaign_hours(results, points=args.points, images=args.images,
+                                                       views_per_point=args.views_per_point, cores=args.cores)}
+
+    def save(rep: dict) -> None:
+        text = json.dumps(rep, indent=2, default=float)
+        write_text_atomic(args.out, text + "\n", overwrite=True)
+        write_text_atomic(args.out.with_suffix(".md"), markdown(rep), overwrite=True)
+
+    def partial(results: list[dict]) -> None:
+        last = results[-1]
+        if last.get("status") == "ok":
+            log.warning("%s: ours %.4g %s, baseline %s, ratio %s (%.0f s)", last["case"], last["ours"], last["unit"],
+                        _fmt(last["baseline"]), _fmt(last["ratio"]), last["seconds"])
+        else:
+            log.warning("%s: %s", last["case"], last["status"])
+        if args.out is not None:
+            save(report(results, complete=False))
+
     results = run_cases(args.cases, repeats=max(1, args.repeats), scale=args.scale, cases=TOOL_CASES,
-                        threads=max(1, args.threads))
-    report = {
-        "toolkit": __version__,
-        "machine": {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
-                    "cores_seen": os.cpu_count(),
-                    "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None},
-        "threads": max(1, args.threads), "repeats": max(1, args.repeats), "scale": args.scale,
-        "cases": results,
-        "projection": projected_campaign_hours(results, points=args.points, images=args.images,
-                                               views_per_point=args.views_per_point, cores=args.cores),
-    }
-    text = json.dumps(report, indent=2, default=float)
-    print(text)
+                        threads=max(1, args.threads), on_result=partial)
+    final = report(results, complete=True)
+    print(json.dumps(final, indent=2, default=float))
     if args.out is not None:
-        write_text_atomic(args.out, text + "\n", overwrite=args.overwrite)
-        write_text_atomic(args.out.with_suffix(".md"), markdown(report), overwrite=args.overwrite)
+        save(final)
     return 0
 
 
