@@ -316,3 +316,18 @@ def test_point_to_plane_residuals_measure_the_offset():
     point = vo.icp_residuals(src, ref)
     assert np.allclose(plane, 0.03, atol=1e-6)                  # exactly the offset along the normal
     assert (point >= plane - 1e-9).all() and point.mean() > 0.035   # point-to-point adds the sampling gap
+
+
+def test_clean_error_separates_removed_wrong_and_unseen():
+    from toolkit.records import PointCloud
+
+    gt = np.array([0, 0, 13, 13, 2], np.uint8)
+    label = np.array([0, 13, 13, 0, 255], np.uint8)         # right, wrong, right, wrong, never seen
+    clean = np.array([0, 0, 255, 0, 255], np.uint8)         # kept, flipped right, removed, flipped wrong, -
+    pc = PointCloud.from_fields(x=np.zeros(5), y=np.zeros(5), z=np.zeros(5), label=label, gt_label=gt,
+                                clean_label=clean)
+    before, leg_b = vc.colorize(pc, "error")
+    after, leg_a = vc.colorize(pc, "clean_error")
+    assert [tuple(c) for c in before] == [vc.CORRECT, vc.WRONG, vc.CORRECT, vc.WRONG, vc.VOID_GREY]
+    assert [tuple(c) for c in after] == [vc.CORRECT, vc.CORRECT, vc.REMOVED_GREY, vc.WRONG, vc.VOID_GREY]
+    assert "50.0%" in leg_b.entries[1][0] and "33.3%" in leg_a.entries[1][0] and "removed (25.0%)" in leg_a.entries[3][0]

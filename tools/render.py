@@ -29,7 +29,8 @@ from toolkit.progress import log
 
 from ._options import make_parser, run_tool
 
-CLOUD_MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "rgb")
+CLOUD_MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "clean_error",
+               "rgb")
 EXTRA_MODES = ("depth", "occlusion", "residual")
 
 

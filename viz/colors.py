@@ -3,18 +3,19 @@
 Categorical modes use fixed colours (labels in the official Cityscapes colours from
 :data:`toolkit.labels.CITYSCAPES`); scalar modes use a 256-entry colour ramp:
 
-========== ====================================================================================
-label      majority label (``label`` field, else the majority of the ``hist_*`` fields)
-gt         ground truth (``gt_label``)
-clean      label after cleaning (``clean_label``; removed points grey)
-cluster    histogram k-means cluster (``cluster``), distinct random colours
-v_norm     voxel recurrence: black = seen in one campaign, bright = seen in every campaign
-intensity  return intensity, grey ramp stretched between the 1st and 99th percentiles
-entropy    entropy of the label histogram [bits], 0 = one peak only
-action     cleaning decision (``clean_action``): kept, flipped, removed
-error      majority label against ground truth: correct, wrong, no truth
-rgb        the points' own colour (``red``/``green``/``blue``)
-========== ====================================================================================
+=========== ===================================================================================
+label       majority label (``label`` field, else the majority of the ``hist_*`` fields)
+gt          ground truth (``gt_label``)
+clean       label after cleaning (``clean_label``; removed points grey)
+cluster     histogram k-means cluster (``cluster``), distinct random colours
+v_norm      voxel recurrence: black = seen in one campaign, bright = seen in every campaign
+intensity   return intensity, grey ramp stretched between the 1st and 99th percentiles
+entropy     entropy of the label histogram [bits], 0 = one peak only
+action      cleaning decision (``clean_action``): kept, flipped, removed
+error       majority label against ground truth: correct, wrong, no truth
+clean_error the cleaned label against ground truth (removed points grey)
+rgb         the points' own colour (``red``/``green``/``blue``)
+=========== ===================================================================================
 
 >>> from toolkit.records import PointCloud
 >>> pc = PointCloud.from_fields(x=np.zeros(2), y=np.zeros(2), z=np.zeros(2), label=np.array([13, 0], np.uint8))
@@ -42,7 +43,7 @@ KEPT, FLIPPED, REMOVED = (190, 190, 190), (0, 114, 178), (213, 94, 0)
 CORRECT, WRONG, UNKNOWN = (0, 158, 115), (213, 0, 0), (200, 200, 200)
 WHITE, DARK = (255, 255, 255), (48, 48, 56)
 
-MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "rgb")
+MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "clean_error", "rgb")
 
 
 @dataclass(frozen=True)
@@ -205,18 +206,37 @@ def colorize(cloud, mode: str, *, seed: int = 0, label_field: str = "label",
         entries = tuple((f"{name} ({c:,})", col) for name, col, c in
                         zip(("kept", "flipped", "removed"), (KEPT, FLIPPED, REMOVED), counts))
         return rgb, Legend("cleaning", entries, background=WHITE)
-    if mode == "error":
+    if mode in ("error", "clean_error"):
         gt = np.asarray(_need(cloud, "gt_label", mode, "use a cloud with ground truth"))
-        lab = np.asarray(cloud[label_field]) if label_field != "label" else majority_of(cloud)
-        known = gt != VOID_TRAIN_ID
+        removed = np.zeros(len(gt), bool)
+        if mode == "clean_error":
+            field_ = "clean_label"
+            lab = np.asarray(_need(cloud, "clean_label", mode, "run lt-clean first"))
+            removed = lab == VOID_TRAIN_ID
+            if "keep" in cloud:
+                removed |= np.asarray(cloud["keep"]) == 0
+        else:
+            field_ = label_field
+            lab = np.asarray(cloud[label_field]) if label_field != "label" else majority_of(cloud)
+        # Points no image saw have no label to be right or wrong (the evaluation leaves them out too).
+        unseen = (majority_of(cloud) == VOID_TRAIN_ID) if ("label" in cloud or "hist_road" in cloud) else \
+            np.zeros(len(gt), bool)
+        removed &= ~unseen
+        known = (gt != VOID_TRAIN_ID) & ~removed & ~unseen
         wrong = known & (lab != gt)
         rgb = np.empty((len(gt), 3), np.uint8)
         rgb[:] = UNKNOWN
         rgb[known & ~wrong] = CORRECT
         rgb[wrong] = WRONG
+        rgb[removed] = REMOVED_GREY
+        rgb[unseen] = VOID_GREY
         n_known = max(int(known.sum()), 1)
         entries = (("correct", CORRECT), (f"wrong ({wrong.sum() / n_known:.1%})", WRONG), ("no truth", UNKNOWN))
-        return rgb, Legend(f"{label_field} vs truth", entries, background=WHITE)
+        if removed.any():
+            entries += ((f"removed ({removed.sum() / max(int((~unseen).sum()), 1):.1%})", REMOVED_GREY),)
+        if unseen.any():
+            entries += ("no votes", VOID_GREY),
+        return rgb, Legend(f"{field_} vs truth", entries, background=WHITE)
     if mode == "rgb":
         cols = [np.asarray(_need(cloud, c, mode, "use a cloud with colour")) for c in ("red", "green", "blue")]
         rgb = np.stack(cols, axis=1).astype(np.float64)

@@ -25,6 +25,13 @@ $R "$W/occupancy_aligned/campaign_00" --view trajectory --dataset "$W/sim" --col
 # ICP check: campaign_01 against campaign_00, point-to-plane residuals before and after lt-align
 $R "$W/transfer/campaign_01" --compare "$W/align/campaign_01" --reference "$W/transfer/campaign_00" --color residual \
     --residual-max 0.1 --view trajectory --dataset "$W/sim" --width 560 --height 400 --out $D/sim_icp_residuals.png
+# cleaning (paper figs. 12/14): a LightGBM "flip" model trained on the simulator's truth, applied, errors before/after
+[ -f "$W/models/flip.json" ] || $BIN/lt-clean train --in "$W/occupancy_aligned/campaign_00" --method flip \
+    --model "$W/models/flip" --n-iter 4 --max-points 200000 -q
+[ -d "$W/cleaned" ] || $BIN/lt-clean apply --model "$W/models/flip.json" --in "$W/occupancy_aligned/campaign_00" \
+    --out "$W/cleaned" -q
+$R "$W/cleaned" --color error clean_error --view trajectory --dataset "$W/sim" --width 480 --height 320 \
+    --out $D/sim_before_after_flip.png
 K=../shared/data/kitti_object/training
 E=../shared/data/espnet_cityscapes/reference
 if [ -f $K/velodyne/000000.bin ]; then
