@@ -70,6 +70,51 @@ def _grow(table_keys, table_masks, bits):
     return new_keys, new_masks, new_bits
 
 
+@nb.njit(cache=True)
+def _insert_range(part_keys, part_camps, lo, hi, table_keys, table_masks, used_slots, used, shift, mask, limit):
+    """OR each point's campaign bit into its voxel's slot; stops after the insert that passes ``limit``."""
+    last_key = _EMPTY
+    last_slot = np.int64(0)
+    for p in range(lo, hi):
+        k = part_keys[p]
+        if k != last_key:
+            s = _slot_of(table_keys, k, shift, mask)
+            if table_keys[s] == _EMPTY:
+                table_keys[s] = k
+                used_slots[used] = s
+                used += 1
+            last_key = k
+            last_slot = s
+        c = np.int64(part_camps[p])
+        table_masks[last_slot, c >> 6] |= np.uint64(1) << np.uint64(c & 63)
+        if used > limit:
+            return p + 1, used
+    return hi, used
+
+
+@nb.njit(cache=True)
+def _lookup_and_clear(part_keys, part_index, lo, hi, table_keys, table_masks, used_slots, used, shift, mask, out):
+    """Every point of the range gets its voxel's campaign count; then the used slots are emptied."""
+    n_words = table_masks.shape[1]
+    last_key = _EMPTY
+    cnt = np.uint16(0)
+    for p in range(lo, hi):
+        k = part_keys[p]
+        if k != last_key:
+            s = _slot_of(table_keys, k, shift, mask)
+            tot = np.uint64(0)
+            for w in range(n_words):
+                tot += _popcount64(table_masks[s, w])
+            cnt = np.uint16(tot)
+            last_key = k
+        out[part_index[p]] = cnt
+    for u in range(used):
+        s = used_slots[u]
+        table_keys[s] = _EMPTY
+        for w in range(n_words):
+            table_masks[s, w] = 0
+
+
 _LOCAL_MASK = np.int64((1 << 20) - 1)
 
 
@@ -125,52 +170,28 @@ def _count_kernel(keys, campaigns, n_words, sub_bits, out):
         hi = start[b + 1]
         if lo == hi:
             continue
-        shift = np.uint64(64 - bits)
-        mask = size - 1
         used = 0
-        last_key = _EMPTY
-        last_slot = np.int64(0)
-        for p in range(lo, hi):
-            k = part_keys[p]
-            if k != last_key:
-                s = _slot_of(table_keys, k, shift, mask)
-                if table_keys[s] == _EMPTY:
-                    table_keys[s] = k
-                    used_slots[used] = s
+        p = lo
+        while True:
+            shift = np.uint64(64 - bits)
+            mask = size - 1
+            p, used = _insert_range(part_keys, part_camps, p, hi, table_keys, table_masks, used_slots, used,
+                                    shift, mask, size // 2)
+            if p >= hi:
+                break
+            # Load factor above 1/2: grow outside the hot loop (reassigning arrays inside it would
+            # cost reference counting on every point), then go on from where it stopped.
+            table_keys, table_masks, bits = _grow(table_keys, table_masks, bits)
+            size = np.int64(1) << bits
+            used_slots = np.empty(size, dtype=np.int64)
+            used = 0
+            for t in range(size):
+                if table_keys[t] != _EMPTY:
+                    used_slots[used] = t
                     used += 1
-                    if 2 * used > size:  # keep the load factor <= 1/2 so probes stay short
-                        table_keys, table_masks, bits = _grow(table_keys, table_masks, bits)
-                        size = np.int64(1) << bits
-                        shift = np.uint64(64 - bits)
-                        mask = size - 1
-                        used_slots = np.empty(size, dtype=np.int64)
-                        used = 0
-                        for t in range(size):
-                            if table_keys[t] != _EMPTY:
-                                used_slots[used] = t
-                                used += 1
-                        s = _slot_of(table_keys, k, shift, mask)
-                last_key = k
-                last_slot = s
-            c = np.int64(part_camps[p])
-            table_masks[last_slot, c >> 6] |= np.uint64(1) << np.uint64(c & 63)
-        last_key = _EMPTY
-        cnt = np.uint16(0)
-        for p in range(lo, hi):
-            k = part_keys[p]
-            if k != last_key:
-                s = _slot_of(table_keys, k, shift, mask)
-                tot = np.uint64(0)
-                for w in range(n_words):
-                    tot += _popcount64(table_masks[s, w])
-                cnt = np.uint16(tot)
-                last_key = k
-            out[part_index[p]] = cnt
+        _lookup_and_clear(part_keys, part_index, lo, hi, table_keys, table_masks, used_slots, used,
+                          np.uint64(64 - bits), size - 1, out)
         total_voxels += used
-        for u in range(used):  # clear only what this sub-tile used
-            s = used_slots[u]
-            table_keys[s] = _EMPTY
-            table_masks[s, :] = 0
         if size > largest:
             largest = size
     return largest, total_voxels
@@ -275,6 +296,7 @@ class CountingBenchmark:
     kernel_points_per_s: float
     np_unique_keys_points_per_s: float        # np.unique(keys) alone: the least a unique-based count needs
     np_unique_count_points_per_s: float       # the full per-point answer through np.unique
+    np_sort_keys_points_per_s: float          # np.sort(keys) alone: how fast this core sorts right now
     speedup_vs_np_unique_keys: float
     peak_bytes_per_tile: int                  # kernel call, measured with tracemalloc
     peak_bytes_per_point: float
@@ -303,6 +325,7 @@ def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeat
     count_distinct_campaigns(keys[:1000], camps[:1000], n_campaigns)  # compile outside the timing
     t_kernel = _best_time(lambda: count_distinct_campaigns(keys, camps, n_campaigns), repeats)
     t_unique = _best_time(lambda: np.unique(keys), repeats)
+    t_sort = _best_time(lambda: np.sort(keys), repeats)
     t_ref = _best_time(lambda: count_distinct_reference(keys, camps, n_campaigns), 1)
     ours, stats = count_distinct_campaigns(keys, camps, n_campaigns, return_stats=True)
     same = bool(np.array_equal(ours, count_distinct_reference(keys, camps, n_campaigns)))
@@ -315,7 +338,7 @@ def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeat
     tracemalloc.stop()
     peak = keys.nbytes + camps.nbytes + traced + stats.peak_bytes - keys.nbytes - camps.nbytes - len(keys) * 2
     n = len(keys)
-    return CountingBenchmark(n, n_campaigns, stats.voxels, n / t_kernel, n / t_unique, n / t_ref,
+    return CountingBenchmark(n, n_campaigns, stats.voxels, n / t_kernel, n / t_unique, n / t_ref, n / t_sort,
                              t_unique / t_kernel, int(peak), peak / n, same)
 
 
@@ -327,6 +350,7 @@ def bench_counting(scale: float = 1.0):
     return Measurement("occupancy_counting", "points/s", b.kernel_points_per_s, b.np_unique_keys_points_per_s,
                        "np.unique on the packed voxel keys", "≥ 40 M points/s per core",
                        extra={"np_unique_full_count_points_per_s": b.np_unique_count_points_per_s,
+                              "np_sort_keys_points_per_s": b.np_sort_keys_points_per_s,
                               "voxels": b.voxels, "campaigns": b.campaigns,
                               "peak_bytes_per_tile": b.peak_bytes_per_tile,
                               "peak_bytes_per_point": b.peak_bytes_per_point,
