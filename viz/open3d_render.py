@@ -18,6 +18,7 @@ precision in float32. :func:`backend_problem` says, without crashing, why a back
 from __future__ import annotations
 
 import atexit
+import contextlib
 import ctypes.util
 import glob
 import os
@@ -96,6 +97,26 @@ def _release_renderers() -> None:
 atexit.register(_release_renderers)
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Filament's engine logs to the C-level stdout; keep stdout for the tools' own output."""
+    import sys
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):       # no real file descriptor (e.g. captured): nothing to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _point_cloud(o3d, xyz: np.ndarray, rgb: np.ndarray, origin: np.ndarray):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64) - origin))
     pcd.colors = o3d.utility.Vector3dVector(np.asarray(rgb, dtype=np.float64) / 255.0)
@@ -155,8 +176,8 @@ def _render_legacy_here(xyz, rgb, view, point_size, background) -> np.ndarray:
     ctr.set_constant_z_far(1e5)
     if not ctr.convert_from_pinhole_camera_parameters(params, allow_arbitrary=True):
         raise InputError("view", "Open3D refused the camera parameters", "use --backend splat for this view")
-    vis.poll_events()
-    vis.update_renderer()
+    # capture_screen_float_buffer(do_render=True) draws the frame itself; update_renderer() first
+    # would draw it twice.
     img = np.asarray(vis.capture_screen_float_buffer(do_render=True))
     return (np.clip(img, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
 
@@ -175,7 +196,8 @@ def render_filament(xyz: np.ndarray, rgb: np.ndarray, view, point_size: float = 
         _release_renderers()
         _cache["filament_started"] = True
         try:
-            renderer = rendering.OffscreenRenderer(w, h)
+            with _stdout_to_stderr():
+                renderer = rendering.OffscreenRenderer(w, h)
         except RuntimeError as exc:
             raise BackendUnavailable("--backend filament", f"Open3D could not start Filament ({exc})",
                                      f"install the Debian packages {_DEB_VULKAN}, or use --backend splat") from None
@@ -194,7 +216,8 @@ def render_filament(xyz: np.ndarray, rgb: np.ndarray, view, point_size: float = 
     K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
     renderer.setup_camera(K, _shifted_extrinsic(view, origin), w, h)
     try:
-        img = np.asarray(renderer.render_to_image())
+        with _stdout_to_stderr():
+            img = np.asarray(renderer.render_to_image())
     finally:
         # Filament aborts the process at exit if a material is still bound to geometry.
         scene.clear_geometry()
