@@ -98,26 +98,12 @@ def _is_scan(path: Path) -> bool:
 
 
 def read_scan(path: Path):
-    """A KITTI (.bin, float32 x 4) or nuScenes (.pcd.bin, float32 x 5) scan as a PointCloud."""
-    from toolkit.records import PointCloud
-
-    try:
-        if path.name.endswith(".pcd.bin"):
-            from toolkit.io.nuscenes import read_sweep
-            return read_sweep(path)
-        from toolkit.io.kitti import read_velodyne
-        return read_velodyne(path)
-    except ImportError:   # the real-data readers are optional here: read the plain float32 rows
-        pass
-    raw = np.fromfile(path, dtype="<f4")
-    cols = 5 if path.name.endswith(".pcd.bin") else 4
-    if raw.size == 0 or raw.size % cols:
-        raise InputError(path, f"{raw.size} floats do not form rows of {cols} (x, y, z, intensity{', ring' if cols == 5 else ''})",
-                         "pass an unmodified KITTI velodyne .bin or nuScenes .pcd.bin")
-    pts = raw.reshape(-1, cols).astype(np.float64)
-    inten = pts[:, 3] * (65535.0 if cols == 4 else 257.0)     # KITTI reflectance 0..1, nuScenes 0..255
-    return PointCloud.from_fields(x=pts[:, 0], y=pts[:, 1], z=pts[:, 2],
-                                  intensity=np.clip(inten, 0, 65535).astype(np.uint16))
+    """A KITTI velodyne .bin or a nuScenes .pcd.bin scan as a PointCloud (the toolkit's readers)."""
+    if path.name.endswith(".pcd.bin"):
+        from toolkit.io.nuscenes import read_sweep
+        return read_sweep(path)
+    from toolkit.io.kitti import read_velodyne
+    return read_velodyne(path)
 
 
 def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000):
