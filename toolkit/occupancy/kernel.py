@@ -31,7 +31,7 @@ from ..errors import InputError
 _EMPTY = np.int64(-1)          # packed keys are never negative
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIN_TABLE_BITS = 12
-_SUB_TILE_BITS = 6            # sub-tiles of 64 x 64 voxel columns (3.2 m at 5 cm)
+_SUB_TILE_BITS = 4            # sub-tiles of 16 x 16 voxel columns (0.8 m at 5 cm): tables stay in L1/L2
 
 
 @nb.njit(cache=True, inline="always")
@@ -130,15 +130,20 @@ def _count_kernel(keys, campaigns, n_words, sub_bits, out):
     n = keys.shape[0]
     if n == 0:
         return 0, 0
-    max_sx = 0
-    max_sy = 0
+    max_lx = np.int64(0)
+    max_ly = np.int64(0)
     for i in range(n):
-        sx = (keys[i] >> 43) >> sub_bits
-        sy = ((keys[i] >> 23) & _LOCAL_MASK) >> sub_bits
-        if sx > max_sx:
-            max_sx = sx
-        if sy > max_sy:
-            max_sy = sy
+        lx = keys[i] >> 43
+        ly = (keys[i] >> 23) & _LOCAL_MASK
+        if lx > max_lx:
+            max_lx = lx
+        if ly > max_ly:
+            max_ly = ly
+    # Keys from one tile make few sub-tiles; arbitrary keys would make too many: coarsen them.
+    while ((max_lx >> sub_bits) + 1) * ((max_ly >> sub_bits) + 1) > max(4096, n // 64):
+        sub_bits += 1
+    max_sx = max_lx >> sub_bits
+    max_sy = max_ly >> sub_bits
     nsy = max_sy + 1
     n_sub = (max_sx + 1) * nsy
     start = np.zeros(n_sub + 1, dtype=np.int64)
@@ -230,13 +235,7 @@ def count_distinct_campaigns(keys: np.ndarray, campaigns: np.ndarray, n_campaign
         raise InputError("occupancy", "negative voxel keys", "pack keys with Grid.pack_local")
     n_words = (n_campaigns + 63) // 64
     out = np.empty(len(keys), dtype=np.uint16)
-    # Keys from one tile make few sub-tiles; arbitrary keys would make too many: coarsen them.
-    sub_bits = _SUB_TILE_BITS
-    if len(keys):
-        span_x, span_y = int(keys.max() >> 43), int(((keys >> 23) & ((1 << 20) - 1)).max())
-        while ((span_x >> sub_bits) + 1) * ((span_y >> sub_bits) + 1) > max(4096, len(keys) // 64):
-            sub_bits += 1
-    size, used = _count_kernel(keys, campaigns, n_words, sub_bits, out)
+    size, used = _count_kernel(keys, campaigns, n_words, _SUB_TILE_BITS, out)
     if not return_stats:
         return out
     # The kernel's own arrays (table keys + masks + per-slot counts) on top of inputs and output.
