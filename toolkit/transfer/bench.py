@@ -34,12 +34,13 @@ from .synthetic import camera_rig, render_labels, scan, street_scene, van_trajec
 from .voxels import VoxelGrid
 
 
-def _street(length: float, points_per_line: int = 600, trigger: float = 4.0, seed: int = 0):
+def _street(length: float, points_per_line: int = 600, trigger: float = 4.0, seed: int = 0, scan_range: float = 60.0):
     """Points (time order), their times and truth, and the views of a drive along the street."""
     scene = street_scene(seed, length)
     traj = van_trajectory(length)
     t0, t1 = traj.start + 0.5, traj.end - 0.5
-    parts = [scan(scene, traj, t0, t1, 50.0, points_per_line, tilt_deg=tilt) for tilt in (30.0, -30.0)]
+    parts = [scan(scene, traj, t0, t1, 50.0, points_per_line, max_range=scan_range, tilt_deg=tilt)
+             for tilt in (30.0, -30.0)]
     xyz, t, gt = (np.concatenate(a) for a in zip(*parts))
     order = np.argsort(t, kind="stable")
     xyz, t, gt = xyz[order], t[order], gt[order]
@@ -107,9 +108,13 @@ def _naive(xyz, views, opts: TransferOptions):
 
 
 def bench_transfer_vs_naive(scale: float = 1.0) -> Measurement:
-    """Whole transfer vs every point into every image, raytrace (and, in extra, without occlusion)."""
+    """Whole transfer vs every point into every image, raytrace (and, in extra, without occlusion).
+
+    The scanner reaches 150 m (mobile-mapping scanners reach 100-400 m), the transfer's votes stop
+    at its ``max_range`` (80 m); the naive baseline has no such cut.
+    """
     length = max(60.0, 400.0 * scale)
-    xyz, t, gt, views = _street(length)
+    xyz, t, gt, views = _street(length, scan_range=150.0)
     m = len(views)
     out = {"points": len(xyz), "images": m}
     for mode in ("none", "raytrace"):
