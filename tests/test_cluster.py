@@ -122,6 +122,7 @@ def _write_strip(path, hist, rng, gt=None):
 
 def test_cluster_strip_sums_and_summary(tmp_path, rng):
     hist, truth = planted_histograms(rng, 200)
+    hist[:10] = 0                                        # ten points no image saw
     gt = np.where(truth == 1, VEG, BUILDING)            # the mixed façade is really building
     _write_strip(tmp_path / "a.laz", hist, rng, gt)
     km = HistogramKMeans(3, random_state=0).fit(hist)
@@ -131,6 +132,9 @@ def test_cluster_strip_sums_and_summary(tmp_path, rng):
     assert np.array_equal(out["cluster"], km.predict(hist))
     assert np.array_equal(out.histogram(), hist)
     summaries = summarize([res])
+    none = [s for s in summaries if s.cluster == NO_CLUSTER]
+    assert len(none) == 1 and none[0].points == 10 and none[0].wrong_share is None
+    summaries = [s for s in summaries if s.cluster != NO_CLUSTER]
     mixed = [s for s in summaries if len(s.mixes) > 1 and s.mixes[1][1] > 0.3]
     assert len(mixed) == 1 and {c for c, _ in mixed[0].mixes[:2]} == {"building", "vegetation"}
     # the mixed cluster holds the wrongly labelled points (about half vote vegetation first)

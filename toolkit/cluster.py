@@ -245,7 +245,7 @@ def cluster_strip(paths: tuple[str, str], model: dict, overwrite: bool = False,
             if "gt_label" in chunk:
                 has_gt = True
                 gt = chunk["gt_label"]
-                known = gt != 255
+                known = (gt != 255) & (ids != NO_CLUSTER)   # no votes: no label to be wrong
                 wrong = known & (majority_label(hist) != gt)
                 gt_known += np.bincount(row, weights=known, minlength=k + 1).astype(np.int64)
                 gt_wrong += np.bincount(row, weights=wrong, minlength=k + 1).astype(np.int64)
