@@ -38,8 +38,11 @@ class Projection:
     valid: np.ndarray
 
     def pixel_indices(self) -> tuple[np.ndarray, np.ndarray]:
-        """(row, col) integer indices of the pixel each point falls in (meaningful where valid)."""
-        return (np.floor(self.v + 0.5).astype(np.intp), np.floor(self.u + 0.5).astype(np.intp))
+        """(row, col) integer indices of the pixel each point falls in (meaningful where valid;
+        -1 for points behind the camera, whose pixel coordinates are NaN)."""
+        v = np.nan_to_num(self.v, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        u = np.nan_to_num(self.u, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        return (np.floor(v + 0.5).astype(np.intp), np.floor(u + 0.5).astype(np.intp))
 
 
 @numba.njit(cache=True, fastmath=False, nogil=True)
