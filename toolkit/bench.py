@@ -91,33 +91,37 @@ with LasWriter(path, overwrite=True, offset=[5e5, 5.8e6, 0]) as w:
                 intensity=rng.integers(0, 4000, m).astype(np.uint16)))
 """
 
-# A stage pass: stream the strip in chunks, add per-point fields, write it again.
+# A stage pass: stream the strip in chunks, add per-point fields, write it again. The peak is
+# VmHWM of the process itself: ru_maxrss would start at the parent's peak (Linux carries it
+# across exec), which is lt-bench's own.
 _STREAM_PASS = """
-import resource, sys, numpy as np
+import sys, numpy as np
 from toolkit.io.las import LasSource, LasWriter
-from toolkit.labels import CITYSCAPES
+def hwm_kb():
+    with open("/proc/self/status") as f:
+        return int(next(line for line in f if line.startswith("VmHWM")).split()[1])
 src = LasSource(sys.argv[1])
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+base = hwm_kb()
 total = 0
 with LasWriter(sys.argv[2], overwrite=True) as w:
-    for c in src.chunks(1_000_000):
+    for c in src.chunks(int(sys.argv[3])):
         hist = np.zeros((len(c), 20), np.uint16)
         hist[np.arange(len(c)), c["intensity"] % 20] = 1
         w.write(c.with_histogram(hist).with_fields(label=(c["intensity"] % 19).astype(np.uint8)))
         total += len(c)
-print(total, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, base)
+print(total, hwm_kb(), base)
 """
 
 
-def _stream_peak(n: int, tmp: Path) -> dict:
+def _stream_peak(n: int, tmp: Path, chunk: int) -> dict:
     import subprocess
     import sys
 
     src, dst = tmp / f"in{n}.laz", tmp / f"out{n}.laz"
     subprocess.run([sys.executable, "-c", _STREAM_WRITE, str(src), str(n)], check=True)
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _STREAM_PASS, str(src), str(dst)], capture_output=True, text=True,
-                         check=True).stdout.split()
+    out = subprocess.run([sys.executable, "-c", _STREAM_PASS, str(src), str(dst), str(chunk)], capture_output=True,
+                         text=True, check=True).stdout.split()
     seconds = time.perf_counter() - t0
     src.unlink()
     dst.unlink()
@@ -127,22 +131,27 @@ def _stream_peak(n: int, tmp: Path) -> dict:
 
 
 def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
-    """Peak RSS of one stage pass over a LAZ strip (read in 1 M chunks, add hist_* and label,
-    write), at two strip sizes; the peak is extrapolated linearly to 1e8 points.
+    """Peak RSS of one stage pass over a LAZ strip (read in chunks, add hist_* and label, write),
+    at two strip sizes of several chunks each; the peak is extrapolated linearly to 1e8 points.
+
+    Chunks of 1 M points (the stages' default) at ``scale >= 1``; smaller scales shrink the chunk
+    with the strip (n / 10) so both sizes still span several chunks.
 
     Writing the input and the pass run in separate processes so the pass's peak is its own.
     Baseline: the whole strip as an in-memory PointCloud with the same fields (62 bytes a point).
     """
     n = max(200_000, int(10_000_000 * scale))
+    chunk = min(1_000_000, n // 10)
     with tempfile.TemporaryDirectory() as tmp:
-        small = _stream_peak(n // 5, Path(tmp))
-        large = _stream_peak(n, Path(tmp))
+        small = _stream_peak(n // 5, Path(tmp), chunk)
+        large = _stream_peak(n, Path(tmp), chunk)
     slope = max(0.0, (large["peak_mb"] - small["peak_mb"]) / (large["points"] - small["points"]))
     projected = large["peak_mb"] + slope * (1e8 - large["points"])
     in_memory = large["points"] * 62 / 1e6
     return Measurement("streamed_strip_peak_rss", "MB", large["peak_mb"], in_memory,
                        "the whole strip as one PointCloud", goal="a 1e8-point strip streams in <= 4 GB RSS",
-                       extra={"small": small, "large": large, "mb_per_million_points": slope * 1e6,
+                       extra={"small": small, "large": large, "chunk_points": chunk,
+                              "mb_per_million_points": slope * 1e6,
                               "projected_peak_mb_1e8_points": projected,
                               "pass_points_per_s": large["points"] / large["seconds"]})
 
