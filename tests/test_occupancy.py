@@ -47,6 +47,20 @@ def test_kernel_grows_its_table_and_reports_stats():
     assert stats.peak_bytes > keys.nbytes
 
 
+@pytest.mark.parametrize("n_campaigns", [3, 70])
+def test_dense_and_hash_paths_agree_with_np_unique(rng, n_campaigns):
+    keys, camps = synthetic_scan_keys(100_000, n_campaigns, seed=4)
+    dense, stats = count_distinct_campaigns(keys, camps, n_campaigns, return_stats=True)
+    assert stats.method == "dense"
+    assert np.array_equal(dense, count_distinct_reference(keys, camps, n_campaigns))
+    # One far-away point per column stretches the z ranges beyond the dense budget: hash path.
+    far = keys.copy()
+    far[::50] |= np.int64((1 << 23) - 1)
+    hashed, stats = count_distinct_campaigns(far, camps, n_campaigns, return_stats=True)
+    assert stats.method == "hash"
+    assert np.array_equal(hashed, count_distinct_reference(far, camps, n_campaigns))
+
+
 def test_kernel_rejects_bad_campaign_indices():
     with pytest.raises(InputError, match="campaign indices"):
         count_distinct_campaigns(np.array([1, 2]), np.array([0, 3]), 2)

@@ -2,11 +2,15 @@
 
 Each point carries a packed voxel key (int64, see :class:`toolkit.occupancy.grid.Grid`) and the
 index of its campaign. :func:`count_distinct_campaigns` answers, for every point, in how many
-distinct campaigns its voxel was measured. It is one linear pass over the points into an open-
-addressing hash table whose slots hold the key and a bitmask of campaigns (``ceil(N / 64)``
-64-bit words, so any number of campaigns works), then one pass that looks every point up again.
-Consecutive points of a scan usually fall into the same voxel, so the last key is remembered and
-most points skip the probe. No sort is needed: the cost is linear in the number of points.
+distinct campaigns its voxel was measured, holding a bitmask of campaigns per voxel
+(``ceil(N / 64)`` 64-bit words, so any number of campaigns works). No sort is needed: the cost is
+linear in the number of points. Two ways to find a voxel's mask:
+
+- dense (the usual case): a tile's x/y voxel columns each use a few metres of height, so one pass
+  finds every column's z range and the voxels of all ranges are numbered end to end; a voxel's
+  mask is then ``masks[base[column] + z]`` — two array reads, no hashing;
+- hash (keys spread over a huge z range or arbitrary keys, where the dense arrays would be more than
+  a few words per point): an open-addressing hash table per sub-tile of 16 x 16 columns.
 
 :func:`count_distinct_reference` does the same with ``np.unique`` (sort-based); tests compare the
 two and :func:`benchmark_counting` times them against each other on one synthetic tile.
@@ -202,15 +206,118 @@ def _count_kernel(keys, campaigns, n_words, sub_bits, out):
     return largest, total_voxels
 
 
+_Z_MASK = np.int64((1 << 23) - 1)
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _column_extent(keys):
+    """Smallest and largest local x / y voxel index of the keys (one sequential pass)."""
+    min_lx = np.int64(1) << 40
+    min_ly = np.int64(1) << 40
+    max_lx = np.int64(-1)
+    max_ly = np.int64(-1)
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        lx = k >> 43
+        ly = (k >> 23) & _LOCAL_MASK
+        min_lx = min(min_lx, lx)
+        max_lx = max(max_lx, lx)
+        min_ly = min(min_ly, ly)
+        max_ly = max(max_ly, ly)
+    return min_lx, max_lx, min_ly, max_ly
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _dense_layout(keys, min_lx, min_ly, ny, n_cols):
+    """Per x/y voxel column the used z range, laid end to end: (column base, dense size).
+
+    A street tile's columns use only a few metres of height each, so numbering the voxels of every
+    column's [z_min, z_max] consecutively gives a dense index space of the order of the number of
+    points: the campaign masks then sit in a plain array, no hashing, no sorting.
+    """
+    # One int32 pair per column, side by side (one cache line); z_max kept negated so both
+    # updates are a branch-free min.
+    ext = np.full(2 * n_cols, np.int32(1 << 30), dtype=np.int32)
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        col = ((k >> 43) - min_lx) * ny + (((k >> 23) & _LOCAL_MASK) - min_ly)
+        z = np.int32(k & _Z_MASK)
+        ext[2 * col] = min(ext[2 * col], z)
+        ext[2 * col + 1] = min(ext[2 * col + 1], -z)
+    base = np.empty(n_cols, dtype=np.int64)
+    total = np.int64(0)
+    for c in range(n_cols):
+        lo = ext[2 * c]
+        if lo < (1 << 30):
+            base[c] = total - lo       # dense index = base[col] + z
+            total += -ext[2 * c + 1] - lo + 1
+        else:
+            base[c] = 0
+    return base, total
+
+
+@nb.njit(cache=True, boundscheck=False)
+def _dense_count(keys, campaigns, n_words, min_lx, min_ly, ny, base, n_dense, out):
+    """Campaign bits into the dense masks, then every point's popcount; returns distinct voxels."""
+    n = keys.shape[0]
+    masks = np.zeros(n_dense * n_words, dtype=np.uint64)
+    dense = np.empty(n, dtype=np.int32)         # n_dense < 2**31 (checked by the caller)
+    for i in range(n):
+        k = keys[i]
+        col = ((k >> 43) - min_lx) * ny + (((k >> 23) & _LOCAL_MASK) - min_ly)
+        d = base[col] + (k & _Z_MASK)
+        dense[i] = np.int32(d)
+        c = np.int64(campaigns[i])
+        masks[d * n_words + (c >> 6)] |= np.uint64(1) << np.uint64(c & 63)
+    voxels = 0
+    counts = np.empty(n_dense, dtype=np.uint16)
+    for d in range(n_dense):
+        tot = np.uint64(0)
+        for w in range(n_words):
+            tot += _popcount64(masks[d * n_words + w])
+        counts[d] = np.uint16(tot)
+        voxels += tot > 0
+    for i in range(n):
+        out[i] = counts[dense[i]]
+    return voxels
+
+
+# The dense path is taken when its arrays stay within a few words per point; otherwise (keys spread
+# over a huge z range, arbitrary keys) the hash-table kernel, whose size follows the distinct voxels.
+_DENSE_SLACK = 4
+_DENSE_MIN = 1 << 16
+
+
+def _count_into(keys, campaigns, n_words, out):
+    """Fill ``out``; returns (method, slots, bytes of the working arrays, distinct voxels)."""
+    n = len(keys)
+    if n == 0:
+        return "dense", 0, 0, 0
+    min_lx, max_lx, min_ly, max_ly = _column_extent(keys)
+    ny = max_ly - min_ly + 1
+    n_cols = (max_lx - min_lx + 1) * ny
+    limit = _DENSE_SLACK * n + _DENSE_MIN
+    if n_cols <= limit:
+        base, n_dense = _dense_layout(keys, min_lx, min_ly, ny, n_cols)
+        if n_dense * n_words <= limit and n_dense < 2**31:
+            voxels = _dense_count(keys, campaigns, n_words, min_lx, min_ly, ny, base, n_dense, out)
+            work = n_cols * (4 + 4 + 8) + n_dense * (8 * n_words + 2) + n * 4
+            return "dense", int(n_dense), int(work), int(voxels)
+    size, voxels = _count_kernel(keys, campaigns, n_words, _SUB_TILE_BITS, out)
+    work = n * (8 + campaigns.itemsize + 4) + int(size) * (8 + 8 * n_words + 8)
+    return "hash", int(size), int(work), int(voxels)
+
+
 @dataclass(frozen=True)
 class CountStats:
     """What one counting call used: points, distinct voxels, hash-table slots, bytes of its arrays."""
 
     points: int
     voxels: int
-    table_slots: int
+    table_slots: int              # dense voxel slots, or hash-table slots
     n_words: int
     peak_bytes: int
+    method: str = "dense"         # "dense" (per-column z ranges) or "hash" (spread-out keys)
 
 
 def count_distinct_campaigns(keys: np.ndarray, campaigns: np.ndarray, n_campaigns: int,
@@ -235,14 +342,12 @@ def count_distinct_campaigns(keys: np.ndarray, campaigns: np.ndarray, n_campaign
         raise InputError("occupancy", "negative voxel keys", "pack keys with Grid.pack_local")
     n_words = (n_campaigns + 63) // 64
     out = np.empty(len(keys), dtype=np.uint16)
-    size, used = _count_kernel(keys, campaigns, n_words, _SUB_TILE_BITS, out)
+    method, slots, work, used = _count_into(keys, campaigns, n_words, out)
     if not return_stats:
         return out
-    # The kernel's own arrays (table keys + masks + per-slot counts) on top of inputs and output.
-    # Inputs, output, the partitioned copies (key, campaign, index, sub-tile id) and the table.
-    peak = (keys.nbytes + campaigns.nbytes + out.nbytes + len(keys) * (8 + campaigns.itemsize + 4)
-            + int(size) * (8 + 8 * n_words + 8))
-    return out, CountStats(len(keys), int(used), int(size), n_words, int(peak))
+    # Inputs, output and the kernel's own working arrays (dense masks or hash table).
+    peak = keys.nbytes + campaigns.nbytes + out.nbytes + work
+    return out, CountStats(len(keys), used, slots, n_words, int(peak), method)
 
 
 def count_distinct_reference(keys: np.ndarray, campaigns: np.ndarray, n_campaigns: int) -> np.ndarray:
@@ -292,7 +397,7 @@ class CountingBenchmark:
     points: int
     campaigns: int
     voxels: int
-    kernel_points_per_s: float
+    kernel_points_per_s: float                # scan-ordered keys (as strips deliver them)
     np_unique_keys_points_per_s: float        # np.unique(keys) alone: the least a unique-based count needs
     np_unique_count_points_per_s: float       # the full per-point answer through np.unique
     np_sort_keys_points_per_s: float          # np.sort(keys) alone: how fast this core sorts right now
@@ -300,17 +405,20 @@ class CountingBenchmark:
     peak_bytes_per_tile: int                  # kernel call, measured with tracemalloc
     peak_bytes_per_point: float
     results_identical: bool
+    kernel_shuffled_points_per_s: float = 0.0  # the same keys in random order (no locality)
+    method: str = "dense"
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
 def _best_time(func, repeats: int) -> float:
+    # CPU time of this (single-threaded) process: points/s per core even on a shared, busy machine.
     best = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         func()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 
@@ -318,16 +426,24 @@ def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeat
                        seed: int = 0) -> CountingBenchmark:
     """Time :func:`count_distinct_campaigns` against ``np.unique`` on one synthetic tile.
 
-    Single-threaded (numba kernel, numpy sort), so points/s is per core. Best of ``repeats``.
+    Single-threaded (numba kernel, numpy sort) and timed in process CPU time, so points/s is per
+    core. Best of ``repeats``. The kernel is timed on the keys in scan order and shuffled.
     """
     keys, camps = synthetic_scan_keys(n_points, n_campaigns, seed=seed)
     count_distinct_campaigns(keys[:1000], camps[:1000], n_campaigns)  # compile outside the timing
     t_kernel = _best_time(lambda: count_distinct_campaigns(keys, camps, n_campaigns), repeats)
+    perm = np.random.default_rng(seed + 1).permutation(len(keys))
+    keys_shuffled, camps_shuffled = keys[perm], camps[perm]
+    del perm
+    t_shuffled = _best_time(lambda: count_distinct_campaigns(keys_shuffled, camps_shuffled, n_campaigns), repeats)
+    same = bool(np.array_equal(count_distinct_campaigns(keys_shuffled, camps_shuffled, n_campaigns),
+                               count_distinct_reference(keys_shuffled, camps_shuffled, n_campaigns)))
+    del keys_shuffled, camps_shuffled
     t_unique = _best_time(lambda: np.unique(keys), repeats)
     t_sort = _best_time(lambda: np.sort(keys), repeats)
     t_ref = _best_time(lambda: count_distinct_reference(keys, camps, n_campaigns), 1)
     ours, stats = count_distinct_campaigns(keys, camps, n_campaigns, return_stats=True)
-    same = bool(np.array_equal(ours, count_distinct_reference(keys, camps, n_campaigns)))
+    same = same and bool(np.array_equal(ours, count_distinct_reference(keys, camps, n_campaigns)))
     # tracemalloc sees numpy's allocations; the kernel's table is allocated inside numba, so add
     # its size (from the stats) to what tracemalloc saw around the call.
     tracemalloc.start()
@@ -338,7 +454,7 @@ def benchmark_counting(n_points: int = 10_000_000, n_campaigns: int = 14, repeat
     peak = keys.nbytes + camps.nbytes + traced + stats.peak_bytes - keys.nbytes - camps.nbytes - len(keys) * 2
     n = len(keys)
     return CountingBenchmark(n, n_campaigns, stats.voxels, n / t_kernel, n / t_unique, n / t_ref, n / t_sort,
-                             t_unique / t_kernel, int(peak), peak / n, same)
+                             t_unique / t_kernel, int(peak), peak / n, same, n / t_shuffled, stats.method)
 
 
 def bench_counting(scale: float = 1.0):
@@ -348,7 +464,9 @@ def bench_counting(scale: float = 1.0):
     b = benchmark_counting(n_points=max(100_000, int(10_000_000 * scale)), n_campaigns=14, repeats=1)
     return Measurement("occupancy_counting", "points/s", b.kernel_points_per_s, b.np_unique_keys_points_per_s,
                        "np.unique on the packed voxel keys", "≥ 40 M points/s per core",
-                       extra={"np_unique_full_count_points_per_s": b.np_unique_count_points_per_s,
+                       extra={"kernel_shuffled_points_per_s": b.kernel_shuffled_points_per_s,
+                              "method": b.method, "timing": "process CPU time (per core)",
+                              "np_unique_full_count_points_per_s": b.np_unique_count_points_per_s,
                               "np_sort_keys_points_per_s": b.np_sort_keys_points_per_s,
                               "voxels": b.voxels, "campaigns": b.campaigns,
                               "peak_bytes_per_tile": b.peak_bytes_per_tile,
