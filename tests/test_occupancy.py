@@ -113,6 +113,27 @@ def _split_runs(campaigns4, tmp_path, splits):
     return strips, names, runs
 
 
+def test_a_retried_bucket_task_counts_nothing_twice(campaigns4, tmp_path):
+    from toolkit.occupancy.stage import bucket_strip, count_tile
+
+    root, _ = campaigns4
+    strips, names, _ = collect_strips(inputs=[root])
+    opt = OccupancyOptions(tile=5.0, chunk_size=7_000)     # several chunks per strip
+    counts = {}
+    for label, tries in (("once", 1), ("twice", 2)):
+        work = tmp_path / label
+        tiles = set()
+        for s in strips:
+            for _ in range(tries if s.index == strips[0].index else 1):   # the first strip's task is retried
+                tiles |= set(bucket_strip(s, str(work), opt).tiles)
+        camp = {s.index: s.campaign_index for s in strips}
+        counts[label] = [count_tile(t, str(work), camp, len(names)) for t in sorted(tiles)]
+        # Recounting a tile (a retried count task) gives the same answer.
+        assert count_tile(sorted(tiles)[0], str(work), camp, len(names)) == counts[label][0]
+    assert counts["twice"] == counts["once"]
+    assert sum(t.points for t in counts["once"]) == sum(len(read_points(s.path)) for s in strips)
+
+
 @pytest.mark.slow
 def test_counts_do_not_depend_on_workers(campaigns4, tmp_path):
     _split_runs(campaigns4, tmp_path, (("one", 5.0, 1), ("two", 5.0, 2)))

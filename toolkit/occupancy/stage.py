@@ -1,8 +1,9 @@
 """lt-occupancy as three maps over independent units, streaming, memory bounded by one tile.
 
 1. :func:`bucket_strip` (per strip): streams the strip in chunks, moves the points by their
-   campaign's alignment (when transforms are given), and appends every point's packed voxel key to
-   ``<work>/<tile>/s<strip>.keys`` — one raw int64 file per (tile, strip), in point order;
+   campaign's alignment (when transforms are given), and writes every point's packed voxel key to
+   ``<work>/<tile>/s<strip>.keys`` — one raw int64 file per (tile, strip), in point order, replaced
+   as a whole when the task runs again (every task is idempotent: a retried task counts nothing twice);
 2. :func:`count_tile` (per tile): reads the tile's key files, counts distinct campaigns per voxel
    (:func:`~toolkit.occupancy.kernel.count_distinct_campaigns`) and writes the counts back per
    strip as ``<work>/<tile>/s<strip>.v`` (uint16, the same order);
@@ -84,7 +85,12 @@ class BucketSummary:
 
 
 def bucket_strip(strip, work_dir: str, opt: OccupancyOptions, transforms=None) -> BucketSummary:
-    """Pass 1: append every point's voxel key to its tile's file for this strip."""
+    """Pass 1: every point's voxel key into its tile's file for this strip.
+
+    Idempotent, so a retried task (a worker died) counts nothing twice: the strip's file of a tile
+    is started afresh the first time this call touches it (``.partial``) and only renamed to
+    ``.keys`` when the whole strip is bucketed, replacing whatever an earlier try left.
+    """
     grid = opt.grid
     touched = set()
     points = 0
@@ -97,9 +103,12 @@ def bucket_strip(strip, work_dir: str, opt: OccupancyOptions, transforms=None) -
         for tile, a, b in runs:
             d = _tile_dir(work_dir, tile)
             d.mkdir(parents=True, exist_ok=True)
-            with open(d / f"s{strip.index}.keys", "ab") as fh:
+            with open(d / f"s{strip.index}.keys.partial", "ab" if tile in touched else "wb") as fh:
                 keys[a:b].tofile(fh)
             touched.add(tile)
+    for tile in touched:
+        d = _tile_dir(work_dir, tile)
+        os.replace(d / f"s{strip.index}.keys.partial", d / f"s{strip.index}.keys")
     return BucketSummary(strip.index, points, tuple(sorted(touched)))
 
 
@@ -130,8 +139,8 @@ def count_tile(tile: tuple, work_dir: str, strip_campaigns: dict, n_campaigns: i
     counts, stats = count_distinct_campaigns(keys, camps, n_campaigns, return_stats=True)
     start = 0
     for f, n in zip(files, sizes):
+        # The keys stay (the work directory goes at the end): a retried task finds them all again.
         counts[start:start + n].tofile(f.with_suffix(".v"))
-        f.unlink()   # the keys are no longer needed: keep the work directory small
         start += n
     hist = np.bincount(counts, minlength=n_campaigns + 1)
     return TileSummary(tuple(tile), len(keys), stats.voxels, int(np.count_nonzero(np.bincount(camps, minlength=n_campaigns))), stats.peak_bytes,
