@@ -258,26 +258,6 @@ def bench_segmentation(scale: float = 1.0) -> Measurement:
                               "torch_threads": torch.get_num_threads(), "images": repeats})
 
 
-def bench_inference(scale: float = 1.0) -> Measurement:
-    """Cleaning inference: the compiled forest vs LightGBM's own predict, same rows, same threads."""
-    import lightgbm as lgb
-    import numba
-
-    from .cleaning.inference import benchmark
-    from .cleaning.synthetic import planted_noise
-
-    train = planted_noise(40_000, seed=0)
-    d = (train.label == train.truth).astype(int)
-    booster = lgb.train({"objective": "binary", "num_leaves": 63, "max_depth": 8, "learning_rate": 0.1,
-                         "verbose": -1, "num_threads": 1, "seed": 0}, lgb.Dataset(train.X, d), 150)
-    test = planted_noise(max(20_000, int(1_000_000 * scale)), seed=1)
-    r = benchmark(booster, test.X, repeats=1, threads=numba.get_num_threads())
-    return Measurement("cleaning_inference", "points/s", r["compiled_points_per_s"], r["lightgbm_points_per_s"],
-                       "LightGBM Booster.predict", goal=">= 1 M points/s per core",
-                       extra={k: r[k] for k in ("points", "trees", "threads", "max_abs_difference", "same_decisions")}
-                       | {"features": int(test.X.shape[1])})
-
-
 # -- goals, cases, the run, the campaign projection ----------------------------------------------
 
 # case name -> (quantity, comparison, value): what the issue asks of each figure.
@@ -299,7 +279,7 @@ CASES = [
     ("toolkit.transfer.bench", "bench_tracer_vs_open3d"),
     ("toolkit.transfer.bench", "bench_zbuffer_vs_raytrace"),
     ("toolkit.occupancy", "bench_counting"),
-    ("toolkit.bench", "bench_inference"),
+    ("toolkit.cleaning.inference", "bench_inference"),
     ("toolkit.bench", "bench_laz_io"),
     ("toolkit.bench", "bench_dask_workers"),
     ("toolkit.bench", "bench_streamed_strip_memory"),
