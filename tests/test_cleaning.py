@@ -11,7 +11,7 @@ import pytest
 from toolkit.cleaning import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from toolkit.cleaning.confident import ConfidentCleaner, confident_issues
 from toolkit.cleaning.entropy import EntropyFilter
-from toolkit.cleaning.inference import CompiledForest, benchmark
+from toolkit.cleaning.inference import CompiledForest, benchmark, unique_rows
 from toolkit.cleaning.learned import LabelFlipper, NoiseRemover, RemoveOrFlip
 from toolkit.cleaning.model_io import CleaningModel, apply_strip, load_model
 from toolkit.cleaning.neighbourhood import strip_features
@@ -69,6 +69,53 @@ def test_benchmark_reports_agreement(rng):
                   lgb.Dataset(X, (X[:, 0] > 0.4).astype(int)), 20)
     r = benchmark(b, X, repeats=1)
     assert r["same_decisions"] and r["max_abs_difference"] < 1e-12 and r["compiled_points_per_s"] > 0
+
+
+def test_unique_rows_groups_bitwise_equal_rows(rng):
+    X = rng.integers(0, 4, (5000, 3)).astype(np.float32)
+    X[7] = [-0.0, 1, 2]  # -0.0 is another bit pattern than 0.0: its own group, never a wrong merge
+    first, inverse = unique_rows(X)
+    assert np.array_equal(X[first][inverse], X)
+    expected = np.unique(X.view(np.dtype((np.void, 12))).ravel())
+    assert len(first) == len(expected) and first.tolist() == sorted(first.tolist())
+
+
+def test_dedup_path_equals_direct_path(rng):
+    """Predicting once per distinct row and scattering back gives the very same numbers."""
+    votes = rng.integers(0, 4, (6000, 4)).astype(np.float32)  # few distinct rows, like vote histograms
+    X = np.concatenate([votes / np.maximum(votes.sum(1, keepdims=True), 1), votes.sum(1, keepdims=True)], 1)
+    X = X.astype(np.float32)
+    y = (votes[:, 0] > votes[:, 1]).astype(int)
+    for objective, extra in (("binary", {}), ("multiclass", {"num_class": 3})):
+        target = y if objective == "binary" else np.argmax(votes[:, :3], 1)
+        b = lgb.train({"objective": objective, "verbose": -1, "num_threads": 1, "max_depth": 5, **extra},
+                      lgb.Dataset(X, target), 20)
+        forest = CompiledForest.from_booster(b)
+        assert len(unique_rows(X)[0]) < len(X) // 10
+        deduped, direct = forest.predict(X), forest.predict(X, dedup=False)
+        assert np.array_equal(deduped, direct)
+        assert np.array_equal(forest.raw_score(X), forest.raw_score(X, dedup=False))
+        assert np.allclose(deduped, b.predict(X), rtol=0, atol=1e-12)
+        unique = rng.random((3000, X.shape[1])).astype(np.float32)  # all distinct: the direct path
+        assert np.array_equal(forest.predict(unique), forest.predict(unique, dedup=False))
+
+
+def test_remove_or_flip_dedup_equals_per_model_scores(planted, fitted):
+    d, tr, te = planted
+    rem, flip = fitted
+    X = np.repeat(d.X[te], 3, axis=0)  # duplicated rows take the deduplicating path
+    label = np.repeat(d.label[te], 3)
+    rof = RemoveOrFlip.from_models(rem, flip)
+    clean, keep, action = rof.decide(X, label)
+    p_ok = rem.booster_.predict(X)
+    proba = flip.booster_.predict(X)
+    best = flip.classes_[np.argmax(proba, 1)]
+    flip_it = (p_ok < 0.5) & (best != label) & (proba.max(1) >= 0.5)
+    expected = np.where(p_ok >= 0.5, label, np.where(flip_it, best, 255))
+    assert np.array_equal(clean, expected) and np.array_equal(keep, (p_ok >= 0.5) | flip_it)
+    # and the same decisions as on the distinct rows alone
+    c1, k1, a1 = rof.decide(d.X[te], d.label[te])
+    assert np.array_equal(np.repeat(c1, 3), clean) and np.array_equal(np.repeat(a1, 3), action)
 
 
 def test_compiled_forest_refuses_wrong_width(rng):

@@ -10,10 +10,18 @@ point then takes exactly ``depth`` steps with implicit child indices ``2 i + 1 +
 branch to mispredict, and groups of points walk a tree in lockstep. That kernel serves inputs
 without NaN when no node treats zero as missing; the general kernel serves the rest.
 
+Per-point features repeat a lot (normalised vote histograms, n_views, entropy and v_norm take
+few distinct values), so :meth:`CompiledForest.raw_score` first finds the distinct rows
+(:func:`unique_rows`: a numba hash table over the rows' bits, exact) and walks the trees once per
+distinct row, then scatters the scores back; when nearly every row is distinct (neighbourhood
+features) it walks all rows directly. The kernels are serial (``parallel=False``) and release
+the GIL: workers, not threads inside a kernel, use the cores (safe under Dask worker threads).
+
 The predictions are the same as LightGBM's: thresholds are compared exactly as LightGBM does
 (``double(x) <= threshold``; on float32 input this equals ``x <= t32`` with ``t32`` the largest
 float32 not above the threshold, which is what the kernel stores), missing values follow each
 node's ``missing_type`` / ``default_left``, and trees are summed in LightGBM's order in float64.
+Bitwise-equal rows get bitwise-equal scores, so deduplication changes nothing.
 :func:`benchmark` measures both and checks that they agree.
 
 >>> import lightgbm as lgb
@@ -36,9 +44,70 @@ from ..errors import InputError
 
 _MISSING_NONE, _MISSING_ZERO, _MISSING_NAN = 0, 1, 2
 _ZERO_THRESHOLD = 1e-35
-_BLOCK = 512
+_BLOCK = 256
 _LANES = 16
 MAX_COMPLETE_DEPTH = 10
+DEDUP_MAX_SHARE = 0.8  # walk all rows directly when more than this share of them are distinct
+
+
+@numba.njit(cache=True, nogil=True)
+def _unique_rows_kernel(words, inverse, first):
+    """Open-addressing hash table over rows of uint32 words; returns the number of distinct rows."""
+    n, d = words.shape
+    size = 16
+    while size < 2 * n:
+        size <<= 1
+    mask = np.uint64(size - 1)
+    table = np.full(size, -1, np.int64)
+    m = 0
+    for i in range(n):
+        h = np.uint64(14695981039346656037)
+        for k in range(d):
+            h = (h ^ np.uint64(words[i, k])) * np.uint64(1099511628211)
+        h ^= h >> np.uint64(29)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+        slot = np.int64(h & mask)
+        while True:
+            g = table[slot]
+            if g < 0:
+                table[slot] = m
+                first[m] = i
+                inverse[i] = m
+                m += 1
+                break
+            r = first[g]
+            same = True
+            for k in range(d):
+                if words[r, k] != words[i, k]:
+                    same = False
+                    break
+            if same:
+                inverse[i] = g
+                break
+            slot = (slot + 1) & np.int64(mask)
+    return m
+
+
+def unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, inverse)``: index of each distinct row's first occurrence, and each row's group.
+
+    Rows are compared bit for bit (so ``X[first][inverse]`` equals ``X`` exactly; 0.0 and -0.0,
+    or two NaN payloads, count as different rows, which only costs a few extra evaluations).
+
+    >>> X = np.array([[1, 2], [3, 4], [1, 2]], np.float32)
+    >>> first, inverse = unique_rows(X)
+    >>> first.tolist(), inverse.tolist()
+    ([0, 1], [0, 1, 0])
+    """
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    n = X.shape[0]
+    inverse = np.empty(n, np.int64)
+    first = np.empty(n, np.int64)
+    if n == 0:
+        return first, inverse
+    m = _unique_rows_kernel(X.view(np.uint32).reshape(n, -1), inverse, first)
+    return first[:m].copy(), inverse
 
 
 def _f32_floor(t: np.ndarray) -> np.ndarray:
@@ -125,15 +194,26 @@ class CompiledForest:
     def num_trees(self) -> int:
         return len(self.root)
 
-    def raw_score(self, X: np.ndarray, kernel: str = "auto") -> np.ndarray:
+    def raw_score(self, X: np.ndarray, kernel: str = "auto", dedup: bool = True) -> np.ndarray:
         """(n, num_class) summed leaf values (LightGBM's ``raw_score=True``).
 
         ``kernel``: "auto", "complete" (lockstep over complete trees) or "general".
+        ``dedup``: walk the trees once per distinct row (see module docstring); same result.
         """
         X = np.ascontiguousarray(X, dtype=np.float32)
         if X.ndim != 2 or X.shape[1] != self.num_features:
             raise InputError("features", f"got {X.shape[1] if X.ndim == 2 else X.shape} feature columns, "
                              f"the model needs {self.num_features}", "compute the features named in the model's sidecar")
+        return self._per_distinct_row(X, kernel, dedup, lambda raw: raw)
+
+    def _per_distinct_row(self, X, kernel, dedup, transform):
+        if dedup and len(X) > 1:
+            first, inverse = unique_rows(X)
+            if len(first) <= DEDUP_MAX_SHARE * len(X):
+                return transform(self._raw_score(X[first], kernel))[inverse]
+        return transform(self._raw_score(X, kernel))
+
+    def _raw_score(self, X: np.ndarray, kernel: str) -> np.ndarray:
         out = np.zeros((X.shape[0], self.num_class), np.float64)
         use_complete = (self.depth > 0 and not (self.missing == _MISSING_ZERO).any()
                         and not np.isnan(X).any())
@@ -148,9 +228,14 @@ class CompiledForest:
                              "use kernel='auto' or 'general'")
         return out
 
-    def predict(self, X: np.ndarray, kernel: str = "auto") -> np.ndarray:
+    def predict(self, X: np.ndarray, kernel: str = "auto", dedup: bool = True) -> np.ndarray:
         """Like ``Booster.predict``: probability of class 1 (binary), (n, k) probabilities (multiclass)."""
-        raw = self.raw_score(X, kernel)
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.num_features:
+            return self.raw_score(X)  # raises the clear error
+        return self._per_distinct_row(X, kernel, dedup, self._probabilities)
+
+    def _probabilities(self, raw: np.ndarray) -> np.ndarray:
         if self.objective == "binary":
             return 1.0 / (1.0 + np.exp(-self.sigmoid * raw[:, 0]))
         if self.objective == "multiclass":
@@ -192,13 +277,13 @@ def _complete_trees(f: dict) -> dict:
     return {"depth": depth, "complete_feature": feat, "complete_threshold": thr, "complete_leaf": leaf}
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True)
 def _complete_kernel(X, feat, thr, leaf, tree_class, depth, out):
     n = X.shape[0]
     n_trees = feat.shape[0]
     inner = feat.shape[1]
     n_blocks = (n + _BLOCK - 1) // _BLOCK
-    for b in numba.prange(n_blocks):
+    for b in range(n_blocks):
         start = b * _BLOCK
         stop = min(n, start + _BLOCK)
         pos = np.empty(_LANES, np.int64)
@@ -216,12 +301,12 @@ def _complete_kernel(X, feat, thr, leaf, tree_class, depth, out):
                     out[g + j, c] += leaf[t, pos[j] - inner]
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True)
 def _forest_kernel(X, feature, threshold, left, right, missing, default_left, leaf_value, root, tree_class, out):
     n = X.shape[0]
     n_trees = root.shape[0]
     n_blocks = (n + _BLOCK - 1) // _BLOCK
-    for b in numba.prange(n_blocks):
+    for b in range(n_blocks):
         start = b * _BLOCK
         stop = min(n, start + _BLOCK)
         for t in range(n_trees):
@@ -243,38 +328,82 @@ def _forest_kernel(X, feature, threshold, left, right, missing, default_left, le
                 out[i, c] += leaf_value[-node - 1]
 
 
-def benchmark(booster, X: np.ndarray, repeats: int = 3, threads: int = 1) -> dict:
+def benchmark(booster, X: np.ndarray, repeats: int = 3, threads: int = 1, rows: str = "given rows") -> dict:
     """Points/s of :class:`CompiledForest` vs ``Booster.predict`` on the same rows (medians).
 
-    Both run with ``threads`` threads; the result says whether the predictions agree (max
-    absolute difference, identical argmax / 0.5-threshold decisions). A later ``lt-bench``
-    calls this.
+    Ours runs on one core (serial kernels), both with the distinct-row pass (``compiled_points_per_s``,
+    the rate ``lt-clean apply`` gets) and without (``compiled_direct_points_per_s``, the rate on
+    rows that are all distinct); LightGBM runs with ``threads`` threads. ``rows`` labels where the
+    rows come from. The result says whether the predictions agree (max absolute difference,
+    identical argmax / 0.5-threshold decisions). ``lt-bench`` calls this via :func:`bench_inference`.
     """
     forest = CompiledForest.from_booster(booster)
     X = np.ascontiguousarray(X, dtype=np.float32)
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    try:
-        forest.predict(X[:64])  # compile / load from cache
-        ours, theirs = [], []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            p_ours = forest.predict(X)
-            ours.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            p_lgb = booster.predict(X, num_threads=threads)
-            theirs.append(time.perf_counter() - t0)
-    finally:
-        numba.set_num_threads(old)
+    forest.predict(X[:64])  # compile / load from cache
+    forest.predict(X[:64], dedup=False)
+    ours, direct, theirs = [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        p_ours = forest.predict(X)
+        ours.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        p_direct = forest.predict(X, dedup=False)
+        direct.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        p_lgb = booster.predict(X, num_threads=threads)
+        theirs.append(time.perf_counter() - t0)
     diff = float(np.max(np.abs(p_ours - p_lgb))) if len(X) else 0.0
     if p_ours.ndim == 2:
         same = bool((p_ours.argmax(1) == p_lgb.argmax(1)).all())
     else:
         same = bool(((p_ours >= 0.5) == (p_lgb >= 0.5)).all())
     n = len(X)
-    t_ours, t_lgb = float(np.median(ours)), float(np.median(theirs))
-    return {"points": n, "trees": forest.num_trees, "classes": forest.num_class, "threads": threads,
-            "compiled_points_per_s": n / t_ours if t_ours else float("inf"),
-            "lightgbm_points_per_s": n / t_lgb if t_lgb else float("inf"),
-            "speedup": t_lgb / t_ours if t_ours else float("inf"),
-            "max_abs_difference": diff, "same_decisions": same}
+    t_ours, t_direct, t_lgb = float(np.median(ours)), float(np.median(direct)), float(np.median(theirs))
+
+    def rate(t):
+        return n / t if t else float("inf")
+    return {"rows": rows, "points": n, "distinct_rows": int(len(unique_rows(X)[0])) if n else 0,
+            "trees": forest.num_trees, "classes": forest.num_class, "threads": threads, "compiled_threads": 1,
+            "compiled_points_per_s": rate(t_ours), "compiled_direct_points_per_s": rate(t_direct),
+            "lightgbm_points_per_s": rate(t_lgb), "speedup": t_lgb / t_ours if t_ours else float("inf"),
+            "max_abs_difference": diff, "same_decisions": same and bool(np.array_equal(p_ours, p_direct))}
+
+
+def realistic_rows(n: int, seed: int = 1, campaigns: int = 3) -> np.ndarray:
+    """Feature rows like a transfer's: planted-noise vote histograms (integer votes, so normalised
+    histograms, n_views and entropy repeat) with ``v_norm`` on the grid a ``campaigns``-campaign
+    occupancy produces (k / campaigns)."""
+    from .synthetic import planted_noise
+    d = planted_noise(n, seed=seed)
+    X = d.X.copy()
+    col = list(d.spec.names()).index("v_norm")
+    X[:, col] = np.round(X[:, col] * campaigns) / campaigns
+    return X
+
+
+def bench_inference(scale: float = 1.0):
+    """lt-bench case: points/s per core of the compiled forest vs ``Booster.predict`` (one thread each),
+    on transfer-like rows (the headline: what ``lt-clean apply`` sees) and on all-distinct rows."""
+    import lightgbm as lgb
+
+    from ..bench import Measurement
+    from .synthetic import planted_noise
+
+    train = planted_noise(40_000, seed=0)
+    d = (train.label == train.truth).astype(int)
+    booster = lgb.train({"objective": "binary", "num_leaves": 63, "max_depth": 8, "learning_rate": 0.1,
+                         "verbose": -1, "num_threads": 1, "seed": 0}, lgb.Dataset(train.X, d), 150)
+    n = max(20_000, int(1_000_000 * scale))
+    real = benchmark(booster, realistic_rows(n), repeats=1, threads=1,
+                     rows="planted-noise vote histograms, v_norm on a 3-campaign grid")
+    rng = np.random.default_rng(2)
+    unique = benchmark(booster, rng.random((max(20_000, n // 5), train.X.shape[1])).astype(np.float32),
+                       repeats=1, threads=1, rows="uniform random rows, all distinct")
+    return Measurement("cleaning_inference", "points/s", real["compiled_points_per_s"], real["lightgbm_points_per_s"],
+                       "LightGBM Booster.predict (1 thread)", goal=">= 1 M points/s per core",
+                       extra={k: real[k] for k in ("rows", "points", "distinct_rows", "trees", "threads",
+                                                   "compiled_direct_points_per_s", "max_abs_difference",
+                                                   "same_decisions")}
+                       | {"features": int(train.X.shape[1]),
+                          "unique_rows": {k: unique[k] for k in ("rows", "points", "compiled_points_per_s",
+                                                                 "lightgbm_points_per_s", "same_decisions")}})

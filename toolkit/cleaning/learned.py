@@ -26,7 +26,7 @@ from scipy.stats import loguniform, uniform
 
 from ..errors import InputError
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
-from .inference import CompiledForest
+from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
 
 VOID = 255
 
@@ -217,10 +217,17 @@ class RemoveOrFlip:
 
     def decide(self, X, label):
         label = np.asarray(label, np.uint8)
-        p_ok = self.remover_.score(X)
-        proba = self.flipper_.predict_proba(X)
+        # Both models see the same rows: find the distinct rows once and score only those.
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        first, inverse = unique_rows(X)
+        rows = X[first] if len(first) <= DEDUP_MAX_SHARE * len(X) else X
+        p_ok = self.remover_.forest_.predict(rows, dedup=False)
+        proba = self.flipper_.forest_.predict(rows, dedup=False)
+        proba = proba[:, None] if proba.ndim == 1 else proba
         best = self.flipper_.classes_[np.argmax(proba, axis=1)]
         p_best = proba.max(axis=1)
+        if rows is not X:
+            p_ok, best, p_best = p_ok[inverse], best[inverse], p_best[inverse]
         keep_label = p_ok >= self.keep_threshold
         flip = ~keep_label & (best != label) & (p_best >= self.flip_threshold)
         remove = ~keep_label & ~flip
