@@ -84,15 +84,21 @@ def stage_simulate(ctx) -> dict:
 def stage_segment(ctx) -> dict:
     """Segment every image into this stage's directory, through a derived manifest pointing here."""
     import tomli_w
-    from toolkit.dataset import open_dataset
+    from toolkit.dataset import open_dataset, write_image_list
 
     source = ctx.stage_dirs.get("simulate")
     ds = open_dataset(source / "dataset" if source else Path(ctx.config["dataset"]))
     raw = json.loads(json.dumps(ds.raw))
     for i, table in enumerate(raw["campaigns"]):
-        for key in ("trajectory", "images"):
-            if key in table:
-                table[key] = str((ds.root / table[key]).resolve())
+        if "trajectory" in table:
+            table["trajectory"] = str((ds.root / table["trajectory"]).resolve())
+        if "images" in table:
+            # Image paths in the list are relative to the source manifest: list them absolutely.
+            rows = [{"image": str(im.path.resolve()), "camera": im.camera, "time": im.time}
+                    for im in ds.campaigns[i].images]
+            listed = ctx.out_dir / ds.campaigns[i].name / "images.csv"
+            write_image_list(listed, rows)
+            table["images"] = str(listed.relative_to(ctx.out_dir))
         table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
         if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
             table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
