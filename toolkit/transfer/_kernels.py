@@ -292,3 +292,36 @@ def _vote_projected(hist, u, v, valid, depth, min_depth, max_depth, labels):
                 hist[i, b] += 1
             n_votes += 1
     return n_votes
+
+
+@numba.njit(cache=True)
+def _vote_rows(hist, rows, sel, u, v, labels):
+    """Votes of the local points ``sel`` into histogram rows ``rows[sel]`` (saturating)."""
+    for n in range(sel.shape[0]):
+        i = sel[n]
+        b = labels[int(np.floor(v[i] + 0.5)), int(np.floor(u[i] + 0.5))]
+        r = rows[i]
+        if hist[r, b] < 65535:
+            hist[r, b] += 1
+
+
+@numba.njit(cache=True)
+def _vote_projected_rows(hist, rows, u, v, valid, depth, min_depth, max_depth, labels):
+    n_votes = 0
+    for i in range(u.shape[0]):
+        if valid[i] and depth[i] >= min_depth and depth[i] <= max_depth:
+            b = labels[int(np.floor(v[i] + 0.5)), int(np.floor(u[i] + 0.5))]
+            r = rows[i]
+            if hist[r, b] < 65535:
+                hist[r, b] += 1
+            n_votes += 1
+    return n_votes
+
+
+@numba.njit(cache=True)
+def _gather_rows3(xyz, rows, out):
+    for n in range(rows.shape[0]):
+        r = rows[n]
+        out[n, 0] = xyz[r, 0]
+        out[n, 1] = xyz[r, 1]
+        out[n, 2] = xyz[r, 2]

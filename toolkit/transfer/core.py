@@ -34,10 +34,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import Camera, Pose
-from ..histogram import HIST_MAX, summary_fields
+from ..histogram import summary_fields
 from ..labels import CITYSCAPES, NUM_BINS
 from ..records import PointCloud
-from ._kernels import _vote, _vote_projected
+from ._kernels import _gather_rows3, _vote, _vote_projected, _vote_projected_rows, _vote_rows
 from .occlusion import TRACERS, occluded, zbuffer_visible
 from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask, time_slice
 from .voxels import VoxelGrid
@@ -210,8 +210,12 @@ def _bounds(camera: Camera) -> np.ndarray:
 
 
 def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np.ndarray,
-                    phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None) -> ViewStats:
-    """Add one view's votes to ``hist`` (and probabilities to ``phist``) for the points ``xyz``."""
+                    phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None,
+                    rows: np.ndarray | None = None) -> ViewStats:
+    """Add one view's votes to ``hist`` (and probabilities to ``phist``) for the points ``xyz``.
+
+    ``rows`` (optional): the histogram row of each point (default: row i for point i).
+    """
     st = ViewStats(window=len(xyz), candidates=len(xyz))
     if not len(xyz):
         return st
@@ -219,8 +223,13 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
     t0 = time.perf_counter()
     proj = cam.project(xyz, pose)
     if opts.occlusion == "none" and phist is None:          # one fused pass: test and vote
-        st.in_image = st.votes = int(_vote_projected(hist, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
-                                                     float(opts.max_range), view.labels))
+        if rows is None:
+            n_votes = _vote_projected(hist, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
+                                      float(opts.max_range), view.labels)
+        else:
+            n_votes = _vote_projected_rows(hist, rows, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
+                                           float(opts.max_range), view.labels)
+        st.in_image = st.votes = int(n_votes)
         st.seconds["project"] += time.perf_counter() - t0
         return st
     query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
@@ -249,11 +258,15 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
         qidx = qidx[~blocked]
     t2 = time.perf_counter()
     st.seconds["occlusion"] += t2 - t1
-    add_pixel_votes(hist, qidx, proj.u, proj.v, view.labels)
+    if rows is None:
+        add_pixel_votes(hist, qidx, proj.u, proj.v, view.labels)
+    else:
+        _vote_rows(hist, rows, np.ascontiguousarray(qidx, dtype=np.int64), proj.u, proj.v, view.labels)
     if phist is not None and view.probs is not None and len(qidx):
-        rows = np.floor(proj.v[qidx] + 0.5).astype(np.intp)
-        cols = np.floor(proj.u[qidx] + 0.5).astype(np.intp)
-        phist[qidx] += np.asarray(view.probs[rows, cols], dtype=np.float32)   # indices are unique per view
+        pr = np.floor(proj.v[qidx] + 0.5).astype(np.intp)
+        pc = np.floor(proj.u[qidx] + 0.5).astype(np.intp)
+        target = qidx if rows is None else rows[qidx]
+        phist[target] += np.asarray(view.probs[pr, pc], dtype=np.float32)   # rows are unique per view
     st.votes = len(qidx)
     st.seconds["vote"] += time.perf_counter() - t2
     return st
@@ -283,21 +296,23 @@ class Blocks:
 
 
 def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, view: View, opts: TransferOptions,
-                     hist: np.ndarray, phist: np.ndarray | None = None,
-                     grid_origin: np.ndarray | None = None) -> ViewStats:
-    """:func:`accumulate_view` for the points [lo, hi) of time-sorted arrays, after block culling."""
+                     hist: np.ndarray, phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None,
+                     row_map: np.ndarray | None = None) -> ViewStats:
+    """:func:`accumulate_view` for the points [lo, hi) of time-sorted arrays, after block culling.
+
+    ``row_map`` (optional): the histogram row of each point of ``xyz`` (default: the same index).
+    """
     if blocks is None:
-        return accumulate_view(xyz[lo:hi], view, opts, hist[lo:hi], None if phist is None else phist[lo:hi], grid_origin)
+        blocks = Blocks(xyz[lo:hi])
+        blocks.start += lo
     bounds = _bounds(view.camera)
     widen = np.sqrt(3.0) * opts.voxel_size * float(np.sqrt(1.0 + np.max(np.abs(bounds)) ** 2)) + 1e-6
     idx = candidates(blocks.lo, blocks.hi, blocks.start, lo, hi, view.camera, view.pose, opts.max_range, widen, bounds)
-    sub_h = hist[idx]
-    sub_p = None if phist is None else phist[idx]
-    st = accumulate_view(xyz[idx], view, opts, sub_h, sub_p, grid_origin)
+    sub = np.empty((len(idx), 3))
+    _gather_rows3(np.ascontiguousarray(xyz), idx, sub)
+    # Votes go straight into the rows of the full histogram: no gather / scatter of histograms.
+    st = accumulate_view(sub, view, opts, hist, phist, grid_origin, rows=idx if row_map is None else row_map[idx])
     st.window = hi - lo
-    hist[idx] = sub_h
-    if phist is not None:
-        phist[idx] = sub_p
     return st
 
 
@@ -336,35 +351,24 @@ def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_
     order = None
     if times is not None and options.time_window is not None:
         times = np.asarray(times, dtype=np.float64)
-        order = np.argsort(times, kind="stable")
-        times_sorted = times[order]
-        xyz_sorted = np.ascontiguousarray(xyz[order])
-        hist_s = np.zeros_like(hist)
-        phist_s = np.zeros_like(phist) if soft else None
+        if n > 1 and not bool(np.all(times[1:] >= times[:-1])):
+            order = np.argsort(times, kind="stable")
+            times = times[order]
+            xyz = np.ascontiguousarray(xyz[order])
     top = options.voxel_size * (1 << options.levels)
     origin = np.floor(xyz.min(axis=0) / top) * top if n else np.zeros(3)
-    blocks = Blocks(xyz_sorted if order is not None else xyz)
+    blocks = Blocks(xyz)
     for item in views:
         view = as_view(item)
-        if order is not None:
-            lo, hi = time_slice(times_sorted, view.time, options.time_window) if view.time is not None else (0, n)
-            st = accumulate_range(xyz_sorted, lo, hi, blocks, view, options, hist_s, phist_s, origin)
-        else:
-            st = accumulate_range(xyz, 0, n, blocks, view, options, hist, phist, origin)
-        total.add(st)
-    if order is not None:
-        _add_saturating(hist, order, hist_s)
-        if soft:
-            phist[order] += phist_s
+        lo, hi = 0, n
+        if times is not None and options.time_window is not None and view.time is not None:
+            lo, hi = time_slice(times, view.time, options.time_window)
+        # Votes land in the caller's row order: sorted row i is original row order[i].
+        total.add(accumulate_range(xyz, lo, hi, blocks, view, options, hist, phist, origin, row_map=order))
     out = (hist, phist) if soft else hist
     if return_stats:
         return (*out, total) if soft else (out, total)
     return out
-
-
-def _add_saturating(hist, order, part):
-    total = hist[order].astype(np.int64) + part
-    hist[order] = np.minimum(total, HIST_MAX).astype(np.uint16)
 
 
 def result_fields(hist: np.ndarray, phist: np.ndarray | None = None) -> dict[str, np.ndarray]:
