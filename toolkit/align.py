@@ -405,18 +405,35 @@ def _o3d():
     return o3d
 
 
-def _local_structure(xyz: np.ndarray, k: int):
-    """Normals and planarity from the covariance of each point's k nearest neighbours."""
-    from scipy.spatial import cKDTree
+def _symmetric_eigenvalues(C: np.ndarray) -> np.ndarray:
+    """Ascending eigenvalues of many symmetric 3x3 matrices (closed form, vectorised)."""
+    q = np.trace(C, axis1=1, axis2=2) / 3.0
+    p1 = C[:, 0, 1] ** 2 + C[:, 0, 2] ** 2 + C[:, 1, 2] ** 2
+    p2 = (C[:, 0, 0] - q) ** 2 + (C[:, 1, 1] - q) ** 2 + (C[:, 2, 2] - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    B = (C - q[:, None, None] * np.eye(3)) / safe[:, None, None]
+    r = np.clip(np.linalg.det(B) / 2.0, -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    hi = q + 2.0 * p * np.cos(phi)
+    lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return np.stack([lo, 3.0 * q - hi - lo, hi], axis=1)
 
+
+def _local_structure(xyz: np.ndarray, k: int):
+    """Normals and planarity from the covariance of each point's k nearest neighbours.
+
+    Open3D's (C++, multithreaded) k-NN covariances and normals; the normals reuse the covariances.
+    """
+    o3d = _o3d()
     k = int(min(k, len(xyz)))
-    _, idx = cKDTree(xyz).query(xyz, k=k)
-    nb = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb) / k
-    evals, evecs = np.linalg.eigh(cov)            # ascending
-    l3, l2, l1 = evals[:, 0], evals[:, 1], evals[:, 2]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz, dtype=np.float64)))
+    knn = o3d.geometry.KDTreeSearchParamKNN(k)
+    pc.estimate_covariances(knn)
+    pc.estimate_normals(knn)
+    l3, l2, l1 = _symmetric_eigenvalues(np.asarray(pc.covariances)).T
     planarity = (l2 - l3) / np.maximum(l1, 1e-18)
-    return evecs[:, :, 0], planarity
+    return np.asarray(pc.normals).copy(), planarity
 
 
 def _icp_levels(opt: AlignOptions) -> list[tuple[float, float]]:
@@ -444,6 +461,23 @@ def _constraint(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, max_dist:
 
 def _identity_tuple():
     return tuple(tuple(float(v) for v in row) for row in np.eye(4))
+
+
+def _down_sampled(o3d, xyz: np.ndarray, normals, voxel: float):
+    """Voxel centroids (and unit mean normals) as a tensor cloud for ICP's coarse levels.
+
+    Open3D's legacy voxel_down_sample: several times faster on CPU than the tensor one.
+    """
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals))
+    pc = pc.voxel_down_sample(voxel)
+    out = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(pc.points)))
+    if normals is not None:
+        n = np.asarray(pc.normals)
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        out.point.normals = o3d.core.Tensor(np.ascontiguousarray(n))
+    return out
 
 
 def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, campaign: str = "",
@@ -485,8 +519,8 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
     levels = _icp_levels(opt)
     for i, (voxel, dist) in enumerate(levels):
         last = i == len(levels) - 1
-        s = src_pc if last else src_pc.voxel_down_sample(voxel)
-        t = tgt_pc if last else tgt_pc.voxel_down_sample(voxel)
+        s = src_pc if last else _down_sampled(o3d, src_l, None, voxel)
+        t = tgt_pc if last else _down_sampled(o3d, tgt_l, tgt_normals, voxel)
         method = reg.TransformationEstimationPointToPlane(
             kernel_mod.RobustKernel(kernel_mod.RobustKernelMethod.TukeyLoss, dist))
         res = reg.icp(s, t, dist, T, method, reg.ICPConvergenceCriteria(1e-7, 1e-7, opt.max_iterations))
