@@ -18,8 +18,8 @@ from toolkit.cleaning.neighbourhood import strip_features
 from toolkit.cleaning.synthetic import planted_noise
 from toolkit.errors import InputError
 from toolkit.evaluation import Evaluation, count_labels, iou_from_confusion
-from toolkit.features import FeatureSpec, neighbourhood_sums, point_features
-from toolkit.histogram import entropy
+from toolkit.features import FeatureSpec, neighbourhood_features, neighbourhood_sums, point_features
+from toolkit.histogram import entropy, normalize
 from toolkit.io.las import LasSource, write_points
 from toolkit.labels import CITYSCAPES
 
@@ -148,6 +148,20 @@ def test_features_by_chunk_equal_whole_strip(tmp_path):
     assert whole.shape[1] == len(spec.names())
     gt_free = FeatureSpec(histogram=False, neighbourhood=True, exclude_self=True)
     assert "nb_agree" not in gt_free.names() and not any(n.startswith("h_") for n in gt_free.names())
+
+
+def test_histogram_columns_per_distinct_histogram_equal_direct():
+    """point_features computes the histogram columns once per distinct vote histogram: same values."""
+    d = planted_noise(4000, seed=5)
+    h = d.cloud.histogram()
+    assert len(np.unique(h, axis=0)) < len(h) // 2  # the deduplicating path is taken
+    direct = np.concatenate([normalize(h), h.sum(1, dtype=np.int64).astype(np.float32)[:, None],
+                             entropy(h)[:, None], np.asarray(d.cloud["v_norm"], np.float32)[:, None]], 1)
+    assert np.array_equal(point_features(d.cloud, FeatureSpec()), direct)
+    nb = point_features(d.cloud, FeatureSpec(neighbourhood=True))
+    assert np.array_equal(nb[:, :direct.shape[1]], direct)
+    assert np.array_equal(nb[:, direct.shape[1]:], neighbourhood_features(d.cloud, FeatureSpec(neighbourhood=True),
+                                                                          None, normalize(h)))
 
 
 def test_missing_fields_give_clear_errors():

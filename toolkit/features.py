@@ -154,22 +154,34 @@ def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None
     that count as neighbours but get no features themselves.
     """
     check_fields(pc, spec, where)
+    from .cleaning.inference import unique_rows
     hist = pc.histogram()
-    cols: list[np.ndarray] = []
-    hn = normalize(hist)
+    # The histogram columns are functions of the vote counts alone, and few distinct vote
+    # histograms occur: compute them once per distinct histogram and scatter back.
+    first, inverse = unique_rows(hist)
+    distinct = hist[first] if len(first) <= len(hist) // 2 else hist
+    hn = normalize(distinct)
+    hist_cols: list[np.ndarray] = []
     if spec.histogram:
-        cols.append(hn)
+        hist_cols.append(hn)
     if spec.n_views:
-        cols.append(hist.sum(axis=1, dtype=np.int64).astype(np.float32)[:, None])
+        hist_cols.append(distinct.sum(axis=1, dtype=np.int64).astype(np.float32)[:, None])
     if spec.entropy:
-        cols.append(hist_entropy(hist)[:, None])
+        hist_cols.append(hist_entropy(distinct)[:, None])
+    other: list[np.ndarray] = []
     if spec.v_norm:
-        cols.append(np.asarray(pc["v_norm"], dtype=np.float32)[:, None])
+        other.append(np.asarray(pc["v_norm"], dtype=np.float32)[:, None])
     if spec.neighbourhood:
-        cols.append(neighbourhood_features(pc, spec, context, hn, where))
-    if not cols:
-        return np.zeros((len(pc), 0), np.float32)
-    return np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)
+        other.append(neighbourhood_features(pc, spec, context, hn if distinct is hist else hn[inverse], where))
+    k = sum(c.shape[1] for c in hist_cols)
+    out = np.empty((len(pc), k + sum(c.shape[1] for c in other)), np.float32)
+    if hist_cols:
+        block = np.concatenate(hist_cols, axis=1)
+        out[:, :k] = block if distinct is hist else block[inverse]  # one gather for all of them
+    for c in other:
+        out[:, k:k + c.shape[1]] = c
+        k += c.shape[1]
+    return out
 
 
 def neighbourhood_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None,

@@ -92,7 +92,8 @@ def _unique_rows_kernel(words, inverse, first):
 def unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(first, inverse)``: index of each distinct row's first occurrence, and each row's group.
 
-    Rows are compared bit for bit (so ``X[first][inverse]`` equals ``X`` exactly; 0.0 and -0.0,
+    Float rows are compared as float32, integer rows as they are (e.g. uint16 vote histograms),
+    bit for bit (so ``X[first][inverse]`` equals ``X`` exactly; 0.0 and -0.0,
     or two NaN payloads, count as different rows, which only costs a few extra evaluations).
 
     >>> X = np.array([[1, 2], [3, 4], [1, 2]], np.float32)
@@ -100,13 +101,16 @@ def unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     >>> first.tolist(), inverse.tolist()
     ([0, 1], [0, 1, 0])
     """
-    X = np.ascontiguousarray(X, dtype=np.float32)
+    X = np.asarray(X)
+    X = np.ascontiguousarray(X, dtype=np.float32 if X.dtype.kind == "f" else None)  # integers: as they are
     n = X.shape[0]
     inverse = np.empty(n, np.int64)
     first = np.empty(n, np.int64)
     if n == 0:
         return first, inverse
-    m = _unique_rows_kernel(X.view(np.uint32).reshape(n, -1), inverse, first)
+    row = X.reshape(n, -1)
+    words = row.view(np.uint32) if row.nbytes % (4 * n) == 0 and X.dtype.itemsize <= 4 else row.view(np.uint8)
+    m = _unique_rows_kernel(words, inverse, first)
     return first[:m].copy(), inverse
 
 
