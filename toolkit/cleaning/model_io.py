@@ -10,6 +10,7 @@ it streams the strip in chunks and writes it again with ``clean_label``, ``keep`
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,12 +225,26 @@ def load_model(path) -> CleaningModel:
                          side.get("params", {}), side.get("scores", {}), side.get("info", {}))
 
 
+def _stamp(model_path) -> tuple:
+    """(mtime, size) of the sidecar and its boosters: a changed file is read again."""
+    p = Path(model_path)
+    p = p if p.suffix == ".json" else p.with_name(p.name + ".json")
+    files = [p] + sorted(p.parent.glob(p.stem + ".*.txt"))
+    return tuple((f.stat().st_mtime_ns, f.stat().st_size) for f in files if f.is_file())
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
+    # A worker applies one model to many strips: parse the trees (dump_model) once per process.
+    return load_model(model_path)
+
+
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
                 unknown: str = "error") -> dict:
     """Clean one strip: ``item = (input path, output path)``; returns a small summary."""
     src_path, out_path = Path(item[0]), Path(item[1])
     check_writable(out_path, overwrite)
-    model = load_model(model_path)
+    model = _load_model_cached(str(Path(model_path).resolve()), *_stamp(model_path))
     spec = model.spec
     counts = np.zeros(3, np.int64)
     n = 0
