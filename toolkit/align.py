@@ -363,6 +363,7 @@ class AlignOptions:
     max_iterations: int = 60
     support: float | None = None     # margin [m] around a tile whose samples also inform it (None: tile_size / 2)
     neighbours: int = 16
+    max_source_samples: int = 50_000  # source samples ICP uses per tile (a fixed random subset beyond)
     label_field: str | None = "auto"
 
 
@@ -436,6 +437,18 @@ def _local_structure(xyz: np.ndarray, k: int):
     return np.asarray(pc.normals).copy(), planarity
 
 
+def _planarity_at(xyz: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    """Planarity (as in :func:`_local_structure`) of ``query`` points among their k neighbours in ``xyz``."""
+    from scipy.spatial import cKDTree
+
+    k = int(min(k, len(xyz)))
+    _, idx = cKDTree(xyz).query(query, k=k)
+    nb = xyz[idx]
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    l3, l2, l1 = _symmetric_eigenvalues(np.einsum("nki,nkj->nij", nb, nb) / k).T
+    return (l2 - l3) / np.maximum(l1, 1e-18)
+
+
 def _icp_levels(opt: AlignOptions) -> list[tuple[float, float]]:
     s = opt.sample_voxel
     coarse = max(4 * s, opt.max_offset / 2)
@@ -502,7 +515,14 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
     centre = np.floor(np.median(target, axis=0))  # local frame keeps float32-free precision in ICP
     src_l, tgt_l = source - centre, target - centre
     tgt_normals, tgt_planarity = _local_structure(tgt_l, opt.neighbours)
-    _, src_planarity = _local_structure(src_l, opt.neighbours)
+    if len(src_l) > opt.max_source_samples:
+        # Tens of thousands of planar samples pin a tile's 6 parameters to far below a millimetre;
+        # more only cost time. The subset's planarity still comes from all source neighbours.
+        pick = np.sort(np.random.default_rng(0).choice(len(src_l), opt.max_source_samples, replace=False))
+        src_planarity = _planarity_at(src_l, src_l[pick], opt.neighbours)
+        src_l = src_l[pick]
+    else:
+        _, src_planarity = _local_structure(src_l, opt.neighbours)
     src_l = src_l[src_planarity >= opt.min_planarity]
     keep_t = tgt_planarity >= opt.min_planarity
     tgt_l, tgt_normals = tgt_l[keep_t], tgt_normals[keep_t]

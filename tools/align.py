@@ -55,6 +55,8 @@ def build_parser():
                    help="weakest direction's information share needed (rejects sliding along one plane)")
     p.add_argument("--label-field", default=d.label_field,
                    help="field whose dynamic classes are dropped: auto (label, else gt_label), none, or a name")
+    p.add_argument("--max-source-samples", type=int, default=d.max_source_samples,
+                   help="source samples ICP uses per tile (a fixed random subset beyond)")
     p.add_argument("--write-strips", action="store_true", help="also write the aligned strips")
     add_execution_options(p)
     return p
@@ -74,7 +76,7 @@ def main(args) -> int:
     opt = AlignOptions(tile_size=args.tile_size, sample_voxel=args.sample_voxel, max_offset=args.max_offset,
                        min_points=args.min_points, min_fitness=args.min_fitness, min_planarity=args.min_planarity,
                        min_constraint=args.min_constraint, label_field=args.label_field,
-                       support=args.support)
+                       support=args.support, max_source_samples=args.max_source_samples)
     out.mkdir(parents=True, exist_ok=True)
     with executor_from_args(args) as ex:
         report = align_campaigns(strips, campaigns, args.reference, opt, out, ex, tuple(args.tile_origin))
