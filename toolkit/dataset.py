@@ -43,7 +43,6 @@ z forward (OpenCV). ``rotation`` maps camera-frame vectors into the body frame.
 from __future__ import annotations
 
 import csv
-import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -52,6 +51,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError, ManifestError
+from .io.textfiles import load_toml
 from .geometry import Camera, Pose, Trajectory
 from .labels import LabelSet, get_label_set
 
@@ -282,12 +282,8 @@ def open_dataset(path, deep: bool = False) -> Dataset:
     path = Path(path)
     if path.is_dir():
         path = path / MANIFEST_NAME
-    if not path.is_file():
-        raise InputError(path, "dataset manifest not found", f"pass a directory holding {MANIFEST_NAME} or the file itself")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid TOML ({exc})", "fix the manifest's syntax") from None
+    raw = load_toml(path, "dataset manifest", f"pass a directory holding {MANIFEST_NAME} or the file itself",
+                    "fix the manifest's syntax")
     root = path.parent
     problems: list[tuple[str, str]] = []
     meta = raw.get("dataset", {})

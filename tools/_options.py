@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tomllib
 from pathlib import Path
 from typing import Callable, Sequence
 
 from toolkit import __version__
 from toolkit.errors import InputError, ToolkitError
+from toolkit.io.textfiles import load_toml
 from toolkit.progress import set_verbosity
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
@@ -49,12 +49,7 @@ def make_parser(prog: str, description: str, overwrite: bool = True) -> argparse
 
 
 def _config_defaults(parser: argparse.ArgumentParser, path: Path, section: str) -> dict:
-    if not path.is_file():
-        raise InputError(path, "config file not found", "check the --config path")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid TOML ({exc})", "fix the syntax") from None
+    data = load_toml(path, "config file", "check the --config path")
     table = dict(data.get(section, {})) if isinstance(data.get(section), dict) else {}
     for key, value in data.items():
         if not isinstance(value, dict):

@@ -19,6 +19,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
+from ..io.textfiles import load_json
 from ..features import FeatureSpec
 from ..histogram import majority_label
 from ..io.atomic import check_writable, write_text_atomic
@@ -167,12 +168,8 @@ def load_model(path) -> CleaningModel:
     path = Path(path)
     if path.suffix != ".json":
         path = path.with_name(path.name + ".json")
-    if not path.is_file():
-        raise InputError(path, "model sidecar not found", "pass the .json written by `lt-clean train`")
-    try:
-        side = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})", "pass the .json written by `lt-clean train`") from None
+    side = load_json(path, "model sidecar", "pass the .json written by `lt-clean train`",
+                     "pass the .json written by `lt-clean train`")
     if side.get("format") != FORMAT:
         raise InputError(path, "not a cleaning model sidecar", "pass the .json written by `lt-clean train`")
     if int(side.get("format_version", 0)) > FORMAT_VERSION:

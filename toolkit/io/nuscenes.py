@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, PointFileError
+from .textfiles import load_json
 from ..geometry import Camera, Pose
 from ..records import PointCloud
 
@@ -84,12 +85,7 @@ def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, Nus
     ``image_size`` (width, height) defaults to each camera's image file when it is present.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "calibration file not found", "check the path")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})", "") from None
+    data = load_json(path, "calibration file", "check the path", "use an unmodified calib.json")
     cams = data.get("cameras") if isinstance(data, dict) else None
     if not isinstance(cams, dict) or not cams:
         raise InputError(f"{path}: cameras", "missing or empty", "use an unmodified calib.json")
@@ -138,12 +134,7 @@ class NuscenesBox:
 def read_boxes(path) -> list[NuscenesBox]:
     """Read ``boxes.json`` (``boxes`` list of ``label``, ``bbox_3d_lidar_xyz_lwh_yaw``, ``num_lidar_pts``)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "box file not found", "check the path")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})", "") from None
+    data = load_json(path, "box file", "check the path", "use an unmodified boxes.json")
     rows = data.get("boxes") if isinstance(data, dict) else None
     if not isinstance(rows, list):
         raise InputError(f"{path}: boxes", "missing", "use an unmodified boxes.json")

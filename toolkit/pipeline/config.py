@@ -7,10 +7,10 @@ fills in defaults and reports unknown keys with their table, so a typo never pas
 from __future__ import annotations
 
 import copy
-import tomllib
 from pathlib import Path
 
 from ..errors import InputError
+from ..io.textfiles import load_toml
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
@@ -138,12 +138,8 @@ def _merge(defaults: dict, given: dict, where: str, problems: list) -> dict:
 def load_config(path) -> dict:
     """Read and validate a pipeline config; relative paths resolve against the file's directory."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "pipeline config not found", "write one with `lt-pipeline --example > pipeline.toml`")
-    try:
-        given = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid TOML ({exc})", "fix the syntax (see lt-pipeline --example)") from None
+    given = load_toml(path, "pipeline config", "write one with `lt-pipeline --example > pipeline.toml`",
+                      "fix the syntax (see lt-pipeline --example)")
     problems: list = []
     cfg = _merge(DEFAULTS, given, "", problems)
     if problems:

@@ -42,7 +42,6 @@ A TorchScript / ONNX model file ``model.pt`` may carry its conventions in a JSON
 from __future__ import annotations
 
 import copy
-import json
 import math
 import warnings
 from dataclasses import asdict, dataclass, field, replace
@@ -53,6 +52,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..io.textfiles import load_json
 from ..labels import CITYSCAPES, NUM_BINS, VOID_TRAIN_ID, LabelSet
 from ..progress import log
 from ._deps import require_torch
@@ -130,12 +130,7 @@ class ModelConfig:
     @classmethod
     def read(cls, path, base: "ModelConfig | None" = None) -> "ModelConfig":
         path = Path(path)
-        if not path.is_file():
-            raise InputError(path, "model config not found", "pass --model-config with a JSON file")
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not valid JSON ({exc})", "fix the sidecar's syntax") from None
+        data = load_json(path, "model config", "pass --model-config with a JSON file", "fix the sidecar's syntax")
         return cls.from_dict(data, str(path), base)
 
     def to_dict(self) -> dict:

@@ -1,0 +1,38 @@
+"""Reading small JSON and TOML files (manifests, configs, sidecars, calibrations) with the one
+error line every reader owes the user: the file, what is wrong, and how to fix it."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def _read(path, what: str, missing_fix: str) -> tuple[Path, str]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"{what} not found", missing_fix)
+    try:
+        return path, path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"{what} is not UTF-8 text ({exc.reason})", "save it as UTF-8") from None
+
+
+def load_json(path, what: str = "file", missing_fix: str = "check the path", invalid_fix: str = "fix its syntax"):
+    """Parsed JSON of ``path``; a missing or malformed file is an :class:`InputError`."""
+    path, text = _read(path, what, missing_fix)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"{what} is not valid JSON ({exc})", invalid_fix) from None
+
+
+def load_toml(path, what: str = "file", missing_fix: str = "check the path", invalid_fix: str = "fix its syntax") -> dict:
+    """Parsed TOML of ``path``; a missing or malformed file is an :class:`InputError`."""
+    path, text = _read(path, what, missing_fix)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, f"{what} is not valid TOML ({exc})", invalid_fix) from None
