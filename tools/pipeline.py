@@ -77,7 +77,8 @@ def _dataset_dir(ctx) -> Path:
 def stage_simulate(ctx) -> dict:
     o = ctx.options
     call_tool("simulate", ["--preset", o["preset"], "--seed", ctx.config["seed"], "--campaigns", o["campaigns"],
-                           "--noise", o["noise"], "--out", ctx.out_dir / "dataset", "-q"], ctx.config["_logs"])
+                           "--noise", o["noise"], "--out", ctx.out_dir / "dataset", "--workers",
+                           ctx.config["execution"]["workers"], "-q"], ctx.config["_logs"])
     return {"dataset": "dataset"}
 
 

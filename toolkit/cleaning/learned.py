@@ -43,6 +43,13 @@ SEARCH_SPACE = {
 }
 
 
+# Used for the multiclass (flip) task when the search is skipped (n_iter = 0): a point inside
+# SEARCH_SPACE. The binary task keeps LightGBM's defaults (depth-limited), which do well there.
+DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 6, "learning_rate": 0.05,
+                  "min_child_samples": 50, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8,
+                  "reg_lambda": 1.0}
+
+
 def _check_xy(X, *arrays, where="training data"):
     X = np.asarray(X, dtype=np.float32)
     if X.ndim != 2:
@@ -70,8 +77,13 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
     if params:
         base.set_params(**params)
     if n_iter <= 0:
+        # Without a search, LightGBM's plain defaults can diverge on the multiclass (flip) task
+        # with rare classes (measured: 3 % mean IoU); a damped, regularised setting inside the
+        # search space does not.
+        fixed = dict(params or (DEFAULT_MULTICLASS_PARAMS if objective == "multiclass" else {"max_depth": 8}))
+        base.set_params(**fixed)
         base.fit(X, y)
-        return base.booster_, dict(params or {"max_depth": 8}), float("nan")
+        return base.booster_, fixed, float("nan")
     _, counts = np.unique(y, return_counts=True)
     folds = int(min(cv, counts.min())) if len(counts) > 1 else cv
     if folds < 2:
