@@ -69,6 +69,16 @@ enabled = {str(full).lower()}
     return path
 
 
+def _close(x, y, tol: float) -> bool:
+    if isinstance(x, dict):
+        return isinstance(y, dict) and x.keys() == y.keys() and all(_close(x[k], y[k], tol) for k in x)
+    if isinstance(x, list):
+        return isinstance(y, list) and len(x) == len(y) and all(_close(u, v, tol) for u, v in zip(x, y))
+    if isinstance(x, float) and isinstance(y, float):
+        return abs(x - y) <= tol * max(1.0, abs(x), abs(y))
+    return x == y
+
+
 def _outputs(root: Path) -> dict[str, object]:
     out = {}
     for p in sorted(root.rglob("*")):
@@ -111,7 +121,14 @@ def _kill_then_resume(tmp_path: Path, full: bool, after_marker: str) -> None:
     assert any(line.startswith("simulate") and "skipped" in line for line in lines), lines
     a, b = _outputs(tmp_path / "ref"), _outputs(tmp_path / "victim")
     assert a.keys() == b.keys()
-    assert [k for k in a if a[k] != b[k]] == []
+    differ = [k for k in a if a[k] != b[k]]
+    # Open3D's ICP sums in threads, so any two runs of lt-align (interrupted or not) differ in the
+    # last bits of the transforms (<= 1e-9 m); those files are compared to 1e-8 instead, and
+    # everything computed from them (occupancy onward) must still be byte-identical.
+    for key in [k for k in differ if k.startswith("04_align/") and k.endswith(".json")]:
+        assert _close(a[key], b[key], 1e-8), key
+        differ.remove(key)
+    assert differ == []
 
 
 def test_kill_minus_nine_then_rerun_gives_identical_outputs(tmp_path):
