@@ -258,3 +258,41 @@ def test_dask_lightgbm_cleaner_trains_and_predicts(method, planted_strips, clust
         assert 0.3 < out["keep"].mean() < 1.0
     else:
         assert (out["clean_label"] == out["gt_label"]).mean() > untouched
+
+
+# -- compiled inference per chunk: the vector kernel ------------------------------------------
+
+@pytest.mark.parametrize("objective,params,rows", [
+    ("binary", {"max_depth": 8, "num_leaves": 63}, 1000),      # blocks of 256 + a short one
+    ("binary", {"max_depth": 1}, 37),                           # depth 1: only the root step
+    ("binary", {"max_depth": 3, "min_data_in_leaf": 400}, 300),  # leaves above the bottom (padding)
+    ("multiclass", {"max_depth": 5, "num_class": 3}, 513),
+    ("binary", {"max_depth": 10, "num_leaves": 200}, 129),
+])
+def test_vector_kernel_equals_scalar_kernel_and_booster(objective, params, rows):
+    """The 16-lane gather kernel gives bitwise the scalar lockstep kernel's sums and LightGBM's scores."""
+    import lightgbm as lgb
+    from toolkit.cleaning.inference import CompiledForest
+    rng = np.random.default_rng(4)
+    X = rng.random((4000, 9)).astype(np.float32)
+    y = (X[:, 0] * 3).astype(int) if objective == "multiclass" else (X[:, 0] + X[:, 1] ** 2 > 0.8).astype(int)
+    b = lgb.train({"objective": objective, "verbose": -1, "num_threads": 1, **params}, lgb.Dataset(X, y), 25)
+    forest = CompiledForest.from_booster(b)
+    assert 0 < forest.depth <= params["max_depth"]   # complete trees exist: the vector kernel runs
+    Q = rng.random((rows, 9)).astype(np.float32)
+    Q[::7, 3] = 0.0
+    vector = forest.raw_score(Q, kernel="complete", dedup=False)
+    scalar = forest.raw_score(Q, kernel="complete_scalar", dedup=False)
+    general = forest.raw_score(Q, kernel="general", dedup=False)
+    assert np.array_equal(vector, scalar) and np.array_equal(vector, general)
+    raw = b.predict(Q, raw_score=True).reshape(rows, -1)
+    assert np.max(np.abs(vector - raw)) < 1e-12
+    assert np.allclose(forest.predict(Q, dedup=False), b.predict(Q), rtol=0, atol=1e-12)
+    # A value exactly at a threshold goes left, as in LightGBM (x <= t): rows with one feature on a
+    # node's (float32) threshold.
+    nodes = np.flatnonzero(np.isfinite(forest.threshold))[:200]
+    on = np.repeat(Q[:1], len(nodes), axis=0)
+    on[np.arange(len(nodes)), forest.feature[nodes]] = forest.threshold[nodes]
+    assert np.array_equal(forest.raw_score(on, kernel="complete", dedup=False),
+                          forest.raw_score(on, kernel="general", dedup=False))
+    assert np.max(np.abs(forest.raw_score(on, dedup=False) - b.predict(on, raw_score=True).reshape(len(on), -1))) < 1e-12

@@ -10,6 +10,16 @@ point then takes exactly ``depth`` steps with implicit child indices ``2 i + 1 +
 branch to mispredict, and groups of points walk a tree in lockstep. That kernel serves inputs
 without NaN when no node treats zero as missing; the general kernel serves the rest.
 
+The complete trees are walked 16 rows at a time with vector gathers (:func:`_walk16`, LLVM's
+``llvm.masked.gather``, emitted through a numba intrinsic: LLVM does not vectorise the lockstep
+loop by itself): a block of 256 rows is transposed to feature-major float32 (so a row's value of
+feature ``f`` is at ``f * 256 + row``), each tree's nodes lie breadth-first in one flat
+feature / threshold pair of arrays, and one step of 16 lanes is three gathers (feature, threshold,
+value), one float32 compare and ``2 i + 1 + (x > t)``. On CPUs without gathers LLVM splits them
+into scalar loads: same results, scalar speed. The comparison is the same ordered float32
+``x > t32`` as the scalar kernels' and leaf values are added per lane in tree order in float64,
+so the vector kernel's sums are bitwise those of the scalar ones.
+
 Per-point features repeat a lot (normalised vote histograms, n_views, entropy and v_norm take
 few distinct values), so :meth:`CompiledForest.raw_score` first finds the distinct rows
 (:func:`unique_rows`: a numba hash table over the rows' bits, exact) and walks the trees once per
@@ -39,6 +49,9 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from ..errors import InputError
 
@@ -201,7 +214,8 @@ class CompiledForest:
     def raw_score(self, X: np.ndarray, kernel: str = "auto", dedup: bool = True) -> np.ndarray:
         """(n, num_class) summed leaf values (LightGBM's ``raw_score=True``).
 
-        ``kernel``: "auto", "complete" (lockstep over complete trees) or "general".
+        ``kernel``: "auto", "complete" (complete trees, 16-lane vector gathers), "complete_scalar"
+        (complete trees, scalar lockstep) or "general" (any tree, NaN / zero-as-missing rules).
         ``dedup``: walk the trees once per distinct row (see module docstring); same result.
         """
         X = np.ascontiguousarray(X, dtype=np.float32)
@@ -224,9 +238,12 @@ class CompiledForest:
         if kernel == "general" or (kernel == "auto" and not use_complete):
             _forest_kernel(X, self.feature, self.threshold, self.left, self.right, self.missing, self.default_left,
                            self.leaf_value, self.root, self.tree_class, out)
-        elif use_complete:
+        elif use_complete and kernel == "complete_scalar":
             _complete_kernel(X, self.complete_feature, self.complete_threshold, self.complete_leaf,
                              self.tree_class, self.depth, out)
+        elif use_complete:
+            _complete_vector_kernel(X, self.complete_feature, self.complete_threshold, self.complete_leaf,
+                                    self.tree_class, self.depth, self.num_class, out)
         else:
             raise InputError("kernel", "the complete-tree kernel cannot serve this model or input",
                              "use kernel='auto' or 'general'")
@@ -259,8 +276,8 @@ def _complete_trees(f: dict) -> dict:
         depth_of[i] = 1 + max(dl, dr)
     tree_depth = [int(depth_of[r]) if r >= 0 else 0 for r in f["root"]]
     depth = max(tree_depth + [1])
-    if depth > MAX_COMPLETE_DEPTH or n_trees == 0:
-        return {}
+    if depth > MAX_COMPLETE_DEPTH or n_trees == 0 or n_trees * (2 << depth) >= 2**31:
+        return {}  # (the vector kernel indexes nodes and leaves with int32)
     inner = (1 << depth) - 1
     feat = np.zeros((n_trees, inner), np.int32)
     thr = np.full((n_trees, inner), np.inf, np.float32)  # x <= inf: padding always goes left
@@ -303,6 +320,117 @@ def _complete_kernel(X, feat, thr, leaf, tree_class, depth, out):
                         pos[j] = 2 * p + 1 + np.int64(X[g + j, feat[t, p]] > thr[t, p])
                 for j in range(m):
                     out[g + j, c] += leaf[t, pos[j] - inner]
+
+
+# -- the vector kernel -------------------------------------------------------------------------
+
+_W = 16       # lanes per vector step
+_GROUPS = 8   # vectors walked together (interleaved) per call: _GROUPS * _W rows
+
+
+def _splat(builder, value, vtype):
+    v = builder.insert_element(ir.Constant(vtype, None), value, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(ir.IntType(32), _W), [0] * _W))
+
+
+def _gather(builder, data, index, elem, size):
+    """``data[index]`` for a vector of int32 indices, as one ``llvm.masked.gather`` (all lanes on)."""
+    i64 = ir.IntType(64)
+    v64 = ir.VectorType(i64, _W)
+    vec = ir.VectorType(elem, _W)
+    base = _splat(builder, builder.ptrtoint(data, i64), v64)
+    address = builder.add(base, builder.mul(builder.sext(index, v64), ir.Constant(v64, [size] * _W)))
+    pointers = builder.inttoptr(address, ir.VectorType(ir.PointerType(elem), _W))
+    mask = ir.VectorType(ir.IntType(1), _W)
+    suffix = {"i32": "i32", "float": "f32", "double": "f64"}[str(elem)]
+    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [pointers.type, ir.IntType(32), mask, vec]),
+                                        f"llvm.masked.gather.v{_W}{suffix}.v{_W}p0")
+    return builder.call(fn, [pointers, ir.Constant(ir.IntType(32), size), ir.Constant(mask, [1] * _W),
+                             ir.Constant(vec, None)])
+
+
+@intrinsic
+def _walk16(typingctx, acc, feat, thr, leaf, xt, base, leaf_base, x_offset, acc_offset, depth):
+    """Walk one complete tree for ``_GROUPS`` x 16 rows: ``acc[acc_offset + j] += leaf[leaf_base + pos_j]``.
+
+    ``pos_j`` starts at the root (0) and takes ``depth`` steps ``2 pos + 1 + (x > thr[base + pos])``
+    with ``x = xt[feat[base + pos] * _BLOCK + x_offset + j]``. The groups' steps are interleaved
+    (a gather's latency is hidden behind the other groups' work). Indices are int32 (the callers
+    check the sizes). Unaligned vector loads/stores of ``acc``; no fast-math: plain ordered
+    compares and one float64 add per lane.
+    """
+    sig = types.void(acc, feat, thr, leaf, xt, base, leaf_base, x_offset, acc_offset, depth)
+
+    def codegen(context, builder, signature, args):
+        i32 = ir.IntType(32)
+        v32 = ir.VectorType(i32, _W)
+        acc_a, feat_a, thr_a, leaf_a, xt_a = [context.make_array(t)(context, builder, v)
+                                              for t, v in zip(signature.args[:5], args[:5])]
+        base_v, leaf_base_v, x_off_v = (_splat(builder, builder.trunc(a, i32), v32) for a in args[5:8])
+        one = ir.Constant(v32, [1] * _W)
+        stride = ir.Constant(v32, [_BLOCK] * _W)
+        lanes = [builder.add(x_off_v, ir.Constant(v32, list(range(g * _W, (g + 1) * _W)))) for g in range(_GROUPS)]
+        # The root is the same node for every lane: its step is two scalar loads and contiguous
+        # vector loads of the feature's values (no gathers). depth >= 1 always.
+        root = builder.trunc(args[5], i32)
+        f0 = builder.load(builder.gep(feat_a.data, [root]))
+        t0 = _splat(builder, builder.load(builder.gep(thr_a.data, [root])), ir.VectorType(ir.FloatType(), _W))
+        row0 = builder.add(builder.mul(f0, ir.Constant(i32, _BLOCK)), builder.trunc(args[7], i32))
+        pos = []
+        for g in range(_GROUPS):
+            at = builder.gep(xt_a.data, [builder.add(row0, ir.Constant(i32, g * _W))])
+            x = builder.load(builder.bitcast(at, ir.PointerType(ir.VectorType(ir.FloatType(), _W))), align=4)
+            first = builder.add(one, builder.zext(builder.fcmp_ordered(">", x, t0), v32))
+            pos.append(cgutils.alloca_once_value(builder, first))
+        with cgutils.for_range(builder, builder.sub(args[9], ir.Constant(args[9].type, 1))):
+            for g in range(_GROUPS):
+                p = builder.load(pos[g])
+                q = builder.add(p, base_v)
+                f = _gather(builder, feat_a.data, q, i32, 4)
+                t = _gather(builder, thr_a.data, q, ir.FloatType(), 4)
+                x = _gather(builder, xt_a.data, builder.add(builder.mul(f, stride), lanes[g]), ir.FloatType(), 4)
+                right = builder.zext(builder.fcmp_ordered(">", x, t), v32)
+                builder.store(builder.add(builder.add(builder.shl(p, one), one), right), pos[g])
+        acc_offset = builder.trunc(args[8], i32)
+        for g in range(_GROUPS):
+            value = _gather(builder, leaf_a.data, builder.add(builder.load(pos[g]), leaf_base_v), ir.DoubleType(), 8)
+            at = builder.add(acc_offset, ir.Constant(i32, g * _W))
+            target = builder.bitcast(builder.gep(acc_a.data, [at]), ir.PointerType(ir.VectorType(ir.DoubleType(), _W)))
+            builder.store(builder.fadd(builder.load(target, align=8), value), target, align=8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, nogil=True)
+def _complete_vector_kernel(X, feat, thr, leaf, tree_class, depth, num_class, out):
+    """The complete trees over blocks of ``_BLOCK`` rows, ``_GROUPS`` x 16 lanes per call (see :func:`_walk16`)."""
+    n, d = X.shape
+    n_trees, inner = feat.shape
+    n_leaves = leaf.shape[1]
+    feat_flat = feat.ravel()
+    thr_flat = thr.ravel()
+    leaf_flat = leaf.ravel()
+    xt = np.zeros(d * _BLOCK, np.float32)
+    acc = np.zeros(num_class * _BLOCK, np.float64)
+    for start in range(0, n, _BLOCK):
+        m = min(n, start + _BLOCK) - start
+        for k in range(d):
+            for j in range(m):
+                xt[k * _BLOCK + j] = X[start + j, k]
+            for j in range(m, _BLOCK):
+                xt[k * _BLOCK + j] = 0.0   # padding rows: walked, never read back
+        acc[:] = 0.0
+        step = _GROUPS * _W
+        lanes = (m + step - 1) // step * step
+        for t in range(n_trees):
+            c = tree_class[t]
+            for g in range(0, lanes, step):
+                _walk16(acc, feat_flat, thr_flat, leaf_flat, xt, t * inner, t * n_leaves - inner, g,
+                        c * _BLOCK + g, depth)
+        for c in range(num_class):
+            for j in range(m):
+                out[start + j, c] += acc[c * _BLOCK + j]
 
 
 @numba.njit(cache=True, nogil=True)
