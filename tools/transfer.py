@@ -3,11 +3,17 @@
     lt-transfer --dataset sim/ --out transfer/                         # raytrace, pyramid tracer
     lt-transfer --dataset sim/ --out t_zb/ --occlusion zbuffer
     lt-transfer --dataset sim/ --out t_o3d/ --tracer open3d --voxel-size 0.1 --workers 2
+    lt-transfer --dataset sim/ --out t_blk/ --workers 4 --images-per-task 20     # time blocks as tasks
 
 Writes ``<out>/<campaign>/<strip stem>.laz`` (all input fields + hist_road .. hist_void, n_views,
 label, entropy, never_seen, campaign_id, gt_label where the dataset has ground truth, phist_* with
 --soft) and ``<out>/transfer.json`` / ``transfer.md`` (per strip: points, images used, votes, seen
 share, timings, occlusion mode; the accuracy on seen points where ground truth exists).
+
+With several workers and fewer strips than about twice the workers (or with --images-per-task),
+each strip is cut into time blocks of consecutive images that run as separate tasks and are
+merged into the strip's file afterwards (toolkit.transfer.strip.run_strips); the outputs are
+the same as with one task per strip.
 """
 
 from __future__ import annotations
@@ -16,13 +22,13 @@ import json
 from pathlib import Path
 
 from toolkit.dataset import open_dataset
-from toolkit.errors import OutputExistsError
+from toolkit.errors import InputError, OutputExistsError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log
 from toolkit.transfer.core import OCCLUSION_MODES, TransferOptions
 from toolkit.transfer.occlusion import TRACERS
-from toolkit.transfer.strip import check_campaign, strip_tasks, transfer_strip
+from toolkit.transfer.strip import check_campaign, run_strips, strip_tasks
 
 from ._options import add_execution_options, make_parser, run_tool
 
@@ -56,6 +62,10 @@ def build_parser():
                    "float16 H x W x 20) into phist_* fields")
     p.add_argument("--campaign", action="append", default=None, help="only this campaign (name; repeatable)")
     p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per read/write block")
+    p.add_argument("--images-per-task", type=int, default=0,
+                   help="cut each strip into time blocks of at most this many consecutive images, one task each "
+                   "(0: only with several workers, enough blocks for about two tasks per worker, each reading at "
+                   "most ~3 M points where the time window allows)")
     add_execution_options(p)
     return p
 
@@ -88,6 +98,9 @@ def markdown(report: dict) -> str:
 
 def main(args) -> int:
     opts = options_from_args(args)
+    if args.images_per_task < 0:
+        raise InputError("--images-per-task", f"must be >= 0, got {args.images_per_task}",
+                         "give a number of images per task, or 0 for the automatic choice")
     ds = open_dataset(args.dataset)
     campaigns = ds.campaigns
     if args.campaign:
@@ -102,7 +115,7 @@ def main(args) -> int:
             if path.exists():
                 raise OutputExistsError(str(path))
     with executor_from_args(args) as ex:
-        results = ex.map(transfer_strip, tasks, desc="transfer", unit="strip")
+        results = run_strips(ex, tasks, images_per_task=args.images_per_task or None)
     total = {k: sum(r[k] for r in results) for k in ("points", "images_used", "votes", "seen", "occluded")}
     total["seen_share"] = total["seen"] / total["points"] if total["points"] else 0.0
     total["seconds"] = sum(r["seconds"]["total"] for r in results)

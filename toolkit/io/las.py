@@ -248,20 +248,29 @@ class LasSource:
                 self._extra_map.append((dim.name, None, unique(_clean(dim.name)), kind))
 
     # -- reading --------------------------------------------------------------------------------
-    def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[PointCloud]:
-        """Yield the points as :class:`PointCloud` blocks of at most ``chunk_size`` points."""
+    def chunks(self, chunk_size: int = DEFAULT_CHUNK, start: int = 0, stop: int | None = None) -> Iterator[PointCloud]:
+        """Yield the points as :class:`PointCloud` blocks of at most ``chunk_size`` points.
+
+        ``start`` / ``stop``: only the points [start, stop) (a LAZ reader seeks to the LASzip
+        chunk holding ``start`` and decodes from there, not from the file's beginning).
+        """
         laspy = _laspy()
         where = str(self.path)
+        stop = self.point_count if stop is None else min(int(stop), self.point_count)
+        start = min(max(int(start), 0), stop)
         seen = 0
         try:
             with laspy.open(str(self.path), read_evlrs=False) as reader:
-                remaining = self.point_count
+                if start:
+                    reader.seek(start)
+                remaining = stop - start
                 while remaining > 0:
                     n = min(chunk_size, remaining)
                     try:
                         rec = reader.read_points(n)
                     except Exception as exc:
-                        raise PointFileError(where, f"cannot decode points {seen}..{seen + n} ({_short(exc)})",
+                        raise PointFileError(where, f"cannot decode points {start + seen}..{start + seen + n} "
+                                             f"({_short(exc)})",
                                              "the point data is corrupt or its compressor is not supported "
                                              "(LAZ needs lazrs: pip install lazrs)") from None
                     got = len(rec)
@@ -275,10 +284,10 @@ class LasSource:
         except PointFileError:
             raise
         except Exception as exc:
-            raise PointFileError(where, f"read failed after {seen} points ({_short(exc)})",
+            raise PointFileError(where, f"read failed after {start + seen} points ({_short(exc)})",
                                  "the file is corrupt or truncated") from None
-        if seen != self.point_count:
-            raise PointFileError(where, f"header says {self.point_count} points but only {seen} could be decoded",
+        if seen != stop - start:
+            raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be decoded",
                                  "the file is truncated; copy it again or repair its header")
 
     def read(self, max_points: int | None = None) -> PointCloud:

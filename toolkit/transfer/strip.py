@@ -12,6 +12,20 @@ Memory is therefore bounded by the points of about one time window plus one chun
 strip's length. A strip whose times are not sorted (or not finite) is read whole instead, sorted,
 and written back in its own order.
 
+Time blocks (:func:`plan_strip`, :func:`transfer_block`, :func:`merge_blocks`, driven by
+:func:`run_strips`): one long strip can keep many workers busy. A plan pass reads only the
+strip's times and finds, for every image, the point range ``[lo, hi)`` of its time window; the
+images are cut into blocks of consecutive exposures. A block task seeks to the points its images'
+windows reach (nothing before, nothing after), runs exactly the per-image work of the streamed
+path on them, and writes its votes to a part file (``.npy``, no pickle) in a temporary folder
+beside the output; a merge task streams the strip once more, adds the parts' votes (saturating
+uint16: a sum of non-negative counts, so the order of the parts does not matter) and writes the
+strip — the same fields, byte for byte, as :func:`transfer_strip`. Every image is traced once.
+With ``soft`` the float32 probability sums depend on the order of the additions, so blocks then
+own disjoint point ranges instead and run every image that reaches them (boundary images run in
+two blocks, in exposure order). Strips whose times are unsorted, and ``time_window`` None, keep
+one task per strip.
+
 Output fields: everything the input had, ``hist_road`` .. ``hist_void``, ``n_views``, ``label``
 (majority, the tie rule of :mod:`toolkit.histogram`), ``entropy``, ``never_seen``,
 ``campaign_id``; ``gt_label`` when the campaign has ground truth (a field of the strip, or a
@@ -21,6 +35,8 @@ directory of LAS files with the strips' names and ``gt_label``, joined 1:1 in po
 
 from __future__ import annotations
 
+import math
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +45,8 @@ import numpy as np
 
 from ..dataset import Campaign, Dataset, ImageRecord, open_dataset
 from ..errors import InputError
+from ..histogram import HIST_MAX
+from ..io.atomic import TMP_PREFIX, atomic_path
 from ..io.images import read_label_image
 from ..io.las import LasSource, LasWriter
 from ..labels import NUM_BINS, VOID_TRAIN_ID
@@ -234,6 +252,11 @@ def transfer_strip(task: StripTask) -> dict:
         stats, tally, window_peak, mode = _stream(task, ds, campaign, strip, images, src, origin, scale, out_path)
     except _Unsorted:
         stats, tally, window_peak, mode = _whole(task, ds, campaign, strip, images, src, origin, scale, out_path)
+    return _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak,
+                    {"total": time.perf_counter() - t_start})
+
+
+def _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak, seconds: dict) -> dict:
     summary = {
         "campaign": campaign.name, "strip": strip.name, "output": str(out_path), "points": tally.points,
         "images_considered": stats["images_considered"], "images_used": stats["images_used"],
@@ -243,7 +266,7 @@ def transfer_strip(task: StripTask) -> dict:
         "occlusion": opts.occlusion, "tracer": opts.tracer if opts.occlusion == "raytrace" else None,
         "mode": mode, "window_peak_points": window_peak, "grid_peak_bytes": stats["view"].grid_bytes,
         "seconds": {**{k: round(v, 4) for k, v in stats["view"].seconds.items()},
-                    "labels_io": round(stats["labels_io"], 4), "total": round(time.perf_counter() - t_start, 4)},
+                    "labels_io": round(stats["labels_io"], 4), **{k: round(v, 4) for k, v in seconds.items()}},
         "options": asdict(opts),
     }
     if tally.gt_points:
@@ -363,3 +386,323 @@ def strip_tasks(ds: Dataset, out_dir, options: TransferOptions, overwrite: bool 
         for j, s in enumerate(c.strips):
             tasks.append(StripTask(str(ds.path), c.index, j, str(strip_output_path(out_dir, c, s)), options, overwrite))
     return tasks
+
+
+# -- time blocks: one strip on many workers ---------------------------------------------------
+
+#: Points a block task reads at most, where its images allow: about 100 bytes each while it runs
+#: (coordinates, times, histogram rows, the per-view temporaries), so a few hundred MB.
+BLOCK_POINTS = 3_000_000
+
+
+@dataclass(frozen=True)
+class BlockTask:
+    """One time block of a strip: consecutive images and the points their time windows reach."""
+
+    strip: StripTask
+    index: int
+    images: tuple[int, ...]      # positions in the campaign's image list, in exposure order
+    read: tuple[int, int]        # points [start, stop) of the time-sorted strip that are read
+    write: tuple[int, int]       # histogram rows [start, stop) its part holds (inside ``read``)
+    parts_dir: str
+
+
+@dataclass(frozen=True)
+class StripPlan:
+    """How one strip runs: as ``blocks``, or (none) as one :func:`transfer_strip` task, and why."""
+
+    task: StripTask
+    blocks: tuple[BlockTask, ...] = ()
+    reason: str = ""
+    points: int = 0
+    seconds: float = 0.0
+
+    @property
+    def parts_dir(self) -> Path:
+        return parts_dir_for(self.task.out_path)
+
+
+@dataclass(frozen=True)
+class MergeTask:
+    plan: StripPlan
+    parts: tuple[dict, ...]      # the strip's block summaries (:func:`transfer_block`), in block order
+
+
+def parts_dir_for(out_path) -> Path:
+    """The temporary folder of a strip's part files, beside its output (hidden, skipped by find_strips)."""
+    out_path = Path(out_path)
+    return out_path.with_name(f"{TMP_PREFIX}{out_path.stem}.parts")
+
+
+def _image_groups(lo: np.ndarray, hi: np.ndarray, images_per_task: int | None, blocks: int,
+                  max_points: int) -> list[np.ndarray]:
+    """Consecutive image groups: at least ``blocks`` of them (and at most ``images_per_task``
+    images each), equal in image count; a group whose windows span more than ``max_points``
+    points is halved until it fits or holds one image."""
+    m = len(lo)
+    if m == 0:
+        return []
+    k = max(1, int(blocks))
+    if images_per_task:
+        k = max(k, math.ceil(m / int(images_per_task)))
+    cuts = np.linspace(0, m, min(k, m) + 1).round().astype(np.int64)
+
+    def fit(g: np.ndarray) -> list[np.ndarray]:
+        if len(g) > 1 and int(hi[g].max() - lo[g].min()) > max_points:
+            h = len(g) // 2
+            return fit(g[:h]) + fit(g[h:])
+        return [g]
+
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        out += fit(np.arange(a, b))
+    return out
+
+
+def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int = 1,
+               max_points: int = BLOCK_POINTS) -> StripPlan:
+    """Cut a strip into time blocks (see the module docstring); reads the strip's times once.
+
+    Each image's window ``[t - w, t + w]`` becomes the point range ``[lo, hi)`` that
+    ``time_slice`` would give on the whole strip (counts of earlier points summed over chunks,
+    so exactly the same indices). No blocks (one task) without a time window, for unsorted or
+    non-finite times, or where one block is all there is.
+    """
+    t_start = time.perf_counter()
+    opts = task.options
+    if opts.time_window is None:
+        return StripPlan(task, reason="no time window: every image sees the whole strip")
+    if not images_per_task and blocks <= 1:
+        return StripPlan(task, reason="one block")
+    ds = open_dataset(task.manifest)
+    campaign = ds.campaigns[task.campaign]
+    strip = campaign.strips[task.strip]
+    images = check_campaign(ds, campaign, opts.soft)
+    w = opts.time_window
+    t_img = np.array([t for t, _ in images], dtype=np.float64)
+    lo = np.zeros(len(images), dtype=np.int64)
+    hi = np.zeros(len(images), dtype=np.int64)
+    last, n = -np.inf, 0
+    for cloud in LasSource(strip).chunks(opts.chunk_size):
+        t = cloud["gps_time"]
+        if not len(t):
+            continue
+        if not (np.isfinite(t).all() and t[0] >= last and (np.diff(t) >= 0).all()):
+            return StripPlan(task, reason="times unsorted: read whole", seconds=time.perf_counter() - t_start)
+        lo += np.searchsorted(t, t_img - w, side="left")
+        hi += np.searchsorted(t, t_img + w, side="right")
+        last, n = float(t[-1]), n + len(t)
+    use = np.flatnonzero(hi > lo)               # images whose window holds points at all
+    groups = [use[g] for g in _image_groups(lo[use], hi[use], images_per_task, blocks, max_points)]
+    if len(groups) <= 1:
+        return StripPlan(task, reason="one block", points=n, seconds=time.perf_counter() - t_start)
+    position = {id(im): k for k, im in enumerate(campaign.images)}
+    rows = np.array([position[id(im)] for _, im in images], dtype=np.int64)
+    parts = parts_dir_for(task.out_path)
+    shutil.rmtree(parts, ignore_errors=True)     # a stale folder of an interrupted run is ours
+    parts.mkdir(parents=True, exist_ok=True)
+    out = []
+    if not opts.soft:
+        # Blocks of images; each block's part covers its images' windows; parts overlap and add.
+        for g in groups:
+            read = (int(lo[g].min()), int(hi[g].max()))
+            out.append(BlockTask(task, len(out), tuple(int(r) for r in rows[g]), read, read, str(parts)))
+    else:
+        # Blocks own disjoint point ranges and run every image reaching them, in exposure order:
+        # float sums then add up in the same order as in one task.
+        starts = [0] + [int(lo[g[0]]) for g in groups[1:]] + [n]
+        for s, e in zip(starts[:-1], starts[1:]):
+            sel = use[(hi[use] > s) & (lo[use] < e)]
+            if e <= s or not len(sel):
+                continue                        # rows no image reaches stay zero in the merge
+            read = (min(int(lo[sel].min()), s), max(int(hi[sel].max()), e))
+            out.append(BlockTask(task, len(out), tuple(int(r) for r in rows[sel]), read, (s, e), str(parts)))
+    return StripPlan(task, tuple(out), f"{len(out)} blocks", n, time.perf_counter() - t_start)
+
+
+class _Points:
+    """The points a block reads, shaped like the streamed path's window for :func:`_run_image`."""
+
+    def __init__(self, xyz: np.ndarray, t: np.ndarray, soft: bool):
+        self.xyz, self.t = xyz, t
+        self.blocks = Blocks(xyz)
+        self.hist = np.zeros((len(t), NUM_BINS), dtype=np.uint16)
+        self.phist = np.zeros((len(t), NUM_BINS), dtype=np.float32) if soft else None
+
+
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    with atomic_path(path, overwrite=True) as tmp:    # a retried task replaces its part whole
+        np.save(tmp, np.ascontiguousarray(array), allow_pickle=False)
+
+
+def transfer_block(block: BlockTask) -> dict:
+    """Run one block's images on the points it reads; write its votes as part files; a summary."""
+    t_start = time.perf_counter()
+    task = block.strip
+    opts = task.options
+    ds = open_dataset(task.manifest)
+    campaign = ds.campaigns[task.campaign]
+    strip = campaign.strips[task.strip]
+    src = LasSource(strip, campaign_id=campaign.index)
+    top = opts.voxel_size * (1 << opts.levels)
+    origin = np.floor(np.asarray(src.header.mins, dtype=np.float64) / top) * top
+    r0, r1 = block.read
+    xyz, times = [], []
+    for cloud in src.chunks(opts.chunk_size, r0, r1):
+        xyz.append(cloud.xyz)
+        times.append(np.asarray(cloud["gps_time"], dtype=np.float64))
+    t = np.concatenate(times) if times else np.zeros(0)
+    if len(t) != r1 - r0 or not (np.isfinite(t).all() and (np.diff(t) >= 0).all()):
+        raise InputError(strip, f"points {r0}..{r1} are not the time-sorted points seen when the transfer was "
+                         "planned (the strip changed while it ran?)", "run lt-transfer again")
+    pts = _Points(np.ascontiguousarray(np.concatenate(xyz)) if xyz else np.zeros((0, 3)), t, opts.soft)
+    del xyz, times
+    stats = _new_stats()
+    for k in block.images:
+        im = campaign.images[k]
+        _run_image(ds, campaign, im, im.time + ds.cameras[im.camera].time_offset, pts, opts, origin, stats)
+    w0, w1 = block.write
+    parts = Path(block.parts_dir)
+    hist_path = parts / f"{TMP_PREFIX}block-{block.index:05d}-hist.npy"
+    _save_npy(hist_path, pts.hist[w0 - r0:w1 - r0])
+    phist_path = None
+    if pts.phist is not None:
+        phist_path = parts / f"{TMP_PREFIX}block-{block.index:05d}-phist.npy"
+        _save_npy(phist_path, pts.phist[w0 - r0:w1 - r0])
+    return {"index": block.index, "hist": str(hist_path), "phist": None if phist_path is None else str(phist_path),
+            "write": [int(w0), int(w1)], "read_points": int(r1 - r0), "images": len(block.images),
+            "images_considered": stats["images_considered"], "images_used": stats["images_used"],
+            "labels_io": stats["labels_io"], "view": asdict(stats["view"]),
+            "seconds": time.perf_counter() - t_start}
+
+
+def _add_saturating(target: np.ndarray, part: np.ndarray) -> None:
+    """``target += part`` for vote counts, saturating at 65535 like the vote kernel (counts are
+    non-negative, so saturated sums do not depend on the order of the parts)."""
+    total = target.astype(np.uint32)
+    total += part
+    np.minimum(total, HIST_MAX, out=total)
+    target[...] = total
+
+
+def merge_blocks(merge: MergeTask) -> dict:
+    """Write a strip from its blocks' parts (in point order) with the fields of :func:`transfer_strip`;
+    the parts folder is removed afterwards."""
+    t_start = time.perf_counter()
+    plan = merge.plan
+    task = plan.task
+    opts = task.options
+    ds = open_dataset(task.manifest)
+    campaign = ds.campaigns[task.campaign]
+    strip = campaign.strips[task.strip]
+    src = LasSource(strip, campaign_id=campaign.index)
+    scale = float(np.min(src.header.scales))
+    out_path = Path(task.out_path)
+    parts = sorted(merge.parts, key=lambda p: p["write"][0])
+    try:
+        hists, phists = [], []
+        for p in parts:
+            w0, w1 = p["write"]
+            for key, store in (("hist", hists), ("phist", phists)):
+                if p[key] is None:
+                    store.append(None)
+                    continue
+                try:
+                    a = np.load(p[key], mmap_mode="r", allow_pickle=False)
+                except (OSError, ValueError) as exc:
+                    raise InputError(p[key], f"part file unreadable ({exc})", "run lt-transfer again") from None
+                if a.shape != (w1 - w0, NUM_BINS):
+                    raise InputError(p[key], f"part file has shape {a.shape}, expected ({w1 - w0}, {NUM_BINS})",
+                                     "run lt-transfer again")
+                store.append(a)
+        gt = _GroundTruth(campaign, strip, src.point_count, _field_names(src))
+        tally = _Tally()
+        with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale,
+                       epsg=ds.epsg) as writer:
+            pos = 0
+            for cloud in src.chunks(opts.chunk_size):     # the chunks the streamed path writes
+                s, e = pos, pos + len(cloud)
+                pos = e
+                hist = np.zeros((e - s, NUM_BINS), dtype=np.uint16)
+                phist = np.zeros((e - s, NUM_BINS), dtype=np.float32) if opts.soft else None
+                for p, h, ph in zip(parts, hists, phists):
+                    w0, w1 = p["write"]
+                    a, b = max(s, w0), min(e, w1)
+                    if a >= b:
+                        continue
+                    _add_saturating(hist[a - s:b - s], h[a - w0:b - w0])
+                    if phist is not None and ph is not None:
+                        phist[a - s:b - s] += ph[a - w0:b - w0]
+                chunk = _out_chunk(cloud, hist, phist, gt, campaign.index)
+                writer.write(chunk)
+                tally.add(chunk)
+        del hists, phists
+    finally:
+        shutil.rmtree(plan.parts_dir, ignore_errors=True)
+    stats = _new_stats()
+    for p in parts:
+        stats["images_considered"] += p["images_considered"]
+        stats["images_used"] += p["images_used"]
+        stats["labels_io"] += p["labels_io"]
+        stats["view"].add(ViewStats(**p["view"]))
+    block_seconds = sum(p["seconds"] for p in parts)
+    merge_seconds = time.perf_counter() - t_start
+    summary = _summary(campaign, strip, out_path, opts, stats, tally, f"blocks ({len(parts)})",
+                       max(p["read_points"] for p in parts),
+                       {"plan": plan.seconds, "blocks": block_seconds, "merge": merge_seconds,
+                        "total": plan.seconds + block_seconds + merge_seconds})
+    summary["blocks"] = len(parts)
+    return summary
+
+
+def transfer_unit(unit) -> dict:
+    """A :class:`StripTask` (one task per strip) or a :class:`BlockTask`: what :func:`run_strips` maps."""
+    return transfer_block(unit) if isinstance(unit, BlockTask) else transfer_strip(unit)
+
+
+def _worker_slots(executor) -> int:
+    client = executor.client
+    if client is None:
+        return 1
+    try:
+        return max(1, sum(int(w.get("nthreads", 1)) for w in client.scheduler_info()["workers"].values()))
+    except Exception:   # pragma: no cover - a scheduler that does not report its workers
+        return 1
+
+
+def run_strips(executor, tasks, images_per_task: int | None = None, max_points: int = BLOCK_POINTS,
+               desc: str = "transfer") -> list[dict]:
+    """Transfer every strip of ``tasks`` on ``executor``; the strips' summaries in task order.
+
+    In-process (one worker) and with ``images_per_task`` unset, one streamed task per strip.
+    With more workers than about half the strips, or ``images_per_task`` set, strips are planned
+    (:func:`plan_strip`), their blocks run as tasks next to the strips that stay whole, and each
+    blocked strip is merged (:func:`merge_blocks`). The outputs are the same either way.
+    """
+    tasks = list(tasks)
+    if executor.client is None and executor.mode != "sync":
+        with executor:                      # one cluster for all three phases
+            return run_strips(executor, tasks, images_per_task, max_points, desc)
+    workers = _worker_slots(executor)
+    blocks = math.ceil(2 * workers / len(tasks)) if tasks and workers > 1 else 1
+    if not images_per_task and blocks <= 1:
+        return executor.map(transfer_strip, tasks, desc=desc, unit="strip")
+    plans = executor.map(plan_strip, tasks, desc=f"{desc} (plan)", unit="strip",
+                         images_per_task=images_per_task or None, blocks=blocks, max_points=max_points)
+    try:
+        whole = [p.task for p in plans if not p.blocks]
+        units = whole + [b for p in plans for b in p.blocks]
+        done = executor.map(transfer_unit, units, desc=desc, unit="task")
+        results = dict(zip((id(t) for t in whole), done[:len(whole)]))
+        parts = iter(done[len(whole):])
+        merges = [MergeTask(p, tuple(next(parts) for _ in p.blocks)) for p in plans if p.blocks]
+        merged = iter(executor.map(merge_blocks, merges, desc=f"{desc} (merge)", unit="strip"))
+    except BaseException:
+        for p in plans:
+            if p.blocks:
+                shutil.rmtree(p.parts_dir, ignore_errors=True)
+        raise
+    out = []
+    for p in plans:
+        out.append(next(merged) if p.blocks else results[id(p.task)])
+    return out
