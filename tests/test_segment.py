@@ -7,6 +7,7 @@ label table), the input scales, and lt-segment over a dataset and a folder.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -555,3 +556,48 @@ def test_without_torch_pass_through_works_and_espnet_says_how_to_install(tmp_pat
     assert out.stdout.splitlines()[-1].split() == ["0", "2"], out.stderr
     assert "pip install 'lidar-label-transfer[segment]'" in out.stderr
     assert (ds / "c1" / "labels" / "0000.png").is_file()
+
+
+# -- blocks of images as Dask tasks ------------------------------------------------------------
+
+def test_lt_segment_on_two_dask_workers_gives_the_same_labels(tmp_path, model_file, capsys):
+    """Blocks of images on an embedded 2-worker LocalCluster (one torch thread each) write the same
+    label PNGs and probabilities, byte for byte, as one in-process run; a bad photo is still one line."""
+    from tools.segment import run
+
+    _, model = model_file
+    outputs = {}
+    for name, extra in (("sync", ["--threads", "1"]), ("dask", ["--workers", "2", "--block", "2"])):
+        ds = make_dataset(tmp_path / name, n=7, corrupt=(4,))
+        report = tmp_path / f"{name}.json"
+        code = run(["--dataset", str(ds), "--model", "torchscript", "--weights", str(model), "--probabilities",
+                    "--report", str(report), "-q"] + extra)
+        assert code == 2 and "0004.png" in capsys.readouterr().err
+        rep = json.loads(report.read_text())
+        assert (rep["total"], rep["segmented"], len(rep["failed"])) == (7, 6, 1)
+        labels = ds / "c1" / "labels"
+        outputs[name] = {p.name: p.read_bytes() for p in sorted(labels.glob("*")) if p.is_file()}
+    assert sorted(outputs["sync"]) == sorted(outputs["dask"]) and len(outputs["sync"]) == 12   # 6 PNG + 6 npy
+    assert outputs["sync"] == outputs["dask"]
+    assert len({v for k, v in outputs["sync"].items() if k.endswith(".png")}) > 1   # not trivially equal
+
+
+def test_segment_blocks_build_the_model_once_per_process(tmp_path, model_file):
+    from toolkit.parallel import Executor
+    from toolkit.segment.models import ModelSpec
+    from toolkit.segment.run import jobs_for_dataset, segment_in_blocks, segmenter_for
+
+    _, model = model_file
+    spec = ModelSpec("torchscript", str(model))
+    first = segmenter_for(spec)
+    assert segmenter_for(ModelSpec("torchscript", str(model))) is first       # same spec: same model object
+    ds = make_dataset(tmp_path / "ds", n=5)
+    with Executor("sync") as ex:
+        rep = segment_in_blocks(spec, jobs_for_dataset(ds), ex, block=2)
+    assert (rep.segmented, rep.outputs["blocks"]) == (5, 3) and segmenter_for(spec) is first
+    again = segment_in_blocks(spec, jobs_for_dataset(ds), Executor("sync"), block=2)
+    assert (again.segmented, again.skipped, again.outputs["blocks"]) == (0, 5, 0)   # done images: no tasks
+    os.utime(model, ns=(1, 1))                                                     # a new model file is reloaded
+    assert segmenter_for(spec) is not first
+    with pytest.raises(InputError, match="--block"):
+        segment_in_blocks(spec, jobs_for_dataset(ds), Executor("sync"), block=0)

@@ -6,6 +6,7 @@
     lt-segment --images photos/ --out labels/ --model torchscript --weights model.pt   # model.json sidecar
     lt-segment --images photos/ --out labels/ --model onnx --weights model.onnx --input-size 1024x512
     lt-segment --dataset DIR --model labels --labels-from cityscapes_style_pngs/ --label-kind label_ids
+    lt-segment --dataset DIR --weights W.pth --workers 16 --block 32   # blocks of 32 images as Dask tasks
 
 Images already done are skipped unless --overwrite; an unreadable image is reported and skipped;
 the exit status is 2 when any image failed.
@@ -21,9 +22,10 @@ from toolkit.errors import InputError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.segment.models import (CHANNEL_ORDERS, INPUT_SCALES, LABEL_KINDS, MODEL_KINDS, OUTPUT_KINDS,
                                     ModelSpec)
-from toolkit.segment.run import jobs_for_dataset, jobs_for_folder, segment_jobs
+from toolkit.parallel import executor_from_args
+from toolkit.segment.run import jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
 
-from ._options import EXIT_BAD_INPUT, make_parser, run_tool
+from ._options import EXIT_BAD_INPUT, add_execution_options, make_parser, run_tool
 
 
 def _size(text: str) -> list[int]:
@@ -49,7 +51,8 @@ def build_parser():
     p.add_argument("--device", default="cpu", help="cpu or cuda (torch models)")
     p.add_argument("--batch", type=int, default=1, help="images per network call")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's, one per core; on cores busy with other work 1 is often faster)")
+                   help="torch CPU threads (default: torch's, one per core, in-process; 1 per Dask worker; on cores busy "
+                        "with other work 1 is often faster)")
     p.add_argument("--input-scale", choices=INPUT_SCALES, default=None,
                    help="train: resize to the model's input size (ESPNet 1024x512, default); focal: keep the aspect "
                         "ratio at Cityscapes' pixel scale (uses the camera's fx); fit: keep the aspect ratio inside the "
@@ -59,6 +62,9 @@ def build_parser():
                    help="also write <label>.npy: float16 (H, W, 20) class probabilities in histogram-bin order")
     p.add_argument("--previews", action="store_true", help="also write preview/<label>.png in Cityscapes colours")
     p.add_argument("--report", type=Path, default=None, help="write the run's JSON report here")
+    add_execution_options(p)
+    p.add_argument("--block", type=int, default=16,
+                   help="images per Dask task (each worker loads the model once and keeps it)")
     g = p.add_argument_group("TorchScript / ONNX conventions (override the model's JSON sidecar)")
     g.add_argument("--model-config", type=Path, default=None, help="JSON sidecar (default: the model file with .json)")
     g.add_argument("--channel-order", choices=CHANNEL_ORDERS, default=None)
@@ -111,13 +117,22 @@ def main(args) -> int:
         raise InputError("--input-scale focal", "needs the photos' focal length", "pass --focal PX (the camera's fx)")
     if args.report is not None and args.report.exists() and not args.overwrite:
         raise InputError(args.report, "report exists already", "pass --overwrite or another --report path")
+    if args.block < 1:
+        raise InputError("--block", f"must be >= 1, got {args.block}", "pass a positive number of images per task")
     spec = model_spec(args)
-    if args.threads is not None and spec.kind in ("espnet", "torchscript"):
-        from toolkit.segment._deps import require_torch
+    executor = executor_from_args(args)
+    if executor.mode == "sync":
+        if args.threads is not None and spec.kind in ("espnet", "torchscript"):
+            from toolkit.segment._deps import require_torch
 
-        require_torch().set_num_threads(max(1, args.threads))
-    report = segment_jobs(spec, jobs, batch=args.batch, probabilities=args.probabilities,
-                          previews=args.previews, overwrite=args.overwrite)
+            require_torch().set_num_threads(max(1, args.threads))
+        report = segment_jobs(spec, jobs, batch=args.batch, probabilities=args.probabilities,
+                              previews=args.previews, overwrite=args.overwrite)
+    else:
+        with executor:
+            report = segment_in_blocks(spec, jobs, executor, block=args.block, batch=args.batch,
+                                       probabilities=args.probabilities, previews=args.previews,
+                                       overwrite=args.overwrite, threads=args.threads or 1)
     if args.report is not None:
         write_text_atomic(args.report, json.dumps(report.to_dict(), indent=2, default=str) + "\n", overwrite=True)
     print(report.summary())

@@ -11,7 +11,11 @@ Outputs per image, all written atomically (a killed run leaves whole files or no
 * ``<label dir>/preview/<label name>`` (``previews=True``) — the map in Cityscapes colours.
 
 :func:`segment_jobs` is a pure function over a list of :class:`SegmentJob` and a serialisable
-:class:`~toolkit.segment.models.ModelSpec`, so a scheduler can map it over chunks of images.
+:class:`~toolkit.segment.models.ModelSpec`, so a scheduler can map it over chunks of images:
+:func:`segment_in_blocks` cuts the images into blocks and maps :func:`segment_block` over an
+:class:`~toolkit.parallel.Executor` (one task per block; each worker builds the model once and
+keeps it for the next blocks, and runs torch on ``threads`` threads, 1 by default, so N workers
+use N cores). An image's outputs do not depend on the block or worker that made them.
 An image that cannot be read (missing, corrupt, wrong size) is reported and skipped; the others
 go on.
 
@@ -22,6 +26,8 @@ go on.
 from __future__ import annotations
 
 import io
+import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -301,4 +307,71 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
             bar.close()
         report.seconds = time.perf_counter() - start
         report.model = segmenter.describe()
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Blocks of images as tasks (Dask)
+# ---------------------------------------------------------------------------------------------
+
+_BUILT: dict[str, Segmenter] = {}   # this process's model, reused by the blocks it runs
+
+
+def _model_key(spec: ModelSpec) -> str:
+    """The spec plus the model file's size and mtime (a long-lived worker notices a new file)."""
+    try:
+        st = os.stat(spec.path)
+        stamp = [st.st_size, st.st_mtime_ns]
+    except OSError:
+        stamp = None
+    return json.dumps([asdict(spec), stamp], sort_keys=True, default=str)
+
+
+def segmenter_for(spec: ModelSpec) -> Segmenter:
+    """The segmenter ``spec`` describes, built once per process (one model kept at a time)."""
+    key = _model_key(spec)
+    seg = _BUILT.get(key)
+    if seg is None:
+        _BUILT.clear()
+        seg = _BUILT[key] = spec.build()
+    return seg
+
+
+def segment_block(jobs: Sequence[SegmentJob], spec: ModelSpec, batch: int = 1, probabilities: bool = False,
+                  previews: bool = False, overwrite: bool = False, threads: int | None = 1) -> SegmentReport:
+    """One task: segment ``jobs`` with this process's model for ``spec``; writes the outputs, returns the report.
+
+    ``threads``: torch CPU threads for this process (None: leave torch's setting).
+    """
+    if threads is not None and spec.kind in ("espnet", "torchscript"):
+        from ._deps import require_torch
+
+        require_torch().set_num_threads(max(1, int(threads)))
+    return segment_jobs(segmenter_for(spec), list(jobs), batch=batch, probabilities=probabilities,
+                        previews=previews, overwrite=overwrite, show_progress=False)
+
+
+def segment_in_blocks(spec: ModelSpec, jobs: Sequence[SegmentJob], executor, block: int = 16, batch: int = 1,
+                      probabilities: bool = False, previews: bool = False, overwrite: bool = False,
+                      threads: int | None = 1) -> SegmentReport:
+    """:func:`segment_block` mapped over blocks of ``block`` images on ``executor``; one merged report.
+
+    Images already done are left out before the blocks are cut, so a rerun's tasks are all work.
+    """
+    if block < 1:
+        raise InputError("--block", f"must be >= 1, got {block}", "pass a positive number of images per task")
+    jobs = list(jobs)
+    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews)]
+    blocks = [pending[i:i + block] for i in range(0, len(pending), block)]
+    start = time.perf_counter()
+    parts = executor.map(segment_block, blocks, desc="segment", unit="block", spec=spec, batch=batch,
+                         probabilities=probabilities, previews=previews, overwrite=overwrite, threads=threads)
+    report = SegmentReport(parts[0].model if parts else {"kind": spec.kind, "path": spec.path}, total=len(jobs),
+                           skipped=len(jobs) - len(pending),
+                           outputs={"labels": True, "probabilities": probabilities, "previews": previews})
+    for part in parts:
+        report.segmented += part.segmented
+        report.failed += part.failed
+    report.seconds = time.perf_counter() - start
+    report.outputs["blocks"] = len(blocks)
     return report
