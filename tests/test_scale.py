@@ -296,3 +296,48 @@ def test_vector_kernel_equals_scalar_kernel_and_booster(objective, params, rows)
     assert np.array_equal(forest.raw_score(on, kernel="complete", dedup=False),
                           forest.raw_score(on, kernel="general", dedup=False))
     assert np.max(np.abs(forest.raw_score(on, dedup=False) - b.predict(on, raw_score=True).reshape(len(on), -1))) < 1e-12
+
+
+def _lt_clean_train_dask(planted_strips, tmp_path, capsys, execution: list, search: list, apply_execution: list):
+    """lt-clean train --dask: lightgbm's Dask estimator trains, the model is saved as LightGBM text +
+    JSON sidecar and lt-clean apply uses it; returns the sidecar."""
+    from tools import clean
+    prefix = tmp_path / "models" / "remove"
+    assert clean.run(["train", "--in", *map(str, planted_strips), "--method", "remove", "--dask", *execution,
+                      "--max-points", "0", *search, "--model", str(prefix)]) == 0
+    out = capsys.readouterr().out
+    assert "2 Dask workers" in out and "3 partitions" in out
+    sidecar = json.loads((tmp_path / "models" / "remove.json").read_text())
+    assert sidecar["info"]["trained_with"] == "lightgbm.DaskLGBMClassifier" and sidecar["info"]["workers"] == 2
+    assert sidecar["info"]["train_points"] > 14_000          # every point but the held-out 15 %
+    texts = list((tmp_path / "models").glob("remove.*.txt"))
+    assert len(texts) == 1 and texts[0].read_text().startswith("tree")
+    assert clean.run(["apply", "--model", str(prefix), "--in", str(planted_strips[0].parent), "--out",
+                      str(tmp_path / "cleaned"), *apply_execution, "-q"]) == 0
+    cleaned = LasSource(next((tmp_path / "cleaned").rglob("strip_0.laz"))).read()
+    right = cleaned["label"] == cleaned["gt_label"]
+    keep = cleaned["keep"].astype(bool)
+    assert 0.3 < keep.mean() < 1.0 and right[keep].mean() > right.mean() + 0.05   # kept points are better labelled
+    return sidecar
+
+
+def test_lt_clean_train_dask_on_an_existing_cluster(planted_strips, cluster_address, tmp_path, capsys):
+    sidecar = _lt_clean_train_dask(planted_strips, tmp_path, capsys, ["--scheduler", cluster_address],
+                                   ["--n-iter", "0"], ["--scheduler", "sync"])
+    assert "search" not in sidecar["info"]
+
+
+@pytest.mark.slow   # ~25 s: a random search, and two embedded clusters started
+def test_lt_clean_train_dask_on_an_embedded_two_worker_cluster(planted_strips, tmp_path, capsys):
+    sidecar = _lt_clean_train_dask(planted_strips, tmp_path, capsys, ["--workers", "2"],
+                                   ["--n-iter", "2", "--search-points", "4000"], ["--workers", "2"])
+    assert 3000 < sidecar["info"]["search"]["points"] <= 4500
+
+
+def test_lt_clean_train_dask_needs_a_cluster_and_a_learned_method(planted_strips, tmp_path, capsys):
+    from tools import clean
+    base = ["train", "--in", str(planted_strips[0]), "--dask", "--model", str(tmp_path / "m")]
+    assert clean.run(base + ["--method", "remove"]) == 2
+    assert "needs a Dask cluster" in capsys.readouterr().err
+    assert clean.run(base + ["--method", "entropy", "--workers", "2"]) == 2
+    assert "--dask: covers --method remove and flip" in capsys.readouterr().err

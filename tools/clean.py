@@ -4,6 +4,7 @@
     lt-clean train --in gt_strips/ --method flip --neighbourhood --model models/flip_nb
     lt-clean train --in strips/ --method confident --model models/cl          # needs no ground truth
     lt-clean train --in gt_strips/ --method entropy --per-class --model models/entropy
+    lt-clean train --in gt_strips/ --method remove --dask --workers 16 --max-points 0 --model models/remove
     lt-clean apply --model models/flip.json --in occ/ --out cleaned/ --workers 2
     lt-clean table --in occ/ --out table/                                   # the paper's Table 1 layout
     lt-clean calibrate --in occ/                                            # our start vs the paper's
@@ -57,6 +58,12 @@ def build_parser():
     p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
     p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk")
+    p.add_argument("--dask", action="store_true",
+                   help="train (remove / flip): fit with lightgbm's Dask estimator on the cluster of --workers / "
+                        "--scheduler, each strip's sample staying on its worker (--max-points 0: every ground-truth "
+                        "point); hyper-parameters from a random search on at most --search-points in-process "
+                        "(--n-iter 0: fixed defaults)")
+    p.add_argument("--search-points", type=int, default=200_000, help="train --dask: sample of the random search")
     add_execution_options(p)
     return p
 
@@ -86,6 +93,8 @@ def _train(args, ex) -> int:
         spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True)
     else:
         spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell)
+    if args.dask:
+        return _train_dask(args, ex, paths, spec)
     sample = collect(paths, [spec], args.max_points, args.seed, ex, args.chunk_size, need_truth=need_truth)
     kwargs = {}
     if args.method == "entropy":
@@ -104,6 +113,45 @@ def _train(args, ex) -> int:
               f"removed {100 * r['removed_share']:.2f} %, flipped {100 * r['flipped_share']:.2f} %{extra}")
     if not report:
         print(f"trained on {len(sample):,} points without ground truth (no scores)")
+    print(f"model: {path}")
+    return 0
+
+
+def _train_dask(args, ex, paths, spec) -> int:
+    """lt-clean train --dask: toolkit.scale.dask_fit_cleaner on the executor's cluster."""
+    import numpy as np
+
+    from toolkit.cleaning.learned import search_booster
+    from toolkit.cleaning.train import collect
+    from toolkit.scale import DEFAULT_PARAMS, VOID, dask_fit_cleaner
+    if args.method not in ("remove", "flip"):
+        raise InputError("--dask", f"covers --method remove and flip, not {args.method}", "drop --dask for this method")
+    if ex.client is None:
+        raise InputError("--dask", "needs a Dask cluster", "add --workers N (N >= 2) or --scheduler ADDRESS")
+    params, searched = dict(DEFAULT_PARAMS), None
+    if args.n_iter > 0:   # the search is cheap on a bounded sample; the fit then sees every point
+        sample = collect(paths, [spec], args.search_points, args.seed, ex, args.chunk_size, need_truth=True)
+        known = sample.truth != VOID
+        X, label, truth = sample.X[0][known], sample.label[known], sample.truth[known]
+        if args.method == "remove":
+            y, objective, scoring = (label == truth).astype(int), "binary", "roc_auc"
+        else:
+            y, objective, scoring = np.searchsorted(np.unique(truth), truth), "multiclass", "f1_weighted"
+        _, best, score = search_booster(X, y, objective, scoring, args.n_iter, 3, args.seed)
+        params, searched = {**params, **best}, {"points": int(len(X)), "cv_score": score, "best": best}
+    threshold = 0.5 if args.threshold is None else args.threshold
+    model, report = dask_fit_cleaner(args.method, paths, spec, ex, max_points=args.max_points or None, seed=args.seed,
+                                     test_size=args.test_size, params=params, threshold=threshold,
+                                     chunk_size=args.chunk_size)
+    model.info["strips"] = [str(p) for p in paths]
+    if searched is not None:
+        model.info["search"] = searched
+    path = model.save(args.model, overwrite=args.overwrite)
+    test = report["test"]
+    extra = "".join(f", {k.replace('_', ' ')} {test[k]:.4f}" for k in ("kept_share", "precision_of_kept") if k in test)
+    print(f"test: accuracy {test['accuracy']:.4f} on {test['points']:,} held-out points{extra} "
+          f"(trained on {report['train_points']:,} points, {report['partitions']} partitions, "
+          f"{report['workers']} Dask workers)")
     print(f"model: {path}")
     return 0
 
