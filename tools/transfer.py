@@ -65,7 +65,7 @@ def build_parser():
     p.add_argument("--images-per-task", type=int, default=0,
                    help="cut each strip into time blocks of at most this many consecutive images, one task each "
                    "(0: only with several workers, enough blocks for about two tasks per worker, each reading at "
-                   "most ~3 M points where the time window allows)")
+                   "most ~2 M points where the time window allows)")
     add_execution_options(p)
     return p
 

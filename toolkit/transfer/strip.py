@@ -390,9 +390,11 @@ def strip_tasks(ds: Dataset, out_dir, options: TransferOptions, overwrite: bool 
 
 # -- time blocks: one strip on many workers ---------------------------------------------------
 
-#: Points a block task reads at most, where its images allow: about 100 bytes each while it runs
-#: (coordinates, times, histogram rows, the per-view temporaries), so a few hundred MB.
-BLOCK_POINTS = 3_000_000
+#: Points a block task reads at most, where its images allow. Measured: a block reading the
+#: small preset's 840 k-point strip peaked ~180 MB above the worker's baseline (coordinates, times,
+#: histogram rows, one decoded read chunk, the per-view temporaries), so 2 M points stay at a few
+#: hundred MB.
+BLOCK_POINTS = 2_000_000
 
 
 @dataclass(frozen=True)
