@@ -21,6 +21,7 @@ from toolkit.histogram import HIST_MAX
 from toolkit.io.images import write_label_image
 from toolkit.io.las import LasSource, read_points, write_points
 from toolkit.labels import CITYSCAPES, NUM_BINS
+from toolkit.records import PointCloud
 from toolkit.transfer.core import TransferOptions, View, add_pixel_votes, transfer_labels
 from toolkit.transfer.occlusion import (Open3DTracer, exposed_faces, occluded_pyramid, pulled_back,
                                         segments_blocked_pyramid, zbuffer_visible)
@@ -385,3 +386,40 @@ def test_soft_transfer_through_the_tool(street, tmp_path):
     phist = np.stack([pc["p" + n] for n in CITYSCAPES.field_names], 1)
     np.testing.assert_allclose(phist, pc.histogram().astype(np.float32))
     assert LasSource(out / "c0" / "strip_001.laz").point_count == len(pc)
+
+
+def test_ground_truth_directory_gives_the_same_accuracy_as_the_field(street, transferred, tmp_path):
+    """The manifest's ground truth as a directory of LAS files (one per strip, ``gt_label`` 1:1 in
+    point order) instead of a field of the strips: the strips here carry a *wrong* ``gt_label``
+    (everything road), so only the directory can give the right figure."""
+    ds = _copy(street, tmp_path)
+    (ds / "gt").mkdir()
+    truth = {}
+    for strip in sorted((ds / "c0").glob("strip_*.laz")):
+        src = read_points(strip)
+        truth[strip.name] = np.asarray(src["gt_label"]).copy()
+        gt_only = PointCloud.from_fields(x=src["x"], y=src["y"], z=src["z"], gps_time=src["gps_time"],
+                                         gt_label=src["gt_label"])
+        write_points(ds / "gt" / strip.name, gt_only, overwrite=True, offset=[-20.0, -20.0, 0.0])
+        fake = src.with_fields(gt_label=np.full(len(src), ROAD, dtype=np.uint8))
+        write_points(strip, fake, overwrite=True, offset=[-20.0, -20.0, 0.0])
+    toml = ds / "dataset.toml"
+    toml.write_text(toml.read_text().replace('ground_truth = "field:gt_label"', 'ground_truth = "gt"'))
+    assert open_dataset(ds).campaigns[0].ground_truth_path(Path("strip_000.laz")) == ds / "gt" / "strip_000.laz"
+    out = tmp_path / "out"
+    assert tool.run(["--dataset", str(ds), "--out", str(out), "--occlusion", "raytrace", "-q"]) == 0
+    report = json.loads((out / "transfer.json").read_text())
+    ok = correct = 0
+    for s in report["strips"]:
+        pc = read_points(out / "c0" / s["strip"])
+        gt = truth[s["strip"]]
+        np.testing.assert_array_equal(pc["gt_label"], gt)        # the directory's labels, not the strip's
+        seen = (pc["n_views"] > 0) & (gt != 255) & (pc["label"] != 255)
+        ok += int(seen.sum())
+        correct += int((pc["label"][seen] == gt[seen]).sum())
+        assert s["gt_points_seen"] == int(seen.sum())
+    # Independent figure from the written labels and the truth; the field form's run agrees.
+    assert report["total"]["gt_accuracy_seen"] == pytest.approx(correct / ok, abs=1e-12)
+    assert report["total"]["gt_accuracy_seen"] == pytest.approx(transferred["raytrace"]["total"]["gt_accuracy_seen"],
+                                                                abs=1e-12)
+    assert report["total"]["gt_accuracy_seen"] >= 0.97
