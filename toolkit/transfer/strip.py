@@ -237,7 +237,7 @@ class _Tally:
 
 def transfer_strip(task: StripTask) -> dict:
     """Transfer the labels of a campaign's images to one strip and write it (see module docstring)."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     opts = task.options
     ds = open_dataset(task.manifest)
     campaign = ds.campaigns[task.campaign]
@@ -252,8 +252,9 @@ def transfer_strip(task: StripTask) -> dict:
         stats, tally, window_peak, mode = _stream(task, ds, campaign, strip, images, src, origin, scale, out_path)
     except _Unsorted:
         stats, tally, window_peak, mode = _whole(task, ds, campaign, strip, images, src, origin, scale, out_path)
+    shutil.rmtree(parts_dir_for(out_path), ignore_errors=True)   # parts of an interrupted block run
     return _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak,
-                    {"total": time.perf_counter() - t_start})
+                    {"total": time.perf_counter() - t_start, "cpu": time.process_time() - c_start})
 
 
 def _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak, seconds: dict) -> dict:
@@ -418,6 +419,7 @@ class StripPlan:
     reason: str = ""
     points: int = 0
     seconds: float = 0.0
+    cpu: float = 0.0             # process CPU seconds of the plan pass (all threads)
 
     @property
     def parts_dir(self) -> Path:
@@ -470,7 +472,7 @@ def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int 
     so exactly the same indices). No blocks (one task) without a time window, for unsorted or
     non-finite times, or where one block is all there is.
     """
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     opts = task.options
     if opts.time_window is None:
         return StripPlan(task, reason="no time window: every image sees the whole strip")
@@ -519,7 +521,8 @@ def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int 
                 continue                        # rows no image reaches stay zero in the merge
             read = (min(int(lo[sel].min()), s), max(int(hi[sel].max()), e))
             out.append(BlockTask(task, len(out), tuple(int(r) for r in rows[sel]), read, (s, e), str(parts)))
-    return StripPlan(task, tuple(out), f"{len(out)} blocks", n, time.perf_counter() - t_start)
+    return StripPlan(task, tuple(out), f"{len(out)} blocks", n, time.perf_counter() - t_start,
+                     time.process_time() - c_start)
 
 
 class _Points:
@@ -539,7 +542,7 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 
 def transfer_block(block: BlockTask) -> dict:
     """Run one block's images on the points it reads; write its votes as part files; a summary."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     task = block.strip
     opts = task.options
     ds = open_dataset(task.manifest)
@@ -575,7 +578,7 @@ def transfer_block(block: BlockTask) -> dict:
             "write": [int(w0), int(w1)], "read_points": int(r1 - r0), "images": len(block.images),
             "images_considered": stats["images_considered"], "images_used": stats["images_used"],
             "labels_io": stats["labels_io"], "view": asdict(stats["view"]),
-            "seconds": time.perf_counter() - t_start}
+            "seconds": time.perf_counter() - t_start, "cpu": time.process_time() - c_start}
 
 
 def _add_saturating(target: np.ndarray, part: np.ndarray) -> None:
@@ -590,7 +593,7 @@ def _add_saturating(target: np.ndarray, part: np.ndarray) -> None:
 def merge_blocks(merge: MergeTask) -> dict:
     """Write a strip from its blocks' parts (in point order) with the fields of :func:`transfer_strip`;
     the parts folder is removed afterwards."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     plan = merge.plan
     task = plan.task
     opts = task.options
@@ -652,7 +655,8 @@ def merge_blocks(merge: MergeTask) -> dict:
     summary = _summary(campaign, strip, out_path, opts, stats, tally, f"blocks ({len(parts)})",
                        max(p["read_points"] for p in parts),
                        {"plan": plan.seconds, "blocks": block_seconds, "merge": merge_seconds,
-                        "total": plan.seconds + block_seconds + merge_seconds})
+                        "total": plan.seconds + block_seconds + merge_seconds,
+                        "cpu": plan.cpu + sum(p["cpu"] for p in parts) + time.process_time() - c_start})
     summary["blocks"] = len(parts)
     return summary
 
