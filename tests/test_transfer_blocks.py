@@ -233,7 +233,7 @@ def test_image_groups_split_to_the_point_budget():
 
 
 @pytest.mark.parametrize("suffix", [".laz", ".las"])
-def test_chunks_from_a_start_index_read_the_same_points(tmp_path, suffix):
+def test_ranged_reads_give_the_same_points(tmp_path, suffix):
     rng = np.random.default_rng(1)
     n = 120_500                                    # LASzip chunks of 50 000: ranges cross them
     from toolkit.records import PointCloud
@@ -248,3 +248,9 @@ def test_chunks_from_a_start_index_read_the_same_points(tmp_path, suffix):
         for f in ("gps_time", "x", "intensity"):
             got = np.concatenate([c[f] for c in parts]) if parts else np.zeros(0, full[f].dtype)
             assert np.array_equal(got, full[f][start:stop]), (f, start, stop)
+        # The lean reader of the time blocks: the same coordinates and times.
+        coords = list(src.coordinates(6_000, start, stop))
+        xyz = np.concatenate([c[0] for c in coords]) if coords else np.zeros((0, 3))
+        t = np.concatenate([c[1] for c in coords]) if coords else np.zeros(0)
+        assert np.array_equal(xyz, full.xyz[start:stop]) and np.array_equal(t, full["gps_time"][start:stop])
+        assert all(c[0] is None for c in src.coordinates(6_000, start, stop, xyz=False))

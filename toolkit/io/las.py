@@ -290,6 +290,56 @@ class LasSource:
             raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be decoded",
                                  "the file is truncated; copy it again or repair its header")
 
+    def coordinates(self, chunk_size: int = DEFAULT_CHUNK, start: int = 0, stop: int | None = None,
+                    xyz: bool = True) -> Iterator[tuple[np.ndarray | None, np.ndarray]]:
+        """Yield ``(xyz (n, 3) float64 or None, gps_time (n,))`` blocks of the points [start, stop).
+
+        The same values as :meth:`chunks` (NaN times where the format has none), for passes that
+        need only where and when: layered LAZ (formats 6-10) then decodes only those layers, about
+        twice as fast, and no full record is built.
+        """
+        laspy = _laspy()
+        where = str(self.path)
+        stop = self.point_count if stop is None else min(int(stop), self.point_count)
+        start = min(max(int(start), 0), stop)
+        sel = laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.GPS_TIME
+        if xyz:
+            sel |= laspy.DecompressionSelection.Z
+        has_time = "gps_time" in set(self.header.point_format.dimension_names)
+        seen = 0
+        try:
+            with laspy.open(str(self.path), read_evlrs=False, decompression_selection=sel) as reader:
+                if start:
+                    reader.seek(start)
+                while seen < stop - start:
+                    n = min(chunk_size, stop - start - seen)
+                    try:
+                        rec = reader.read_points(n)
+                    except Exception as exc:
+                        raise PointFileError(where, f"cannot decode points {start + seen}..{start + seen + n} "
+                                             f"({_short(exc)})", "the point data is corrupt or its compressor is "
+                                             "not supported (LAZ needs lazrs: pip install lazrs)") from None
+                    if len(rec) == 0:
+                        break
+                    seen += len(rec)
+                    t = np.asarray(rec.gps_time, dtype=np.float64) if has_time else np.full(len(rec), np.nan)
+                    pts = None
+                    if xyz:
+                        with np.errstate(over="ignore", invalid="ignore"):
+                            pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
+                        if not np.isfinite(pts).all():
+                            raise PointFileError(where, "non-finite coordinates (the header's scale overflows)",
+                                                 "remove or repair those points (e.g. pdal filters.expression)")
+                    yield pts, t
+        except PointFileError:
+            raise
+        except Exception as exc:
+            raise PointFileError(where, f"read failed after {start + seen} points ({_short(exc)})",
+                                 "the file is corrupt or truncated") from None
+        if seen != stop - start:
+            raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be decoded",
+                                 "the file is truncated; copy it again or repair its header")
+
     def read(self, max_points: int | None = None) -> PointCloud:
         """All points as one cloud (refuses files larger than ``max_points``)."""
         if max_points is not None and self.point_count > max_points:

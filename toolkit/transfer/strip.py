@@ -487,8 +487,7 @@ def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int 
     lo = np.zeros(len(images), dtype=np.int64)
     hi = np.zeros(len(images), dtype=np.int64)
     last, n = -np.inf, 0
-    for cloud in LasSource(strip).chunks(opts.chunk_size):
-        t = cloud["gps_time"]
+    for _, t in LasSource(strip).coordinates(opts.chunk_size, xyz=False):
         if not len(t):
             continue
         if not (np.isfinite(t).all() and t[0] >= last and (np.diff(t) >= 0).all()):
@@ -553,9 +552,9 @@ def transfer_block(block: BlockTask) -> dict:
     origin = np.floor(np.asarray(src.header.mins, dtype=np.float64) / top) * top
     r0, r1 = block.read
     xyz, times = [], []
-    for cloud in src.chunks(opts.chunk_size, r0, r1):
-        xyz.append(cloud.xyz)
-        times.append(np.asarray(cloud["gps_time"], dtype=np.float64))
+    for pts, t in src.coordinates(opts.chunk_size, r0, r1):      # only where and when: LAZ decodes less
+        xyz.append(pts)
+        times.append(t)
     t = np.concatenate(times) if times else np.zeros(0)
     if len(t) != r1 - r0 or not (np.isfinite(t).all() and (np.diff(t) >= 0).all()):
         raise InputError(strip, f"points {r0}..{r1} are not the time-sorted points seen when the transfer was "
