@@ -319,11 +319,17 @@ class NetworkSegmenter(Segmenter):
     def prepare(self, frame: Frame, geom: _Geometry) -> np.ndarray:
         """(3, h, w) float32 network input of one photo."""
         img = frame.bgr.astype(np.float32)
-        if self.config.channel_order == "rgb":
-            img = img[..., ::-1]
-        # Normalise before resizing (float interpolation, no uint8 rounding), as the ESPNet authors do.
-        img = (img * np.float32(self.config.scale) - self._mean) / self._std
-        img = _resize(np.ascontiguousarray(img), geom.valid, cv2.INTER_LINEAR)
+        rgb = self.config.channel_order == "rgb"
+        mean, std = (self._mean[::-1], self._std[::-1]) if rgb else (self._mean, self._std)
+        # Normalise before resizing (float interpolation, no uint8 rounding), as the ESPNet authors do;
+        # in place and in the photo's BGR order (the same float operations on the same values: a
+        # photo-sized image is several passes of tens of MB), channels swapped on the small image.
+        np.multiply(img, np.float32(self.config.scale), out=img)
+        np.subtract(img, mean, out=img)
+        np.divide(img, std, out=img)
+        img = _resize(img, geom.valid, cv2.INTER_LINEAR)
+        if rgb:
+            img = np.ascontiguousarray(img[..., ::-1])
         pad_w, pad_h = geom.padded[0] - geom.valid[0], geom.padded[1] - geom.valid[1]
         if pad_w or pad_h:
             img = cv2.copyMakeBorder(img, 0, pad_h, 0, pad_w, cv2.BORDER_REPLICATE)
