@@ -83,7 +83,8 @@ def test_summarize_without_baseline():
 
 def test_goals():
     assert goal_met({"case": "tracer_pyramid_vs_open3d", "ratio": 2.0}) is True
-    assert goal_met({"case": "cleaning_inference", "ours": 0.9e6}) is False
+    assert goal_met({"case": "cleaning_inference", "extra": {"slowest_points_per_s": 0.9e6}}) is False
+    assert goal_met({"case": "cleaning_inference", "ours": 7e6, "extra": {"slowest_points_per_s": 1.2e6}}) is True
     assert goal_met({"case": "dask_2_workers", "extra": {"identical_results": True}}) is True
     assert goal_met({"case": "streamed_strip_peak_rss", "extra": {"projected_peak_mb_1e8_points": 5000.0}}) is False
     assert goal_met({"case": "laz_read", "ours": 1.0}) is None
@@ -103,35 +104,50 @@ def test_every_goal_names_a_case_that_exists():
 
 
 def test_projection_arithmetic():
+    from toolkit.bench import LAZ_PASSES
     results = [
-        {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s"},
-        {"case": "transfer_end_to_end", "status": "ok", "ours": 1e7, "unit": "point-views/s"},
-        {"case": "projection_histogram", "status": "ok", "ours": 1e9, "unit": "point-views/s"},  # not used
+        {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s",
+         "extra": {"model": "ESPNet", "photo_size": [2452, 2056]}},
+        {"case": "transfer_end_to_end", "status": "ok", "ours": 1e7, "unit": "point-views/s",
+         "extra": {"points": 1000, "raytrace": {"votes": 6000}}},
+        {"case": "projection_histogram", "status": "ok", "ours": 1e9, "unit": "point-views/s"},  # never used
         {"case": "occupancy_counting", "status": "ok", "ours": 5e7, "unit": "points/s"},
-        {"case": "cleaning_inference", "status": "ok", "ours": 2e6, "unit": "points/s"},
+        {"case": "cleaning_inference", "status": "ok", "ours": 2e6, "unit": "points/s",
+         "extra": {"remove_or_flip": {"points_per_s": 1e6}}},
         {"case": "laz_read", "status": "ok", "ours": 2e6, "unit": "points/s",
-         "extra": {"laz_write_points_per_s": 1e6}},
+         "extra": {"laz_write_points_per_s": 1e6, "laz_read_cpu_points_per_s": 4e6, "laz_write_cpu_points_per_s": 2e6}},
         {"case": "dask_2_workers", "status": "ok", "ours": 1.0, "unit": "points/s",
          "extra": {"views_per_point": 3.0}},
         {"case": "render", "status": "failed (x)"},
     ]
     p = projected_campaign_hours(results, points=1e9, images=1e4, cores=16)
     cs = p["core_seconds"]
+    reads, writes = sum(r for r, _ in LAZ_PASSES.values()), sum(w for _, w in LAZ_PASSES.values())
+    assert (reads, writes) == (8, 5) and p["assumptions"]["laz_passes"]["occupancy"] == {"reads": 2, "writes": 1}
     assert cs["segment"] == pytest.approx(1e4 / 2.0)
-    assert cs["transfer"] == pytest.approx(1e9 * 3.0 / 1e7)            # measured views per point
+    assert cs["transfer"] == pytest.approx(1e9 * 6.0 / 1e7)   # views of the transfer case's own street
     assert cs["occupancy"] == pytest.approx(1e9 / 5e7)
-    assert cs["clean_inference"] == pytest.approx(1e9 / 2e6)
-    assert cs["laz_io"] == pytest.approx(1e9 * (5 / 2e6 + 4 / 1e6))
-    total = 5000 + 300 + 20 + 500 + 6500
-    assert p["core_hours"] == pytest.approx(total / 3600)
+    assert cs["clean"] == pytest.approx(1e9 / 1e6)              # the pipeline's method, features included
+    assert cs["laz_io"] == pytest.approx(1e9 * (8 / 4e6 + 5 / 2e6))   # CPU-time rates
+    total = 5000 + 600 + 20 + 1000 + 4500
+    assert p["core_hours"] == pytest.approx(total / 3600) and p["dominant"] == "segment"
     assert p["hours_on_cores"] == pytest.approx(total / 16 / 3600)
-    assert p["goal_met"] is (total / 16 / 3600 < 1.0)
-    assert p["assumptions"]["views_per_point"] == 3.0
-    assert p["assumptions"]["views_per_point_source"].startswith("measured")
-    # Given views per point win; without the transfer's end-to-end rate the kernel rate is used.
+    assert p["goal_met"] is (total / 16 / 3600 < 1.0) and p["missing"] == []
+    a = p["assumptions"]
+    assert a["views_per_point"] == 6.0 and a["views_per_point_source"].startswith("measured on the transfer case")
+    assert a["views_per_point_measured"] == {"transfer_street": 6.0, "simulator_tiny": 3.0}
+    assert a["segmentation"]["photo_size"] == [2452, 2056]
+    # Given views per point win; without the end-to-end transfer the transfer is missing (never the
+    # projection kernel's rate), and no goal is claimed.
     q = projected_campaign_hours([r for r in results if r["case"] != "transfer_end_to_end"], views_per_point=4.0)
-    assert q["core_seconds"]["transfer"] == pytest.approx(1e9 * 4.0 / 1e9)
-    assert q["assumptions"]["views_per_point_source"] == "given"
+    assert "transfer" not in q["core_seconds"] and q["missing"] == ["transfer: case transfer_end_to_end not measured"]
+    assert q["assumptions"]["views_per_point_source"] == "given" and q["goal_met"] is None
+    # Without the remove-or-flip figure the plain inference rate is used; wall LAZ rates without CPU ones.
+    plain = [dict(r, extra={}) if r["case"] in ("cleaning_inference",) else r for r in results]
+    plain = [dict(r, extra={"laz_write_points_per_s": 1e6}) if r["case"] == "laz_read" else r for r in plain]
+    r = projected_campaign_hours(plain)
+    assert r["core_seconds"]["clean"] == pytest.approx(1e9 / 2e6)
+    assert r["core_seconds"]["laz_io"] == pytest.approx(1e9 * (8 / 2e6 + 5 / 1e6))
 
 
 def test_projection_with_nothing_measured():

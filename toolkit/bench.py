@@ -68,11 +68,16 @@ def bench_laz_io(scale: float = 1.0) -> Measurement:
         res = {}
         for suffix in ("las", "laz"):
             path = Path(tmp) / f"b.{suffix}"
+            c0 = time.process_time()
             tw, _ = timed(write_points, path, pc, overwrite=True)
+            c1 = time.process_time()
             tr, _ = timed(lambda: sum(len(c) for c in LasSource(path).chunks()))
-            res[suffix] = (n / tw, n / tr, path.stat().st_size)
+            c2 = time.process_time()
+            res[suffix] = (n / tw, n / tr, path.stat().st_size, n / (c1 - c0), n / (c2 - c1))
+    # CPU-time rates are per core whatever the machine's load (and count lazrs' own threads, if any).
     return Measurement("laz_read", "points/s", res["laz"][1], res["las"][1], "LAS read (uncompressed)",
                        extra={"laz_write_points_per_s": res["laz"][0], "las_write_points_per_s": res["las"][0],
+                              "laz_read_cpu_points_per_s": res["laz"][4], "laz_write_cpu_points_per_s": res["laz"][3],
                               "laz_bytes_per_point": res["laz"][2] / n, "las_bytes_per_point": res["las"][2] / n,
                               "points": n})
 
@@ -243,25 +248,63 @@ def bench_projection(scale: float = 1.0) -> Measurement:
                               "max_px_vs_cv2": r["max_px_vs_cv2"], "camera": r["camera"]})
 
 
-def bench_segmentation(scale: float = 1.0) -> Measurement:
-    """ESPNet (p=2, q=8) forward at its training size 1024 x 512, one image; no baseline.
+# A paper-like photo: the VMX-250's cameras take 5-megapixel images (2452 x 2056 is an assumption
+# of this benchmark; the cost beyond the network grows with the photo's pixels).
+PHOTO_SIZE = (2452, 2056)
 
-    Randomly initialised: the cost of a forward pass does not depend on the weights, and the
-    benchmark must run where the Cityscapes checkpoints are absent.
+
+def bench_segmentation(scale: float = 1.0) -> Measurement:
+    """What lt-segment does per image with the pipeline's model — ESPNet (decoder, p = 2, q = 8) at its
+    default input scale ``train`` (the network runs at 1024 x 512) — on a paper-sized JPEG photo
+    (:data:`PHOTO_SIZE`): decode, resize, network, argmax, labels back at the photo's size, label PNG.
+    Images per CPU-second of one thread; baseline: the bare network forward in the same run.
+
+    The authors' Cityscapes weights when they lie beside the checkout, else random ones (a forward
+    pass costs the same whatever the weights: the benchmark runs where the checkpoints are absent).
     """
+    import cv2
     import torch
 
-    from .segment.espnet import ESPNet, TRAIN_SIZE
+    from .io.images import write_label_image
+    from .segment.bench import _photo, _random_weights, default_weights
+    from .segment.espnet import TRAIN_SIZE
+    from .segment.models import ESPNetSegmenter, Frame
 
-    torch.manual_seed(0)
-    model = ESPNet(2, 8).eval()
-    x = torch.zeros(1, 3, TRAIN_SIZE[1], TRAIN_SIZE[0])
     repeats = max(1, int(round(3 * scale)))
-    with torch.inference_mode():
-        model(x)
-        t, _ = timed(lambda: [model(x) for _ in range(repeats)])
-    return Measurement("segmentation", "images/s", repeats / t, None, "",
-                       extra={"model": "ESPNet p=2 q=8 (decoder)", "size": list(TRAIN_SIZE),
+    with tempfile.TemporaryDirectory() as tmp:
+        found = default_weights("decoder")
+        weights = found or _random_weights("decoder", Path(tmp))
+        seg = ESPNetSegmenter(weights, "decoder", "cpu", "train")
+        ok, jpeg = cv2.imencode(".jpg", _photo(PHOTO_SIZE), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        photo_path = Path(tmp) / "photo.jpg"
+        photo_path.write_bytes(jpeg.tobytes())
+
+        def one_image(i: int) -> None:
+            img = cv2.imread(str(photo_path), cv2.IMREAD_COLOR)
+            result = seg.segment([Frame(img, 2262.0, "photo")])[0]
+            write_label_image(Path(tmp) / f"label_{i}.png", result.labels)
+
+        x = torch.zeros(1, 3, TRAIN_SIZE[1], TRAIN_SIZE[0])
+
+        def forward() -> None:
+            with torch.inference_mode():
+                seg.module(x)
+
+        one_image(-1)                       # warm-up: allocations, first-call costs
+        forward()
+        c0 = time.process_time()
+        t_e2e, _ = timed(lambda: [one_image(i) for i in range(repeats)])
+        c1 = time.process_time()
+        t_net, _ = timed(lambda: [forward() for _ in range(repeats)])
+        c2 = time.process_time()
+    return Measurement("segmentation", "images/s", repeats / (c1 - c0), repeats / (c2 - c1),
+                       "ESPNet network forward alone at 1024 x 512",
+                       extra={"model": "ESPNet p=2 q=8 (decoder), the pipeline's default",
+                              "weights": "authors' Cityscapes" if found else "random (same cost)",
+                              "photo_size": list(PHOTO_SIZE), "photo_format": "JPEG (quality 90)",
+                              "input_scale": "train", "network_size": list(TRAIN_SIZE),
+                              "cpu_seconds_per_image": (c1 - c0) / repeats,
+                              "wall_images_per_s": repeats / t_e2e, "wall_network_images_per_s": repeats / t_net,
                               "torch_threads": torch.get_num_threads(), "images": repeats})
 
 
@@ -272,7 +315,7 @@ GOALS = {
     "projection_histogram": ("ours", ">=", 20e6),
     "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
     "occupancy_counting": ("ours", ">=", 40e6),
-    "cleaning_inference": ("ours", ">=", 1e6),
+    "cleaning_inference": ("extra.slowest_points_per_s", ">=", 1e6),
     "streamed_strip_peak_rss": ("extra.projected_peak_mb_1e8_points", "<=", 4096.0),
     "dask_2_workers": ("extra.identical_results", "==", True),
 }
@@ -408,59 +451,111 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
     return results
 
 
+# LAZ passes (reads, writes) over the whole campaign per pipeline stage (lt-pipeline's chain; the
+# evaluations and the training sample touch only the ground-truth subset and are left out).
+LAZ_PASSES = {
+    "transfer": (1, 1),     # raw strips in, strips with hist_* out
+    "align": (1, 0),        # sample_strip: one voxel sample per strip (ICP runs on the samples)
+    "occupancy": (2, 1),    # bucket_strip reads; write_strip replays and writes v_count / v_norm
+    "cluster": (2, 1),      # a bounded sample per strip, then the assignment pass
+    "clean": (1, 1),        # apply_strip
+    "export": (1, 1),       # the training tiles
+}
+
+
+def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]:
+    """Votes per point for the projection, where it came from, and every measured alternative."""
+    measured = {}
+    t = rate.get("transfer_end_to_end", {}).get("extra", {})
+    if t.get("raytrace", {}).get("votes") and t.get("points"):
+        measured["transfer_street"] = t["raytrace"]["votes"] / t["points"]
+    sim = rate.get("dask_2_workers", {}).get("extra", {}).get("views_per_point")
+    if sim:
+        measured["simulator_tiny"] = sim
+    if given is not None:
+        return float(given), "given", measured
+    if "transfer_street" in measured:
+        return measured["transfer_street"], ("measured on the transfer case's street (the workload its rate is "
+                                             "measured on: 2 rear cameras, an exposure pair every 4 m, votes to "
+                                             "80 m, ray tracing)"), measured
+    if "simulator_tiny" in measured:
+        return measured["simulator_tiny"], "measured (simulator tiny preset, votes per point)", measured
+    return 4.0, "assumed (nothing measured)", measured
+
+
 def projected_campaign_hours(results: list[dict], points: float = 1e9, images: float = 1e4,
                              views_per_point: float | None = None, cores: int = 16,
-                             laz_reads: int = 5, laz_writes: int = 4) -> dict:
+                             laz_reads: int | None = None, laz_writes: int | None = None) -> dict:
     """Projected wall time of one campaign on ``cores`` cores from the measured per-core rates.
 
-    Core-seconds per part: segmentation ``images / images_per_s``; transfer
-    ``points * views_per_point / point_views_per_s`` (the end-to-end rate: culling, projection,
-    ray tracing, votes); occupancy counting ``points / rate``; cleaning inference ``points / rate``;
-    LAZ ``points * (reads / read_rate + writes / write_rate)`` over the stages' passes (transfer
-    1 read + 1 write, occupancy 2 + 1, cluster 1 + 1, clean 1 + 1). ``views_per_point``: measured
-    by the Dask job on the simulator (votes per point) unless given. Linear in cores: every stage
-    is a map over independent strips / tiles / chunks.
+    Core-seconds per stage a campaign runs: segmentation ``images / images_per_s`` (the pipeline's
+    model end to end on a paper-sized photo); transfer ``points * views_per_point / point_views_per_s``
+    with the end-to-end rate (time windows, culling, projection, ray tracing, votes; never the
+    projection kernel alone: without ``transfer_end_to_end`` the transfer is reported missing);
+    occupancy counting ``points / rate``; cleaning ``points / rate`` of the pipeline's method
+    (remove-or-flip, features included, when measured); LAZ ``points * (reads / read_rate + writes /
+    write_rate)`` over :data:`LAZ_PASSES` (CPU-time rates when measured). ``views_per_point``:
+    measured on the transfer case's street unless given. Linear in cores: every stage is a map
+    over independent strips / tiles / chunks / image blocks.
 
     >>> r = [{"case": "segmentation", "status": "ok", "ours": 10.0},
     ...      {"case": "occupancy_counting", "status": "ok", "ours": 1e8}]
     >>> p = projected_campaign_hours(r, points=1e9, images=1e4, views_per_point=4, cores=10)
-    >>> p["core_seconds"], round(p["hours_on_cores"] * 3600, 6)
-    ({'segment': 1000.0, 'occupancy': 10.0}, 101.0)
+    >>> p["core_seconds"], round(p["hours_on_cores"] * 3600, 6), p["goal_met"]
+    ({'segment': 1000.0, 'occupancy': 10.0}, 101.0, None)
+    >>> p["missing"][0].split(":")[0]
+    'transfer'
     """
     rate = {r["case"]: r for r in results if r.get("status") == "ok"}
-    measured_views = rate.get("dask_2_workers", {}).get("extra", {}).get("views_per_point")
-    if views_per_point is None:
-        views_per_point = measured_views if measured_views else 4.0
-    assumptions = {
-        "points": points, "images": images, "views_per_point": views_per_point,
-        "views_per_point_source": "given" if measured_views is None or views_per_point != measured_views
-        else "measured (simulator, votes per point)",
-        "cores": cores, "laz_reads": laz_reads, "laz_writes": laz_writes,
-        "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks)",
-        "not_included": ["lt-align (ICP on a sample per tile)", "feature computation before inference",
-                         "k-means assignment", "occupancy bucketing passes beyond their LAZ I/O"],
-    }
-    parts, rates = {}, {}
+    views, views_source, views_measured = _views_per_point(rate, views_per_point)
+    reads = sum(r for r, _ in LAZ_PASSES.values()) if laz_reads is None else laz_reads
+    writes = sum(w for _, w in LAZ_PASSES.values()) if laz_writes is None else laz_writes
+    parts, rates, missing = {}, {}, []
 
-    def use(part, case, quantity):
+    def use(part, case, quantity, value=None, what=""):
         r = rate.get(case)
-        if r and r.get("ours"):
-            parts[part] = quantity / r["ours"]
-            rates[part] = f"{case}: {r['ours']:.4g} {r.get('unit', '')}".strip()
+        v = value if value is not None else (r.get("ours") if r else None)
+        if r and v:
+            parts[part] = quantity / v
+            rates[part] = f"{case}{what}: {v:.4g} {r.get('unit', '')}".strip()
+        else:
+            missing.append(f"{part}: case {case} not measured")
 
+    seg = rate.get("segmentation", {})
     use("segment", "segmentation", images)
-    if "transfer_end_to_end" in rate:
-        use("transfer", "transfer_end_to_end", points * views_per_point)
-    else:
-        use("transfer", "projection_histogram", points * views_per_point)
+    use("transfer", "transfer_end_to_end", points * views)
     use("occupancy", "occupancy_counting", points)
-    use("clean_inference", "cleaning_inference", points)
+    rof = rate.get("cleaning_inference", {}).get("extra", {}).get("remove_or_flip", {})
+    if rof.get("points_per_s"):
+        use("clean", "cleaning_inference", points, rof["points_per_s"], " (remove-or-flip, features included)")
+    else:
+        use("clean", "cleaning_inference", points)
     laz = rate.get("laz_read")
-    if laz and laz.get("ours") and laz["extra"].get("laz_write_points_per_s"):
-        parts["laz_io"] = points * (laz_reads / laz["ours"] + laz_writes / laz["extra"]["laz_write_points_per_s"])
-        rates["laz_io"] = (f"laz_read: {laz['ours']:.4g} points/s, write "
-                           f"{laz['extra']['laz_write_points_per_s']:.4g} points/s")
+    if laz and laz.get("ours"):
+        e = laz.get("extra", {})
+        read = e.get("laz_read_cpu_points_per_s") or laz["ours"]
+        write = e.get("laz_write_cpu_points_per_s") or e.get("laz_write_points_per_s")
+        if write:
+            parts["laz_io"] = points * (reads / read + writes / write)
+            rates["laz_io"] = f"laz_read: {read:.4g} points/s, write {write:.4g} points/s"
+    if "laz_io" not in parts:
+        missing.append("laz_io: case laz_read not measured")
+    assumptions = {
+        "points": points, "images": images, "views_per_point": views, "views_per_point_source": views_source,
+        "views_per_point_measured": views_measured, "cores": cores,
+        "segmentation": {k: seg.get("extra", {}).get(k) for k in ("model", "photo_size", "network_size", "input_scale",
+                                                                  "weights") if seg.get("extra", {}).get(k)},
+        "laz_passes": {k: {"reads": r, "writes": w} for k, (r, w) in LAZ_PASSES.items()},
+        "laz_reads": reads, "laz_writes": writes,
+        "rates": "per core: CPU seconds of one single-threaded process where the case measures them",
+        "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks / image blocks)",
+        "not_included": ["lt-align's ICP (on at most 50 k samples per tile)", "k-means assignment (lt-cluster)",
+                         "occupancy's key bucketing beyond its LAZ passes", "the evaluations (ground-truth subset)",
+                         "training the cleaners (a bounded sample)"],
+    }
     total = sum(parts.values())
     hours = total / cores / 3600.0
-    return {"assumptions": assumptions, "rates": rates, "core_seconds": parts, "core_hours": total / 3600.0,
-            "hours_on_cores": hours, "goal": "< 1 hour on 16 cores", "goal_met": hours < 1.0 if parts else None}
+    dominant = max(parts, key=parts.get) if parts else None
+    return {"assumptions": assumptions, "rates": rates, "core_seconds": parts, "missing": missing,
+            "dominant": dominant, "core_hours": total / 3600.0, "hours_on_cores": hours,
+            "goal": "< 1 hour on 16 cores", "goal_met": (hours < 1.0) if parts and not missing else None}

@@ -53,7 +53,8 @@ def build_parser():
     p.add_argument("--points", type=float, default=1e9, help="points of the projected campaign")
     p.add_argument("--images", type=float, default=1e4, help="images of the projected campaign")
     p.add_argument("--views-per-point", type=float, default=None,
-                   help="votes per point for the projection (default: measured by the dask_workers job)")
+                   help="votes per point for the projection (default: measured on the transfer_vs_naive case's "
+                        "street, else by the dask_workers job)")
     return p
 
 
@@ -82,6 +83,16 @@ def markdown(report: dict) -> str:
               f"cores: **{pr['hours_on_cores']:.2f} h** ({pr['core_hours']:.1f} core-hours).", "",
               "| part | core-seconds | from |", "|---|---:|---|"]
     lines += [f"| {k} | {v:,.0f} | {pr['rates'][k]} |" for k, v in pr["core_seconds"].items()]
+    lines += [f"| {m.split(':')[0]} | missing | {m.split(': ', 1)[-1]} |" for m in pr.get("missing", [])]
+    a = pr["assumptions"]
+    lines += ["", "Assumptions:", "",
+              f"- views per point {a['views_per_point']:.2f}: {a['views_per_point_source']}; measured: "
+              + (", ".join(f"{k} {v:.2f}" for k, v in a.get("views_per_point_measured", {}).items()) or "none"),
+              "- segmentation: " + (", ".join(f"{k} {v}" for k, v in a.get("segmentation", {}).items()) or "–"),
+              f"- LAZ passes: {a['laz_reads']} reads + {a['laz_writes']} writes of every point ("
+              + ", ".join(f"{k} {v['reads']}+{v['writes']}" for k, v in a.get("laz_passes", {}).items()) + ")",
+              f"- {a.get('rates', '')}; {a['scaling']}",
+              "- not included: " + "; ".join(a.get("not_included", []))]
     return "\n".join(lines) + "\n"
 
 
