@@ -10,7 +10,7 @@ label, entropy, never_seen, campaign_id, gt_label where the dataset has ground t
 --soft) and ``<out>/transfer.json`` / ``transfer.md`` (per strip: points, images used, votes, seen
 share, timings, occlusion mode; the accuracy on seen points where ground truth exists).
 
-With several workers and fewer strips than about twice the workers (or with --images-per-task),
+With more workers than strips (or with --images-per-task),
 each strip is cut into time blocks of consecutive images that run as separate tasks and are
 merged into the strip's file afterwards (toolkit.transfer.strip.run_strips); the outputs are
 the same as with one task per strip.
@@ -64,7 +64,7 @@ def build_parser():
     p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per read/write block")
     p.add_argument("--images-per-task", type=int, default=0,
                    help="cut each strip into time blocks of at most this many consecutive images, one task each "
-                   "(0: only with several workers, enough blocks for about two tasks per worker, each reading at "
+                   "(0: only with more workers than strips, then about two tasks per worker, each reading at "
                    "most ~2 M points where the time window allows)")
     add_execution_options(p)
     return p

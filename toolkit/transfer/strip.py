@@ -679,8 +679,8 @@ def run_strips(executor, tasks, images_per_task: int | None = None, max_points: 
                desc: str = "transfer") -> list[dict]:
     """Transfer every strip of ``tasks`` on ``executor``; the strips' summaries in task order.
 
-    In-process (one worker) and with ``images_per_task`` unset, one streamed task per strip.
-    With more workers than about half the strips, or ``images_per_task`` set, strips are planned
+    With at least as many strips as workers (in-process: one) and ``images_per_task`` unset, one
+    streamed task per strip. With more workers than strips, or ``images_per_task`` set, strips are planned
     (:func:`plan_strip`), their blocks run as tasks next to the strips that stay whole, and each
     blocked strip is merged (:func:`merge_blocks`). The outputs are the same either way.
     """
@@ -689,7 +689,9 @@ def run_strips(executor, tasks, images_per_task: int | None = None, max_points: 
         with executor:                      # one cluster for all three phases
             return run_strips(executor, tasks, images_per_task, max_points, desc)
     workers = _worker_slots(executor)
-    blocks = math.ceil(2 * workers / len(tasks)) if tasks and workers > 1 else 1
+    # Strips alone keep the workers busy once there are as many as workers (no plan, no merge);
+    # fewer strips are cut into about two tasks per worker, so uneven blocks still balance.
+    blocks = math.ceil(2 * workers / len(tasks)) if tasks and len(tasks) < workers else 1
     if not images_per_task and blocks <= 1:
         return executor.map(transfer_strip, tasks, desc=desc, unit="strip")
     plans = executor.map(plan_strip, tasks, desc=f"{desc} (plan)", unit="strip",
