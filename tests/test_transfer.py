@@ -23,7 +23,7 @@ from toolkit.io.las import LasSource, read_points, write_points
 from toolkit.labels import CITYSCAPES, NUM_BINS
 from toolkit.records import PointCloud
 from toolkit.transfer.core import TransferOptions, View, add_pixel_votes, transfer_labels
-from toolkit.transfer.occlusion import (Open3DTracer, exposed_faces, occluded_pyramid, pulled_back,
+from toolkit.transfer.occlusion import (Open3DTracer, exposed_faces, occluded, occluded_by_voxel, occluded_pyramid, pulled_back,
                                         segments_blocked_pyramid, zbuffer_visible)
 from toolkit.transfer.strip import StripTask, transfer_strip
 from toolkit.transfer.synthetic import write_dataset
@@ -423,3 +423,72 @@ def test_ground_truth_directory_gives_the_same_accuracy_as_the_field(street, tra
     assert report["total"]["gt_accuracy_seen"] == pytest.approx(transferred["raytrace"]["total"]["gt_accuracy_seen"],
                                                                 abs=1e-12)
     assert report["total"]["gt_accuracy_seen"] >= 0.97
+
+
+# -- fused projection + vote, per-voxel probes ---------------------------------------------------------
+def test_fused_project_votes_match_project_then_vote(rng):
+    cam = Camera("c", 320, 240, 250.0, 260.0, 159.5, 119.5, (-0.12, 0.03, 0.001, -0.0005, 0.002))
+    pose = Pose(np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]), np.array([1.0, 2.0, 1.5]))
+    pts = np.column_stack([rng.uniform(-5, 60, 50_000), rng.uniform(-30, 30, 50_000), rng.uniform(-5, 8, 50_000)])
+    labels = rng.integers(0, NUM_BINS, (240, 320)).astype(np.uint8)
+    proj = cam.project(pts, pose)
+    keep = proj.valid & (proj.depth >= 0.5) & (proj.depth <= 40.0)
+    assert 1000 < keep.sum() < len(pts) - 1000                 # every test exercised both ways
+    expect = np.zeros((len(pts), NUM_BINS), np.uint16)
+    add_pixel_votes(expect, np.flatnonzero(keep), proj.u, proj.v, labels)
+    hist = np.zeros_like(expect)
+    assert cam.project_votes(pts, pose, labels, hist, 0.5, 40.0) == keep.sum()
+    np.testing.assert_array_equal(hist, expect)
+    # A subset by index, votes landing in mapped rows (as the transfer's candidates do).
+    index = np.sort(rng.choice(len(pts), 20_000, replace=False))
+    rows = rng.permutation(len(pts))
+    hist = np.zeros_like(expect)
+    cam.project_votes(pts, pose, labels, hist, 0.5, 40.0, index=index, rows=rows)
+    sub = np.zeros_like(expect)
+    sel = index[keep[index]]
+    add_pixel_votes(sub, sel, proj.u, proj.v, labels)
+    np.testing.assert_array_equal(hist[rows], sub)
+    with pytest.raises(InputError, match="label image"):
+        cam.project_votes(pts, pose, labels[:10], hist)
+
+
+def test_per_voxel_probes_agree_with_tracing_every_point(rng):
+    parts = [np.stack([rng.uniform(-10, 10, 60000), rng.uniform(-10, 10, 60000), rng.normal(0, 0.01, 60000)], 1)]
+    for _ in range(15):
+        c = rng.uniform(-8, 8, 3)
+        c[2] = rng.uniform(0.5, 2.0)
+        s = rng.uniform(0.4, 3.0, 3)
+        parts.append(box_surface(c - s / 2, c + s / 2, 0.03, rng))   # dense: several points per voxel
+    pts = np.concatenate(parts)
+    grid = VoxelGrid.from_points(pts, 0.1, levels=5)
+    centre = np.array([0.4, -0.3, 2.4])
+    calls = []
+
+    def trace(p):
+        calls.append(len(p))
+        return occluded_pyramid(grid, p, centre, 0.2, 0.03, 2, 2.0)
+
+    every = trace(pts)
+    calls.clear()
+    probed = occluded_by_voxel(grid, pts, trace)
+    assert 0.1 < every.mean() < 0.9
+    # An adversarial scene (boxes over a noisy plane, grazing rays everywhere): 99.5 % measured
+    # here; the bench street (lt-bench transfer_vs_naive, extra.decision_agreement) gives more.
+    assert (probed == every).mean() >= 0.99
+    assert sum(calls) < 0.6 * len(pts)            # far fewer rays than points
+    # The transfer's switch gives the same answer through either tracer's entry point.
+    np.testing.assert_array_equal(occluded(grid, pts, centre, 0.2, 0.03, "pyramid", 2, 2.0, per_voxel=True), probed)
+
+
+def test_per_voxel_probes_trace_every_point_of_a_voxel_they_split():
+    # One occupied voxel hides the upper half of a voxel behind it: probes disagree, all are traced.
+    grid = VoxelGrid.from_cells(np.array([[50, 0, 1]]), 0.1, np.zeros(3), levels=2)
+    centre = np.array([2.0, 0.05, 0.25])         # rays from z < 0.151 at x = 8.05 meet it at x = 5.05
+    behind = np.array([[8.05, 0.05, z] for z in (0.101, 0.13, 0.16, 0.199, 0.115, 0.185)])
+
+    def trace(p):
+        return occluded_pyramid(grid, p, centre, 0.2)
+
+    every = trace(behind)
+    assert every.any() and not every.all()
+    np.testing.assert_array_equal(occluded_by_voxel(grid, behind, trace), every)

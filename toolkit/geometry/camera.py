@@ -45,34 +45,81 @@ class Projection:
         return (np.floor(v + 0.5).astype(np.intp), np.floor(u + 0.5).astype(np.intp))
 
 
+# The projection maths lives in one inlined helper shared by both kernels below, in this one
+# file: numba's on-disk cache is keyed by each function's own source file, so a kernel inlining a
+# helper from another file would keep a stale copy after that file changed.
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _camera_point(pts, i, R, C):
+    """Camera coordinates R^T (X - C) of point i (R is world_from_camera)."""
+    dx = pts[i, 0] - C[0]
+    dy = pts[i, 1] - C[1]
+    dz = pts[i, 2] - C[2]
+    xc = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
+    yc = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
+    zc = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+    return xc, yc, zc
+
+
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _distorted_pixel(xc, yc, zc, fx, fy, cx, cy, k1, k2, p1, p2, k3):
+    """(u, v, r2) of a camera point in front of the camera (OpenCV's Brown model)."""
+    x = xc / zc
+    y = yc / zc
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return fx * xd + cx, fy * yd + cy, r2
+
+
 @numba.njit(cache=True, fastmath=False, nogil=True)
 def _project_kernel(pts, R, C, fx, fy, cx, cy, k1, k2, p1, p2, k3, r2_max, width, height, min_depth,
                     u, v, depth, valid):
-    # R is world_from_camera; camera coords = R^T (X - C).
     for i in range(pts.shape[0]):
-        dx = pts[i, 0] - C[0]
-        dy = pts[i, 1] - C[1]
-        dz = pts[i, 2] - C[2]
-        xc = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-        yc = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-        zc = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+        xc, yc, zc = _camera_point(pts, i, R, C)
         depth[i] = zc
         if not zc > min_depth:
             valid[i] = False
             u[i] = np.nan
             v[i] = np.nan
             continue
-        x = xc / zc
-        y = yc / zc
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        uu = fx * xd + cx
-        vv = fy * yd + cy
+        uu, vv, r2 = _distorted_pixel(xc, yc, zc, fx, fy, cx, cy, k1, k2, p1, p2, k3)
         u[i] = uu
         v[i] = vv
         valid[i] = (r2 <= r2_max) and (uu >= -0.5) and (uu < width - 0.5) and (vv >= -0.5) and (vv < height - 0.5)
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def _project_vote_kernel(pts, idx, rows, R, C, fx, fy, cx, cy, k1, k2, p1, p2, k3, r2_max, width, height,
+                         cam_min_depth, min_depth, max_depth, labels, hist):
+    """Fused projection + in-image / depth test + saturating vote, no intermediate arrays.
+
+    Point ``idx[n]`` of ``pts`` (all points when ``idx`` is empty) votes into histogram row
+    ``rows[idx[n]]`` (row ``idx[n]`` when ``rows`` is empty) for the bin ``labels[row, col]`` of
+    its pixel. The same float64 operations as :func:`_project_kernel`, so the same pixels.
+    Returns the number of votes.
+    """
+    use_idx = idx.shape[0] > 0
+    use_rows = rows.shape[0] > 0
+    n = idx.shape[0] if use_idx else pts.shape[0]
+    n_votes = 0
+    for k in range(n):
+        i = idx[k] if use_idx else k
+        xc, yc, zc = _camera_point(pts, i, R, C)
+        if not (zc > cam_min_depth and zc >= min_depth and zc <= max_depth):
+            continue
+        uu, vv, r2 = _distorted_pixel(xc, yc, zc, fx, fy, cx, cy, k1, k2, p1, p2, k3)
+        if not ((r2 <= r2_max) and (uu >= -0.5) and (uu < width - 0.5) and (vv >= -0.5) and (vv < height - 0.5)):
+            continue
+        b = labels[int(np.floor(vv + 0.5)), int(np.floor(uu + 0.5))]
+        r = rows[i] if use_rows else i
+        if hist[r, b] < 65535:
+            hist[r, b] += 1
+        n_votes += 1
+    return n_votes
+
+
+_NO_INDEX = np.zeros(0, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -172,6 +219,54 @@ class Camera:
                         k1, k2, p1, p2, k3, float(self._r2_max), float(self.width), float(self.height),
                         float(self.min_depth), u, v, depth, valid)
         return Projection(u, v, depth, valid)
+
+    def project_votes(self, points: np.ndarray, pose: Pose, labels: np.ndarray, hist: np.ndarray,
+                      min_depth: float = 0.0, max_depth: float = np.inf, index: np.ndarray | None = None,
+                      rows: np.ndarray | None = None) -> int:
+        """Project and vote in one compiled pass: every point inside the image with
+        ``min_depth <= depth <= max_depth`` adds one (saturating) vote to ``hist[row, labels[pixel]]``.
+
+        ``index`` (optional): only these points of ``points``; ``rows`` (optional): the histogram
+        row of each point of ``points`` (default: its own index). ``hist`` is (rows, bins) uint16,
+        ``labels`` an (height, width) array of bins. Returns the number of votes. The pixels are
+        those of :meth:`project` (same float64 operations), without writing u, v, depth, valid.
+
+        >>> cam = Camera("c", 4, 4, 4.0, 4.0, 1.5, 1.5)
+        >>> hist = np.zeros((2, 20), dtype=np.uint16)
+        >>> cam.project_votes(np.array([[0.0, 0.0, 5.0], [0.0, 0.0, -5.0]]), Pose.identity(),
+        ...                   np.full((4, 4), 7, np.uint8), hist)
+        1
+        >>> hist[:, 7].tolist()
+        [1, 0]
+        """
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InputError("points", f"need an (n, 3) array, got shape {pts.shape}", "")
+        lab = np.ascontiguousarray(labels)
+        if lab.shape != (self.height, self.width):
+            raise InputError("labels", f"label image is {lab.shape}, the camera's is ({self.height}, {self.width})", "")
+        if hist.dtype != np.uint16 or hist.ndim != 2 or not hist.flags.c_contiguous:
+            raise InputError("hist", f"need a C-contiguous (n, bins) uint16 array, got {hist.dtype} {hist.shape}", "")
+        idx = _NO_INDEX if index is None else np.ascontiguousarray(index, dtype=np.int64)
+        rws = _NO_INDEX if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
+        n_rows = len(pts) if rows is None else len(rws)
+        if rows is not None and len(rws) != len(pts):
+            raise InputError("rows", f"need one row per point ({len(pts)}), got {len(rws)}", "")
+        if len(hist) < (int(rws.max()) + 1 if rows is not None and len(rws) else n_rows):
+            raise InputError("hist", f"has {len(hist)} rows, the points need {n_rows}", "")
+        if index is not None and len(idx) and (int(idx.min()) < 0 or int(idx.max()) >= len(pts)):
+            raise InputError("index", "indices outside the points", "")
+        if index is not None and not len(idx):
+            return 0
+        if lab.size and int(lab.max()) >= hist.shape[1]:
+            raise InputError("labels", f"bin {int(lab.max())} outside the histogram's {hist.shape[1]} bins", "")
+        k1, k2, p1, p2, k3 = self.distortion
+        return int(_project_vote_kernel(pts, idx, rws, np.ascontiguousarray(pose.R, dtype=np.float64),
+                                        np.ascontiguousarray(pose.t, dtype=np.float64),
+                                        float(self.fx), float(self.fy), float(self.cx), float(self.cy),
+                                        k1, k2, p1, p2, k3, float(self._r2_max), float(self.width),
+                                        float(self.height), float(self.min_depth), float(min_depth),
+                                        float(max_depth), lab, hist))
 
     def project_numpy(self, points: np.ndarray, pose: Pose) -> Projection:
         """Reference implementation of :meth:`project` in plain numpy (same results)."""

@@ -325,3 +325,32 @@ def _gather_rows3(xyz, rows, out):
         out[n, 0] = xyz[r, 0]
         out[n, 1] = xyz[r, 1]
         out[n, 2] = xyz[r, 2]
+
+
+@numba.njit(cache=True)
+def _voxel_groups(keys_sorted, pts_sorted, group_start, probe_b):
+    """Groups of equal keys in sorted keys: their first index, and per group the point farthest
+    from the group's first point (the second probe). Returns the number of groups."""
+    n = keys_sorted.shape[0]
+    g = 0
+    s = 0
+    while s < n:
+        e = s + 1
+        while e < n and keys_sorted[e] == keys_sorted[s]:
+            e += 1
+        best = s
+        best_d = -1.0
+        for i in range(s, e):
+            dx = pts_sorted[i, 0] - pts_sorted[s, 0]
+            dy = pts_sorted[i, 1] - pts_sorted[s, 1]
+            dz = pts_sorted[i, 2] - pts_sorted[s, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d > best_d:
+                best_d = d
+                best = i
+        group_start[g] = s
+        probe_b[g] = best
+        g += 1
+        s = e
+    group_start[g] = n
+    return g

@@ -37,7 +37,7 @@ from ..geometry import Camera, Pose
 from ..histogram import summary_fields
 from ..labels import CITYSCAPES, NUM_BINS
 from ..records import PointCloud
-from ._kernels import _gather_rows3, _vote, _vote_projected, _vote_projected_rows, _vote_rows
+from ._kernels import _gather_rows3, _vote, _vote_projected, _vote_rows
 from .occlusion import TRACERS, occluded, zbuffer_visible
 from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask, time_slice
 from .voxels import VoxelGrid
@@ -66,6 +66,10 @@ class TransferOptions:
         [px], absolute [m] and relative depth tolerances.
     soft : also sum per-class probabilities (``<label stem>.npy``, float16 (H, W, 20)).
     chunk_size : points read / written per block.
+    trace_per_voxel : trace two probes per occupied voxel and give the voxel's other points their
+        answer when the probes agree (:func:`~toolkit.transfer.occlusion.occluded_by_voxel`: fewer
+        rays, >= 99.9 % of decisions as tracing every point on the bench street, 99.5 % on an
+        adversarial test scene); False (default) traces every point.
     """
 
     occlusion: str = "raytrace"
@@ -86,6 +90,7 @@ class TransferOptions:
     zbuffer_tol_rel: float = 0.02
     soft: bool = False
     chunk_size: int = 1_000_000
+    trace_per_voxel: bool = False
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:
@@ -221,17 +226,12 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
         return st
     cam, pose = view.camera, view.pose
     t0 = time.perf_counter()
-    proj = cam.project(xyz, pose)
-    if opts.occlusion == "none" and phist is None:          # one fused pass: test and vote
-        if rows is None:
-            n_votes = _vote_projected(hist, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
-                                      float(opts.max_range), view.labels)
-        else:
-            n_votes = _vote_projected_rows(hist, rows, proj.u, proj.v, proj.valid, proj.depth, float(opts.min_depth),
-                                           float(opts.max_range), view.labels)
+    if opts.occlusion == "none" and phist is None:          # one fused pass: project, test and vote
+        n_votes = cam.project_votes(xyz, pose, view.labels, hist, opts.min_depth, opts.max_range, rows=rows)
         st.in_image = st.votes = int(n_votes)
         st.seconds["project"] += time.perf_counter() - t0
         return st
+    proj = cam.project(xyz, pose)
     query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
     qidx = np.flatnonzero(query)
     st.in_image = len(qidx)
@@ -248,7 +248,7 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
             grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
             st.grid_bytes = grid.nbytes
             blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
-                               opts.far_level, opts.near, opts.camera_margin)
+                               opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel)
         else:
             visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
                                       0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
@@ -308,6 +308,16 @@ def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, v
     bounds = _bounds(view.camera)
     widen = np.sqrt(3.0) * opts.voxel_size * float(np.sqrt(1.0 + np.max(np.abs(bounds)) ** 2)) + 1e-6
     idx = candidates(blocks.lo, blocks.hi, blocks.start, lo, hi, view.camera, view.pose, opts.max_range, widen, bounds)
+    if opts.occlusion == "none" and phist is None:
+        # The fused kernel reads the candidates in place: no gather of their coordinates.
+        st = ViewStats(window=hi - lo, candidates=len(idx))
+        t0 = time.perf_counter()
+        if len(idx):
+            n_votes = view.camera.project_votes(xyz, view.pose, view.labels, hist, opts.min_depth, opts.max_range,
+                                                index=idx, rows=row_map)
+            st.in_image = st.votes = int(n_votes)
+        st.seconds["project"] += time.perf_counter() - t0
+        return st
     sub = np.empty((len(idx), 3))
     _gather_rows3(np.ascontiguousarray(xyz), idx, sub)
     # Votes go straight into the rows of the full histogram: no gather / scatter of histograms.

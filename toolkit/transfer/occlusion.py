@@ -33,7 +33,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MissingDependencyError
-from ._kernels import _depth_test, _pack_rows_kernel, _splat_min_depth, _trace_pulled, _trace_segments
+from ._kernels import (_depth_test, _pack_level, _pack_rows_kernel, _splat_min_depth, _trace_pulled, _trace_segments,
+                       _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
 TRACERS = ("pyramid", "open3d")
@@ -204,14 +205,76 @@ class Open3DTracer:
 
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-             tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
-    """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring)."""
+             tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
+             per_voxel: bool = False) -> np.ndarray:
+    """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
+
+    ``per_voxel``: trace two probes per occupied voxel instead of every point
+    (:func:`occluded_by_voxel`), with either tracer.
+    """
     if tracer == "pyramid":
-        return occluded_pyramid(grid, points, centre, margin, margin_rel, far_level, near, camera_margin)
-    if tracer == "open3d":
-        return Open3DTracer(grid, offset=centre, far_level=far_level).occluded(points, centre, margin, margin_rel, near,
-                                                                                camera_margin)
-    raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
+        def trace(p):
+            return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin)
+    elif tracer == "open3d":
+        o3d_tracer = Open3DTracer(grid, offset=centre, far_level=far_level)
+
+        def trace(p):
+            return o3d_tracer.occluded(p, centre, margin, margin_rel, near, camera_margin)
+    else:
+        raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
+    return occluded_by_voxel(grid, points, trace) if per_voxel else trace(points)
+
+
+def occluded_by_voxel(grid: VoxelGrid, points: np.ndarray, trace) -> np.ndarray:
+    """Per-point occlusion from two traced probes per voxel; ``trace(points) -> (n,) bool`` is any tracer.
+
+    The points of one level-0 voxel have nearly the same segment to the camera (their starts lie
+    within a voxel diagonal, and the segments converge on the camera centre), so they are mostly
+    all occluded or all not. Per voxel, two probes are traced: the voxel's first point and the
+    point farthest from it. If they agree, every point of the voxel takes their answer; if they
+    disagree (a shadow edge crosses the voxel) every point of the voxel is traced on its own. The
+    probes always get their own exact answers; a point can only differ from its own trace when
+    both probes lie on one side of an edge and it lies on the other (measured: 99.97 % of the
+    decisions agree with tracing every point on the bench street, ``lt-bench`` case
+    ``transfer_vs_naive`` reports it; 99.5 % on an adversarial scene of boxes over a noisy plane).
+    With about two points per voxel this saves little; at mobile-mapping densities (5-10 points
+    per 10 cm voxel on nearby surfaces) it traces a fraction of the rays.
+
+    >>> g = VoxelGrid.from_points(np.array([[5.05, 0.05, 0.05]]), 0.1, origin=np.zeros(3))
+    >>> pts = np.array([[7.01, 0.02, 0.02], [7.05, 0.05, 0.05], [7.09, 0.08, 0.08], [3.0, 3.0, 3.0]])
+    >>> occluded_by_voxel(g, pts, lambda p: occluded_pyramid(g, p, np.array([2.0, 0.05, 0.05]), 0.2)).tolist()
+    [True, True, True, False]
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(pts)
+    if n < 3:
+        return np.asarray(trace(pts), dtype=np.bool_)
+    keys = np.empty(n, dtype=np.int64)
+    _pack_level(cell_indices(pts, grid.origin, grid.voxel_size), 0, keys)
+    order = np.argsort(keys, kind="stable")
+    ps = np.ascontiguousarray(pts[order])
+    group_start = np.empty(n + 1, dtype=np.int64)
+    probe_b = np.empty(n, dtype=np.int64)
+    ng = _voxel_groups(keys[order], ps, group_start, probe_b)
+    group_start, probe_b = group_start[:ng + 1], probe_b[:ng]
+    probe_a = group_start[:-1]
+    counts = np.diff(group_start)
+    two = probe_b != probe_a
+    answers = np.asarray(trace(ps[np.concatenate([probe_a, probe_b[two]])]), dtype=np.bool_)
+    ra = answers[:ng]
+    rb = ra.copy()
+    rb[two] = answers[ng:]
+    out_sorted = np.repeat(ra, counts)
+    out_sorted[probe_b] = rb
+    split = np.flatnonzero(ra != rb)
+    if len(split):
+        lengths = counts[split]
+        members = np.repeat(group_start[split] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths) + \
+            np.arange(int(lengths.sum()), dtype=np.int64)
+        out_sorted[members] = np.asarray(trace(ps[members]), dtype=np.bool_)
+    out = np.empty(n, dtype=np.bool_)
+    out[order] = out_sorted
+    return out
 
 
 # -- z-buffer --------------------------------------------------------------------------------------
