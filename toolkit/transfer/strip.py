@@ -629,14 +629,21 @@ def merge_blocks(merge: MergeTask) -> dict:
                 pos = e
                 hist = np.zeros((e - s, NUM_BINS), dtype=np.uint16)
                 phist = np.zeros((e - s, NUM_BINS), dtype=np.float32) if opts.soft else None
+                covered = s               # rows >= covered hold no earlier part's votes yet (parts sorted)
                 for p, h, ph in zip(parts, hists, phists):
                     w0, w1 = p["write"]
                     a, b = max(s, w0), min(e, w1)
                     if a >= b:
                         continue
-                    _add_saturating(hist[a - s:b - s], h[a - w0:b - w0])
+                    m = min(max(a, covered), b)     # [a, m): added to earlier parts; [m, b): copied
+                    if m > a:
+                        _add_saturating(hist[a - s:m - s], h[a - w0:m - w0])
+                    hist[m - s:b - s] = h[m - w0:b - w0]
                     if phist is not None and ph is not None:
-                        phist[a - s:b - s] += ph[a - w0:b - w0]
+                        if m > a:
+                            phist[a - s:m - s] += ph[a - w0:m - w0]
+                        phist[m - s:b - s] = ph[m - w0:b - w0]
+                    covered = max(covered, b)
                 chunk = _out_chunk(cloud, hist, phist, gt, campaign.index)
                 writer.write(chunk)
                 tally.add(chunk)
