@@ -254,3 +254,10 @@ def test_ranged_reads_give_the_same_points(tmp_path, suffix):
         t = np.concatenate([c[1] for c in coords]) if coords else np.zeros(0)
         assert np.array_equal(xyz, full.xyz[start:stop]) and np.array_equal(t, full["gps_time"][start:stop])
         assert all(c[0] is None for c in src.coordinates(6_000, start, stop, xyz=False))
+
+
+def test_overlapping_parts_add_votes_with_saturation():
+    from toolkit.transfer.strip import _add_saturating
+    target = np.array([[65000, 3, 0]], dtype=np.uint16)
+    _add_saturating(target, np.array([[1000, 4, 65535]], dtype=np.uint16))
+    assert target.tolist() == [[65535, 7, 65535]] and target.dtype == np.uint16
