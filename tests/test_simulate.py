@@ -389,3 +389,54 @@ def test_small_preset_is_a_valid_dataset(tmp_path):
     rep = dataset_report(tmp_path / "small", deep=True)
     assert len(rep["campaigns"]) == 3
     assert all(c["points"] > 1_000_000 and c["images"] >= 80 for c in rep["campaigns"])
+
+
+# -- benchmark traffic and garden edges (issue 7's calibration) --------------------------------
+
+def _meet(speed=10.0):
+    return lambda x: np.asarray(x, dtype=np.float64) / speed
+
+
+def test_followers_off_leave_the_campaign_objects_as_they_were():
+    layout = S.StreetLayout(length=200.0)
+    plain = S.campaign_objects(layout, S.Traffic(), 3, 1, _meet(), 1.0)
+    explicit = S.campaign_objects(layout, S.Traffic(followers=0.0, follower_gap=(1.0, 2.0)), 3, 1, _meet(), 1.0)
+    assert plain.table == explicit.table
+    assert [(m.p0, m.velocity, m.kind) for m in plain.moving] == [(m.p0, m.velocity, m.kind) for m in explicit.moving]
+    assert np.array_equal(plain.parked.vertices, explicit.parked.vertices)
+
+
+def test_followers_drive_behind_the_van_in_their_lane_at_about_its_speed():
+    layout = S.StreetLayout(length=900.0)
+    traffic = S.Traffic(followers=3.0, follower_lanes=(1.75,), follower_gap=(5.0, 12.0), follower_speed=(0.88, 1.0))
+    van = 10.0
+    objs = S.campaign_objects(layout, traffic, 7, 0, _meet(van), 1.0)
+    followers = [m for m in objs.moving if m.kind == "follower"]
+    before = S.campaign_objects(layout, replace(traffic, followers=0.0), 7, 0, _meet(van), 1.0)
+    # Drawn after every other object: everything else is unchanged.
+    assert [(m.p0, m.velocity) for m in objs.moving if m.kind != "follower"] == [(m.p0, m.velocity) for m in before.moving]
+    assert 10 <= len(followers) <= 50                                  # Poisson(27)
+    for m in followers:
+        van_x = m.t0 * van                                            # where the van is at t0
+        gap = van_x - m.p0[0]
+        assert 5.0 <= gap <= 12.0
+        assert abs(m.p0[1] - 1.75) <= 0.2 + 1e-9
+        assert 0.88 * van - 1e-9 <= m.velocity[0] <= van + 1e-9 and m.yaw == 0.0
+        assert objs.table[m.instances[0]]["class"] == "car"
+    frozen = S.campaign_objects(layout, traffic, 7, 0, _meet(van), 0.0)
+    assert all(m.velocity[0] == 0.0 for m in frozen.moving if m.kind == "follower")
+
+
+def test_picket_fence_is_slats_of_one_instance_and_walls_take_their_height():
+    solid = S.build_static_scene(S.StreetLayout(length=300.0, fence_fraction=1.0), seed=2)
+    picket = S.build_static_scene(S.StreetLayout(length=300.0, fence_fraction=1.0, fence_slat_pitch=0.12), seed=2)
+    f_solid, f_picket = solid.label == S.FENCE, picket.label == S.FENCE
+    assert f_solid.any() and f_picket.sum() > 20 * f_solid.sum()       # many slats per run
+    # Same runs, same instance ids: one instance per fence run in both.
+    assert np.array_equal(np.unique(solid.instance[f_solid]), np.unique(picket.instance[f_picket]))
+    zmax = picket.vertices[picket.triangles[f_picket]][..., 2].max()
+    assert zmax == pytest.approx(0.1 + 1.2)
+    low = S.build_static_scene(S.StreetLayout(length=300.0, fence_fraction=0.0, wall_height=0.6), seed=2)
+    garden = (low.label == S.WALL) & (np.abs(low.vertices[low.triangles][:, :, 1]).max(axis=1) < S.FACADE - 0.5)
+    assert garden.any()
+    assert low.vertices[low.triangles[garden]][..., 2].max() == pytest.approx(0.1 + 0.6)

@@ -14,6 +14,19 @@ gives 37.5 % / 60.9 % (paper 34.9 % / ~57 %), with static classes precise (build
 traffic light 99 %, sign 97 %) and wall, sidewalk and pole poor as in the paper, but car
 precision stays at 90 % (paper 44 %: the simulated traffic leaves few car votes on the road)
 and bicycles and riders are taken for road rather than sidewalk.
+
+Measured (13 December 2026, the ``benchmark`` preset as committed, 2 campaigns, seed 7,
+``lt-simulate --preset benchmark --campaigns 2 --seed 7 --out D``, ``lt-transfer --dataset D
+--occlusion raytrace --out T``, ``lt-clean calibrate --in T``), ours vs the paper's:
+mean IoU 41.1 vs 34.9 (best case 62.4 vs ~57); car precision 88.0 vs 44, car predictions that
+are road 10.3 vs 43; road 85.0 vs 84.3, sidewalk 29.6 vs 24.7, building 91.1 vs 85.6, wall
+26.8 vs 16.2, fence 42.9 vs 4.1, pole 10.5 vs 20.6, traffic light 48.9 vs 17.4, traffic sign
+44.5 vs 12.8, vegetation 47.2 vs 78.2, terrain 43.1 vs 57.0, person 9.9 vs 12.5, rider 5.9 vs
+7.6, car 84.7 vs 37.9, bicycle 4.8 vs 29.9. The preset's cars following the van in the other
+lane (``Traffic.followers``) brought car precision to 64-66 % (30-33 % of the car predictions
+road) on 160-400 m streets of the same preset, but not on the full 900 m street (88 %); the
+picket fences (``StreetLayout.fence_slat_pitch``) did not make fence poor (43 %). Both are
+open: the untouched transfer starts ~6 points above the paper's mean.
 """
 
 from __future__ import annotations

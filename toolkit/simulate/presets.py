@@ -56,13 +56,20 @@ PRESETS = {
     "small": SimConfig(name="small", layout=StreetLayout(length=200.0, crossings=(100.0,)), campaigns=3,
                        speed=10.0, pulse_rate=60_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
                        focal=340.0, trigger_distance=4.0),
-    "benchmark": SimConfig(name="benchmark", layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0)),
-                           campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
+    "benchmark": SimConfig(name="benchmark", campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
                            strip_seconds=20.0, image_size=(640, 480), focal=425.0, trigger_distance=5.0,
                            photo_format="jpg",
-                           # stronger segmenter/calibration noise: the raytraced transfer then starts near
-                           # the paper's 35 % / 57 % mean IoU (majority / best case); see cleaning/calibrate.py
-                           noise=NoiseConfig(confusion=0.6, boundary=4.0, small_objects=0.8, boresight=0.3,
+                           # Calibrated so that the raytraced transfer starts near the paper's figures
+                           # (see cleaning/calibrate.py for the measured ones): stronger segmenter and
+                           # calibration noise; cars that follow the van in the other lane (the rear
+                           # cameras see them over road scanned empty: car predictions on road) and
+                           # more oncoming ones; picket fences the laser mostly passes and the cameras
+                           # cannot resolve, and lower garden walls (fence and wall poor).
+                           layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0),
+                                               fence_slat_pitch=0.12, wall_height=0.6),
+                           traffic=Traffic(oncoming_cars=3.0, followers=4.0, follower_gap=(5.0, 12.0),
+                                           follower_speed=(0.88, 1.0)),
+                           noise=NoiseConfig(confusion=0.5, boundary=4.0, small_objects=0.8, boresight=0.3,
                                              time_offset=0.02)),
 }
 

@@ -187,6 +187,12 @@ class StreetLayout:
     pole_spacing: float = 25.0       # m between street lamps
     sign_spacing: float = 45.0       # m between traffic signs
     fence_fraction: float = 0.4      # share of garden edges with a fence (the rest: walls or open)
+    fence_lattice: bool = False      # fences are see-through lattices: the laser passes them like a
+                                     # crown (label_policy), cameras see them solid and label what
+                                     # lies behind "fence" (few true fence returns, many false ones)
+    fence_height: float = 1.2        # m
+    fence_slat_pitch: float = 0.0    # m; > 0: picket fences of slats (a third of it wide), 0: boards
+    wall_height: float = 0.8         # m (low garden walls)
     margin: float = 30.0             # extra road beyond both ends (the van starts inside the street)
 
     def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
@@ -302,9 +308,21 @@ def _garden_edges(b, ids, rng, layout, side, x0, x1):
         kind = rng.random()
         for p, q in _intervals(x, min(x + run, x1), corner_cut):
             if kind < layout.fence_fraction:
-                b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + 0.6], [q - p, 0.05, 1.2], FENCE, ids())
+                fh = layout.fence_height
+                if layout.fence_slat_pitch > 0:
+                    # Picket fence: slats a third of the pitch wide. Pulses pass the gaps; the
+                    # cameras barely resolve them, so the segmenter smears fence over the gaps.
+                    inst = ids()
+                    pitch = layout.fence_slat_pitch
+                    for xs in np.arange(p + pitch / 2, q, pitch):
+                        b.box([xs, side * GARDEN_EDGE, 0.1 + fh / 2], [pitch / 3, 0.03, fh], FENCE, inst,
+                              crown=layout.fence_lattice)
+                else:
+                    b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + fh / 2], [q - p, 0.05, fh], FENCE, ids(),
+                          crown=layout.fence_lattice)
             elif kind < layout.fence_fraction + 0.2:
-                b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + 0.4], [q - p, 0.25, 0.8], WALL, ids())
+                wh = layout.wall_height
+                b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + wh / 2], [q - p, 0.25, wh], WALL, ids())
         x += run + rng.uniform(1.0, 4.0)
 
 
@@ -441,6 +459,14 @@ class Traffic:
     persons: float = 4.0             # per 100 m
     standing_share: float = 0.2      # persons that stand still
     riders: float = 1.0              # per 100 m
+    # Cars behind the van at about its speed (0 in tiny/small): the rear cameras see them over
+    # road the scanners measured when it was empty, and the scanners (whose planes cross the van)
+    # rarely hit them, so road points collect car votes (the paper's figure 9: 43 % of the car
+    # predictions are road).
+    followers: float = 0.0           # per 100 m
+    follower_lanes: tuple = (1.75,)  # street-frame y of their lanes (one drawn per car)
+    follower_gap: tuple = (6.0, 14.0)      # m behind the van where they join it (uniform)
+    follower_speed: tuple = (0.85, 1.0)    # their speed over the van's mean speed (uniform)
 
 
 SCENE_INSTANCE_LIMIT = 50_000        # static street: ids 1 .. 49 999
@@ -501,10 +527,10 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
     def count(rate):
         return int(rng.poisson(rate * length / 100.0))
 
-    def add(mesh, instances, classes, x_meet, y, vx, kind):
+    def add(mesh, instances, classes, x_meet, y, vx, kind, dx=0.0):
         t0 = float(meet_time(x_meet))
         v = (vx * speed_factor, 0.0, 0.0)
-        moving.append(MovingObject(mesh, tuple(instances), (float(x_meet), float(y), 0.0), v,
+        moving.append(MovingObject(mesh, tuple(instances), (float(x_meet + dx), float(y), 0.0), v,
                                    0.0 if vx >= 0 else np.pi, t0, kind))
         for inst, cls in zip(instances, classes):
             table[inst] = {"class": cls, "kind": "moving" if vx * speed_factor != 0 else "standing",
@@ -530,6 +556,15 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
         side = rng.choice([-1.0, 1.0])
         add(rider_mesh(rider_id, bike_id, rng), [rider_id, bike_id], ["rider", "bicycle"], rng.uniform(0, length),
             side * rng.uniform(2.9, 3.2), -side * rng.uniform(3.5, 6.0), "rider")
+    if traffic.followers > 0:
+        # Drawn after everything else, so presets without followers keep their exact scenes.
+        t_a, t_b = float(meet_time(0.0)), float(meet_time(length))
+        van_speed = length / max(t_b - t_a, 1e-6)
+        for _ in range(count(traffic.followers)):
+            next_id += 1
+            lane = float(traffic.follower_lanes[int(rng.integers(len(traffic.follower_lanes)))])
+            add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), lane + rng.uniform(-0.2, 0.2),
+                van_speed * rng.uniform(*traffic.follower_speed), "follower", dx=-rng.uniform(*traffic.follower_gap))
     parked_mesh = Mesh.concatenate(parked) if parked else MeshBuilder().build()
     return CampaignObjects(parked_mesh, moving, table)
 
