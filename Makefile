@@ -10,7 +10,7 @@ DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgl
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: all setup system-packages test test-all demo bench clean help
+.PHONY: all setup system-packages test test-all demo bench clean help table1
 
 help:
 	@echo "make demo      run the whole pipeline on sample_data/ and print where the report is"
@@ -51,6 +51,10 @@ test-all: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/lt-pipeline sample_data/demo.toml
+
+# The paper's Table 1 on the benchmark preset (14 campaigns; hours on 2 cores): table1_out/.
+table1: $(STAMP)
+	$(VENV)/bin/lt-pipeline sample_data/table1.toml
 
 bench: $(STAMP)
 	$(VENV)/bin/lt-bench

@@ -191,6 +191,8 @@ def stage_clean(ctx) -> dict:
         if not o["gt_free"]:
             argv.append("--no-gt-free")
         call_tool("clean", argv, logs)
+    if o["apply"] == "none":  # Table 1 only (sample_data/table1.toml): nothing applied to every point
+        return {"method": "none"}
     model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
     call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common, logs)
     call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]

@@ -86,6 +86,7 @@ enabled = true
 enabled = true
 apply = "remove-or-flip"        # the method whose labels go into the training set:
                                 # entropy | remove | flip | remove-or-flip | confident (needs no ground truth)
+                                # | none (only the table: nothing applied to every point)
 table = true                    # also the paper's Table 1 over every method
 neighbourhood = true            # Table 1: the neighbourhood-feature columns
 gt_free = true                  # Table 1: the ground-truth-free column
@@ -155,7 +156,7 @@ def load_config(path) -> dict:
     if not cfg["dataset"] and not cfg["simulate"]["enabled"]:
         raise InputError(f"{path}: dataset", "no dataset given and [simulate] is off",
                          "set dataset = \"DIR\" or enable [simulate]")
-    methods = ("entropy", "remove", "flip", "remove-or-flip", "confident")
+    methods = ("entropy", "remove", "flip", "remove-or-flip", "confident", "none")
     if cfg["clean"]["apply"] not in methods:
         raise InputError(f"{path}: clean.apply", f"unknown method {cfg['clean']['apply']!r}",
                          f"use one of {', '.join(methods)}")
