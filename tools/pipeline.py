@@ -114,6 +114,9 @@ def stage_segment(ctx) -> dict:
         argv += ["--variant", o["variant"]]
     if o["probabilities"]:
         argv += ["--probabilities"]
+    if o["device"] == "cpu":
+        # Blocks of images on the stage's workers; one GPU is better served by one process.
+        argv += _execution(ctx.config)
     call_tool("segment", argv, ctx.config["_logs"])
     return {}
 

@@ -53,7 +53,7 @@ noise = "all"                   # none | all | name=strength,...
 
 [segment]                       # off: use the label images the dataset lists
 enabled = false
-model = "espnet"                # espnet | torchscript | onnx | passthrough
+model = "espnet"                # espnet | torchscript | onnx | labels (existing label images)
 weights = ""                    # e.g. ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
 variant = "decoder"             # decoder (ESPNet) | encoder (ESPNet-C)
 device = "cpu"
