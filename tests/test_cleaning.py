@@ -399,3 +399,106 @@ def test_lt_clean_table(tmp_path, capsys):
         assert cols[learned]["mean_iou"] > max(cols["Original"]["mean_iou"], cols["Entropy"]["mean_iou"])
     assert "| **Avg. IoU** |" in (tmp_path / "t" / "table1.md").read_text()
     assert (tmp_path / "t" / "models" / "flipped.json").is_file()
+
+
+# -- tuned decision rules (issue 7: beat per-class entropy) ------------------------------------
+
+def test_derived_features_equal_a_full_sort(rng):
+    from toolkit.features import DERIVED_NAMES, derived_features
+    hist = rng.integers(0, 4, (500, 20)).astype(np.uint16)
+    hist[rng.random((500, 20)) < 0.8] = 0
+    hist[:5] = 0
+    hist[5:10] = 0
+    hist[5:10, 3] = 2                      # a single voted class: no runner-up
+    hn = normalize(hist)
+    out = derived_features(hn)
+    srt = np.sort(hn, axis=1)[:, ::-1]
+    assert np.allclose(out[:, 0], srt[:, 0]) and np.allclose(out[:, 1], srt[:, 0] - srt[:, 1])
+    has_second = srt[:, 1] > 0
+    # the runner-up's share equals the second largest share (ties may pick either bin)
+    assert np.allclose(hn[np.arange(500)[has_second], out[has_second, 2].astype(int)], srt[has_second, 1])
+    assert (out[~has_second, 2] == -1).all() and (out[5:10, 0] == 1).all()
+    spec = FeatureSpec(v_norm=False, derived=True)
+    X = point_features(planted_noise(300, seed=1).cloud, spec)
+    assert X.shape[1] == len(spec.names()) and set(DERIVED_NAMES) <= set(spec.names())
+    assert len(FeatureSpec(v_norm=False).names()) == 22        # the paper's features unchanged
+
+
+def test_mean_iou_of_equals_scikit_learn_jaccard(rng):
+    from sklearn.metrics import jaccard_score
+    from toolkit.cleaning.learned import _confusion19, mean_iou_of
+    truth = rng.integers(0, 19, 4000)
+    pred = np.where(rng.random(4000) < 0.6, truth, rng.integers(0, 19, 4000))
+    ids = [0, 1, 2, 5, 8, 13]
+    theirs = jaccard_score(truth, pred, labels=ids, average=None, zero_division=0)
+    assert mean_iou_of(_confusion19(truth, pred), ids) == pytest.approx(theirs.mean(), abs=1e-12)
+    # a class whose every point was removed scores 0 when it had ground truth
+    keep = truth != 5
+    cm = _confusion19(truth, np.where(pred == 5, 0, pred), keep)
+    assert mean_iou_of(cm, ids, present=ids) < mean_iou_of(cm, ids)
+
+
+def test_tuned_thresholds_never_worse_than_the_fixed_rule_on_the_data_they_see(rng):
+    from toolkit.cleaning.learned import THRESHOLD_GRID, _confusion19, mean_iou_of, tune_thresholds
+    truth = rng.integers(0, 6, 5000)
+    label = np.where(rng.random(5000) < 0.7, truth, rng.integers(0, 6, 5000))
+    # a probability that knows something, more for some classes than others
+    p = np.clip((label == truth) * 0.5 + rng.random(5000) * np.where(label < 3, 0.6, 1.0), 0, 1)
+    ids = list(range(6))
+    present = np.unique(truth)
+    thr = tune_thresholds(p, label, truth, ids)
+    tuned = mean_iou_of(_confusion19(truth, label, p >= thr[label]), ids, present)
+    for t in (0.5, *THRESHOLD_GRID):
+        assert tuned >= mean_iou_of(_confusion19(truth, label, p >= t), ids, present) - 1e-12
+    assert len(np.unique(thr[:6])) > 1                          # per class, not one global value
+
+
+@pytest.fixture(scope="module")
+def tuned(planted):
+    d, tr, te = planted
+    tuned_rem = NoiseRemover(n_iter=0, params=FAST, random_state=0, tune="per_class").fit(d.X[tr], d.label[tr], d.truth[tr])
+    tuned_flip = LabelFlipper(n_iter=0, params=FAST, random_state=0, tune=True, class_balance=0.5).fit(d.X[tr], d.truth[tr])
+    rof = RemoveOrFlip.from_models(tuned_rem, tuned_flip)
+    rof.tune = True
+    rof.tune_from_oof(d.label[tr], d.truth[tr])
+    return tuned_rem, tuned_flip, rof
+
+
+def test_tuned_cleaners_beat_the_paper_rules_on_the_test_split(planted, fitted, tuned):
+    d, tr, te = planted
+    rem, flip = fitted
+    truth, label = d.truth[te], d.label[te]
+    tuned_rem, tuned_flip, rof = tuned
+    assert tuned_rem.oof_.shape == (len(tr),) and tuned_rem.thresholds_.shape == (19,)
+    paper = _miou(truth, *rem.decide(d.X[te], label)[:2]).mean_iou
+    ours = _miou(truth, *tuned_rem.decide(d.X[te], label)[:2]).mean_iou
+    assert ours > paper
+    assert tuned_flip.bias_.shape == (len(tuned_flip.classes_),)
+    clean, keep, action = rof.decide(d.X[te], label)
+    assert set(np.unique(action)) == {ACTION_KEEP, ACTION_FLIP, ACTION_REMOVE}
+    assert np.array_equal(action == ACTION_REMOVE, ~keep) and (clean[~keep] == 255).all()
+    assert _miou(truth, clean, keep).mean_iou > max(paper, _miou(truth, *flip.decide(d.X[te], label)[:2]).mean_iou)
+    # without out-of-fold probabilities there is nothing to tune on
+    with pytest.raises(InputError, match="out-of-fold"):
+        RemoveOrFlip.from_models(rem, flip).tune_from_oof(d.label[tr], d.truth[tr])
+
+
+def test_tuned_models_roundtrip_with_their_rules(tmp_path, planted, tuned):
+    d, tr, te = planted
+    tuned_rem, tuned_flip, rof = tuned
+    hist = d.cloud.histogram()[te]
+    classes = tuple(int(c) for c in np.unique(d.label[tr]) if c != 255)
+    for method, est, out in (("remove", tuned_rem, ()), ("flip", tuned_flip, tuple(int(c) for c in tuned_flip.classes_)),
+                             ("remove-or-flip", rof, tuple(int(c) for c in tuned_flip.classes_))):
+        model = CleaningModel(method, d.spec, est, classes, out)
+        path = model.save(tmp_path / method)
+        side = json.loads(path.read_text())["decision"]
+        assert ("thresholds" in side) == (method != "flip") and ("bias" in side) == (method != "remove")
+        back = load_model(path)
+        a, b = model.decide(hist, d.X[te]), back.decide(hist, d.X[te])
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    side = json.loads((tmp_path / "flip.json").read_text())
+    side["decision"]["bias"] = side["decision"]["bias"][:-1]
+    (tmp_path / "bad.json").write_text(json.dumps(side))
+    with pytest.raises(InputError, match="class offsets"):
+        load_model(tmp_path / "bad.json")

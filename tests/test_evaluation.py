@@ -165,3 +165,16 @@ def test_sum_counts_skips_missing_parts(rng):
     c = count_labels(truth, pred).to_dict()
     assert sum_counts([None, c, c]).points == 200
     assert sum_counts([None]) is None
+
+
+def test_a_class_whose_points_were_all_removed_scores_zero():
+    truth = np.array([0, 0, 0, 1, 1, 2, 2], np.uint8)
+    pred = np.array([0, 0, 1, 1, 1, 2, 0], np.uint8)
+    keep = truth != 2                                   # every point of class 2 removed
+    ev = Evaluation.from_counts(count_labels(truth, pred, keep=keep), classes=[0, 1, 2])
+    assert ev.iou["building"] == 0.0                    # trainId 2, not "absent"
+    assert ev.mean_iou == pytest.approx((2 / 3 + 2 / 3 + 0.0) / 3)
+    assert ev.removed == 2 and ev.removed_by_truth == {"building": 2}
+    # a class without ground truth and without predictions stays out of the mean
+    ev2 = Evaluation.from_counts(count_labels(truth, pred), classes=[0, 1, 2, 5])
+    assert ev2.iou["pole"] is None

@@ -238,6 +238,9 @@ class Evaluation:
         names = tuple(CITYSCAPES.names[i] for i in ids)
         misses = counts.unlabelled[:NUM_CLASSES] if unlabelled == "wrong" else None
         iou_all = iou_from_confusion(counts.confusion, misses)
+        # A class with ground truth whose every point was removed scores 0, not "absent": a
+        # cleaner must not raise the mean by deleting a hard class (the paper's rider: 0.0).
+        iou_all = np.where(np.isnan(iou_all) & (counts.truth[:NUM_CLASSES] > 0), 0.0, iou_all)
         prec = np.diag(normalise(counts.confusion, 0))
         rec_cm = counts.confusion.astype(np.float64)
         row = rec_cm.sum(axis=1) + (misses if misses is not None else 0)

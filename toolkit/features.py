@@ -50,6 +50,7 @@ class FeatureSpec:
     neighbourhood: bool = False   # nb_* aggregates
     cell: float = 0.5             # neighbourhood voxel edge [m]; the neighbourhood is 3x3x3 voxels
     exclude_self: bool = False    # leave the point's own histogram out of its neighbourhood
+    derived: bool = False         # top_share, top2_margin, second_label (cheap, from the histogram)
 
     def names(self) -> tuple[str, ...]:
         out: list[str] = []
@@ -59,6 +60,8 @@ class FeatureSpec:
             out.append("n_views")
         if self.entropy:
             out.append("entropy")
+        if self.derived:
+            out += list(DERIVED_NAMES)
         if self.v_norm:
             out.append("v_norm")
         if self.neighbourhood:
@@ -79,6 +82,36 @@ class FeatureSpec:
 
     def required_fields(self) -> tuple[str, ...]:
         return CITYSCAPES.field_names + (("v_norm",) if self.v_norm else ())
+
+
+DERIVED_NAMES = ("top_share", "top2_margin", "second_label")
+
+
+def derived_features(hn: np.ndarray) -> np.ndarray:
+    """(n, 3) float32: the top vote share, its margin over the runner-up, the runner-up's trainId.
+
+    The runner-up is -1 where the histogram has a single voted class (or none). Trees could find
+    these in the normalised histogram, but only through many splits; given directly they are one.
+
+    >>> derived_features(np.array([[0.75, 0.0, 0.25] + [0.0] * 17])).tolist()
+    [[0.75, 0.5, 2.0]]
+    """
+    hn = np.asarray(hn, np.float32)
+    out = np.empty((len(hn), 3), np.float32)
+    if not len(hn):
+        return out
+    # Two largest per row without a full sort; ties go to the lower bin, as majority_label does.
+    top = np.argmax(hn, axis=1)
+    rows = np.arange(len(hn))
+    top_v = hn[rows, top]
+    rest = hn.copy()
+    rest[rows, top] = -1.0
+    second = np.argmax(rest, axis=1)
+    second_v = rest[rows, second]
+    out[:, 0] = top_v
+    out[:, 1] = top_v - np.maximum(second_v, 0.0)
+    out[:, 2] = np.where(second_v > 0, second, -1)
+    return out
 
 
 def check_fields(pc: PointCloud, spec: FeatureSpec, where: str = "point record") -> None:
@@ -168,6 +201,8 @@ def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None
         hist_cols.append(distinct.sum(axis=1, dtype=np.int64).astype(np.float32)[:, None])
     if spec.entropy:
         hist_cols.append(hist_entropy(distinct)[:, None])
+    if spec.derived:
+        hist_cols.append(derived_features(hn))
     other: list[np.ndarray] = []
     if spec.v_norm:
         other.append(np.asarray(pc["v_norm"], dtype=np.float32)[:, None])

@@ -47,6 +47,10 @@ def build_parser():
     p.add_argument("--threshold", type=float, default=None,
                    help="entropy: max entropy [bits] kept (default 0); remove: min probability kept (default 0.5)")
     p.add_argument("--per-class", action="store_true", help="entropy: filter only classes where it raises the IoU")
+    p.add_argument("--tuned", action="store_true",
+                   help="remove / flip / remove-or-flip: derived histogram features and decision rules chosen on "
+                        "the training split for the best mean IoU (per-class thresholds, class-weighted flips) "
+                        "instead of the paper's p = 0.5 / argmax")
     p.add_argument("--action", choices=("remove", "flip"), default="remove", help="confident: what to do with issues")
     p.add_argument("--max-points", type=int, default=200_000, help="train/table: sampled points at most")
     p.add_argument("--test-size", type=float, default=0.15, help="train/table: share held out for testing")
@@ -92,7 +96,8 @@ def _train(args, ex) -> int:
     if args.method == "confident":
         spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True)
     else:
-        spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell)
+        spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell,
+                           derived=args.tuned and args.method in ("remove", "flip", "remove-or-flip"))
     if args.dask:
         return _train_dask(args, ex, paths, spec)
     sample = collect(paths, [spec], args.max_points, args.seed, ex, args.chunk_size, need_truth=need_truth)
@@ -103,6 +108,8 @@ def _train(args, ex) -> int:
         kwargs = {"threshold": args.threshold}
     elif args.method == "confident":
         kwargs = {"action": args.action}
+    if args.tuned and args.method in ("remove", "flip", "remove-or-flip"):
+        kwargs["tuned"] = True
     model, report = fit_cleaner(args.method, sample, spec, 0, args.test_size, args.seed, args.n_iter,
                                 args.classes, **kwargs)
     model.info["strips"] = [str(p) for p in paths]

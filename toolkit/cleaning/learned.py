@@ -63,7 +63,8 @@ def _check_xy(X, *arrays, where="training data"):
 
 
 def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, random_state,
-                   n_jobs: int = 1, params: dict | None = None, search_space: dict | None = None):
+                   n_jobs: int = 1, params: dict | None = None, search_space: dict | None = None,
+                   sample_weight=None):
     """Random search with stratified ``cv``-fold CV; returns (booster, best_params, cv_score).
 
     ``n_iter = 0`` skips the search and fits ``params`` (or LightGBM's defaults within our depth limit).
@@ -82,7 +83,7 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         # search space does not.
         fixed = dict(params or (DEFAULT_MULTICLASS_PARAMS if objective == "multiclass" else {"max_depth": 8}))
         base.set_params(**fixed)
-        base.fit(X, y)
+        base.fit(X, y, sample_weight=sample_weight)
         return base.booster_, fixed, float("nan")
     _, counts = np.unique(y, return_counts=True)
     folds = int(min(cv, counts.min())) if len(counts) > 1 else cv
@@ -92,22 +93,168 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
     search = RandomizedSearchCV(base, search_space or SEARCH_SPACE, n_iter=n_iter, scoring=scoring,
                                 cv=StratifiedKFold(folds, shuffle=True, random_state=seed),
                                 random_state=seed, refit=True, error_score="raise")
-    search.fit(X, y)
+    search.fit(X, y, **({} if sample_weight is None else {"sample_weight": sample_weight}))
     best = {k: (v.item() if hasattr(v, "item") else v) for k, v in search.best_params_.items()}
     return search.best_estimator_.booster_, best, float(search.best_score_)
 
 
+# -- decision rules chosen on the training split -----------------------------------------------
+#
+# The paper removes a point when the remover's probability is below 0.5 and flips to the most
+# probable class. Neither rule looks at the figure the table reports (mean IoU over a class
+# list), and for rare classes both are far from its best. The tuned variants choose their rule
+# on out-of-fold probabilities of the training split (never on the test split): per-class
+# removal thresholds, and per-class offsets added to the flipper's log-probabilities, each by
+# coordinate ascent on the mean IoU.
+
+K_CLASSES = 19
+THRESHOLD_GRID = np.concatenate([[0.0], np.linspace(0.05, 0.95, 19)])
+BIAS_GRID = np.arange(-2.0, 2.01, 0.25)
+
+
+def _confusion19(truth, label, mask=None) -> np.ndarray:
+    t, l = np.asarray(truth, np.int64), np.asarray(label, np.int64)
+    ok = (t < K_CLASSES) & (l < K_CLASSES)
+    if mask is not None:
+        ok &= mask
+    return np.bincount(t[ok] * K_CLASSES + l[ok], minlength=K_CLASSES * K_CLASSES).reshape(K_CLASSES, K_CLASSES)
+
+
+def mean_iou_of(cm: np.ndarray, ids, present=None) -> float:
+    """Mean IoU over the class ids ``ids`` of a 19 x 19 (truth x prediction) confusion matrix of
+    the kept points, as :class:`toolkit.evaluation.Evaluation` computes it: classes without truth
+    and prediction left out, except those in ``present`` (classes with ground truth before any
+    removal), which score 0 when all their points were removed.
+
+    >>> mean_iou_of(np.diag([2, 0] + [0] * 17), [0, 1]), mean_iou_of(np.diag([2, 0] + [0] * 17), [0, 1], [0, 1])
+    (1.0, 0.5)
+    """
+    cm = np.asarray(cm, np.float64)
+    tp = np.diag(cm)
+    denom = cm.sum(axis=0) + cm.sum(axis=1) - tp
+    ids = np.asarray(ids, np.int64)
+    d, t = denom[ids], tp[ids]
+    use = d > 0
+    if present is not None:
+        use |= np.isin(ids, np.asarray(present, np.int64))
+    if not use.any():
+        return 0.0
+    return float(np.where(d > 0, t / np.where(d > 0, d, 1.0), 0.0)[use].mean())
+
+
+def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int = 2) -> np.ndarray:
+    """Per-majority-class removal thresholds (19,) that maximise the mean IoU over ``ids`` of the
+    kept points (a point is kept when ``p_ok >= thresholds[label]``); one global threshold first,
+    then, with ``per_class``, coordinate ascent over the classes (0 = that class is never filtered).
+
+    >>> p = np.array([0.9, 0.2, 0.8, 0.3]); label = np.array([0, 0, 1, 1]); truth = np.array([0, 1, 1, 0])
+    >>> bool(tune_thresholds(p, label, truth, [0, 1])[0] > 0.2)
+    True
+    """
+    p_ok = np.asarray(p_ok, np.float64)
+    label, truth = np.asarray(label, np.int64), np.asarray(truth, np.int64)
+    present = np.unique(truth[truth < K_CLASSES])
+    scores = [mean_iou_of(_confusion19(truth, label, p_ok >= t), ids, present) for t in THRESHOLD_GRID]
+    thr = np.full(K_CLASSES, THRESHOLD_GRID[int(np.argmax(scores))])
+    if not per_class:
+        return thr
+    keep = p_ok >= thr[np.minimum(label, K_CLASSES - 1)]
+    cm = _confusion19(truth, label, keep)
+    best = mean_iou_of(cm, ids, present)
+    present = [c for c in np.unique(label) if c < K_CLASSES]
+    for _ in range(passes):
+        changed = False
+        for c in present:
+            sel = label == c
+            tc, pc = truth[sel], p_ok[sel]
+            base = cm.copy()
+            base[:, c] = 0
+            for t in THRESHOLD_GRID:
+                trial = base.copy()
+                trial[:, c] = np.bincount(tc[(pc >= t) & (tc < K_CLASSES)], minlength=K_CLASSES)
+                score = mean_iou_of(trial, ids, present)
+                if score > best + 1e-12:
+                    best, thr[c], cm, changed = score, t, trial, True
+        if not changed:
+            break
+    return thr
+
+
+def tune_bias(proba, classes, truth, ids, passes: int = 2) -> np.ndarray:
+    """Per-class offsets (len(classes),) added to log-probabilities before the argmax, chosen by
+    coordinate ascent on the mean IoU over ``ids`` (0 everywhere = the plain argmax)."""
+    logp = np.log(np.clip(np.asarray(proba, np.float64), 1e-9, 1.0))
+    classes = np.asarray(classes, np.int64)
+    truth = np.asarray(truth, np.int64)
+    bias = np.zeros(len(classes))
+
+    def score(b):
+        return mean_iou_of(_confusion19(truth, classes[np.argmax(logp + b, axis=1)]), ids)
+
+    best = score(bias)
+    for _ in range(passes):
+        changed = False
+        for j in range(len(classes)):
+            for v in BIAS_GRID:
+                if v == bias[j]:
+                    continue
+                trial = bias.copy()
+                trial[j] = v
+                s = score(trial)
+                if s > best + 1e-12:
+                    best, bias, changed = s, trial, True
+        if not changed:
+            break
+    return bias
+
+
+def class_weights(y, power: float) -> np.ndarray | None:
+    """Sample weights n_c^-power normalised to mean 1 (0: none; 1: sklearn's "balanced")."""
+    if power <= 0:
+        return None
+    _, inv, counts = np.unique(y, return_inverse=True, return_counts=True)
+    w = (counts.astype(np.float64) ** -power)[inv]
+    return w / w.mean()
+
+
+def out_of_fold(X, y, objective: str, params: dict, cv: int, random_state, n_jobs: int = 1,
+                sample_weight=None) -> np.ndarray:
+    """Out-of-fold predicted probabilities (binary: of class 1; multiclass: (n, k)) with ``params``."""
+    from lightgbm import LGBMClassifier
+    from sklearn.model_selection import StratifiedKFold
+    seed = random_state if isinstance(random_state, int) else 0
+    k = int(np.max(y)) + 1
+    out = np.zeros(len(y)) if objective == "binary" else np.zeros((len(y), k))
+    _, counts = np.unique(y, return_counts=True)
+    folds = StratifiedKFold(int(max(2, min(cv, counts.min()))), shuffle=True, random_state=seed)
+    for tr, te in folds.split(X, y):
+        m = LGBMClassifier(objective=objective, verbose=-1, n_jobs=n_jobs, random_state=seed, **(params or {}))
+        m.fit(X[tr], y[tr], sample_weight=None if sample_weight is None else sample_weight[tr])
+        p = m.predict_proba(X[te])
+        if objective == "binary":
+            out[te] = p[:, list(m.classes_).index(1)] if 1 in m.classes_ else 0.0
+        else:
+            out[np.ix_(te, m.classes_)] = p
+    return out
+
+
 class NoiseRemover:
-    """Learns whether a point's majority label is right; removes the points it doubts."""
+    """Learns whether a point's majority label is right; removes the points it doubts.
+
+    ``tune`` (None, "global" or "per_class") replaces the fixed ``threshold`` by thresholds chosen
+    on out-of-fold probabilities of the training points for the best mean IoU over ``classes``.
+    """
 
     def __init__(self, n_iter: int = 10, cv: int = 3, threshold: float = 0.5, params: dict | None = None,
-                 n_jobs: int = 1, random_state: int | None = 0):
+                 n_jobs: int = 1, random_state: int | None = 0, tune: str | None = None, classes=None):
         self.n_iter = n_iter
         self.cv = cv
         self.threshold = threshold
         self.params = params
         self.n_jobs = n_jobs
         self.random_state = random_state
+        self.tune = tune
+        self.classes = classes
 
     def fit(self, X, label, truth) -> "NoiseRemover":
         label, truth = np.asarray(label), np.asarray(truth)
@@ -116,27 +263,46 @@ class NoiseRemover:
         if d.min() == d.max():
             raise InputError("training data", "every majority label is " + ("right" if d[0] else "wrong"),
                              "there is nothing to learn; label a more varied subset")
+        if self.tune not in (None, "global", "per_class"):
+            raise InputError("tune", f"unknown threshold tuning {self.tune!r}", "use None, 'global' or 'per_class'")
         self.booster_, self.best_params_, self.cv_score_ = search_booster(
             X, d, "binary", "roc_auc", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params)
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
+        if self.tune:
+            from ..evaluation import class_ids
+            self.oof_ = out_of_fold(X, d, "binary", self.best_params_, self.cv, self.random_state, self.n_jobs)
+            self.thresholds_ = tune_thresholds(self.oof_, label, truth, class_ids(self.classes),
+                                               per_class=self.tune == "per_class")
         return self
 
     @classmethod
-    def from_booster(cls, booster, threshold: float = 0.5) -> "NoiseRemover":
+    def from_booster(cls, booster, threshold: float = 0.5, thresholds=None) -> "NoiseRemover":
         self = cls(threshold=threshold)
         self.booster_, self.forest_ = booster, CompiledForest.from_booster(booster)
         self.n_features_in_ = self.forest_.num_features
+        if thresholds is not None:
+            t = np.asarray(thresholds, np.float64)
+            if t.shape != (K_CLASSES,):
+                raise InputError("model", f"{t.size} removal thresholds, need {K_CLASSES}", "retrain")
+            self.thresholds_ = t
         return self
 
     def score(self, X) -> np.ndarray:
         """Probability that each point's majority label is right."""
         return self.forest_.predict(X)
 
+    def point_thresholds(self, label) -> np.ndarray | float:
+        """The threshold each point is held to: per majority class when tuned, else ``threshold``."""
+        t = getattr(self, "thresholds_", None)
+        if t is None:
+            return self.threshold
+        return t[np.minimum(np.asarray(label, np.int64), K_CLASSES - 1)]
+
     def decide(self, X, label, scores=None):
         label = np.asarray(label, np.uint8)
         p = self.score(X) if scores is None else scores
-        keep = p >= self.threshold
+        keep = p >= self.point_thresholds(label)
         clean = np.where(keep, label, VOID).astype(np.uint8)
         action = np.where(keep, ACTION_KEEP, ACTION_REMOVE).astype(np.uint8)
         return clean, keep, action
@@ -146,12 +312,15 @@ class LabelFlipper:
     """Learns the true class of each point; every point gets the predicted class."""
 
     def __init__(self, n_iter: int = 10, cv: int = 3, params: dict | None = None, n_jobs: int = 1,
-                 random_state: int | None = 0):
+                 random_state: int | None = 0, class_balance: float = 0.0, tune: bool = False, classes=None):
         self.n_iter = n_iter
         self.cv = cv
         self.params = params
         self.n_jobs = n_jobs
         self.random_state = random_state
+        self.class_balance = class_balance   # sample weights n_c^-class_balance (0: unweighted, the paper)
+        self.tune = tune                     # per-class log-probability offsets for the best mean IoU
+        self.classes = classes
 
     def fit(self, X, truth) -> "LabelFlipper":
         truth = np.asarray(truth)
@@ -162,20 +331,32 @@ class LabelFlipper:
         if len(self.classes_) < 2:
             raise InputError("training data", "the ground truth has a single class", "label more classes")
         y = np.searchsorted(self.classes_, truth)
+        weights = class_weights(y, self.class_balance)
         self.booster_, self.best_params_, self.cv_score_ = search_booster(
-            X, y, "multiclass", "f1_weighted", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params)
+            X, y, "multiclass", "f1_weighted", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params,
+            sample_weight=weights)
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
+        if self.tune:
+            from ..evaluation import class_ids
+            self.oof_ = out_of_fold(X, y, "multiclass", self.best_params_, self.cv, self.random_state, self.n_jobs,
+                                    sample_weight=weights)
+            self.bias_ = tune_bias(self.oof_, self.classes_, truth, class_ids(self.classes))
         return self
 
     @classmethod
-    def from_booster(cls, booster, classes) -> "LabelFlipper":
+    def from_booster(cls, booster, classes, bias=None) -> "LabelFlipper":
         self = cls()
         self.booster_, self.forest_ = booster, CompiledForest.from_booster(booster)
         self.classes_ = np.asarray(classes, np.uint8)
         if self.forest_.num_class != len(self.classes_):
             raise InputError("model", f"booster has {self.forest_.num_class} classes, sidecar lists {len(self.classes_)}",
                              "the model files do not belong together; retrain")
+        if bias is not None:
+            b = np.asarray(bias, np.float64)
+            if b.shape != (len(self.classes_),):
+                raise InputError("model", f"{b.size} class offsets for {len(self.classes_)} classes", "retrain")
+            self.bias_ = b
         self.n_features_in_ = self.forest_.num_features
         return self
 
@@ -183,9 +364,16 @@ class LabelFlipper:
         p = self.forest_.predict(X)
         return p[:, None] if p.ndim == 1 else p
 
+    def predict_index(self, proba) -> np.ndarray:
+        """Index into ``classes_`` of each point's class (the argmax, after the tuned offsets)."""
+        b = getattr(self, "bias_", None)
+        if b is None or not np.any(b):
+            return np.argmax(proba, axis=1)
+        return np.argmax(np.log(np.clip(proba, 1e-9, 1.0)) + b, axis=1)
+
     def predict(self, X, proba=None) -> np.ndarray:
         p = self.predict_proba(X) if proba is None else proba
-        return self.classes_[np.argmax(p, axis=1)]
+        return self.classes_[self.predict_index(p)]
 
     def decide(self, X, label, proba=None):
         label = np.asarray(label, np.uint8)
@@ -204,27 +392,67 @@ class RemoveOrFlip:
     """
 
     def __init__(self, n_iter: int = 10, cv: int = 3, keep_threshold: float = 0.5, flip_threshold: float = 0.5,
-                 n_jobs: int = 1, random_state: int | None = 0):
+                 n_jobs: int = 1, random_state: int | None = 0, tune: bool = False, classes=None,
+                 class_balance: float = 0.5):
         self.n_iter = n_iter
         self.cv = cv
         self.keep_threshold = keep_threshold
         self.flip_threshold = flip_threshold
         self.n_jobs = n_jobs
         self.random_state = random_state
+        self.tune = tune
+        self.classes = classes
+        self.class_balance = class_balance
 
     def fit(self, X, label, truth) -> "RemoveOrFlip":
+        tuned = {"tune": "per_class", "classes": self.classes} if self.tune else {}
         self.remover_ = NoiseRemover(self.n_iter, self.cv, self.keep_threshold, n_jobs=self.n_jobs,
-                                     random_state=self.random_state).fit(X, label, truth)
+                                     random_state=self.random_state, **tuned).fit(X, label, truth)
+        flip_kw = {"tune": True, "classes": self.classes, "class_balance": self.class_balance} if self.tune else {}
         self.flipper_ = LabelFlipper(self.n_iter, self.cv, n_jobs=self.n_jobs,
-                                     random_state=self.random_state).fit(X, truth)
+                                     random_state=self.random_state, **flip_kw).fit(X, truth)
         self.n_features_in_ = self.remover_.n_features_in_
+        if self.tune:
+            self.tune_from_oof(label, truth)
         return self
 
     @classmethod
-    def from_models(cls, remover: NoiseRemover, flipper: LabelFlipper, keep_threshold=0.5, flip_threshold=0.5):
-        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold)
+    def from_models(cls, remover: NoiseRemover, flipper: LabelFlipper, keep_threshold=0.5, flip_threshold=0.5,
+                    thresholds=None, classes=None):
+        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold, classes=classes)
         self.remover_, self.flipper_ = remover, flipper
         self.n_features_in_ = remover.n_features_in_
+        if thresholds is not None:
+            t = np.asarray(thresholds, np.float64)
+            if t.shape != (K_CLASSES,):
+                raise InputError("model", f"{t.size} remove-or-flip thresholds, need {K_CLASSES}", "retrain")
+            self.thresholds_ = t
+            self.tune = True
+        return self
+
+    def _choice(self, proba):
+        """Index of the flipper's (tuned) class and its probability, per row."""
+        j = self.flipper_.predict_index(proba)
+        return j, proba[np.arange(len(j)), j]
+
+    def _final(self, label, p_ok, j, p_new):
+        """Tuned rule: the flipper's class and the probability that it is right (the remover's
+        where it is the majority label, else the flipper's own)."""
+        new = self.flipper_.classes_[j]
+        return new, np.where(new == label, p_ok, p_new)
+
+    def tune_from_oof(self, label, truth) -> "RemoveOrFlip":
+        """Choose the per-class thresholds of the tuned rule on the two models' out-of-fold
+        probabilities of the training points (both fitted on the same rows)."""
+        from ..evaluation import class_ids
+        r, f = self.remover_, self.flipper_
+        if not (hasattr(r, "oof_") and hasattr(f, "oof_")):
+            raise InputError("remove-or-flip", "the models carry no out-of-fold probabilities",
+                             "fit the remover with tune and the flipper with tune=True on the same points")
+        label = np.asarray(label, np.uint8)
+        new, p_right = self._final(label, r.oof_, *self._choice(f.oof_))
+        self.thresholds_ = tune_thresholds(p_right, new, np.asarray(truth), class_ids(self.classes))
+        self.tune = True
         return self
 
     def decide(self, X, label):
@@ -236,6 +464,15 @@ class RemoveOrFlip:
         p_ok = self.remover_.forest_.predict(rows, dedup=False)
         proba = self.flipper_.forest_.predict(rows, dedup=False)
         proba = proba[:, None] if proba.ndim == 1 else proba
+        if getattr(self, "thresholds_", None) is not None:
+            j, p_new = self._choice(proba)
+            if rows is not X:
+                j, p_new, p_ok = j[inverse], p_new[inverse], p_ok[inverse]
+            new, p_right = self._final(label, p_ok, j, p_new)
+            keep = p_right >= self.thresholds_[np.minimum(new.astype(np.int64), K_CLASSES - 1)]
+            clean = np.where(keep, new, VOID).astype(np.uint8)
+            action = np.where(~keep, ACTION_REMOVE, np.where(new != label, ACTION_FLIP, ACTION_KEEP)).astype(np.uint8)
+            return clean, keep, action
         best = self.flipper_.classes_[np.argmax(proba, axis=1)]
         p_best = proba.max(axis=1)
         if rows is not X:

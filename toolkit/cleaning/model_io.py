@@ -116,9 +116,21 @@ class CleaningModel:
             return {"threshold": float(e.threshold), "per_class": bool(e.per_class),
                     "filtered_classes": [int(c) for c in getattr(e, "filtered_classes_", range(19))]}
         if self.method == "remove":
-            return {"threshold": float(e.threshold)}
+            out = {"threshold": float(e.threshold)}
+            if getattr(e, "thresholds_", None) is not None:   # tuned: one per majority class (trainId)
+                out["thresholds"] = [float(t) for t in e.thresholds_]
+            return out
+        if self.method == "flip":
+            b = getattr(e, "bias_", None)
+            return {} if b is None else {"bias": [float(v) for v in b]}
         if self.method == "remove-or-flip":
-            return {"keep_threshold": float(e.keep_threshold), "flip_threshold": float(e.flip_threshold)}
+            out = {"keep_threshold": float(e.keep_threshold), "flip_threshold": float(e.flip_threshold)}
+            if getattr(e, "thresholds_", None) is not None:
+                out["thresholds"] = [float(t) for t in e.thresholds_]
+            b = getattr(e.flipper_, "bias_", None)
+            if b is not None:
+                out["bias"] = [float(v) for v in b]
+            return out
         if self.method == "confident":
             return {"action": e.action, "thresholds": [float(t) for t in e.thresholds_]}
         return {}
@@ -206,13 +218,14 @@ def load_model(path) -> CleaningModel:
         est = EntropyFilter(d.get("threshold", 0.0), d.get("per_class", False))
         est.filtered_classes_ = np.asarray(d.get("filtered_classes", list(range(19))), np.uint8)
     elif method == "remove":
-        est = NoiseRemover.from_booster(boosters["remove"], d.get("threshold", 0.5))
+        est = NoiseRemover.from_booster(boosters["remove"], d.get("threshold", 0.5), d.get("thresholds"))
     elif method == "flip":
-        est = LabelFlipper.from_booster(boosters["flip"], classes)
+        est = LabelFlipper.from_booster(boosters["flip"], classes, d.get("bias"))
     elif method == "remove-or-flip":
         est = RemoveOrFlip.from_models(NoiseRemover.from_booster(boosters["remove"]),
-                                       LabelFlipper.from_booster(boosters["flip"], classes),
-                                       d.get("keep_threshold", 0.5), d.get("flip_threshold", 0.5))
+                                       LabelFlipper.from_booster(boosters["flip"], classes, d.get("bias")),
+                                       d.get("keep_threshold", 0.5), d.get("flip_threshold", 0.5),
+                                       thresholds=d.get("thresholds"))
     else:
         est = ConfidentCleaner.from_booster(boosters["confident"], classes, d.get("thresholds", []),
                                             d.get("action", "remove"))

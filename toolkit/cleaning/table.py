@@ -2,9 +2,17 @@
 
 Columns (IoU % per class on the 15 % test split, the mean, the train-split mean and the share of
 points removed / flipped): Original (majority label), Entropy (zero-entropy filter), Entropy per
-class, Removed without v, Removed, Flipped, Remove-or-flip, the same three with neighbourhood
+class, Removed without v, Removed, Flipped, Remove-or-flip (the paper's rules: remove below
+p = 0.5, flip to the argmax), the same three *tuned*, the tuned three with neighbourhood
 features, and the GT-free confident-learning cleaner. "+v" methods use v_norm when the strips
 have it (after ``lt-occupancy``); without it those columns use the histogram only and say so.
+
+*Tuned* (``tuned=True`` in :func:`~toolkit.cleaning.train.make_estimator`): features plus the
+histogram's top share, top-2 margin and runner-up class; the remover's thresholds per majority
+class and the class-weighted flipper's per-class offsets chosen on out-of-fold probabilities of
+the training split for the best mean IoU over the class list; remove-or-flip takes the tuned
+flipper's class and removes where the probability that it is right is below a per-class
+threshold chosen the same way. The test split is never used to choose anything.
 Remove-or-flip reuses the Removed and Flipped models of the same features (one decision per
 point from both). The trained models are saved next to the table so they can be applied.
 """
@@ -31,7 +39,8 @@ def _specs(has_v: bool, cell: float) -> dict[str, FeatureSpec]:
     return {
         "h": FeatureSpec(v_norm=False),
         "hv": FeatureSpec(v_norm=has_v),
-        "hv_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell),
+        "hvd": FeatureSpec(v_norm=has_v, derived=True),
+        "hvd_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell, derived=True),
         "gtfree": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True),
     }
 
@@ -48,7 +57,7 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         raise InputError("--in", "no strips", "pass strips with histograms and gt_label")
     has_v = all("v_norm" in strip_fields(p) for p in paths)
     specs = _specs(has_v, cell)
-    used = ["h", "hv"] + (["hv_nb"] if neighbourhood else []) + (["gtfree"] if gt_free else [])
+    used = ["h", "hv", "hvd"] + (["hvd_nb"] if neighbourhood else []) + (["gtfree"] if gt_free else [])
     t0 = time.perf_counter()
     sample = collect(paths, [specs[k] for k in used], max_points, seed, executor, chunk_size)
     t_collect = time.perf_counter() - t0
@@ -72,18 +81,21 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
     fitted = {}
     plan = [("Entropy", "entropy", "h", {}), ("Entropy per class", "entropy", "h", {"per_class": True}),
             ("Removed (h only)", "remove", "h", {}), (f"Removed{v}", "remove", "hv", {}),
-            (f"Flipped{v}", "flip", "hv", {})]
+            (f"Flipped{v}", "flip", "hv", {}),
+            (f"Removed{v} tuned", "remove", "hvd", {"tuned": True}), (f"Flipped{v} tuned", "flip", "hvd", {"tuned": True})]
     if neighbourhood:
-        plan += [(f"Removed{v} +nb", "remove", "hv_nb", {}), (f"Flipped{v} +nb", "flip", "hv_nb", {})]
+        plan += [(f"Removed{v} tuned +nb", "remove", "hvd_nb", {"tuned": True}),
+                 (f"Flipped{v} tuned +nb", "flip", "hvd_nb", {"tuned": True})]
     for name, method, key, kw in plan:
         log.info("table: fitting %s", name)
         t = time.perf_counter()
         model, report = fit_cleaner(method, sample, specs[key], idx[key], test_size, seed, n_iter, classes, **kw)
         fitted[name] = model
         record(name, model, report, time.perf_counter() - t)
-    for suffix, key in (("", "hv"),) + ((" +nb", "hv_nb"),) * neighbourhood:
+    for suffix, key in (("", "hv"), (" tuned", "hvd")) + ((" tuned +nb", "hvd_nb"),) * neighbourhood:
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
-        est = RemoveOrFlip.from_models(r.estimator, f.estimator)
+        est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
+        est.tune = "tuned" in suffix
         t = time.perf_counter()
         model, report = fit_cleaner("remove-or-flip", sample, specs[key], idx[key], test_size, seed, n_iter,
                                     classes, estimator=est)

@@ -142,16 +142,25 @@ def evaluate_decision(truth, label, hist, clean, keep, classes=None) -> dict:
             "evaluation": ev}
 
 
+TUNED_CLASS_BALANCE = 0.5   # flip, tuned: sample weights n_c^-0.5 (half-way to fully balanced)
+
+
 def make_estimator(method: str, n_iter: int, seed: int, threshold: float | None = None, per_class: bool = False,
-                   classes=None, action: str = "remove"):
+                   classes=None, action: str = "remove", tuned: bool = False):
+    """The estimator of ``method``. ``tuned``: decision rules chosen on the training split for the
+    best mean IoU over ``classes`` (per-class removal thresholds; class-weighted flipper with
+    per-class offsets) instead of the paper's p = 0.5 and plain argmax."""
     if method == "entropy":
         return EntropyFilter(0.0 if threshold is None else threshold, per_class=per_class, classes=classes)
     if method == "remove":
-        return NoiseRemover(n_iter=n_iter, threshold=0.5 if threshold is None else threshold, random_state=seed)
+        return NoiseRemover(n_iter=n_iter, threshold=0.5 if threshold is None else threshold, random_state=seed,
+                            tune="per_class" if tuned else None, classes=classes)
     if method == "flip":
-        return LabelFlipper(n_iter=n_iter, random_state=seed)
+        return LabelFlipper(n_iter=n_iter, random_state=seed, tune=tuned, classes=classes,
+                            class_balance=TUNED_CLASS_BALANCE if tuned else 0.0)
     if method == "remove-or-flip":
-        return RemoveOrFlip(n_iter=n_iter, random_state=seed)
+        return RemoveOrFlip(n_iter=n_iter, random_state=seed, tune=tuned, classes=classes,
+                            class_balance=TUNED_CLASS_BALANCE)
     if method == "confident":
         return ConfidentCleaner(action=action, random_state=seed)
     raise InputError("--method", f"unknown method {method!r}", "use entropy, remove, flip, remove-or-flip or confident")
@@ -163,7 +172,8 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
 
     Returns (model, report) where report holds ``train`` and ``test`` summaries (see
     :func:`evaluate_decision`, without the Evaluation objects) and method-specific scores.
-    The GT-free method trains on every point (it needs no truth) and is scored on both splits.
+    The GT-free method uses no truth; it trains on the training split when there is truth to
+    score it with (so the test split is out of sample, as confident learning needs), else on every point.
     """
     X = sample.X[spec_index] if method != "entropy" else None
     tr, te = split(len(sample), test_size, seed)
@@ -180,8 +190,14 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
     elif method == "remove-or-flip":
         if not hasattr(est, "remover_"):
             est.fit(X[tr], sample.label[tr], truth[tr])
+        elif est.tune and getattr(est, "thresholds_", None) is None:
+            est.tune_from_oof(sample.label[tr], truth[tr])
     elif method == "confident":
-        est.fit(X, sample.label)
+        # Confident learning wants out-of-sample probabilities: when there is truth to score
+        # against, the held-out points stay out of the fit (as its out-of-fold points would);
+        # without truth every point trains the model.
+        fit_idx = tr if truth is not None else slice(None)
+        est.fit(X[fit_idx], sample.label[fit_idx])
     input_classes = tuple(int(c) for c in np.unique(sample.label[tr]) if c != VOID)
     out_classes = ()
     if method == "flip":
