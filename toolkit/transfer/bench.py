@@ -4,8 +4,11 @@
   core, against the same steps in plain numpy (``project_numpy`` + ``np.add.at``). Goal: >= 20 M
   point-views/s per core.
 * :func:`bench_transfer_vs_naive` — the whole transfer (time window, block culling, per-view
-  grids, pyramid tracer) against projecting every point into every image with the same tracer
-  over one grid of the whole strip. Goal: >= 10x.
+  grids, pyramid tracer; also with per-voxel probes) against projecting every point into every
+  image with the same tracer over one grid of the whole strip, on a 200 m drive scanned at
+  200 k shots/s to 150 m (``BENCH_LENGTH_M``, ``BENCH_SCAN``). Goal: >= 10x. Measured 13 Dec 2026
+  (load ~10 on 2 cores): 2.2x with ray tracing (2.9x with per-voxel probes), 2.4x without
+  occlusion; ~94 % of our time is tracing the in-image rays of each view's window.
 * :func:`bench_tracer_vs_open3d` — our pyramid DDA against Open3D's RaycastingScene over the
   exposed faces of the same grid, same queries (their agreement too). Goal: >= 2x.
 * :func:`bench_zbuffer_vs_raytrace` — speed and accuracy of the z-buffer against ray tracing.

@@ -234,7 +234,7 @@ def occluded_by_voxel(grid: VoxelGrid, points: np.ndarray, trace) -> np.ndarray:
     point farthest from it. If they agree, every point of the voxel takes their answer; if they
     disagree (a shadow edge crosses the voxel) every point of the voxel is traced on its own. The
     probes always get their own exact answers; a point can only differ from its own trace when
-    both probes lie on one side of an edge and it lies on the other (measured: 99.97 % of the
+    both probes lie on one side of an edge and it lies on the other (measured: 99.98 % of the
     decisions agree with tracing every point on the bench street, ``lt-bench`` case
     ``transfer_vs_naive`` reports it; 99.5 % on an adversarial scene of boxes over a noisy plane).
     With about two points per voxel this saves little; at mobile-mapping densities (5-10 points
