@@ -314,6 +314,7 @@ def bench_segmentation(scale: float = 1.0) -> Measurement:
 GOALS = {
     "projection_histogram": ("ours", ">=", 20e6),
     "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
+    "transfer_end_to_end": ("ratio", ">=", 10.0),
     "occupancy_counting": ("ours", ">=", 40e6),
     "cleaning_inference": ("extra.slowest_points_per_s", ">=", 1e6),
     "streamed_strip_peak_rss": ("extra.projected_peak_mb_1e8_points", "<=", 4096.0),

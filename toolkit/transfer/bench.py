@@ -75,6 +75,29 @@ def _scan_near(scene: Scene, traj, t0: float, t1: float, line_rate: float, point
 _STREETS: dict = {}
 
 
+def _drive(length: float, points_per_line: int = 600, trigger: float = 4.0, seed: int = 0, scan_range: float = 60.0,
+           line_rate: float = 50.0):
+    """Points of a drive along the street (time order), their times and truth, the scene, the
+    trajectory and the exposure times (one camera pair every ``trigger`` metres at 8 m/s)."""
+    scene = street_scene(seed, length)
+    traj = van_trajectory(length)
+    t0, t1 = traj.start + 0.5, traj.end - 0.5
+    parts = [_scan_near(scene, traj, t0, t1, line_rate, points_per_line, scan_range, tilt) for tilt in (30.0, -30.0)]
+    xyz, t, gt = (np.concatenate(a) for a in zip(*parts))
+    del parts
+    order = np.argsort(t, kind="stable")
+    xyz, t, gt = xyz[order], t[order], gt[order]
+    exposures = [t0 + k * trigger / 8.0 for k in range(int((t1 - t0) * 8.0 / trigger) + 1)]
+    return xyz, t, gt, scene, traj, exposures
+
+
+def _render_view(scene: Scene, traj, cam, te: float) -> View:
+    from ..labels import CITYSCAPES
+    pose = cam.pose_at(traj, te)
+    labels = render_labels(_boxes_in_front(scene, pose), cam, pose)
+    return View(cam, pose, CITYSCAPES.bins_from_train_ids(labels), time=te)
+
+
 def _street(length: float, points_per_line: int = 600, trigger: float = 4.0, seed: int = 0, scan_range: float = 60.0,
             line_rate: float = 50.0):
     """Points (time order), their times and truth, and the views of a drive along the street.
@@ -85,24 +108,11 @@ def _street(length: float, points_per_line: int = 600, trigger: float = 4.0, see
     key = (length, points_per_line, trigger, seed, scan_range, line_rate)
     if key in _STREETS:
         return _STREETS[key]
-    scene = street_scene(seed, length)
-    traj = van_trajectory(length)
-    t0, t1 = traj.start + 0.5, traj.end - 0.5
-    parts = [_scan_near(scene, traj, t0, t1, line_rate, points_per_line, scan_range, tilt) for tilt in (30.0, -30.0)]
-    xyz, t, gt = (np.concatenate(a) for a in zip(*parts))
-    order = np.argsort(t, kind="stable")
-    xyz, t, gt = xyz[order], t[order], gt[order]
-    views = []
-    cams = camera_rig()
-    from ..labels import CITYSCAPES
-    for k in range(int((t1 - t0) * 8.0 / trigger) + 1):
-        te = t0 + k * trigger / 8.0
-        for cam in cams.values():
-            pose = cam.pose_at(traj, te)
-            labels = render_labels(_boxes_in_front(scene, pose), cam, pose)
-            views.append(View(cam, pose, CITYSCAPES.bins_from_train_ids(labels), time=te))
     _STREETS.clear()                     # keep one street: they are large
-    _STREETS[key] = (xyz, t, gt, views)
+    gc.collect()
+    xyz, t, gt, scene, traj, exposures = _drive(length, points_per_line, trigger, seed, scan_range, line_rate)
+    cams = list(camera_rig().values())
+    _STREETS[key] = (xyz, t, gt, [_render_view(scene, traj, cam, te) for te in exposures for cam in cams])
     return _STREETS[key]
 
 
@@ -172,21 +182,25 @@ def bench_projection_histogram(scale: float = 1.0) -> Measurement:
                               "wall_rate_scan_order": n / wall["scan"]})
 
 
-def _naive(xyz, views, opts: TransferOptions, hist: np.ndarray | None = None, grid: VoxelGrid | None = None):
+def _naive(xyz, views, opts: TransferOptions, hist: np.ndarray | None = None, grid: VoxelGrid | None = None,
+           chunk: int = 2_000_000):
     """Every point into every image; occlusion by the same tracer over one grid of the whole strip,
     every in-image point traced (no time window, no range cut, no culling, no per-voxel probes).
-    ``grid``: that grid, if already built."""
+    ``grid``: that grid, if already built. Points go through in chunks of ``chunk`` (the per-point
+    projection arrays stay bounded; the work is the same)."""
     hist = np.zeros((len(xyz), NUM_BINS), np.uint16) if hist is None else hist
     if grid is None and opts.occlusion == "raytrace":
         grid = VoxelGrid.from_points(xyz, opts.voxel_size, levels=opts.levels)
     for v in views:
-        p = v.camera.project(xyz, v.pose)
-        idx = np.flatnonzero(p.valid & (p.depth >= opts.min_depth))
-        if grid is not None:
-            blocked = occluded_pyramid(grid, xyz[idx], v.pose.t, opts.margin_m, opts.margin_rel, opts.far_level,
-                                       opts.near)
-            idx = idx[~blocked]
-        add_pixel_votes(hist, idx, p.u, p.v, v.labels)
+        for lo in range(0, len(xyz), chunk):
+            part = xyz[lo:lo + chunk]
+            p = v.camera.project(part, v.pose)
+            idx = np.flatnonzero(p.valid & (p.depth >= opts.min_depth))
+            if grid is not None:
+                blocked = occluded_pyramid(grid, part[idx], v.pose.t, opts.margin_m, opts.margin_rel, opts.far_level,
+                                           opts.near)
+                idx = idx[~blocked]
+            add_pixel_votes(hist[lo:lo + chunk], idx, p.u, p.v, v.labels)
     return hist
 
 
@@ -194,6 +208,7 @@ def _naive(xyz, views, opts: TransferOptions, hist: np.ndarray | None = None, gr
 # scanners tilted +-30 deg at 100 lines/s x 1000 points per line (200 k shots/s; a Riegl VMX-250
 # fires 2 x 300 k/s), reaching 150 m; two cameras triggered every 4 m at 8 m/s.
 BENCH_LENGTH_M = 200.0
+BENCH_LENGTHS_M = (200.0, 500.0, 1000.0)     # the transfer-vs-naive case's strips (x scale)
 BENCH_SCAN = {"points_per_line": 1000, "line_rate": 100.0, "scan_range": 150.0}
 NAIVE_VIEW_SAMPLE = 16
 
@@ -226,52 +241,130 @@ def _decision_agreement(xyz, t, views, opts: TransferOptions, n_views: int = 4) 
             "per_voxel_vs_open3d": same_o3d / total, "per_point_vs_open3d": same_o3d_point / total}
 
 
-def bench_transfer_vs_naive(scale: float = 1.0) -> Measurement:
-    """Whole transfer vs every point into every image, raytrace (and, in extra, without occlusion).
+def _cpu_timed(func, *args, **kwargs):
+    """(process CPU seconds, wall seconds, result) of one call, gc outside the clocks."""
+    gc.collect()
+    c0, w0 = time.process_time(), time.perf_counter()
+    out = func(*args, **kwargs)
+    return time.process_time() - c0, time.perf_counter() - w0, out
 
-    The street is ``BENCH_LENGTH_M * scale`` metres long (at least 60), scanned as ``BENCH_SCAN``
-    says; the transfer's votes stop at its ``max_range`` (80 m), the naive baseline has no such
-    cut. The naive run projects and traces every point for every view, so it costs points x views:
-    it is timed on ``NAIVE_VIEW_SAMPLE`` views spread evenly over the drive and its time scaled
-    by views / timed views (its cost per view hardly varies: every view projects every point
-    and traces its in-image ones; ``extra`` keeps the timed views' spread). The transfer runs
-    on every view. Decision agreement (per-voxel probes vs every point vs Open3D) on a few views.
-    """
-    length = max(60.0, BENCH_LENGTH_M * scale)
-    xyz, t, gt, views = _street(length, **BENCH_SCAN)
-    m = len(views)
-    step = max(1, m // NAIVE_VIEW_SAMPLE)
-    sample = views[step // 2::step]
-    out = {"street_m": length, "drive_s": float(t[-1] - t[0]), "scan": dict(BENCH_SCAN, scanners=2),
-           "points": len(xyz), "images": m, "naive_views_timed": len(sample)}
+
+def _drive_prefix(total_length: float, length: float, sample: int):
+    """The first ``length`` metres of one drive along a street of ``total_length`` metres (the
+    points scanned and the exposures taken until then: a shorter strip of the same pass), with
+    ``sample`` of its ``m`` views rendered, spread evenly: ``(xyz, t, views, m)``.
+
+    The drive is built once per process (``lt-bench --repeats`` reuses it)."""
+    key = ("drive", total_length, tuple(sorted(BENCH_SCAN.items())))
+    if key not in _STREETS:
+        _STREETS.clear()                 # keep one street: they are large
+        gc.collect()
+        _STREETS[key] = _drive(total_length, **BENCH_SCAN)
+    xyz, t, _, scene, traj, exposures = _STREETS[key]
+    t_end = traj.start + 0.5 + length / 8.0 - 1.0          # as _drive ends a street of ``length`` (8 m/s)
+    n = int(np.searchsorted(t, t_end, side="right"))
+    cams = list(camera_rig().values())
+    pairs = [(te, cam) for te in exposures if te <= t_end for cam in cams]
+    m = len(pairs)
+    step = max(1, m // sample)
+    return xyz[:n], t[:n], [_render_view(scene, traj, cam, te) for te, cam in pairs[step // 2::step]], m
+
+
+def _transfer_vs_naive_at(xyz: np.ndarray, t: np.ndarray, views: list, m: int, length: float) -> dict:
+    """Both sides on the same ``views`` (spread evenly over the drive's ``m``) of a street of
+    ``length`` metres, each scaled to all its views; see :func:`bench_transfer_vs_naive`."""
+    k = len(views)
+    out = {"street_m": length, "drive_s": float(t[-1] - t[0]), "points": len(xyz), "images": m, "views_timed": k}
+    h_naive = np.zeros((len(xyz), NUM_BINS), np.uint16)
+    h_naive[:] = 1                           # touch its pages outside the timing
+    h_naive[:] = 0
+    grid_cpu = grid_wall = 0.0
+    grid = None
     for mode in ("none", "raytrace", "raytrace_per_voxel"):
         opts = TransferOptions(occlusion=mode.split("_")[0], trace_per_voxel=mode.endswith("per_voxel"))
         transfer_labels(xyz[:1000], views[:1], times=t[:1000], options=opts)      # compile
-        t_ours, (h_ours, st) = timed(transfer_labels, xyz, views, times=t, options=opts, return_stats=True)
-        h_naive = np.zeros((len(xyz), NUM_BINS), np.uint16)
+        # Ours: everything transfer_labels does for the sampled views (time window, block culling,
+        # per-view grids, projection, tracing, votes) minus its per-strip fixed cost (the time-order
+        # check, the grid origin, the block boxes, the histogram), which is measured alone and
+        # added once.
+        fix_cpu, fix_wall, _ = _cpu_timed(transfer_labels, xyz, [], times=t, options=opts)
+        c, w, (h_ours, st) = _cpu_timed(transfer_labels, xyz, views, times=t, options=opts, return_stats=True)
+        del h_ours
+        ours_cpu = fix_cpu + max(c - fix_cpu, 0.0) * m / k
+        ours_wall = fix_wall + max(w - fix_wall, 0.0) * m / k
+        row = {"seconds_ours": ours_cpu, "wall_seconds_ours": ours_wall, "fixed_seconds_ours": fix_cpu,
+               "votes": int(round(st.votes * m / k)), "in_image": int(round(st.in_image * m / k)),
+               "occluded": int(round(st.occluded * m / k)), "window_points_per_view": st.window / k,
+               "projected_per_view": st.candidates / k,
+               "seconds_by_phase_ours": {key: round(v * m / k, 3) for key, v in st.seconds.items()}}
         if mode == "raytrace_per_voxel":     # the same naive run as for "raytrace"
-            t_naive = out["raytrace"]["seconds_naive"]
-        t_grid, grid = 0.0, None
-        if mode == "raytrace":   # the naive grid is built once for all views
-            t_grid, grid = timed(VoxelGrid.from_points, xyz, opts.voxel_size, None, opts.levels)
-        if mode != "raytrace_per_voxel":
-            per_view = [timed(_naive, xyz, [v], opts, h_naive, grid)[0] for v in sample]
-            t_naive = t_grid + float(np.sum(per_view)) * m / len(sample)
-        seen_o = h_ours.sum(1) > 0
-        out[mode] = {"seconds_ours": t_ours, "seconds_naive": t_naive, "ratio": t_naive / t_ours,
-                     "naive_seconds_per_view_min_median_max": [float(np.min(per_view)), float(np.median(per_view)),
-                                                               float(np.max(per_view))],
-                     "naive_grid_seconds": out.get("raytrace", {}).get("naive_grid_seconds", t_grid),
-                     "votes": st.votes, "in_image": st.in_image, "occluded": st.occluded,
-                     "window_points_per_view": st.window / m, "projected_per_view": st.candidates / m,
-                     "seconds_by_phase_ours": {k: round(v, 3) for k, v in st.seconds.items()},
-                     "accuracy_seen_ours": float((majority_label(h_ours)[seen_o] == gt[seen_o]).mean()),
-                     "seen_share_ours": float(seen_o.mean())}
-    out["decision_agreement"] = _decision_agreement(xyz, t, views, TransferOptions())
-    r = out["raytrace"]
+            naive = {key: out["raytrace"][key] for key in ("seconds_naive", "wall_seconds_naive", "naive_grid_seconds",
+                                                           "naive_seconds_per_view_min_median_max", "votes_naive")}
+        else:
+            if mode == "raytrace":           # the naive grid: the whole strip, built once for all views
+                grid_cpu, grid_wall, grid = _cpu_timed(VoxelGrid.from_points, xyz, opts.voxel_size, None, opts.levels)
+            _naive(xyz[:1000], views[:1], opts, None, grid)                           # compile
+            h_naive[:] = 0
+            per_view = [_cpu_timed(_naive, xyz, [v], opts, h_naive, grid)[:2] for v in views]
+            cpu_views = [p[0] for p in per_view]
+            naive = {"seconds_naive": grid_cpu + float(np.sum(cpu_views)) * m / k,
+                     "wall_seconds_naive": grid_wall + float(np.sum([p[1] for p in per_view])) * m / k,
+                     "naive_grid_seconds": grid_cpu,
+                     "naive_seconds_per_view_min_median_max": [float(np.min(cpu_views)), float(np.median(cpu_views)),
+                                                               float(np.max(cpu_views))],
+                     "votes_naive": int(round(int(h_naive.sum(dtype=np.int64)) * m / k))}
+        row.update(naive)
+        row["ratio"] = row["seconds_naive"] / row["seconds_ours"]
+        row["wall_ratio"] = row["wall_seconds_naive"] / row["wall_seconds_ours"]
+        out[mode] = row
+    del grid, h_naive
+    return out
+
+
+def bench_transfer_vs_naive(scale: float = 1.0) -> Measurement:
+    """Whole transfer vs every point into every image, raytrace (and, in extra, without occlusion
+    and with per-voxel probes), on streets of ``BENCH_LENGTHS_M`` x ``scale`` metres (at least 60).
+
+    Each street is one continuous drive scanned as ``BENCH_SCAN`` says (~20 k points per metre);
+    the shorter ones are the first metres of the longest drive (the points and exposures until
+    then), so one drive is simulated.
+    Both sides run on the same ``NAIVE_VIEW_SAMPLE`` views spread evenly over the drive and are
+    scaled by views / timed views: ours is :func:`transfer_labels` on the full point arrays with
+    those views (time window, block culling, per-view grids, projection, tracing, votes) plus
+    its per-strip fixed cost once; the naive baseline projects every point into every image (in
+    chunks) and traces every in-image point with the same pyramid tracer over one grid of the
+    whole strip (built once, timed once); it has no time window and no range cut, so its cost is
+    points x views and grows with the square of the strip's length, ours linearly. Times are
+    process CPU seconds (wall seconds in extra). The headline ratio is the longest street's;
+    ``extra["lengths"]`` has every street, and the top-level ``points`` / ``raytrace`` of extra
+    are the longest street's (its votes scaled to all views). Decision agreement (per-voxel
+    probes vs every point vs Open3D) on a few views of the shortest street.
+
+    Measured 13 Dec 2026 (load ~9 on 2 cores, 16 views timed per street): see the issue's note.
+    """
+    lengths = sorted({max(60.0, L * scale) for L in BENCH_LENGTHS_M})
+    per_length = []
+    agreement = None
+    for length in lengths:
+        xyz, t, views, m = _drive_prefix(lengths[-1], length, NAIVE_VIEW_SAMPLE)
+        per_length.append(_transfer_vs_naive_at(xyz, t, views, m, length))
+        if agreement is None:
+            agreement = _decision_agreement(xyz, t, views, TransferOptions())
+        del xyz, t, views
+    head = per_length[-1]
+    out = {"street_m": head["street_m"], "points": head["points"], "images": head["images"],
+           "views_timed": head["views_timed"], "scan": dict(BENCH_SCAN, scanners=2),
+           "time": "process CPU seconds, both sides scaled by views / timed views",
+           "raytrace": head["raytrace"], "none": head["none"], "raytrace_per_voxel": head["raytrace_per_voxel"],
+           "ratio_by_length": {f"{L['street_m']:g} m": {mode: round(L[mode]["ratio"], 2)
+                                                          for mode in ("raytrace", "raytrace_per_voxel", "none")}
+                               for L in per_length},
+           "lengths": per_length, "decision_agreement": agreement}
+    r = head["raytrace"]
     return Measurement("transfer_end_to_end", "point-views/s", r["votes"] / r["seconds_ours"],
                        r["votes"] / r["seconds_naive"],
-                       "every point into every image (same tracer, one grid of the strip)", goal=">= 10x", extra=out)
+                       "every point into every image (same tracer, one grid of the strip), "
+                       f"{head['street_m']:g} m street", goal=">= 10x", extra=out)
 
 
 def bench_tracer_vs_open3d(scale: float = 1.0) -> Measurement:
