@@ -83,6 +83,8 @@ def test_summarize_without_baseline():
 
 def test_goals():
     assert goal_met({"case": "tracer_pyramid_vs_open3d", "ratio": 2.0}) is True
+    assert goal_met({"case": "transfer_end_to_end", "ratio": 9.9}) is False
+    assert goal_met({"case": "transfer_end_to_end", "ratio": 10.0}) is True
     assert goal_met({"case": "cleaning_inference", "extra": {"slowest_points_per_s": 0.9e6}}) is False
     assert goal_met({"case": "cleaning_inference", "ours": 7e6, "extra": {"slowest_points_per_s": 1.2e6}}) is True
     assert goal_met({"case": "dask_2_workers", "extra": {"identical_results": True}}) is True
@@ -98,7 +100,7 @@ def test_every_goal_names_a_case_that_exists():
         assert hasattr(importlib.import_module(module), func), (module, func)
     # Goal keys are the Measurement names the cases return; check the ones we can name statically.
     names = {"projection_histogram", "tracer_pyramid_vs_open3d", "occupancy_counting", "cleaning_inference",
-             "streamed_strip_peak_rss", "dask_2_workers"}
+             "streamed_strip_peak_rss", "dask_2_workers", "transfer_end_to_end"}
     assert set(GOALS) == names
     assert len(CASES) == len(set(CASES))
 
