@@ -425,6 +425,11 @@ def test_followers_drive_behind_the_van_in_their_lane_at_about_its_speed():
         assert objs.table[m.instances[0]]["class"] == "car"
     frozen = S.campaign_objects(layout, traffic, 7, 0, _meet(van), 0.0)
     assert all(m.velocity[0] == 0.0 for m in frozen.moving if m.kind == "follower")
+    # The benchmark's kind: faster than the van, they come up from behind and are ahead a minute later.
+    fast = replace(traffic, follower_speed=(1.05, 1.2), follower_gap=(15.0, 30.0))
+    for m in [m for m in S.campaign_objects(layout, fast, 7, 0, _meet(van), 1.0).moving if m.kind == "follower"]:
+        assert 15.0 <= m.t0 * van - m.p0[0] <= 30.0
+        assert m.positions(np.array([m.t0 + 60.0]))[0, 0] >= (m.t0 + 60.0) * van
 
 
 def test_picket_fence_is_slats_of_one_instance_and_walls_take_their_height():

@@ -18,15 +18,19 @@ and bicycles and riders are taken for road rather than sidewalk.
 Measured (13 December 2026, the ``benchmark`` preset as committed, 2 campaigns, seed 7,
 ``lt-simulate --preset benchmark --campaigns 2 --seed 7 --out D``, ``lt-transfer --dataset D
 --occlusion raytrace --out T``, ``lt-clean calibrate --in T``), ours vs the paper's:
-mean IoU 41.1 vs 34.9 (best case 62.4 vs ~57); car precision 88.0 vs 44, car predictions that
-are road 10.3 vs 43; road 85.0 vs 84.3, sidewalk 29.6 vs 24.7, building 91.1 vs 85.6, wall
-26.8 vs 16.2, fence 42.9 vs 4.1, pole 10.5 vs 20.6, traffic light 48.9 vs 17.4, traffic sign
-44.5 vs 12.8, vegetation 47.2 vs 78.2, terrain 43.1 vs 57.0, person 9.9 vs 12.5, rider 5.9 vs
-7.6, car 84.7 vs 37.9, bicycle 4.8 vs 29.9. The preset's cars following the van in the other
-lane (``Traffic.followers``) brought car precision to 64-66 % (30-33 % of the car predictions
-road) on 160-400 m streets of the same preset, but not on the full 900 m street (88 %); the
-picket fences (``StreetLayout.fence_slat_pitch``) did not make fence poor (43 %). Both are
-open: the untouched transfer starts ~6 points above the paper's mean.
+mean IoU 37.3 vs 34.9 (best case 60.6 vs ~57); car precision 79.6 vs 44, car predictions that
+are road 18.2 vs 43; road 78.7 vs 84.3, sidewalk 20.1 vs 24.7, building 90.8 vs 85.6, wall
+17.7 vs 16.2, fence 39.7 vs 4.1, pole 10.3 vs 20.6, traffic light 47.9 vs 17.4, traffic sign
+44.3 vs 12.8, vegetation 45.1 vs 78.2, terrain 38.1 vs 57.0, person 10.0 vs 12.5, rider 5.6 vs
+7.6, car 69.7 vs 37.9, bicycle 4.4 vs 29.9. History on the same command: the first version of
+this preset (cars *following* the van at 0.88-1.0 of its speed, 4 per 100 m, confusion 0.5)
+gave 41.1 / 62.4 and car precision 88.0 (10.3 % road): over 900 m the followers piled up in the
+other lane (17 within 30 m behind the van on average) and hid that lane from the laser, so its
+road was barely measured; overtaking cars (faster than the van, from 15-30 m behind) at
+1.5 per 100 m with confusion 0.5 gave 38.9 / 61.9 and car precision 74.4 (22.7 % road).
+Still open: car precision (80 vs 44), fence (40 vs 4: the picket fences,
+``StreetLayout.fence_slat_pitch``, did not make it poor), vegetation and terrain too low,
+traffic light and sign too high, bicycles taken for road rather than sidewalk.
 """
 
 from __future__ import annotations

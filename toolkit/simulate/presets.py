@@ -61,15 +61,15 @@ PRESETS = {
                            photo_format="jpg",
                            # Calibrated so that the raytraced transfer starts near the paper's figures
                            # (see cleaning/calibrate.py for the measured ones): stronger segmenter and
-                           # calibration noise; cars that follow the van in the other lane (the rear
-                           # cameras see them over road scanned empty: car predictions on road) and
-                           # more oncoming ones; picket fences the laser mostly passes and the cameras
+                           # calibration noise; cars that come up behind the van in the other lane and
+                           # overtake it (the rear cameras see them over road scanned empty: car
+                           # predictions on road) and more oncoming ones; picket fences the laser mostly passes and the cameras
                            # cannot resolve, and lower garden walls (fence and wall poor).
                            layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0),
                                                fence_slat_pitch=0.12, wall_height=0.6),
-                           traffic=Traffic(oncoming_cars=3.0, followers=4.0, follower_gap=(5.0, 12.0),
-                                           follower_speed=(0.88, 1.0)),
-                           noise=NoiseConfig(confusion=0.5, boundary=4.0, small_objects=0.8, boresight=0.3,
+                           traffic=Traffic(oncoming_cars=3.0, followers=3.0, follower_gap=(15.0, 30.0),
+                                           follower_speed=(1.05, 1.2)),
+                           noise=NoiseConfig(confusion=0.55, boundary=4.0, small_objects=0.8, boresight=0.3,
                                              time_offset=0.02)),
 }
 

@@ -459,13 +459,15 @@ class Traffic:
     persons: float = 4.0             # per 100 m
     standing_share: float = 0.2      # persons that stand still
     riders: float = 1.0              # per 100 m
-    # Cars behind the van at about its speed (0 in tiny/small): the rear cameras see them over
+    # Cars behind the van in a lane beside it (0 in tiny/small): the rear cameras see them over
     # road the scanners measured when it was empty, and the scanners (whose planes cross the van)
-    # rarely hit them, so road points collect car votes (the paper's figure 9: 43 % of the car
-    # predictions are road).
+    # hit them only while they pass it, so road points collect car votes (the paper's figure 9:
+    # 43 % of the car predictions are road). Faster than the van they come up from behind and
+    # overtake (the benchmark); at or below its speed they stay behind and pile up over a long
+    # street, hiding that lane from the laser.
     followers: float = 0.0           # per 100 m
     follower_lanes: tuple = (1.75,)  # street-frame y of their lanes (one drawn per car)
-    follower_gap: tuple = (6.0, 14.0)      # m behind the van where they join it (uniform)
+    follower_gap: tuple = (6.0, 14.0)      # m behind the van when it passes a random x (uniform)
     follower_speed: tuple = (0.85, 1.0)    # their speed over the van's mean speed (uniform)
 
 
