@@ -3,8 +3,8 @@
 Columns (IoU % per class on the 15 % test split, the mean, the train-split mean and the share of
 points removed / flipped): Original (majority label), Entropy (zero-entropy filter), Entropy per
 class, Removed without v, Removed, Flipped, Remove-or-flip (the paper's rules: remove below
-p = 0.5, flip to the argmax), the same three *tuned*, the tuned three with neighbourhood
-features, and the GT-free confident-learning cleaner. "+v" methods use v_norm when the strips
+p = 0.5, flip to the argmax), the same three *tuned*, both with neighbourhood features, and
+the GT-free confident-learning cleaner. "+v" methods use v_norm when the strips
 have it (after ``lt-occupancy``); without it those columns use the histogram only and say so.
 
 *Tuned* (``tuned=True`` in :func:`~toolkit.cleaning.train.make_estimator`): features plus the
@@ -39,6 +39,7 @@ def _specs(has_v: bool, cell: float) -> dict[str, FeatureSpec]:
     return {
         "h": FeatureSpec(v_norm=False),
         "hv": FeatureSpec(v_norm=has_v),
+        "hv_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell),
         "hvd": FeatureSpec(v_norm=has_v, derived=True),
         "hvd_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell, derived=True),
         "gtfree": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True),
@@ -57,7 +58,7 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         raise InputError("--in", "no strips", "pass strips with histograms and gt_label")
     has_v = all("v_norm" in strip_fields(p) for p in paths)
     specs = _specs(has_v, cell)
-    used = ["h", "hv", "hvd"] + (["hvd_nb"] if neighbourhood else []) + (["gtfree"] if gt_free else [])
+    used = ["h", "hv", "hvd"] + (["hv_nb", "hvd_nb"] if neighbourhood else []) + (["gtfree"] if gt_free else [])
     t0 = time.perf_counter()
     sample = collect(paths, [specs[k] for k in used], max_points, seed, executor, chunk_size)
     t_collect = time.perf_counter() - t0
@@ -84,7 +85,8 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
             (f"Flipped{v}", "flip", "hv", {}),
             (f"Removed{v} tuned", "remove", "hvd", {"tuned": True}), (f"Flipped{v} tuned", "flip", "hvd", {"tuned": True})]
     if neighbourhood:
-        plan += [(f"Removed{v} tuned +nb", "remove", "hvd_nb", {"tuned": True}),
+        plan += [(f"Removed{v} +nb", "remove", "hv_nb", {}), (f"Flipped{v} +nb", "flip", "hv_nb", {}),
+                 (f"Removed{v} tuned +nb", "remove", "hvd_nb", {"tuned": True}),
                  (f"Flipped{v} tuned +nb", "flip", "hvd_nb", {"tuned": True})]
     for name, method, key, kw in plan:
         log.info("table: fitting %s", name)
@@ -92,7 +94,7 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         model, report = fit_cleaner(method, sample, specs[key], idx[key], test_size, seed, n_iter, classes, **kw)
         fitted[name] = model
         record(name, model, report, time.perf_counter() - t)
-    for suffix, key in (("", "hv"), (" tuned", "hvd")) + ((" tuned +nb", "hvd_nb"),) * neighbourhood:
+    for suffix, key in (("", "hv"), (" tuned", "hvd")) + ((" +nb", "hv_nb"), (" tuned +nb", "hvd_nb")) * neighbourhood:
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
         est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
         est.tune = "tuned" in suffix
