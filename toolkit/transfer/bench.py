@@ -5,10 +5,12 @@
   point-views/s per core.
 * :func:`bench_transfer_vs_naive` — the whole transfer (time window, block culling, per-view
   grids, pyramid tracer; also with per-voxel probes) against projecting every point into every
-  image with the same tracer over one grid of the whole strip, on a 200 m drive scanned at
-  200 k shots/s to 150 m (``BENCH_LENGTH_M``, ``BENCH_SCAN``). Goal: >= 10x. Measured 13 Dec 2026
-  (load ~10 on 2 cores): 2.2x with ray tracing (2.9x with per-voxel probes), 2.4x without
-  occlusion; ~94 % of our time is tracing the in-image rays of each view's window.
+  image with the same tracer over one grid of the whole strip, both timed on the same 16 views
+  spread over the drive, on drives of 200, 500 and 1000 m scanned at 200 k shots/s to 150 m
+  (``BENCH_LENGTHS_M``, ``BENCH_SCAN``); headline: the 1000 m drive. Goal: >= 10x. Measured
+  13 Dec 2026 (load ~2-4 on 2 cores, CPU seconds): 17.7x with ray tracing at 1000 m (24.5x with
+  per-voxel probes), 6.6x at 500 m, 1.65x at 200 m (a 200 m strip is shorter than the
+  transfer's own reach, so it prunes little); without occlusion 2.0x at 1000 m.
 * :func:`bench_tracer_vs_open3d` — our pyramid DDA against Open3D's RaycastingScene over the
   exposed faces of the same grid, same queries (their agreement too). Goal: >= 2x.
 * :func:`bench_zbuffer_vs_raytrace` — speed and accuracy of the z-buffer against ray tracing.
@@ -340,7 +342,11 @@ def bench_transfer_vs_naive(scale: float = 1.0) -> Measurement:
     are the longest street's (its votes scaled to all views). Decision agreement (per-voxel
     probes vs every point vs Open3D) on a few views of the shortest street.
 
-    Measured 13 Dec 2026 (load ~9 on 2 cores, 16 views timed per street): see the issue's note.
+    Measured 13 Dec 2026 (``lt-bench --cases transfer_vs_naive --repeats 1 --scale 1``, load ~2-4
+    on 2 cores, 16-17 views timed per street, peak RSS 2.8 GB, ~14 min): ray tracing 1.65x /
+    6.6x / 17.7x at 200 / 500 / 1000 m (per-voxel probes 2.1x / 8.4x / 24.5x; no occlusion 2.0x /
+    1.3x / 2.0x); the naive run's views cost 0.3-37 s each at 1000 m (the forward camera at the
+    start traces the whole strip ahead), ours ~0.85 s.
     """
     lengths = sorted({max(60.0, L * scale) for L in BENCH_LENGTHS_M})
     per_length = []
