@@ -19,7 +19,7 @@ import pytest
 
 from toolkit.dataset import open_dataset
 from toolkit.errors import InputError
-from toolkit.geometry import Camera, Pose, Trajectory
+from toolkit.geometry import Pose, Trajectory
 from toolkit.io.las import read_points
 from toolkit.simulate import PRESETS, parse_noise, simulate_dataset
 from toolkit.simulate import scene as S

@@ -13,14 +13,13 @@ import pytest
 import tomli_w
 
 from toolkit.dataset import open_dataset
-from toolkit.errors import InputError
 from toolkit.io.atomic import TMP_PREFIX
 from toolkit.io.images import read_label_image, write_label_image
 from toolkit.io.las import LasSource, read_points, write_points
 from toolkit.labels import CITYSCAPES, NUM_BINS
 from toolkit.parallel import Executor
 from toolkit.transfer.core import TransferOptions
-from toolkit.transfer.strip import (BlockTask, _image_groups, parts_dir_for, plan_strip, run_strips,
+from toolkit.transfer.strip import (_image_groups, parts_dir_for, plan_strip, run_strips,
                                     strip_tasks, transfer_strip)
 from toolkit.transfer.synthetic import write_dataset
 from tools import transfer as tool

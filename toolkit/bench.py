@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import gc
 import importlib
-import os
 import resource
 import statistics
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np

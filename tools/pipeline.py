@@ -29,7 +29,6 @@ from toolkit.io.strips import find_strips
 from toolkit.pipeline import Stage, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
 from toolkit.pipeline.export import export_training_set
-from toolkit.pipeline.runner import hash_tree
 
 from ._options import make_parser, run_tool
 
