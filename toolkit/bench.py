@@ -476,7 +476,7 @@ def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]
         return float(given), "given", measured
     if "transfer_street" in measured:
         return measured["transfer_street"], ("measured on the transfer case's street (the workload its rate is "
-                                             "measured on: 2 rear cameras, an exposure pair every 4 m, votes to "
+                                             "measured on: a forward and a rear camera, an exposure pair every 4 m, votes to "
                                              "80 m, ray tracing)"), measured
     if "simulator_tiny" in measured:
         return measured["simulator_tiny"], "measured (simulator tiny preset, votes per point)", measured
