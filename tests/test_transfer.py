@@ -122,16 +122,22 @@ def test_pyramid_tracer_matches_brute_force_walk(rng):
     assert (fast == slow).mean() >= 0.99  # a sample step can still miss a corner a ray only grazes
 
 
-@pytest.mark.parametrize("far_level", [0, 1])
-def test_pyramid_and_open3d_agree(rng, far_level):
-    pytest.importorskip("open3d")
-    parts = [np.stack([rng.uniform(-10, 10, 30000), rng.uniform(-10, 10, 30000), rng.normal(0, 0.01, 30000)], 1)]
+def boxes_on_plane(rng, plane_points: int, box_spacing: float) -> np.ndarray:
+    """A noisy 20 m plane with 15 random boxes standing on or above it (box faces sampled every ``box_spacing`` m)."""
+    parts = [np.stack([rng.uniform(-10, 10, plane_points), rng.uniform(-10, 10, plane_points),
+                       rng.normal(0, 0.01, plane_points)], 1)]
     for _ in range(15):
         c = rng.uniform(-8, 8, 3)
         c[2] = rng.uniform(0.5, 2.0)
         s = rng.uniform(0.4, 3.0, 3)
-        parts.append(box_surface(c - s / 2, c + s / 2, 0.12, rng))   # sparse: leaves gaps between samples
-    pts = np.concatenate(parts)
+        parts.append(box_surface(c - s / 2, c + s / 2, box_spacing, rng))
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("far_level", [0, 1])
+def test_pyramid_and_open3d_agree(rng, far_level):
+    pytest.importorskip("open3d")
+    pts = boxes_on_plane(rng, 30000, 0.12)   # sparse: leaves gaps between samples
     grid = VoxelGrid.from_points(pts, 0.1, levels=5)
     centre = np.array([0.4, -0.3, 2.4])
     q = pts[rng.choice(len(pts), 10000, replace=False)]
@@ -453,13 +459,7 @@ def test_fused_project_votes_match_project_then_vote(rng):
 
 
 def test_per_voxel_probes_agree_with_tracing_every_point(rng):
-    parts = [np.stack([rng.uniform(-10, 10, 60000), rng.uniform(-10, 10, 60000), rng.normal(0, 0.01, 60000)], 1)]
-    for _ in range(15):
-        c = rng.uniform(-8, 8, 3)
-        c[2] = rng.uniform(0.5, 2.0)
-        s = rng.uniform(0.4, 3.0, 3)
-        parts.append(box_surface(c - s / 2, c + s / 2, 0.03, rng))   # dense: several points per voxel
-    pts = np.concatenate(parts)
+    pts = boxes_on_plane(rng, 60000, 0.03)   # dense: several points per voxel
     grid = VoxelGrid.from_points(pts, 0.1, levels=5)
     centre = np.array([0.4, -0.3, 2.4])
     calls = []

@@ -235,13 +235,18 @@ class _Tally:
             self.gt_correct += int((chunk["label"][ok] == chunk["gt_label"][ok]).sum())
 
 
+def _task_strip(task: StripTask):
+    """The dataset, campaign and strip path a task names (each worker opens the manifest itself)."""
+    ds = open_dataset(task.manifest)
+    campaign = ds.campaigns[task.campaign]
+    return ds, campaign, campaign.strips[task.strip]
+
+
 def transfer_strip(task: StripTask) -> dict:
     """Transfer the labels of a campaign's images to one strip and write it (see module docstring)."""
     t_start, c_start = time.perf_counter(), time.process_time()
     opts = task.options
-    ds = open_dataset(task.manifest)
-    campaign = ds.campaigns[task.campaign]
-    strip = campaign.strips[task.strip]
+    ds, campaign, strip = _task_strip(task)
     images = check_campaign(ds, campaign, opts.soft)
     src = LasSource(strip, campaign_id=campaign.index)
     top = opts.voxel_size * (1 << opts.levels)
@@ -478,9 +483,7 @@ def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int 
         return StripPlan(task, reason="no time window: every image sees the whole strip")
     if not images_per_task and blocks <= 1:
         return StripPlan(task, reason="one block")
-    ds = open_dataset(task.manifest)
-    campaign = ds.campaigns[task.campaign]
-    strip = campaign.strips[task.strip]
+    ds, campaign, strip = _task_strip(task)
     images = check_campaign(ds, campaign, opts.soft)
     w = opts.time_window
     t_img = np.array([t for t, _ in images], dtype=np.float64)
@@ -544,9 +547,7 @@ def transfer_block(block: BlockTask) -> dict:
     t_start, c_start = time.perf_counter(), time.process_time()
     task = block.strip
     opts = task.options
-    ds = open_dataset(task.manifest)
-    campaign = ds.campaigns[task.campaign]
-    strip = campaign.strips[task.strip]
+    ds, campaign, strip = _task_strip(task)
     src = LasSource(strip, campaign_id=campaign.index)
     top = opts.voxel_size * (1 << opts.levels)
     origin = np.floor(np.asarray(src.header.mins, dtype=np.float64) / top) * top
@@ -596,9 +597,7 @@ def merge_blocks(merge: MergeTask) -> dict:
     plan = merge.plan
     task = plan.task
     opts = task.options
-    ds = open_dataset(task.manifest)
-    campaign = ds.campaigns[task.campaign]
-    strip = campaign.strips[task.strip]
+    ds, campaign, strip = _task_strip(task)
     src = LasSource(strip, campaign_id=campaign.index)
     scale = float(np.min(src.header.scales))
     out_path = Path(task.out_path)
