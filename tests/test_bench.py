@@ -190,3 +190,31 @@ def test_unknown_case_is_one_line_error(capsys):
     assert bench.run(["--cases", "no_such_case"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown case" in err[0]
+
+
+def test_combine_saved_runs_into_one_report(tmp_path, capsys):
+    from tools import bench
+    a, b, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "all.json"
+    assert bench.run(["--cases", "laz_io", "--scale", "0.01", "--repeats", "1", "--out", str(a), "-q"]) == 0
+    assert bench.run(["--cases", "counting", "--scale", "0.01", "--repeats", "1", "--out", str(b), "-q"]) == 0
+    capsys.readouterr()
+    saved = {c["case"]: c for f in (a, b) for c in json.loads(f.read_text())["cases"]}
+    # Nothing new runs without --cases: the report holds both files' cases, unchanged, and one projection.
+    assert bench.run(["--combine", str(a), str(b), "--out", str(out), "-q"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [c["case"] for c in rep["cases"]] == ["laz_read", "occupancy_counting"]
+    for c in rep["cases"]:
+        assert c["ours_runs"] == saved[c["case"]]["ours_runs"] and c["source"]
+    assert set(rep["projection"]["core_seconds"]) == {"laz_io", "occupancy"}
+    assert "Cases combined from" in out.with_suffix(".md").read_text()
+    # A case measured now replaces the saved one in place.
+    assert bench.run(["--combine", str(a), str(b), "--cases", "laz_io", "--scale", "0.01", "--repeats", "2", "-q"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [c["case"] for c in rep["cases"]] == ["laz_read", "occupancy_counting"]
+    assert len(rep["cases"][0]["ours_runs"]) == 2 and "source" not in rep["cases"][0]
+    # Something that is not an lt-bench output: one line, exit 2.
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"x": 1}')
+    assert bench.run(["--combine", str(bad), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.json" in err[0] and "lt-bench output" in err[0]

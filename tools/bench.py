@@ -3,6 +3,7 @@
     lt-bench                                   # all cases, 3 repeats each, medians, 1 thread per case
     lt-bench --cases laz_io dask_workers --repeats 5 --out bench.json    # also bench.md beside it
     lt-bench --scale 0.1 --repeats 1           # a quick look (smaller workloads)
+    lt-bench --combine a.json b.json --out all.json   # one table + projection from runs made apart
 
 Each case times our implementation and a baseline in the same process (the machine may be
 busy: compare ratios). Rates are per core (numba and torch run with ``--threads`` threads;
@@ -55,7 +56,34 @@ def build_parser():
     p.add_argument("--views-per-point", type=float, default=None,
                    help="votes per point for the projection (default: measured on the transfer_vs_naive case's "
                         "street, else by the dask_workers job)")
+    p.add_argument("--combine", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="earlier lt-bench outputs whose cases join this report (a case measured again replaces "
+                        "the saved one; later files replace earlier ones); without --cases nothing new is run")
     return p
+
+
+def saved_cases(paths) -> list[dict]:
+    """The cases of earlier lt-bench JSON outputs, one per case name (the last file naming it wins)."""
+    from toolkit.errors import InputError
+    from toolkit.io.textfiles import load_json
+
+    by_name: dict[str, dict] = {}
+    for path in paths:
+        rep = load_json(path, "lt-bench output", "pass a JSON file lt-bench --out wrote")
+        cases = rep.get("cases") if isinstance(rep, dict) else None
+        if not isinstance(cases, list) or not all(isinstance(c, dict) and "case" in c for c in cases):
+            raise InputError(str(path), "is not an lt-bench output (no list of cases)",
+                             "pass a JSON file lt-bench --out wrote")
+        for c in cases:
+            by_name[c["case"]] = dict(c, source=str(path))
+    return list(by_name.values())
+
+
+def combine(saved: list[dict], measured: list[dict]) -> list[dict]:
+    """Saved cases with those measured now in their place (same case name), in the saved order."""
+    now = {c["case"]: c for c in measured}
+    merged = [now.pop(c["case"], c) for c in saved]
+    return merged + [c for c in measured if c["case"] in now]
 
 
 def _fmt(v) -> str:
@@ -69,8 +97,11 @@ def _fmt(v) -> str:
 def markdown(report: dict) -> str:
     lines = ["# lt-bench" + ("" if report.get("complete", True) else " (partial: run still going or interrupted)"), "",
              f"toolkit {report['toolkit']}, {report['machine']['cores_seen']} cores seen, "
-             f"load average {report['machine']['load_average']}, {report['threads']} thread(s) per case", "",
-             "| case | unit | ours | baseline | ratio | goal | met |", "|---|---|---:|---:|---:|---|---|"]
+             f"load average {report['machine']['load_average']}, {report['threads']} thread(s) per case", ""]
+    if report.get("combined_from"):
+        lines += ["Cases combined from " + ", ".join(report["combined_from"]) + " (each file's own load and "
+                  "repeats; a case measured in this run replaces a saved one)", ""]
+    lines += ["| case | unit | ours | baseline | ratio | goal | met |", "|---|---|---:|---:|---:|---|---|"]
     for r in report["cases"]:
         if r.get("status") != "ok":
             lines.append(f"| {r['case']} | {r['status']} | | | | | |")
@@ -122,6 +153,8 @@ def main(args) -> int:
         write_text_atomic(args.out, text + "\n", overwrite=True)
         write_text_atomic(args.out.with_suffix(".md"), markdown(rep), overwrite=True)
 
+    saved = saved_cases(args.combine) if args.combine else []
+
     def partial(results: list[dict]) -> None:
         last = results[-1]
         if last.get("status") == "ok":
@@ -130,11 +163,17 @@ def main(args) -> int:
         else:
             log.warning("%s: %s", last["case"], last["status"])
         if args.out is not None:
-            save(report(results, complete=False))
+            save(report(combine(saved, results), complete=False))
 
-    results = run_cases(args.cases, repeats=max(1, args.repeats), scale=args.scale, cases=TOOL_CASES,
-                        threads=max(1, args.threads), on_result=partial)
+    if args.combine and args.cases is None:
+        measured = []
+    else:
+        measured = run_cases(args.cases, repeats=max(1, args.repeats), scale=args.scale, cases=TOOL_CASES,
+                             threads=max(1, args.threads), on_result=partial)
+    results = combine(saved, measured)
     final = report(results, complete=True)
+    if saved:
+        final["combined_from"] = [str(p) for p in args.combine]
     print(json.dumps(final, indent=2, default=float))
     if args.out is not None:
         save(final)
