@@ -22,3 +22,13 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory) -> Path:
+    """The transfer tests' synthetic one-campaign dataset: 2 strips of ~58 k points / 2 s, 2 cameras,
+    18 images, exact label images, gt_label (one per test module)."""
+    from toolkit.transfer.synthetic import write_dataset
+
+    root = tmp_path_factory.mktemp("street")
+    return write_dataset(root, seed=3, length=16.0, strips=2, points_per_line=400, image_size=(128, 96), focal=85.0)

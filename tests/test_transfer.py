@@ -26,7 +26,6 @@ from toolkit.transfer.core import TransferOptions, View, add_pixel_votes, transf
 from toolkit.transfer.occlusion import (Open3DTracer, exposed_faces, occluded, occluded_by_voxel, occluded_pyramid, pulled_back,
                                         segments_blocked_pyramid, zbuffer_visible)
 from toolkit.transfer.strip import StripTask, transfer_strip
-from toolkit.transfer.synthetic import write_dataset
 from toolkit.transfer.views import frustum_mask, time_slice
 from toolkit.transfer.voxels import VoxelGrid, sorted_unique
 from tools import transfer as tool
@@ -35,13 +34,6 @@ CAR, ROAD, BUILDING = CITYSCAPES.index("car"), CITYSCAPES.index("road"), CITYSCA
 
 
 # -- fixtures ---------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def street(tmp_path_factory) -> Path:
-    """A small synthetic one-campaign dataset (2 strips, 2 cameras, exact labels, gt_label)."""
-    root = tmp_path_factory.mktemp("street")
-    return write_dataset(root, seed=3, length=16.0, strips=2, points_per_line=400, image_size=(128, 96), focal=85.0)
-
-
 @pytest.fixture(scope="module")
 def transferred(street, tmp_path_factory) -> dict:
     """lt-transfer run in each occlusion mode over the street: mode -> report."""

@@ -21,18 +21,10 @@ from toolkit.parallel import Executor
 from toolkit.transfer.core import TransferOptions
 from toolkit.transfer.strip import (_image_groups, parts_dir_for, plan_strip, run_strips,
                                     strip_tasks, transfer_strip)
-from toolkit.transfer.synthetic import write_dataset
 from tools import transfer as tool
 
 # Images every 0.5 s (front and rear at the same time); a 0.3 s window overlaps the next one's.
 SHORT = dict(time_window=0.3, chunk_size=3000)
-
-
-@pytest.fixture(scope="module")
-def street(tmp_path_factory) -> Path:
-    """Synthetic one-campaign dataset: 2 strips of ~58 k points / 2 s, 18 images, exact labels, gt_label."""
-    root = tmp_path_factory.mktemp("street_blocks")
-    return write_dataset(root, seed=3, length=16.0, strips=2, points_per_line=400, image_size=(128, 96), focal=85.0)
 
 
 @pytest.fixture(scope="module")
