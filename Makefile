@@ -17,6 +17,7 @@ help:
 	@echo "make test      run the fast test suite (set-up included)"
 	@echo "make test-all  also the slow cases"
 	@echo "make bench     run lt-bench"
+	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (hours on 2 cores)"
 
 setup: $(STAMP)
 
