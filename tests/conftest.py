@@ -32,3 +32,18 @@ def street(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("street")
     return write_dataset(root, seed=3, length=16.0, strips=2, points_per_line=400, image_size=(128, 96), focal=85.0)
+
+
+def strips_by_both_tracers(dataset: Path, strip: int, tmp_path: Path):
+    """Transfer one strip of the first campaign with the pyramid and the Open3D tracer: the two
+    summaries and the two output histograms."""
+    from toolkit.dataset import open_dataset
+    from toolkit.io.las import read_points
+    from toolkit.transfer.core import TransferOptions
+    from toolkit.transfer.strip import StripTask, transfer_strip
+
+    ds = open_dataset(dataset)
+    runs = [transfer_strip(StripTask(str(ds.path), 0, strip, str(tmp_path / f"{t}.laz"), TransferOptions(tracer=t)))
+            for t in ("pyramid", "open3d")]
+    hists = [read_points(tmp_path / f"{t}.laz").histogram() for t in ("pyramid", "open3d")]
+    return runs, hists

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import strips_by_both_tracers
+
 from toolkit.dataset import open_dataset
 from toolkit.errors import InputError
 from toolkit.geometry import Camera, Pose
@@ -308,11 +310,8 @@ def test_streaming_matches_whole_strip_and_unsorted_input(street, tmp_path):
 
 def test_open3d_tracer_gives_the_same_strip(street, tmp_path):
     pytest.importorskip("open3d")
-    ds = open_dataset(street)
-    a = transfer_strip(StripTask(str(ds.path), 0, 1, str(tmp_path / "p.laz"), TransferOptions(tracer="pyramid")))
-    b = transfer_strip(StripTask(str(ds.path), 0, 1, str(tmp_path / "o.laz"), TransferOptions(tracer="open3d")))
+    (a, b), (ha, hb) = strips_by_both_tracers(street, 1, tmp_path)
     assert abs(a["occluded"] - b["occluded"]) <= 0.001 * a["in_image"]
-    ha, hb = read_points(tmp_path / "p.laz").histogram(), read_points(tmp_path / "o.laz").histogram()
     assert (ha == hb).all(axis=1).mean() >= 0.995
 
 

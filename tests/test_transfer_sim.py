@@ -13,10 +13,8 @@ import json
 
 import pytest
 
-from toolkit.dataset import open_dataset
-from toolkit.io.las import read_points
-from toolkit.transfer.core import TransferOptions
-from toolkit.transfer.strip import StripTask, transfer_strip
+from conftest import strips_by_both_tracers
+
 from tools import simulate, transfer
 
 
@@ -49,9 +47,6 @@ def test_raytrace_reaches_97_percent_and_both_occlusion_modes_beat_none(modes):
 @pytest.mark.slow
 def test_tracers_agree_on_the_simulator(tiny, tmp_path):
     pytest.importorskip("open3d")
-    ds = open_dataset(tiny)
-    a = transfer_strip(StripTask(str(ds.path), 0, 0, str(tmp_path / "p.laz"), TransferOptions(tracer="pyramid")))
-    b = transfer_strip(StripTask(str(ds.path), 0, 0, str(tmp_path / "o.laz"), TransferOptions(tracer="open3d")))
+    (a, b), (ha, hb) = strips_by_both_tracers(tiny, 0, tmp_path)
     assert abs(a["occluded"] - b["occluded"]) <= 0.001 * a["in_image"]
-    same = (read_points(tmp_path / "p.laz").histogram() == read_points(tmp_path / "o.laz").histogram()).all(axis=1)
-    assert same.mean() >= 0.999
+    assert (ha == hb).all(axis=1).mean() >= 0.999
