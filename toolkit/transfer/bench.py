@@ -220,8 +220,7 @@ def _decision_agreement(xyz, t, views, opts: TransferOptions, n_views: int = 4) 
     from .core import _bounds
     from .occlusion import Open3DTracer, occluded
     from .views import frustum_mask
-    top = opts.voxel_size * (1 << opts.levels)
-    origin = np.floor(xyz.min(axis=0) / top) * top
+    origin = opts.grid_origin(xyz.min(axis=0))
     same_point = same_o3d = same_o3d_point = total = 0
     for v in views[len(views) // 4: 3 * len(views) // 4: max(1, len(views) // (2 * n_views))][:n_views]:
         pts = xyz[np.abs(t - v.time) <= opts.time_window]

@@ -113,6 +113,12 @@ class TransferOptions:
         if int(self.chunk_size) < 1:
             raise InputError("--chunk-size", f"must be >= 1, got {self.chunk_size}", "")
 
+    def grid_origin(self, mins) -> np.ndarray:
+        """Every view's grid starts on this lattice (``mins`` floored to a top-level cell), so the
+        voxels of one strip are the same whichever points, block or task built the grid."""
+        top = self.voxel_size * (1 << self.levels)
+        return np.floor(np.asarray(mins, dtype=np.float64) / top) * top
+
     @property
     def margin_m(self) -> float:
         return 2.0 * self.voxel_size if self.margin is None else float(self.margin)
@@ -365,8 +371,7 @@ def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_
             order = np.argsort(times, kind="stable")
             times = times[order]
             xyz = np.ascontiguousarray(xyz[order])
-    top = options.voxel_size * (1 << options.levels)
-    origin = np.floor(xyz.min(axis=0) / top) * top if n else np.zeros(3)
+    origin = options.grid_origin(xyz.min(axis=0)) if n else np.zeros(3)
     blocks = Blocks(xyz)
     for item in views:
         view = as_view(item)

@@ -249,8 +249,7 @@ def transfer_strip(task: StripTask) -> dict:
     ds, campaign, strip = _task_strip(task)
     images = check_campaign(ds, campaign, opts.soft)
     src = LasSource(strip, campaign_id=campaign.index)
-    top = opts.voxel_size * (1 << opts.levels)
-    origin = np.floor(np.asarray(src.header.mins, dtype=np.float64) / top) * top
+    origin = opts.grid_origin(src.header.mins)
     scale = float(np.min(src.header.scales))
     out_path = Path(task.out_path)
     try:
@@ -549,8 +548,7 @@ def transfer_block(block: BlockTask) -> dict:
     opts = task.options
     ds, campaign, strip = _task_strip(task)
     src = LasSource(strip, campaign_id=campaign.index)
-    top = opts.voxel_size * (1 << opts.levels)
-    origin = np.floor(np.asarray(src.header.mins, dtype=np.float64) / top) * top
+    origin = opts.grid_origin(src.header.mins)
     r0, r1 = block.read
     xyz, times = [], []
     for pts, t in src.coordinates(opts.chunk_size, r0, r1):      # only where and when: LAZ decodes less
