@@ -25,6 +25,7 @@ import numpy as np
 from scipy.stats import loguniform, uniform
 
 from ..errors import InputError
+from ..evaluation import iou_from_confusion
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
 
@@ -129,17 +130,14 @@ def mean_iou_of(cm: np.ndarray, ids, present=None) -> float:
     >>> mean_iou_of(np.diag([2, 0] + [0] * 17), [0, 1]), mean_iou_of(np.diag([2, 0] + [0] * 17), [0, 1], [0, 1])
     (1.0, 0.5)
     """
-    cm = np.asarray(cm, np.float64)
-    tp = np.diag(cm)
-    denom = cm.sum(axis=0) + cm.sum(axis=1) - tp
     ids = np.asarray(ids, np.int64)
-    d, t = denom[ids], tp[ids]
-    use = d > 0
+    iou = iou_from_confusion(cm)[ids]
+    use = ~np.isnan(iou)
     if present is not None:
         use |= np.isin(ids, np.asarray(present, np.int64))
     if not use.any():
         return 0.0
-    return float(np.where(d > 0, t / np.where(d > 0, d, 1.0), 0.0)[use].mean())
+    return float(np.nan_to_num(iou, nan=0.0)[use].mean())
 
 
 def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int = 2) -> np.ndarray:
