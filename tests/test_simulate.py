@@ -381,6 +381,21 @@ def test_boundary_noise_stays_near_boundaries(rendered):
     assert changed > 50
 
 
+def test_car_spill_grows_cars_down_over_ground_only(rendered):
+    from toolkit.simulate.noise import GROUND_CLASSES
+    changed = 0
+    for truth, noisy, _ in _diff(replace(NoiseConfig().off(), spill=6.0), rendered):
+        m = truth != noisy
+        changed += int(m.sum())
+        assert (noisy[m] == S.CAR).all() and np.isin(truth[m], GROUND_CLASSES).all()
+        # Every changed pixel has a true car pixel at most 6 rows above it and 3 columns beside it.
+        rows, cols = np.nonzero(m)
+        car = truth == S.CAR
+        for r, c in zip(rows[::7], cols[::7]):
+            assert car[max(0, r - 6):r + 1, max(0, c - 3):c + 4].any()
+    assert changed > 0
+
+
 @pytest.mark.slow
 def test_small_preset_is_a_valid_dataset(tmp_path):
     # About a minute of CPU: the demo's dataset, written by two worker processes.
@@ -430,6 +445,25 @@ def test_followers_drive_behind_the_van_in_their_lane_at_about_its_speed():
     for m in [m for m in S.campaign_objects(layout, fast, 7, 0, _meet(van), 1.0).moving if m.kind == "follower"]:
         assert 15.0 <= m.t0 * van - m.p0[0] <= 30.0
         assert m.positions(np.array([m.t0 + 60.0]))[0, 0] >= (m.t0 + 60.0) * van
+
+
+def test_bicycle_racks_park_bicycles_across_the_sidewalk_and_change_nothing_else():
+    layout = S.StreetLayout(length=900.0, crossings=(220.0,))
+    traffic = S.Traffic(followers=1.0, follower_speed=(1.05, 1.2))
+    plain = S.campaign_objects(layout, traffic, 7, 2, _meet(), 1.0)
+    racks = S.campaign_objects(layout, replace(traffic, bicycle_racks=2.0), 7, 2, _meet(), 1.0)
+    assert [(m.p0, m.velocity) for m in racks.moving] == [(m.p0, m.velocity) for m in plain.moving]
+    bikes = {i for i, row in racks.table.items() if row["class"] == "bicycle" and row["kind"] == "parked"}
+    assert 12 <= len(bikes) <= 120 and not any(r["kind"] == "parked" and r["class"] == "bicycle" for r in plain.table.values())
+    m = np.isin(racks.parked.instance, list(bikes))
+    assert (racks.parked.label[m] == S.BICYCLE).all()
+    v = racks.parked.vertices[np.unique(racks.parked.triangles[m])]
+    # On the sidewalk (between the curb and its outer edge), standing on it, never at the crossing.
+    assert (np.abs(v[:, 1]) > S.ROAD_HALF).all() and (np.abs(v[:, 1]) < S.SIDEWALK_OUT).all()
+    assert v[:, 2].min() >= S.CURB - 1e-9 and (np.abs(v[:, 0] - 220.0) > 3.5).all()
+    # The parked cars are the same ones, in the same order, ahead of the bicycles.
+    n = len(plain.parked.vertices)
+    assert np.array_equal(racks.parked.vertices[:n], plain.parked.vertices)
 
 
 def test_picket_fence_is_slats_of_one_instance_and_walls_take_their_height():

@@ -5,7 +5,7 @@
     lt-simulate --preset benchmark --campaigns 4 --out bench/ --noise all,capture_time=off
 
 ``--noise`` items (comma-separated, applied left to right on the defaults): ``none``, ``all``,
-``NAME=VALUE``, ``NAME=on``, ``NAME=off``; names: confusion, boundary, small_objects,
+``NAME=VALUE``, ``NAME=on``, ``NAME=off``; names: confusion, boundary, small_objects, spill,
 small_pixels, label_policy, occlusion, capture_time, boresight, time_offset, trajectory, range,
 georef; groups: segmenter, calibration. See toolkit/simulate/noise.py for what each does.
 """

@@ -18,19 +18,31 @@ and bicycles and riders are taken for road rather than sidewalk.
 Measured (13 December 2026, the ``benchmark`` preset as committed, 2 campaigns, seed 7,
 ``lt-simulate --preset benchmark --campaigns 2 --seed 7 --out D``, ``lt-transfer --dataset D
 --occlusion raytrace --out T``, ``lt-clean calibrate --in T``), ours vs the paper's:
-mean IoU 37.3 vs 34.9 (best case 60.6 vs ~57); car precision 79.6 vs 44, car predictions that
-are road 18.2 vs 43; road 78.7 vs 84.3, sidewalk 20.1 vs 24.7, building 90.8 vs 85.6, wall
-17.7 vs 16.2, fence 39.7 vs 4.1, pole 10.3 vs 20.6, traffic light 47.9 vs 17.4, traffic sign
-44.3 vs 12.8, vegetation 45.1 vs 78.2, terrain 38.1 vs 57.0, person 10.0 vs 12.5, rider 5.6 vs
-7.6, car 69.7 vs 37.9, bicycle 4.4 vs 29.9. History on the same command: the first version of
-this preset (cars *following* the van at 0.88-1.0 of its speed, 4 per 100 m, confusion 0.5)
-gave 41.1 / 62.4 and car precision 88.0 (10.3 % road): over 900 m the followers piled up in the
-other lane (17 within 30 m behind the van on average) and hid that lane from the laser, so its
-road was barely measured; overtaking cars (faster than the van, from 15-30 m behind) at
-1.5 per 100 m with confusion 0.5 gave 38.9 / 61.9 and car precision 74.4 (22.7 % road).
-Still open: car precision (80 vs 44), fence (40 vs 4: the picket fences,
-``StreetLayout.fence_slat_pitch``, did not make it poor), vegetation and terrain too low,
-traffic light and sign too high, bicycles taken for road rather than sidewalk.
+mean IoU 35.4 vs 34.9 (best case 59.7 vs ~57); car precision 68.6 vs 44, car predictions that
+are road 29.2 vs 43; road 72.6 vs 84.3, sidewalk 19.4 vs 24.7, building 90.8 vs 85.6, wall
+17.3 vs 16.1, fence 11.8 vs 4.1, pole 10.1 vs 20.6, traffic light 47.4 vs 17.4, traffic sign
+44.8 vs 12.8, vegetation 52.0 vs 78.2, terrain 38.3 vs 57.0, person 9.3 vs 12.5, rider 3.9 vs
+7.5, car 64.3 vs 37.9, bicycle 12.9 vs 29.9.
+
+History on the same command (mean / best case, car precision, share of car predictions on road):
+- cars *following* the van at 0.88-1.0 of its speed, 4 per 100 m, confusion 0.5: 41.1 / 62.4,
+  88.0, 10.3 %. Over 900 m the followers piled up in the other lane (17 within 30 m behind the
+  van on average) and hid that lane from the laser, so its road was barely measured.
+- overtaking cars (faster than the van, from 15-30 m behind), 1.5 per 100 m, confusion 0.5:
+  38.9 / 61.9, 74.4, 22.7 %.
+- 3 overtaking and 3 oncoming per 100 m, confusion 0.55: 37.3 / 60.6, 79.6, 18.2 %; fence 39.7
+  (the picket fences, ``StreetLayout.fence_slat_pitch``, did not make it poor).
+- the segmenter's fence confusions raised (fence -> vegetation / building / wall at relative
+  rates 1.0 / 0.6 / 0.5 instead of 0.6 / 0.4 / 0.3) and car masks spilling 8 px over the ground
+  (``spill``): 34.8 / 59.1, 74.5, 23.3 %; fence 11.2. Spill 20 px: 33.9 / 58.1, 65.8, 32.0 %,
+  but road falls to 70.4 (paper 84.3): a spill wide enough for the paper's 44 % takes too much
+  road, so car precision stays above the paper's.
+- as committed (spill 16 px, crowns passing 40 % of laser rays instead of 60 %, racks of parked
+  bicycles on the sidewalk): the figures above. Bicycle IoU rose from 4.4 to 12.9, vegetation
+  from 42.7 to 52.0.
+Still open: car precision (69 vs 44), vegetation and terrain too low (crowns over buildings and
+terrain taken for vegetation), traffic light and sign too high (few false votes on them),
+bicycles still taken for road more than for sidewalk (67 % vs 4 %: the cyclists ride on it).
 """
 
 from __future__ import annotations

@@ -14,6 +14,9 @@ boundary           1.5        segmenter: boundaries jitter by up to this many pi
                               objects (poles, signs, lights, persons, riders, bicycles) erode
 small_objects      0.5        segmenter: chance that an object smaller than ``small_pixels``
                               pixels is missed (filled with what surrounds it)
+spill              0          segmenter: car masks spill this many pixels down (and half as
+                              far sideways) over the ground below them: shadows and the dark
+                              road under the body, which CNN car masks take in
 label_policy       0.6        laser porosity of tree crowns: chance that a laser ray passes a
                               crown (cameras label everything behind a crown "vegetation")
 occlusion          1.0        share of occlusion-affected points kept in the strips. 1: real
@@ -34,8 +37,8 @@ georef             0.05       per-campaign georeferencing error, sigma [m] (stri
 Each preset carries its own defaults (``SimConfig.noise``; tune them there, e.g. for the
 benchmark). ``--noise`` syntax: comma-separated items applied left to right, starting from the
 preset's defaults:
-``none`` (everything off), ``all`` (the defaults), ``NAME=VALUE``, ``NAME=on`` (its default),
-``NAME=off``; groups ``segmenter`` (confusion, boundary, small_objects) and ``calibration``
+``none`` (everything off), ``all`` (the defaults), ``NAME=VALUE``, ``NAME=on`` (its default; 8 for spill),
+``NAME=off``; groups ``segmenter`` (confusion, boundary, small_objects, spill) and ``calibration``
 (boresight, time_offset) take ``on``/``off``.
 
 >>> parse_noise("none,label_policy=0.7").label_policy, parse_noise("none").occlusion
@@ -61,6 +64,7 @@ class NoiseConfig:
     boundary: float = 1.5
     small_objects: float = 0.5
     small_pixels: int = 120          # parameter of small_objects: area threshold [px]
+    spill: float = 0.0
     label_policy: float = 0.6
     occlusion: float = 1.0
     capture_time: float = 1.0
@@ -79,7 +83,7 @@ class NoiseConfig:
 
     @property
     def segmenter_on(self) -> bool:
-        return self.confusion > 0 or self.boundary > 0 or self.small_objects > 0
+        return self.confusion > 0 or self.boundary > 0 or self.small_objects > 0 or self.spill > 0
 
     def describe(self) -> str:
         d = self.to_dict()
@@ -87,7 +91,9 @@ class NoiseConfig:
 
 
 NOISE_NAMES = tuple(f.name for f in fields(NoiseConfig))
-GROUPS = {"segmenter": ("confusion", "boundary", "small_objects"), "calibration": ("boresight", "time_offset")}
+GROUPS = {"segmenter": ("confusion", "boundary", "small_objects", "spill"), "calibration": ("boresight", "time_offset")}
+# "on" for a source whose default is off everywhere (spill is set by the benchmark preset only).
+_ON_WHEN_DEFAULT_OFF = {"spill": 8.0}
 _BOUNDS = {"label_policy": (0.0, 1.0), "occlusion": (0.0, 1.0), "confusion": (0.0, 1.0),
            "small_objects": (0.0, 1.0)}
 
@@ -114,7 +120,7 @@ def parse_noise(text: str | None, base: NoiseConfig | None = None, where: str = 
                 raise InputError(where, f"unknown noise source {name!r}",
                                  f"use one of {', '.join(NOISE_NAMES + tuple(GROUPS))}")
             if value.lower() in ("on", "true", "yes"):
-                v = getattr(default, n) if getattr(default, n) else getattr(NoiseConfig(), n)
+                v = getattr(default, n) or getattr(NoiseConfig(), n) or _ON_WHEN_DEFAULT_OFF.get(n, 0.0)
             elif value.lower() in ("off", "false", "no"):
                 v = 0.0
             else:
@@ -142,8 +148,11 @@ def parse_noise(text: str | None, base: NoiseConfig | None = None, where: str = 
 CONFUSIONS = (
     (S.SIDEWALK, S.ROAD, 1.0), (S.ROAD, S.SIDEWALK, 0.25), (S.TERRAIN, S.VEGETATION, 0.8),
     (S.VEGETATION, S.TERRAIN, 0.3), (S.WALL, S.BUILDING, 1.0), (S.BUILDING, S.WALL, 0.1),
-    (S.FENCE, S.VEGETATION, 0.6), (S.FENCE, S.BUILDING, 0.4), (S.FENCE, S.WALL, 0.3),
+    # Fence is the class Cityscapes CNNs segment worst (thin, see-through, often taken for what is
+    # behind it), so its rates are the highest.
+    (S.FENCE, S.VEGETATION, 1.0), (S.FENCE, S.BUILDING, 0.6), (S.FENCE, S.WALL, 0.5),
 )
+GROUND_CLASSES = (S.ROAD, S.SIDEWALK, S.TERRAIN)
 # Whole objects that flip (per instance): rider -> person and back, bicycle -> rider.
 OBJECT_CONFUSIONS = ((S.RIDER, S.PERSON, 1.0), (S.PERSON, S.RIDER, 0.15), (S.BICYCLE, S.RIDER, 0.2))
 THIN_CLASSES = (S.POLE, S.LIGHT, S.SIGN, S.PERSON, S.RIDER, S.BICYCLE)
@@ -170,11 +179,27 @@ def _fill_from_neighbours(label: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
+def _spill_cars(label: np.ndarray, pixels: float) -> np.ndarray:
+    """Grow the car masks ``pixels`` down and ``pixels / 2`` sideways, over ground pixels only."""
+    import cv2
+
+    down, side = int(round(pixels)), int(round(pixels / 2))
+    if down < 1:
+        return label
+    car = (label == S.CAR).astype(np.uint8)
+    # The anchor on the kernel's bottom row makes the dilation reach below the mask, not above it.
+    kernel = np.ones((down + 1, 2 * side + 1), np.uint8)
+    grown = cv2.dilate(car, kernel, anchor=(side, down)).astype(bool)
+    out = label.copy()
+    out[grown & np.isin(label, GROUND_CLASSES)] = S.CAR
+    return out
+
+
 def segmenter(truth: np.ndarray, instance: np.ndarray, cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
     """A simulated CNN's output for one image: the truth label image with the configured errors.
 
-    Order: small objects missed, whole-object confusions, patch confusions, boundary jitter and
-    erosion. Each step only changes what its docstring entry claims, so tests can check them
+    Order: small objects missed, whole-object confusions, patch confusions, car spill, boundary
+    jitter and erosion. Each step only changes what its docstring entry claims, so tests can check them
     one at a time.
     """
     import cv2
@@ -204,6 +229,8 @@ def segmenter(truth: np.ndarray, instance: np.ndarray, cfg: NoiseConfig, rng: np
             if sel.any():
                 field = _smooth_field(rng, (h, w), cell)
                 out[sel & (field < min(1.0, cfg.confusion * rate))] = dst
+    if cfg.spill > 0:
+        out = _spill_cars(out, float(cfg.spill))
     if cfg.boundary > 0:
         amp = float(cfg.boundary)
         dx = (_smooth_field(rng, (h, w), 12.0) - 0.5) * 2 * amp

@@ -61,16 +61,17 @@ PRESETS = {
                            photo_format="jpg",
                            # Calibrated so that the raytraced transfer starts near the paper's figures
                            # (see cleaning/calibrate.py for the measured ones): stronger segmenter and
-                           # calibration noise; cars that come up behind the van in the other lane and
-                           # overtake it (the rear cameras see them over road scanned empty: car
-                           # predictions on road) and more oncoming ones; picket fences the laser mostly passes and the cameras
-                           # cannot resolve, and lower garden walls (fence and wall poor).
+                           # calibration noise; car masks that spill over the ground below them and
+                           # cars that overtake the van in the other lane (the rear cameras see them
+                           # over road scanned empty): car predictions on road; picket fences (and the
+                           # segmenter's fence confusions), low garden walls (fence and wall poor); racks of
+                           # parked bicycles on the sidewalk; tree crowns that pass fewer laser rays.
                            layout=StreetLayout(length=900.0, crossings=(220.0, 480.0, 700.0),
                                                fence_slat_pitch=0.12, wall_height=0.6),
                            traffic=Traffic(oncoming_cars=3.0, followers=3.0, follower_gap=(15.0, 30.0),
-                                           follower_speed=(1.05, 1.2)),
-                           noise=NoiseConfig(confusion=0.55, boundary=4.0, small_objects=0.8, boresight=0.3,
-                                             time_offset=0.02)),
+                                           follower_speed=(1.05, 1.2), bicycle_racks=1.0),
+                           noise=NoiseConfig(confusion=0.55, boundary=4.0, small_objects=0.8, spill=16.0,
+                                             label_policy=0.4, boresight=0.3, time_offset=0.02)),
 }
 
 

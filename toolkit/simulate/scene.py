@@ -390,16 +390,27 @@ def person_mesh(instance: int, rng) -> Mesh:
     return b.build()
 
 
+def _add_bicycle(b: "MeshBuilder", instance: int) -> None:
+    for sx in (-0.52, 0.52):
+        b.cylinder([sx, 0.0, 0.0], 0.34, 0.04, BICYCLE, instance, segments=10)
+    # Frame and wheels (thin, roughly vertical discs modelled as flat boxes).
+    for sx in (-0.52, 0.52):
+        b.box([sx, 0, 0.34], [0.68, 0.04, 0.68], BICYCLE, instance)
+    b.box([0, 0, 0.62], [1.0, 0.05, 0.06], BICYCLE, instance)
+    b.box([0.45, 0, 0.85], [0.06, 0.5, 0.04], BICYCLE, instance)
+
+
+def bicycle_mesh(instance: int) -> Mesh:
+    """A bicycle standing on its own (parked), facing +x."""
+    b = MeshBuilder()
+    _add_bicycle(b, instance)
+    return b.build()
+
+
 def rider_mesh(rider_instance: int, bicycle_instance: int, rng) -> Mesh:
     """A cyclist: bicycle (its own instance) and the rider seated on it, facing +x."""
     b = MeshBuilder()
-    for sx in (-0.52, 0.52):
-        b.cylinder([sx, 0.0, 0.0], 0.34, 0.04, BICYCLE, bicycle_instance, segments=10)
-    # Frame and wheels (thin, roughly vertical discs modelled as flat boxes).
-    for sx in (-0.52, 0.52):
-        b.box([sx, 0, 0.34], [0.68, 0.04, 0.68], BICYCLE, bicycle_instance)
-    b.box([0, 0, 0.62], [1.0, 0.05, 0.06], BICYCLE, bicycle_instance)
-    b.box([0.45, 0, 0.85], [0.06, 0.5, 0.04], BICYCLE, bicycle_instance)
+    _add_bicycle(b, bicycle_instance)
     colour = tuple(int(c) for c in rng.integers(30, 220, 3))
     b.box([-0.15, 0, 1.15], [0.3, 0.4, 0.55], RIDER, rider_instance, albedo=colour)
     for sy in (-0.1, 0.1):
@@ -466,6 +477,10 @@ class Traffic:
     # overtake (the benchmark); at or below its speed they stay behind and pile up over a long
     # street, hiding that lane from the laser.
     followers: float = 0.0           # per 100 m
+    # Racks of bicycles parked across the sidewalk near its outer edge (0 in tiny/small): thin
+    # objects over sidewalk, so their votes mix with the sidewalk's (figure 9: bicycle predictions
+    # that are sidewalk). Each campaign parks its own.
+    bicycle_racks: float = 0.0       # per 100 m, 2-5 bicycles 0.7 m apart each
     follower_lanes: tuple = (1.75,)  # street-frame y of their lanes (one drawn per car)
     follower_gap: tuple = (6.0, 14.0)      # m behind the van when it passes a random x (uniform)
     follower_speed: tuple = (0.85, 1.0)    # their speed over the van's mean speed (uniform)
@@ -567,6 +582,17 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
             lane = float(traffic.follower_lanes[int(rng.integers(len(traffic.follower_lanes)))])
             add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), lane + rng.uniform(-0.2, 0.2),
                 van_speed * rng.uniform(*traffic.follower_speed), "follower", dx=-rng.uniform(*traffic.follower_gap))
+    if traffic.bicycle_racks > 0:
+        # Drawn last, so presets without racks keep their exact scenes.
+        for _ in range(count(traffic.bicycle_racks)):
+            x0, side = rng.uniform(0, length), rng.choice([-1.0, 1.0])
+            if layout.occupied(np.array([x0]), 6.0)[0]:
+                continue
+            for k in range(int(rng.integers(2, 6))):
+                next_id += 1
+                parked.append(place(bicycle_mesh(next_id), x0 + 0.7 * k, side * (SIDEWALK_OUT - 1.0),
+                                    np.pi / 2 + rng.uniform(-0.1, 0.1), z=CURB))
+                table[next_id] = {"class": "bicycle", "kind": "parked", "note": "parked (this campaign only)"}
     parked_mesh = Mesh.concatenate(parked) if parked else MeshBuilder().build()
     return CampaignObjects(parked_mesh, moving, table)
 
