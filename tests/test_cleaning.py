@@ -150,6 +150,48 @@ def test_features_by_chunk_equal_whole_strip(tmp_path):
     assert "nb_agree" not in gt_free.names() and not any(n.startswith("h_") for n in gt_free.names())
 
 
+def test_geometry_features_equal_brute_force(rng):
+    from toolkit.features import GEOMETRY_NAMES, geometry_features
+    # A ground plane, a box standing on it and a pole, in map coordinates (large offsets).
+    ground = np.c_[rng.uniform(0, 12, 3000), rng.uniform(0, 6, 3000), rng.normal(0, 0.01, 3000)]
+    box = np.c_[rng.uniform(4, 8, 800), rng.uniform(2, 4, 800), np.full(800, 1.4)]
+    pole = np.c_[rng.normal(10, 0.02, 300), rng.normal(3, 0.02, 300), rng.uniform(0, 4, 300)]
+    xyz = np.concatenate([ground, box, pole]) + [690_000.0, 5_330_000.0, 512.0]
+    cell = 0.5
+    F = geometry_features(xyz, cell)
+    assert F.shape == (len(xyz), len(GEOMETRY_NAMES)) and np.isfinite(F).all()
+    vox = np.floor(xyz / cell).astype(np.int64)
+    col = np.floor(xyz[:, :2] / (4 * cell)).astype(np.int64)
+    for i in rng.choice(len(xyz), 60, replace=False):
+        nb = xyz[(np.abs(vox - vox[i]) <= 1).all(axis=1)]
+        if len(nb) < 3:
+            continue
+        w, v = np.linalg.eigh(np.cov(nb.T, bias=True))
+        assert F[i, 0] == pytest.approx(abs(v[2, 0]), abs=1e-3)
+        assert F[i, 1] == pytest.approx((w[2] - w[1]) / w[2], abs=1e-3)
+        assert F[i, 2] == pytest.approx((w[1] - w[0]) / w[2], abs=1e-3)
+        assert F[i, 3] == pytest.approx(nb[:, 2].std(), abs=1e-4)
+        assert F[i, 4] == pytest.approx(xyz[i, 2] - nb[:, 2].mean(), abs=1e-4)
+        near = (np.abs(col - col[i]) <= 1).all(axis=1)
+        assert F[i, 5] == pytest.approx(xyz[i, 2] - xyz[near, 2].min(), abs=1e-4)
+    g, b, p = F[:3000], F[3000:3800], F[3800:]
+    assert np.median(g[:, 0]) > 0.99 and np.median(g[:, 2]) > 0.5 and np.median(g[:, 5]) < 0.05
+    assert np.median(b[:, 5]) == pytest.approx(1.4, abs=0.05)
+    assert np.median(p[:, 1]) > 0.8
+
+
+def test_geometry_features_by_chunk_equal_whole_strip(tmp_path):
+    d = planted_noise(3000, seed=5)
+    path = tmp_path / "s.las"
+    write_points(path, d.cloud)
+    spec = FeatureSpec(neighbourhood=True, geometry=True)
+    assert spec.names()[-6:] == ("geo_normal_z", "geo_linearity", "geo_planarity", "geo_sz", "geo_dz", "geo_height")
+    whole = point_features(LasSource(path).read(), spec)
+    chunked = np.concatenate([X for _, X in strip_features(path, spec, chunk_size=700)])
+    assert whole.shape == chunked.shape == (3000, len(spec.names()))
+    assert np.allclose(whole, chunked, atol=1e-4)
+
+
 def test_histogram_columns_per_distinct_histogram_equal_direct():
     """point_features computes the histogram columns once per distinct vote histogram: same values."""
     d = planted_noise(4000, seed=5)
@@ -399,6 +441,9 @@ def test_lt_clean_table(tmp_path, capsys):
         assert cols[learned]["mean_iou"] > max(cols["Original"]["mean_iou"], cols["Entropy"]["mean_iou"])
     assert "| **Avg. IoU** |" in (tmp_path / "t" / "table1.md").read_text()
     assert (tmp_path / "t" / "models" / "flipped.json").is_file()
+    for geo in ("Removed +nb +geo", "Flipped tuned +nb +geo", "Remove-or-flip tuned +nb +geo", "GT-free +geo"):
+        assert geo in cols
+    assert (tmp_path / "t" / "models" / "flipped_nb_geo.json").is_file()
 
 
 # -- tuned decision rules (issue 7: beat per-class entropy) ------------------------------------

@@ -13,7 +13,14 @@ same fields. The features (the paper's section 5 plus its future work):
   ``nb_entropy`` and ``nb_agree``, the neighbourhood's share of the point's own majority class
   (left out with ``exclude_self``).
   With ``exclude_self`` the point's own histogram is left out of its neighbourhood (the
-  ground-truth-free cleaner needs features that do not simply repeat the point's label).
+  ground-truth-free cleaner needs features that do not simply repeat the point's label);
+* local shape (``geometry``), from the same 3 x 3 x 3-voxel cube: the covariance of the points'
+  coordinates gives ``geo_normal_z`` (how vertical the normal is), ``geo_linearity`` and
+  ``geo_planarity`` (from its eigenvalues), ``geo_sz`` (the spread in height) and ``geo_dz`` (the
+  point's height over the cube's mean); ``geo_height`` is its height over the lowest point of the
+  3 x 3 columns of ``4 cell`` metres around it (height above the local ground). They carry no
+  label at all, so a model that has only them and the neighbours' votes can still say "this
+  flat point at ground level is unlikely a car" where the votes say car.
 
 Neighbourhoods come from voxel hashing: points are binned into ``cell``-sized voxels (packed
 int64 keys, ``np.unique``), per-voxel sums are formed once, and each voxel adds up its 27
@@ -51,6 +58,7 @@ class FeatureSpec:
     cell: float = 0.5             # neighbourhood voxel edge [m]; the neighbourhood is 3x3x3 voxels
     exclude_self: bool = False    # leave the point's own histogram out of its neighbourhood
     derived: bool = False         # top_share, top2_margin, second_label (cheap, from the histogram)
+    geometry: bool = False        # geo_* local shape features (no labels involved)
 
     def names(self) -> tuple[str, ...]:
         out: list[str] = []
@@ -70,6 +78,8 @@ class FeatureSpec:
             out += ["nb_entropy"] + ([] if self.exclude_self else ["nb_agree"]) + ["nb_log_count"]
             if self.v_norm:
                 out.append("nb_v_norm")
+        if self.geometry:
+            out += list(GEOMETRY_NAMES)
         return tuple(out)
 
     def to_dict(self) -> dict:
@@ -80,11 +90,17 @@ class FeatureSpec:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         return cls(**known)
 
+    @property
+    def needs_context(self) -> bool:
+        """Whether the features look at neighbouring points (so chunks need a halo)."""
+        return self.neighbourhood or self.geometry
+
     def required_fields(self) -> tuple[str, ...]:
         return CITYSCAPES.field_names + (("v_norm",) if self.v_norm else ())
 
 
 DERIVED_NAMES = ("top_share", "top2_margin", "second_label")
+GEOMETRY_NAMES = ("geo_normal_z", "geo_linearity", "geo_planarity", "geo_sz", "geo_dz", "geo_height")
 
 
 def derived_features(hn: np.ndarray) -> np.ndarray:
@@ -151,10 +167,22 @@ def neighbourhood_sums(xyz: np.ndarray, values: np.ndarray, cell: float,
     >>> c.tolist()
     [2, 2, 1]
     """
+    acc, cnt, where = voxel_neighbourhood_sums(xyz, values, cell, query)
+    return acc[where], cnt[where]
+
+
+def voxel_neighbourhood_sums(xyz: np.ndarray, values: np.ndarray, cell: float,
+                             query: slice | np.ndarray | None = None
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`neighbourhood_sums` per queried voxel: (sums, counts, voxel row of each queried point).
+
+    Points of one voxel share their neighbourhood, so anything derived from the sums alone (a
+    covariance's eigenvalues) need be computed once per voxel.
+    """
     values = np.asarray(values, dtype=np.float64)
     n, k = values.shape
     if n == 0:
-        return np.zeros((0, k)), np.zeros(0, np.int64)
+        return np.zeros((0, k)), np.zeros(0, np.int64), np.zeros(0, np.intp)
     keys = voxel_keys(xyz, cell)
     uniq, inv = np.unique(keys, return_inverse=True)
     m = len(uniq)
@@ -176,7 +204,75 @@ def neighbourhood_sums(xyz: np.ndarray, values: np.ndarray, cell: float,
         acc[hit] += vsum[pos[hit]]
         cnt[hit] += vcount[pos[hit]]
     where = np.searchsorted(need, qinv)
-    return acc[where], cnt[where]
+    return acc, cnt, where
+
+
+def geometry_features(xyz: np.ndarray, cell: float, context_xyz: np.ndarray | None = None) -> np.ndarray:
+    """(n, 6) float32: the ``geo_*`` columns (see the module docstring) of the points ``xyz``.
+
+    ``context_xyz`` are further points that count as neighbours (a chunk's halo). A cube with
+    fewer than three points has no shape: its shape columns are 0.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64)
+    n = len(xyz)
+    out = np.zeros((n, len(GEOMETRY_NAMES)), np.float32)
+    if n == 0:
+        return out
+    pts = xyz if context_xyz is None or not len(context_xyz) else np.concatenate([xyz, context_xyz])
+    # Centred on the block, so the second moments keep their precision in map coordinates.
+    q = pts - pts.mean(axis=0)
+    x, y, z = q[:, 0], q[:, 1], q[:, 2]
+    moments = np.stack([x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], axis=1)
+    acc, cnt, where = voxel_neighbourhood_sums(pts, moments, cell, query=slice(0, n))
+    c = np.maximum(cnt, 1)[:, None].astype(np.float64)
+    m = acc[:, :3] / c
+    e = acc[:, 3:] / c
+    cov = np.empty((len(acc), 3, 3))
+    cov[:, 0, 0] = e[:, 0] - m[:, 0] ** 2
+    cov[:, 1, 1] = e[:, 1] - m[:, 1] ** 2
+    cov[:, 2, 2] = e[:, 2] - m[:, 2] ** 2
+    cov[:, 0, 1] = cov[:, 1, 0] = e[:, 3] - m[:, 0] * m[:, 1]
+    cov[:, 0, 2] = cov[:, 2, 0] = e[:, 4] - m[:, 0] * m[:, 2]
+    cov[:, 1, 2] = cov[:, 2, 1] = e[:, 5] - m[:, 1] * m[:, 2]
+    w, v = np.linalg.eigh(cov)                      # ascending eigenvalues
+    w = np.maximum(w, 0.0)
+    l1 = w[:, 2]
+    shaped = (cnt >= 3) & (l1 > 1e-12)
+    safe = np.where(shaped, l1, 1.0)
+    per_voxel = np.zeros((len(acc), 4))
+    per_voxel[:, 0] = np.abs(v[:, 2, 0])             # z of the normal (smallest eigenvalue's vector)
+    per_voxel[:, 1] = (w[:, 2] - w[:, 1]) / safe
+    per_voxel[:, 2] = (w[:, 1] - w[:, 0]) / safe
+    per_voxel[:, 3] = np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
+    per_voxel[~shaped] = 0.0
+    out[:, :4] = per_voxel[where]
+    out[:, 4] = np.where(shaped[where], z[:n] - m[where, 2], 0.0)
+    out[:, 5] = z[:n] - _column_floor(pts[:, :2], z, 4.0 * cell)[:n]
+    return out
+
+
+def _column_floor(xy: np.ndarray, z: np.ndarray, size: float) -> np.ndarray:
+    """Per point: the lowest z among the points of the 3 x 3 vertical columns of ``size`` around it.
+
+    The columns lie on a lattice of the map coordinates ``xy`` (not of the block), so a chunk
+    and its halo see the same columns as the whole strip.
+    """
+    ij = np.floor(xy / size).astype(np.int64)
+    ij -= ij.min(axis=0) - 1
+    keys = (ij[:, 0] << 32) | ij[:, 1]
+    uniq, inv = np.unique(keys, return_inverse=True)
+    low = np.full(len(uniq), np.inf)
+    np.minimum.at(low, inv, z)
+    floor = low.copy()
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            if dx == dy == 0:
+                continue
+            nk = uniq + (dx << 32) + dy
+            pos = np.minimum(np.searchsorted(uniq, nk), len(uniq) - 1)
+            hit = uniq[pos] == nk
+            floor[hit] = np.minimum(floor[hit], low[pos[hit]])
+    return floor[inv]
 
 
 def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None = None,
@@ -208,6 +304,8 @@ def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None
         other.append(np.asarray(pc["v_norm"], dtype=np.float32)[:, None])
     if spec.neighbourhood:
         other.append(neighbourhood_features(pc, spec, context, hn if distinct is hist else hn[inverse], where))
+    if spec.geometry:
+        other.append(geometry_features(pc.xyz, spec.cell, None if context is None else context.xyz))
     k = sum(c.shape[1] for c in hist_cols)
     out = np.empty((len(pc), k + sum(c.shape[1] for c in other)), np.float32)
     if hist_cols:

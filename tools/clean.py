@@ -43,6 +43,9 @@ def build_parser():
     p.add_argument("--method", choices=METHODS, default="remove", help="train: the cleaning method")
     p.add_argument("--no-v", action="store_true", help="train: leave v_norm out of the features")
     p.add_argument("--neighbourhood", action="store_true", help="train: add neighbourhood features")
+    p.add_argument("--geometry", action="store_true",
+                   help="train: add local shape features (normal, linearity, planarity, height above the local "
+                        "ground; no labels involved)")
     p.add_argument("--cell", type=float, default=0.5, help="neighbourhood voxel edge [m] (3x3x3 voxels)")
     p.add_argument("--threshold", type=float, default=None,
                    help="entropy: max entropy [bits] kept (default 0); remove: min probability kept (default 0.5)")
@@ -61,6 +64,7 @@ def build_parser():
                    help="apply: points whose majority class the model never saw")
     p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
+    p.add_argument("--no-geometry", action="store_true", help="table: skip the local-shape (+geo) columns")
     p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk")
     p.add_argument("--dask", action="store_true",
                    help="train (remove / flip): fit with lightgbm's Dask estimator on the cluster of --workers / "
@@ -94,9 +98,10 @@ def _train(args, ex) -> int:
                          "run lt-occupancy first, or pass --no-v to train on the histogram only")
     use_v = not args.no_v and args.method != "entropy"
     if args.method == "confident":
-        spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True)
+        spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True,
+                           geometry=args.geometry)
     else:
-        spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell,
+        spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell, geometry=args.geometry,
                            derived=args.tuned and args.method in ("remove", "flip", "remove-or-flip"))
     if args.dask:
         return _train_dask(args, ex, paths, spec)
@@ -190,7 +195,7 @@ def _table(args, ex) -> int:
     paths = [p for _, p in _strips(args.inputs)]
     result = make_table(paths, args.out, args.max_points, args.test_size, args.seed, args.n_iter, args.cell,
                         args.classes, ex, args.overwrite, args.chunk_size, not args.no_neighbourhood,
-                        not args.no_gt_free)
+                        not args.no_gt_free, not args.no_geometry)
     for name, col in result["columns"].items():
         print(f"{name:<36} mIoU {100 * col['mean_iou']:6.2f} %  (train {100 * col['train_mean_iou']:6.2f} %)  "
               f"removed {100 * col['removed_share']:5.2f} %  flipped {100 * col['flipped_share']:5.2f} %")

@@ -192,6 +192,8 @@ def stage_clean(ctx) -> dict:
             argv.append("--no-neighbourhood")
         if not o["gt_free"]:
             argv.append("--no-gt-free")
+        if not o["geometry"]:
+            argv.append("--no-geometry")
         call_tool("clean", argv, logs)
     if o["apply"] == "none":  # Table 1 only (sample_data/table1.toml): nothing applied to every point
         return {"method": "none"}

@@ -44,5 +44,5 @@ def strip_features(path, spec: FeatureSpec, chunk_size: int = 1_000_000
                    ) -> Iterator[tuple[PointCloud, np.ndarray]]:
     """Yield ``(chunk, features)`` for every chunk of one strip (neighbourhood halo included)."""
     src = LasSource(Path(path))
-    for pc, ctx in chunks_with_context(src, chunk_size, context=spec.neighbourhood):
+    for pc, ctx in chunks_with_context(src, chunk_size, context=spec.needs_context):
         yield pc, point_features(pc, spec, context=ctx, where=str(path))

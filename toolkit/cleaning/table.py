@@ -4,7 +4,9 @@ Columns (IoU % per class on the 15 % test split, the mean, the train-split mean 
 points removed / flipped): Original (majority label), Entropy (zero-entropy filter), Entropy per
 class, Removed without v, Removed, Flipped, Remove-or-flip (the paper's rules: remove below
 p = 0.5, flip to the argmax), the same three *tuned*, both with neighbourhood features, and
-the GT-free confident-learning cleaner. "+v" methods use v_norm when the strips
+the GT-free confident-learning cleaner (with and without local shape). With ``geometry`` the
+neighbourhood columns are repeated with the local shape features added ("+geo": normal,
+linearity, planarity, height above the local ground; see :mod:`toolkit.features`). "+v" methods use v_norm when the strips
 have it (after ``lt-occupancy``); without it those columns use the histogram only and say so.
 
 *Tuned* (``tuned=True`` in :func:`~toolkit.cleaning.train.make_estimator`): features plus the
@@ -42,13 +44,18 @@ def _specs(has_v: bool, cell: float) -> dict[str, FeatureSpec]:
         "hv_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell),
         "hvd": FeatureSpec(v_norm=has_v, derived=True),
         "hvd_nb": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell, derived=True),
+        "hv_nb_geo": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell, geometry=True),
+        "hvd_nb_geo": FeatureSpec(v_norm=has_v, neighbourhood=True, cell=cell, derived=True, geometry=True),
         "gtfree": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True),
+        "gtfree_geo": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True,
+                                  geometry=True),
     }
 
 
 def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float = 0.15, seed: int = 0,
                n_iter: int = 6, cell: float = 0.5, classes=None, executor=None, overwrite: bool = False,
-               chunk_size: int = 1_000_000, neighbourhood: bool = True, gt_free: bool = True) -> dict:
+               chunk_size: int = 1_000_000, neighbourhood: bool = True, gt_free: bool = True,
+               geometry: bool = True) -> dict:
     """Run every method, write ``table1.md``, ``table1.json``, ``table1_iou.png`` and the models."""
     out_dir = Path(out_dir)
     md_path, json_path = out_dir / "table1.md", out_dir / "table1.json"
@@ -58,7 +65,9 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         raise InputError("--in", "no strips", "pass strips with histograms and gt_label")
     has_v = all("v_norm" in strip_fields(p) for p in paths)
     specs = _specs(has_v, cell)
-    used = ["h", "hv", "hvd"] + (["hv_nb", "hvd_nb"] if neighbourhood else []) + (["gtfree"] if gt_free else [])
+    geometry = geometry and neighbourhood
+    used = (["h", "hv", "hvd"] + (["hv_nb", "hvd_nb"] if neighbourhood else []) + (["hv_nb_geo", "hvd_nb_geo"] if geometry else [])
+            + (["gtfree"] if gt_free else []) + (["gtfree_geo"] if gt_free and geometry else []))
     t0 = time.perf_counter()
     sample = collect(paths, [specs[k] for k in used], max_points, seed, executor, chunk_size)
     t_collect = time.perf_counter() - t0
@@ -88,13 +97,18 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         plan += [(f"Removed{v} +nb", "remove", "hv_nb", {}), (f"Flipped{v} +nb", "flip", "hv_nb", {}),
                  (f"Removed{v} tuned +nb", "remove", "hvd_nb", {"tuned": True}),
                  (f"Flipped{v} tuned +nb", "flip", "hvd_nb", {"tuned": True})]
+    if geometry:
+        plan += [(f"Removed{v} +nb +geo", "remove", "hv_nb_geo", {}), (f"Flipped{v} +nb +geo", "flip", "hv_nb_geo", {}),
+                 (f"Removed{v} tuned +nb +geo", "remove", "hvd_nb_geo", {"tuned": True}),
+                 (f"Flipped{v} tuned +nb +geo", "flip", "hvd_nb_geo", {"tuned": True})]
     for name, method, key, kw in plan:
         log.info("table: fitting %s", name)
         t = time.perf_counter()
         model, report = fit_cleaner(method, sample, specs[key], idx[key], test_size, seed, n_iter, classes, **kw)
         fitted[name] = model
         record(name, model, report, time.perf_counter() - t)
-    for suffix, key in (("", "hv"), (" tuned", "hvd")) + ((" +nb", "hv_nb"), (" tuned +nb", "hvd_nb")) * neighbourhood:
+    for suffix, key in ((("", "hv"), (" tuned", "hvd")) + ((" +nb", "hv_nb"), (" tuned +nb", "hvd_nb")) * neighbourhood
+                        + ((" +nb +geo", "hv_nb_geo"), (" tuned +nb +geo", "hvd_nb_geo")) * geometry):
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
         est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
         est.tune = "tuned" in suffix
@@ -106,8 +120,14 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         t = time.perf_counter()
         model, report = fit_cleaner("confident", sample, specs["gtfree"], idx["gtfree"], test_size, seed, n_iter, classes)
         record("GT-free (confident learning)", model, report, time.perf_counter() - t)
+        if geometry:
+            t = time.perf_counter()
+            model, report = fit_cleaner("confident", sample, specs["gtfree_geo"], idx["gtfree_geo"], test_size, seed,
+                                        n_iter, classes)
+            record("GT-free +geo", model, report, time.perf_counter() - t)
     result = _result(rows, classes, has_v, len(sample), len(tr), len(te), timings,
                      {"max_points": max_points, "seed": seed, "n_iter": n_iter, "cell": cell, "test_size": test_size,
+                      "geometry": geometry,
                       "strips": [str(p) for p in paths]})
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(md_path, table_markdown(result), overwrite=True)

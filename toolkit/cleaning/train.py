@@ -79,7 +79,7 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
     rng = np.random.default_rng([int(seed), int(index)])
     src = LasSource(path)
     has_truth = "gt_label" in src.extra_names
-    need_context = any(s.neighbourhood for s in specs_)
+    need_context = any(s.needs_context for s in specs_)
     parts = []
     for pc, ctx in chunks_with_context(src, chunk_size, context=need_context):
         hist = pc.histogram()

@@ -29,7 +29,7 @@ DEFAULTS: dict = {
     "cluster": {"enabled": True, "k": 32},
     "evaluate": {"enabled": True},
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
-              "test_size": 0.15, "n_iter": 8, "max_points": 200000},
+              "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000},
     "evaluate_clean": {"enabled": True},
     "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
@@ -89,7 +89,8 @@ apply = "remove-or-flip"        # the method whose labels go into the training s
                                 # | none (only the table: nothing applied to every point)
 table = true                    # also the paper's Table 1 over every method
 neighbourhood = true            # Table 1: the neighbourhood-feature columns
-gt_free = true                  # Table 1: the ground-truth-free column
+gt_free = true                  # Table 1: the ground-truth-free columns
+geometry = true                 # Table 1: the local-shape (+geo) columns
 test_size = 0.15                # held-out share of the ground-truth points
 n_iter = 8                      # random-search candidates per learned method (3-fold CV each)
 max_points = 200000             # ground-truth points sampled for training
