@@ -180,6 +180,14 @@ def test_geometry_features_equal_brute_force(rng):
     assert np.median(p[:, 1]) > 0.8
 
 
+def test_geometry_bench_case_agrees_with_open3d():
+    from toolkit.bench import bench_geometry_features
+    m = bench_geometry_features(scale=0.025)
+    assert m.extra["points"] == 50_000 and m.ours > 0 and m.baseline > 0
+    # Cube vs ball neighbourhoods: the normals still agree on a street of planes and boxes.
+    assert m.extra["normal_z_median_abs_difference"] < 0.05
+
+
 def test_geometry_features_by_chunk_equal_whole_strip(tmp_path):
     d = planted_noise(3000, seed=5)
     path = tmp_path / "s.las"
