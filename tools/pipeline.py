@@ -198,7 +198,9 @@ def stage_clean(ctx) -> dict:
     if o["apply"] == "none":  # Table 1 only (sample_data/table1.toml): nothing applied to every point
         return {"method": "none"}
     model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
-    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common, logs)
+    # The applied model gets the features whose columns the table shows (they raise its IoU most).
+    features = (["--neighbourhood"] if o["neighbourhood"] else []) + (["--geometry"] if o["geometry"] else [])
+    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common + features, logs)
     call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]
               + _execution(ctx.config), logs)
     return {"method": o["apply"]}

@@ -88,9 +88,9 @@ apply = "remove-or-flip"        # the method whose labels go into the training s
                                 # entropy | remove | flip | remove-or-flip | confident (needs no ground truth)
                                 # | none (only the table: nothing applied to every point)
 table = true                    # also the paper's Table 1 over every method
-neighbourhood = true            # Table 1: the neighbourhood-feature columns
+neighbourhood = true            # neighbourhood features: Table 1's columns and the applied model's
 gt_free = true                  # Table 1: the ground-truth-free columns
-geometry = true                 # Table 1: the local-shape (+geo) columns
+geometry = true                 # local shape features (with neighbourhood): the +geo columns, the applied model
 test_size = 0.15                # held-out share of the ground-truth points
 n_iter = 8                      # random-search candidates per learned method (3-fold CV each)
 max_points = 200000             # ground-truth points sampled for training
