@@ -180,6 +180,20 @@ def test_geometry_features_equal_brute_force(rng):
     assert np.median(p[:, 1]) > 0.8
 
 
+def test_features_for_many_specs_equal_each_computed_alone():
+    from toolkit.cleaning.train import features_for_specs
+    d = planted_noise(3000, seed=3)
+    pc, ctx = d.cloud[:2000], d.cloud[2000:]
+    specs = [FeatureSpec(v_norm=False), FeatureSpec(), FeatureSpec(derived=True),
+             FeatureSpec(neighbourhood=True), FeatureSpec(neighbourhood=True, derived=True, geometry=True),
+             FeatureSpec(neighbourhood=True, cell=1.0), FeatureSpec(geometry=True, v_norm=False),
+             FeatureSpec(histogram=False, neighbourhood=True, exclude_self=True),
+             FeatureSpec(histogram=False, neighbourhood=True, exclude_self=True, geometry=True)]
+    together = features_for_specs(pc, specs, ctx)
+    for s, X in zip(specs, together):
+        assert np.array_equal(X, point_features(pc, s, context=ctx)), s
+
+
 def test_geometry_bench_case_agrees_with_open3d():
     from toolkit.bench import bench_geometry_features
     m = bench_geometry_features(scale=0.025)

@@ -71,6 +71,32 @@ def check_training_fields(path, need_truth: bool) -> set[str]:
     return names
 
 
+def features_for_specs(pc: PointCloud, specs: list[FeatureSpec], context: PointCloud | None = None,
+                       where: str = "point record") -> list[np.ndarray]:
+    """``point_features(pc, s, context)`` for each spec, computing shared columns once.
+
+    A column of a given name has the same values in every spec that has it, as long as the specs
+    agree on the neighbourhood's cell and on ``exclude_self``; so each such group is computed
+    once, as the union of its specs, and each spec takes its columns by name. The neighbourhood
+    sums (the costly part) are then formed once per group instead of once per spec.
+    """
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(specs):
+        groups.setdefault((s.cell, s.exclude_self), []).append(i)
+    out: list[np.ndarray | None] = [None] * len(specs)
+    for (cell, exclude_self), members in groups.items():
+        ms = [specs[i] for i in members]
+        union = FeatureSpec(**{f: any(getattr(m, f) for m in ms)
+                               for f in ("histogram", "n_views", "entropy", "v_norm", "neighbourhood", "derived",
+                                         "geometry")}, cell=cell, exclude_self=exclude_self)
+        X = point_features(pc, union, context=context, where=where)
+        col = {name: j for j, name in enumerate(union.names())}
+        for i in members:
+            cols = [col[name] for name in specs[i].names()]
+            out[i] = X if len(cols) == X.shape[1] else np.ascontiguousarray(X[:, cols])
+    return out
+
+
 def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, seed: int,
                   chunk_size: int = 1_000_000, need_truth: bool = True) -> Sample:
     """A seeded random sample of one strip's points with their features for each spec."""
@@ -98,7 +124,7 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
             context = PointCloud(np.concatenate(rest)) if rest else None
         else:
             context = None
-        X = [point_features(sub, s, context=context, where=str(path)) for s in specs_]
+        X = features_for_specs(sub, specs_, context, where=str(path))
         parts.append(Sample(X, hist[sel], majority_label(hist[sel]), None if truth is None else truth[sel].copy()))
     if not parts:
         return Sample([np.zeros((0, len(s.names())), np.float32) for s in specs_], np.zeros((0, 20), np.uint16),
