@@ -17,7 +17,7 @@ help:
 	@echo "make test      run the fast test suite (set-up included)"
 	@echo "make test-all  also the slow cases"
 	@echo "make bench     run lt-bench"
-	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (hours on 2 cores)"
+	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (about 1.5 h on 2 cores)"
 
 setup: $(STAMP)
 
@@ -53,7 +53,7 @@ test-all: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/lt-pipeline sample_data/demo.toml
 
-# The paper's Table 1 on the benchmark preset (14 campaigns; hours on 2 cores): table1_out/.
+# The paper's Table 1 on the benchmark preset (14 campaigns; about 1.5 h on 2 cores): table1_out/.
 table1: $(STAMP)
 	$(VENV)/bin/lt-pipeline sample_data/table1.toml
 

@@ -40,7 +40,14 @@ History on the same command (mean / best case, car precision, share of car predi
 - as committed (spill 16 px, crowns passing 40 % of laser rays instead of 60 %, racks of parked
   bicycles on the sidewalk): the figures above. Bicycle IoU rose from 4.4 to 12.9, vegetation
   from 42.7 to 52.0.
-Still open: car precision (69 vs 44), vegetation and terrain too low (crowns over buildings and
+On all 14 campaigns (``make table1``, 13 December 2026; 95.5 M points with a vote, raytraced,
+after alignment): mean IoU 35.50 vs 34.9, best case 59.88 vs ~57, car precision 68.1 (29.3 % of
+the car predictions are road), road 73.4, sidewalk 18.2, building 90.9, wall 14.7, fence 10.7,
+pole 11.3, traffic light 48.5, traffic sign 44.3, vegetation 52.0, terrain 39.0, person 8.7,
+rider 5.7, car 64.1, bicycle 15.6; precision of the static classes: building 94.7, pole 83.1,
+traffic light 98.5, traffic sign 95.1. Person predictions are mostly road (37 %; riders taken
+for persons), not sidewalk as in the paper.
+Still open: car precision (68 vs 44), person predictions on road rather than sidewalk, vegetation and terrain too low (crowns over buildings and
 terrain taken for vegetation), traffic light and sign too high (few false votes on them),
 bicycles still taken for road more than for sidewalk (67 % vs 4 %: the cyclists ride on it).
 """
