@@ -45,7 +45,8 @@ def build_parser():
     p.add_argument("--neighbourhood", action="store_true", help="train: add neighbourhood features")
     p.add_argument("--geometry", action="store_true",
                    help="train: add local shape features (normal, linearity, planarity, height above the local "
-                        "ground; no labels involved)")
+                        "ground; no labels involved). With --method confident it can remove many good labels "
+                        "where the noise is mild: compare on a labelled sample first (lt-clean table)")
     p.add_argument("--cell", type=float, default=0.5, help="neighbourhood voxel edge [m] (3x3x3 voxels)")
     p.add_argument("--threshold", type=float, default=None,
                    help="entropy: max entropy [bits] kept (default 0); remove: min probability kept (default 0.5)")

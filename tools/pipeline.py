@@ -199,7 +199,11 @@ def stage_clean(ctx) -> dict:
         return {"method": "none"}
     model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
     # The applied model gets the features whose columns the table shows (they raise its IoU most).
+    # Not the GT-free one: with shape features it removed 20 % of the demo's points and lost 18
+    # points of mIoU (it gains only on strong noise), so it keeps its neighbourhood-only features.
     features = (["--neighbourhood"] if o["neighbourhood"] else []) + (["--geometry"] if o["geometry"] else [])
+    if o["apply"] == "confident":
+        features = []
     call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common + features, logs)
     call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]
               + _execution(ctx.config), logs)
