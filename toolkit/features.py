@@ -33,7 +33,7 @@ neighbours with ``np.searchsorted``, so the cost is O(n log n) per block with no
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -89,6 +89,13 @@ class FeatureSpec:
     def from_dict(cls, d: dict) -> "FeatureSpec":
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         return cls(**known)
+
+    @classmethod
+    def union(cls, specs: list["FeatureSpec"]) -> "FeatureSpec":
+        """A spec with every column of ``specs`` (which must share ``cell`` and ``exclude_self``)."""
+        flags = {f.name: any(getattr(s, f.name) for s in specs) for f in fields(cls)
+                 if f.type in (bool, "bool") and f.name != "exclude_self"}
+        return cls(**flags, cell=specs[0].cell, exclude_self=specs[0].exclude_self)
 
     @property
     def needs_context(self) -> bool:

@@ -66,8 +66,12 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
     has_v = all("v_norm" in strip_fields(p) for p in paths)
     specs = _specs(has_v, cell)
     geometry = geometry and neighbourhood
-    used = (["h", "hv", "hvd"] + (["hv_nb", "hvd_nb"] if neighbourhood else []) + (["hv_nb_geo", "hvd_nb_geo"] if geometry else [])
-            + (["gtfree"] if gt_free else []) + (["gtfree_geo"] if gt_free and geometry else []))
+    # (column suffix, plain spec, tuned spec): each feature set gets Removed, Flipped, their tuned
+    # versions and both remove-or-flip columns, named "<Method>[ tuned]<suffix>".
+    variants = ([("", "hv", "hvd")] + [(" +nb", "hv_nb", "hvd_nb")] * neighbourhood
+                + [(" +nb +geo", "hv_nb_geo", "hvd_nb_geo")] * geometry)
+    used = (["h"] + [k for _, plain, tuned in variants for k in (plain, tuned)]
+            + ["gtfree"] * gt_free + ["gtfree_geo"] * (gt_free and geometry))
     t0 = time.perf_counter()
     sample = collect(paths, [specs[k] for k in used], max_points, seed, executor, chunk_size)
     t_collect = time.perf_counter() - t0
@@ -90,28 +94,22 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
     rows["Original"] = orig
     fitted = {}
     plan = [("Entropy", "entropy", "h", {}), ("Entropy per class", "entropy", "h", {"per_class": True}),
-            ("Removed (h only)", "remove", "h", {}), (f"Removed{v}", "remove", "hv", {}),
-            (f"Flipped{v}", "flip", "hv", {}),
-            (f"Removed{v} tuned", "remove", "hvd", {"tuned": True}), (f"Flipped{v} tuned", "flip", "hvd", {"tuned": True})]
-    if neighbourhood:
-        plan += [(f"Removed{v} +nb", "remove", "hv_nb", {}), (f"Flipped{v} +nb", "flip", "hv_nb", {}),
-                 (f"Removed{v} tuned +nb", "remove", "hvd_nb", {"tuned": True}),
-                 (f"Flipped{v} tuned +nb", "flip", "hvd_nb", {"tuned": True})]
-    if geometry:
-        plan += [(f"Removed{v} +nb +geo", "remove", "hv_nb_geo", {}), (f"Flipped{v} +nb +geo", "flip", "hv_nb_geo", {}),
-                 (f"Removed{v} tuned +nb +geo", "remove", "hvd_nb_geo", {"tuned": True}),
-                 (f"Flipped{v} tuned +nb +geo", "flip", "hvd_nb_geo", {"tuned": True})]
+            ("Removed (h only)", "remove", "h", {})]
+    for suffix, plain, tuned in variants:
+        plan += [(f"Removed{v}{suffix}", "remove", plain, {}), (f"Flipped{v}{suffix}", "flip", plain, {}),
+                 (f"Removed{v} tuned{suffix}", "remove", tuned, {"tuned": True}),
+                 (f"Flipped{v} tuned{suffix}", "flip", tuned, {"tuned": True})]
     for name, method, key, kw in plan:
         log.info("table: fitting %s", name)
         t = time.perf_counter()
         model, report = fit_cleaner(method, sample, specs[key], idx[key], test_size, seed, n_iter, classes, **kw)
         fitted[name] = model
         record(name, model, report, time.perf_counter() - t)
-    for suffix, key in ((("", "hv"), (" tuned", "hvd")) + ((" +nb", "hv_nb"), (" tuned +nb", "hvd_nb")) * neighbourhood
-                        + ((" +nb +geo", "hv_nb_geo"), (" tuned +nb +geo", "hvd_nb_geo")) * geometry):
+    for suffix, key, tune in [(f" tuned{sfx}" if t else sfx, k, t)
+                              for sfx, plain, tuned in variants for k, t in ((plain, False), (tuned, True))]:
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
         est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
-        est.tune = "tuned" in suffix
+        est.tune = tune
         t = time.perf_counter()
         model, report = fit_cleaner("remove-or-flip", sample, specs[key], idx[key], test_size, seed, n_iter,
                                     classes, estimator=est)

@@ -84,11 +84,8 @@ def features_for_specs(pc: PointCloud, specs: list[FeatureSpec], context: PointC
     for i, s in enumerate(specs):
         groups.setdefault((s.cell, s.exclude_self), []).append(i)
     out: list[np.ndarray | None] = [None] * len(specs)
-    for (cell, exclude_self), members in groups.items():
-        ms = [specs[i] for i in members]
-        union = FeatureSpec(**{f: any(getattr(m, f) for m in ms)
-                               for f in ("histogram", "n_views", "entropy", "v_norm", "neighbourhood", "derived",
-                                         "geometry")}, cell=cell, exclude_self=exclude_self)
+    for members in groups.values():
+        union = FeatureSpec.union([specs[i] for i in members])
         X = point_features(pc, union, context=context, where=where)
         col = {name: j for j, name in enumerate(union.names())}
         for i in members:
