@@ -32,6 +32,20 @@ Example ``dataset.toml`` (paths are relative to the manifest's directory)::
     strips = ["2017-03/strip_000.laz", "2017-03/strip_001.laz"]
     ground_truth = "field:gt_label"         # optional: a field of the strips, or a directory
                                             # of LAS files with the strips' names
+    boxes = "2017-03/boxes.json"            # optional: 3-D boxes as partial truth (lt-boxes-1,
+                                            # see toolkit.importers)
+
+Campaign kinds (``kind``, default ``"trajectory"``): a *trajectory* campaign is a mobile-mapping
+run — strips in world coordinates, a body -> world trajectory, exposures at their times. A
+*frames* campaign (``kind = "frames"``, written by ``lt-import`` for KITTI object frames, a
+sequence without poses, a nuScenes keyframe) is a set of single LiDAR frames, each in its own
+sensor coordinates: it has **no trajectory** (the key is refused; the body is the world, the pose
+is the identity at every time), one strip per frame, and every point and exposure of frame ``k``
+carries the time ``k * FRAME_SPACING`` (1000 s). ``lt-transfer``'s time window (default 10 s) is
+therefore what keeps the frames apart — each frame's points get votes only from its own images
+— and it refuses a window of ``FRAME_SPACING`` or more (or none) on such a campaign. Stages that
+need a trajectory or several runs of one place (``lt-align``, ``lt-occupancy``) skip frames
+campaigns with one line. ``[cameras]`` may be empty when no campaign lists images.
 
 Frames: see :mod:`toolkit.geometry`. Body x forward, y left, z up; camera x right, y down,
 z forward (OpenCV). ``rotation`` maps camera-frame vectors into the body frame.
@@ -58,7 +72,10 @@ from .labels import LabelSet, get_label_set
 MANIFEST_NAME = "dataset.toml"
 FORMAT_VERSION = 1
 CAMPAIGN_KEYS = frozenset({"name", "trajectory", "trajectory_format", "images", "labels_dir", "strips",
-                           "ground_truth", "max_gap"})
+                           "ground_truth", "max_gap", "kind", "boxes"})
+CAMPAIGN_KINDS = ("trajectory", "frames")
+#: Seconds between consecutive frames of a ``kind = "frames"`` campaign (frame k at k * FRAME_SPACING).
+FRAME_SPACING = 1000.0
 IMAGE_LIST_COLUMNS = ("image", "camera", "time")
 
 
@@ -85,9 +102,18 @@ class Campaign:
     ground_truth: str | None = None
     trajectory_format: str | None = None
     max_gap: float = 1.0
+    kind: str = "trajectory"
+    boxes_path: Path | None = None
+
+    @property
+    def is_frames(self) -> bool:
+        """True for a ``kind = "frames"`` campaign (single frames, no trajectory)."""
+        return self.kind == "frames"
 
     @cached_property
     def trajectory(self) -> Trajectory:
+        if self.is_frames:
+            return static_trajectory(f"campaigns[{self.index}] (frames: identity pose)")
         return Trajectory.read(self.trajectory_path, self.trajectory_format, self.max_gap)
 
     @cached_property
@@ -172,6 +198,21 @@ class Dataset:
                     problems.append((key, f"exposure time {im.time} s is outside the trajectory "
                                           f"({traj.start:.3f}..{traj.end:.3f} s)"))
         return problems
+
+
+def static_trajectory(source: str = "frames") -> Trajectory:
+    """The identity body -> world pose at every time a frames campaign can hold."""
+    limit = 1e12
+    return Trajectory(np.array([-limit, limit]), np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
+                      max_gap=np.inf, source=source)
+
+
+def check_frames_window(campaign: Campaign, time_window: float | None, option: str = "--time-window") -> None:
+    """Refuse a transfer time window that would let one frame's images vote on another frame."""
+    if campaign.is_frames and (time_window is None or not time_window < FRAME_SPACING):
+        raise InputError(option, f"campaign {campaign.name!r} holds single frames {FRAME_SPACING:g} s apart; "
+                         f"a time window of {time_window} would mix their votes",
+                         f"use a window below {FRAME_SPACING:g} s (the default 10 s keeps frames apart)")
 
 
 def _vec(value, n: int, key: str, problems: list) -> np.ndarray | None:
@@ -308,8 +349,8 @@ def open_dataset(path, deep: bool = False) -> Dataset:
     origin = _vec(crs.get("origin", [0.0, 0.0, 0.0]), 3, "crs.origin", problems)
     cameras = {}
     cam_tables = raw.get("cameras", {})
-    if not isinstance(cam_tables, dict) or not cam_tables:
-        problems.append(("cameras", "no cameras defined; add a [cameras.NAME] table per camera"))
+    if not isinstance(cam_tables, dict):
+        problems.append(("cameras", "must be a table of [cameras.NAME] tables"))
         cam_tables = {}
     for name, table in cam_tables.items():
         if not isinstance(table, dict):
@@ -336,11 +377,27 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         if name in names:
             problems.append((f"{key}.name", f"duplicate campaign name {name!r}"))
         names.add(name)
+        kind = table.get("kind", "trajectory")
+        if kind not in CAMPAIGN_KINDS:
+            problems.append((f"{key}.kind", f"expected one of {', '.join(CAMPAIGN_KINDS)}, got {kind!r}"))
+            kind = "trajectory"
         traj = table.get("trajectory")
-        if not isinstance(traj, str):
-            problems.append((f"{key}.trajectory", "missing; name the campaign's trajectory file"))
+        if kind == "frames":
+            if traj is not None:
+                problems.append((f"{key}.trajectory", "a frames campaign has no trajectory (each frame is in its "
+                                 "own sensor coordinates); remove the key, or drop kind = \"frames\""))
+            traj = None
+        elif not isinstance(traj, str):
+            problems.append((f"{key}.trajectory", "missing; name the campaign's trajectory file "
+                             "(or mark single frames with kind = \"frames\")"))
         elif not (root / traj).is_file():
             problems.append((f"{key}.trajectory", f"file {root / traj} not found"))
+        boxes = table.get("boxes")
+        if boxes is not None and not isinstance(boxes, str):
+            problems.append((f"{key}.boxes", f"expected a path to a JSON box file, got {boxes!r}"))
+            boxes = None
+        elif boxes is not None and not (root / boxes).is_file():
+            problems.append((f"{key}.boxes", f"file {root / boxes} not found"))
         images = table.get("images")
         if images is not None and not isinstance(images, str):
             problems.append((f"{key}.images", f"expected a path, got {images!r}"))
@@ -376,7 +433,11 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         campaigns.append(Campaign(i, name, root, root / traj if isinstance(traj, str) else root,
                                   root / images if images else None, [root / s for s in strips],
                                   root / labels_dir if labels_dir else None, gt,
-                                  table.get("trajectory_format"), float(max_gap)))
+                                  table.get("trajectory_format"), float(max_gap), kind,
+                                  root / boxes if isinstance(boxes, str) else None))
+    if not cameras and not cam_tables and any(c.images_path is not None for c in campaigns):
+        problems.append(("cameras", "no cameras defined but campaigns list images; add a [cameras.NAME] "
+                         "table per camera"))
     if problems:
         raise ManifestError(str(path), problems)
     ds = Dataset(path, str(meta.get("name", root.name)), label_set, epsg, origin, cameras, campaigns, raw)

@@ -60,8 +60,10 @@ def dataset_report(path: Path, deep: bool) -> dict:
         points = sum(LasSource(p).point_count for p in c.strips)
         campaigns.append({
             "name": c.name, "strips": len(c.strips), "points": points, "bytes": sum(sizes),
-            "trajectory": {"samples": len(traj), "start": traj.start, "end": traj.end,
-                           "rate_hz": (len(traj) - 1) / (traj.end - traj.start)},
+            "kind": c.kind,
+            "trajectory": None if c.is_frames else {"samples": len(traj), "start": traj.start, "end": traj.end,
+                                                    "rate_hz": (len(traj) - 1) / (traj.end - traj.start)},
+            "boxes": str(c.boxes_path) if c.boxes_path else None,
             "images": len(images), "cameras": sorted({im.camera for im in images}),
             "ground_truth": c.ground_truth,
         })
@@ -84,9 +86,11 @@ def print_text(rep: dict) -> None:
                   f"c=({c['cx']:.1f},{c['cy']:.1f}) dist={c['distortion']} lever={c['lever_arm']}")
         for c in rep["campaigns"]:
             t = c["trajectory"]
+            motion = (f"trajectory {t['samples']} samples {t['start']:.3f}..{t['end']:.3f} s at {t['rate_hz']:.0f} Hz"
+                      if t else "single frames (no trajectory)")
             print(f"campaign  {c['name']}: {c['strips']} strips, {c['points']:,} points, {c['bytes'] / 1e6:.1f} MB; "
-                  f"{c['images']} images ({', '.join(c['cameras'])}); trajectory {t['samples']} samples "
-                  f"{t['start']:.3f}..{t['end']:.3f} s at {t['rate_hz']:.0f} Hz; ground truth: {c['ground_truth'] or 'none'}")
+                  f"{c['images']} images ({', '.join(c['cameras'])}); {motion}; "
+                  f"ground truth: {c['ground_truth'] or 'none'}" + (f"; boxes: {c['boxes']}" if c["boxes"] else ""))
         return
     print(f"file      {rep['file']}")
     print(f"format    LAS {rep['version']}, point format {rep['point_format']}, "

@@ -110,7 +110,7 @@ def main(args) -> int:
     if args.campaign:
         campaigns = [ds.campaign(name) for name in args.campaign]
     for c in campaigns:                      # every problem with images, labels, times before any work
-        check_campaign(ds, c, opts.soft)
+        check_campaign(ds, c, opts.soft, opts.time_window)
     keep = {c.index for c in campaigns}
     tasks = [t for t in strip_tasks(ds, args.out, opts, args.overwrite) if t.campaign in keep]
     report_path = args.out / "transfer.json"

@@ -36,8 +36,8 @@ from ..errors import InputError, PointFileError
 from ..geometry import Camera, Pose
 from ..records import PointCloud
 
-KITTI_IMAGE_SIZE = (1242, 375)     # (width, height) of most KITTI object frames; read from image_2 when present
 _CALIB_SHAPES = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
+_ODOMETRY_SHAPES = {"P2": (3, 4), "Tr": (3, 4)}
 _MAX_BIN_BYTES = 64 * 2 ** 20      # a 64-beam scan is ~2 MB; anything far larger is not a KITTI scan
 
 
@@ -88,18 +88,29 @@ class KittiCalib:
             return h[:, 0] / h[:, 2], h[:, 1] / h[:, 2], h[:, 2]
 
 
-def _image_size(calib_path: Path) -> tuple[int, int] | None:
+def image_size(image) -> tuple[int, int]:
+    """(width, height) of an image file, from its header; an unreadable file is an :class:`InputError`."""
+    from PIL import Image, UnidentifiedImageError   # reads only the header
+
+    image = Path(image)
+    try:
+        with Image.open(image) as img:
+            return img.size
+    except FileNotFoundError:
+        raise InputError(image, "image not found", "restore the image or check the path") from None
+    except (OSError, UnidentifiedImageError, ValueError) as exc:
+        raise InputError(image, f"unreadable image ({exc})", "replace it with an intact PNG/JPEG") from None
+
+
+def _image_size(calib_path: Path) -> tuple[int, int]:
     image = calib_path.parent.parent / "image_2" / (calib_path.stem + ".png")
     if not image.is_file():
-        return None
-    from PIL import Image   # reads only the PNG header
-    with Image.open(image) as img:
-        return img.size
+        raise InputError(calib_path, f"image size unknown: no {image} beside the calibration",
+                         "pass image_size=(width, height), or keep the frame's image_2 PNG in the KITTI layout")
+    return image_size(image)
 
 
-def read_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
-    """Read ``calib/NNNNNN.txt``; ``image_size`` (width, height) defaults to the frame's ``image_2`` PNG."""
-    path = Path(path)
+def _read_matrices(path: Path, shapes: dict, fix: str) -> dict:
     if not path.is_file():
         raise InputError(path, "calibration file not found", "check the path")
     mats = {}
@@ -108,25 +119,49 @@ def read_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
             continue
         key, _, values = line.partition(":")
         key = key.strip()
-        if key not in _CALIB_SHAPES:
+        if key not in shapes:
             continue
         try:
             arr = np.array(values.split(), dtype=np.float64)
         except ValueError:
             raise InputError(f"{path}:{lineno}", f"{key} holds a value that is not a number", "") from None
-        shape = _CALIB_SHAPES[key]
+        shape = shapes[key]
         if arr.size != shape[0] * shape[1] or not np.isfinite(arr).all():
             raise InputError(f"{path}:{lineno}", f"{key} needs {shape[0] * shape[1]} finite numbers, got {arr.size}",
-                             "use an unmodified KITTI object calib file")
+                             fix)
         mats[key] = arr.reshape(shape)
-    missing = [k for k in _CALIB_SHAPES if k not in mats]
+    missing = [k for k in shapes if k not in mats]
     if missing:
-        raise InputError(path, f"missing {', '.join(missing)}", "use an unmodified KITTI object calib file")
-    P2, R0, Tr = mats["P2"], mats["R0_rect"], mats["Tr_velo_to_cam"]
+        raise InputError(path, f"missing {', '.join(missing)}", fix)
+    return mats
+
+
+def read_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Read ``calib/NNNNNN.txt``; ``image_size`` (width, height) defaults to the frame's ``image_2``
+    PNG (read from its header). Without either the size is unknown: an :class:`InputError`, never
+    a guess (KITTI frames are 1224..1242 px wide)."""
+    path = Path(path)
+    mats = _read_matrices(path, _CALIB_SHAPES, "use an unmodified KITTI object calib file")
+    return _calib(path, mats["P2"], mats["R0_rect"], mats["Tr_velo_to_cam"], image_size)
+
+
+def read_odometry_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+    """Read a KITTI odometry ``calib.txt`` (``P0..P3``, ``Tr`` = Velodyne -> camera 0; the images are
+    already rectified, so ``R0_rect`` is the identity). ``image_size`` is needed for the camera model
+    (there is no per-frame image beside an odometry calibration): pass the size read from an image."""
+    path = Path(path)
+    mats = _read_matrices(path, _ODOMETRY_SHAPES, "use an unmodified KITTI odometry calib.txt (P2 and Tr rows)")
+    if image_size is None:
+        raise InputError(path, "image size unknown for an odometry calibration",
+                         "pass image_size=(width, height) read from one of the sequence's images")
+    return _calib(path, mats["P2"], np.eye(3), mats["Tr"], image_size)
+
+
+def _calib(path: Path, P2: np.ndarray, R0: np.ndarray, Tr: np.ndarray, image_size) -> KittiCalib:
     K = P2[:, :3]
     if abs(K[1, 0]) > 1e-9 or abs(K[2, 0]) > 1e-9 or abs(K[2, 1]) > 1e-9 or abs(K[2, 2] - 1.0) > 1e-9 or abs(K[0, 1]) > 1e-9:
         raise InputError(path, "P2[:, :3] is not an upper-triangular K with zero skew", "")
-    size = image_size or _image_size(path) or KITTI_IMAGE_SIZE
+    size = image_size or _image_size(path)
     camera = Camera("image_2", int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     # Velodyne -> camera 2:  X_cam2 = A · X + c, with A = R0 · Tr_rot and c = R0 · Tr_t + K⁻¹ · P2[:, 3].
     A = R0 @ Tr[:, :3]

@@ -29,7 +29,6 @@ from .textfiles import load_json
 from ..geometry import Camera, Pose
 from ..records import PointCloud
 
-NUSCENES_IMAGE_SIZE = (1600, 900)
 CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 _MAX_SWEEP_BYTES = 256 * 2 ** 20
 
@@ -82,7 +81,8 @@ def _matrix(value, shape, key: str) -> np.ndarray:
 def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, NuscenesCamera]:
     """Read ``calib.json`` -> {camera name: :class:`NuscenesCamera`}, poses in the LiDAR frame.
 
-    ``image_size`` (width, height) defaults to each camera's image file when it is present.
+    ``image_size`` (width, height) defaults to each camera's image file (read from its header); a
+    camera without either is an :class:`InputError`, never a guessed size.
     """
     path = Path(path)
     data = load_json(path, "calibration file", "check the path", "use an unmodified calib.json")
@@ -98,11 +98,12 @@ def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, Nus
         T = _matrix(table.get("lidar2cam"), (4, 4), f"{key}.lidar2cam")
         image = path.parent / table["file"] if isinstance(table.get("file"), str) else None
         size = image_size
-        if size is None and image is not None and image.is_file():
-            from PIL import Image   # reads only the header
-            with Image.open(image) as img:
-                size = img.size
-        size = size or NUSCENES_IMAGE_SIZE
+        if size is None:
+            if image is None or not image.is_file():
+                raise InputError(key, f"image size unknown: image {image} not found",
+                                 "keep the camera images beside calib.json, or pass image_size=(width, height)")
+            from .kitti import image_size as _size   # reads only the header
+            size = _size(image)
         camera = Camera(name, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         A, b = T[:3, :3], T[:3, 3]
         pose = Pose(A.T.copy(), -np.linalg.solve(A, b))

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset import Campaign, Dataset, ImageRecord, open_dataset
+from ..dataset import Campaign, Dataset, ImageRecord, check_frames_window, open_dataset
 from ..errors import InputError
 from ..histogram import HIST_MAX
 from ..io.atomic import TMP_PREFIX, atomic_path
@@ -75,12 +75,16 @@ def soft_path_for(label_path: Path) -> Path:
     return Path(label_path).with_suffix(".npy")
 
 
-def check_campaign(ds: Dataset, campaign: Campaign, soft: bool = False) -> list[tuple[float, ImageRecord]]:
+def check_campaign(ds: Dataset, campaign: Campaign, soft: bool = False,
+                   time_window=...) -> list[tuple[float, ImageRecord]]:
     """Validate a campaign's images before any work; (effective exposure time, image) sorted by time.
 
     Refuses, with one line naming the image list row: a camera not in the manifest, an image or
-    label file that is missing, an exposure time outside the trajectory.
+    label file that is missing, an exposure time outside the trajectory; and, when ``time_window``
+    is given, a window that would mix the frames of a ``kind = "frames"`` campaign.
     """
+    if time_window is not ...:
+        check_frames_window(campaign, time_window)
     traj = campaign.trajectory
     out = []
     where_list = campaign.images_path or f"campaigns[{campaign.index}]"
@@ -247,7 +251,7 @@ def transfer_strip(task: StripTask) -> dict:
     t_start, c_start = time.perf_counter(), time.process_time()
     opts = task.options
     ds, campaign, strip = _task_strip(task)
-    images = check_campaign(ds, campaign, opts.soft)
+    images = check_campaign(ds, campaign, opts.soft, opts.time_window)
     src = LasSource(strip, campaign_id=campaign.index)
     origin = opts.grid_origin(src.header.mins)
     scale = float(np.min(src.header.scales))
@@ -483,7 +487,7 @@ def plan_strip(task: StripTask, images_per_task: int | None = None, blocks: int 
     if not images_per_task and blocks <= 1:
         return StripPlan(task, reason="one block")
     ds, campaign, strip = _task_strip(task)
-    images = check_campaign(ds, campaign, opts.soft)
+    images = check_campaign(ds, campaign, opts.soft, opts.time_window)
     w = opts.time_window
     t_img = np.array([t for t, _ in images], dtype=np.float64)
     lo = np.zeros(len(images), dtype=np.int64)
