@@ -349,8 +349,9 @@ def open_dataset(path, deep: bool = False) -> Dataset:
     origin = _vec(crs.get("origin", [0.0, 0.0, 0.0]), 3, "crs.origin", problems)
     cameras = {}
     cam_tables = raw.get("cameras", {})
-    if not isinstance(cam_tables, dict):
-        problems.append(("cameras", "must be a table of [cameras.NAME] tables"))
+    if not isinstance(cam_tables, dict) or (not cam_tables and "cameras" not in raw):
+        problems.append(("cameras", "no cameras defined; add a [cameras.NAME] table per camera (an empty "
+                                    "[cameras] table for a dataset without images)"))
         cam_tables = {}
     for name, table in cam_tables.items():
         if not isinstance(table, dict):
