@@ -341,3 +341,26 @@ def test_kitti_object_sample_import(tmp_path):
             assert share > 0.97, (b["category"], share)
             checked += 1
     assert checked >= 3
+
+
+# -- lt-info on .bin scans ------------------------------------------------------------------------
+
+def test_info_reads_bin_scans(tmp_path, capsys):
+    from tools import info
+
+    facts = synthetic.write_kitti_object(tmp_path / "training", frames=1)
+    scan = tmp_path / "training" / "velodyne" / "000000.bin"
+    assert info.run([str(scan), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    raw = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    assert rep["points"] == facts["000000"]["points"] == len(raw)
+    np.testing.assert_allclose(rep["bounds_min"], raw[:, :3].min(axis=0), rtol=1e-6)
+    nus = synthetic.write_nuscenes(tmp_path / "nus")
+    assert info.run([str(tmp_path / "nus" / "x__LIDAR_TOP__1.pcd.bin"), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["points"] == nus["points"] and rep["features"] == 5 and rep["field_ranges"]["ring"][1] <= 31
+    with open(scan, "ab") as fh:
+        fh.write(b"\0" * 4)
+    assert info.run([str(scan)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "16-byte" in err[0]

@@ -3,6 +3,7 @@
     lt-info sample_data/small/dataset.toml
     lt-info strip.laz --scan        # also read the points: time span, field ranges
     lt-info -q dataset.toml --deep  # no output: exit 0 if valid, 2 (one error line) if not
+    lt-info velodyne/000000.bin     # a KITTI scan (float32 x y z r); *.pcd.bin: nuScenes (x y z i ring)
 
 A manifest with problems prints every problem on stdout (``problem   KEY: MESSAGE``) and the
 first one as the error line on stderr. GPS times that are NaN (some files store them so) are
@@ -24,7 +25,9 @@ from ._options import make_parser, run_tool
 def build_parser():
     p = make_parser("lt-info", "Summarise a dataset manifest (dataset.toml or its directory) or a LAS/LAZ file.",
                     overwrite=False)
-    p.add_argument("path", type=Path, help="dataset.toml, a dataset directory, or a .las/.laz file")
+    p.add_argument("path", type=Path, help="dataset.toml, a dataset directory, a .las/.laz file or a .bin scan")
+    p.add_argument("--bin-features", type=int, default=None,
+                   help=".bin scans: float32 values per point (default: 5 for *.pcd.bin (nuScenes), else 4 (KITTI))")
     p.add_argument("--scan", action="store_true", help="read all points for time span and field ranges")
     p.add_argument("--deep", action="store_true", help="datasets: also check every image, label and exposure time")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
@@ -48,6 +51,26 @@ def las_report(path: Path, scan: bool) -> dict:
         out["non_finite_times"] = s.non_finite_times
         out["field_ranges"] = {k: list(v) for k, v in s.field_ranges.items()}
     return out
+
+
+def bin_report(path: Path, features: int | None) -> dict:
+    """A raw float32 scan: KITTI velodyne (x, y, z, reflectance) or nuScenes (x, y, z, intensity, ring)."""
+    from toolkit.io import kitti, nuscenes
+
+    if features is None:
+        features = 5 if path.name.lower().endswith(".pcd.bin") else 4
+    if features == 4:
+        cloud, kind = kitti.read_velodyne(path), "KITTI velodyne (x, y, z, reflectance)"
+    elif 3 <= features <= 5:
+        cloud, kind = nuscenes.read_sweep(path, features), f"float32 x {features} (nuScenes layout)"
+    else:
+        raise InputError("--bin-features", f"must be 3, 4 or 5, got {features}", "give the float32 values per point")
+    xyz = cloud.xyz
+    ranges = {k: [float(cloud[k].min()), float(cloud[k].max())] for k in cloud.field_names
+              if k not in ("gps_time", "strip_id", "campaign_id") and len(cloud)}
+    return {"file": str(path), "format": kind, "features": features, "points": len(cloud), "bytes": path.stat().st_size,
+            "bounds_min": xyz.min(axis=0).tolist() if len(cloud) else None,
+            "bounds_max": xyz.max(axis=0).tolist() if len(cloud) else None, "field_ranges": ranges}
 
 
 def dataset_report(path: Path, deep: bool) -> dict:
@@ -78,6 +101,15 @@ def dataset_report(path: Path, deep: bool) -> dict:
 
 
 def print_text(rep: dict) -> None:
+    if "features" in rep:
+        print(f"file      {rep['file']}")
+        print(f"format    {rep['format']}, {rep['bytes']:,} bytes")
+        print(f"points    {rep['points']:,}")
+        if rep["bounds_min"] is not None:
+            print(f"bounds    {_fmt_bounds(rep['bounds_min'], rep['bounds_max'])}")
+        for k, (lo, hi) in rep["field_ranges"].items():
+            print(f"  {k:<20} {lo:g} .. {hi:g}")
+        return
     if "manifest" in rep:
         print(f"dataset   {rep['name']}  ({rep['manifest']})")
         print(f"labels    {rep['label_set']}   crs EPSG:{rep['epsg']}   origin {rep['origin']}")
@@ -122,10 +154,13 @@ def main(args) -> int:
             raise
     elif path.suffix.lower() in (".las", ".laz"):
         rep = las_report(path, args.scan)
+    elif path.suffix.lower() == ".bin" and path.is_file():
+        rep = bin_report(path, args.bin_features)
     elif not path.exists():
-        raise InputError(path, "not found", "pass a dataset directory, dataset.toml or a LAS/LAZ file")
+        raise InputError(path, "not found", "pass a dataset directory, dataset.toml, a LAS/LAZ file or a .bin scan")
     else:
-        raise InputError(path, f"unknown file type {path.suffix!r}", "pass a dataset directory, dataset.toml or .las/.laz")
+        raise InputError(path, f"unknown file type {path.suffix!r}",
+                         "pass a dataset directory, dataset.toml, .las/.laz or a .bin scan")
     if args.quiet:
         return 0   # -q: a silent check; the exit status says whether the input is valid
     if args.json:
