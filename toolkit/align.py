@@ -86,9 +86,14 @@ def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str]
 
         ds = open_dataset(dataset)
         epsg = ds.epsg
-        manifest_names = [c.name for c in ds.campaigns]
+        frames = [c.name for c in ds.campaigns if c.is_frames]
+        for name in frames:   # single frames in their own sensor coordinates: nothing to align or count
+            log.warning("campaign %s: single frames (no trajectory), skipped", name)
+        manifest_names = [c.name for c in ds.campaigns if not c.is_frames]
         if not inputs:
             for c in ds.campaigns:
+                if c.is_frames:
+                    continue
                 for s in c.strips:
                     pairs.append((c.name, Path(c.name) / s.name, s))
     if inputs:
@@ -97,6 +102,8 @@ def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str]
                 name = rel.parts[0]
             else:
                 name = _campaign_from_field(path)
+            if dataset is not None and name in frames:
+                continue
             pairs.append((name, rel, path))
     if not pairs:
         raise InputError("--in/--dataset", "no input strips", "pass --dataset DIR and/or --in DIR")
@@ -110,7 +117,8 @@ def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str]
     else:
         names = found
     if len(names) < 2:
-        raise InputError("--in/--dataset", f"only {len(names)} campaign(s) found ({names})",
+        skipped = f"; {len(frames)} frames campaign(s) skipped" if dataset is not None and frames else ""
+        raise InputError("--in/--dataset", f"only {len(names)} campaign(s) with a trajectory found ({names}){skipped}",
                          "give strips of at least two campaigns as <dir>/<campaign>/<strip>.laz")
     index = {n: i for i, n in enumerate(names)}
     pairs.sort(key=lambda p: (index[p[0]], str(p[1])))

@@ -8,6 +8,13 @@ Stages (each switchable in the config): simulate -> segment -> transfer -> align
 cluster -> evaluate -> clean -> evaluate_clean -> export -> render -> report. Each writes into
 ``<out_dir>/NN_<stage>/``; a stage whose inputs and options are unchanged (content hashes) is
 skipped, and a run killed at any moment resumes where it stopped (toolkit.pipeline.runner).
+A stage that cannot apply to the dataset is skipped with one line saying why (status ``n/a``):
+align and occupancy without two campaigns with a trajectory (one campaign, or single frames from
+``lt-import``), cluster with fewer distinct vote histograms than k, evaluate and evaluate_clean
+without per-point ground truth, clean when its method needs ground truth the dataset lacks
+(``clean.apply = "confident"`` needs none). A dataset without label images needs ``[segment]``
+on; the transfer stage says so in one line. Single-frame datasets are exported one frame per
+tile (``frame_<strip>``), in each frame's own sensor coordinates.
 Every stage runs the same library code as its own ``lt-<stage>`` command, with the same checks.
 This module is the one place that knows both toolkit stages and viz (renders, report).
 """
@@ -26,7 +33,7 @@ from toolkit import __version__
 from toolkit.errors import InputError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.io.strips import find_strips
-from toolkit.pipeline import Stage, run_stages
+from toolkit.pipeline import Stage, StageNotApplicable, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
 from toolkit.pipeline.export import export_training_set
 
@@ -73,6 +80,39 @@ def _dataset_dir(ctx) -> Path:
     return Path(ctx.config["dataset"])
 
 
+def _dataset(ctx):
+    from toolkit.dataset import open_dataset
+
+    return open_dataset(_dataset_dir(ctx))
+
+
+def _strip_fields(points_dir: Path) -> set[str]:
+    """Field names of the first strip under a stage's output (all strips of a stage share them)."""
+    from toolkit.io.las import LasSource
+
+    for _, strip in find_strips(points_dir):
+        src = LasSource(strip)
+        return set(src.header.point_format.dimension_names)
+    return set()
+
+
+def _no_truth_reason(ds) -> str:
+    boxes = [c.name for c in ds.campaigns if c.boxes_path is not None]
+    extra = f"; campaign {boxes[0]!r} has 3-D boxes for lt-evaluate --boxes" if boxes else ""
+    return f"no per-point ground truth (no campaign sets ground_truth{extra})"
+
+
+def _multi_campaign_reason(ds, stage: str) -> str | None:
+    """Why align / occupancy cannot apply (None when they can): they compare campaigns of one place."""
+    frames = [c.name for c in ds.campaigns if c.is_frames]
+    if frames:
+        return (f"{stage} needs campaigns with a trajectory; {frames[0]!r} holds single frames, each in its own "
+                "sensor coordinates")
+    if len(ds.campaigns) < 2:
+        return f"{stage} compares campaigns of one place and the dataset has only one ({ds.campaigns[0].name!r})"
+    return None
+
+
 def stage_simulate(ctx) -> dict:
     o = ctx.options
     call_tool("simulate", ["--preset", o["preset"], "--seed", ctx.config["seed"], "--campaigns", o["campaigns"],
@@ -92,6 +132,14 @@ def stage_segment(ctx) -> dict:
     for i, table in enumerate(raw["campaigns"]):
         if "trajectory" in table:
             table["trajectory"] = str((ds.root / table["trajectory"]).resolve())
+        if "boxes" in table:
+            # lt-boxes-1 names strips exactly as the manifest lists them: rewrite them for this one
+            data = json.loads(ds.campaigns[i].boxes_path.read_text(encoding="utf-8"))
+            for box in data.get("boxes", []):
+                box["strip"] = str((ds.root / box["strip"]).resolve())
+            boxes = ctx.out_dir / ds.campaigns[i].name / "boxes.json"
+            write_text_atomic(boxes, json.dumps(data, indent=1) + "\n")
+            table["boxes"] = str(boxes.relative_to(ctx.out_dir))
         if "images" in table:
             # Image paths in the list are relative to the source manifest: list them absolutely.
             rows = [{"image": str(im.path.resolve()), "camera": im.camera, "time": im.time}
@@ -120,14 +168,64 @@ def stage_segment(ctx) -> dict:
     return {}
 
 
+def _check_label_images(ctx) -> None:
+    """Without [segment], every listed image needs its label image: say so in one line if not."""
+    ds = _dataset(ctx)
+    for c in ds.campaigns:
+        for im in c.images:
+            try:
+                label = c.label_path_for(im)
+            except InputError:
+                label = None
+            if label is None or not label.is_file():
+                n = sum(1 for cc in ds.campaigns for _ in cc.images)
+                raise InputError("pipeline [segment]", f"is off and dataset {ds.name!r} has no label image for "
+                                 f"{im.path.name} ({n} images listed)",
+                                 "set [segment] enabled = true with your weights (see lt-pipeline --example), or run "
+                                 f"lt-segment --dataset {ds.root} first")
+
+
 def stage_transfer(ctx) -> dict:
     o = ctx.options
+    if "segment" not in ctx.stage_dirs:
+        _check_label_images(ctx)
     argv = ["--dataset", _dataset_dir(ctx), "--out", ctx.out_dir, "--occlusion", o["occlusion"],
             "--voxel-size", o["voxel_size"], "--tracer", o["tracer"]] + _execution(ctx.config)
     if o["soft"]:
         argv.append("--soft")
     call_tool("transfer", argv, ctx.config["_logs"])
     return _read_json(ctx.out_dir / "transfer.json", "total")
+
+
+def check_align(ctx) -> str | None:
+    return _multi_campaign_reason(_dataset(ctx), "alignment")
+
+
+def check_occupancy(ctx) -> str | None:
+    return _multi_campaign_reason(_dataset(ctx), "occupancy")
+
+
+def check_evaluate(ctx) -> str | None:
+    src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    return None if "gt_label" in _strip_fields(src) else _no_truth_reason(_dataset(ctx))
+
+
+def check_clean(ctx) -> str | None:
+    src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    apply = ctx.options["apply"]
+    if "gt_label" in _strip_fields(src) or apply == "confident":
+        return None
+    return (f"clean.apply = {apply!r} trains on per-point ground truth and the dataset has none "
+            "(clean.apply = \"confident\" needs none)")
+
+
+def check_evaluate_clean(ctx) -> str | None:
+    if "clean" not in ctx.stage_dirs:
+        return "the clean stage did not run"
+    src = ctx.stage_dirs["clean"] / "points"
+    if not src.is_dir():
+        return "the clean stage applied no model (clean.apply = \"none\")"
+    return None if "gt_label" in _strip_fields(src) else _no_truth_reason(_dataset(ctx))
 
 
 def stage_align(ctx) -> dict:
@@ -156,8 +254,13 @@ def _latest_points(ctx, *order: str) -> Path:
 
 def stage_cluster(ctx) -> dict:
     src = _latest_points(ctx, "occupancy", "transfer")
-    call_tool("cluster", ["--in", src, "--out", ctx.out_dir, "--k", ctx.options["k"], "--seed", ctx.config["seed"]]
-              + _execution(ctx.config), ctx.config["_logs"])
+    try:
+        call_tool("cluster", ["--in", src, "--out", ctx.out_dir, "--k", ctx.options["k"], "--seed", ctx.config["seed"]]
+                  + _execution(ctx.config), ctx.config["_logs"])
+    except InputError as exc:
+        if "distinct voted histograms" not in exc.what:
+            raise
+        raise StageNotApplicable(f"{exc.what}; lower cluster.k") from None
     return {}
 
 
@@ -184,9 +287,12 @@ def stage_clean(ctx) -> dict:
     """Table 1 over every method (optional), then train the chosen method and apply it to every point."""
     o, seed = ctx.options, ctx.config["seed"]
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    fields = _strip_fields(src)
+    has_truth = "gt_label" in fields
+    no_v = [] if "v_norm" in fields else ["--no-v"]
     common = ["--seed", seed, "--test-size", o["test_size"], "--n-iter", o["n_iter"], "--max-points", o["max_points"]]
     logs = ctx.config["_logs"]
-    if o["table"]:
+    if o["table"] and has_truth:      # Table 1 scores every method against the truth
         argv = ["table", "--in", src, "--out", ctx.out_dir / "table"] + common + _execution(ctx.config)
         if not o["neighbourhood"]:
             argv.append("--no-neighbourhood")
@@ -204,7 +310,8 @@ def stage_clean(ctx) -> dict:
     features = (["--neighbourhood"] if o["neighbourhood"] else []) + (["--geometry"] if o["geometry"] else [])
     if o["apply"] == "confident":
         features = []
-    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common + features, logs)
+    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common + features + no_v,
+              logs)
     call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]
               + _execution(ctx.config), logs)
     return {"method": o["apply"]}
@@ -219,12 +326,16 @@ def stage_render(ctx) -> dict:
     ds = open_dataset(ds_path)
     campaign = ds.campaigns[0]
     points = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
-    if "clean" in ctx.stage_dirs:
+    if "clean" in ctx.stage_dirs and (points / "points").is_dir():
         points = points / "points"
     first = points / campaign.name
     base = ["--dataset", ds_path, "--backend", o["backend"], "--width", o["width"], "--height", o["height"],
             "--seed", ctx.config["seed"]]
     chase = base + ["--view", "trajectory", "--campaign", campaign.name]
+    if campaign.is_frames:
+        # single frames overlap in their sensor coordinates: show the first one, from above
+        first = first / (campaign.strips[0].stem + ".laz")
+        chase = base
     made = {}
 
     def render(name, argv):
@@ -232,11 +343,7 @@ def stage_render(ctx) -> dict:
         made[name] = f"{name}.png"
 
     render("labels", [first, "--color", "label"] + chase)
-    names = set()
-    for _, strip in find_strips(first):
-        from toolkit.io.las import LasSource
-        names = set(LasSource(strip).header.point_format.dimension_names)
-        break
+    names = _strip_fields(first)
     if "cluster" in names:
         render("clusters", [first, "--color", "cluster"] + chase)
     if "v_norm" in names:
@@ -246,6 +353,8 @@ def stage_render(ctx) -> dict:
     if "gt_label" in names:
         render("errors", [first, "--color", "gt", "error"] + chase)
     images = campaign.images
+    if images and campaign.is_frames:
+        images = [im for im in images if im.time == min(i.time for i in images)]   # the frame drawn above
     if images:
         image = images[len(images) // 2]
         render("overlay", [first, "--overlay", "--image", image.path.stem, "--color", "label"] + base)
@@ -267,12 +376,13 @@ def stage_report(ctx) -> dict:
 
 def stage_export(ctx) -> dict:
     src = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
-    if "clean" in ctx.stage_dirs:
+    if "clean" in ctx.stage_dirs and (src / "points").is_dir():
         src = src / "points"
     strips = [p for _, p in find_strips(src)]
     o = ctx.options
+    frames = all(c.is_frames for c in _dataset(ctx).campaigns)
     return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
-                               features=o["features"])
+                               features=o["features"], per_strip=frames)
 
 
 def _read_json(path: Path, key: str | None = None) -> dict:
@@ -300,6 +410,11 @@ STAGE_FUNCS = {
 }
 
 
+#: Why a stage cannot apply to this run's data (None: it can), asked before it runs.
+STAGE_CHECKS = {"align": check_align, "occupancy": check_occupancy, "evaluate": check_evaluate,
+                "clean": check_clean, "evaluate_clean": check_evaluate_clean}
+
+
 def build_stages(cfg: dict) -> list[Stage]:
     stages = []
     for name in STAGE_ORDER:
@@ -316,7 +431,8 @@ def build_stages(cfg: dict) -> list[Stage]:
             paths = paths + (Path(options["weights"]),)
         if name in ("simulate", "cluster"):
             options["seed"] = cfg["seed"]
-        stages.append(Stage(name, func, reads_stages=reads, reads_paths=paths, options=options, enabled=enabled))
+        stages.append(Stage(name, func, reads_stages=reads, reads_paths=paths, options=options, enabled=enabled,
+                            check=STAGE_CHECKS.get(name)))
     return stages
 
 
@@ -363,7 +479,8 @@ def main(args) -> int:
     records = run_stages(build_stages(cfg), out, cfg, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:
-        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s")
+        why = f"  ({r.summary['reason']})" if r.status == "n/a" else ""
+        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s{why}")
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
     return 0

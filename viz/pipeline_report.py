@@ -59,6 +59,11 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         if md:
             rep.markdown_text(md, shift=2)
 
+    skipped = config.get("_skipped", {})
+    if skipped:
+        rep.heading("Stages that could not apply")
+        rep.table(["stage", "why it was skipped"], [[name, reason] for name, reason in skipped.items()])
+
     # Label quality and Table 1
     for stage, title in (("evaluate", "Label quality after transfer"), ("evaluate_clean", "Label quality after cleaning")):
         d = stage_dirs.get(stage)
@@ -108,7 +113,9 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         marker = _read(export / ".stage.json") or {}
         s = marker.get("summary", {})
         rep.heading("Training set")
-        rep.paragraph(f"{s.get('points', 0):,} points in {s.get('tiles', 0)} tiles of {s.get('tile_size', '?')} m; "
+        tiles = (f"{s.get('tiles', 0)} frames (one tile per frame, in its sensor coordinates)" if s.get("per_frame")
+                 else f"{s.get('tiles', 0)} tiles of {s.get('tile_size', '?')} m")
+        rep.paragraph(f"{s.get('points', 0):,} points in {tiles}; "
                       f"{s.get('kept', 0):,} kept for training. LAZ tiles under export/laz/, NumPy tiles under "
                       f"export/npy/ (points.npy, features.npy, labels.npy per tile; class_map.json).")
         counts = s.get("class_counts", {})

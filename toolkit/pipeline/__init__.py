@@ -6,6 +6,6 @@ Rendering and the HTML report live in :mod:`viz` (which imports toolkit, never t
 ``tools/pipeline.py`` passes them in as extra stages.
 """
 
-from .runner import Stage, StageContext, StageRecord, run_stages, hash_tree
+from .runner import Stage, StageContext, StageNotApplicable, StageRecord, run_stages, hash_tree
 
-__all__ = ["Stage", "StageContext", "StageRecord", "run_stages", "hash_tree"]
+__all__ = ["Stage", "StageContext", "StageNotApplicable", "StageRecord", "run_stages", "hash_tree"]

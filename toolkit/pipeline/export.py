@@ -12,6 +12,10 @@ tile ``floor((x, y) / tile_size)``, so tiles line up across runs and campaigns):
   Plain ``.npy`` files load with ``np.load(..., mmap_mode="r")`` and are byte-identical between
   runs (``.npz`` archives carry timestamps).
 
+With ``per_strip`` (single-frame datasets from ``lt-import``, each frame in its own sensor
+coordinates, overlapping the others) every strip is one tile ``frame_<strip stem>`` instead, its
+``origin`` (0, 0, floor of its lowest z): a frame is a training sample as it was scanned.
+
 Streaming: points are bucketed by tile into scratch pieces chunk by chunk, then each tile is
 assembled on its own, so memory is bounded by one tile.
 """
@@ -64,7 +68,7 @@ def _feature_matrix(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
 
 def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float = 50.0,
                         formats: Sequence[str] = ("laz", "npy"), features: Sequence[str] = DEFAULT_FEATURES,
-                        chunk_size: int = 1_000_000) -> dict:
+                        chunk_size: int = 1_000_000, per_strip: bool = False) -> dict:
     out_dir = Path(out_dir)
     if not tile_size > 0:
         raise InputError("export.tile_size", f"must be > 0 metres, got {tile_size}", "")
@@ -77,12 +81,18 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
     scratch.mkdir(parents=True)
     piece = 0
     tiles: dict[tuple[int, int], list[Path]] = {}
-    for strip in progress(list(strips), desc="export: bucket", unit="strip"):
+    names: dict[tuple[int, int], str] = {}
+    for j, strip in enumerate(progress(list(strips), desc="export: bucket", unit="strip")):
+        if per_strip:
+            names[(j, 0)] = f"frame_{Path(strip).stem}"
         for chunk in LasSource(strip).chunks(chunk_size):
             label, keep = final_labels(chunk)
             chunk = chunk.with_fields(train_label=label, keep=keep.astype(np.uint8))
-            ix = np.floor(chunk["x"] / tile_size).astype(np.int64)
-            iy = np.floor(chunk["y"] / tile_size).astype(np.int64)
+            if per_strip:
+                ix, iy = np.full(len(chunk), j, dtype=np.int64), np.zeros(len(chunk), dtype=np.int64)
+            else:
+                ix = np.floor(chunk["x"] / tile_size).astype(np.int64)
+                iy = np.floor(chunk["y"] / tile_size).astype(np.int64)
             order = np.lexsort((iy, ix))
             keys = np.stack([ix[order], iy[order]], axis=1)
             starts = np.flatnonzero(np.r_[True, (np.diff(keys, axis=0) != 0).any(axis=1)])
@@ -93,13 +103,14 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                 np.save(path, chunk.data[order[s:e]], allow_pickle=False)
                 tiles.setdefault(key, []).append(path)
                 piece += 1
-    summary = {"tile_size": tile_size, "tiles": len(tiles), "points": 0, "kept": 0, "features": list(features),
+    summary = {"tile_size": tile_size, "tiles": len(tiles), "per_frame": per_strip, "points": 0, "kept": 0,
+               "features": list(features),
                "class_counts": {}}
     counts = np.zeros(256, dtype=np.int64)
     for key in progress(sorted(tiles), desc="export: tiles", unit="tile"):
         data = np.concatenate([np.load(p, allow_pickle=False) for p in tiles[key]])
         cloud = PointCloud(data)
-        name = f"tile_{key[0]}_{key[1]}"
+        name = names.get(key, f"tile_{key[0]}_{key[1]}") if per_strip else f"tile_{key[0]}_{key[1]}"
         summary["points"] += len(cloud)
         summary["kept"] += int(cloud["keep"].sum())
         counts += np.bincount(cloud["train_label"], minlength=256)
@@ -109,7 +120,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                     w.write(cloud)
         if "npy" in formats:
             tile_dir = out_dir / "npy" / name
-            origin = np.array([key[0] * tile_size, key[1] * tile_size, float(np.floor(cloud["z"].min()))])
+            corner = (0.0, 0.0) if per_strip else (key[0] * tile_size, key[1] * tile_size)
+            origin = np.array([corner[0], corner[1], float(np.floor(cloud["z"].min()))])
             arrays = {
                 "points": (cloud.xyz - origin).astype(np.float32),
                 "features": _feature_matrix(cloud, features),
@@ -120,7 +132,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                     with open(tmp, "wb") as fh:
                         np.save(fh, arr, allow_pickle=False)
             write_text_atomic(tile_dir / "meta.json", json.dumps(
-                {"origin": origin.tolist(), "tile": list(key), "tile_size": tile_size, "points": len(cloud)},
+                {"origin": origin.tolist(), "tile": name if per_strip else list(key), "tile_size": tile_size,
+                 "points": len(cloud)},
                 indent=2))
     shutil.rmtree(scratch)
     summary["class_counts"] = {CITYSCAPES.names[CITYSCAPES.bins_from_train_ids(np.array([t]))[0]]: int(counts[t])

@@ -16,6 +16,12 @@ a finished one, and a rerun after a crash gives the same outputs as an uninterru
 (stages are deterministic for a fixed seed).
 
 Timings are kept in the marker and the provenance record, never in the hashed outputs.
+
+A stage that cannot apply to the input (alignment with one campaign, evaluation without ground
+truth, ...) says so through its ``check`` (a function of the context returning the reason, or
+None), or by raising :class:`StageNotApplicable` from its function: its directory is removed,
+its record says ``n/a`` with the reason (one log line; ``config["_skipped"]`` collects them for the
+report), and later stages read from the stages before it as if it were switched off.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from ..errors import InputError
+from ..errors import InputError, ToolkitError
 from ..io.atomic import TMP_PREFIX, write_text_atomic
 from ..progress import log
 
@@ -74,6 +80,14 @@ def _json_default(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+class StageNotApplicable(ToolkitError):
+    """Raised by a stage function (before it writes anything) when the stage cannot apply: the reason."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(reason)
+
+
 @dataclass
 class StageContext:
     """What a stage function gets: its scratch output dir, its options, earlier stages' dirs."""
@@ -101,12 +115,13 @@ class Stage:
     reads_paths: tuple[Path, ...] = ()
     options: dict = field(default_factory=dict)
     enabled: bool = True
+    check: Callable[[StageContext], str | None] | None = None   # -> why the stage cannot apply, or None
 
 
 @dataclass
 class StageRecord:
     name: str
-    status: str              # "ran", "skipped" (up to date), "off"
+    status: str              # "ran", "skipped" (up to date), "off", "n/a" (cannot apply; summary["reason"])
     seconds: float
     key: str = ""
     outputs_hash: str = ""
@@ -131,6 +146,16 @@ def _read_marker(path: Path) -> dict | None:
         return None
 
 
+def _not_applicable(stage: Stage, final: Path, reason: str, config: dict, upstream: dict, records: list,
+                    key: str) -> None:
+    if final.exists():
+        shutil.rmtree(final, ignore_errors=True)
+    log.warning("stage %s: skipped, %s", stage.name, reason)
+    config.setdefault("_skipped", {})[stage.name] = reason
+    upstream[stage.name] = "n/a"
+    records.append(StageRecord(stage.name, "n/a", 0.0, key, "", {"reason": reason}))
+
+
 def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=None,
                force: Sequence[str] = ()) -> list[StageRecord]:
     """Run (or skip) each stage in order; returns one record per stage."""
@@ -146,6 +171,11 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
             records.append(StageRecord(stage.name, "off", 0.0))
             continue
         key = _stage_key(stage, upstream)
+        ctx = StageContext(final, dict(stage.options), dict(dirs), config, executor)
+        reason = stage.check(ctx) if stage.check is not None else None
+        if reason:
+            _not_applicable(stage, final, reason, config, upstream, records, key)
+            continue
         marker = _read_marker(final / MARKER)
         if (stage.name not in force and marker and marker.get("key") == key
                 and marker.get("outputs_hash") == hash_tree(final)):
@@ -162,10 +192,13 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
         if final.exists():
             shutil.rmtree(final)
         final.mkdir(parents=True)
-        ctx = StageContext(final, dict(stage.options), dict(dirs), config, executor)
         log.warning("stage %s: running", stage.name)
         t0 = time.perf_counter()
-        summary = stage.func(ctx) or {}
+        try:
+            summary = stage.func(ctx) or {}
+        except StageNotApplicable as exc:
+            _not_applicable(stage, final, exc.reason, config, upstream, records, key)
+            continue
         seconds = time.perf_counter() - t0
         outputs_hash = hash_tree(final)
         write_text_atomic(final / MARKER, json.dumps(
