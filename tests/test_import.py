@@ -364,3 +364,31 @@ def test_info_reads_bin_scans(tmp_path, capsys):
     assert info.run([str(scan)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "16-byte" in err[0]
+
+
+def test_lt_segment_writes_labels_where_the_import_expects_them(kitti_src, tmp_path):
+    from tools import segment
+
+    root, facts = kitti_src
+    out = tmp_path / "ds"
+    assert _run(["kitti-object", root, "--out", out]) == 0
+    made = tmp_path / "made"
+    made.mkdir()
+    for frame, f in facts.items():
+        Image.fromarray(np.full(f["size"][::-1], 13, np.uint8)).save(made / f"{frame}.png")
+    assert segment.run(["--dataset", str(out), "--model", "labels", "--labels-from", str(made),
+                        "--label-kind", "train_ids", "-q"]) == 0
+    ds = open_dataset(out, deep=True)
+    c = ds.campaigns[0]
+    assert sorted(p.name for p in c.labels_dir.iterdir()) == [f"{k}.png" for k in facts]
+    assert all(c.label_path_for(im).is_file() for im in c.images)
+
+
+def test_align_and_occupancy_skip_frames_campaigns(kitti_ds, tmp_path, capsys, caplog):
+    from tools import align, occupancy
+
+    for tool_, name in ((align, "align"), (occupancy, "occupancy")):
+        assert tool_.run(["--dataset", str(kitti_ds), "--out", str(tmp_path / name), "-q"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "frames campaign(s) skipped" in err[0], err
+    assert sum("single frames (no trajectory), skipped" in m for m in caplog.messages) == 2

@@ -105,6 +105,9 @@ def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str]
             if dataset is not None and name in frames:
                 continue
             pairs.append((name, rel, path))
+    if not pairs and dataset is not None and frames:
+        raise InputError("--dataset", f"no campaign with a trajectory: {len(frames)} frames campaign(s) skipped",
+                         "alignment and occupancy compare campaigns of one place; single frames have nothing to compare")
     if not pairs:
         raise InputError("--in/--dataset", "no input strips", "pass --dataset DIR and/or --in DIR")
     found = sorted({name for name, _, _ in pairs})
