@@ -388,7 +388,7 @@ def test_align_and_occupancy_skip_frames_campaigns(kitti_ds, tmp_path, capsys, c
     from tools import align, occupancy
 
     for tool_, name in ((align, "align"), (occupancy, "occupancy")):
-        assert tool_.run(["--dataset", str(kitti_ds), "--out", str(tmp_path / name), "-q"]) == 2
+        assert tool_.run(["--dataset", str(kitti_ds), "--out", str(tmp_path / name)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "frames campaign(s) skipped" in err[0], err
     assert sum("single frames (no trajectory), skipped" in m for m in caplog.messages) == 2
