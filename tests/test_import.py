@@ -181,6 +181,14 @@ def test_kitti_object_errors(kitti_src, tmp_path, capsys):
         assert not any(p.name.startswith(".lt-tmp") for p in tmp_path.iterdir())
 
 
+def test_kitti_testing_split_without_label_2_has_no_boxes(tmp_path):
+    synthetic.write_kitti_object(tmp_path / "testing", frames=2, labels=False)
+    assert _run(["kitti-object", tmp_path / "testing", "--out", tmp_path / "ds"]) == 0
+    ds = open_dataset(tmp_path / "ds", deep=True)
+    assert ds.campaigns[0].boxes_path is None and not (tmp_path / "ds" / "boxes.json").exists()
+    assert "boxes" not in ds.raw["campaigns"][0]
+
+
 def test_read_calib_never_assumes_an_image_size(tmp_path):
     synthetic.write_kitti_object(tmp_path / "training", frames=1)
     calib = tmp_path / "training" / "calib" / "000000.txt"
@@ -319,6 +327,16 @@ def test_kitti_object_sample_import(tmp_path):
     for im in c.images:
         cam = ds.cameras[im.camera]
         assert (cam.width, cam.height) == Image.open(im.path).size
+    for k, im in enumerate(c.images):
+        # the manifest's camera (orthonormalised rotation) reproduces KITTI's own projection formula
+        xyz = read_points(c.strips[k]).xyz
+        calib = kitti.read_calib(src / "calib" / f"{c.strips[k].stem}.txt")
+        cam = ds.cameras[im.camera]
+        proj = cam.project(xyz, cam.pose_at(c.trajectory, im.time))
+        u, v, depth = calib.project_matrix(xyz)
+        ok = proj.valid
+        assert ok.sum() > 10_000
+        assert np.abs(proj.u[ok] - u[ok]).max() < 0.05 and np.abs(proj.v[ok] - v[ok]).max() < 0.05
     boxes = read_boxes(c.boxes_path)
     assert sum(b["category"] == "DontCare" for b in boxes) == 4
     checked = 0
