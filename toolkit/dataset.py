@@ -210,8 +210,9 @@ def static_trajectory(source: str = "frames") -> Trajectory:
 def check_frames_window(campaign: Campaign, time_window: float | None, option: str = "--time-window") -> None:
     """Refuse a transfer time window that would let one frame's images vote on another frame."""
     if campaign.is_frames and (time_window is None or not time_window < FRAME_SPACING):
+        shown = "none" if time_window is None else f"{time_window:g} s"
         raise InputError(option, f"campaign {campaign.name!r} holds single frames {FRAME_SPACING:g} s apart; "
-                         f"a time window of {time_window} would mix their votes",
+                         f"a time window of {shown} would mix their votes",
                          f"use a window below {FRAME_SPACING:g} s (the default 10 s keeps frames apart)")
 
 

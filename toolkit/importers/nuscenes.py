@@ -9,6 +9,7 @@ hold the ego vehicle's own roof around the cameras: run ``lt-transfer --camera-m
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,6 @@ def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None)
     sweep = nuscenes.sweep_path(calib_path)
     if not sweep.is_file():
         raise InputError(sweep, "the LiDAR sweep named by calib.json is missing", "restore it beside calib.json")
-    import json
     feats = json.loads(calib_path.read_text(encoding="utf-8")).get("lidar", {}).get("num_pts_feats", 5)
     with DatasetBuilder(out, overwrite, name or root.name) as b:
         # read every image's size first: a missing or unreadable image is one error line
