@@ -1,0 +1,402 @@
+"""ESPNetv2 (Mehta et al., CVPR 2019) for Cityscapes in torch, written from the specification in
+``../shared/data/espnetv2_cityscapes/README.md``; module names follow the checkpoints' state-dict
+keys, so the authors' weights (widths s = 2.0 and 1.5) load with ``strict=True``.
+
+The width is not a parameter of the file: :func:`inspect_state_dict` reads the channels of every
+level from the checkpoint's shapes and :class:`ESPNetv2` is built from them.
+
+This module imports torch; import it only where a torch model is wanted (``toolkit.segment.models``
+does so lazily).
+
+>>> import torch
+>>> net = ESPNetv2(WIDTHS[2.0]).eval()
+>>> tuple(net(torch.zeros(1, 3, 64, 128)).shape)     # 20 channels at the input resolution
+(1, 20, 64, 128)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import InputError
+from ._deps import require_torch
+
+torch = require_torch("the ESPNetv2 segmenter")
+nn = torch.nn
+F = torch.nn.functional
+
+NUM_CLASSES = 20          # 19 Cityscapes trainIds + "background" (channel 19 -> 255)
+BN_EPS = 1e-5
+MEAN_RGB = (0.485, 0.456, 0.406)   # ImageNet, on pixels / 255
+STD_RGB = (0.229, 0.224, 0.225)
+TRAIN_SIZE = (1024, 512)           # width, height
+SIZE_MULTIPLE = 16                 # four stride-2 levels
+BRANCHES = 4                       # EESP's K
+PROJ = 10                          # the pyramid pooling's projection width p
+DECODER_WIDTHS = (64, 48, 32, NUM_CLASSES)
+PYRAMID_SCALES = (2.0, 1.5, 1.0, 0.5, 0.1)
+# Channels of level1..level4 per width s.
+WIDTHS = {2.0: (32, 128, 256, 512), 1.5: (32, 96, 192, 384)}
+LEVEL3_BLOCKS, LEVEL4_BLOCKS = 3, 7
+# The keys that tell an ESPNetv2 checkpoint from others.
+SIGNATURE_KEYS = ("base_net.level1.conv.weight", "base_net.level4_0.eesp.proj_1x1.conv.weight",
+                  "bu_dec_l4.merge_layer.3.bias")
+
+
+# -- encoder building blocks (keys <name>.conv / .bn / .act) ---------------------------------------
+
+class CBR(nn.Module):
+    """conv (no bias, padding (k-1)/2) -> BatchNorm -> PReLU(per channel)."""
+
+    def __init__(self, n_in: int, n_out: int, k: int, stride: int = 1, groups: int = 1):
+        super().__init__()
+        self.conv = nn.Conv2d(n_in, n_out, k, stride=stride, padding=(k - 1) // 2, bias=False, groups=groups)
+        self.bn = nn.BatchNorm2d(n_out, eps=BN_EPS)
+        self.act = nn.PReLU(n_out)
+
+    def forward(self, x):
+        return self.act(self.bn(self.conv(x)))
+
+
+class CB(nn.Module):
+    """conv (no bias) -> BatchNorm."""
+
+    def __init__(self, n_in: int, n_out: int, k: int, stride: int = 1, groups: int = 1):
+        super().__init__()
+        self.conv = nn.Conv2d(n_in, n_out, k, stride=stride, padding=(k - 1) // 2, bias=False, groups=groups)
+        self.bn = nn.BatchNorm2d(n_out, eps=BN_EPS)
+
+    def forward(self, x):
+        return self.bn(self.conv(x))
+
+
+class BR(nn.Module):
+    """BatchNorm -> PReLU(per channel)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.bn = nn.BatchNorm2d(n, eps=BN_EPS)
+        self.act = nn.PReLU(n)
+
+    def forward(self, x):
+        return self.act(self.bn(x))
+
+
+class DilatedDW(nn.Module):
+    """Depthwise 3x3 convolution (no bias, no BN) with dilation d, padding d."""
+
+    def __init__(self, n: int, stride: int, dilation: int):
+        super().__init__()
+        self.conv = nn.Conv2d(n, n, 3, stride=stride, padding=dilation, dilation=dilation, groups=n, bias=False)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+def eesp_dilations(r_lim: int, k: int = BRANCHES) -> list[int]:
+    """Dilations of EESP's branches: kernel sizes 3, 5, 7, ... (above ``r_lim`` -> 3), sorted, d = (k-1)/2.
+
+    >>> eesp_dilations(13), eesp_dilations(9), eesp_dilations(7)
+    ([1, 2, 3, 4], [1, 2, 3, 4], [1, 1, 2, 3])
+    """
+    sizes = sorted(s if s <= r_lim else 3 for s in (3 + 2 * i for i in range(k)))
+    return [(s - 1) // 2 for s in sizes]
+
+
+class EESP(nn.Module):
+    """Extremely efficient spatial pyramid: grouped 1x1 reduce, K dilated depthwise branches with
+    hierarchical fusion, BR, grouped 1x1 expand; residual + PReLU unless strided."""
+
+    def __init__(self, n_in: int, n_out: int, stride: int = 1, r_lim: int = 7, k: int = BRANCHES):
+        super().__init__()
+        n = n_out // k
+        if n * k != n_out:
+            raise ValueError(f"EESP: {n_out} output channels do not split into {k} branches")
+        self.stride = stride
+        self.proj_1x1 = CBR(n_in, n, 1, groups=k)
+        self.spp_dw = nn.ModuleList(DilatedDW(n, stride, d) for d in eesp_dilations(r_lim, k))
+        self.conv_1x1_exp = CB(n_out, n_out, 1, groups=k)
+        self.br_after_cat = BR(n_out)
+        self.module_act = nn.PReLU(n_out)
+
+    def forward(self, x):
+        reduced = self.proj_1x1(x)
+        branches = [self.spp_dw[0](reduced)]
+        for conv in self.spp_dw[1:]:
+            branches.append(conv(reduced) + branches[-1])
+        expanded = self.conv_1x1_exp(self.br_after_cat(torch.cat(branches, 1)))
+        if self.stride == 2:
+            return expanded
+        if expanded.shape == x.shape:
+            expanded = expanded + x
+        return self.module_act(expanded)
+
+
+class DownSampler(nn.Module):
+    """[3x3 avg pool of x, strided EESP(x)] concatenated, plus the input reinforcement (the RGB
+    image pooled down to this level, CBR 3x3 then CB 1x1), then PReLU."""
+
+    def __init__(self, n_in: int, n_out: int, r_lim: int):
+        super().__init__()
+        self.eesp = EESP(n_in, n_out - n_in, stride=2, r_lim=r_lim)
+        self.avg = nn.AvgPool2d(3, stride=2, padding=1)
+        self.inp_reinf = nn.Sequential(CBR(3, 3, 3), CB(3, n_out, 1))
+        self.act = nn.PReLU(n_out)
+
+    def forward(self, x, image):
+        pooled = self.avg(x)
+        out = torch.cat([pooled, self.eesp(x)], 1)
+        h = pooled.shape[2]
+        while True:      # as specified: pool at least once, until the heights match
+            image = F.avg_pool2d(image, 3, stride=2, padding=1)
+            if image.shape[2] == h:
+                break
+        return self.act(out + self.inp_reinf(image))
+
+
+class Encoder(nn.Module):
+    """ESPNetv2's base network up to level 4 (/16)."""
+
+    def __init__(self, channels):
+        super().__init__()
+        c1, c2, c3, c4 = channels
+        self.level1 = CBR(3, c1, 3, stride=2)
+        self.level2_0 = DownSampler(c1, c2, r_lim=13)
+        self.level3_0 = DownSampler(c2, c3, r_lim=11)
+        self.level3 = nn.ModuleList(EESP(c3, c3, r_lim=9) for _ in range(LEVEL3_BLOCKS))
+        self.level4_0 = DownSampler(c3, c4, r_lim=9)
+        self.level4 = nn.ModuleList(EESP(c4, c4, r_lim=7) for _ in range(LEVEL4_BLOCKS))
+
+
+# -- decoder building blocks (keys <name>.cbr.N / .br.N: Sequential inside) -----------------------
+
+class SeqCBR(nn.Module):
+    """conv (no bias) -> BN -> PReLU as ``cbr.0/1/2``."""
+
+    def __init__(self, n_in: int, n_out: int, k: int, groups: int = 1):
+        super().__init__()
+        self.cbr = nn.Sequential(nn.Conv2d(n_in, n_out, k, padding=(k - 1) // 2, bias=False, groups=groups),
+                                 nn.BatchNorm2d(n_out, eps=BN_EPS), nn.PReLU(n_out))
+
+    def forward(self, x):
+        return self.cbr(x)
+
+
+class SeqBR(nn.Module):
+    """BN -> PReLU as ``br.0/1``."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.br = nn.Sequential(nn.BatchNorm2d(n, eps=BN_EPS), nn.PReLU(n))
+
+    def forward(self, x):
+        return self.br(x)
+
+
+class Shuffle(nn.Module):
+    """Channel shuffle with ``groups`` groups."""
+
+    def __init__(self, groups: int):
+        super().__init__()
+        self.groups = groups
+
+    def forward(self, x):
+        n, c, h, w = x.shape
+        return x.view(n, self.groups, c // self.groups, h, w).transpose(1, 2).reshape(n, c, h, w)
+
+
+class EfficientPyrPool(nn.Module):
+    """Project to p channels, one depthwise 3x3 per pyramid scale (2.0, 1.5, 1.0, 0.5, 0.1),
+    concatenate, BR, shuffle, grouped 3x3 CBR, 1x1 to ``n_out`` (+ BR, or a bias when ``last``)."""
+
+    def __init__(self, n_in: int, n_out: int, last: bool = False):
+        super().__init__()
+        self.last = last
+        self.projection_layer = SeqCBR(n_in, PROJ, 1)
+        self.stages = nn.ModuleList(nn.Conv2d(PROJ, PROJ, 3, padding=1, groups=PROJ, bias=False)
+                                    for _ in PYRAMID_SCALES)
+        n_cat = PROJ * len(PYRAMID_SCALES)
+        self.merge_layer = nn.Sequential(SeqBR(n_cat), Shuffle(len(PYRAMID_SCALES)),
+                                         SeqCBR(n_cat, PROJ, 3, groups=PROJ),
+                                         nn.Conv2d(PROJ, n_out, 1, bias=last))
+        if not last:
+            self.br = SeqBR(n_out)
+
+    def forward(self, x):
+        x = self.projection_layer(x)
+        h, w = int(x.shape[2]), int(x.shape[3])
+        outs = []
+        for scale, stage in zip(PYRAMID_SCALES, self.stages):
+            hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
+            if scale > 1.0:
+                y = F.interpolate(x, size=(hs, ws), mode="bilinear", align_corners=True)
+                y = F.adaptive_avg_pool2d(stage(y), (h, w))
+            elif scale < 1.0:
+                y = stage(F.adaptive_avg_pool2d(x, (hs, ws)))
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=True)
+            else:
+                y = stage(x)
+            outs.append(y)
+        out = self.merge_layer(torch.cat(outs, 1))
+        return out if self.last else self.br(out)
+
+
+class EfficientPWConv(nn.Module):
+    """Grouped 3x3 CBR (groups = gcd) gated by sigmoid(1x1 conv of the globally pooled input)."""
+
+    def __init__(self, n_in: int, n_out: int):
+        super().__init__()
+        self.wt_layer = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(n_in, n_out, 1, bias=False), nn.Sigmoid())
+        self.expansion_layer = SeqCBR(n_in, n_out, 3, groups=math.gcd(n_in, n_out))
+
+    def forward(self, x):
+        return self.expansion_layer(x) * self.wt_layer(x)
+
+
+def _up2(x):
+    return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
+
+
+class ESPNetv2(nn.Module):
+    """ESPNetv2 segmentation network: encoder to /16, bottom-up pyramid-pooling decoder; 20 logits
+    at the input resolution. ``channels``: level1..level4 widths (:data:`WIDTHS`)."""
+
+    def __init__(self, channels=WIDTHS[2.0]):
+        super().__init__()
+        c1, c2, c3, c4 = channels
+        d1, d2, d3, d4 = DECODER_WIDTHS
+        self.channels = tuple(int(c) for c in channels)
+        self.base_net = Encoder(channels)
+        self.bu_dec_l1 = EfficientPyrPool(c4, d1)
+        self.merge_enc_dec_l2 = EfficientPWConv(c3, d1)
+        self.bu_br_l2 = nn.Sequential(nn.BatchNorm2d(d1, eps=BN_EPS), nn.PReLU(d1))
+        self.bu_dec_l2 = EfficientPyrPool(d1, d2)
+        self.merge_enc_dec_l3 = EfficientPWConv(c2, d2)
+        self.bu_br_l3 = nn.Sequential(nn.BatchNorm2d(d2, eps=BN_EPS), nn.PReLU(d2))
+        self.bu_dec_l3 = EfficientPyrPool(d2, d3)
+        self.merge_enc_dec_l4 = EfficientPWConv(c1, d3)
+        self.bu_br_l4 = nn.Sequential(nn.BatchNorm2d(d3, eps=BN_EPS), nn.PReLU(d3))
+        self.bu_dec_l4 = EfficientPyrPool(d3, d4, last=True)
+
+    def forward(self, x):
+        enc = self.base_net
+        l1 = enc.level1(x)                       # /2
+        l2 = enc.level2_0(l1, x)                 # /4
+        l3 = enc.level3_0(l2, x)                 # /8
+        for block in enc.level3:
+            l3 = block(l3)
+        l4 = enc.level4_0(l3, x)                 # /16
+        for block in enc.level4:
+            l4 = block(l4)
+        d = self.bu_dec_l1(l4)
+        d = self.bu_dec_l2(self.bu_br_l2(_up2(d) + self.merge_enc_dec_l2(l3)))
+        d = self.bu_dec_l3(self.bu_br_l3(_up2(d) + self.merge_enc_dec_l3(l2)))
+        d = self.bu_dec_l4(self.bu_br_l4(_up2(d) + self.merge_enc_dec_l4(l1)))   # /2
+        return F.interpolate(d, size=(int(x.shape[2]), int(x.shape[3])), mode="bilinear", align_corners=True)
+
+
+# -- checkpoints -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """What a checkpoint holds: the width s (None when the channels match no published width),
+    the channels of level1..level4, parameters, and how many subnormal weights were zeroed."""
+
+    path: str
+    width: float | None
+    channels: tuple[int, int, int, int]
+    parameters: int
+    subnormals: int = 0
+
+
+def is_espnetv2_state(state) -> bool:
+    """Whether a state dict has ESPNetv2's keys (its signature keys are all there)."""
+    return isinstance(state, dict) and all(k in state for k in SIGNATURE_KEYS)
+
+
+def inspect_state_dict(state: dict, where: str = "weights") -> tuple[float | None, tuple[int, int, int, int]]:
+    """(width s, channels of level1..4) from a state dict's shapes; :class:`InputError` if no ESPNetv2."""
+    if not is_espnetv2_state(state):
+        raise InputError(where, "not an ESPNetv2 state dict (no base_net.level1 / level4_0 / bu_dec_l4 keys)",
+                         "pass espnetv2_s_2.0_city_1024x512.pth or espnetv2_s_1.5_city_1024x512.pth, or another --model")
+    try:
+        channels = (int(state["base_net.level1.conv.weight"].shape[0]),
+                    int(state["base_net.level2_0.act.weight"].shape[0]),
+                    int(state["base_net.level3_0.act.weight"].shape[0]),
+                    int(state["base_net.level4_0.act.weight"].shape[0]))
+    except (KeyError, AttributeError, IndexError):
+        raise InputError(where, "ESPNetv2 keys without the DownSampler activations", "pass an unmodified checkpoint") from None
+    width = next((s for s, c in WIDTHS.items() if c == channels), None)
+    return width, channels
+
+
+def flush_subnormals(t):
+    """Zero float values below the smallest normal number (x86 computes with subnormals ~100x slower)."""
+    if not t.is_floating_point():
+        return t
+    return torch.where(t.abs() < torch.finfo(t.dtype).tiny, torch.zeros_like(t), t)
+
+
+def read_state_dict(path) -> dict:
+    """``torch.load(path, map_location="cpu", weights_only=True)`` with one-line errors; a pickled
+    object (anything but tensors and containers) is refused by ``weights_only``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "weight file not found", "pass --weights with the path of a checkpoint (.pth)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a bad or unsafe file; the user's file is the cause
+        first = (str(exc).strip().splitlines() or [""])[0]
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "unpickl" in str(exc).lower():
+            raise InputError(path, f"holds pickled objects that weights_only loading refuses ({first[:140]})",
+                             "pass a plain state dict (torch.save(model.state_dict(), path))") from None
+        raise InputError(path, f"cannot read as torch weights ({type(exc).__name__}: {first[:140]})",
+                         "pass a state-dict checkpoint saved by torch") from None
+    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict):
+        raise InputError(path, f"holds a {type(state).__name__}, not a state dict", "pass a state-dict checkpoint")
+    return state
+
+
+def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
+    """Fold every eval-mode BatchNorm that directly follows a convolution into it (same outputs up to
+    float rounding, ~25 % fewer passes over the feature maps). Returns the model, changed in place;
+    its state dict no longer has the checkpoint's keys."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for mod in list(model.modules()):
+        if isinstance(mod, (CBR, CB)):
+            mod.conv = fuse_conv_bn_eval(mod.conv, mod.bn)
+            mod.bn = nn.Identity()
+        elif isinstance(mod, SeqCBR):
+            mod.cbr = nn.Sequential(fuse_conv_bn_eval(mod.cbr[0], mod.cbr[1]), mod.cbr[2])
+    return model
+
+
+def load_espnetv2(path, device: str = "cpu", fuse: bool = False):
+    """Build the ESPNetv2 whose widths the checkpoint at ``path`` has and load it strictly.
+
+    Subnormal weights are zeroed; ``fuse`` folds BatchNorms into their convolutions after loading.
+    Returns ``(model in eval mode on device, CheckpointInfo)``.
+    """
+    state = read_state_dict(path)
+    width, channels = inspect_state_dict(state, str(path))
+    tensors = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
+    subnormals = sum(int(((v.abs() < torch.finfo(v.dtype).tiny) & (v != 0)).sum())
+                     for v in tensors.values() if v.is_floating_point())
+    state = {k: flush_subnormals(v) if isinstance(v, torch.Tensor) else v for k, v in state.items()}
+    model = ESPNetv2(channels)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise InputError(path, f"does not match ESPNetv2 with channels {channels}: {str(exc).splitlines()[0][:200]}",
+                         "pass an unmodified ESPNetv2 Cityscapes checkpoint") from None
+    n_params = sum(int(t.numel()) for t in model.parameters())
+    model.eval()
+    if fuse:
+        fuse_batchnorm(model)
+    model.to(device)
+    return model, CheckpointInfo(str(path), width, channels, n_params, subnormals)
