@@ -60,10 +60,51 @@ from ._deps import require_torch
 INPUT_SCALES = ("train", "focal", "fit", "native")
 OUTPUT_KINDS = ("logits", "probabilities", "labels")
 CHANNEL_ORDERS = ("rgb", "bgr")
+SIZE_ROUNDINGS = ("pad", "nearest")
 # Cityscapes' cameras: fx = 2262.52 px at 2048 x 1024; the weights were trained at half that size.
 CITYSCAPES_TRAIN_FOCAL = 2262.52 / 2
 # Refuse network inputs above this many pixels (a focal-scaled 20 MP photo would need tens of GB).
 MAX_INPUT_PIXELS = 16_000_000
+
+
+def parse_size(text: str, where: str = "--input-size") -> tuple[int, int]:
+    """``"WxH"`` -> (width, height).
+
+    >>> parse_size("1024x512")
+    (1024, 512)
+    """
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise InputError(where, f"expected WIDTHxHEIGHT, got {text!r}", "e.g. 1024x512") from None
+    if w <= 0 or h <= 0:
+        raise InputError(where, f"expected positive sides, got {text!r}", "e.g. 1024x512")
+    return w, h
+
+
+def parse_input_entry(text: str, where: str = "--scales") -> tuple[str, tuple[int, int] | None]:
+    """One network input choice: an input scale name (train, focal, fit, native) or ``WxH``, which
+    means ``train`` (stretch) at that size. Returns (input scale, size or None).
+
+    >>> parse_input_entry("native"), parse_input_entry("1024x512")
+    (('native', None), ('train', (1024, 512)))
+    """
+    text = str(text).strip().lower()
+    if text in INPUT_SCALES:
+        return text, None
+    return "train", parse_size(text, where)
+
+
+def parse_scales(text: str | Sequence[str], where: str = "--scales") -> tuple[str, ...]:
+    """``"1024x512,native"`` -> ("1024x512", "native"), each entry checked; duplicates refused."""
+    items = [t.strip().lower() for t in (text.split(",") if isinstance(text, str) else text) if str(t).strip()]
+    if not items:
+        raise InputError(where, "no input sizes given", "e.g. --scales 1024x512,native")
+    for t in items:
+        parse_input_entry(t, where)
+    if len(set(items)) != len(items):
+        raise InputError(where, f"lists a size twice ({','.join(items)})", "give each size once")
+    return tuple(items)
 
 
 @dataclass(frozen=True)
@@ -92,7 +133,11 @@ class Segmentation:
 class ModelConfig:
     """Input/output conventions of a network model (the JSON sidecar's keys).
 
-    ``x = (pixel * scale - mean) / std`` with pixels 0..255 in ``channel_order``;
+    ``x = (pixel * scale - mean) / std`` with pixels 0..255 in ``channel_order``, computed in
+    float32 before resizing, or on the photo resized as uint8 when ``resize_first`` (ESPNetv2's
+    protocol); ``size_rounding`` how the non-``train`` input scales meet ``size_multiple``: ``pad``
+    (edge-replicate up to the multiple, cut off the output) or ``nearest`` (stretch to the nearest
+    multiple, W' = m * floor(W / m + 0.5));
     ``input_size`` (width, height) or None; ``output`` one of logits | probabilities | labels;
     ``classes`` see the module docstring; ``output_key`` picks one entry of a dict output
     (torchvision's ``{"out": ...}``), ``output_index`` one of a tuple output.
@@ -109,6 +154,8 @@ class ModelConfig:
     target_focal: float = CITYSCAPES_TRAIN_FOCAL
     output_key: str | None = None
     output_index: int = 0
+    resize_first: bool = False
+    size_rounding: str = "pad"
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "model config", base: "ModelConfig | None" = None) -> "ModelConfig":
@@ -185,6 +232,14 @@ def _check_config_value(key: str, value, where: str):
                          "name the trainId of every output channel")
     if key == "output_key":
         return None if value is None else str(value)
+    if key == "resize_first":
+        if not isinstance(value, bool):
+            raise InputError(where, f"expected true or false, got {value!r}", "")
+        return value
+    if key == "size_rounding":
+        if value not in SIZE_ROUNDINGS:
+            raise InputError(where, f"unknown size rounding {value!r}", f"use one of {', '.join(SIZE_ROUNDINGS)}")
+        return value
     raise AssertionError(key)
 
 
@@ -279,6 +334,10 @@ class NetworkSegmenter(Segmenter):
         if input_scale in ("train", "fit") and config.input_size is None:
             raise InputError(where, f"input scale {input_scale!r} needs the model's input_size",
                              "set input_size [width, height] in the model config, or use --input-scale native/focal")
+        if input_scale == "train" and any(v % config.size_multiple for v in config.input_size):
+            raise InputError("--input-size", f"{config.input_size[0]}x{config.input_size[1]} is no multiple of the "
+                             f"model's stride {config.size_multiple}", f"use sides divisible by {config.size_multiple}, "
+                             "e.g. 1024x512")
         self.config = config
         self.input_scale = input_scale
         self.where = where
@@ -286,11 +345,17 @@ class NetworkSegmenter(Segmenter):
         self._mean = np.asarray(config.mean, dtype=np.float32)
         self._std = np.asarray(config.std, dtype=np.float32)
 
-    def with_input_scale(self, input_scale: str) -> "NetworkSegmenter":
-        """The same model (weights shared, not copied) run at another input scale."""
+    def with_input_scale(self, input_scale: str, input_size: tuple[int, int] | None = None) -> "NetworkSegmenter":
+        """The same model (weights shared, not copied) run at another input scale (and network size)."""
         other = copy.copy(self)
-        NetworkSegmenter.__init__(other, self.config, input_scale, self.where, self.label_set)
+        config = self.config if input_size is None else replace(self.config, input_size=tuple(input_size))
+        NetworkSegmenter.__init__(other, config, input_scale, self.where, self.label_set)
         return other
+
+    def with_input(self, entry: str) -> "NetworkSegmenter":
+        """The same model at one ``--scales`` entry: ``WxH`` (stretch to that size) or an input scale name."""
+        scale, size = parse_input_entry(entry)
+        return self.with_input_scale(scale, size)
 
     # -- pre-processing ------------------------------------------------------------------
     def geometry(self, frame: Frame) -> _Geometry:
@@ -307,9 +372,12 @@ class NetworkSegmenter(Segmenter):
                 raise InputError("--input-scale focal", f"needs the focal length of {frame.name or 'the image'}",
                                  "segment a dataset (its cameras give fx) or pass --focal PX")
             factor = cfg.target_focal / frame.focal
-        valid = (max(1, int(round(w * factor))), max(1, int(round(h * factor))))
         m = cfg.size_multiple
-        padded = (-(-valid[0] // m) * m, -(-valid[1] // m) * m)
+        if cfg.size_rounding == "nearest":   # stretch to the nearest multiple: no padding
+            valid = padded = (m * max(1, math.floor(w * factor / m + 0.5)), m * max(1, math.floor(h * factor / m + 0.5)))
+        else:
+            valid = (max(1, int(round(w * factor))), max(1, int(round(h * factor))))
+            padded = (-(-valid[0] // m) * m, -(-valid[1] // m) * m)
         if padded[0] * padded[1] > MAX_INPUT_PIXELS:
             raise InputError("--input-scale", f"{self.input_scale} scaling makes a {padded[0]}x{padded[1]} network input "
                              f"for {frame.name or 'an image'} (limit {MAX_INPUT_PIXELS:,} pixels)",
@@ -318,8 +386,22 @@ class NetworkSegmenter(Segmenter):
 
     def prepare(self, frame: Frame, geom: _Geometry) -> np.ndarray:
         """(3, h, w) float32 network input of one photo."""
-        img = frame.bgr.astype(np.float32)
         rgb = self.config.channel_order == "rgb"
+        if self.config.resize_first:
+            # Resize the uint8 photo (cheap: the normalisation then runs on the small image only).
+            small = _resize(frame.bgr, geom.valid, cv2.INTER_LINEAR)
+            mean, std = (self._mean[::-1], self._std[::-1]) if rgb else (self._mean, self._std)
+            img = small.astype(np.float32)
+            np.multiply(img, np.float32(self.config.scale), out=img)
+            np.subtract(img, mean, out=img)
+            np.divide(img, std, out=img)
+            planes = img.transpose(2, 0, 1)
+            planes = planes[::-1] if rgb else planes
+            pad_w, pad_h = geom.padded[0] - geom.valid[0], geom.padded[1] - geom.valid[1]
+            if pad_w or pad_h:
+                return np.ascontiguousarray(np.pad(planes, ((0, 0), (0, pad_h), (0, pad_w)), mode="edge"))
+            return np.ascontiguousarray(planes)
+        img = frame.bgr.astype(np.float32)
         mean, std = (self._mean[::-1], self._std[::-1]) if rgb else (self._mean, self._std)
         # Normalise before resizing (float interpolation, no uint8 rounding), as the ESPNet authors do;
         # in place and in the photo's BGR order (the same float operations on the same values: a
@@ -462,6 +544,78 @@ class ESPNetSegmenter(_TorchForward, NetworkSegmenter):
         d = super().describe()
         d.update(weights=self.info.path, variant=self.info.variant, p=self.info.p, q=self.info.q,
                  parameters=self.info.parameters, device=self.device)
+        return d
+
+
+class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
+    """ESPNetv2 (s = 2.0 or 1.5, read from the checkpoint) with the preprocessing of its README:
+    RGB resized as uint8 (INTER_LINEAR), / 255, ImageNet mean/std; ``native`` and the other
+    aspect-keeping scales stretch to the nearest multiple of 16. BatchNorms are folded into the
+    convolutions at load (``fuse``) and the network runs in channels-last memory order: the same
+    labels up to float rounding, faster on CPUs.
+    """
+
+    kind = "espnetv2"
+
+    def __init__(self, weights, device: str = "cpu", input_scale: str = "train",
+                 input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True):
+        self._torch = require_torch("the ESPNetv2 segmenter")
+        from . import espnetv2
+
+        self.device = _torch_device(self._torch, device)
+        self.module, self.info = espnetv2.load_espnetv2(weights, self.device, fuse=fuse)
+        self.fused = fuse
+        self.channels_last = channels_last
+        if channels_last:
+            self.module = self.module.to(memory_format=self._torch.channels_last)
+        config = ModelConfig(channel_order="rgb", scale=1.0 / 255.0, mean=espnetv2.MEAN_RGB, std=espnetv2.STD_RGB,
+                             input_size=tuple(input_size) if input_size else espnetv2.TRAIN_SIZE,
+                             size_multiple=espnetv2.SIZE_MULTIPLE, output="logits", classes="train_ids",
+                             resize_first=True, size_rounding="nearest")
+        super().__init__(config, input_scale, where=str(weights))
+
+    def _forward(self, batch):
+        torch = self._torch
+        with torch.inference_mode():
+            x = torch.from_numpy(batch).to(self.device)
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            out = self.module(x)
+            return out.float().contiguous().cpu().numpy()
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(weights=self.info.path, width=self.info.width, channels=list(self.info.channels),
+                 parameters=self.info.parameters, device=self.device, fused_batchnorm=self.fused, channels_last=self.channels_last)
+        return d
+
+
+class MultiScaleSegmenter(Segmenter):
+    """One network at several input sizes: class probabilities of every size, resized back to the
+    photo (bilinear), averaged; labels = the argmax bin (bin 19 -> 255)."""
+
+    kind = "multiscale"
+
+    def __init__(self, base: NetworkSegmenter, entries: Sequence[str]):
+        self.entries = parse_scales(list(entries))
+        self.parts = [base.with_input(e) for e in self.entries]
+        self.label_set = base.label_set
+
+    def segment(self, frames: Sequence[Frame], probabilities: bool = False) -> list[Segmentation]:
+        out = []
+        for frame in frames:
+            total = None
+            for part in self.parts:
+                p = part.segment([frame], probabilities=True)[0].probabilities
+                total = p if total is None else np.add(total, p, out=total)
+            total /= np.float32(len(self.parts))
+            labels = self.label_set.train_ids[total.argmax(axis=-1)].astype(np.uint8)
+            out.append(Segmentation(labels, total if probabilities else None))
+        return out
+
+    def describe(self) -> dict:
+        d = self.parts[0].describe()
+        d.update(kind=self.parts[0].kind, scales=list(self.entries), input_scale="multiscale")
         return d
 
 
@@ -715,7 +869,39 @@ class PassThroughSegmenter(Segmenter):
 # A serialisable description of a model, so a worker process can build its own copy
 # --------------------------------------------------------------------------------------------
 
-MODEL_KINDS = ("espnet", "torchscript", "onnx", "labels")
+MODEL_KINDS = ("espnetv2", "espnet", "torchscript", "onnx", "labels")
+# The input size(s) a model runs at when the user chooses none (ESPNetv2: see
+# docs/results/espnetv2_input_size.md for the measurement behind it).
+DEFAULT_SCALES = {"espnetv2": ("1024x512",), "espnet": ("train",)}
+
+
+def detect_model_kind(path) -> str:
+    """The model kind of a weights / model file: ``onnx`` by suffix; a torch state dict with
+    ESPNetv2's or ESPNet's keys (loaded ``weights_only``); a TorchScript archive (a zip with code/)."""
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "weight file not found", "pass --weights with an existing file")
+    if path.suffix.lower() == ".onnx":
+        return "onnx"
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+        if any("/code/" in n or n.startswith("code/") for n in names) and any(n.endswith("constants.pkl") for n in names):
+            return "torchscript"
+    require_torch("reading torch weights")
+    from .espnetv2 import is_espnetv2_state, read_state_dict
+
+    state = read_state_dict(path)
+    if is_espnetv2_state(state):
+        return "espnetv2"
+    keys = list(state)
+    if any(k in ("level1.conv.weight", "encoder.level1.conv.weight") for k in keys):
+        return "espnet"
+    raise InputError(path, f"a state dict of {len(keys)} tensors that is neither ESPNetv2 nor ESPNet "
+                     f"(first key {keys[0] if keys else 'none'!r})",
+                     "pass an ESPNetv2 / ESPNet Cityscapes checkpoint, or a TorchScript / ONNX model with --model")
 
 
 @dataclass(frozen=True)
@@ -733,6 +919,8 @@ class ModelSpec:
     config: dict = field(default_factory=dict)
     config_path: str | None = None
     label_kind: str = "auto"
+    input_size: tuple[int, int] | None = None
+    scales: tuple[str, ...] = ()
 
     def build(self) -> Segmenter:
         return build_segmenter(self)
@@ -740,12 +928,25 @@ class ModelSpec:
 
 def build_segmenter(spec: ModelSpec) -> Segmenter:
     """Construct the segmenter a :class:`ModelSpec` describes."""
-    if spec.kind == "espnet":
-        return ESPNetSegmenter(spec.path, spec.variant, spec.device, spec.input_scale or "train")
-    if spec.kind in ("torchscript", "onnx"):
-        cfg = model_config_for(spec.path, spec.config_path, spec.config)
-        cls = TorchScriptSegmenter if spec.kind == "torchscript" else OnnxSegmenter
-        return cls(spec.path, cfg, spec.device, spec.input_scale)
     if spec.kind == "labels":
         return PassThroughSegmenter(spec.path, spec.label_kind)
-    raise InputError("--model", f"unknown model kind {spec.kind!r}", f"use one of {', '.join(MODEL_KINDS)}")
+    if spec.kind == "espnet":
+        base = ESPNetSegmenter(spec.path, spec.variant, spec.device, "train")
+    elif spec.kind == "espnetv2":
+        base = ESPNetv2Segmenter(spec.path, spec.device, "train")
+    elif spec.kind in ("torchscript", "onnx"):
+        cfg = model_config_for(spec.path, spec.config_path, spec.config)
+        cls = TorchScriptSegmenter if spec.kind == "torchscript" else OnnxSegmenter
+        base = cls(spec.path, cfg, spec.device, None)
+    else:
+        raise InputError("--model", f"unknown model kind {spec.kind!r}", f"use one of {', '.join(MODEL_KINDS)}")
+    scales = tuple(spec.scales)
+    if not scales and spec.input_scale is None and spec.input_size is None:
+        scales = DEFAULT_SCALES.get(spec.kind, ())
+    if len(scales) > 1:
+        return MultiScaleSegmenter(base, scales)
+    if len(scales) == 1:
+        return base.with_input(scales[0])
+    if spec.input_scale is None and spec.input_size is None:
+        return base
+    return base.with_input_scale(spec.input_scale or "train", spec.input_size)

@@ -152,8 +152,26 @@ def _is_under(path: Path, root: Path) -> bool:
         return False
 
 
+def kitti_focal(image_path) -> float | None:
+    """fx [px] of a KITTI object photo ``.../image_2/NNNNNN.png`` from ``.../calib/NNNNNN.txt`` (P2),
+    None when there is no such calibration: KITTI's frames mix cameras (fx 707.0 and 721.5 px), so
+    each frame's own calibration gives its focal length."""
+    path = Path(image_path)
+    if path.parent.name != "image_2":
+        return None
+    calib = path.parent.parent / "calib" / f"{path.stem}.txt"
+    if not calib.is_file():
+        return None
+    from ..io import kitti
+
+    return float(kitti.read_calib(calib).camera.fx)
+
+
 def jobs_for_folder(images_dir, out_dir, focal: float | None = None) -> list[SegmentJob]:
-    """One job per photo under ``images_dir`` (recursive); labels mirror the tree under ``out_dir``."""
+    """One job per photo under ``images_dir`` (recursive); labels mirror the tree under ``out_dir``.
+
+    Each photo's focal length is ``focal`` when given, else its KITTI calibration
+    (:func:`kitti_focal`) when the folder has KITTI's layout, else unknown."""
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     if not images_dir.is_dir():
         raise InputError(images_dir, "image directory not found", "pass --images with a directory of photos")
@@ -169,7 +187,7 @@ def jobs_for_folder(images_dir, out_dir, focal: float | None = None) -> list[Seg
         if _is_under(resolved, out_root):
             continue   # our own outputs, when --out lies inside --images
         label = out_dir / path.relative_to(images_dir).with_suffix(".png")
-        jobs.append(SegmentJob(str(path), str(label), focal))
+        jobs.append(SegmentJob(str(path), str(label), focal if focal is not None else kitti_focal(path)))
     if not jobs:
         raise InputError(images_dir, f"holds no images ({', '.join(IMAGE_SUFFIXES)})", "check --images")
     _check_unique_labels(jobs)
@@ -343,7 +361,7 @@ def segment_block(jobs: Sequence[SegmentJob], spec: ModelSpec, batch: int = 1, p
 
     ``threads``: torch CPU threads for this process (None: leave torch's setting).
     """
-    if threads is not None and spec.kind in ("espnet", "torchscript"):
+    if threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
         from ._deps import require_torch
 
         require_torch().set_num_threads(max(1, int(threads)))
