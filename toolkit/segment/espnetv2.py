@@ -17,6 +17,7 @@ does so lazily).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -207,6 +208,29 @@ class Shuffle(nn.Module):
         return x.view(n, self.groups, c // self.groups, h, w).transpose(1, 2).reshape(n, c, h, w)
 
 
+# Set while exporting to ONNX: adaptive average pooling to sizes that do not divide the input has
+# no ONNX operator, so it is written as two products with constant averaging matrices instead.
+_EXPORTING = {"onnx": False}
+
+
+def _pool_matrix(n_in: int, n_out: int):
+    """(n_out, n_in) matrix of adaptive average pooling along one axis (PyTorch's bins)."""
+    m = torch.zeros(n_out, n_in)
+    for i in range(n_out):
+        a, b = (i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)
+        m[i, a:b] = 1.0 / (b - a)
+    return m
+
+
+def adaptive_avg_pool(x, size):
+    """``F.adaptive_avg_pool2d(x, size)``; as matrix products while exporting to ONNX."""
+    if not _EXPORTING["onnx"]:
+        return F.adaptive_avg_pool2d(x, size)
+    h, w = int(x.shape[2]), int(x.shape[3])
+    rows, cols = _pool_matrix(h, size[0]).to(x), _pool_matrix(w, size[1]).to(x)
+    return torch.matmul(torch.matmul(rows, x), cols.t())
+
+
 class EfficientPyrPool(nn.Module):
     """Project to p channels, one depthwise 3x3 per pyramid scale (2.0, 1.5, 1.0, 0.5, 0.1),
     concatenate, BR, shuffle, grouped 3x3 CBR, 1x1 to ``n_out`` (+ BR, or a bias when ``last``)."""
@@ -232,9 +256,9 @@ class EfficientPyrPool(nn.Module):
             hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
             if scale > 1.0:
                 y = F.interpolate(x, size=(hs, ws), mode="bilinear", align_corners=True)
-                y = F.adaptive_avg_pool2d(stage(y), (h, w))
+                y = adaptive_avg_pool(stage(y), (h, w))
             elif scale < 1.0:
-                y = stage(F.adaptive_avg_pool2d(x, (hs, ws)))
+                y = stage(adaptive_avg_pool(x, (hs, ws)))
                 y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=True)
             else:
                 y = stage(x)
@@ -348,10 +372,13 @@ def read_state_dict(path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a bad or unsafe file; the user's file is the cause
-        first = (str(exc).strip().splitlines() or [""])[0]
-        if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "unpickl" in str(exc).lower():
-            raise InputError(path, f"holds pickled objects that weights_only loading refuses ({first[:140]})",
+        text = str(exc)
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if found:
+            raise InputError(path, f"holds a pickled object ({found.group(1)}) that weights_only loading refuses",
                              "pass a plain state dict (torch.save(model.state_dict(), path))") from None
+        detail = re.search(r"WeightsUnpickler error: \s*(.+)", text)
+        first = detail.group(1).strip() if detail else (text.strip().splitlines() or [""])[0]
         raise InputError(path, f"cannot read as torch weights ({type(exc).__name__}: {first[:140]})",
                          "pass a state-dict checkpoint saved by torch") from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
@@ -374,6 +401,45 @@ def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
         elif isinstance(mod, SeqCBR):
             mod.cbr = nn.Sequential(fuse_conv_bn_eval(mod.cbr[0], mod.cbr[1]), mod.cbr[2])
     return model
+
+
+def sidecar(input_size: tuple[int, int]) -> dict:
+    """The JSON sidecar (:class:`~toolkit.segment.models.ModelConfig`) of an exported ESPNetv2."""
+    return {"channel_order": "rgb", "scale": 1.0 / 255.0, "mean": list(MEAN_RGB), "std": list(STD_RGB),
+            "input_size": [int(input_size[0]), int(input_size[1])], "size_multiple": SIZE_MULTIPLE,
+            "output": "logits", "classes": "train_ids", "resize_first": True, "size_rounding": "nearest"}
+
+
+def export(weights, path, input_size: tuple[int, int] = TRAIN_SIZE, opset: int = 17) -> Path:
+    """Export the checkpoint at ``weights`` for one network size (width, height): TorchScript
+    (``.pt``, traced) or ONNX (any other suffix ``.onnx``), plus its JSON sidecar beside it, so
+    ``lt-segment --weights PATH`` runs it with ESPNetv2's conventions. The pyramid pooling's sizes
+    depend on the input size, so the exported graph is fixed to it."""
+    import json
+    import warnings
+
+    from ..io.atomic import write_text_atomic
+
+    path = Path(path)
+    w, h = int(input_size[0]), int(input_size[1])
+    if w % SIZE_MULTIPLE or h % SIZE_MULTIPLE:
+        raise InputError("input size", f"{w}x{h} is no multiple of {SIZE_MULTIPLE}", "e.g. 1024x512")
+    model, _ = load_espnetv2(weights, fuse=True)
+    example = torch.zeros(1, 3, h, w)
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")      # tracer warnings about the fixed sizes; TorchScript's deprecation
+        if path.suffix.lower() == ".onnx":
+            _EXPORTING["onnx"] = True
+            try:
+                torch.onnx.export(model, (example,), str(path), dynamo=False, opset_version=opset,
+                                  input_names=["image"], output_names=["logits"], dynamic_axes={"image": {0: "n"},
+                                                                                                "logits": {0: "n"}})
+            finally:
+                _EXPORTING["onnx"] = False
+        else:
+            torch.jit.save(torch.jit.trace(model, example), str(path))
+    write_text_atomic(path.with_suffix(".json"), json.dumps(sidecar((w, h)), indent=1) + "\n", overwrite=True)
+    return path
 
 
 def load_espnetv2(path, device: str = "cpu", fuse: bool = False):
