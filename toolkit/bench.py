@@ -356,6 +356,7 @@ def bench_geometry_features(scale: float = 1.0) -> Measurement:
 # case name -> (quantity, comparison, value): what the issue asks of each figure.
 GOALS = {
     "projection_histogram": ("ours", ">=", 20e6),
+    "segmentation_espnetv2": ("ours", ">=", 3.0),
     "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
     "transfer_end_to_end": ("ratio", ">=", 10.0),
     "occupancy_counting": ("ours", ">=", 40e6),
@@ -368,6 +369,7 @@ GOALS = {
 CASES = [
     ("toolkit.bench", "bench_projection"),
     ("toolkit.bench", "bench_segmentation"),
+    ("toolkit.segment.bench", "bench_segmentation_espnetv2"),
     ("toolkit.transfer.bench", "bench_projection_histogram"),
     ("toolkit.transfer.bench", "bench_transfer_vs_naive"),
     ("toolkit.transfer.bench", "bench_tracer_vs_open3d"),

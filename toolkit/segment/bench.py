@@ -137,3 +137,85 @@ def bench_segmentation(scale: float = 1.0):
 if __name__ == "__main__":
     # On a shared machine torch's default thread count spins on busy cores: compare with 1 thread.
     print(json.dumps([espnet_throughput(w, threads=t) for w in sys.argv[1:] for t in (1, None)], indent=1))
+
+
+def default_espnetv2_weights(width: str = "2.0") -> Path | None:
+    """ESPNetv2's checkpoint in ``$LT_ESPNETV2_DIR`` or ``../shared/data/espnetv2_cityscapes`` beside the checkout."""
+    roots = [Path(os.environ["LT_ESPNETV2_DIR"])] if os.environ.get("LT_ESPNETV2_DIR") else []
+    roots.append(Path(__file__).resolve().parents[3] / "shared" / "data" / "espnetv2_cityscapes")
+    for root in roots:
+        path = root / f"espnetv2_s_{width}_city_1024x512.pth"
+        if path.is_file():
+            return path
+    return None
+
+
+# KITTI's photo size: the real frames the ESPNetv2 default was chosen on.
+KITTI_PHOTO_SIZE = (1242, 375)
+
+
+def bench_segmentation_espnetv2(scale: float = 1.0):
+    """lt-bench case ``segmentation_espnetv2``: ESPNetv2 s = 2.0 at 1024 x 512 on one thread, end to
+    end in lt-segment's path (:func:`~toolkit.segment.run.segment_jobs`: read a KITTI-sized PNG,
+    resize, normalise, network, argmax, labels back at the photo's size, label PNG written) in images
+    per CPU-second, against the bare forward pass of the same loaded network in the same run.
+    ``extra`` also gives the forward of the network as specified (BatchNorm not folded, NCHW), i.e.
+    what fusing and channels-last gain. Random weights where the checkpoint is absent (same cost)."""
+    import tempfile
+
+    from ..bench import Measurement
+    from . import espnetv2
+    from .models import ModelSpec
+    from .run import SegmentJob, segment_jobs
+
+    torch = espnetv2.torch
+    repeats = max(1, round(4 * scale))
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            found = default_espnetv2_weights("2.0")
+            if found is None:
+                torch.manual_seed(0)
+                weights = Path(tmp) / "random_espnetv2_s_2.0.pth"
+                torch.save(espnetv2.ESPNetv2(espnetv2.WIDTHS[2.0]).state_dict(), weights)
+            else:
+                weights = found
+            spec = ModelSpec("espnetv2", str(weights), input_scale="train", input_size=espnetv2.TRAIN_SIZE)
+            seg = spec.build()
+            photo = Path(tmp) / "000000.png"
+            cv2.imwrite(str(photo), _photo(KITTI_PHOTO_SIZE))
+            job = SegmentJob(str(photo), str(Path(tmp) / "labels" / "000000.png"))
+
+            def one_image():
+                report = segment_jobs(seg, [job], overwrite=True, show_progress=False)
+                assert report.segmented == 1, report.failed
+
+            w, h = espnetv2.TRAIN_SIZE
+            x = torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last)
+            plain, _ = espnetv2.load_espnetv2(weights)
+            x_plain = torch.zeros(1, 3, h, w)
+
+            def forward():
+                with torch.inference_mode():
+                    seg.module(x)
+
+            def forward_plain():
+                with torch.inference_mode():
+                    plain(x_plain)
+
+            e2e_wall, e2e_cpu = _median_seconds(one_image, repeats, 1)
+            net_wall, net_cpu = _median_seconds(forward, repeats, 1)
+            plain_wall, plain_cpu = _median_seconds(forward_plain, repeats, 1)
+    finally:
+        torch.set_num_threads(previous)
+    return Measurement("segmentation_espnetv2", "images/s", 1.0 / e2e_cpu, 1.0 / net_cpu,
+                       "ESPNetv2 network forward alone (fused BN, channels-last) at 1024 x 512",
+                       ">= 3 images/s per core at 1024 x 512",
+                       extra={"model": "ESPNetv2 s=2.0", "weights": "authors' Cityscapes" if found else "random (same cost)",
+                              "photo_size": list(KITTI_PHOTO_SIZE), "photo_format": "PNG", "network_size": [w, h],
+                              "threads": 1, "images": repeats, "cpu_seconds_per_image": e2e_cpu,
+                              "network_cpu_seconds": net_cpu,
+                              "unfused_nchw_network_images_per_s": 1.0 / plain_cpu,
+                              "wall_images_per_s": 1.0 / e2e_wall, "wall_network_images_per_s": 1.0 / net_wall,
+                              "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None})

@@ -11,6 +11,11 @@ aspect ratio at Cityscapes' pixel scale helps.
     python -m toolkit.segment.kitti_check --weights ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth \\
         --kitti ../shared/data/kitti_object/training --out kitti_check.json
     python -m toolkit.segment.kitti_check --weights ... --nuscenes ../shared/data/nuscenes_sample
+
+Input choices (``--scales``) are input scale names or network sizes as ``lt-segment --scales`` takes
+them (``train``, ``focal``, ``native``, ``1024x512``) and fusions of several joined by ``+``
+(``1024x512+native``: class probabilities averaged, as ``lt-segment --scales 1024x512,native``);
+each size runs once per image and the fusions reuse its probabilities.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 from ..errors import InputError, ToolkitError
 from ..io import kitti
 from ..labels import CITYSCAPES
-from .models import Frame, ModelSpec, NetworkSegmenter, Segmenter
+from .models import Frame, ModelSpec, NetworkSegmenter, Segmenter, detect_model_kind, parse_scales
 
 # KITTI object type -> the Cityscapes classes that count as right for its points.
 EXPECTED = {"Car": ("car",), "Pedestrian": ("person",), "Cyclist": ("rider", "bicycle")}
@@ -70,8 +75,10 @@ def check_frame(frame: kitti.KittiFrame, segmenters: dict[str, Segmenter]) -> li
     objects = [o for o in kitti.read_labels(frame.labels) if o.type in EXPECTED]
     masks = [kitti.points_in_box(xyz, o, calib) for o in objects]
     rows = [{"frame": frame.frame, "type": o.type, "box_points": int(m.sum()), "scales": {}} for o, m in zip(objects, masks)]
-    for scale, seg in segmenters.items():
-        labels = seg.segment([Frame(bgr, float(calib.camera.fx), str(frame.image))])[0].labels
+    maps = segmenters.labels(Frame(bgr, float(calib.camera.fx), str(frame.image))) \
+        if isinstance(segmenters, Choices) else {s: seg.segment([Frame(bgr, float(calib.camera.fx), str(frame.image))])[0].labels
+                                                 for s, seg in segmenters.items()}
+    for scale, labels in maps.items():
         ids, in_image = label_points(labels, xyz, calib.camera, calib.pose)
         for row, o, m in zip(rows, objects, masks):
             row["scales"][scale] = box_shares(ids, in_image, m, EXPECTED[o.type])
@@ -99,15 +106,48 @@ def summarise(rows: Sequence[dict], scales: Sequence[str], types: Sequence[str] 
     return summary
 
 
+class Choices:
+    """The input choices of one network: each size runs once per image, fusions ``a+b`` average the
+    probabilities of their sizes at the photo's size (labels = argmax bin, bin 19 -> 255)."""
+
+    def __init__(self, base: NetworkSegmenter, choices: Sequence[str]):
+        self.choices = list(choices)
+        self.parts = {c: parse_scales(c.split("+"), "--scales") for c in self.choices}
+        needed = sorted({e for entries in self.parts.values() for e in entries})
+        self.single = {e: base.with_input(e) for e in needed}
+        self.label_set = base.label_set
+
+    def labels(self, frame: Frame) -> dict[str, np.ndarray]:
+        fused_needed = any(len(p) > 1 for p in self.parts.values())
+        results = {e: seg.segment([frame], probabilities=fused_needed)[0] for e, seg in self.single.items()}
+        out = {}
+        for choice, entries in self.parts.items():
+            if len(entries) == 1:
+                out[choice] = results[entries[0]].labels
+            else:
+                mean = sum(results[e].probabilities for e in entries) / np.float32(len(entries))
+                out[choice] = self.label_set.train_ids[mean.argmax(axis=-1)].astype(np.uint8)
+        return out
+
+
+def _base_segmenter(spec: ModelSpec) -> NetworkSegmenter:
+    """One network at one input scale (the choices are made from it)."""
+    from dataclasses import replace
+
+    base = replace(spec, scales=(), input_scale=spec.input_scale or "train").build()
+    if not isinstance(base, NetworkSegmenter):
+        raise InputError("--model", "the box check compares input scales of a network model",
+                         "use espnetv2/espnet/torchscript/onnx")
+    return base
+
+
 def kitti_box_check(kitti_root, spec: ModelSpec, scales: Sequence[str] = ("train", "focal")) -> dict:
     """The report for every frame under ``kitti_root`` (a KITTI ``training`` directory)."""
     frames = kitti.frames(kitti_root)
     if not frames:
         raise InputError(kitti_root, "holds no velodyne/*.bin frames", "pass a KITTI object training directory")
-    base = spec.build()
-    if not isinstance(base, NetworkSegmenter):
-        raise InputError("--model", "the KITTI check compares input scales of a network model", "use espnet/torchscript/onnx")
-    segmenters = {s: base.with_input_scale(s) for s in scales}
+    base = _base_segmenter(spec)
+    segmenters = Choices(base, scales)
     rows = [row for f in frames for row in check_frame(f, segmenters)]
     summary = summarise(rows, scales)
     return {"model": base.describe(), "kitti": str(kitti_root), "frames": [f.frame for f in frames],
@@ -130,10 +170,8 @@ def nuscenes_box_check(sample_dir, spec: ModelSpec, scales: Sequence[str] = ("tr
     xyz = nuscenes.read_sweep(nuscenes.sweep_path(calib_path)).xyz
     boxes = [b for b in nuscenes.read_boxes(sample_dir / "boxes.json") if b.label in NUSCENES_EXPECTED]
     masks = [b.contains(xyz) for b in boxes]
-    base = spec.build()
-    if not isinstance(base, NetworkSegmenter):
-        raise InputError("--model", "the box check compares input scales of a network model", "use espnet/torchscript/onnx")
-    segmenters = {s: base.with_input_scale(s) for s in scales}
+    base = _base_segmenter(spec)
+    segmenters = Choices(base, scales)
     rows = []
     for name, cam in sorted(cams.items()):
         bgr = cv2.imread(str(cam.image), cv2.IMREAD_COLOR) if cam.image else None
@@ -143,8 +181,7 @@ def nuscenes_box_check(sample_dir, spec: ModelSpec, scales: Sequence[str] = ("tr
         cam_rows = [{"frame": name, "type": b.label, "box_points": int(m.sum()), "scales": {}}
                     for b, m in zip(boxes, masks) if (m & in_view).any()]
         cam_masks = [(b, m) for b, m in zip(boxes, masks) if (m & in_view).any()]
-        for scale, seg in segmenters.items():
-            labels = seg.segment([Frame(bgr, float(cam.camera.fx), str(cam.image))])[0].labels
+        for scale, labels in segmenters.labels(Frame(bgr, float(cam.camera.fx), str(cam.image))).items():
             ids, in_image = label_points(labels, xyz, cam.camera, cam.pose)
             for row, (b, m) in zip(cam_rows, cam_masks):
                 row["scales"][scale] = box_shares(ids, in_image, m, NUSCENES_EXPECTED[b.label])
@@ -175,27 +212,78 @@ def to_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+# Rows of the car / person summary: (data set, its object type, the row's name).
+SUMMARY_ROWS = (("KITTI", "Car", "car"), ("nuScenes", "car", "car"), ("KITTI", "Pedestrian", "person"),
+                ("nuScenes", "pedestrian", "person"))
+
+
+def summary_markdown(reports: dict, command: str) -> str:
+    """Car and person hit shares per input choice, per data set and pooled over both."""
+    scales = list(next(iter(reports.values()))["summary"])
+    head = ["| class | data | boxes | " + " | ".join(f"{s}: points / box mean" for s in scales) + " |",
+            "|---|---|---:|" + "---|" * len(scales)]
+    lines = []
+    for cls in ("car", "person"):
+        pooled = {s: [0, 0, []] for s in scales}
+        n_boxes = 0
+        for data, typ, name in SUMMARY_ROWS:
+            if name != cls or data not in reports:
+                continue
+            rows = [r for r in reports[data]["objects"] if r["type"] == typ]
+            cells = []
+            for s in scales:
+                sel = [r["scales"][s] for r in rows if r["scales"][s]["points"]]
+                pts, hits = sum(v["points"] for v in sel), sum(v["hits"] for v in sel)
+                pooled[s][0] += pts
+                pooled[s][1] += hits
+                pooled[s][2] += [v["share"] for v in sel]
+                cells.append(f"{hits / pts:.1%} / {np.mean([v['share'] for v in sel]):.1%}" if pts else "–")
+            n = len([r for r in rows if r["scales"][scales[0]]["points"]])
+            n_boxes += n
+            lines.append(f"| {cls} | {data} | {n} | " + " | ".join(cells) + " |")
+        if len(reports) > 1:
+            cells = [f"**{v[1] / v[0]:.1%} / {np.mean(v[2]):.1%}**" if v[0] else "–" for v in pooled.values()]
+            lines.append(f"| {cls} | both | {n_boxes} | " + " | ".join(cells) + " |")
+    model = next(iter(reports.values()))["model"]
+    what = f"{model.get('kind')} (width {model.get('width')})" if model.get("width") else str(model.get("kind"))
+    return ("Share of the 3-D box points (in the image) that get the box's class, pooled over points / mean "
+            f"over boxes; model {what}.\n\n" + "\n".join(head + lines) + f"\n\nCommand: `{command}`\n")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m toolkit.segment.kitti_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", required=True, type=Path, help="ESPNet checkpoint (or a model file with --model)")
-    p.add_argument("--model", default="espnet", choices=("espnet", "torchscript", "onnx"))
+    p.add_argument("--model", default="auto", choices=("auto", "espnetv2", "espnet", "torchscript", "onnx"))
     p.add_argument("--kitti", type=Path, help="KITTI object training directory")
     p.add_argument("--nuscenes", type=Path, help="a nuScenes keyframe directory (calib.json, boxes.json)")
-    p.add_argument("--scales", default="train,focal", help="comma-separated input scales")
+    p.add_argument("--scales", default="train,focal",
+                   help="comma-separated input choices: scale names, WxH sizes, fusions joined by + (1024x512+native)")
     p.add_argument("--out", type=Path, default=None, help="write the JSON report here")
+    p.add_argument("--markdown", type=Path, default=None,
+                   help="write the car / person summary table (both data sets when both are given) here")
     args = p.parse_args(argv)
     try:
-        spec, scales = ModelSpec(args.model, str(args.weights)), args.scales.split(",")
-        if (args.kitti is None) == (args.nuscenes is None):
-            raise InputError("--kitti/--nuscenes", "give exactly one of them", "")
-        report = (kitti_box_check(args.kitti, spec, scales) if args.kitti is not None
-                  else nuscenes_box_check(args.nuscenes, spec, scales))
+        kind = detect_model_kind(args.weights) if args.model == "auto" else args.model
+        spec, scales = ModelSpec(kind, str(args.weights)), [c.strip() for c in args.scales.split(",") if c.strip()]
+        if args.kitti is None and args.nuscenes is None:
+            raise InputError("--kitti/--nuscenes", "give at least one of them", "")
+        reports = {}
+        if args.kitti is not None:
+            reports["KITTI"] = kitti_box_check(args.kitti, spec, scales)
+        if args.nuscenes is not None:
+            reports["nuScenes"] = nuscenes_box_check(args.nuscenes, spec, scales)
     except ToolkitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    report = reports["KITTI"] if len(reports) == 1 and "KITTI" in reports else \
+        reports["nuScenes"] if len(reports) == 1 else reports
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(to_markdown(report))
+    for r in reports.values():
+        print(to_markdown(r))
+    if args.markdown:
+        args.markdown.write_text(summary_markdown(reports, " ".join(["python -m toolkit.segment.kitti_check"]
+                                                                  + [str(a) for a in (argv or sys.argv[1:])])))
     return 0
 
 
