@@ -298,7 +298,7 @@ def bench_segmentation(scale: float = 1.0) -> Measurement:
         c2 = time.process_time()
     return Measurement("segmentation", "images/s", repeats / (c1 - c0), repeats / (c2 - c1),
                        "ESPNet network forward alone at 1024 x 512",
-                       extra={"model": "ESPNet p=2 q=8 (decoder), the pipeline's default",
+                       extra={"model": "ESPNet p=2 q=8 (decoder)",
                               "weights": "authors' Cityscapes" if found else "random (same cost)",
                               "photo_size": list(PHOTO_SIZE), "photo_format": "JPEG (quality 90)",
                               "input_scale": "train", "network_size": list(TRAIN_SIZE),

@@ -111,6 +111,8 @@ def stage_segment(ctx) -> dict:
         argv += ["--weights", o["weights"]]
     if o["model"] == "espnet":
         argv += ["--variant", o["variant"]]
+    if o.get("input_size"):
+        argv += ["--input-size", o["input_size"]]
     if o["probabilities"]:
         argv += ["--probabilities"]
     if o["device"] == "cpu":

@@ -21,8 +21,8 @@ DEFAULTS: dict = {
     "seed": 0,
     "execution": {"scheduler": "auto", "workers": 1},
     "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
-    "segment": {"enabled": False, "model": "espnet", "weights": "", "variant": "decoder", "device": "cpu",
-                "batch": 1, "probabilities": False},
+    "segment": {"enabled": False, "model": "auto", "weights": "", "variant": "decoder", "input_size": "",
+                "device": "cpu", "batch": 1, "probabilities": False},
     "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False},
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
@@ -53,9 +53,11 @@ noise = "all"                   # none | all | name=strength,...
 
 [segment]                       # off: use the label images the dataset lists
 enabled = false
-model = "espnet"                # espnet | torchscript | onnx | labels (existing label images)
-weights = ""                    # e.g. ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
-variant = "decoder"             # decoder (ESPNet) | encoder (ESPNet-C)
+model = "auto"                  # auto: from the weights file (ESPNetv2 / ESPNet by its keys, TorchScript, .onnx) |
+                                # espnetv2 | espnet | torchscript | onnx | labels (existing label images)
+weights = ""                    # e.g. ../shared/data/espnetv2_cityscapes/espnetv2_s_2.0_city_1024x512.pth (ESPNetv2)
+variant = "decoder"             # ESPNet weights only: decoder (ESPNet) | encoder (ESPNet-C)
+input_size = ""                 # "": the model's default; 1024x512 | native | WxH (lt-segment --input-size)
 device = "cpu"
 batch = 1
 probabilities = false           # also write per-class probabilities (for transfer.soft)
