@@ -872,7 +872,7 @@ class PassThroughSegmenter(Segmenter):
 MODEL_KINDS = ("espnetv2", "espnet", "torchscript", "onnx", "labels")
 # The input size(s) a model runs at when the user chooses none (ESPNetv2: see
 # docs/results/espnetv2_input_size.md for the measurement behind it).
-DEFAULT_SCALES = {"espnetv2": ("1024x512",), "espnet": ("train",)}
+DEFAULT_SCALES = {"espnetv2": ("1024x512", "native"), "espnet": ("train",)}
 
 
 def detect_model_kind(path) -> str:
