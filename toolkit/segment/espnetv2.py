@@ -146,15 +146,22 @@ class DownSampler(nn.Module):
         self.inp_reinf = nn.Sequential(CBR(3, 3, 3), CB(3, n_out, 1))
         self.act = nn.PReLU(n_out)
 
-    def forward(self, x, image):
+    def forward(self, x, image, pyramid: list | None = None):
+        """``pyramid``: the image's successive 3x3/2 average pools made so far (extended here and
+        reused by the next level: the same values as pooling ``image`` from the start each time)."""
         pooled = self.avg(x)
         out = torch.cat([pooled, self.eesp(x)], 1)
         h = pooled.shape[2]
+        levels = pyramid if pyramid is not None else []
+        k = 0
         while True:      # as specified: pool at least once, until the heights match
-            image = F.avg_pool2d(image, 3, stride=2, padding=1)
-            if image.shape[2] == h:
+            if k == len(levels):
+                levels.append(F.avg_pool2d(levels[-1] if levels else image, 3, stride=2, padding=1))
+            reinforced = levels[k]
+            k += 1
+            if reinforced.shape[2] == h:
                 break
-        return self.act(out + self.inp_reinf(image))
+        return self.act(out + self.inp_reinf(reinforced))
 
 
 class Encoder(nn.Module):
@@ -307,11 +314,12 @@ class ESPNetv2(nn.Module):
     def forward(self, x):
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
-        l2 = enc.level2_0(l1, x)                 # /4
-        l3 = enc.level3_0(l2, x)                 # /8
+        pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
+        l2 = enc.level2_0(l1, x, pyramid)        # /4
+        l3 = enc.level3_0(l2, x, pyramid)        # /8
         for block in enc.level3:
             l3 = block(l3)
-        l4 = enc.level4_0(l3, x)                 # /16
+        l4 = enc.level4_0(l3, x, pyramid)        # /16
         for block in enc.level4:
             l4 = block(l4)
         d = self.bu_dec_l1(l4)
@@ -389,8 +397,8 @@ def read_state_dict(path) -> dict:
 
 
 def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
-    """Fold every eval-mode BatchNorm that directly follows a convolution into it (same outputs up to
-    float rounding, ~25 % fewer passes over the feature maps). Returns the model, changed in place;
+    """Fold every eval-mode BatchNorm that directly follows a convolution into it (the same outputs
+    up to float rounding, fewer passes over the feature maps). Returns the model, changed in place;
     its state dict no longer has the checkpoint's keys."""
     from torch.nn.utils.fusion import fuse_conv_bn_eval
 
