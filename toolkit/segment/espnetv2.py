@@ -221,12 +221,15 @@ _EXPORTING = {"onnx": False}
 
 
 def _pool_matrix(n_in: int, n_out: int):
-    """(n_out, n_in) matrix of adaptive average pooling along one axis (PyTorch's bins)."""
-    m = torch.zeros(n_out, n_in)
+    """(n_out, n_in) matrix of adaptive average pooling along one axis (PyTorch's bins), made in
+    numpy so that a trace records it as one constant, not as an operation per element."""
+    import numpy as np
+
+    m = np.zeros((n_out, n_in), dtype=np.float32)
     for i in range(n_out):
         a, b = (i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)
         m[i, a:b] = 1.0 / (b - a)
-    return m
+    return torch.from_numpy(m)
 
 
 def adaptive_avg_pool(x, size):

@@ -580,8 +580,12 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
             x = torch.from_numpy(batch).to(self.device)
             if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
-            out = self.module(x)
-            return out.float().contiguous().cpu().numpy()
+            out = self.module(x).float().cpu()
+            if self.channels_last:
+                # The channels-last output as an (N, C, h, w) view of its NHWC memory: no copy here,
+                # and the (h, w, C) transpose that post-processing makes is contiguous already.
+                return out.permute(0, 2, 3, 1).contiguous().numpy().transpose(0, 3, 1, 2)
+            return out.contiguous().numpy()
 
     def describe(self) -> dict:
         d = super().describe()
