@@ -298,7 +298,7 @@ def bench_segmentation(scale: float = 1.0) -> Measurement:
         c2 = time.process_time()
     return Measurement("segmentation", "images/s", repeats / (c1 - c0), repeats / (c2 - c1),
                        "ESPNet network forward alone at 1024 x 512",
-                       extra={"model": "ESPNet p=2 q=8 (decoder), the pipeline's default",
+                       extra={"model": "ESPNet p=2 q=8 (decoder)",
                               "weights": "authors' Cityscapes" if found else "random (same cost)",
                               "photo_size": list(PHOTO_SIZE), "photo_format": "JPEG (quality 90)",
                               "input_scale": "train", "network_size": list(TRAIN_SIZE),
@@ -356,6 +356,7 @@ def bench_geometry_features(scale: float = 1.0) -> Measurement:
 # case name -> (quantity, comparison, value): what the issue asks of each figure.
 GOALS = {
     "projection_histogram": ("ours", ">=", 20e6),
+    "segmentation_espnetv2": ("ours", ">=", 3.0),
     "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
     "transfer_end_to_end": ("ratio", ">=", 10.0),
     "occupancy_counting": ("ours", ">=", 40e6),
@@ -368,6 +369,7 @@ GOALS = {
 CASES = [
     ("toolkit.bench", "bench_projection"),
     ("toolkit.bench", "bench_segmentation"),
+    ("toolkit.segment.bench", "bench_segmentation_espnetv2"),
     ("toolkit.transfer.bench", "bench_projection_histogram"),
     ("toolkit.transfer.bench", "bench_transfer_vs_naive"),
     ("toolkit.transfer.bench", "bench_tracer_vs_open3d"),
