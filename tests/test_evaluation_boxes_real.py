@@ -1,0 +1,94 @@
+"""The box scorecard on a real KITTI frame (skipped without ../shared/data).
+
+Known answer: with one view and no occlusion test every in-image point in range gets a vote, so
+the coverage is exactly 1, and the car figures equal an independent computation — KITTI's own
+projection formula (P2 · R0_rect · Tr_velo_to_cam), the pixel's label in the reference map, the
+box test in the rectified camera frame (``kitti.points_in_box``) and scikit-learn's scores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from toolkit.evaluation_boxes import Box, write_boxes
+from toolkit.io import kitti
+from toolkit.io.images import read_label_image
+from toolkit.labels import CITYSCAPES
+from toolkit.transfer.frames import write_frame_dataset
+from tools import evaluate as evaluate_tool
+from tools import transfer as transfer_tool
+
+pytestmark = pytest.mark.shared_data
+CLASSES = {"Car": CITYSCAPES.index("car"), "Pedestrian": CITYSCAPES.index("person")}
+
+
+def kitti_box(obj: kitti.KittiObject, cal: kitti.KittiCalib, strip: str, image: str) -> Box:
+    """A label_2 row as an lt-boxes-1 box in the Velodyne frame (gravity centre, yaw about +z)."""
+    if obj.is_dontcare:
+        return Box(strip, obj.type, None, None, None, 0.0, image, tuple(obj.box2d))
+    h, w, l = obj.dimensions
+    A = cal.R0_rect @ cal.Tr_velo_to_cam[:, :3]
+    rect_centre = np.asarray(obj.location) - np.array([0.0, h / 2, 0.0])
+    centre = np.linalg.solve(A, rect_centre - cal.R0_rect @ cal.Tr_velo_to_cam[:, 3])
+    axis = np.linalg.solve(A, np.array([np.cos(obj.rotation_y), 0.0, -np.sin(obj.rotation_y)]))
+    return Box(strip, obj.type, CLASSES.get(obj.type), tuple(centre), (l, w, h),
+               float(np.arctan2(axis[1], axis[0])), image, tuple(obj.box2d))
+
+
+def grown(obj: kitti.KittiObject, m: float) -> kitti.KittiObject:
+    h, w, l = obj.dimensions
+    x, y, z = obj.location
+    return dataclasses.replace(obj, dimensions=(h + 2 * m, w + 2 * m, l + 2 * m), location=(x, y + m, z))
+
+
+def test_kitti_frame_scorecard_equals_an_independent_count(tmp_path):
+    from sklearn.metrics import jaccard_score, precision_score, recall_score
+
+    root = shared_path("kitti_object", "training")
+    frame = [f for f in kitti.frames(root) if f.frame == "000002"][0]
+    cal = kitti.read_calib(frame.calib)
+    png = shared_path("espnetv2_cityscapes", "reference", "kitti_000002__s2.0_1024x512.png")
+    labels = read_label_image(png, (cal.camera.width, cal.camera.height))
+    pc = kitti.read_velodyne(frame.velodyne)
+    xyz = pc.xyz
+    objects = kitti.read_labels(frame.labels)
+    ds = write_frame_dataset(tmp_path / "ds", pc, [("image_2", cal.camera, cal.pose, png, frame.image)], "000002")
+    write_boxes(tmp_path / "boxes.json", [kitti_box(o, cal, "strip_000.laz", "images/image_2.png") for o in objects])
+    assert transfer_tool.run(["--dataset", str(ds), "--out", str(tmp_path / "t"), "--occlusion", "none", "-q"]) == 0
+    assert evaluate_tool.run(["--in", str(tmp_path / "t"), "--dataset", str(ds), "--boxes", str(tmp_path / "boxes.json"),
+                              "--out", str(tmp_path / "s"), "-q"]) == 0
+    got = json.loads((tmp_path / "s" / "scorecard.json").read_text())["original"]
+
+    # independent: KITTI's matrix formula, the label map, boxes tested in the rect frame
+    u, v, depth = cal.project_matrix(xyz)
+    w, h = cal.camera.width, cal.camera.height
+    in_view = (depth >= 0.5) & (depth <= 80) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    pred = np.full(len(xyz), 255)
+    pred[in_view] = labels[np.floor(v[in_view] + 0.5).astype(int), np.floor(u[in_view] + 0.5).astype(int)]
+    truth = np.full(len(xyz), 19)
+    ignored = np.zeros(len(xyz), bool)
+    for o in objects:
+        if o.is_dontcare:
+            continue
+        inside = kitti.points_in_box(xyz, o, cal)
+        ignored |= kitti.points_in_box(xyz, grown(o, 0.3), cal) & ~inside
+        if o.type in CLASSES:
+            truth[inside] = CLASSES[o.type]
+        else:
+            ignored |= inside
+    keep = in_view & ~ignored
+    assert got["coverage"] == 1.0
+    assert got["in_view"] == in_view.sum()
+    car = CLASSES["Car"]
+    assert got["classes"]["car"]["truth_points"] == pytest.approx((truth[keep] == car).sum(), abs=2)
+    assert got["classes"]["car"]["truth_points"] > 50          # one car at 34 m
+    t, p = truth[keep], pred[keep]
+    assert got["classes"]["car"]["iou"] == pytest.approx(jaccard_score(t, p, labels=[car], average=None)[0], abs=0.005)
+    assert got["classes"]["car"]["precision"] == pytest.approx(precision_score(t, p, labels=[car], average=None)[0],
+                                                               abs=0.005)
+    assert got["classes"]["car"]["recall"] == pytest.approx(recall_score(t, p, labels=[car], average=None)[0], abs=0.005)
