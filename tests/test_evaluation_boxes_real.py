@@ -1,7 +1,7 @@
 """The box scorecard on a real KITTI frame (skipped without ../shared/data).
 
 Known answer: with one view and no occlusion test every in-image point in range gets a vote, so
-the coverage is exactly 1, and the car figures equal an independent computation — KITTI's own
+the coverage is exactly 1, and the car figures of the boxes lt-import wrote equal an independent computation — KITTI's own
 projection formula (P2 · R0_rect · Tr_velo_to_cam), the pixel's label in the reference map, the
 box test in the rectified camera frame (``kitti.points_in_box``) and scikit-learn's scores.
 """
@@ -10,34 +10,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
 
 from conftest import shared_path
-from toolkit.evaluation_boxes import Box, write_boxes
 from toolkit.io import kitti
 from toolkit.io.images import read_label_image
 from toolkit.labels import CITYSCAPES
-from toolkit.transfer.frames import write_frame_dataset
 from tools import evaluate as evaluate_tool
+from tools import import_ as import_tool
 from tools import transfer as transfer_tool
 
 pytestmark = pytest.mark.shared_data
 CLASSES = {"Car": CITYSCAPES.index("car"), "Pedestrian": CITYSCAPES.index("person")}
-
-
-def kitti_box(obj: kitti.KittiObject, cal: kitti.KittiCalib, strip: str, image: str) -> Box:
-    """A label_2 row as an lt-boxes-1 box in the Velodyne frame (gravity centre, yaw about +z)."""
-    if obj.is_dontcare:
-        return Box(strip, obj.type, None, None, None, 0.0, image, tuple(obj.box2d))
-    h, w, l = obj.dimensions
-    A = cal.R0_rect @ cal.Tr_velo_to_cam[:, :3]
-    rect_centre = np.asarray(obj.location) - np.array([0.0, h / 2, 0.0])
-    centre = np.linalg.solve(A, rect_centre - cal.R0_rect @ cal.Tr_velo_to_cam[:, 3])
-    axis = np.linalg.solve(A, np.array([np.cos(obj.rotation_y), 0.0, -np.sin(obj.rotation_y)]))
-    return Box(strip, obj.type, CLASSES.get(obj.type), tuple(centre), (l, w, h),
-               float(np.arctan2(axis[1], axis[0])), image, tuple(obj.box2d))
 
 
 def grown(obj: kitti.KittiObject, m: float) -> kitti.KittiObject:
@@ -54,13 +41,13 @@ def test_kitti_frame_scorecard_equals_an_independent_count(tmp_path):
     cal = kitti.read_calib(frame.calib)
     png = shared_path("espnetv2_cityscapes", "reference", "kitti_000002__s2.0_1024x512.png")
     labels = read_label_image(png, (cal.camera.width, cal.camera.height))
-    pc = kitti.read_velodyne(frame.velodyne)
-    xyz = pc.xyz
+    xyz = kitti.read_velodyne(frame.velodyne).xyz
     objects = kitti.read_labels(frame.labels)
-    ds = write_frame_dataset(tmp_path / "ds", pc, [("image_2", cal.camera, cal.pose, png, frame.image)], "000002")
-    write_boxes(tmp_path / "boxes.json", [kitti_box(o, cal, "strip_000.laz", "images/image_2.png") for o in objects])
+    ds = tmp_path / "ds"
+    assert import_tool.run(["kitti-object", str(root), "--frames", "000002", "--out", str(ds), "-q"]) == 0
+    shutil.copyfile(png, ds / "labels" / "000002.png")       # the label map lt-segment would write
     assert transfer_tool.run(["--dataset", str(ds), "--out", str(tmp_path / "t"), "--occlusion", "none", "-q"]) == 0
-    assert evaluate_tool.run(["--in", str(tmp_path / "t"), "--dataset", str(ds), "--boxes", str(tmp_path / "boxes.json"),
+    assert evaluate_tool.run(["--in", str(tmp_path / "t"), "--dataset", str(ds), "--boxes",
                               "--out", str(tmp_path / "s"), "-q"]) == 0
     got = json.loads((tmp_path / "s" / "scorecard.json").read_text())["original"]
 

@@ -455,9 +455,19 @@ def campaign_views(dataset, campaign) -> list[BoxView]:
     return views
 
 
-def boxes_for_campaign(dataset, campaign, boxes: Sequence[Box], boxes_root: Path) -> dict[int, list[Box]]:
-    """Boxes by strip index of ``campaign``: a box's ``strip`` is the strip path as the campaign lists
-    it (or the same file); its ``image`` is resolved against ``boxes_root`` to match the image list."""
+def boxes_for_campaign(dataset, campaign, boxes: Sequence[Box] | None = None,
+                       boxes_root: Path | None = None) -> dict[int, list[Box]]:
+    """Boxes by strip index of ``campaign``: ``boxes`` (relative paths against ``boxes_root``), or the
+    campaign's own ``boxes`` file. A box's ``strip`` is the strip path as the campaign lists it (or
+    the same file); its ``image`` is resolved to match the image list (see :func:`campaign_views`)."""
+    if boxes is None:
+        path = getattr(campaign, "boxes_path", None)
+        if path is None:
+            rel = dataset.raw["campaigns"][campaign.index].get("boxes")
+            path = dataset.root / rel if rel else None
+        boxes = read_boxes(path) if path is not None else []
+        boxes_root = dataset.root
+    boxes_root = Path(boxes_root if boxes_root is not None else dataset.root)
     listed = dataset.raw["campaigns"][campaign.index].get("strips", [])
     out: dict[int, list[Box]] = {j: [] for j in range(len(campaign.strips))}
     resolved = {str(p.resolve()): j for j, p in enumerate(campaign.strips)}
@@ -475,16 +485,9 @@ def boxes_for_campaign(dataset, campaign, boxes: Sequence[Box], boxes_root: Path
     return out
 
 
-def dataset_boxes(dataset, boxes_file=None) -> tuple[list[Box], Path] | None:
-    """The boxes of a dataset: ``boxes_file``, or every campaign's ``boxes`` key; None when it has none."""
-    if boxes_file is not None:
-        return read_boxes(boxes_file), dataset.root
-    found = []
-    for table in dataset.raw.get("campaigns", []):
-        rel = table.get("boxes") if isinstance(table, dict) else None
-        if rel:
-            found += read_boxes(dataset.root / rel)
-    return (found, dataset.root) if found else None
+def has_boxes(dataset) -> bool:
+    """Whether any campaign of the dataset names a boxes file."""
+    return any(isinstance(t, dict) and t.get("boxes") for t in dataset.raw.get("campaigns", []))
 
 
 def score_strip(strip_path, dataset_path, campaign: int, strip: int, boxes: list[dict], margin: float = MARGIN,

@@ -27,8 +27,8 @@ from pathlib import Path
 
 from toolkit.errors import InputError
 from toolkit.evaluation import Evaluation, evaluate_strip, sum_counts, write_report
-from toolkit.evaluation_boxes import (MARGIN, BoxCounts, BoxScore, boxes_for_campaign, dataset_boxes, score_strip,
-                                      sum_box_counts, write_scorecard)
+from toolkit.evaluation_boxes import (MARGIN, BoxCounts, BoxScore, boxes_for_campaign, has_boxes, read_boxes,
+                                      score_strip, sum_box_counts, write_scorecard)
 from toolkit.io.strips import find_strips
 from toolkit.parallel import executor_from_args
 
@@ -122,11 +122,10 @@ def main_boxes(args) -> int:
     if not args.margin >= 0:
         raise InputError("--margin", f"must be >= 0, got {args.margin}", "give metres")
     ds = open_dataset(args.dataset)
-    found = dataset_boxes(ds, Path(args.boxes) if args.boxes else None)
-    if found is None:
+    boxes = read_boxes(args.boxes) if args.boxes else None
+    if boxes is None and not has_boxes(ds):
         raise InputError(ds.path, "no campaign has a boxes key", "import the dataset with lt-import (it carries "
                          "KITTI / nuScenes boxes) or pass --boxes FILE")
-    boxes, root = found
     topts = _transfer_options(args.inputs)
     min_depth = args.min_depth if args.min_depth is not None else float(topts.get("min_depth", 0.5))
     max_range = args.max_range if args.max_range is not None else float(topts.get("max_range", 80.0))
@@ -136,7 +135,7 @@ def main_boxes(args) -> int:
     available = {p.resolve() for item in args.inputs for _, p in find_strips(item)}
     items, names = [], []
     for c in ds.campaigns:
-        by_strip = boxes_for_campaign(ds, c, boxes, root)
+        by_strip = boxes_for_campaign(ds, c, boxes, ds.root)
         for j, strip in enumerate(c.strips):
             for item in args.inputs:
                 out = strip_output_path(item, c, strip) if Path(item).is_dir() else Path(item)
