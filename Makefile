@@ -10,7 +10,7 @@ DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgl
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: all setup system-packages test test-all demo bench clean help table1
+.PHONY: all setup system-packages test test-all demo bench clean help table1 real
 
 help:
 	@echo "make demo      run the whole pipeline on sample_data/ and print where the report is"
@@ -18,6 +18,7 @@ help:
 	@echo "make test-all  also the slow cases"
 	@echo "make bench     run lt-bench"
 	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (about 1.5 h on 2 cores)"
+	@echo "make real      import, segment, transfer and score the real frames in ../shared/data -> docs/results/real_frames.md"
 
 setup: $(STAMP)
 
@@ -56,6 +57,11 @@ demo: $(STAMP)
 # The paper's Table 1 on the benchmark preset (14 campaigns; about 1.5 h on 2 cores): table1_out/.
 table1: $(STAMP)
 	$(VENV)/bin/lt-pipeline sample_data/table1.toml
+
+# The real-data scorecard (lt-evaluate --boxes) on KITTI 000000-000002 and the nuScenes keyframe in
+# ../shared/data: work files in real_out/ (git-ignored), the result page docs/results/real_frames.md.
+real: $(STAMP)
+	$(PY) -m tools.real_frames
 
 bench: $(STAMP)
 	$(VENV)/bin/lt-bench

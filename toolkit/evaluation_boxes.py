@@ -428,19 +428,30 @@ class BoxScore:
                 f = b["classes"][n]
                 cells += [p(f["iou"]), p(f["precision"]), p(f["coverage"])]
             lines.append(f"| {b['band']} | {b['in_view']:,} | {p(b['coverage'])} | " + " | ".join(cells) + " |")
-        if self.boxes:
-            lines += ["", "| strip | box | class | distance m | points in view | voted | right class |",
+        shown = [r for r in self.boxes if r["points"]]
+        if shown:
+            lines += ["", "Boxes with scored points (box = its position in the box file):", "",
+                      "| strip | box | class | distance m | points in view | voted | right class |",
                       "|---|---|---|---:|---:|---:|---:|"]
-            for r in self.boxes:
+            for r in shown:
                 d = "–" if r["distance"] is None else f"{r['distance']:.1f}"
                 right = f"{r['correct']:,} ({p(_div(r['correct'], r['voted']))} %)"
-                lines.append(f"| {r['strip']} | {r['index']} {r['category']} | {CITYSCAPES.names[r['train_id']]} | "
-                             f"{d} | {r['points']:,} | {r['voted']:,} | {right} |")
+                lines.append(f"| {short_name(r['strip'])} | {r['index']} {r['category']} | "
+                             f"{CITYSCAPES.names[r['train_id']]} | {d} | {r['points']:,} | {r['voted']:,} | {right} |")
+            if len(shown) < len(self.boxes):
+                lines.append(f"\n{len(self.boxes) - len(shown)} more boxes have no scored point in view.")
         return "\n".join(lines) + "\n"
 
 
 def _pct(x) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def short_name(strip: str) -> str:
+    """A strip's stem, long nuScenes-style names cut to their last two ``__`` parts."""
+    stem = Path(strip).stem
+    parts = stem.split("__")
+    return "__".join(parts[-2:]) if len(stem) > 24 and len(parts) > 2 else stem
 
 
 # -- datasets and strips -----------------------------------------------------------------------

@@ -1,0 +1,159 @@
+"""``make real``: the real-data scorecard on every real frame in ../shared/data.
+
+    python -m tools.real_frames                       # what `make real` runs
+    python -m tools.real_frames --segment-args "--model espnet --weights W.pth" --md /tmp/x.md
+
+Runs, each step through the lt-* command's own entry point (so with its checks):
+lt-import (KITTI object training 000000–000002, the nuScenes keyframe) → lt-segment → lt-transfer
+→ lt-evaluate --boxes, into ``--out`` (git-ignored ``real_out/``), then writes ``--md``
+(``docs/results/real_frames.md``): car IoU, car precision / recall, person IoU and coverage per
+frame and pooled over all frames, the coverage by distance band, and exactly what made it (model,
+input size, transfer options, the commands, the commit). Not a console script: a reproducible
+lab run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import shlex
+import subprocess
+import sys
+from importlib import import_module
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+GOALS = {"car IoU": ("car", "iou", 0.85), "person IoU": ("person", "iou", 0.55)}
+COVERAGE_GOAL = 0.85
+
+
+def default_segment_args(shared: Path) -> str:
+    return f"--model espnetv2 --weights {shared / 'espnetv2_cityscapes' / 'espnetv2_s_2.0_city_1024x512.pth'}"
+
+
+def _call(name: str, argv: list[str], commands: list[str]) -> None:
+    """Run ``lt-<name> argv`` in-process (its own parse + main); stop on a non-zero exit."""
+    module = import_module("tools.import_" if name == "import" else f"tools.{name}")
+    line = f"lt-{name} " + " ".join(shlex.quote(_shown(a)) for a in argv)
+    print(f"$ {line}", flush=True)
+    commands.append(line)
+    code = module.run([str(a) for a in argv])
+    if code:
+        raise SystemExit(f"error: lt-{name} failed with exit code {code}; see its message above")
+
+
+def _shown(arg) -> str:
+    """An argument as the page shows it: paths relative to the checkout (../shared/data, real_out/)."""
+    text = str(arg)
+    return text.replace(str(ROOT) + "/", "").replace(str(ROOT.parent) + "/", "../")
+
+
+def _commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return head + (" with uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_sources(args) -> tuple[dict, list[str], dict]:
+    """Import, segment, transfer and score every source; returns (scorecards, commands, transfer options)."""
+    shared, out = Path(args.shared), Path(args.out)
+    sources = {"kitti": ("kitti-object", shared / "kitti_object" / "training", args.transfer_args),
+               "nuscenes": ("nuscenes", shared / "nuscenes_sample",
+                            " ".join(a for a in (args.transfer_args, args.nuscenes_transfer_args) if a))}
+    commands: list[str] = []
+    cards, topts = {}, {}
+    for name, (fmt, src, transfer_args) in sources.items():
+        if not src.is_dir():
+            raise SystemExit(f"error: {src}: not found; real frames live in ../shared/data beside the checkout")
+        ds = out / name
+        _call("import", [fmt, src, "--out", ds, "--name", name, "--overwrite", "-q"], commands)
+        _call("segment", ["--dataset", ds, *shlex.split(args.segment_args), "--report", out / f"{name}_segment.json",
+                          "--overwrite", "-q"], commands)
+        _call("transfer", ["--dataset", ds, "--out", out / f"{name}_transfer", *shlex.split(transfer_args),
+                           "--overwrite", "-q"], commands)
+        _call("evaluate", ["--in", out / f"{name}_transfer", "--dataset", ds, "--boxes", "--out",
+                           out / f"{name}_score", "--overwrite", "-q"], commands)
+        cards[name] = json.loads((out / f"{name}_score" / "scorecard.json").read_text(encoding="utf-8"))
+        topts[name] = json.loads((out / f"{name}_transfer" / "transfer.json").read_text(encoding="utf-8"))["options"]
+    return cards, commands, topts
+
+
+def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
+    from toolkit.evaluation_boxes import BoxCounts, BoxScore, short_name, summary_table
+
+    per_frame, pooled = {}, None
+    for name, card in cards.items():
+        for strip, s in card["strips"].items():
+            counts = BoxCounts.from_dict(s["counts"])
+            per_frame[f"{name} {short_name(strip.split('/', 1)[1])}"] = BoxScore.from_counts(counts)
+            pooled = counts if pooled is None else pooled + counts
+    total = BoxScore.from_counts(pooled)
+    transfer = {n: ", ".join(f"{k}={o.get(k)}" for k in ("occlusion", "tracer", "voxel_size", "levels", "far_level",
+                                                            "near", "margin", "margin_rel", "camera_margin",
+                                                            "min_depth", "max_range", "time_window"))
+                for n, o in topts.items()}
+    goals = []
+    for label, (cls, key, goal) in GOALS.items():
+        v = total.classes.get(cls, {}).get(key)
+        goals.append(f"{label} ≥ {goal:.2f}: {'–' if v is None else f'{v:.3f}'} "
+                     f"({'met' if v is not None and v >= goal else 'not met'})")
+    cov = total.coverage
+    goals.append(f"coverage ≥ {COVERAGE_GOAL:.0%}: {'–' if cov is None else f'{cov:.1%}'} "
+                 f"({'met' if cov is not None and cov >= COVERAGE_GOAL else 'not met'})")
+    lines = [
+        "# Real frames: transferred labels against the 3-D boxes", "",
+        f"Made by `make real` (`python -m tools.real_frames`) on "
+        f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC at commit {_commit()}.", "",
+        "Data: the real frames in `../shared/data` — KITTI object training 000000–000002 (Velodyne HDL-64E, "
+        "`image_2`, `label_2` boxes) and the nuScenes keyframe (32-beam sweep, six cameras, 69 boxes). Partial truth "
+        "(`lt-evaluate --boxes`, toolkit/evaluation_boxes.py): points in a Car / car box are car, in a Pedestrian "
+        "(Person_sitting) / pedestrian box person, nuScenes truck / bus boxes truck / bus; in-image points within "
+        "range in no box are background; Van, Truck, Tram, Misc, Cyclist, KITTI DontCare rectangles, nuScenes "
+        "bicycle, motorcycle, trailer, construction vehicle, cone and barrier boxes and a 0.3 m shell around every "
+        "box are ignored. IoU / precision / recall over the scored points that got a vote; **coverage** = share of "
+        "the in-image points within range that got a vote (n_views > 0).", "",
+        f"- segmentation: `lt-segment {_shown(args.segment_args)}`",
+        *[f"- transfer ({n}): {t}" for n, t in transfer.items()],
+        f"- goals (issue 15, pooled): " + "; ".join(goals), "",
+        summary_table(per_frame, pooled=total), "",
+        "Points are counted once per frame (a nuScenes point seen by two cameras is one point); the last column "
+        "says how many car / person truth points each row rests on.", "",
+        total.markdown("Pooled over the four frames").replace("## ", "## ", 1), "",
+        "## Commands", "", "```sh", *commands, "```", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tools.real_frames", description=__doc__.split("\n\n")[0])
+    p.add_argument("--shared", type=Path, default=SHARED, help="the shared data directory")
+    p.add_argument("--out", type=Path, default=ROOT / "real_out", help="working directory (git-ignored)")
+    p.add_argument("--md", type=Path, default=ROOT / "docs" / "results" / "real_frames.md", help="the result page")
+    p.add_argument("--segment-args", default=None, help="lt-segment options (default: ESPNetv2 s = 2.0 weights, "
+                   "the tool's default input size)")
+    p.add_argument("--transfer-args", default="", help="lt-transfer options for every source (default: none, "
+                   "the tool's defaults)")
+    p.add_argument("--nuscenes-transfer-args", default="--camera-margin 1.5",
+                   help="added for the nuScenes keyframe (its sweep holds the ego vehicle around the cameras; "
+                        "lt-import says so)")
+    args = p.parse_args(argv)
+    if args.segment_args is None:
+        args.segment_args = default_segment_args(args.shared)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cards, commands, topts = run_sources(args)
+    from toolkit.io.atomic import write_text_atomic
+
+    args.md.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.md, markdown(cards, commands, topts, args), overwrite=True)
+    print(f"wrote {args.md}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
