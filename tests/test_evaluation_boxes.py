@@ -229,3 +229,23 @@ def test_lt_evaluate_boxes_bad_input(frame_dataset, capsys):
     write_boxes(tmp / "other.json", [Box("elsewhere.laz", "Car", CAR, (1.0, 0.0, 0.0), (1.0, 1.0, 1.0))])
     assert tool.run(base + ["--boxes", str(tmp / "other.json"), "--dataset", str(ds)]) == 2
     assert "no box names a strip" in capsys.readouterr().err
+
+
+def test_pipeline_report_shows_the_scorecard(frame_dataset):
+    """lt-pipeline on a dataset with boxes and no per-point truth: the evaluate stage writes the
+    scorecard (no gt_label needed) and the report has its section."""
+    from tools import pipeline
+
+    tmp, ds, *_ = frame_dataset
+    manifest = (tmp / "ds" / "dataset.toml").read_text()
+    (tmp / "ds" / "dataset.toml").write_text(manifest.replace('strips = [', 'boxes = "boxes.json"\nstrips = ['))
+    config = tmp / "p.toml"
+    config.write_text(f'out_dir = "{tmp / "pout"}"\ndataset = "{tmp / "ds"}"\n'
+                      + "".join(f"[{s}]\nenabled = false\n" for s in ("align", "occupancy", "cluster", "clean",
+                                                                     "evaluate_clean", "export", "render")))
+    assert pipeline.run([str(config), "-q"]) == 0
+    card = json.loads(next((tmp / "pout").glob("*_evaluate/scorecard.json")).read_text())
+    assert card["original"]["in_view"] > 0
+    assert card["original"]["classes"]["car"]["truth_points"] > 0
+    report = next((tmp / "pout").glob("*_report/report.md")).read_text()
+    assert "Label quality against 3-D boxes" in report and "coverage" in report

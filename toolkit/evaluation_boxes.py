@@ -469,29 +469,33 @@ def campaign_views(dataset, campaign) -> list[BoxView]:
 def boxes_for_campaign(dataset, campaign, boxes: Sequence[Box] | None = None,
                        boxes_root: Path | None = None) -> dict[int, list[Box]]:
     """Boxes by strip index of ``campaign``: ``boxes`` (relative paths against ``boxes_root``), or the
-    campaign's own ``boxes`` file. A box's ``strip`` is the strip path as the campaign lists it (or
-    the same file); its ``image`` is resolved to match the image list (see :func:`campaign_views`)."""
+    campaign's own ``boxes`` file (relative paths against the dataset or the box file's directory:
+    a derived manifest, such as lt-pipeline's segment stage writes, may list the strips elsewhere).
+    A box's ``strip`` is the strip path as the campaign lists it (or the same file); its ``image``
+    is resolved against the same directory to match the image list (see :func:`campaign_views`)."""
+    roots = [Path(boxes_root if boxes_root is not None else dataset.root)]
     if boxes is None:
         path = getattr(campaign, "boxes_path", None)
         if path is None:
             rel = dataset.raw["campaigns"][campaign.index].get("boxes")
             path = dataset.root / rel if rel else None
         boxes = read_boxes(path) if path is not None else []
-        boxes_root = dataset.root
-    boxes_root = Path(boxes_root if boxes_root is not None else dataset.root)
+        roots = [dataset.root] + ([Path(path).parent] if path is not None else [])
     listed = dataset.raw["campaigns"][campaign.index].get("strips", [])
     out: dict[int, list[Box]] = {j: [] for j in range(len(campaign.strips))}
     resolved = {str(p.resolve()): j for j, p in enumerate(campaign.strips)}
     by_name = {s: j for j, s in enumerate(listed)}
     for b in boxes:
-        j = by_name.get(b.strip)
-        if j is None:
-            j = resolved.get(str((boxes_root / b.strip).resolve()))
+        j, root = by_name.get(b.strip), roots[0]
+        for r in roots:
+            if j is not None:
+                break
+            j, root = resolved.get(str((r / b.strip).resolve())), r
         if j is None:
             continue
         image = b.image
         if image is not None:
-            image = str((boxes_root / image).resolve())
+            image = str((root / image).resolve())
         out[j].append(Box(b.strip, b.category, b.train_id, b.center, b.size, b.yaw, image, b.bbox2d))
     return out
 

@@ -100,6 +100,8 @@ def stage_segment(ctx) -> dict:
             write_image_list(listed, rows)
             table["images"] = str(listed.relative_to(ctx.out_dir))
         table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
+        if table.get("boxes"):
+            table["boxes"] = str((ds.root / table["boxes"]).resolve())
         if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
             table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
         table["labels_dir"] = f"labels/{ds.campaigns[i].name}"
@@ -163,8 +165,31 @@ def stage_cluster(ctx) -> dict:
 
 def stage_evaluate(ctx) -> dict:
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
+    scorecard = _box_scorecard(ctx)
+    if scorecard and not _has_truth_field(src):      # real data with boxes, no per-point truth
+        return scorecard
     call_tool("evaluate", ["--in", src, "--out", ctx.out_dir] + _execution(ctx.config), ctx.config["_logs"])
-    return _summary_of_evaluation(ctx.out_dir / "evaluation.json")
+    return {**_summary_of_evaluation(ctx.out_dir / "evaluation.json"), **scorecard}
+
+
+def _has_truth_field(src: Path) -> bool:
+    from toolkit.io.las import LasSource
+    return any("gt_label" in LasSource(p).extra_names for _, p in find_strips(src))
+
+
+def _box_scorecard(ctx) -> dict:
+    """lt-evaluate --boxes on the transferred strips when the dataset's campaigns name boxes
+    (scorecard.json / .md beside evaluation.json); {} otherwise."""
+    from toolkit.dataset import open_dataset
+    from toolkit.evaluation_boxes import has_boxes
+
+    if "transfer" not in ctx.stage_dirs or not has_boxes(open_dataset(_dataset_dir(ctx))):
+        return {}
+    call_tool("evaluate", ["--in", ctx.stage_dirs["transfer"], "--dataset", _dataset_dir(ctx), "--boxes",
+                           "--out", ctx.out_dir, "--overwrite"] + _execution(ctx.config), ctx.config["_logs"])
+    data = _read_json(ctx.out_dir / "scorecard.json", "original")
+    return {"box_coverage": data.get("coverage"),
+            **{f"box_{k}_iou": v.get("iou") for k, v in data.get("classes", {}).items()}}
 
 
 def stage_evaluate_clean(ctx) -> dict:

@@ -40,6 +40,18 @@ def _copy_image(src: Path, out_dir: Path, name: str) -> Path:
     return dst
 
 
+def box_scorecard_section(rep: Report, stage_dirs: dict[str, Path]) -> None:
+    """The scorecard against 3-D boxes (lt-evaluate --boxes), when the evaluate stage wrote one."""
+    d = stage_dirs.get("evaluate")
+    md = _read(d / "scorecard.md") if d is not None else None
+    if not md:
+        return
+    rep.heading("Label quality against 3-D boxes (partial truth)")
+    rep.paragraph("Points inside boxes against the in-image points in range that lie in no box; coverage is the "
+                  "share of in-image points in range that got a vote, shown next to precision.")
+    rep.markdown_text(md, shift=2)
+
+
 def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tuple[Path, Path]:
     out_dir = Path(out_dir)
     rep = Report("Label transfer and cleaning report")
@@ -62,7 +74,7 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
     # Label quality and Table 1
     for stage, title in (("evaluate", "Label quality after transfer"), ("evaluate_clean", "Label quality after cleaning")):
         d = stage_dirs.get(stage)
-        if d is None:
+        if d is None or not (d / "evaluation.json").exists():   # boxes only: see box_scorecard_section
             continue
         rep.heading(title)
         md = _read(d / "evaluation.md")
@@ -70,6 +82,7 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
             rep.markdown_text(md, shift=2)
         for png in sorted(d.glob("*.png")):
             rep.image(_copy_image(png, out_dir, f"{stage}_{png.name}"), f"{title}: {png.stem.replace('_', ' ')}")
+    box_scorecard_section(rep, stage_dirs)
     clean = stage_dirs.get("clean")
     if clean is not None and (clean / "table" / "table1.md").exists():
         rep.heading("Cleaning methods compared (the paper's Table 1 layout)")
