@@ -17,7 +17,8 @@ from toolkit.dataset import open_dataset
 from toolkit.importers import synthetic
 from tools import import_, pipeline
 
-NOT_APPLICABLE = ("align", "occupancy", "cluster", "evaluate", "clean", "evaluate_clean")
+NOT_APPLICABLE = ("align", "occupancy", "cluster", "clean", "evaluate_clean")
+# evaluate runs: the imported label_2 boxes give the scorecard (lt-evaluate --boxes), no per-point truth needed
 
 
 def _example(tmp_path, dataset, **sections) -> str:
@@ -70,7 +71,7 @@ def test_example_pipeline_on_a_frames_dataset_runs_to_the_report(frames_dataset,
     for name in NOT_APPLICABLE:
         status, line = rows[name]
         assert status == "n/a" and "(" in line, line          # the reason is on the summary line
-    assert "single frames" in rows["align"][1] and "ground truth" in rows["evaluate"][1]
+    assert "single frames" in rows["align"][1] and rows["evaluate"][0] == "ran"
     assert "confident" in rows["clean"][1]
     # one log line per skipped stage (the cluster's "running" line precedes its skip: it learns late)
     err = caplog.messages
@@ -79,7 +80,8 @@ def test_example_pipeline_on_a_frames_dataset_runs_to_the_report(frames_dataset,
         if name != "cluster":
             assert not any(f"stage {name}: running" in line for line in err), name
     out = tmp_path / "out"
-    assert not (out / "04_align").exists() and not (out / "07_evaluate").exists()
+    assert not (out / "04_align").exists() and not (out / "07_evaluate" / "evaluation.json").exists()
+    assert json.loads((out / "07_evaluate" / "scorecard.json").read_text())["original"]["in_view"] > 0
     # the training set: one tile per frame, each in its own sensor coordinates
     ds = open_dataset(frames_dataset)
     tiles = sorted(p.name for p in (out / "10_export" / "npy").iterdir() if p.is_dir())
@@ -88,11 +90,13 @@ def test_example_pipeline_on_a_frames_dataset_runs_to_the_report(frames_dataset,
     assert meta["origin"][:2] == [0.0, 0.0]
     report = (out / "12_report" / "report.md").read_text()
     assert "Stages that could not apply" in report and "single frames" in report
+    assert "Label quality against 3-D boxes" in report
     assert (out / "11_render" / "overlay.png").exists()
     # a rerun skips what is up to date and gives the same answers
     assert pipeline.run([config]) == 0
     again = _statuses(capsys.readouterr().out)
     assert again["transfer"][0] == "skipped" and all(again[n][0] == "n/a" for n in NOT_APPLICABLE)
+    assert again["evaluate"][0] == "skipped"
 
 
 def test_without_label_images_the_error_says_segment_must_be_on(tmp_path, capsys):
@@ -127,8 +131,9 @@ def test_example_pipeline_on_the_imported_kitti_sample(tmp_path, capsys):
     assert pipeline.run([config]) == 0
     rows = _statuses(capsys.readouterr().out)
     assert rows["segment"][0] == "ran" and rows["transfer"][0] == "ran" and rows["report"][0] == "ran"
-    for name in ("align", "occupancy", "evaluate", "clean", "evaluate_clean"):
+    for name in ("align", "occupancy", "clean", "evaluate_clean"):
         assert rows[name][0] == "n/a", rows[name]
+    assert rows["evaluate"][0] == "ran"                        # against the label_2 boxes
     transfer = json.loads((tmp_path / "out" / "03_transfer" / "transfer.json").read_text())
     assert transfer["total"]["points"] == sum((src / "velodyne" / f"{k:06d}.bin").stat().st_size // 16 for k in range(3))
     assert transfer["total"]["seen"] > 20_000                  # the in-image points of three frames got votes

@@ -11,7 +11,7 @@ skipped, and a run killed at any moment resumes where it stopped (toolkit.pipeli
 A stage that cannot apply to the dataset is skipped with one line saying why (status ``n/a``):
 align and occupancy without two campaigns with a trajectory (one campaign, or single frames from
 ``lt-import``), cluster with fewer distinct vote histograms than k, evaluate and evaluate_clean
-without per-point ground truth, clean when its method needs ground truth the dataset lacks
+without per-point ground truth (evaluate still scores against 3-D boxes when the dataset has them), clean when its method needs ground truth the dataset lacks
 (``clean.apply = "confident"`` needs none). A dataset without label images needs ``[segment]``
 on; the transfer stage says so in one line. Single-frame datasets are exported one frame per
 tile (``frame_<strip>``), in each frame's own sensor coordinates.
@@ -148,8 +148,6 @@ def stage_segment(ctx) -> dict:
             write_image_list(listed, rows)
             table["images"] = str(listed.relative_to(ctx.out_dir))
         table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
-        if table.get("boxes"):
-            table["boxes"] = str((ds.root / table["boxes"]).resolve())
         if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
             table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
         table["labels_dir"] = f"labels/{ds.campaigns[i].name}"
@@ -208,8 +206,13 @@ def check_occupancy(ctx) -> str | None:
 
 
 def check_evaluate(ctx) -> str | None:
+    from toolkit.evaluation_boxes import has_boxes
+
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
-    return None if "gt_label" in _strip_fields(src) else _no_truth_reason(_dataset(ctx))
+    ds = _dataset(ctx)
+    if "gt_label" in _strip_fields(src) or has_boxes(ds):     # boxes: the scorecard (lt-evaluate --boxes)
+        return None
+    return _no_truth_reason(ds)
 
 
 def check_clean(ctx) -> str | None:
@@ -269,24 +272,18 @@ def stage_cluster(ctx) -> dict:
 def stage_evaluate(ctx) -> dict:
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
     scorecard = _box_scorecard(ctx)
-    if scorecard and not _has_truth_field(src):      # real data with boxes, no per-point truth
+    if scorecard and "gt_label" not in _strip_fields(src):      # real data with boxes, no per-point truth
         return scorecard
     call_tool("evaluate", ["--in", src, "--out", ctx.out_dir] + _execution(ctx.config), ctx.config["_logs"])
     return {**_summary_of_evaluation(ctx.out_dir / "evaluation.json"), **scorecard}
 
 
-def _has_truth_field(src: Path) -> bool:
-    from toolkit.io.las import LasSource
-    return any("gt_label" in LasSource(p).extra_names for _, p in find_strips(src))
-
-
 def _box_scorecard(ctx) -> dict:
     """lt-evaluate --boxes on the transferred strips when the dataset's campaigns name boxes
     (scorecard.json / .md beside evaluation.json); {} otherwise."""
-    from toolkit.dataset import open_dataset
     from toolkit.evaluation_boxes import has_boxes
 
-    if "transfer" not in ctx.stage_dirs or not has_boxes(open_dataset(_dataset_dir(ctx))):
+    if "transfer" not in ctx.stage_dirs or not has_boxes(_dataset(ctx)):
         return {}
     call_tool("evaluate", ["--in", ctx.stage_dirs["transfer"], "--dataset", _dataset_dir(ctx), "--boxes",
                            "--out", ctx.out_dir, "--overwrite"] + _execution(ctx.config), ctx.config["_logs"])
