@@ -79,3 +79,25 @@ def test_kitti_frame_scorecard_equals_an_independent_count(tmp_path):
     assert got["classes"]["car"]["precision"] == pytest.approx(precision_score(t, p, labels=[car], average=None)[0],
                                                                abs=0.005)
     assert got["classes"]["car"]["recall"] == pytest.approx(recall_score(t, p, labels=[car], average=None)[0], abs=0.005)
+
+
+@pytest.mark.slow
+def test_make_real_page(tmp_path):
+    """tools.real_frames (make real) on the shared frames: four frame rows and a pooled row whose
+    counts are the sum of the two sources' scorecards."""
+    from tools import real_frames
+
+    shared = shared_path("kitti_object").parent
+    shared_path("nuscenes_sample")
+    weights = shared_path("espnetv2_cityscapes", "espnetv2_s_1.5_city_1024x512.pth")
+    md = tmp_path / "real.md"
+    assert real_frames.main(["--shared", str(shared), "--out", str(tmp_path / "out"), "--md", str(md),
+                             "--segment-args", f"--model espnetv2 --weights {weights}"]) == 0
+    page = md.read_text()
+    rows = [line for line in page.splitlines() if line.startswith("| kitti ") or line.startswith("| nuscenes ")]
+    assert len(rows) == 4 and "| **pooled** |" in page and "lt-evaluate --in" in page
+    cards = [json.loads((tmp_path / "out" / f"{n}_score" / "scorecard.json").read_text()) for n in ("kitti", "nuscenes")]
+    in_view = sum(c["original"]["in_view"] for c in cards)
+    assert f"{in_view:,} project into an image" in page
+    assert real_frames.main(["--out", str(tmp_path / "out"), "--md", str(tmp_path / "again.md"), "--page-only"]) == 0
+    assert (tmp_path / "again.md").read_text() == page

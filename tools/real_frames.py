@@ -81,6 +81,7 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
         _call("evaluate", ["--in", out / f"{name}_transfer", "--dataset", ds, "--boxes", "--out",
                            out / f"{name}_score", "--overwrite", "-q"], commands)
         cards[name] = json.loads((out / f"{name}_score" / "scorecard.json").read_text(encoding="utf-8"))
+        cards[name]["segment"] = json.loads((out / f"{name}_segment.json").read_text(encoding="utf-8"))
         topts[name] = json.loads((out / f"{name}_transfer" / "transfer.json").read_text(encoding="utf-8"))["options"]
     return cards, commands, topts
 
@@ -99,6 +100,16 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
                                                             "near", "margin", "margin_rel", "camera_margin",
                                                             "min_depth", "max_range", "time_window"))
                 for n, o in topts.items()}
+    models = {}
+    for name, card in cards.items():
+        m = card.get("segment", {}).get("model", {})
+        size = m.get("config", {}).get("input_size")
+        text = (f"{m.get('kind', '?')}" + (f" s = {m['width']}" if "width" in m else "")
+                + (f" ({m['parameters']:,} parameters)" if "parameters" in m else "")
+                + f", input scale {m.get('input_scale', '?')}"
+                + (f", input size {size[0]}×{size[1]}" if isinstance(size, list) and len(size) == 2 else "")
+                + "".join(f", {k} {m[k]}" for k in ("scales", "input_sizes") if m.get(k)))
+        models.setdefault(text, []).append(name)
     goals = []
     for label, (cls, key, goal) in GOALS.items():
         v = total.classes.get(cls, {}).get(key)
@@ -109,8 +120,7 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
                  f"({'met' if cov is not None and cov >= COVERAGE_GOAL else 'not met'})")
     lines = [
         "# Real frames: transferred labels against the 3-D boxes", "",
-        f"Made by `make real` (`python -m tools.real_frames`) on "
-        f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC at commit {_commit()}.", "",
+        f"Made by `make real` (`python -m tools.real_frames`) on {args.run_date} at commit {args.commit}.", "",
         "Data: the real frames in `../shared/data` — KITTI object training 000000–000002 (Velodyne HDL-64E, "
         "`image_2`, `label_2` boxes) and the nuScenes keyframe (32-beam sweep, six cameras, 69 boxes). Partial truth "
         "(`lt-evaluate --boxes`, toolkit/evaluation_boxes.py): points in a Car / car box are car, in a Pedestrian "
@@ -119,7 +129,8 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
         "bicycle, motorcycle, trailer, construction vehicle, cone and barrier boxes and a 0.3 m shell around every "
         "box are ignored. IoU / precision / recall over the scored points that got a vote; **coverage** = share of "
         "the in-image points within range that got a vote (n_views > 0).", "",
-        f"- segmentation: `lt-segment {_shown(args.segment_args)}`",
+        f"- segmentation: `lt-segment {_shown(args.segment_args)}` — "
+        + "; ".join(f"{t} ({', '.join(n)})" for t, n in models.items()),
         *[f"- transfer ({n}): {t}" for n, t in transfer.items()],
         f"- goals (issue 15, pooled): " + "; ".join(goals), "",
         summary_table(per_frame, pooled=total), "",
@@ -142,11 +153,25 @@ def main(argv=None) -> int:
     p.add_argument("--nuscenes-transfer-args", default="--camera-margin 1.5",
                    help="added for the nuScenes keyframe (its sweep holds the ego vehicle around the cameras; "
                         "lt-import says so)")
+    p.add_argument("--page-only", action="store_true", help="rewrite --md from the last run in --out (no rerun)")
     args = p.parse_args(argv)
     if args.segment_args is None:
         args.segment_args = default_segment_args(args.shared)
     args.out.mkdir(parents=True, exist_ok=True)
-    cards, commands, topts = run_sources(args)
+    record = args.out / "real_frames_run.json"
+    if args.page_only:
+        if not record.is_file():
+            raise SystemExit(f"error: {record}: not found; run without --page-only first")
+        run = json.loads(record.read_text(encoding="utf-8"))
+        args.segment_args, args.commit, args.run_date = run["segment_args"], run["commit"], run["date"]
+        cards, commands, topts = run["cards"], run["commands"], run["transfer_options"]
+    else:
+        args.commit = _commit()
+        args.run_date = f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
+        cards, commands, topts = run_sources(args)
+        record.write_text(json.dumps({"segment_args": args.segment_args, "commit": args.commit, "date": args.run_date,
+                                      "cards": cards, "commands": commands, "transfer_options": topts}) + "\n",
+                          encoding="utf-8")
     from toolkit.io.atomic import write_text_atomic
 
     args.md.parent.mkdir(parents=True, exist_ok=True)
