@@ -77,7 +77,11 @@ def build_parser():
     o = p.add_argument_group("overlays, slices, figures")
     o.add_argument("--overlay", action="store_true", help="draw the points over the photo of --image")
     o.add_argument("--max-depth", type=float, default=None, help="overlay: only points nearer than this [m]")
-    o.add_argument("--voxel", type=float, default=0.1, help="voxel size [m] for --slice and --color occlusion")
+    o.add_argument("--voxel", type=float, default=0.1, help="voxel size [m] for --slice")
+    o.add_argument("--transfer-options", type=Path, default=None, metavar="FILE",
+                   help="--color occlusion: the options the transfer used, a transfer.json or an lt-transfer "
+                   "--config TOML (default: the transfer.json beside or above the inputs, else lt-transfer's "
+                   "defaults); the decisions are then the transfer's own")
     o.add_argument("--slice", default=None, metavar="AXIS=LEVEL", help="voxel-grid slice, e.g. z=1.5")
     o.add_argument("--thickness", type=float, default=None, help="slice thickness [m] (default one voxel)")
     o.add_argument("--reference", nargs="+", default=None, help="reference cloud for --color residual (ICP check)")
@@ -106,8 +110,10 @@ def read_scan(path: Path):
     return read_velodyne(path)
 
 
-def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000):
-    """Every input point, or a uniform random subset of about ``max_points`` (memory bounded)."""
+def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000, read=None):
+    """Every input point, or a uniform random subset of about ``max_points`` (memory bounded).
+
+    ``read(inputs) -> [PointCloud]``: read the inputs whole this way instead (subsampled after)."""
     from toolkit.io.las import LasSource
     from toolkit.io.strips import find_strips
     from toolkit.records import PointCloud
@@ -116,6 +122,8 @@ def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000)
     others = [p for p in inputs if not _is_scan(Path(p))]
     parts = []
     rng = np.random.default_rng(seed)
+    if read is not None:
+        parts, scans, others = read(inputs), [], []
     for s in scans:
         if not s.is_file():
             raise InputError(s, "not found", "pass a KITTI .bin or nuScenes .pcd.bin file")
@@ -139,6 +147,72 @@ def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000)
     if len(cloud) == 0:
         raise InputError(", ".join(map(str, inputs)), "no points", "pass strips or scans with points")
     return cloud
+
+
+# -- the transfer's occlusion decisions ------------------------------------------------------------
+OCCL_ASKED, OCCL_HIDDEN = "_occlusion_asked", "_occlusion_hidden"
+
+
+def find_transfer_options(args):
+    """(TransferOptions, where they came from) for --color occlusion: --transfer-options, else the
+    transfer.json beside or above an input directory/strip, else lt-transfer's defaults."""
+    from tools.transfer import options_from_file
+
+    if args.transfer_options is not None:
+        return options_from_file(args.transfer_options), str(args.transfer_options)
+    for inp in args.inputs:
+        p = Path(inp).resolve()
+        for d in ([p] if p.is_dir() else []) + list(p.parents)[:2]:
+            if (d / "transfer.json").is_file():
+                return options_from_file(d / "transfer.json"), str(d / "transfer.json")
+    from toolkit.transfer.core import TransferOptions
+    return TransferOptions(), "lt-transfer's defaults"
+
+
+def exposure_for(args):
+    """(camera at the transfer's image size, pose, exposure time or None) of --image / --calib."""
+    if args.calib is not None:
+        view, _ = view_from_calib(args.calib, args.camera)
+        return view.camera, view.pose, None
+    from toolkit.dataset import open_dataset
+    from viz import views
+
+    ds = open_dataset(args.dataset)
+    view, rec = views.from_image(ds, args.image, args.campaign)
+    cam = ds.cameras[rec.camera]
+    return cam, view.pose, rec.time + cam.time_offset
+
+
+def with_decisions(inputs, args):
+    """Each input strip or scan read whole, with the transfer's decisions for --image as two fields.
+
+    Per strip, as the transfer runs (one grid per strip, its origin from the LAS header's minimum,
+    the time window around the exposure), through the same function
+    (:func:`toolkit.transfer.core.occlusion_decisions`)."""
+    from toolkit.io.las import LasSource
+    from toolkit.io.strips import find_strips
+    from toolkit.transfer.core import occlusion_decisions
+
+    opts, where = find_transfer_options(args)
+    log.warning("--color occlusion: the transfer's decisions with the options of %s (occlusion %s, far level %d, "
+                "margin %.2f m + %.3f x range)", where, opts.occlusion, opts.far_level, opts.margin_m, opts.margin_rel)
+    cam, pose, t = exposure_for(args)
+    parts = []
+    for s in [Path(p) for p in inputs if _is_scan(Path(p))]:
+        if not s.is_file():
+            raise InputError(s, "not found", "pass a KITTI .bin or nuScenes .pcd.bin file")
+        parts.append((read_scan(s), None))
+    others = [p for p in inputs if not _is_scan(Path(p))]
+    if others:
+        for _, path in find_strips(others, "inputs"):
+            src = LasSource(path)
+            parts.append((src.read(), opts.grid_origin(src.header.mins)))
+    out = []
+    for cloud, origin in parts:
+        times = cloud["gps_time"] if "gps_time" in cloud else None
+        d = occlusion_decisions(cloud.xyz, cam, pose, opts, grid_origin=origin, times=times, exposure_time=t)
+        out.append(cloud.with_fields(**{OCCL_ASKED: d.in_image.astype(np.uint8), OCCL_HIDDEN: d.hidden.astype(np.uint8)}))
+    return out
 
 
 # -- views ----------------------------------------------------------------------------------------
@@ -218,10 +292,9 @@ def colors_for(mode: str, cloud, args, view=None):
             names = vc.cluster_names_from_report(report) if report else None
         return vc.colorize(cloud, mode, seed=args.seed, label_field=args.label_field, cluster_names=names)
     if mode == "occlusion":
-        if view is None or not (args.image or args.calib):
+        if view is None or not (args.image or args.calib) or OCCL_HIDDEN not in cloud:
             raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")
-        xyz = cloud.xyz
-        return vo.occlusion_colors(vo.occlusion_decisions(xyz, view, args.voxel), view.project(xyz).valid)
+        return vo.occlusion_colors(cloud[OCCL_HIDDEN].astype(bool), cloud[OCCL_ASKED].astype(bool))
     if mode == "residual":
         if not args.reference:
             raise InputError("--color residual", "needs --reference (the cloud aligned to)", "")
@@ -340,11 +413,17 @@ def main(args) -> int:
             where, _, rest = problem.partition(": ")
             what, _, fix = rest.partition("; ")
             raise InputError(f"--backend {args.backend}", what, (fix + ", or use --backend splat").lstrip(", "))
-    clouds = [("", load_points(args.inputs, args.max_points, args.seed))]
+    read = None
+    if "occlusion" in args.color and not args.slice:
+        if not (args.image or args.calib):
+            raise InputError("--color occlusion", "needs the camera of an image", "add --dataset and --image")
+        def read(inputs):
+            return with_decisions(inputs, args)
+    clouds = [("", load_points(args.inputs, args.max_points, args.seed, read=read))]
     if args.compare:
         a, b = Path(args.inputs[0]).resolve(), Path(args.compare[0]).resolve()
         names = (a.name, b.name) if a.name != b.name else (f"{a.parent.name}/{a.name}", f"{b.parent.name}/{b.name}")
-        clouds = [(names[0], clouds[0][1]), (names[1], load_points(args.compare, args.max_points, args.seed))]
+        clouds = [(names[0], clouds[0][1]), (names[1], load_points(args.compare, args.max_points, args.seed, read=read))]
     if args.slice:
         panels = [_slice(c, args) for _, c in clouds]
         save_png(out, side_by_side(panels, columns=args.columns), overwrite=args.overwrite, palette=args.palette)

@@ -82,6 +82,35 @@ def options_from_args(args) -> TransferOptions:
                            trace_per_voxel=args.trace_per_voxel)
 
 
+def options_from_file(path) -> TransferOptions:
+    """The options a transfer used: a ``transfer.json`` (its ``options``) or an lt-transfer
+    ``--config`` TOML (keys = lt-transfer's long option names, top level or under ``[transfer]``)."""
+    from dataclasses import fields
+
+    from toolkit.io.textfiles import load_toml
+
+    from ._options import _config_defaults
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "transfer options file not found", "pass the transfer.json lt-transfer wrote, "
+                         "or the TOML config it ran with")
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"not readable JSON ({exc})", "pass the transfer.json lt-transfer wrote") from None
+        opts = data.get("options") if isinstance(data, dict) else None
+        if not isinstance(opts, dict):
+            raise InputError(path, "has no 'options' table", "pass the transfer.json lt-transfer wrote")
+        known = {f.name for f in fields(TransferOptions)}
+        return TransferOptions(**{k: v for k, v in opts.items() if k in known})
+    load_toml(path, "transfer options", "check the --transfer-options path")
+    p = build_parser()
+    p.set_defaults(**_config_defaults(p, path, "transfer"))
+    return options_from_args(p.parse_args(["--dataset", ".", "--out", "."]))
+
+
 def markdown(report: dict) -> str:
     lines = [f"# lt-transfer: {report['dataset']}", "",
              f"occlusion `{report['options']['occlusion']}`"

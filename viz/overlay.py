@@ -225,23 +225,17 @@ def residual_colors(residuals: np.ndarray, vmax: float | None = None) -> tuple[n
 
 
 def occlusion_decisions(xyz: np.ndarray, view, voxel_size: float = 0.10, margin: float | None = None,
-                        margin_rel: float = 0.03, levels: int = 5) -> np.ndarray:
-    """(n,) bool: True where the transfer's ray tracer finds a point hidden from ``view``'s camera.
+                        margin_rel: float = 0.03, levels: int = 5, options=None, times: np.ndarray | None = None,
+                        exposure_time: float | None = None) -> np.ndarray:
+    """(n,) bool: True where the transfer's occlusion test hides a point from ``view``'s camera.
 
-    The same test as ``lt-transfer --occlusion raytrace`` (:func:`toolkit.transfer.occlusion.occluded`
-    on a voxel grid of all ``xyz``; defaults are the transfer's). Points outside the image are
-    not traced and count as not occluded.
+    The transfer's own decision (:func:`toolkit.transfer.core.occlusion_decisions`) with
+    ``options`` (a :class:`~toolkit.transfer.core.TransferOptions`; default lt-transfer's
+    defaults with the given voxel size, levels and margins). Points outside the image or the
+    depth limits are not asked and count as not occluded.
     """
-    from toolkit.transfer import VoxelGrid
-    from toolkit.transfer.occlusion import occluded
+    from toolkit.transfer.core import TransferOptions, occlusion_decisions as decide
 
-    xyz = np.asarray(xyz, dtype=np.float64)
-    centre = view.centre
-    top = voxel_size * (1 << int(levels))
-    origin = np.floor(np.minimum(xyz.min(axis=0), centre) / top) * top
-    grid = VoxelGrid.from_points(xyz, voxel_size, origin=origin, levels=levels)
-    sel = view.project(xyz).valid
-    out = np.zeros(len(xyz), dtype=bool)
-    if sel.any():
-        out[sel] = occluded(grid, xyz[sel], centre, 2.0 * voxel_size if margin is None else margin, margin_rel)
-    return out
+    if options is None:
+        options = TransferOptions(voxel_size=voxel_size, levels=levels, margin=margin, margin_rel=margin_rel)
+    return decide(xyz, view.camera, view.pose, options, times=times, exposure_time=exposure_time).hidden

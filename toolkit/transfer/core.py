@@ -220,6 +220,96 @@ def _bounds(camera: Camera) -> np.ndarray:
     return b
 
 
+def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOptions,
+            grid_origin: np.ndarray | None, st: ViewStats | None = None):
+    """The occlusion decision of one view: (indices of the queries, their ``blocked`` mask or None).
+
+    Queries are the points inside the image and the depth limits; occluders every point whose
+    voxel can reach into the frustum up to the farthest query. The one place that decides; both
+    the transfer (:func:`accumulate_view`) and :func:`occlusion_decisions` (``lt-render --color
+    occlusion``) call it.
+    """
+    query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
+    qidx = np.flatnonzero(query)
+    if opts.occlusion == "none" or not len(qidx):
+        return qidx, None
+    far = float(proj.depth[qidx].max())
+    diag = np.sqrt(3.0) * opts.voxel_size
+    occ = frustum_mask(xyz, cam, pose, far=far, margin=diag, bounds=_bounds(cam))
+    occ |= query
+    if st is not None:
+        st.occluders = int(occ.sum())
+    if opts.occlusion == "raytrace":
+        grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
+        if st is not None:
+            st.grid_bytes = grid.nbytes
+        blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
+                           opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel)
+    else:
+        visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
+                                  0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
+                                  opts.zbuffer_tol, opts.zbuffer_tol_rel)
+        blocked = ~visible
+    return qidx, np.asarray(blocked, dtype=np.bool_)
+
+
+@dataclass
+class Decisions:
+    """One view's decisions for a set of points: ``in_image`` (inside the image and the depth
+    limits: the transfer asks about it) and ``hidden`` (asked, and the occlusion test hid it);
+    ``voted`` = in_image and not hidden."""
+
+    in_image: np.ndarray
+    hidden: np.ndarray
+
+    @property
+    def voted(self) -> np.ndarray:
+        return self.in_image & ~self.hidden
+
+
+def occlusion_decisions(points, camera: Camera, pose: Pose, opts: TransferOptions,
+                        grid_origin: np.ndarray | None = None, times: np.ndarray | None = None,
+                        exposure_time: float | None = None) -> Decisions:
+    """The transfer's occlusion decisions for one view (``camera`` at ``pose``), as ``lt-transfer``
+    makes them.
+
+    ``points``: (n, 3) world coordinates (or a PointCloud) — the strip the transfer read;
+    ``times``, ``exposure_time``: the points' times and the exposure's (camera time offset included; with
+    ``opts.time_window`` only the points in the window take part, as in the transfer); ``grid_origin``: the transfer's grid origin (default:
+    ``opts.grid_origin`` of the points' minimum, as :func:`transfer_labels` and — from the LAS
+    header's minimum — :func:`~toolkit.transfer.strip.transfer_strip` take it). Same points,
+    view and options give the same mask as the votes of that view in the transfer.
+    """
+    if isinstance(points, PointCloud):
+        if times is None and "gps_time" in points:
+            times = points["gps_time"]
+        xyz = points.xyz
+    else:
+        xyz = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(xyz)
+    in_image = np.zeros(n, dtype=np.bool_)
+    hidden = np.zeros(n, dtype=np.bool_)
+    if not n:
+        return Decisions(in_image, hidden)
+    if grid_origin is None:
+        grid_origin = opts.grid_origin(xyz.min(axis=0))
+    sel = None
+    if times is not None and opts.time_window is not None and exposure_time is not None:
+        t = np.asarray(times, dtype=np.float64)            # the bounds of views.time_slice
+        sel = np.flatnonzero((t >= exposure_time - opts.time_window) & (t <= exposure_time + opts.time_window))
+        sub = np.ascontiguousarray(xyz[sel])
+    else:
+        sub = xyz
+    proj = camera.project(sub, pose)
+    qidx, blocked = _decide(sub, proj, camera, pose, opts, grid_origin)
+    if sel is not None:
+        qidx = sel[qidx]
+    in_image[qidx] = True
+    if blocked is not None:
+        hidden[qidx[blocked]] = True
+    return Decisions(in_image, hidden)
+
+
 def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np.ndarray,
                     phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None,
                     rows: np.ndarray | None = None) -> ViewStats:
@@ -238,28 +328,11 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
         st.seconds["project"] += time.perf_counter() - t0
         return st
     proj = cam.project(xyz, pose)
-    query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
-    qidx = np.flatnonzero(query)
-    st.in_image = len(qidx)
     t1 = time.perf_counter()
     st.seconds["project"] += t1 - t0
-    if opts.occlusion != "none" and len(qidx):
-        # Occluders: everything whose voxel can reach into the frustum up to the farthest query.
-        far = float(proj.depth[qidx].max())
-        diag = np.sqrt(3.0) * opts.voxel_size
-        occ = frustum_mask(xyz, cam, pose, far=far, margin=diag, bounds=_bounds(cam))
-        occ |= query
-        st.occluders = int(occ.sum())
-        if opts.occlusion == "raytrace":
-            grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
-            st.grid_bytes = grid.nbytes
-            blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
-                               opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel)
-        else:
-            visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
-                                      0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
-                                      opts.zbuffer_tol, opts.zbuffer_tol_rel)
-            blocked = ~visible
+    qidx, blocked = _decide(xyz, proj, cam, pose, opts, grid_origin, st)
+    st.in_image = len(qidx)
+    if blocked is not None:
         st.occluded = int(blocked.sum())
         qidx = qidx[~blocked]
     t2 = time.perf_counter()

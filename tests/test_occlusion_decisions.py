@@ -1,0 +1,114 @@
+"""One occlusion decision for lt-transfer and lt-render: same options, same mask.
+
+Both paths end in :func:`toolkit.transfer.core.occlusion_decisions` / ``_decide``; these tests
+run the two tools end to end on a dataset with a single image, where the transfer's votes are
+that image's decisions (a point in the image got a vote exactly when it was not hidden), and
+compare them with what lt-render shows for that image.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from argparse import Namespace
+
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from toolkit.dataset import open_dataset
+from toolkit.io.las import read_points
+from toolkit.transfer.core import TransferOptions, occlusion_decisions
+from tools import render, transfer
+
+# Not the defaults: a render that ignored the transfer's options would show other decisions.
+OPTIONS = ["--far-level", "1", "--near", "1.0", "--margin-rel", "0.05"]
+
+
+def _one_image(dataset, dest, index):
+    """A copy of a one-campaign dataset that lists only its ``index``-th image."""
+    shutil.copytree(dataset, dest)
+    ds = open_dataset(dest)
+    camp = ds.campaigns[0]
+    stem = camp.images[index].path.stem
+    rows = camp.images_path.read_text().splitlines()
+    assert stem in rows[1 + index]
+    camp.images_path.write_text("\n".join([rows[0], rows[1 + index]]) + "\n")
+    return dest, stem
+
+
+def _render_decisions(inputs, dataset=None, image=None, calib=None, transfer_options=None):
+    args = Namespace(inputs=[str(i) for i in inputs], dataset=dataset, image=image, calib=calib, camera="CAM_FRONT",
+                     campaign=None, transfer_options=transfer_options)
+    clouds = render.with_decisions(args.inputs, args)
+    assert len(clouds) == 1
+    c = clouds[0]
+    return c[render.OCCL_ASKED].astype(bool), c[render.OCCL_HIDDEN].astype(bool)
+
+
+def _transfer_votes(dataset, out, extra=()):
+    assert transfer.run(["--dataset", str(dataset), "--out", str(out), "-q", *OPTIONS, *extra]) == 0
+    ds = open_dataset(dataset)
+    stem = ds.campaigns[0].strips[0].stem
+    return read_points(out / ds.campaigns[0].name / f"{stem}.laz")["n_views"] > 0
+
+
+def test_render_shows_the_transfers_decisions_on_the_street(street, tmp_path):
+    ds_path, stem = _one_image(street, tmp_path / "one", 4)
+    voted = _transfer_votes(ds_path, tmp_path / "t")
+    strip = open_dataset(ds_path).campaigns[0].strips[0]
+    asked, hidden = _render_decisions([strip], ds_path, stem)          # no transfer.json near the dataset
+    # The strip lies in the dataset, not beside transfer.json: lt-render fell back to the defaults ...
+    asked_t, hidden_t = _render_decisions([strip], ds_path, stem, transfer_options=tmp_path / "t" / "transfer.json")
+    assert asked_t.sum() > 1000 and hidden_t.sum() > 50
+    np.testing.assert_array_equal(asked_t & ~hidden_t, voted)         # ... with the transfer's options: identical
+    assert (hidden != hidden_t).sum() > 0                             # the options matter on this street
+    # The transfer's output strip found its transfer.json by itself.
+    out_strip = tmp_path / "t" / open_dataset(ds_path).campaigns[0].name / strip.with_suffix(".laz").name
+    asked_o, hidden_o = _render_decisions([out_strip], ds_path, stem)
+    np.testing.assert_array_equal(hidden_o, hidden_t)
+    # A TOML config of lt-transfer gives the same options as its transfer.json.
+    cfg = tmp_path / "transfer.toml"
+    cfg.write_text("[transfer]\nfar_level = 1\nnear = 1.0\nmargin_rel = 0.05\n")
+    assert transfer.options_from_file(cfg) == transfer.options_from_file(tmp_path / "t" / "transfer.json")
+
+
+def test_occlusion_decisions_match_the_transfer_per_view(street):
+    from toolkit.io.las import LasSource
+    from toolkit.transfer.core import transfer_labels
+    from toolkit.transfer.strip import _load_view
+
+    ds = open_dataset(street)
+    camp = ds.campaigns[0]
+    src = LasSource(camp.strips[0])
+    cloud = src.read()
+    for mode in ("raytrace", "zbuffer"):
+        opts = TransferOptions(occlusion=mode, far_level=1, trace_per_voxel=mode == "raytrace")
+        origin = opts.grid_origin(src.header.mins)
+        for im in camp.images[::5]:
+            view = _load_view(ds, camp, im, False)
+            d = occlusion_decisions(cloud, view.camera, view.pose, opts, grid_origin=origin, exposure_time=view.time)
+            hist = transfer_labels(cloud, [view], options=opts)
+            np.testing.assert_array_equal(hist.sum(1) > 0, d.voted)
+
+
+@pytest.mark.shared_data
+def test_render_shows_the_transfers_decisions_on_a_kitti_frame(tmp_path):
+    from toolkit.io import kitti
+    from toolkit.transfer.frames import write_frame_dataset
+
+    frame = kitti.frames(shared_path("kitti_object", "training"))[0]
+    cal = kitti.read_calib(frame.calib)
+    png = shared_path("espnetv2_cityscapes", "reference", "kitti_000000__s2.0_1024x512.png")
+    ds = write_frame_dataset(tmp_path / "k", kitti.read_velodyne(frame.velodyne),
+                             [("image_2", cal.camera, cal.pose, png, frame.image)], "kitti")
+    voted = _transfer_votes(ds, tmp_path / "t")
+    asked, hidden = _render_decisions([tmp_path / "t" / "kitti"], ds, "image_2")
+    assert hidden.sum() > 500
+    np.testing.assert_array_equal(asked & ~hidden, voted)
+    # --calib (the KITTI calibration itself) gives the same camera, hence the same decisions.
+    asked_c, hidden_c = _render_decisions([tmp_path / "t" / "kitti"], calib=frame.calib,
+                                          transfer_options=tmp_path / "t" / "transfer.json")
+    assert (hidden_c == hidden).mean() > 0.999
+    rep = json.loads((tmp_path / "t" / "transfer.json").read_text())
+    assert rep["total"]["occluded"] == int(hidden.sum())
