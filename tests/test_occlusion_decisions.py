@@ -87,7 +87,9 @@ def test_occlusion_decisions_match_the_transfer_per_view(street):
         origin = opts.grid_origin(src.header.mins)
         for im in camp.images[::5]:
             view = _load_view(ds, camp, im, False)
-            d = occlusion_decisions(cloud, view.camera, view.pose, opts, grid_origin=origin, exposure_time=view.time)
+            view.baseline = 2.0                             # parallax margins in play
+            d = occlusion_decisions(cloud, view.camera, view.pose, opts, grid_origin=origin, exposure_time=view.time,
+                                    baseline=2.0)
             hist = transfer_labels(cloud, [view], options=opts)
             np.testing.assert_array_equal(hist.sum(1) > 0, d.voted)
 
@@ -112,3 +114,43 @@ def test_render_shows_the_transfers_decisions_on_a_kitti_frame(tmp_path):
     assert (hidden_c == hidden).mean() > 0.999
     rep = json.loads((tmp_path / "t" / "transfer.json").read_text())
     assert rep["total"]["occluded"] == int(hidden.sum())
+
+
+@pytest.mark.shared_data
+def test_parallax_margins_stop_hiding_a_single_scan_but_keep_the_strip_decisions(street):
+    """KITTI: the camera is 0.33 m from the LiDAR, so true occlusion is rare; the old margins hid
+    about a third of the in-image points (the coarse cells of the ground block grazing rays), the
+    parallax margins hide a few per cent. A mobile-mapping strip (cameras metres from where the
+    points were scanned) keeps nearly the same decisions."""
+    from toolkit.io import kitti
+    from toolkit.io.las import LasSource
+    from toolkit.transfer.core import scanner_baseline
+    from toolkit.transfer.strip import _load_view
+
+    frame = kitti.frames(shared_path("kitti_object", "training"))[0]
+    cal = kitti.read_calib(frame.calib)
+    xyz = kitti.read_velodyne(frame.velodyne).xyz
+    b = scanner_baseline(cal.pose.t)
+    assert 0.2 < b < 0.5
+    old = occlusion_decisions(xyz, cal.camera, cal.pose, TransferOptions(parallax=False))
+    new = occlusion_decisions(xyz, cal.camera, cal.pose, TransferOptions(), baseline=b)
+    assert (old.in_image == new.in_image).all()
+    assert old.hidden[old.in_image].mean() > 0.25 and new.hidden[new.in_image].mean() < 0.08
+    assert not (new.hidden & ~old.hidden).any() or (new.hidden & ~old.hidden).sum() < 0.002 * new.in_image.sum()
+    ds = open_dataset(street)
+    camp = ds.campaigns[0]
+    src = LasSource(camp.strips[0])
+    cloud = src.read()
+    t = cloud["gps_time"]
+    same = total = 0
+    for im in camp.images[::4]:
+        v = _load_view(ds, camp, im, False)
+        opts = TransferOptions()
+        w = t[(t >= v.time - opts.time_window) & (t <= v.time + opts.time_window)]
+        base = scanner_baseline(v.pose.t, w, camp.trajectory)
+        kw = dict(grid_origin=opts.grid_origin(src.header.mins), times=t, exposure_time=v.time)
+        a = occlusion_decisions(cloud, v.camera, v.pose, TransferOptions(parallax=False), **kw)
+        p = occlusion_decisions(cloud, v.camera, v.pose, opts, baseline=base, **kw)
+        same += int((a.hidden == p.hidden)[a.in_image].sum())
+        total += int(a.in_image.sum())
+    assert total > 10_000 and same / total > 0.98

@@ -125,7 +125,7 @@ def test_lt_transfer_on_real_frames(kitti_frame, nuscenes_rig, tmp_path):
     ds = write_frame_dataset(tmp_path / "kitti", pc, [("image_2", cal.camera, cal.pose, label_png, frame.image)], "kitti")
     assert tool.run(["--dataset", str(ds), "--out", str(tmp_path / "kout"), "-q"]) == 0
     out = read_points(tmp_path / "kout" / "kitti" / "strip_000.laz")
-    direct = transfer_labels(pc.xyz, [(cal.camera, cal.pose, labels)], occlusion="raytrace")
+    direct = transfer_labels(pc.xyz, [(cal.camera, cal.pose, labels)], occlusion="raytrace", scanner=np.zeros(3))
     assert len(out) == len(pc)
     assert (out.histogram() == direct).all(axis=1).mean() > 0.999
     cams, sweep, raw = nuscenes_rig

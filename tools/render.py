@@ -170,17 +170,19 @@ def find_transfer_options(args):
 
 
 def exposure_for(args):
-    """(camera at the transfer's image size, pose, exposure time or None) of --image / --calib."""
+    """(camera at the transfer's image size, pose, exposure time or None, trajectory or None) of
+    --image / --calib."""
     if args.calib is not None:
         view, _ = view_from_calib(args.calib, args.camera)
-        return view.camera, view.pose, None
+        return view.camera, view.pose, None, None
     from toolkit.dataset import open_dataset
     from viz import views
 
     ds = open_dataset(args.dataset)
     view, rec = views.from_image(ds, args.image, args.campaign)
     cam = ds.cameras[rec.camera]
-    return cam, view.pose, rec.time + cam.time_offset
+    traj = next(c.trajectory for c in ds.campaigns if any(r.path == rec.path for r in c.images))
+    return cam, view.pose, rec.time + cam.time_offset, traj
 
 
 def with_decisions(inputs, args):
@@ -191,12 +193,12 @@ def with_decisions(inputs, args):
     (:func:`toolkit.transfer.core.occlusion_decisions`)."""
     from toolkit.io.las import LasSource
     from toolkit.io.strips import find_strips
-    from toolkit.transfer.core import occlusion_decisions
+    from toolkit.transfer.core import occlusion_decisions, scanner_baseline
 
     opts, where = find_transfer_options(args)
     log.warning("--color occlusion: the transfer's decisions with the options of %s (occlusion %s, far level %d, "
                 "margin %.2f m + %.3f x range)", where, opts.occlusion, opts.far_level, opts.margin_m, opts.margin_rel)
-    cam, pose, t = exposure_for(args)
+    cam, pose, t, traj = exposure_for(args)
     parts = []
     for s in [Path(p) for p in inputs if _is_scan(Path(p))]:
         if not s.is_file():
@@ -210,7 +212,12 @@ def with_decisions(inputs, args):
     out = []
     for cloud, origin in parts:
         times = cloud["gps_time"] if "gps_time" in cloud else None
-        d = occlusion_decisions(cloud.xyz, cam, pose, opts, grid_origin=origin, times=times, exposure_time=t)
+        window = times
+        if times is not None and t is not None and opts.time_window is not None:
+            window = times[(times >= t - opts.time_window) & (times <= t + opts.time_window)]
+        b = scanner_baseline(pose.t, window, traj)            # as the transfer's driver measures it
+        d = occlusion_decisions(cloud.xyz, cam, pose, opts, grid_origin=origin, times=times, exposure_time=t,
+                                baseline=b)
         out.append(cloud.with_fields(**{OCCL_ASKED: d.in_image.astype(np.uint8), OCCL_HIDDEN: d.hidden.astype(np.uint8)}))
     return out
 

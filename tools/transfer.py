@@ -53,6 +53,13 @@ def build_parser():
     p.add_argument("--near", type=float, default=2.0, help="[m] see --far-level")
     p.add_argument("--camera-margin", type=float, default=0.0, help="[m] the traced segment stops this far short "
                    "of the camera (when the scan holds the vehicle itself)")
+    p.add_argument("--no-parallax", dest="parallax", action="store_false",
+                   help="use --margin-rel / --near as given; by default each view's margins follow its camera <-> "
+                   "scanner distance b (pull-back >= voxel * range / b, coarse level beyond near + cell * range / b): "
+                   "unchanged on mobile-mapping strips, voxels only on a single scan with the camera beside the LiDAR")
+    p.add_argument("--edge-px", type=int, default=0, help="silhouette guard: no vote for a point with a surface nearer "
+                   "by more than 0.5 m + 10 %% of its depth within this many pixels (segmenter masks bleed over "
+                   "silhouettes; 0: off)")
     p.add_argument("--min-depth", type=float, default=0.5, help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=10.0,
@@ -79,7 +86,7 @@ def options_from_args(args) -> TransferOptions:
                            far_level=args.far_level, near=args.near, camera_margin=args.camera_margin, min_depth=args.min_depth,
                            max_range=args.max_range, time_window=args.time_window or None,
                            zbuffer_tol=args.zbuffer_tolerance, soft=args.soft, chunk_size=args.chunk_size,
-                           trace_per_voxel=args.trace_per_voxel)
+                           trace_per_voxel=args.trace_per_voxel, parallax=args.parallax, edge_px=args.edge_px)
 
 
 def options_from_file(path) -> TransferOptions:

@@ -181,11 +181,13 @@ def _trace_segments(table, top, starts, end, far_level, near, out):
 
 
 @numba.njit(cache=True, parallel=True)
-def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, camera_margin, far_level, near, out):
+def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, camera_margin, far_level, near,
+                  near_rel, out):
     """Fused pull-back + trace for points (world) towards one centre (world).
 
     The segment runs from ``margin + margin_rel * |C - P|`` metres off the point to
-    ``camera_margin`` metres off the camera centre.
+    ``camera_margin`` metres off the camera centre; the coarse level blocks beyond
+    ``near + near_rel * |C - P|`` metres from the segment's start.
     """
     mask = np.int64(len(table) - 1)
     for n in numba.prange(pts.shape[0]):
@@ -205,7 +207,8 @@ def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, ca
         bx = (pts[n, 0] + dx * g - origin[0]) * inv_v
         by = (pts[n, 1] + dy * g - origin[1]) * inv_v
         bz = (pts[n, 2] + dz * g - origin[2]) * inv_v
-        out[n] = _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level, near * inv_v)
+        out[n] = _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level,
+                                  (near + near_rel * length) * inv_v)
 
 
 @numba.njit(cache=True)

@@ -66,6 +66,21 @@ class TransferOptions:
         [px], absolute [m] and relative depth tolerances.
     soft : also sum per-class probabilities (``<label stem>.npy``, float16 (H, W, 20)).
     chunk_size : points read / written per block.
+    parallax : derive the pull-back and the reach of the coarse level from the view's baseline
+        ``b`` (the distance from the camera centre to the scanner positions of its points, see
+        :func:`scanner_baseline`): the laser ray from the scanner to a point was free, and the
+        camera's ray stays within one voxel of it for the first ``voxel * range / b`` metres, so
+        a hit there is the grid's quantisation, not an occluder: the segment starts at least that
+        far off the point (``margin_rel`` >= voxel / b) and the level-``far_level`` cells block
+        only beyond ``near + cell * range / b``. Mobile-mapping strips (cameras far from where
+        the points were scanned, b of tens of metres) keep their margins nearly unchanged; a
+        single rotating scan with the camera beside the LiDAR (KITTI: b = 0.33 m) traces voxels
+        only, and only where the camera's ray has left the laser's. False: the options as given.
+    edge_px, edge_tol, edge_tol_rel : silhouette guard (0: off): a point that passed the occlusion
+        test gets no vote where a surface nearer by more than ``edge_tol + edge_tol_rel * depth``
+        lies within ``edge_px`` pixels of it in the image (a min-depth buffer of the occluders,
+        dilated by that many pixels): the segmenter's masks bleed over silhouettes, so pixels
+        next to a nearer object carry its label.
     trace_per_voxel : trace two probes per occupied voxel and give the voxel's other points their
         answer when the probes agree (:func:`~toolkit.transfer.occlusion.occluded_by_voxel`: fewer
         rays, >= 99.9 % of decisions as tracing every point on the bench street, 99.5 % on an
@@ -91,6 +106,10 @@ class TransferOptions:
     soft: bool = False
     chunk_size: int = 1_000_000
     trace_per_voxel: bool = False
+    parallax: bool = True
+    edge_px: int = 0
+    edge_tol: float = 0.5
+    edge_tol_rel: float = 0.1
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:
@@ -100,7 +119,8 @@ class TransferOptions:
         for key in ("voxel_size", "max_range"):
             if not getattr(self, key) > 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be > 0, got {getattr(self, key)}", "")
-        for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel", "camera_margin", "near"):
+        for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel", "camera_margin", "near", "edge_tol",
+                    "edge_tol_rel", "edge_px"):
             if not getattr(self, key) >= 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be >= 0, got {getattr(self, key)}", "")
         if self.margin is not None and not self.margin >= 0:
@@ -127,6 +147,29 @@ class TransferOptions:
     def footprint_m(self) -> float:
         return self.voxel_size if self.zbuffer_footprint is None else float(self.zbuffer_footprint)
 
+    def margins_for(self, baseline: float | None) -> tuple[float, float]:
+        """(margin_rel, near_rel) of a view whose camera is ``baseline`` metres from the scanner
+        positions of its points (see ``parallax``); (margin_rel, 0) without a baseline."""
+        if not self.parallax or baseline is None or not baseline > 0:
+            return self.margin_rel, 0.0
+        cell = self.voxel_size * (1 << int(min(self.far_level, self.levels)))
+        return max(self.margin_rel, self.voxel_size / baseline), (cell / baseline if self.far_level > 0 else 0.0)
+
+
+def scanner_baseline(centre, times: np.ndarray | None = None, trajectory=None, sample: int = 2001) -> float:
+    """Median distance from a camera centre to the scanner positions of points measured at
+    ``times``: the trajectory's positions then (the body origin stands for the scanner), or the
+    world origin for a single frame without a trajectory (its points are in the LiDAR's frame).
+    ``sample`` evenly spaced times of the sorted ``times`` are used."""
+    c = np.asarray(centre, dtype=np.float64).reshape(3)
+    if trajectory is None or times is None or not len(times):
+        return float(np.linalg.norm(c))
+    t = np.sort(np.asarray(times, dtype=np.float64))
+    t = t[np.linspace(0, len(t) - 1, min(len(t), int(sample))).astype(np.int64)]
+    t = np.clip(t, trajectory.start, trajectory.end)
+    pos = trajectory.pose_at(t).t
+    return float(np.median(np.linalg.norm(np.asarray(pos).reshape(-1, 3) - c, axis=1)))
+
 
 @dataclass
 class View:
@@ -139,6 +182,7 @@ class View:
     probs: np.ndarray | None = None
     time: float | None = None
     name: str = ""
+    baseline: float | None = None      # camera <-> scanner distance of its points (TransferOptions.parallax)
 
     def __post_init__(self):
         lab = np.asarray(self.labels)
@@ -221,7 +265,7 @@ def _bounds(camera: Camera) -> np.ndarray:
 
 
 def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOptions,
-            grid_origin: np.ndarray | None, st: ViewStats | None = None):
+            grid_origin: np.ndarray | None, st: ViewStats | None = None, baseline: float | None = None):
     """The occlusion decision of one view: (indices of the queries, their ``blocked`` mask or None).
 
     Queries are the points inside the image and the depth limits; occluders every point whose
@@ -243,14 +287,21 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
         grid = VoxelGrid.from_points(xyz[occ], opts.voxel_size, origin=grid_origin, levels=opts.levels)
         if st is not None:
             st.grid_bytes = grid.nbytes
-        blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, opts.margin_rel, opts.tracer,
-                           opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel)
+        margin_rel, near_rel = opts.margins_for(baseline)
+        blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, margin_rel, opts.tracer,
+                           opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel,
+                           near_rel=near_rel)
     else:
         visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
                                   0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
                                   opts.zbuffer_tol, opts.zbuffer_tol_rel)
         blocked = ~visible
-    return qidx, np.asarray(blocked, dtype=np.bool_)
+    blocked = np.asarray(blocked, dtype=np.bool_)
+    if opts.edge_px > 0:
+        near_edge = ~zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
+                                     0.5 * (cam.fx + cam.fy), 1e6, int(opts.edge_px), opts.edge_tol, opts.edge_tol_rel)
+        blocked |= near_edge
+    return qidx, blocked
 
 
 @dataclass
@@ -269,7 +320,7 @@ class Decisions:
 
 def occlusion_decisions(points, camera: Camera, pose: Pose, opts: TransferOptions,
                         grid_origin: np.ndarray | None = None, times: np.ndarray | None = None,
-                        exposure_time: float | None = None) -> Decisions:
+                        exposure_time: float | None = None, baseline: float | None = None) -> Decisions:
     """The transfer's occlusion decisions for one view (``camera`` at ``pose``), as ``lt-transfer``
     makes them.
 
@@ -279,6 +330,8 @@ def occlusion_decisions(points, camera: Camera, pose: Pose, opts: TransferOption
     ``opts.grid_origin`` of the points' minimum, as :func:`transfer_labels` and — from the LAS
     header's minimum — :func:`~toolkit.transfer.strip.transfer_strip` take it). Same points,
     view and options give the same mask as the votes of that view in the transfer.
+    ``baseline``: the view's camera <-> scanner distance (:func:`scanner_baseline`; the
+    transfer's driver gives every view one).
     """
     if isinstance(points, PointCloud):
         if times is None and "gps_time" in points:
@@ -301,7 +354,7 @@ def occlusion_decisions(points, camera: Camera, pose: Pose, opts: TransferOption
     else:
         sub = xyz
     proj = camera.project(sub, pose)
-    qidx, blocked = _decide(sub, proj, camera, pose, opts, grid_origin)
+    qidx, blocked = _decide(sub, proj, camera, pose, opts, grid_origin, baseline=baseline)
     if sel is not None:
         qidx = sel[qidx]
     in_image[qidx] = True
@@ -330,7 +383,7 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
     proj = cam.project(xyz, pose)
     t1 = time.perf_counter()
     st.seconds["project"] += t1 - t0
-    qidx, blocked = _decide(xyz, proj, cam, pose, opts, grid_origin, st)
+    qidx, blocked = _decide(xyz, proj, cam, pose, opts, grid_origin, st, view.baseline)
     st.in_image = len(qidx)
     if blocked is not None:
         st.occluded = int(blocked.sum())
@@ -407,7 +460,7 @@ def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, v
 
 def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_size: float = 0.10,
                     times: np.ndarray | None = None, options: TransferOptions | None = None,
-                    soft: bool = False, return_stats: bool = False, **overrides):
+                    soft: bool = False, return_stats: bool = False, scanner=None, **overrides):
     """Label histograms of ``points`` from ``views``.
 
     Parameters
@@ -419,6 +472,10 @@ def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_
     times : per-point times; with views that carry a time and ``time_window`` set, each view only
         considers the points within the window (``points`` need not be sorted).
     soft : also return the summed probabilities (n, 20) float32.
+    scanner : where the points were scanned from, for the ``parallax`` margins: a trajectory
+        (positions at the points' times, as lt-transfer does) or one (3,) position (a single
+        frame: its LiDAR's origin, usually zeros). None: views keep their own ``baseline``
+        (none: the margins as given).
 
     Returns the (n, 20) uint16 histogram; ``(hist, phist)`` with ``soft``; plus a
     :class:`ViewStats` total with ``return_stats``.
@@ -451,6 +508,12 @@ def transfer_labels(points, views: Iterable, occlusion: str = "raytrace", voxel_
         lo, hi = 0, n
         if times is not None and options.time_window is not None and view.time is not None:
             lo, hi = time_slice(times, view.time, options.time_window)
+        if scanner is not None and view.baseline is None:
+            if hasattr(scanner, "pose_at"):
+                b = scanner_baseline(view.pose.t, None if times is None else times[lo:hi], scanner)
+            else:
+                b = float(np.linalg.norm(np.asarray(view.pose.t, dtype=np.float64) - np.asarray(scanner, dtype=np.float64)))
+            view = replace(view, baseline=b)
         # Votes land in the caller's row order: sorted row i is original row order[i].
         total.add(accumulate_range(xyz, lo, hi, blocks, view, options, hist, phist, origin, row_map=order))
     out = (hist, phist) if soft else hist

@@ -57,8 +57,12 @@ def pulled_back(points: np.ndarray, centre: np.ndarray, margin: float, margin_re
 
 # -- our pyramid DDA -------------------------------------------------------------------------------
 def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-                     far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
-    """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?"""
+                     far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
+                     near_rel: float = 0.0) -> np.ndarray:
+    """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?
+
+    The coarse level ``far_level`` blocks beyond ``near + near_rel * |C - P|`` metres from the
+    segment's start."""
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
     cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
@@ -66,7 +70,7 @@ def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, ma
     if len(pts):
         _trace_pulled(grid.table, grid.levels, pts, centre, grid.origin, 1.0 / grid.voxel_size,
                       float(margin), float(margin_rel), float(camera_margin), int(min(far_level, grid.levels)),
-                      float(near), out)
+                      float(near), float(near_rel), out)
     return out
 
 
@@ -179,8 +183,9 @@ class Open3DTracer:
         rays[:, 3:] = b - a
         return scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(np.bool_)
 
-    def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near: float = 0.0) -> np.ndarray:
-        """(n,) bool: does the segment from each start to ``end`` (one point or one per start) meet an occupied cell?"""
+    def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near=0.0) -> np.ndarray:
+        """(n,) bool: does the segment from each start to ``end`` (one point or one per start) meet an occupied cell?
+        ``near``: one distance or one per start."""
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3) - self.offset
         end = np.asarray(end, dtype=np.float64)
         c = np.broadcast_to(end.reshape(-1, 3) - self.offset, starts.shape)
@@ -196,17 +201,20 @@ class Open3DTracer:
         return hit
 
     def occluded(self, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-                 near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
+                 near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0) -> np.ndarray:
         starts, ends, ok = pulled_back(points, centre, margin, margin_rel, camera_margin)
         out = np.zeros(len(starts), dtype=np.bool_)
         if ok.any():
+            if near_rel:
+                d = np.asarray(centre, dtype=np.float64)[None, :] - np.asarray(points, dtype=np.float64).reshape(-1, 3)
+                near = near + near_rel * np.sqrt(np.einsum("ij,ij->i", d, d))[ok]
             out[ok] = self.segments_blocked(starts[ok], ends[ok] if camera_margin > 0 else centre, near)
         return out
 
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
              tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
-             per_voxel: bool = False) -> np.ndarray:
+             per_voxel: bool = False, near_rel: float = 0.0) -> np.ndarray:
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
 
     ``per_voxel``: trace two probes per occupied voxel instead of every point
@@ -214,12 +222,12 @@ def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: fl
     """
     if tracer == "pyramid":
         def trace(p):
-            return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin)
+            return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
     elif tracer == "open3d":
         o3d_tracer = Open3DTracer(grid, offset=centre, far_level=far_level)
 
         def trace(p):
-            return o3d_tracer.occluded(p, centre, margin, margin_rel, near, camera_margin)
+            return o3d_tracer.occluded(p, centre, margin, margin_rel, near, camera_margin, near_rel)
     else:
         raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
     return occluded_by_voxel(grid, points, trace) if per_voxel else trace(points)

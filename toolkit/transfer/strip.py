@@ -51,7 +51,7 @@ from ..io.images import read_label_image
 from ..io.las import LasSource, LasWriter
 from ..labels import NUM_BINS, VOID_TRAIN_ID
 from ..records import PointCloud
-from .core import Blocks, TransferOptions, View, ViewStats, accumulate_range, result_fields
+from .core import Blocks, TransferOptions, View, ViewStats, accumulate_range, result_fields, scanner_baseline
 from .views import time_slice
 
 
@@ -293,6 +293,7 @@ def _run_image(ds, campaign, im, t, window: _Window, opts, origin, stats, lo_hi=
         return
     t0 = time.perf_counter()
     view = _load_view(ds, campaign, im, opts.soft)
+    view.baseline = scanner_baseline(view.pose.t, window.t[lo:hi], campaign.trajectory)
     stats["labels_io"] += time.perf_counter() - t0
     st = accumulate_range(window.xyz, lo, hi, window.blocks, view, opts, window.hist, window.phist, origin)
     stats["view"].add(st)
