@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import shutil
 from argparse import Namespace
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -154,3 +155,53 @@ def test_parallax_margins_stop_hiding_a_single_scan_but_keep_the_strip_decisions
         same += int((a.hidden == p.hidden)[a.in_image].sum())
         total += int(a.in_image.sum())
     assert total > 10_000 and same / total > 0.98
+
+
+def _agreement(xyz, views, opts, **kw):
+    """Share of in-image decisions with per-voxel probes equal to tracing every point."""
+    same = total = 0
+    for cam, pose, extra in views:
+        a = occlusion_decisions(xyz, cam, pose, opts, **kw, **extra)
+        b = occlusion_decisions(xyz, cam, pose, replace(opts, trace_per_voxel=True), **kw, **extra)
+        assert (a.in_image == b.in_image).all()
+        same += int((a.hidden == b.hidden)[a.in_image].sum())
+        total += int(a.in_image.sum())
+    return same / total, total
+
+
+def test_per_voxel_probes_agree_with_the_exact_tracer_on_the_street(street):
+    from toolkit.io.las import LasSource
+    from toolkit.transfer.strip import _load_view
+
+    ds = open_dataset(street)
+    camp = ds.campaigns[0]
+    src = LasSource(camp.strips[0])
+    cloud = src.read()
+    opts = TransferOptions()
+    views = []
+    for im in camp.images[::3]:
+        v = _load_view(ds, camp, im, False)
+        views.append((v.camera, v.pose, {"exposure_time": v.time, "baseline": 10.0}))
+    share, total = _agreement(cloud.xyz, views, opts, grid_origin=opts.grid_origin(src.header.mins),
+                              times=cloud["gps_time"])
+    assert total > 10_000 and share >= 0.999
+
+
+@pytest.mark.shared_data
+def test_per_voxel_probes_agree_with_the_exact_tracer_on_real_frames():
+    from toolkit.io import kitti, nuscenes
+    from toolkit.transfer.core import scanner_baseline
+
+    for frame in kitti.frames(shared_path("kitti_object", "training")):
+        cal = kitti.read_calib(frame.calib)
+        xyz = kitti.read_velodyne(frame.velodyne).xyz
+        share, total = _agreement(xyz, [(cal.camera, cal.pose, {"baseline": scanner_baseline(cal.pose.t)})],
+                                  TransferOptions())
+        assert total > 10_000 and share >= 0.999, (frame.frame, share)
+    calib = shared_path("nuscenes_sample", "calib.json")
+    cams = nuscenes.read_calib(calib)
+    xyz = nuscenes.read_sweep(nuscenes.sweep_path(calib)).xyz
+    opts = TransferOptions(camera_margin=1.5)
+    share, total = _agreement(xyz, [(c.camera, c.pose, {"baseline": scanner_baseline(c.pose.t)}) for c in cams.values()],
+                              opts)
+    assert total > 10_000 and share >= 0.999, share

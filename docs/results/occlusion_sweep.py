@@ -245,6 +245,36 @@ def main():
         print(name, json.dumps({k: (round(v["coverage"], 3), round(v.get("precision", v.get("car", {}).get("precision", 0)), 3))
                                 for k, v in row.items()}), flush=True)
     a.out.write_text(json.dumps(res, indent=1) + "\n")
+    a.out.with_suffix(".md").write_text(markdown(res))
+
+
+def _pct(x):
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def markdown(res: dict) -> str:
+    """The tables of docs/results/occlusion_real.md."""
+    lines = ["| setting | sim precision | sim coverage | KITTI 000000 coverage | person P / IoU | KITTI 000002 coverage "
+             "| car P / IoU | nuScenes coverage | car P / IoU | person P / IoU | real coverage (pooled) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in res.items():
+        sim = r.get("sim")
+        k0, k2, nu = r["kitti_000000"], r["kitti_000002"], r["nuscenes"]
+        n_in = sum(x["in_image"] for x in (k0, k2, nu))
+        pooled = sum(x["coverage"] * x["in_image"] for x in (k0, k2, nu)) / n_in
+        lines.append(f"| {name} | {_pct(sim and sim['precision'])} | {_pct(sim and sim['coverage'])} | "
+                     f"{_pct(k0['coverage'])} | {_pct(k0['person']['precision'])} / {_pct(k0['person']['iou'])} | "
+                     f"{_pct(k2['coverage'])} | {_pct(k2['car']['precision'])} / {_pct(k2['car']['iou'])} | "
+                     f"{_pct(nu['coverage'])} | {_pct(nu['car']['precision'])} / {_pct(nu['car']['iou'])} | "
+                     f"{_pct(nu['person']['precision'])} / {_pct(nu['person']['iou'])} | {_pct(pooled)} |")
+    lines += ["", "Hidden share of in-image points by the class the image shows and by range (KITTI 000000):", "",
+              "| setting | " + " | ".join(CLASSES) + " | " + " | ".join(f"{a}-{b} m" for a, b in BANDS) + " |",
+              "|---|" + "---:|" * (len(CLASSES) + len(BANDS))]
+    for name, r in res.items():
+        k0 = r["kitti_000000"]
+        lines.append(f"| {name} | " + " | ".join(_pct(k0["hidden_by_class"][c]) for c in CLASSES) + " | "
+                     + " | ".join(_pct(v) for v in k0["hidden_by_range"].values()) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -180,6 +180,28 @@ def _trace_segments(table, top, starts, end, far_level, near, out):
                                   end[0], end[1], end[2], far_level, near)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _trace_point(table, mask, top, px, py, pz, centre, origin, inv_v, margin, margin_rel, camera_margin, far_level,
+                 near, near_rel):
+    """Pull-back + trace of one point (world) towards the centre (world); see :func:`_trace_pulled`."""
+    dx = centre[0] - px
+    dy = centre[1] - py
+    dz = centre[2] - pz
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    skip = margin + margin_rel * length
+    if not length > skip + camera_margin:
+        return False
+    f = skip / length
+    g = 1.0 - camera_margin / length
+    ax = (px + dx * f - origin[0]) * inv_v
+    ay = (py + dy * f - origin[1]) * inv_v
+    az = (pz + dz * f - origin[2]) * inv_v
+    bx = (px + dx * g - origin[0]) * inv_v
+    by = (py + dy * g - origin[1]) * inv_v
+    bz = (pz + dz * g - origin[2]) * inv_v
+    return _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level, (near + near_rel * length) * inv_v)
+
+
 @numba.njit(cache=True, parallel=True)
 def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, camera_margin, far_level, near,
                   near_rel, out):
@@ -191,24 +213,74 @@ def _trace_pulled(table, top, pts, centre, origin, inv_v, margin, margin_rel, ca
     """
     mask = np.int64(len(table) - 1)
     for n in numba.prange(pts.shape[0]):
-        dx = centre[0] - pts[n, 0]
-        dy = centre[1] - pts[n, 1]
-        dz = centre[2] - pts[n, 2]
-        length = np.sqrt(dx * dx + dy * dy + dz * dz)
-        skip = margin + margin_rel * length
-        if not length > skip + camera_margin:
-            out[n] = False
-            continue
-        f = skip / length
-        g = 1.0 - camera_margin / length
-        ax = (pts[n, 0] + dx * f - origin[0]) * inv_v
-        ay = (pts[n, 1] + dy * f - origin[1]) * inv_v
-        az = (pts[n, 2] + dz * f - origin[2]) * inv_v
-        bx = (pts[n, 0] + dx * g - origin[0]) * inv_v
-        by = (pts[n, 1] + dy * g - origin[1]) * inv_v
-        bz = (pts[n, 2] + dz * g - origin[2]) * inv_v
-        out[n] = _segment_blocked(table, mask, top, ax, ay, az, bx, by, bz, far_level,
-                                  (near + near_rel * length) * inv_v)
+        out[n] = _trace_point(table, mask, top, pts[n, 0], pts[n, 1], pts[n, 2], centre, origin, inv_v, margin,
+                              margin_rel, camera_margin, far_level, near, near_rel)
+
+
+@numba.njit(cache=True, parallel=True)
+def _trace_grouped(table, top, pts, order, group_start, probe_b, centre, origin, inv_v, margin, margin_rel,
+                   camera_margin, far_level, near, near_rel, out, refined):
+    """Per group of points (consecutive in ``order``): trace two probes (the group's first point
+    and ``probe_b``); if they agree every member takes their answer, else every member is traced.
+    ``refined[g]`` says which groups were traced point by point."""
+    mask = np.int64(len(table) - 1)
+    for g in numba.prange(group_start.shape[0] - 1):
+        s = group_start[g]
+        e = group_start[g + 1]
+        ia = order[s]
+        a = _trace_point(table, mask, top, pts[ia, 0], pts[ia, 1], pts[ia, 2], centre, origin, inv_v, margin,
+                         margin_rel, camera_margin, far_level, near, near_rel)
+        out[ia] = a
+        pb = probe_b[g]
+        same = True
+        if pb != s:
+            ib = order[pb]
+            b = _trace_point(table, mask, top, pts[ib, 0], pts[ib, 1], pts[ib, 2], centre, origin, inv_v, margin,
+                             margin_rel, camera_margin, far_level, near, near_rel)
+            out[ib] = b
+            same = a == b
+        refined[g] = not same
+        for k in range(s, e):
+            i = order[k]
+            if k == s or k == pb:
+                continue
+            if same:
+                out[i] = a
+            else:
+                out[i] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v,
+                                      margin, margin_rel, camera_margin, far_level, near, near_rel)
+
+
+@numba.njit(cache=True)
+def _groups_of_sorted(keys_sorted, pts, order, group_start, probe_b):
+    """Groups of equal keys in sorted keys (``order`` maps sorted positions to points): their
+    first position, and per group the position of the member farthest from the first member.
+    Returns the number of groups."""
+    n = keys_sorted.shape[0]
+    g = 0
+    s = 0
+    while s < n:
+        e = s + 1
+        while e < n and keys_sorted[e] == keys_sorted[s]:
+            e += 1
+        first = order[s]
+        best = s
+        best_d = -1.0
+        for k in range(s, e):
+            i = order[k]
+            dx = pts[i, 0] - pts[first, 0]
+            dy = pts[i, 1] - pts[first, 1]
+            dz = pts[i, 2] - pts[first, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d > best_d:
+                best_d = d
+                best = k
+        group_start[g] = s
+        probe_b[g] = best
+        g += 1
+        s = e
+    group_start[g] = n
+    return g
 
 
 @numba.njit(cache=True)

@@ -33,8 +33,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MissingDependencyError
-from ._kernels import (_depth_test, _pack_level, _pack_rows_kernel, _splat_min_depth, _trace_pulled, _trace_segments,
-                       _voxel_groups)
+from ._kernels import (_depth_test, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
+                       _trace_grouped, _trace_pulled, _trace_segments, _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
 TRACERS = ("pyramid", "open3d")
@@ -71,6 +71,38 @@ def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, ma
         _trace_pulled(grid.table, grid.levels, pts, centre, grid.origin, 1.0 / grid.voxel_size,
                       float(margin), float(margin_rel), float(camera_margin), int(min(far_level, grid.levels)),
                       float(near), float(near_rel), out)
+    return out
+
+
+def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float,
+                             margin_rel: float = 0.0, far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
+                             near_rel: float = 0.0, group_level: int = 0, return_refined: bool = False):
+    """:func:`occluded_pyramid` with two probes per cell of ``group_level`` (0: the voxel), in one
+    compiled pass: where a cell's two probes agree its other points take their answer, where
+    they differ every point of the cell is traced (see :func:`occluded_by_voxel`).
+
+    ``return_refined``: also the share of the points that were traced one by one.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
+    cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
+    n = len(pts)
+    out = np.empty(n, dtype=np.bool_)
+    if not n:
+        return (out, 0.0) if return_refined else out
+    keys = np.empty(n, dtype=np.int64)
+    _pack_level(cell_indices(pts, grid.origin, grid.voxel_size), int(group_level), keys)
+    order = np.argsort(keys)
+    group_start = np.empty(n + 1, dtype=np.int64)
+    probe_b = np.empty(n, dtype=np.int64)
+    ng = _groups_of_sorted(keys[order], pts, order, group_start, probe_b)
+    refined = np.empty(ng, dtype=np.bool_)
+    _trace_grouped(grid.table, grid.levels, pts, order, group_start[:ng + 1], probe_b[:ng], centre, grid.origin,
+                   1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                   int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+    if return_refined:
+        sizes = np.diff(group_start[:ng + 1])
+        return out, float(sizes[refined].sum()) / n
     return out
 
 
@@ -221,6 +253,10 @@ def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: fl
     (:func:`occluded_by_voxel`), with either tracer.
     """
     if tracer == "pyramid":
+        if per_voxel:
+            return occluded_pyramid_grouped(grid, points, centre, margin, margin_rel, far_level, near, camera_margin,
+                                            near_rel)
+
         def trace(p):
             return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
     elif tracer == "open3d":
