@@ -64,9 +64,14 @@ def build_parser():
     p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=10.0,
                    help="candidate points lie within +- this many seconds of an exposure; 0: the whole strip")
-    p.add_argument("--trace-per-voxel", action="store_true",
-                   help="trace two probes per occupied voxel and share agreeing answers (faster, >= 99.9 %% of "
-                   "per-point decisions on the bench street; off by default)")
+    p.add_argument("--exact-trace", dest="trace_per_voxel", action="store_false",
+                   help="trace every point (the reference); by default points are grouped per 40 cm cell and "
+                   "only where a cell's extreme points disagree is every point traced (>= 99.9 %% identical "
+                   "decisions, ~3x fewer ray steps on dense strips)")
+    p.add_argument("--trace-per-voxel", dest="trace_per_voxel", action="store_true",
+                   help="probes per cell (the default; kept for old configs)")
+    p.add_argument("--trace-group-level", type=int, default=2,
+                   help="pyramid level of the probe cells (0: two probes per voxel)")
     p.add_argument("--zbuffer-tolerance", type=float, default=0.2, help="zbuffer: depth tolerance [m]")
     p.add_argument("--soft", action="store_true", help="also sum per-class probabilities (<label stem>.npy, "
                    "float16 H x W x 20) into phist_* fields")
@@ -86,7 +91,8 @@ def options_from_args(args) -> TransferOptions:
                            far_level=args.far_level, near=args.near, camera_margin=args.camera_margin, min_depth=args.min_depth,
                            max_range=args.max_range, time_window=args.time_window or None,
                            zbuffer_tol=args.zbuffer_tolerance, soft=args.soft, chunk_size=args.chunk_size,
-                           trace_per_voxel=args.trace_per_voxel, parallax=args.parallax, edge_px=args.edge_px)
+                           trace_per_voxel=args.trace_per_voxel, trace_group_level=args.trace_group_level,
+                           parallax=args.parallax, edge_px=args.edge_px)
 
 
 def options_from_file(path) -> TransferOptions:

@@ -251,6 +251,126 @@ def _trace_grouped(table, top, pts, order, group_start, probe_b, centre, origin,
                                       margin, margin_rel, camera_margin, far_level, near, near_rel)
 
 
+@numba.njit(cache=True, parallel=True)
+def _trace_grouped_fps(table, top, pts, order, group_start, centre, origin, inv_v, margin, margin_rel,
+                       camera_margin, far_level, near, near_rel, probes, out, refined):
+    """Per group of points (consecutive in ``order``): ``probes`` members spread over the group
+    (farthest-point sampling from its first member) are traced; if they agree every member
+    takes their answer, else every member is traced. ``refined[g]``: traced point by point."""
+    mask = np.int64(len(table) - 1)
+    for g in numba.prange(group_start.shape[0] - 1):
+        s = group_start[g]
+        e = group_start[g + 1]
+        size = e - s
+        if size <= probes:
+            for k in range(s, e):
+                i = order[k]
+                out[i] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v,
+                                      margin, margin_rel, camera_margin, far_level, near, near_rel)
+            refined[g] = False
+            continue
+        dist = np.full(size, np.inf)
+        is_probe = np.zeros(size, dtype=np.bool_)
+        cur = 0
+        first = True
+        answer = False
+        same = True
+        for _ in range(probes):
+            i = order[s + cur]
+            is_probe[cur] = True
+            r = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v, margin,
+                             margin_rel, camera_margin, far_level, near, near_rel)
+            out[i] = r
+            if first:
+                answer = r
+                first = False
+            elif r != answer:
+                same = False
+                break
+            best = -1.0
+            nxt = 0
+            for k in range(size):
+                j = order[s + k]
+                dx = pts[j, 0] - pts[i, 0]
+                dy = pts[j, 1] - pts[i, 1]
+                dz = pts[j, 2] - pts[i, 2]
+                d = dx * dx + dy * dy + dz * dz
+                if d < dist[k]:
+                    dist[k] = d
+                if not is_probe[k] and dist[k] > best:
+                    best = dist[k]
+                    nxt = k
+            cur = nxt
+        refined[g] = not same
+        for k in range(size):
+            if is_probe[k]:
+                continue
+            i = order[s + k]
+            if same:
+                out[i] = answer
+            else:
+                out[i] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v,
+                                      margin, margin_rel, camera_margin, far_level, near, near_rel)
+
+
+@numba.njit(cache=True, parallel=True)
+def _trace_grouped_extremes(table, top, pts, order, group_start, centre, origin, inv_v, margin, margin_rel,
+                            camera_margin, far_level, near, near_rel, out, refined):
+    """Per group of points (consecutive in ``order``): its extreme members along x, y and z (up
+    to six probes) are traced; if they agree every member takes their answer, else every
+    member is traced. ``refined[g]``: traced point by point."""
+    mask = np.int64(len(table) - 1)
+    for g in numba.prange(group_start.shape[0] - 1):
+        s = group_start[g]
+        e = group_start[g + 1]
+        if e - s <= 6:
+            for k in range(s, e):
+                i = order[k]
+                out[i] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v,
+                                      margin, margin_rel, camera_margin, far_level, near, near_rel)
+            refined[g] = False
+            continue
+        lo0 = lo1 = lo2 = hi0 = hi1 = hi2 = order[s]
+        for k in range(s + 1, e):
+            i = order[k]
+            if pts[i, 0] < pts[lo0, 0]:
+                lo0 = i
+            if pts[i, 0] > pts[hi0, 0]:
+                hi0 = i
+            if pts[i, 1] < pts[lo1, 1]:
+                lo1 = i
+            if pts[i, 1] > pts[hi1, 1]:
+                hi1 = i
+            if pts[i, 2] < pts[lo2, 2]:
+                lo2 = i
+            if pts[i, 2] > pts[hi2, 2]:
+                hi2 = i
+        probe = (lo0, hi0, lo1, hi1, lo2, hi2)
+        answer = _trace_point(table, mask, top, pts[lo0, 0], pts[lo0, 1], pts[lo0, 2], centre, origin, inv_v,
+                              margin, margin_rel, camera_margin, far_level, near, near_rel)
+        same = True
+        for q in range(1, 6):
+            i = probe[q]
+            dup = False
+            for r in range(q):
+                if probe[r] == i:
+                    dup = True
+            if dup:
+                continue
+            if _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v, margin,
+                            margin_rel, camera_margin, far_level, near, near_rel) != answer:
+                same = False
+                break
+        refined[g] = not same
+        for k in range(s, e):
+            i = order[k]
+            if same:
+                out[i] = answer
+            else:
+                out[i] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v,
+                                      margin, margin_rel, camera_margin, far_level, near, near_rel)
+
+
 @numba.njit(cache=True)
 def _groups_of_sorted(keys_sorted, pts, order, group_start, probe_b):
     """Groups of equal keys in sorted keys (``order`` maps sorted positions to points): their

@@ -231,7 +231,8 @@ def _decision_agreement(xyz, t, views, opts: TransferOptions, n_views: int = 4) 
         grid = VoxelGrid.from_points(pts[occ], opts.voxel_size, origin=origin, levels=opts.levels)
         q = pts[query]
         args = (opts.margin_m, opts.margin_rel)
-        per_voxel = occluded(grid, q, v.pose.t, *args, "pyramid", opts.far_level, opts.near, per_voxel=True)
+        per_voxel = occluded(grid, q, v.pose.t, *args, "pyramid", opts.far_level, opts.near, per_voxel=True,
+                             group_level=opts.trace_group_level)
         per_point = occluded(grid, q, v.pose.t, *args, "pyramid", opts.far_level, opts.near)
         o3d = Open3DTracer(grid, v.pose.t, opts.far_level).occluded(q, v.pose.t, *args, opts.near)
         same_point += int((per_voxel == per_point).sum())
@@ -281,8 +282,8 @@ def _transfer_vs_naive_at(xyz: np.ndarray, t: np.ndarray, views: list, m: int, l
     h_naive[:] = 0
     grid_cpu = grid_wall = 0.0
     grid = None
-    for mode in ("none", "raytrace", "raytrace_per_voxel"):
-        opts = TransferOptions(occlusion=mode.split("_")[0], trace_per_voxel=mode.endswith("per_voxel"))
+    for mode in ("none", "raytrace", "raytrace_exact"):    # raytrace: the default (probes per cell)
+        opts = TransferOptions(occlusion=mode.split("_")[0], trace_per_voxel=not mode.endswith("exact"))
         transfer_labels(xyz[:1000], views[:1], times=t[:1000], options=opts)      # compile
         # Ours: everything transfer_labels does for the sampled views (time window, block culling,
         # per-view grids, projection, tracing, votes) minus its per-strip fixed cost (the time-order
@@ -298,7 +299,7 @@ def _transfer_vs_naive_at(xyz: np.ndarray, t: np.ndarray, views: list, m: int, l
                "occluded": int(round(st.occluded * m / k)), "window_points_per_view": st.window / k,
                "projected_per_view": st.candidates / k,
                "seconds_by_phase_ours": {key: round(v * m / k, 3) for key, v in st.seconds.items()}}
-        if mode == "raytrace_per_voxel":     # the same naive run as for "raytrace"
+        if mode == "raytrace_exact":         # the same naive run as for "raytrace"
             naive = {key: out["raytrace"][key] for key in ("seconds_naive", "wall_seconds_naive", "naive_grid_seconds",
                                                            "naive_seconds_per_view_min_median_max", "votes_naive")}
         else:
@@ -360,9 +361,9 @@ def bench_transfer_vs_naive(scale: float = 1.0) -> Measurement:
     out = {"street_m": head["street_m"], "points": head["points"], "images": head["images"],
            "views_timed": head["views_timed"], "scan": dict(BENCH_SCAN, scanners=2),
            "time": "process CPU seconds, both sides scaled by views / timed views",
-           "raytrace": head["raytrace"], "none": head["none"], "raytrace_per_voxel": head["raytrace_per_voxel"],
+           "raytrace": head["raytrace"], "none": head["none"], "raytrace_exact": head["raytrace_exact"],
            "ratio_by_length": {f"{L['street_m']:g} m": {mode: round(L[mode]["ratio"], 2)
-                                                          for mode in ("raytrace", "raytrace_per_voxel", "none")}
+                                                          for mode in ("raytrace", "raytrace_exact", "none")}
                                for L in per_length},
            "lengths": per_length, "decision_agreement": agreement}
     r = head["raytrace"]

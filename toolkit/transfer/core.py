@@ -81,10 +81,14 @@ class TransferOptions:
         lies within ``edge_px`` pixels of it in the image (a min-depth buffer of the occluders,
         dilated by that many pixels): the segmenter's masks bleed over silhouettes, so pixels
         next to a nearer object carry its label.
-    trace_per_voxel : trace two probes per occupied voxel and give the voxel's other points their
-        answer when the probes agree (:func:`~toolkit.transfer.occlusion.occluded_by_voxel`: fewer
-        rays, >= 99.9 % of decisions as tracing every point on the bench street, 99.5 % on an
-        adversarial test scene); False (default) traces every point.
+    trace_per_voxel, trace_group_level : trace less (default): the query points are grouped by cell
+        of pyramid level ``trace_group_level`` (2: 40 cm); per cell its extreme points along x, y
+        and z (up to six probes; level 0: two probes per voxel) are traced, and where they agree
+        the cell's other points take their answer, else every point of the cell is traced
+        (:func:`~toolkit.transfer.occlusion.occluded_pyramid_grouped`). Measured >= 99.9 % of
+        the decisions of tracing every point on the bench street, the KITTI frames and the
+        nuScenes rig (tests), ~3x fewer ray steps on the bench street. False: trace every point
+        (the exact reference; ``lt-transfer --exact-trace``).
     """
 
     occlusion: str = "raytrace"
@@ -105,7 +109,8 @@ class TransferOptions:
     zbuffer_tol_rel: float = 0.02
     soft: bool = False
     chunk_size: int = 1_000_000
-    trace_per_voxel: bool = False
+    trace_per_voxel: bool = True
+    trace_group_level: int = 2
     parallax: bool = True
     edge_px: int = 0
     edge_tol: float = 0.5
@@ -128,6 +133,8 @@ class TransferOptions:
         if self.time_window is not None and not self.time_window > 0:
             raise InputError("--time-window", f"must be > 0 seconds, got {self.time_window}",
                              "omit it to use the whole strip for every image")
+        if not 0 <= int(self.trace_group_level) <= 7:
+            raise InputError("--trace-group-level", f"must be 0..7, got {self.trace_group_level}", "")
         if not 0 <= int(self.levels) <= 7:
             raise InputError("--levels", f"must be 0..7, got {self.levels}", "")
         if int(self.chunk_size) < 1:
@@ -290,7 +297,7 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
         margin_rel, near_rel = opts.margins_for(baseline)
         blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, margin_rel, opts.tracer,
                            opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel,
-                           near_rel=near_rel)
+                           near_rel=near_rel, group_level=opts.trace_group_level)
     else:
         visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
                                   0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,

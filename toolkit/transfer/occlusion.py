@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import MissingDependencyError
 from ._kernels import (_depth_test, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
-                       _trace_grouped, _trace_pulled, _trace_segments, _voxel_groups)
+                       _trace_grouped, _trace_grouped_extremes, _trace_grouped_fps, _trace_pulled, _trace_segments, _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
 TRACERS = ("pyramid", "open3d")
@@ -76,10 +76,16 @@ def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, ma
 
 def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float,
                              margin_rel: float = 0.0, far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
-                             near_rel: float = 0.0, group_level: int = 0, return_refined: bool = False):
-    """:func:`occluded_pyramid` with two probes per cell of ``group_level`` (0: the voxel), in one
-    compiled pass: where a cell's two probes agree its other points take their answer, where
-    they differ every point of the cell is traced (see :func:`occluded_by_voxel`).
+                             near_rel: float = 0.0, group_level: int = 0, return_refined: bool = False,
+                             probes: int = 2):
+    """:func:`occluded_pyramid` with probes per cell of pyramid level ``group_level`` (0: the voxel),
+    in one compiled pass: where a cell's probes agree its other points take their answer, where
+    they differ every point of the cell is traced (see :func:`occluded_by_voxel`). ``probes``: 2
+    (the cell's first point and the one farthest from it), 6 (its extreme points along x, y and
+    z; cells of at most six points are traced point by point) or another number (farthest-point
+    sampling). Measured on the bench street's views (1.7 M points, 0.34-1.0 M queries per view):
+    level 0 / 2 probes 1.4-1.8x faster than tracing every point, 99.92-99.95 % equal decisions;
+    level 2 / 6 probes 2.8-3.0x, 99.92-99.97 %; level 1 / 6 probes 1.7-2.3x, 99.99 %.
 
     ``return_refined``: also the share of the points that were traced one by one.
     """
@@ -97,9 +103,18 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
     probe_b = np.empty(n, dtype=np.int64)
     ng = _groups_of_sorted(keys[order], pts, order, group_start, probe_b)
     refined = np.empty(ng, dtype=np.bool_)
-    _trace_grouped(grid.table, grid.levels, pts, order, group_start[:ng + 1], probe_b[:ng], centre, grid.origin,
+    if probes == 6:
+        _trace_grouped_extremes(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
+                                1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                                int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+    elif probes != 2:
+        _trace_grouped_fps(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
+                           1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                           int(min(far_level, grid.levels)), float(near), float(near_rel), int(probes), out, refined)
+    else:
+        _trace_grouped(grid.table, grid.levels, pts, order, group_start[:ng + 1], probe_b[:ng], centre, grid.origin,
                    1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
-                   int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+                       int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
     if return_refined:
         sizes = np.diff(group_start[:ng + 1])
         return out, float(sizes[refined].sum()) / n
@@ -246,16 +261,18 @@ class Open3DTracer:
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
              tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
-             per_voxel: bool = False, near_rel: float = 0.0) -> np.ndarray:
+             per_voxel: bool = False, near_rel: float = 0.0, group_level: int = 0) -> np.ndarray:
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
 
-    ``per_voxel``: trace two probes per occupied voxel instead of every point
-    (:func:`occluded_by_voxel`), with either tracer.
+    ``per_voxel``: trace probes per cell instead of every point: with the pyramid tracer per cell
+    of ``group_level`` (:func:`occluded_pyramid_grouped`: two probes per voxel at level 0, the
+    cell's extreme points along x, y, z above), with Open3D two probes per voxel
+    (:func:`occluded_by_voxel`).
     """
     if tracer == "pyramid":
         if per_voxel:
             return occluded_pyramid_grouped(grid, points, centre, margin, margin_rel, far_level, near, camera_margin,
-                                            near_rel)
+                                            near_rel, group_level=group_level, probes=6 if group_level > 0 else 2)
 
         def trace(p):
             return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
