@@ -63,7 +63,8 @@ SETTINGS = {
     "far 0, margin_rel 0.10": dict(_OLD, far_level=0, margin_rel=0.10),
     "voxel 0.05": dict(_OLD, voxel_size=0.05),
     "voxel 0.2": dict(_OLD, voxel_size=0.2),
-    "parallax (new default)": dict(),
+    "parallax (exact tracer)": dict(),
+    "parallax + probes per 40 cm cell (the default)": dict(trace_per_voxel=True),
     "parallax, far 3": dict(far_level=3),
     "parallax, voxel 0.2": dict(voxel_size=0.2),
     "parallax, voxel 0.05": dict(voxel_size=0.05),
@@ -77,7 +78,8 @@ SETTINGS = {
 
 
 def options(name: str, base: dict | None = None) -> TransferOptions:
-    kw = dict(base or {})
+    kw = dict(trace_per_voxel=False)          # the exact tracer, except where a setting says otherwise
+    kw.update(base or {})
     kw.update(SETTINGS[name])
     return TransferOptions(**kw)
 
@@ -233,10 +235,11 @@ def main():
     ap.add_argument("--sim", type=Path, default=None, help="a simulated dataset (lt-simulate ... --noise none,occlusion=1)")
     ap.add_argument("--settings", nargs="*", default=list(SETTINGS))
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--merge", action="store_true", help="add the settings to an existing --out JSON")
     a = ap.parse_args()
     frames = kitti_frames() + [nuscenes_frame()]
     sim_data = list(sim_views(a.sim)) if a.sim else []
-    res = {}
+    res = json.loads(a.out.read_text()) if a.merge and a.out.is_file() else {}
     for name in a.settings:
         row = {fr["name"]: score_frame(fr, options(name, fr["base"])) for fr in frames}
         if sim_data:
@@ -244,6 +247,7 @@ def main():
         res[name] = row
         print(name, json.dumps({k: (round(v["coverage"], 3), round(v.get("precision", v.get("car", {}).get("precision", 0)), 3))
                                 for k, v in row.items()}), flush=True)
+    res = {k: res[k] for k in SETTINGS if k in res}                  # the table in SETTINGS order
     a.out.write_text(json.dumps(res, indent=1) + "\n")
     a.out.with_suffix(".md").write_text(markdown(res))
 
