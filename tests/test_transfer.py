@@ -467,8 +467,14 @@ def test_per_voxel_probes_agree_with_tracing_every_point(rng):
     # here; the bench street (lt-bench transfer_vs_naive, extra.decision_agreement) gives more.
     assert (probed == every).mean() >= 0.99
     assert sum(calls) < 0.6 * len(pts)            # far fewer rays than points
-    # The transfer's switch gives the same answer through either tracer's entry point.
-    np.testing.assert_array_equal(occluded(grid, pts, centre, 0.2, 0.03, "pyramid", 2, 2.0, per_voxel=True), probed)
+    # The transfer's switch: the same probes in one compiled pass, per voxel and per 40 cm cell.
+    for level in (0, 2):
+        fast = occluded(grid, pts, centre, 0.2, 0.03, "pyramid", 2, 2.0, per_voxel=True, group_level=level)
+        assert (fast == every).mean() >= 0.99, level
+    from toolkit.transfer.occlusion import occluded_pyramid_grouped
+    _, traced_alone = occluded_pyramid_grouped(grid, pts, centre, 0.2, 0.03, 2, 2.0, group_level=2, probes=6,
+                                               return_refined=True)
+    assert traced_alone < 0.6
 
 
 def test_per_voxel_probes_trace_every_point_of_a_voxel_they_split():
@@ -483,3 +489,10 @@ def test_per_voxel_probes_trace_every_point_of_a_voxel_they_split():
     every = trace(behind)
     assert every.any() and not every.all()
     np.testing.assert_array_equal(occluded_by_voxel(grid, behind, trace), every)
+    from toolkit.transfer.occlusion import occluded_pyramid_grouped
+    many = np.concatenate([behind, behind + [0.0, 0.02, 0.0]])       # > 6 points: probes, then all traced
+    for level, probes in ((0, 2), (2, 6)):
+        got, alone = occluded_pyramid_grouped(grid, many, centre, 0.2, group_level=level, probes=probes,
+                                              return_refined=True)
+        np.testing.assert_array_equal(got, trace(many))
+        assert alone == 1.0
