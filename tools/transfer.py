@@ -53,13 +53,25 @@ def build_parser():
     p.add_argument("--near", type=float, default=2.0, help="[m] see --far-level")
     p.add_argument("--camera-margin", type=float, default=0.0, help="[m] the traced segment stops this far short "
                    "of the camera (when the scan holds the vehicle itself)")
+    p.add_argument("--no-parallax", dest="parallax", action="store_false",
+                   help="use --margin-rel / --near as given; by default each view's margins follow its camera <-> "
+                   "scanner distance b (pull-back >= voxel * range / b, coarse level beyond near + cell * range / b): "
+                   "unchanged on mobile-mapping strips, voxels only on a single scan with the camera beside the LiDAR")
+    p.add_argument("--edge-px", type=int, default=0, help="silhouette guard: no vote for a point with a surface nearer "
+                   "by more than 0.5 m + 10 %% of its depth within this many pixels (segmenter masks bleed over "
+                   "silhouettes; 0: off)")
     p.add_argument("--min-depth", type=float, default=0.5, help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=80.0, help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=10.0,
                    help="candidate points lie within +- this many seconds of an exposure; 0: the whole strip")
-    p.add_argument("--trace-per-voxel", action="store_true",
-                   help="trace two probes per occupied voxel and share agreeing answers (faster, >= 99.9 %% of "
-                   "per-point decisions on the bench street; off by default)")
+    p.add_argument("--exact-trace", dest="trace_per_voxel", action="store_false",
+                   help="trace every point (the reference); by default points are grouped per 40 cm cell and "
+                   "only where a cell's extreme points disagree is every point traced (>= 99.9 %% identical "
+                   "decisions, ~3x fewer ray steps on dense strips)")
+    p.add_argument("--trace-per-voxel", dest="trace_per_voxel", action="store_true",
+                   help="probes per cell (the default; kept for old configs)")
+    p.add_argument("--trace-group-level", type=int, default=2,
+                   help="pyramid level of the probe cells (0: two probes per voxel)")
     p.add_argument("--zbuffer-tolerance", type=float, default=0.2, help="zbuffer: depth tolerance [m]")
     p.add_argument("--soft", action="store_true", help="also sum per-class probabilities (<label stem>.npy, "
                    "float16 H x W x 20) into phist_* fields")
@@ -79,7 +91,37 @@ def options_from_args(args) -> TransferOptions:
                            far_level=args.far_level, near=args.near, camera_margin=args.camera_margin, min_depth=args.min_depth,
                            max_range=args.max_range, time_window=args.time_window or None,
                            zbuffer_tol=args.zbuffer_tolerance, soft=args.soft, chunk_size=args.chunk_size,
-                           trace_per_voxel=args.trace_per_voxel)
+                           trace_per_voxel=args.trace_per_voxel, trace_group_level=args.trace_group_level,
+                           parallax=args.parallax, edge_px=args.edge_px)
+
+
+def options_from_file(path) -> TransferOptions:
+    """The options a transfer used: a ``transfer.json`` (its ``options``) or an lt-transfer
+    ``--config`` TOML (keys = lt-transfer's long option names, top level or under ``[transfer]``)."""
+    from dataclasses import fields
+
+    from toolkit.io.textfiles import load_toml
+
+    from ._options import _config_defaults
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "transfer options file not found", "pass the transfer.json lt-transfer wrote, "
+                         "or the TOML config it ran with")
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"not readable JSON ({exc})", "pass the transfer.json lt-transfer wrote") from None
+        opts = data.get("options") if isinstance(data, dict) else None
+        if not isinstance(opts, dict):
+            raise InputError(path, "has no 'options' table", "pass the transfer.json lt-transfer wrote")
+        known = {f.name for f in fields(TransferOptions)}
+        return TransferOptions(**{k: v for k, v in opts.items() if k in known})
+    load_toml(path, "transfer options", "check the --transfer-options path")
+    p = build_parser()
+    p.set_defaults(**_config_defaults(p, path, "transfer"))
+    return options_from_args(p.parse_args(["--dataset", ".", "--out", "."]))
 
 
 def markdown(report: dict) -> str:

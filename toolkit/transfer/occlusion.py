@@ -33,8 +33,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MissingDependencyError
-from ._kernels import (_depth_test, _pack_level, _pack_rows_kernel, _splat_min_depth, _trace_pulled, _trace_segments,
-                       _voxel_groups)
+from ._kernels import (_depth_test, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
+                       _trace_grouped, _trace_grouped_extremes, _trace_grouped_fps, _trace_pulled, _trace_segments, _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
 TRACERS = ("pyramid", "open3d")
@@ -57,8 +57,12 @@ def pulled_back(points: np.ndarray, centre: np.ndarray, margin: float, margin_re
 
 # -- our pyramid DDA -------------------------------------------------------------------------------
 def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-                     far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
-    """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?"""
+                     far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
+                     near_rel: float = 0.0) -> np.ndarray:
+    """(n,) bool: is the segment from each (pulled-back) point to ``centre`` blocked?
+
+    The coarse level ``far_level`` blocks beyond ``near + near_rel * |C - P|`` metres from the
+    segment's start."""
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
     cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
@@ -66,7 +70,54 @@ def occluded_pyramid(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, ma
     if len(pts):
         _trace_pulled(grid.table, grid.levels, pts, centre, grid.origin, 1.0 / grid.voxel_size,
                       float(margin), float(margin_rel), float(camera_margin), int(min(far_level, grid.levels)),
-                      float(near), out)
+                      float(near), float(near_rel), out)
+    return out
+
+
+def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float,
+                             margin_rel: float = 0.0, far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
+                             near_rel: float = 0.0, group_level: int = 0, return_refined: bool = False,
+                             probes: int = 2):
+    """:func:`occluded_pyramid` with probes per cell of pyramid level ``group_level`` (0: the voxel),
+    in one compiled pass: where a cell's probes agree its other points take their answer, where
+    they differ every point of the cell is traced (see :func:`occluded_by_voxel`). ``probes``: 2
+    (the cell's first point and the one farthest from it), 6 (its extreme points along x, y and
+    z; cells of at most six points are traced point by point) or another number (farthest-point
+    sampling). Measured on the bench street's views (1.7 M points, 0.34-1.0 M queries per view):
+    level 0 / 2 probes 1.4-1.8x faster than tracing every point, 99.92-99.95 % equal decisions;
+    level 2 / 6 probes 2.8-3.0x, 99.92-99.97 %; level 1 / 6 probes 1.7-2.3x, 99.99 %.
+
+    ``return_refined``: also the share of the points that were traced one by one.
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
+    cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
+    n = len(pts)
+    out = np.empty(n, dtype=np.bool_)
+    if not n:
+        return (out, 0.0) if return_refined else out
+    keys = np.empty(n, dtype=np.int64)
+    _pack_level(cell_indices(pts, grid.origin, grid.voxel_size), int(group_level), keys)
+    order = np.argsort(keys)
+    group_start = np.empty(n + 1, dtype=np.int64)
+    probe_b = np.empty(n, dtype=np.int64)
+    ng = _groups_of_sorted(keys[order], pts, order, group_start, probe_b)
+    refined = np.empty(ng, dtype=np.bool_)
+    if probes == 6:
+        _trace_grouped_extremes(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
+                                1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                                int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+    elif probes != 2:
+        _trace_grouped_fps(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
+                           1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                           int(min(far_level, grid.levels)), float(near), float(near_rel), int(probes), out, refined)
+    else:
+        _trace_grouped(grid.table, grid.levels, pts, order, group_start[:ng + 1], probe_b[:ng], centre, grid.origin,
+                   1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                       int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+    if return_refined:
+        sizes = np.diff(group_start[:ng + 1])
+        return out, float(sizes[refined].sum()) / n
     return out
 
 
@@ -179,8 +230,9 @@ class Open3DTracer:
         rays[:, 3:] = b - a
         return scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(np.bool_)
 
-    def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near: float = 0.0) -> np.ndarray:
-        """(n,) bool: does the segment from each start to ``end`` (one point or one per start) meet an occupied cell?"""
+    def segments_blocked(self, starts: np.ndarray, end: np.ndarray, near=0.0) -> np.ndarray:
+        """(n,) bool: does the segment from each start to ``end`` (one point or one per start) meet an occupied cell?
+        ``near``: one distance or one per start."""
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3) - self.offset
         end = np.asarray(end, dtype=np.float64)
         c = np.broadcast_to(end.reshape(-1, 3) - self.offset, starts.shape)
@@ -196,30 +248,39 @@ class Open3DTracer:
         return hit
 
     def occluded(self, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
-                 near: float = 0.0, camera_margin: float = 0.0) -> np.ndarray:
+                 near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0) -> np.ndarray:
         starts, ends, ok = pulled_back(points, centre, margin, margin_rel, camera_margin)
         out = np.zeros(len(starts), dtype=np.bool_)
         if ok.any():
+            if near_rel:
+                d = np.asarray(centre, dtype=np.float64)[None, :] - np.asarray(points, dtype=np.float64).reshape(-1, 3)
+                near = near + near_rel * np.sqrt(np.einsum("ij,ij->i", d, d))[ok]
             out[ok] = self.segments_blocked(starts[ok], ends[ok] if camera_margin > 0 else centre, near)
         return out
 
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
              tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
-             per_voxel: bool = False) -> np.ndarray:
+             per_voxel: bool = False, near_rel: float = 0.0, group_level: int = 0) -> np.ndarray:
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
 
-    ``per_voxel``: trace two probes per occupied voxel instead of every point
-    (:func:`occluded_by_voxel`), with either tracer.
+    ``per_voxel``: trace probes per cell instead of every point: with the pyramid tracer per cell
+    of ``group_level`` (:func:`occluded_pyramid_grouped`: two probes per voxel at level 0, the
+    cell's extreme points along x, y, z above), with Open3D two probes per voxel
+    (:func:`occluded_by_voxel`).
     """
     if tracer == "pyramid":
+        if per_voxel:
+            return occluded_pyramid_grouped(grid, points, centre, margin, margin_rel, far_level, near, camera_margin,
+                                            near_rel, group_level=group_level, probes=6 if group_level > 0 else 2)
+
         def trace(p):
-            return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin)
+            return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
     elif tracer == "open3d":
         o3d_tracer = Open3DTracer(grid, offset=centre, far_level=far_level)
 
         def trace(p):
-            return o3d_tracer.occluded(p, centre, margin, margin_rel, near, camera_margin)
+            return o3d_tracer.occluded(p, centre, margin, margin_rel, near, camera_margin, near_rel)
     else:
         raise ValueError(f"unknown tracer {tracer!r}; use one of {TRACERS}")
     return occluded_by_voxel(grid, points, trace) if per_voxel else trace(points)
