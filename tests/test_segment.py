@@ -549,7 +549,7 @@ def test_without_torch_pass_through_works_and_espnet_says_how_to_install(tmp_pat
         "import sys; sys.modules['torch'] = None\n"          # as if torch were not installed
         "from tools.segment import run\n"
         f"a = run(['--dataset', {str(ds)!r}, '--model', 'labels', '--labels-from', {str(made)!r}, '-q'])\n"
-        f"b = run(['--dataset', {str(ds)!r}, '--weights', 'w.pth', '--overwrite', '-q'])\n"
+        f"b = run(['--dataset', {str(ds)!r}, '--model', 'espnet', '--weights', 'w.pth', '--overwrite', '-q'])\n"
         "print(a, b)\n")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1], timeout=300)
