@@ -56,9 +56,11 @@ class ConfidentCleaner:
         self.n_jobs = n_jobs
         self.random_state = random_state
 
-    def fit(self, X, label) -> "ConfidentCleaner":
+    def fit(self, X, label, groups=None) -> "ConfidentCleaner":
+        """``groups`` (spatial tiles): out-of-fold probabilities from folds of whole tiles."""
         from lightgbm import LGBMClassifier
-        from sklearn.model_selection import StratifiedKFold
+
+        from .split import cv_splitter
         if self.action not in ("remove", "flip"):
             raise InputError("action", f"unknown action {self.action!r}", "use 'remove' or 'flip'")
         cl = _cleanlab()
@@ -74,8 +76,9 @@ class ConfidentCleaner:
         params = {**DEFAULT_PARAMS, **(self.params or {})}
         seed = self.random_state if isinstance(self.random_state, int) else 0
         proba = np.zeros((len(yu), len(self.classes_)))
-        folds = StratifiedKFold(self.n_splits, shuffle=True, random_state=seed)
-        for k, (tr, te) in enumerate(folds.split(Xu, yu)):
+        gu = None if groups is None else np.asarray(groups)[use]
+        folds = cv_splitter(self.n_splits, seed, gu)
+        for k, (tr, te) in enumerate(folds.split(Xu, yu, gu)):
             m = LGBMClassifier(objective="multiclass", verbose=-1, n_jobs=self.n_jobs, random_state=seed + k, **params)
             m.fit(Xu[tr], yu[tr])
             p = np.zeros((len(te), len(self.classes_)))

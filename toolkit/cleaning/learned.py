@@ -28,6 +28,7 @@ from ..errors import InputError
 from ..evaluation import iou_from_confusion
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
+from .split import cv_splitter
 
 VOID = 255
 
@@ -65,13 +66,15 @@ def _check_xy(X, *arrays, where="training data"):
 
 def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, random_state,
                    n_jobs: int = 1, params: dict | None = None, search_space: dict | None = None,
-                   sample_weight=None):
+                   sample_weight=None, groups=None):
     """Random search with stratified ``cv``-fold CV; returns (booster, best_params, cv_score).
 
     ``n_iter = 0`` skips the search and fits ``params`` (or LightGBM's defaults within our depth limit).
+    ``groups`` (spatial tiles, see :mod:`.split`): folds of whole groups, so no fold validates on
+    points beside its own training points.
     """
     from lightgbm import LGBMClassifier
-    from sklearn.model_selection import RandomizedSearchCV, StratifiedKFold
+    from sklearn.model_selection import RandomizedSearchCV
     seed = int(np.random.RandomState(random_state).randint(0, 2**31 - 1)) if not isinstance(random_state, int) \
         else random_state
     base = LGBMClassifier(objective=objective, verbose=-1, n_jobs=n_jobs, random_state=seed,
@@ -92,9 +95,10 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         raise InputError("training data", "a class has a single point, cross-validation needs two per class",
                          "label more points of each class")
     search = RandomizedSearchCV(base, search_space or SEARCH_SPACE, n_iter=n_iter, scoring=scoring,
-                                cv=StratifiedKFold(folds, shuffle=True, random_state=seed),
-                                random_state=seed, refit=True, error_score="raise")
-    search.fit(X, y, **({} if sample_weight is None else {"sample_weight": sample_weight}))
+                                cv=cv_splitter(folds, seed, groups), random_state=seed, refit=True,
+                                error_score="raise")
+    search.fit(X, y, **({} if sample_weight is None else {"sample_weight": sample_weight}),
+               **({} if groups is None else {"groups": groups}))
     best = {k: (v.item() if hasattr(v, "item") else v) for k, v in search.best_params_.items()}
     return search.best_estimator_.booster_, best, float(search.best_score_)
 
@@ -216,16 +220,16 @@ def class_weights(y, power: float) -> np.ndarray | None:
 
 
 def out_of_fold(X, y, objective: str, params: dict, cv: int, random_state, n_jobs: int = 1,
-                sample_weight=None) -> np.ndarray:
-    """Out-of-fold predicted probabilities (binary: of class 1; multiclass: (n, k)) with ``params``."""
+                sample_weight=None, groups=None) -> np.ndarray:
+    """Out-of-fold predicted probabilities (binary: of class 1; multiclass: (n, k)) with ``params``
+    (folds of whole ``groups`` where given)."""
     from lightgbm import LGBMClassifier
-    from sklearn.model_selection import StratifiedKFold
     seed = random_state if isinstance(random_state, int) else 0
     k = int(np.max(y)) + 1
     out = np.zeros(len(y)) if objective == "binary" else np.zeros((len(y), k))
     _, counts = np.unique(y, return_counts=True)
-    folds = StratifiedKFold(int(max(2, min(cv, counts.min()))), shuffle=True, random_state=seed)
-    for tr, te in folds.split(X, y):
+    folds = cv_splitter(int(max(2, min(cv, counts.min()))), seed, groups)
+    for tr, te in folds.split(X, y, groups):
         m = LGBMClassifier(objective=objective, verbose=-1, n_jobs=n_jobs, random_state=seed, **(params or {}))
         m.fit(X[tr], y[tr], sample_weight=None if sample_weight is None else sample_weight[tr])
         p = m.predict_proba(X[te])
@@ -254,7 +258,7 @@ class NoiseRemover:
         self.tune = tune
         self.classes = classes
 
-    def fit(self, X, label, truth) -> "NoiseRemover":
+    def fit(self, X, label, truth, groups=None) -> "NoiseRemover":
         label, truth = np.asarray(label), np.asarray(truth)
         X = _check_xy(X, label, truth)
         d = (label == truth).astype(np.int32)
@@ -264,12 +268,14 @@ class NoiseRemover:
         if self.tune not in (None, "global", "per_class"):
             raise InputError("tune", f"unknown threshold tuning {self.tune!r}", "use None, 'global' or 'per_class'")
         self.booster_, self.best_params_, self.cv_score_ = search_booster(
-            X, d, "binary", "roc_auc", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params)
+            X, d, "binary", "roc_auc", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params,
+            groups=groups)
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
             from ..evaluation import class_ids
-            self.oof_ = out_of_fold(X, d, "binary", self.best_params_, self.cv, self.random_state, self.n_jobs)
+            self.oof_ = out_of_fold(X, d, "binary", self.best_params_, self.cv, self.random_state, self.n_jobs,
+                                    groups=groups)
             self.thresholds_ = tune_thresholds(self.oof_, label, truth, class_ids(self.classes),
                                                per_class=self.tune == "per_class")
         return self
@@ -320,7 +326,7 @@ class LabelFlipper:
         self.tune = tune                     # per-class log-probability offsets for the best mean IoU
         self.classes = classes
 
-    def fit(self, X, truth) -> "LabelFlipper":
+    def fit(self, X, truth, groups=None) -> "LabelFlipper":
         truth = np.asarray(truth)
         X = _check_xy(X, truth)
         if (truth == VOID).any():
@@ -332,13 +338,13 @@ class LabelFlipper:
         weights = class_weights(y, self.class_balance)
         self.booster_, self.best_params_, self.cv_score_ = search_booster(
             X, y, "multiclass", "f1_weighted", self.n_iter, self.cv, self.random_state, self.n_jobs, self.params,
-            sample_weight=weights)
+            sample_weight=weights, groups=groups)
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
             from ..evaluation import class_ids
             self.oof_ = out_of_fold(X, y, "multiclass", self.best_params_, self.cv, self.random_state, self.n_jobs,
-                                    sample_weight=weights)
+                                    sample_weight=weights, groups=groups)
             self.bias_ = tune_bias(self.oof_, self.classes_, truth, class_ids(self.classes))
         return self
 
@@ -402,13 +408,13 @@ class RemoveOrFlip:
         self.classes = classes
         self.class_balance = class_balance
 
-    def fit(self, X, label, truth) -> "RemoveOrFlip":
+    def fit(self, X, label, truth, groups=None) -> "RemoveOrFlip":
         tuned = {"tune": "per_class", "classes": self.classes} if self.tune else {}
         self.remover_ = NoiseRemover(self.n_iter, self.cv, self.keep_threshold, n_jobs=self.n_jobs,
-                                     random_state=self.random_state, **tuned).fit(X, label, truth)
+                                     random_state=self.random_state, **tuned).fit(X, label, truth, groups)
         flip_kw = {"tune": True, "classes": self.classes, "class_balance": self.class_balance} if self.tune else {}
         self.flipper_ = LabelFlipper(self.n_iter, self.cv, n_jobs=self.n_jobs,
-                                     random_state=self.random_state, **flip_kw).fit(X, truth)
+                                     random_state=self.random_state, **flip_kw).fit(X, truth, groups)
         self.n_features_in_ = self.remover_.n_features_in_
         if self.tune:
             self.tune_from_oof(label, truth)

@@ -4,8 +4,10 @@
 strip with a neighbourhood halo, computes the features of one or more :class:`FeatureSpec` and
 keeps a seeded random sample of the labelled points (by default only those with ground truth), so the
 training set is bounded by ``max_points`` whatever the data set's size. :func:`fit_cleaner`
-fits one method on the 85 % training split and scores it on both splits (the paper separates
-15 % of the ground truth at random as its test set).
+fits one method on the training split and scores it on both splits. Two protocols
+(:mod:`.split`): ``spatial`` (the default) holds out whole tiles along the street, sampled with
+their own budget ``test_points``, and groups the cross-validation by tile; ``random`` is the
+paper's (15 % of the sampled ground truth at random as its test set).
 """
 
 from __future__ import annotations
@@ -38,22 +40,36 @@ class Sample:
     hist: np.ndarray   # (n, 20) uint16
     label: np.ndarray  # (n,) majority trainId
     truth: np.ndarray | None
+    xy: np.ndarray | None = None      # (n, 2) float64 map coordinates
+    test: np.ndarray | None = None    # (n,) bool: in a test tile (spatial protocol); None: random split
+    group: np.ndarray | None = None   # (n,) int64 tile id (cross-validation groups)
+    split: dict | None = None         # the TileSplit (as a dict) that made ``test`` and ``group``
 
     def __len__(self) -> int:
         return len(self.label)
 
     def take(self, idx) -> "Sample":
-        return Sample([x[idx] for x in self.X], self.hist[idx], self.label[idx],
-                      None if self.truth is None else self.truth[idx])
+        pick = lambda a: None if a is None else a[idx]
+        return Sample([x[idx] for x in self.X], self.hist[idx], self.label[idx], pick(self.truth), pick(self.xy),
+                      pick(self.test), pick(self.group), self.split)
 
     @classmethod
     def concatenate(cls, parts: list["Sample"]) -> "Sample":
         parts = [p for p in parts if len(p)]
         if not parts:
             raise InputError("training data", "no points were sampled", "check that the strips have ground truth (gt_label)")
-        truth = None if any(p.truth is None for p in parts) else np.concatenate([p.truth for p in parts])
+        cat = lambda name: (None if any(getattr(p, name) is None for p in parts)
+                            else np.concatenate([getattr(p, name) for p in parts]))
         return cls([np.concatenate([p.X[i] for p in parts]) for i in range(len(parts[0].X))],
-                   np.concatenate([p.hist for p in parts]), np.concatenate([p.label for p in parts]), truth)
+                   np.concatenate([p.hist for p in parts]), np.concatenate([p.label for p in parts]), cat("truth"),
+                   cat("xy"), cat("test"), cat("group"), parts[0].split)
+
+    def indices(self, test_size: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(train, test) row indices: the test tiles where the sample has them, else the paper's
+        random split."""
+        if self.test is not None:
+            return np.flatnonzero(~self.test), np.flatnonzero(self.test)
+        return split(len(self), test_size, seed)
 
 
 def strip_fields(path) -> set[str]:
@@ -95,8 +111,15 @@ def features_for_specs(pc: PointCloud, specs: list[FeatureSpec], context: PointC
 
 
 def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, seed: int,
-                  chunk_size: int = 1_000_000, need_truth: bool = True) -> Sample:
-    """A seeded random sample of one strip's points with their features for each spec."""
+                  chunk_size: int = 1_000_000, need_truth: bool = True, tiles: dict | None = None,
+                  test_fraction: float | None = None) -> Sample:
+    """A seeded random sample of one strip's points with their features for each spec.
+
+    With ``tiles`` (a :class:`~.split.TileSplit` as a dict) training points are sampled at
+    ``fraction`` and test-tile points at ``test_fraction``; the buffer around test tiles is skipped.
+    """
+    from .split import BUFFER, TEST, TileSplit
+    grid = None if tiles is None else TileSplit.from_dict(tiles)
     index, path = item
     specs_ = [FeatureSpec.from_dict(s) for s in specs]
     rng = np.random.default_rng([int(seed), int(index)])
@@ -106,8 +129,15 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
     parts = []
     for pc, ctx in chunks_with_context(src, chunk_size, context=need_context):
         hist = pc.histogram()
+        draw = rng.random(len(pc))
+        if grid is None:
+            sel = draw < fraction
+        else:
+            role = grid.role(pc.xyz[:, :2])
+            sel = np.where(role == TEST, draw < (fraction if test_fraction is None else test_fraction),
+                           (draw < fraction) & (role != BUFFER))
         # Points without any class vote carry no label to clean (evaluation leaves them out too).
-        sel = (rng.random(len(pc)) < fraction) & (majority_label(hist) != VOID)
+        sel &= majority_label(hist) != VOID
         truth = pc["gt_label"] if has_truth else None
         if need_truth:
             if truth is None:
@@ -122,27 +152,71 @@ def collect_strip(item: tuple[int, str], specs: list[dict], fraction: float, see
         else:
             context = None
         X = features_for_specs(sub, specs_, context, where=str(path))
-        parts.append(Sample(X, hist[sel], majority_label(hist[sel]), None if truth is None else truth[sel].copy()))
+        xy = np.asarray(sub.xyz[:, :2], np.float64)
+        parts.append(Sample(X, hist[sel], majority_label(hist[sel]), None if truth is None else truth[sel].copy(),
+                            xy, None if grid is None else grid.role(xy) == TEST,
+                            None if grid is None else grid.tile_of(xy), tiles))
     if not parts:
         return Sample([np.zeros((0, len(s.names())), np.float32) for s in specs_], np.zeros((0, 20), np.uint16),
-                      np.zeros(0, np.uint8), np.zeros(0, np.uint8) if has_truth else None)
+                      np.zeros(0, np.uint8), np.zeros(0, np.uint8) if has_truth else None, np.zeros((0, 2)),
+                      None if grid is None else np.zeros(0, bool), None if grid is None else np.zeros(0, np.int64),
+                      tiles)
     return Sample.concatenate(parts)
 
 
 def collect(paths: list, specs: list[FeatureSpec], max_points: int, seed: int, executor=None,
-            chunk_size: int = 1_000_000, need_truth: bool = True) -> Sample:
-    """Sample at most about ``max_points`` points over all strips (uniformly, seeded)."""
+            chunk_size: int = 1_000_000, need_truth: bool = True, protocol: str = "random",
+            test_size: float = 0.15, test_points: int | None = None, tile: float | None = None,
+            buffer: float | None = None) -> Sample:
+    """Sample at most about ``max_points`` points over all strips (uniformly, seeded).
+
+    ``protocol="spatial"``: test tiles chosen from the strips' headers (:mod:`.split`); about
+    ``max_points`` training points and ``test_points`` (default ``max_points``) test-tile points.
+    ``"random"``: one uniform sample, split later by :meth:`Sample.indices`.
+    """
     from ..parallel import Executor
+    from .split import DEFAULT_BUFFER, DEFAULT_TILE, PROTOCOLS, split_from_strips
+    if protocol not in PROTOCOLS:
+        raise InputError("--protocol", f"unknown protocol {protocol!r}", f"use one of {', '.join(PROTOCOLS)}")
     paths = [str(p) for p in paths]
     for p in paths:
         check_training_fields(p, need_truth)
     total = sum(LasSource(p).point_count for p in paths)
     fraction = min(1.0, max_points / max(total, 1))
+    kw = {}
+    if protocol == "spatial":
+        grid = split_from_strips(paths, test_size, seed, DEFAULT_TILE if tile is None else tile,
+                                 DEFAULT_BUFFER if buffer is None else buffer)
+        share = _expected_test_share(paths, grid)
+        fraction = min(1.0, max_points / max(total * (1 - share), 1))
+        test_fraction = min(1.0, (max_points if test_points is None else test_points) / max(total * share, 1))
+        kw = {"tiles": grid.to_dict(), "test_fraction": test_fraction}
     executor = executor or Executor("sync")
     parts = executor.map(collect_strip, list(enumerate(paths)), desc="sampling", unit="strip",
                          specs=[s.to_dict() for s in specs], fraction=fraction, seed=seed,
-                         chunk_size=chunk_size, need_truth=need_truth)
-    return Sample.concatenate(parts)
+                         chunk_size=chunk_size, need_truth=need_truth, **kw)
+    sample = Sample.concatenate(parts)
+    if protocol == "spatial" and not (sample.test.any() and (~sample.test).any()):
+        raise InputError("--protocol", "the spatial split left no " + ("test" if not sample.test.any() else "training")
+                         + " points with ground truth", "use shorter tiles (--tile) or --protocol random")
+    return sample
+
+
+def _expected_test_share(paths, grid) -> float:
+    """The share of all points expected in test tiles (each strip spread evenly along the axis)."""
+    boxes, counts = [], []
+    for p in paths:
+        src = LasSource(p)
+        boxes.append([list(src.header.mins[:2]), list(src.header.maxs[:2])])
+        counts.append(src.point_count)
+    boxes = np.asarray(boxes, np.float64)
+    corners = np.stack([boxes[:, [0, 0, 1, 1], 0], boxes[:, [0, 1, 0, 1], 1]], axis=-1)
+    s = np.stack([grid.along(c) for c in corners])
+    lo, hi = s.min(axis=1), s.max(axis=1)
+    span = np.maximum(hi - lo, 1e-9)
+    inside = sum(np.clip(np.minimum(hi, (t + 1) * grid.tile) - np.maximum(lo, t * grid.tile), 0, None)
+                 for t in grid.test_tiles)
+    return float(np.clip((np.asarray(counts) * inside / span).sum() / max(sum(counts), 1), 1e-6, 1.0))
 
 
 def split(n: int, test_size: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -199,7 +273,8 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
     score it with (so the test split is out of sample, as confident learning needs), else on every point.
     """
     X = sample.X[spec_index] if method != "entropy" else None
-    tr, te = split(len(sample), test_size, seed)
+    tr, te = sample.indices(test_size, seed)
+    groups = None if sample.group is None else sample.group[tr]
     est = estimator or make_estimator(method, n_iter, seed, classes=classes, **kwargs)
     truth = sample.truth
     if method != "confident" and truth is None:
@@ -207,20 +282,21 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
     if method == "entropy":
         est.fit(sample.hist[tr], truth[tr])
     elif method == "remove":
-        est.fit(X[tr], sample.label[tr], truth[tr])
+        est.fit(X[tr], sample.label[tr], truth[tr], groups=groups)
     elif method == "flip":
-        est.fit(X[tr], truth[tr])
+        est.fit(X[tr], truth[tr], groups=groups)
     elif method == "remove-or-flip":
         if not hasattr(est, "remover_"):
-            est.fit(X[tr], sample.label[tr], truth[tr])
+            est.fit(X[tr], sample.label[tr], truth[tr], groups=groups)
         elif est.tune and getattr(est, "thresholds_", None) is None:
             est.tune_from_oof(sample.label[tr], truth[tr])
     elif method == "confident":
         # Confident learning wants out-of-sample probabilities: when there is truth to score
         # against, the held-out points stay out of the fit (as its out-of-fold points would);
         # without truth every point trains the model.
-        fit_idx = tr if truth is not None else slice(None)
-        est.fit(X[fit_idx], sample.label[fit_idx])
+        fit_idx = tr if truth is not None else np.arange(len(sample))
+        est.fit(X[fit_idx], sample.label[fit_idx],
+                **({} if sample.group is None else {"groups": sample.group[fit_idx]}))
     input_classes = tuple(int(c) for c in np.unique(sample.label[tr]) if c != VOID)
     out_classes = ()
     if method == "flip":
@@ -232,7 +308,9 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
         input_classes = tuple(sorted(set(input_classes) | set(out_classes)))
     model = CleaningModel(method, spec, est, input_classes, out_classes,
                           params=_params(est), info={"seed": seed, "test_size": test_size, "points": len(sample),
-                                                     "train_points": len(tr), "test_points": len(te)})
+                                                     "train_points": len(tr), "test_points": len(te),
+                                                     "protocol": "random" if sample.test is None else "spatial",
+                                                     **({} if sample.split is None else {"tiles": sample.split})})
     report = {}
     if truth is not None:
         for name, idx in (("train", tr), ("test", te)):
