@@ -91,3 +91,12 @@ def test_fit_cleaner_trains_only_on_training_tiles(tmp_path):
     model2, _ = fit_cleaner("flip", sample2, spec, 0, n_iter=0, seed=2)
     X = sample.X[0][:500]
     assert np.array_equal(model.estimator.predict_proba(X), model2.estimator.predict_proba(X))
+
+
+def test_axis_follows_the_strips_tracks_when_their_boxes_coincide():
+    # Every campaign's strip covers the whole diagonal street: same boxes, the tracks give the axis.
+    boxes = [[[0.0, 0.0], [100.0, 100.0]]] * 3
+    tracks = [[[5.0, 5.0], [95.0, 95.0]], [[96.0, 94.0], [4.0, 6.0]], [[5.0, 6.0], [94.0, 95.0]]]
+    s = TileSplit.from_boxes(boxes, [100] * 3, 0.15, 0, tile=20.0, buffer=2.0, tracks=tracks)
+    assert np.allclose(s.axis, [np.sqrt(0.5), np.sqrt(0.5)], atol=0.02)
+    assert s.length == pytest.approx(100 * np.sqrt(2), rel=1e-6)

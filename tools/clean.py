@@ -12,8 +12,12 @@
 Methods: entropy (threshold, 0 = single-peak histograms only; --per-class: only where it raises
 the IoU on the training split), remove (LightGBM binary: is the majority right?), flip (LightGBM
 multiclass: the true class), remove-or-flip (one decision per point), confident (no ground truth:
-confident learning on out-of-fold probabilities). Training holds out ``--test-size`` (15 %) of the
-sampled ground truth at random and reports train and test figures; ``--seed`` makes runs repeat.
+confident learning on out-of-fold probabilities). Training holds out ``--test-size`` (15 %) and
+reports train and test figures; ``--seed`` makes runs repeat. ``--protocol spatial`` (train's
+default) holds out whole tiles of ``--tile`` metres along the street (every campaign) with a
+``--buffer`` around them, sampled with ``--test-points``, and cross-validates by tile;
+``--protocol random`` is the paper's random 15 % of the sampled points (optimistic: test points
+lie beside training points). ``table`` runs both by default (``--protocol both``).
 ``apply`` writes the strips again (same layout) with clean_label, keep and clean_action.
 """
 
@@ -58,6 +62,16 @@ def build_parser():
     p.add_argument("--action", choices=("remove", "flip"), default="remove", help="confident: what to do with issues")
     p.add_argument("--max-points", type=int, default=200_000, help="train/table: sampled points at most")
     p.add_argument("--test-size", type=float, default=0.15, help="train/table: share held out for testing")
+    p.add_argument("--protocol", choices=("spatial", "random", "both"), default=None,
+                   help="train/table: test split of whole tiles along the street (spatial; train's default) or the "
+                        "paper's random points (random); table: both (the default) or one")
+    p.add_argument("--tile", type=float, default=None, help="spatial protocol: tile length along the street [m] (25)")
+    p.add_argument("--buffer", type=float, default=None,
+                   help="spatial protocol: metres either side of a test tile left out of training (4)")
+    p.add_argument("--test-points", type=int, default=None,
+                   help="spatial protocol: sampled test-tile points at most (default --max-points)")
+    p.add_argument("--min-support", type=int, default=2000,
+                   help="table: classes with fewer test points are marked and left out of the mean")
     p.add_argument("--n-iter", type=int, default=10, help="random-search candidates (3-fold CV each; 0: defaults)")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling, split, search and LightGBM")
     p.add_argument("--classes", nargs="+", default=None, help="classes of the mean IoU (default: the paper's 14)")
@@ -106,7 +120,12 @@ def _train(args, ex) -> int:
                            derived=args.tuned and args.method in ("remove", "flip", "remove-or-flip"))
     if args.dask:
         return _train_dask(args, ex, paths, spec)
-    sample = collect(paths, [spec], args.max_points, args.seed, ex, args.chunk_size, need_truth=need_truth)
+    protocol = args.protocol or "spatial"
+    if protocol == "both":
+        raise InputError("--protocol", "train fits one model on one split", "use spatial or random")
+    sample = collect(paths, [spec], args.max_points, args.seed, ex, args.chunk_size, need_truth=need_truth,
+                     protocol=protocol, test_size=args.test_size, test_points=args.test_points, tile=args.tile,
+                     buffer=args.buffer)
     kwargs = {}
     if args.method == "entropy":
         kwargs = {"threshold": args.threshold, "per_class": args.per_class}
@@ -122,7 +141,7 @@ def _train(args, ex) -> int:
     path = model.save(args.model, overwrite=args.overwrite)
     for split_name, r in report.items():
         extra = "".join(f", {k} {r[k]:.4f}" for k in ("roc_auc", "f1_weighted") if k in r)
-        print(f"{split_name}: mean IoU {100 * r['original_mean_iou']:.2f} % -> {100 * r['mean_iou']:.2f} %, "
+        print(f"{split_name} ({protocol}): mean IoU {100 * r['original_mean_iou']:.2f} % -> {100 * r['mean_iou']:.2f} %, "
               f"removed {100 * r['removed_share']:.2f} %, flipped {100 * r['flipped_share']:.2f} %{extra}")
     if not report:
         print(f"trained on {len(sample):,} points without ground truth (no scores)")
@@ -194,12 +213,16 @@ def _table(args, ex) -> int:
     if args.out is None:
         raise InputError("--out", "table needs --out", "pass a report directory")
     paths = [p for _, p in _strips(args.inputs)]
+    protocols = ("spatial", "random") if args.protocol in (None, "both") else (args.protocol,)
     result = make_table(paths, args.out, args.max_points, args.test_size, args.seed, args.n_iter, args.cell,
                         args.classes, ex, args.overwrite, args.chunk_size, not args.no_neighbourhood,
-                        not args.no_gt_free, not args.no_geometry)
-    for name, col in result["columns"].items():
-        print(f"{name:<36} mIoU {100 * col['mean_iou']:6.2f} %  (train {100 * col['train_mean_iou']:6.2f} %)  "
-              f"removed {100 * col['removed_share']:5.2f} %  flipped {100 * col['flipped_share']:5.2f} %")
+                        not args.no_gt_free, not args.no_geometry, protocols=protocols, test_points=args.test_points,
+                        tile=args.tile, buffer=args.buffer, min_support=args.min_support)
+    for protocol, res in result["protocols"].items():
+        print(f"-- {protocol} protocol: {res['test_points']:,} test points")
+        for name, col in res["columns"].items():
+            print(f"{name:<36} mIoU {100 * col['mean_iou']:6.2f} %  (train {100 * col['train_mean_iou']:6.2f} %)  "
+                  f"removed {100 * col['removed_share']:5.2f} %  flipped {100 * col['flipped_share']:5.2f} %")
     print(f"table: {result['written'][0]}")
     return 0
 

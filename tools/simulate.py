@@ -3,6 +3,14 @@
     lt-simulate --preset tiny --seed 1 --out /tmp/tiny
     lt-simulate --preset small --seed 7 --out sample_data/small --noise none,label_policy=0.7
     lt-simulate --preset benchmark --campaigns 4 --out bench/ --noise all,capture_time=off
+    lt-simulate --preset small --realistic --out sim/          # façade relief, furniture, hedges, rough ground
+    lt-simulate --preset small --realism ../shared/data/semantickitti_sample --out realism/   # vs real scans
+    lt-simulate --preset small --realistic --realism ../shared/data/semantickitti_sample --out realism_after/
+
+``--realism REAL_DIR`` writes no dataset: it scans ``--realism-seconds`` of one campaign of the
+preset's street (shortened to ``--realism-length`` metres) and compares its shape features with
+the labelled real scans in REAL_DIR (SemanticKITTI layout): realism.json / .md / .png in --out
+(see toolkit/realism.py).
 
 ``--noise`` items (comma-separated, applied left to right on the defaults): ``none``, ``all``,
 ``NAME=VALUE``, ``NAME=on``, ``NAME=off``; names: confusion, boundary, small_objects, spill,
@@ -35,6 +43,14 @@ def build_parser():
     p.add_argument("--workers", type=int, default=0,
                    help="processes for strips and image batches (0: one per core, at most 4; tiny: 1); any number "
                         "gives the same files")
+    p.add_argument("--realistic", action="store_true",
+                   help="add the detail real streets have: façade relief, street furniture, hedges and bushes, "
+                        "bumpy gardens, 2 cm range noise, mixed points at depth edges")
+    p.add_argument("--realism", type=Path, default=None, metavar="REAL_DIR",
+                   help="compare the street's geometry with labelled real scans (SemanticKITTI layout) instead of "
+                        "writing a dataset; the report goes to --out")
+    p.add_argument("--realism-seconds", type=float, default=8.0, help="--realism: seconds of one campaign scanned")
+    p.add_argument("--realism-length", type=float, default=120.0, help="--realism: street length [m] (0: the preset's)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
@@ -49,6 +65,11 @@ def main(args) -> int:
     # Automatic: one process per core (at most 4); tiny is done before workers would have started.
     workers = args.workers or (1 if args.preset == "tiny" else min(4, os.cpu_count() or 1))
     cfg = get_preset(args.preset, args.campaigns, noise)
+    if args.realistic:
+        from toolkit.simulate.presets import realistic
+        cfg = realistic(cfg)
+    if args.realism is not None:
+        return _realism(args, cfg)
     t0 = time.perf_counter()
     summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite, workers=workers)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
@@ -59,6 +80,25 @@ def main(args) -> int:
         imgs = sum(c["images"] for c in summary["campaigns"])
         print(f"wrote {args.out}: {len(summary['campaigns'])} campaigns, {pts:,} points, {imgs} images "
               f"in {summary['seconds']:.1f} s (noise: {noise.describe()})")
+    return 0
+
+
+def _realism(args, cfg) -> int:
+    from toolkit.realism import mean_ks, realism_report, short_config
+    if not args.realism.is_dir():
+        raise InputError("--realism", f"{args.realism} is not a directory", "pass a SemanticKITTI-style directory")
+    if args.realism_seconds <= 0:
+        raise InputError("--realism-seconds", f"{args.realism_seconds} is not positive", "use e.g. 8")
+    if args.realism_length:
+        cfg = short_config(cfg, args.realism_length)
+    r = realism_report(args.realism, args.out, cfg, args.seed, args.realism_seconds, overwrite=args.overwrite)
+    t = r["transfer"]
+    if args.json:
+        print(json.dumps(r, indent=1))
+    elif not args.quiet:
+        rr = t.get("real_to_real", {}).get("mean_iou", float("nan"))
+        print(f"{cfg.name}: sim->real mIoU {100 * t['sim_to_real']['mean_iou']:.1f} %, real->real {100 * rr:.1f} %, "
+              f"mean KS {mean_ks(r):.3f}; report {r['written'][1]}")
     return 0
 
 

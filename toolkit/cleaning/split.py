@@ -11,9 +11,10 @@ neighbourhood (3 x 3 x 3 voxels, the 3 x 3 ground columns of ``geo_height``) wit
 The tiles also group the training points for the cross-validation (random search, out-of-fold
 probabilities): a fold never holds part of a tile.
 
-The street's axis and extent come from the strips' LAS headers (bounding boxes), so the split is
-known before any point is read and the test tiles can be sampled more densely than the training
-area (enough test points per class to score it).
+The street's axis comes from the strips' tracks (strips are ordered by time: the way from the
+centroid of a strip's first points to that of its last ones), its extent from their LAS headers
+(bounding boxes), so the split is known before the sampling pass and the test tiles can be
+sampled more densely than the training area (enough test points per class to score it).
 
 >>> s = TileSplit(origin=(0.0, 0.0), axis=(1.0, 0.0), length=100.0, tile=20.0, test_tiles=(2,), buffer=3.0)
 >>> s.role(np.array([[10.0, 0], [45.0, 5], [38.0, 0], [61.0, 0], [70.0, 0]])).tolist()
@@ -72,12 +73,13 @@ class TileSplit:
 
     @classmethod
     def from_boxes(cls, boxes, counts, test_size: float = 0.15, seed: int = 0, tile: float = DEFAULT_TILE,
-                   buffer: float = DEFAULT_BUFFER) -> "TileSplit":
+                   buffer: float = DEFAULT_BUFFER, tracks=None) -> "TileSplit":
         """The split of strips with 2-D bounding boxes ``boxes`` (n, 2, 2: min and max x, y) and
-        ``counts`` points: the axis is the main direction of the boxes' centres (or of the
-        longer side of their union when there is one box), the test tiles a seeded random choice
-        whose expected share of the points (each strip's spread evenly over its extent along
-        the axis) first reaches ``test_size``."""
+        ``counts`` points: the axis is the mean direction of the strips' ``tracks`` (n, 2, 2:
+        start and end xy) where they move, else the main direction of the boxes' centres (or
+        the longer side of their union when there is one box); the test tiles are a seeded random
+        choice whose expected share of the points (each strip's spread evenly over its extent
+        along the axis) first reaches ``test_size``."""
         if not 0.0 < test_size < 1.0:
             raise InputError("--test-size", f"{test_size} is not in (0, 1)", "use e.g. 0.15")
         if not (tile > 0 and 0 <= buffer < tile):
@@ -86,7 +88,18 @@ class TileSplit:
         counts = np.asarray(counts, np.float64)
         centres = boxes.mean(axis=1)
         c = centres - centres.mean(axis=0)
-        if len(boxes) > 1 and np.linalg.norm(c) > 1e-6 * max(1.0, np.abs(centres).max()):
+        extent = float(np.linalg.norm(boxes[:, 1].max(axis=0) - boxes[:, 0].min(axis=0)))
+        moves = None
+        if tracks is not None:
+            d = np.asarray(tracks, np.float64).reshape(-1, 2, 2)
+            d = d[:, 1] - d[:, 0]
+            ref = d[np.argmax(np.linalg.norm(d, axis=1))]
+            d = np.where((d @ ref < 0)[:, None], -d, d)          # campaigns drive either way
+            if np.linalg.norm(d.sum(axis=0)) > 0.1 * extent:
+                moves = d.sum(axis=0) / np.linalg.norm(d.sum(axis=0))
+        if moves is not None:
+            axis = moves
+        elif len(boxes) > 1 and np.linalg.norm(c, axis=1).max() > 0.1 * extent:
             axis = np.linalg.svd(c, full_matrices=False)[2][0]
         else:
             lo, hi = boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
@@ -124,13 +137,24 @@ def split_from_strips(paths, test_size: float = 0.15, seed: int = 0, tile: float
                       buffer: float = DEFAULT_BUFFER) -> TileSplit:
     """:meth:`TileSplit.from_boxes` over the strips' LAS header bounds."""
     from ..io.las import LasSource
-    boxes, counts = [], []
+    boxes, counts, tracks = [], [], []
     for p in paths:
         src = LasSource(p)
         h = src.header
         boxes.append([[float(h.mins[0]), float(h.mins[1])], [float(h.maxs[0]), float(h.maxs[1])]])
         counts.append(src.point_count)
-    return TileSplit.from_boxes(boxes, counts, test_size, seed, tile, buffer)
+        tracks.append(strip_track(src))
+    return TileSplit.from_boxes(boxes, counts, test_size, seed, tile, buffer, tracks)
+
+
+def strip_track(src, n: int = 20_000) -> list:
+    """[start xy, end xy]: centroids of a strip's first and last ``n`` points (at most a tenth)."""
+    k = max(1, min(n, src.point_count // 10))
+    ends = []
+    for a, b in ((0, k), (src.point_count - k, src.point_count)):
+        xyz = np.concatenate([x for x, _ in src.coordinates(k, a, b)]) if src.point_count else np.zeros((1, 3))
+        ends.append(xyz[:, :2].mean(axis=0).tolist())
+    return ends
 
 
 def cv_splitter(folds: int, seed: int, groups=None, y=None):

@@ -280,7 +280,7 @@ def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
     _, s_idx, t0, t1 = spans[strip]
     rng = np.random.default_rng(_seq(setup.seed, 0x57, setup.index, strip))
     parts = list(scan(setup.world, setup.drive, setup.scanners[s_idx], t0, t1, noise.label_policy,
-                      noise.range, rng))
+                      noise.range, rng, edge_mix=cfg.edge_mix))
     cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in
            ("xyz", "time", "label", "instance", "intensity", "passed_crown")}
     xyz = cat["xyz"].reshape(-1, 3)

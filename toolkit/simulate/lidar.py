@@ -45,12 +45,17 @@ class Scanner:
 
 
 def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: float,
-         porosity: float, range_noise: float, rng: np.random.Generator, chunk: int = 250_000):
+         porosity: float, range_noise: float, rng: np.random.Generator, chunk: int = 250_000,
+         edge_mix: float = 0.0):
     """Simulate every pulse of ``scanner`` in campaign time [t_begin, t_end).
 
     Yields per chunk a dict of street-frame points and attributes (only pulses that hit within
     range): ``xyz`` (n, 3), ``time`` (campaign time), ``label``, ``instance``, ``intensity``,
     ``passed_crown``, ``origin`` (the scanner centre at the pulse's time).
+
+    ``edge_mix``: the share of pulses at a depth edge (the next pulse of the profile lands more
+    than 0.3 m nearer or farther) whose footprint straddles it and returns a range between the
+    two ("mixed points"; the point keeps the label of its own hit). 0 (the presets): none.
     """
     n_total = int(np.floor((t_end - t_begin) * scanner.pulse_rate))
     lever = np.asarray(scanner.lever_arm, dtype=np.float64)
@@ -72,6 +77,11 @@ def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: fl
             inner = world.cast(start, dirs[c], t[c]).t
             depth = np.minimum(rng.exponential(scanner.crown_depth, len(c)), 0.9 * np.where(np.isfinite(inner), inner, 1.0))
             hits.t[c] += depth
+        if edge_mix > 0 and len(hits.t) > 1:
+            a, b_ = hits.t[:-1], hits.t[1:]
+            edge = np.flatnonzero(hits.hit[:-1] & hits.hit[1:] & (np.abs(b_ - a) > 0.3))
+            mix = edge[rng.random(len(edge)) < edge_mix]
+            hits.t[mix] += rng.random(len(mix)) * (hits.t[mix + 1] - hits.t[mix])
         ok = hits.hit & (hits.t >= scanner.min_range) & (hits.t <= scanner.max_range)
         rng_t = hits.t[ok]
         if range_noise > 0:

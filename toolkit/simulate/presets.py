@@ -46,6 +46,7 @@ class SimConfig:
     campaign_interval: float = 1_296_000.0    # s between campaigns (two weeks)
     truth_labels: bool = True           # also write the noise-free label images (truth_labels/)
     photo_format: str = "png"           # "png" or "jpg" (the benchmark's photos would be GBs as PNG)
+    edge_mix: float = 0.0               # share of depth-edge pulses returning a mixed range (lidar.scan)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -73,6 +74,21 @@ PRESETS = {
                            noise=NoiseConfig(confusion=0.55, boundary=4.0, small_objects=0.8, spill=16.0,
                                              label_policy=0.4, boresight=0.3, time_offset=0.02)),
 }
+
+
+# What :func:`realistic` switches on (measured against real SemanticKITTI geometry with
+# ``lt-simulate --realism``; docs/results/realism.md).
+REALISTIC_LAYOUT = {"facade_detail": True, "furniture": 6.0, "hedges": 0.6, "terrain_roughness": 0.08}
+REALISTIC_RANGE_NOISE = 0.02     # m, sigma: an HDL-64E's range noise is about 2 cm
+REALISTIC_EDGE_MIX = 0.5
+
+
+def realistic(cfg: SimConfig) -> SimConfig:
+    """``cfg`` with the street detail real streets have (façade relief, street furniture, hedges and
+    bushes, bumpy gardens), range noise of a real scanner and mixed points at depth edges."""
+    return replace(cfg, name=cfg.name + "+realistic", layout=replace(cfg.layout, **REALISTIC_LAYOUT),
+                   noise=replace(cfg.noise, range=max(cfg.noise.range, REALISTIC_RANGE_NOISE)),
+                   edge_mix=REALISTIC_EDGE_MIX)
 
 
 def get_preset(name: str, campaigns: int | None = None, noise: NoiseConfig | None = None) -> SimConfig:

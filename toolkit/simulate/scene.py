@@ -194,6 +194,13 @@ class StreetLayout:
     fence_slat_pitch: float = 0.0    # m; > 0: picket fences of slats (a third of it wide), 0: boards
     wall_height: float = 0.8         # m (low garden walls)
     margin: float = 30.0             # extra road beyond both ends (the van starts inside the street)
+    # Detail that real streets have and the plain presets lack (all off by default, so the presets'
+    # scenes stay as they are; each draws from its own random stream). See :func:`realistic`.
+    facade_detail: bool = False      # pilasters, window sills, balconies, cornices, shop awnings, door steps
+    furniture: float = 0.0           # street furniture groups per 100 m and side: bollard rows, sign posts
+                                     # of several kinds (one or two plates, several heights and sizes)
+    hedges: float = 0.0              # share of the open garden edges with a hedge; bushes in the gardens
+    terrain_roughness: float = 0.0   # m: amplitude of bumps of the gardens' ground (a 1 m heightfield)
 
     def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
         """True where x lies within ``half`` metres of a crossing's centre line."""
@@ -248,7 +255,11 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
             b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
         for p, q in _intervals(x0, x1, corner_cut):
             yi, yo = side * SIDEWALK_OUT, side * (FACADE + 6.0)
-            b.rect_z(p, q, min(yi, yo), max(yi, yo), 0.10, TERRAIN)
+            if layout.terrain_roughness > 0:
+                _rough_ground(b, _detail_rng(seed, 1, side), p, q, min(yi, yo), max(yi, yo), 0.10,
+                              layout.terrain_roughness)
+            else:
+                b.rect_z(p, q, min(yi, yo), max(yi, yo), 0.10, TERRAIN)
         for xc in layout.crossings:
             # Side road and its sidewalks, running away from the main street.
             ya, yb = side * ROAD_HALF, side * SIDE_ROAD_LENGTH
@@ -264,14 +275,90 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
                 base = [xl, side * (ROAD_HALF + 0.6), CURB]
                 b.cylinder(base, 0.07, 3.4, POLE, inst)
                 b.box([xl, side * (ROAD_HALF + 0.6) - side * 0.0, CURB + 3.0], [0.3, 0.3, 0.9], LIGHT, ids())
-        _buildings(b, ids, rng, layout, side, x0, x1)
-        _garden_edges(b, ids, rng, layout, side, x0, x1)
+        _buildings(b, ids, rng, layout, side, x0, x1, _detail_rng(seed, 2, side) if layout.facade_detail else None)
+        _garden_edges(b, ids, rng, layout, side, x0, x1, _detail_rng(seed, 3, side) if layout.hedges > 0 else None)
         _trees(b, ids, rng, layout, side)
         _poles_and_signs(b, ids, rng, layout, side)
+        if layout.furniture > 0:
+            _furniture(b, ids, _detail_rng(seed, 4, side), layout, side)
     return b.build()
 
 
-def _buildings(b, ids, rng, layout, side, x0, x1):
+def _detail_rng(seed: int, what: int, side: float) -> np.random.Generator:
+    """The random stream of one kind of detail on one side (independent of the plain scene's)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), 0xDE7A, what, int(side > 0)]))
+
+
+def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0):
+    """Terrain as a triangulated heightfield: smooth bumps of about ``amp`` metres."""
+    nx, ny = max(2, int(np.ceil((x1 - x0) / step)) + 1), max(2, int(np.ceil((y1 - y0) / step)) + 1)
+    xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
+    coarse = rng.normal(0.0, 1.0, (nx // 4 + 2, ny // 4 + 2))
+    from scipy.ndimage import zoom
+    field = zoom(coarse, ((nx + 3) / coarse.shape[0], (ny + 3) / coarse.shape[1]), order=1)[:nx, :ny]
+    h = z + amp * (0.7 * field + 0.3 * rng.normal(0.0, 1.0, (nx, ny)))
+    h = np.maximum(h, z - 0.05)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), h.ravel()], axis=1)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    a = (i * ny + j).ravel()
+    tri = np.concatenate([np.stack([a, a + ny, a + ny + 1], 1), np.stack([a, a + ny + 1, a + 1], 1)])
+    b.add(v, tri, TERRAIN)
+
+
+def _facade_detail(b, drng, p, q, yf, side, height, ground, inst, albedo):
+    """Things that stand out of a façade: pilasters, sills under windows, balconies with railings,
+    a cornice, a shop awning or door steps on the ground floor (all building, as in Cityscapes)."""
+    out = lambda d: yf - side * d / 2          # centre y of something ``d`` deep on the street side
+    floors = np.arange(max(ground, 3.2) + 0.9, height - 1.0, 3.0)
+    for x in np.arange(p + drng.uniform(0.5, 2.0), q - 0.3, drng.uniform(3.5, 6.0)):
+        b.box([x, out(0.15), height / 2], [0.35, 0.15, height], BUILDING, inst, albedo=albedo)
+    pitch = drng.uniform(1.8, 2.8)
+    for z in floors:
+        for x in np.arange(p + pitch / 2, q - 0.6, pitch):
+            b.box([x, out(0.12), z], [1.1, 0.12, 0.08], BUILDING, inst, albedo=albedo)
+    if len(floors) and drng.random() < 0.5:
+        for z in floors[1::2]:
+            w = min(q - p - 1.0, drng.uniform(2.5, 4.5))
+            if w < 1.5:
+                continue
+            xc = drng.uniform(p + w / 2 + 0.3, q - w / 2 - 0.3) if q - p > w + 0.6 else (p + q) / 2
+            depth = drng.uniform(0.8, 1.4)
+            b.box([xc, out(depth), z - 0.85], [w, depth, 0.15], BUILDING, inst, albedo=albedo)
+            b.box([xc, yf - side * (depth - 0.03), z - 0.3], [w, 0.05, 1.0], BUILDING, inst, albedo=albedo)
+    b.box([(p + q) / 2, out(0.45), height - 0.25], [q - p, 0.45, 0.5], BUILDING, inst, albedo=albedo)
+    if drng.random() < 0.4:
+        w = min(q - p - 0.5, drng.uniform(3.0, 8.0))
+        if w > 1.0:
+            b.box([(p + q) / 2, out(1.4), 2.9], [w, 1.4, 0.08], BUILDING, inst, albedo=albedo)
+    for x in drng.uniform(p + 0.8, max(p + 0.9, q - 0.8), int(drng.integers(0, 3))):
+        b.box([x, out(0.6), 0.08], [1.4, 0.6, 0.16], BUILDING, inst, albedo=albedo)
+
+
+def _furniture(b, ids, drng, layout, side):
+    """Bollard rows near the curb and sign posts of several kinds (heights, plate sizes, one or two
+    plates, some at the building side of the sidewalk)."""
+    n = drng.poisson(layout.furniture * layout.length / 100.0)
+    for x in np.sort(drng.uniform(0.0, layout.length, n)):
+        if layout.occupied(np.array([x]), ROAD_HALF + 2.5)[0]:
+            continue
+        if drng.random() < 0.45:
+            r, h = drng.uniform(0.06, 0.12), drng.uniform(0.7, 1.1)
+            y = side * (ROAD_HALF + drng.uniform(0.25, 0.5))
+            for k in range(int(drng.integers(2, 7))):
+                b.cylinder([x + 1.3 * k, y, CURB], r, h, POLE, ids(), segments=8)
+        else:
+            y = side * drng.choice([ROAD_HALF + drng.uniform(0.3, 0.7), SIDEWALK_OUT - drng.uniform(0.2, 0.5)])
+            h = drng.uniform(1.9, 3.3)
+            b.cylinder([x, y, CURB], drng.uniform(0.03, 0.06), h, POLE, ids(), segments=6)
+            for k in range(int(drng.integers(1, 3))):
+                size = drng.uniform(0.35, 0.9)
+                tall = size * drng.choice([0.5, 1.0, 1.4])
+                b.box([x, y, CURB + h - k * (tall + 0.1) - tall / 2 + 0.1], [0.03, size, tall], SIGN, ids(),
+                      yaw=drng.choice([0.0, np.pi / 2, np.pi]) + drng.uniform(-0.2, 0.2))
+
+
+def _buildings(b, ids, rng, layout, side, x0, x1, drng=None):
     x = x0
     keep_out = [(xc - ROAD_HALF - 3.0, xc + ROAD_HALF + 3.0) for xc in layout.crossings]
     while x < x1:
@@ -293,6 +380,8 @@ def _buildings(b, ids, rng, layout, side, x0, x1):
                       BUILDING, inst, albedo=albedo)
             b.box([(p + q) / 2, yf + side * depth / 2, ground + (height - ground) / 2],
                   [q - p, depth, height - ground], BUILDING, inst, albedo=albedo)
+            if drng is not None and q - p > 2.0:
+                _facade_detail(b, drng, p, q, yf, side, height, ground, inst, albedo)
         x += width
         if gap > 0 and x < x1 and not layout.occupied(np.array([x + gap / 2]), ROAD_HALF + 3.0 + gap)[0]:
             # A garden wall closes the gap between two buildings.
@@ -300,7 +389,7 @@ def _buildings(b, ids, rng, layout, side, x0, x1):
         x += gap
 
 
-def _garden_edges(b, ids, rng, layout, side, x0, x1):
+def _garden_edges(b, ids, rng, layout, side, x0, x1, drng=None):
     x = x0
     corner_cut = [(xc - ROAD_HALF - 3.0, xc + ROAD_HALF + 3.0) for xc in layout.crossings]
     while x < x1:
@@ -323,6 +412,16 @@ def _garden_edges(b, ids, rng, layout, side, x0, x1):
             elif kind < layout.fence_fraction + 0.2:
                 wh = layout.wall_height
                 b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + wh / 2], [q - p, 0.25, wh], WALL, ids())
+            elif drng is not None and drng.random() < layout.hedges:
+                # A hedge: a porous block of foliage (the laser enters it like a crown).
+                hh, hw = drng.uniform(0.8, 1.8), drng.uniform(0.6, 1.2)
+                b.box([(p + q) / 2, side * (GARDEN_EDGE - hw / 2 + 0.2), 0.1 + hh / 2], [q - p, hw, hh],
+                      VEGETATION, ids(), crown=True)
+            if drng is not None and drng.random() < layout.hedges:
+                for xb in drng.uniform(p, q, int(drng.integers(1, 4))):
+                    r = drng.uniform(0.4, 1.0)
+                    b.ellipsoid([xb, side * drng.uniform(GARDEN_EDGE + 0.6, FACADE - 0.4), 0.1 + 0.6 * r],
+                                [r, r * drng.uniform(0.7, 1.2), 0.7 * r], VEGETATION, ids(), rng=drng, crown=True)
         x += run + rng.uniform(1.0, 4.0)
 
 

@@ -1,0 +1,339 @@
+"""How real is the simulated street's geometry? Shape features real against simulated, sim -> real.
+
+Real geometry: labelled Velodyne scans in the SemanticKITTI layout (``velodyne/NNNNNN.bin`` float32
+x, y, z, reflectance; ``labels/NNNNNN.label`` uint32, semantic id in the low 16 bits), mapped to
+Cityscapes trainIds (:data:`SEMANTICKITTI_TO_TRAINID`). Simulated geometry: one campaign's two
+profile scanners over a stretch of a preset's street, cast directly (:func:`simulated_points`).
+
+The two scanners sample space differently (a rotating 64-beam HDL-64E at one place against two
+profile scanners driven along the street), so both clouds are first **thinned to one point per
+``voxel``** (the first point of each 10 cm voxel; its label) and limited to ``max_range`` metres
+horizontally from the sensor (the trajectory for the simulator); the features are then computed
+the same way on both: the cube covariance features of :func:`toolkit.features.geometry_features`
+(3 x 3 x 3 voxels of ``cell``) — planarity, linearity, verticality (1 - |normal z|), the height
+spread, the height over the cube's mean, the height above the local ground — and the local
+density (log of the thinned points in the cube).
+
+:func:`compare` gives per feature and class the Kolmogorov-Smirnov statistic (0: the same
+distribution, 1: disjoint) and the 1-D Wasserstein distance between real and simulated values;
+:func:`transfer_scores` trains a geometry-only LightGBM classifier (these features, no label
+histogram) on the simulated points and applies it to a real scan (sim -> real), next to one
+trained on another real scan (real -> real), mean IoU over the classes present in the test scan
+that the simulator has. :func:`realism_report` writes all of it (JSON, Markdown, a figure).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .evaluation import iou_from_confusion
+from .features import geometry_features, neighbourhood_sums, voxel_keys
+from .io.atomic import write_text_atomic
+from .labels import CITYSCAPES
+
+# SemanticKITTI semantic id -> Cityscapes trainId (the sample's README; 255 ignore).
+SEMANTICKITTI_TO_TRAINID = {40: 0, 60: 0, 48: 1, 50: 2, 51: 4, 80: 5, 81: 7, 70: 8, 71: 8, 72: 9, 30: 11, 254: 11,
+                            31: 12, 32: 12, 253: 12, 255: 12, 10: 13, 252: 13, 18: 14, 258: 14, 13: 15, 257: 15,
+                            16: 16, 256: 16, 15: 17, 11: 18}
+# Classes the simulator builds (the paper's 14); real points of other classes are left out of scoring.
+SIM_CLASSES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 18)
+FEATURES = ("planarity", "linearity", "verticality", "height_spread", "height_in_cube", "height_above_ground",
+            "density")
+VOID = 255
+
+
+@dataclass
+class Cloud:
+    """Thinned points with their trainIds and shape features."""
+
+    name: str
+    xyz: np.ndarray
+    label: np.ndarray
+    X: np.ndarray            # (n, len(FEATURES)) float32
+
+
+def map_semantickitti(raw: np.ndarray) -> np.ndarray:
+    lut = np.full(1 << 16, VOID, np.uint8)
+    for k, v in SEMANTICKITTI_TO_TRAINID.items():
+        lut[k] = v
+    return lut[np.asarray(raw, np.uint32) & 0xFFFF]
+
+
+def read_semantickitti(root) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, xyz float64 (n, 3), trainId uint8 (n,)) of every labelled scan under ``root``."""
+    root = Path(root)
+    velo, labels = root / "velodyne", root / "labels"
+    if not velo.is_dir() or not labels.is_dir():
+        raise InputError(root, "no velodyne/ and labels/ directories (SemanticKITTI layout)",
+                         "pass the directory that holds velodyne/NNNNNN.bin and labels/NNNNNN.label")
+    out = []
+    for b in sorted(velo.glob("*.bin")):
+        lab = labels / (b.stem + ".label")
+        if not lab.is_file():
+            continue
+        pts = np.fromfile(b, np.float32)
+        raw = np.fromfile(lab, np.uint32)
+        if pts.size % 4 or pts.size // 4 != raw.size:
+            raise InputError(b, f"{pts.size // 4} points but {raw.size} labels", "the scan and its labels differ")
+        out.append((b.stem, pts.reshape(-1, 4)[:, :3].astype(np.float64), map_semantickitti(raw)))
+    if not out:
+        raise InputError(root, "no scan with a label file", "check the directory")
+    return out
+
+
+def thin(xyz: np.ndarray, label: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point (the first) per ``voxel``-sized voxel, with its label."""
+    if not len(xyz):
+        return xyz, label
+    _, first = np.unique(voxel_keys(xyz, voxel), return_index=True)
+    first = np.sort(first)
+    return xyz[first], label[first]
+
+
+def shape_features(xyz: np.ndarray, cell: float = 0.5) -> np.ndarray:
+    """(n, len(FEATURES)) float32 of thinned points (see the module docstring)."""
+    g = geometry_features(xyz, cell)
+    _, counts = neighbourhood_sums(xyz, np.zeros((len(xyz), 1)), cell)
+    out = np.empty((len(xyz), len(FEATURES)), np.float32)
+    out[:, 0] = g[:, 2]                 # planarity
+    out[:, 1] = g[:, 1]                 # linearity
+    out[:, 2] = 1.0 - g[:, 0]           # verticality of the surface (1: a wall, 0: the ground)
+    out[:, 3] = g[:, 3]                 # height spread in the cube
+    out[:, 4] = g[:, 4]                 # height over the cube's mean
+    out[:, 5] = g[:, 5]                 # height above the local ground
+    out[:, 6] = np.log1p(counts)
+    return out
+
+
+def prepare(name: str, xyz, label, origin_xy=None, voxel: float = 0.1, cell: float = 0.5,
+            max_range: float = 25.0, min_range: float = 2.5) -> Cloud:
+    """Range limit (horizontal distance to ``origin_xy``: one (2,) sensor position or one per
+    point), thinning, features."""
+    xyz, label = np.asarray(xyz, np.float64), np.asarray(label, np.uint8)
+    o = np.zeros(2) if origin_xy is None else np.asarray(origin_xy, np.float64)
+    r = np.linalg.norm(xyz[:, :2] - o, axis=1)
+    keep = (r <= max_range) & (r >= min_range)
+    xyz, label = thin(xyz[keep], label[keep], voxel)
+    return Cloud(name, xyz, label, shape_features(xyz, cell))
+
+
+def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0):
+    """Street-frame points, trainIds and sensor xy of one campaign's scanners over ``seconds``
+    from ``start`` (default: the middle of the drive); the preset's range noise applies."""
+    from .simulate.campaign import setup_campaign
+    from .simulate.lidar import scan
+    setup = setup_campaign(cfg, seed, campaign)
+    t0 = max(0.0, 0.5 * (setup.duration - seconds)) if start is None else float(start)
+    t1 = min(setup.duration, t0 + seconds)
+    xyz, lab, org = [], [], []
+    for k, sc in enumerate(setup.scanners):
+        rng = np.random.default_rng([int(seed), 0x5EA1, k])
+        for part in scan(setup.world, setup.drive, sc, t0, t1, cfg.noise.label_policy, cfg.noise.range, rng,
+                         edge_mix=cfg.edge_mix):
+            xyz.append(part["xyz"])
+            lab.append(part["label"].astype(np.uint8))
+            org.append(part["origin"][:, :2])
+    if not xyz:
+        raise InputError("simulator", "no laser returns in the chosen span", "scan a longer span")
+    return np.concatenate(xyz), np.concatenate(lab), np.concatenate(org)
+
+
+def _present(label, classes=SIM_CLASSES) -> list[int]:
+    u = np.unique(label)
+    return [int(c) for c in u if c in classes]
+
+
+def compare(real: list[Cloud], sim: Cloud, min_points: int = 50) -> dict:
+    """Per class present in both and per feature: KS statistic and Wasserstein distance."""
+    from scipy.stats import ks_2samp, wasserstein_distance
+    rl = np.concatenate([c.label for c in real])
+    rX = np.concatenate([c.X for c in real])
+    out = {}
+    for c in _present(rl):
+        r_sel, s_sel = rl == c, sim.label == c
+        if r_sel.sum() < min_points or s_sel.sum() < min_points:
+            continue
+        name = CITYSCAPES.names[c]
+        out[name] = {"real_points": int(r_sel.sum()), "sim_points": int(s_sel.sum())}
+        for j, f in enumerate(FEATURES):
+            a, b = rX[r_sel, j], sim.X[s_sel, j]
+            out[name][f] = {"ks": float(ks_2samp(a, b).statistic), "wasserstein": float(wasserstein_distance(a, b)),
+                            "real_median": float(np.median(a)), "sim_median": float(np.median(b))}
+    return out
+
+
+def _balanced(label, cap: int, rng) -> np.ndarray:
+    idx = []
+    for c in np.unique(label):
+        sel = np.flatnonzero(label == c)
+        idx.append(sel if len(sel) <= cap else rng.choice(sel, cap, replace=False))
+    return np.sort(np.concatenate(idx))
+
+
+def train_geometry_model(cloud: Cloud, cap: int = 20_000, seed: int = 0, n_estimators: int = 150):
+    """LightGBM multiclass on the shape features (classes the simulator has; at most ``cap`` points
+    per class, weights n_c^-0.5)."""
+    from lightgbm import LGBMClassifier
+    ok = np.isin(cloud.label, SIM_CLASSES)
+    X, y = cloud.X[ok], cloud.label[ok]
+    rng = np.random.default_rng(seed)
+    pick = _balanced(y, cap, rng)
+    X, y = X[pick], y[pick]
+    _, inv, counts = np.unique(y, return_inverse=True, return_counts=True)
+    w = counts[inv].astype(np.float64) ** -0.5
+    m = LGBMClassifier(objective="multiclass", n_estimators=n_estimators, learning_rate=0.1, num_leaves=31,
+                       max_depth=8, min_child_samples=20, subsample=0.8, subsample_freq=1, colsample_bytree=0.8,
+                       verbose=-1, n_jobs=1, random_state=seed)
+    m.fit(X, y, sample_weight=w / w.mean())
+    return m
+
+
+def score(model, cloud: Cloud, mask=None) -> dict:
+    """Mean IoU over the classes present in ``cloud`` (among the simulator's), per-class IoU."""
+    ok = np.isin(cloud.label, SIM_CLASSES) if mask is None else mask & np.isin(cloud.label, SIM_CLASSES)
+    truth = cloud.label[ok].astype(np.int64)
+    pred = np.asarray(model.predict(cloud.X[ok]), np.int64)
+    cm = np.bincount(truth * 19 + pred, minlength=19 * 19).reshape(19, 19)
+    iou = iou_from_confusion(cm)
+    present = _present(truth)
+    per = {CITYSCAPES.names[c]: float(np.nan_to_num(iou[c])) for c in present}
+    return {"mean_iou": float(np.mean(list(per.values()))) if per else float("nan"), "iou": per,
+            "points": int(ok.sum()), "classes": len(present)}
+
+
+def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0) -> dict:
+    """sim -> real and real -> real (first scan trains, last scan tests; and a disjoint-space
+    version: the first scan's forward half (x > 0) trains, the last scan's rear half tests)."""
+    test = real[-1]
+    rear = test.xyz[:, 0] < 0
+    sim_model = train_geometry_model(sim, seed=seed)
+    out = {"test_scan": test.name, "sim_to_real": score(sim_model, test),
+           "sim_to_real_rear_half": score(sim_model, test, rear)}
+    if len(real) > 1:
+        r0 = real[0]
+        out["real_train_scan"] = r0.name
+        out["real_to_real"] = score(train_geometry_model(r0, seed=seed), test)
+        fwd = Cloud(r0.name + " x>0", r0.xyz[r0.xyz[:, 0] > 0], r0.label[r0.xyz[:, 0] > 0], r0.X[r0.xyz[:, 0] > 0])
+        out["real_to_real_disjoint_half"] = score(train_geometry_model(fwd, seed=seed), test, rear)
+    out["sim_self"] = score(sim_model, sim)
+    return out
+
+
+def realism_report(real_dir, out_dir, cfg, seed: int = 7, seconds: float = 8.0, voxel: float = 0.1,
+                   cell: float = 0.5, max_range: float = 25.0, overwrite: bool = False) -> dict:
+    """Compare ``cfg``'s simulated street with the real scans; write realism.json/.md/.png."""
+    from .io.atomic import check_writable
+    out_dir = Path(out_dir)
+    paths = [out_dir / n for n in ("realism.json", "realism.md", "realism.png")]
+    for p in paths:
+        check_writable(p, overwrite)
+    real = [prepare(n, xyz, lab, None, voxel, cell, max_range) for n, xyz, lab in read_semantickitti(real_dir)]
+    sxyz, slab, sorg = simulated_points(cfg, seed, seconds)
+    sim = prepare(f"{cfg.name} (seed {seed}, {seconds:g} s)", sxyz, slab, sorg, voxel, cell, max_range)
+    dist = compare(real, sim)
+    transfer = transfer_scores(real, sim, seed)
+    result = {"preset": cfg.name, "seed": seed, "seconds": seconds, "voxel": voxel, "cell": cell,
+              "max_range": max_range, "layout": _layout_flags(cfg), "real_scans": [c.name for c in real],
+              "real_points": [len(c.label) for c in real], "sim_points": len(sim.label),
+              "distances": dist, "transfer": transfer}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plot_distributions(real, sim, paths[2], title=f"real (SemanticKITTI) vs simulated ({cfg.name})")
+    write_text_atomic(paths[0], json.dumps(result, indent=1), overwrite=True)
+    write_text_atomic(paths[1], realism_markdown(result), overwrite=True)
+    result["written"] = [str(p) for p in paths]
+    return result
+
+
+def _layout_flags(cfg) -> dict:
+    from dataclasses import asdict
+    return {k: v for k, v in asdict(cfg.layout).items() if k not in ("crossings",)}
+
+
+def realism_markdown(r: dict) -> str:
+    t = r["transfer"]
+    lines = ["# Simulator realism on real geometry", "",
+             f"Simulated: preset `{r['preset']}`, seed {r['seed']}, one campaign's two profile scanners over "
+             f"{r['seconds']:g} s of the street ({r['sim_points']:,} points after thinning). Real: SemanticKITTI scans "
+             f"{', '.join(r['real_scans'])} ({', '.join(f'{n:,}' for n in r['real_points'])} points after thinning). "
+             f"Both thinned to one point per {100 * r['voxel']:g} cm voxel, {r['max_range']:g} m around the sensor, "
+             f"features over 3 x 3 x 3 voxels of {r['cell']:g} m.", "",
+             "## Geometry-only classifier (shape features, no label histogram)", "",
+             "| trained on | tested on | mean IoU % | classes |", "|---|---|---:|---:|"]
+    rows = [("simulated street", t["test_scan"], t["sim_to_real"]),
+            ("simulated street", f"{t['test_scan']}, rear half (x < 0)", t["sim_to_real_rear_half"])]
+    if "real_to_real" in t:
+        rows += [(f"real scan {t['real_train_scan']}", t["test_scan"], t["real_to_real"]),
+                 (f"real scan {t['real_train_scan']}, front half", f"{t['test_scan']}, rear half",
+                  t["real_to_real_disjoint_half"])]
+    rows.append(("simulated street", "simulated street (training points)", t["sim_self"]))
+    for a, b, s in rows:
+        lines.append(f"| {a} | {b} | {100 * s['mean_iou']:.1f} | {s['classes']} |")
+    classes = sorted({c for _, _, s in rows for c in s["iou"]}, key=CITYSCAPES.names.index)
+    lines += ["", "Per class (IoU %):", "", "| class | " + " | ".join(f"{a} → {b}" for a, b, _ in rows) + " |",
+              "|---|" + "---:|" * len(rows)]
+    for c in classes:
+        lines.append(f"| {c} | " + " | ".join(f"{100 * s['iou'][c]:.1f}" if c in s["iou"] else "–"
+                                             for _, _, s in rows) + " |")
+    lines += ["", "## Feature distributions: Kolmogorov-Smirnov statistic real vs simulated (0 same, 1 disjoint)", "",
+              "| class | real pts | sim pts | " + " | ".join(FEATURES) + " |", "|---|---:|---:|" + "---:|" * len(FEATURES)]
+    for c, d in r["distances"].items():
+        lines.append(f"| {c} | {d['real_points']:,} | {d['sim_points']:,} | "
+                     + " | ".join(f"{d[f]['ks']:.2f}" for f in FEATURES) + " |")
+    if r["distances"]:
+        mean_ks = np.mean([d[f]["ks"] for d in r["distances"].values() for f in FEATURES])
+        lines += ["", f"Mean KS over classes and features: {mean_ks:.3f}."]
+    lines += ["", "Medians real / simulated:", "", "| class | " + " | ".join(FEATURES) + " |",
+              "|---|" + "---:|" * len(FEATURES)]
+    for c, d in r["distances"].items():
+        lines.append(f"| {c} | " + " | ".join(f"{d[f]['real_median']:.2f} / {d[f]['sim_median']:.2f}"
+                                             for f in FEATURES) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def mean_ks(result: dict) -> float:
+    d = result["distances"]
+    return float(np.mean([v[f]["ks"] for v in d.values() for f in FEATURES])) if d else float("nan")
+
+
+def plot_distributions(real: list[Cloud], sim: Cloud, path, title: str = "") -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rl = np.concatenate([c.label for c in real])
+    rX = np.concatenate([c.X for c in real])
+    classes = [c for c in _present(rl) if (rl == c).sum() >= 50 and (sim.label == c).sum() >= 50]
+    fig, axes = plt.subplots(len(FEATURES), max(1, len(classes)), figsize=(2.0 * max(1, len(classes)), 1.7 * len(FEATURES)),
+                             squeeze=False)
+    for i, f in enumerate(FEATURES):
+        lo, hi = np.percentile(np.concatenate([rX[:, i], sim.X[:, i]]), [1, 99])
+        bins = np.linspace(lo, hi if hi > lo else lo + 1, 30)
+        for j, c in enumerate(classes):
+            ax = axes[i, j]
+            ax.hist(rX[rl == c, i], bins, density=True, alpha=0.55, color="tab:blue", label="real")
+            ax.hist(sim.X[sim.label == c, i], bins, density=True, alpha=0.55, color="tab:orange", label="sim")
+            ax.set_yticks([])
+            ax.tick_params(labelsize=6)
+            if i == 0:
+                ax.set_title(CITYSCAPES.names[c], fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f, fontsize=7)
+    if classes:
+        axes[0, 0].legend(fontsize=6)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def short_config(cfg, length: float = 120.0):
+    """``cfg`` on a street of ``length`` metres with one crossing in its middle (fast to scan)."""
+    return replace(cfg, layout=replace(cfg.layout, length=length, crossings=(length / 2,)))
