@@ -175,7 +175,7 @@ def _balanced(label, cap: int, rng) -> np.ndarray:
     return np.sort(np.concatenate(idx))
 
 
-def train_geometry_model(cloud: Cloud, cap: int = 20_000, seed: int = 0, n_estimators: int = 150):
+def train_geometry_model(cloud: Cloud, cap: int = 8_000, seed: int = 0, n_estimators: int = 100):
     """LightGBM multiclass on the shape features (classes the simulator has; at most ``cap`` points
     per class, weights n_c^-0.5)."""
     from lightgbm import LGBMClassifier

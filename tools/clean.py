@@ -80,6 +80,7 @@ def build_parser():
     p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
     p.add_argument("--no-geometry", action="store_true", help="table: skip the local-shape (+geo) columns")
+    p.add_argument("--no-tuned", action="store_true", help="table: skip the tuned columns (a third of the fits)")
     p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk")
     p.add_argument("--dask", action="store_true",
                    help="train (remove / flip): fit with lightgbm's Dask estimator on the cluster of --workers / "
@@ -217,7 +218,7 @@ def _table(args, ex) -> int:
     result = make_table(paths, args.out, args.max_points, args.test_size, args.seed, args.n_iter, args.cell,
                         args.classes, ex, args.overwrite, args.chunk_size, not args.no_neighbourhood,
                         not args.no_gt_free, not args.no_geometry, protocols=protocols, test_points=args.test_points,
-                        tile=args.tile, buffer=args.buffer, min_support=args.min_support)
+                        tile=args.tile, buffer=args.buffer, min_support=args.min_support, tuned=not args.no_tuned)
     for protocol, res in result["protocols"].items():
         print(f"-- {protocol} protocol: {res['test_points']:,} test points")
         for name, col in res["columns"].items():

@@ -28,14 +28,16 @@ from ..labels import CITYSCAPES
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
+from .gtfree import ContextRelabeller, VoteSmoother
 from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
 from .neighbourhood import strip_features
 
 FORMAT = "lt-clean-model"
 FORMAT_VERSION = 1
-METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident")
+METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident", "smooth", "relabel")
 ROLES = {"entropy": (), "remove": ("remove",), "flip": ("flip",), "remove-or-flip": ("remove", "flip"),
-         "confident": ("confident",)}
+         "confident": ("confident",), "smooth": (), "relabel": ("context",)}
+GT_FREE = ("confident", "smooth", "relabel")   # methods that never read a truth field
 VOID = 255
 
 
@@ -79,7 +81,10 @@ class CleaningModel:
         else:
             if X is None or X.shape[1] != len(self.features):
                 raise InputError(where, "feature matrix does not match the model", "compute the model's features")
-            clean, keep, action = self.estimator.decide(X, label)
+            if getattr(self.estimator, "needs_hist", False):
+                clean, keep, action = self.estimator.decide(X, label, hist=hist)
+            else:
+                clean, keep, action = self.estimator.decide(X, label)
         # Points without any class vote have no label to clean: they stay as they are.
         none = label == VOID
         if none.any():
@@ -108,6 +113,8 @@ class CleaningModel:
             return {"remove": e.remover_.booster_, "flip": e.flipper_.booster_}
         if self.method == "confident":
             return {"confident": e.booster_}
+        if self.method == "relabel":
+            return {"context": e.booster_}
         return {}
 
     def decision(self) -> dict:
@@ -133,6 +140,10 @@ class CleaningModel:
             return out
         if self.method == "confident":
             return {"action": e.action, "thresholds": [float(t) for t in e.thresholds_]}
+        if self.method == "smooth":
+            return {"self_weight": float(e.self_weight)}
+        if self.method == "relabel":
+            return {"beta": float(e.beta), "eps": float(e.eps), "rounds": int(e.rounds)}
         return {}
 
     def save(self, prefix, overwrite: bool = False) -> Path:
@@ -226,6 +237,12 @@ def load_model(path) -> CleaningModel:
                                        LabelFlipper.from_booster(boosters["flip"], classes, d.get("bias")),
                                        d.get("keep_threshold", 0.5), d.get("flip_threshold", 0.5),
                                        thresholds=d.get("thresholds"))
+    elif method == "smooth":
+        est = VoteSmoother(d.get("self_weight", 0.5))
+        est.classes_ = np.arange(19, dtype=np.uint8)
+    elif method == "relabel":
+        est = ContextRelabeller.from_booster(boosters["context"], classes, d.get("beta", 1.0), d.get("eps", 0.05))
+        est.rounds = int(d.get("rounds", 1))
     else:
         est = ConfidentCleaner.from_booster(boosters["confident"], classes, d.get("thresholds", []),
                                             d.get("action", "remove"))

@@ -52,6 +52,8 @@ def _specs(has_v: bool, cell: float) -> dict[str, FeatureSpec]:
         "gtfree": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True),
         "gtfree_geo": FeatureSpec(histogram=False, v_norm=has_v, neighbourhood=True, cell=cell, exclude_self=True,
                                   geometry=True),
+        "gtsmooth": FeatureSpec(histogram=False, n_views=False, entropy=False, v_norm=False, neighbourhood=True,
+                                cell=cell, exclude_self=True),
     }
 
 
@@ -68,7 +70,8 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
                n_iter: int = 6, cell: float = 0.5, classes=None, executor=None, overwrite: bool = False,
                chunk_size: int = 1_000_000, neighbourhood: bool = True, gt_free: bool = True,
                geometry: bool = True, protocols=("spatial", "random"), test_points: int | None = None,
-               tile: float | None = None, buffer: float | None = None, min_support: int = MIN_SUPPORT) -> dict:
+               tile: float | None = None, buffer: float | None = None, min_support: int = MIN_SUPPORT,
+               tuned: bool = True) -> dict:
     """Run every method under each protocol, write ``table1.md``, ``table1.json``,
     ``table1_iou.png`` and the models of the first protocol.
 
@@ -95,7 +98,7 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
         log.info("table: protocol %s", protocol)
         results[protocol] = _table_one(paths, out_dir / "models" if k == 0 else None, protocol, has_v, max_points,
                                        test_size, seed, n_iter, cell, classes, executor, chunk_size, neighbourhood,
-                                       gt_free, geometry, test_points, tile, buffer, min_support)
+                                       gt_free, geometry, test_points, tile, buffer, min_support, tuned)
     head = results[protocols[0]]
     result = {**head, "protocols": results}
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -111,7 +114,8 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
 
 
 def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, n_iter, cell, classes, executor,
-               chunk_size, neighbourhood, gt_free, geometry, test_points, tile, buffer, min_support) -> dict:
+               chunk_size, neighbourhood, gt_free, geometry, test_points, tile, buffer, min_support,
+               tuned=True) -> dict:
     specs = _specs(has_v, cell)
     geometry = geometry and neighbourhood
     # (column suffix, plain spec, tuned spec): each feature set gets Removed, Flipped, their tuned
@@ -119,7 +123,8 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
     variants = ([("", "hv", "hvd")] + [(" +nb", "hv_nb", "hvd_nb")] * neighbourhood
                 + [(" +nb +geo", "hv_nb_geo", "hvd_nb_geo")] * geometry)
     gt_free_methods = [m for m in GT_FREE_METHODS if gt_free and (geometry or not m[3])]
-    used = (["h"] + [k for _, plain, tuned in variants for k in (plain, tuned)]
+    with_tuned = tuned
+    used = (["h"] + [k for _, plain, tuned in variants for k in ((plain, tuned) if with_tuned else (plain,))]
             + list(dict.fromkeys(m[2] for m in gt_free_methods)))
     used = list(dict.fromkeys(used))
     t0 = time.perf_counter()
@@ -146,9 +151,10 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
     plan = [("Entropy", "entropy", "h", {}), ("Entropy per class", "entropy", "h", {"per_class": True}),
             ("Removed (h only)", "remove", "h", {})]
     for suffix, plain, tuned in variants:
-        plan += [(f"Removed{v}{suffix}", "remove", plain, {}), (f"Flipped{v}{suffix}", "flip", plain, {}),
-                 (f"Removed{v} tuned{suffix}", "remove", tuned, {"tuned": True}),
-                 (f"Flipped{v} tuned{suffix}", "flip", tuned, {"tuned": True})]
+        plan += [(f"Removed{v}{suffix}", "remove", plain, {}), (f"Flipped{v}{suffix}", "flip", plain, {})]
+        if with_tuned:
+            plan += [(f"Removed{v} tuned{suffix}", "remove", tuned, {"tuned": True}),
+                     (f"Flipped{v} tuned{suffix}", "flip", tuned, {"tuned": True})]
     for name, method, key, kw in plan:
         log.info("table: fitting %s", name)
         t = time.perf_counter()
@@ -156,7 +162,8 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
         fitted[name] = model
         record(name, model, report, time.perf_counter() - t)
     for suffix, key, tune in [(f" tuned{sfx}" if t else sfx, k, t)
-                              for sfx, plain, tuned in variants for k, t in ((plain, False), (tuned, True))]:
+                              for sfx, plain, tuned in variants
+                              for k, t in ((plain, False), (tuned, True))[:2 if with_tuned else 1]]:
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
         est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
         est.tune = tune
@@ -171,7 +178,7 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
         record(name, model, report, time.perf_counter() - t)
     options = {"protocol": protocol, "max_points": max_points, "test_points": test_points, "seed": seed,
                "n_iter": n_iter, "cell": cell, "test_size": test_size, "geometry": geometry,
-               "min_support": min_support, "strips": [str(p) for p in paths]}
+               "min_support": min_support, "tuned": with_tuned, "strips": [str(p) for p in paths]}
     if sample.split is not None:
         options["tiles"] = sample.split
     return _result(rows, classes, has_v, len(sample), len(tr), len(te), timings, options,
@@ -182,6 +189,11 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
 GT_FREE_METHODS = [
     ("GT-free (confident learning)", "confident", "gtfree", False, {}),
     ("GT-free +geo", "confident", "gtfree_geo", True, {}),
+    ("GT-free CL flip +geo", "confident", "gtfree_geo", True, {"action": "flip"}),
+    ("GT-free smoothing", "smooth", "gtsmooth", False, {"gt_free": {"self_weight": 0.5}}),
+    ("GT-free relabel", "relabel", "gtfree", False, {}),
+    ("GT-free relabel +geo", "relabel", "gtfree_geo", True, {}),
+    ("GT-free self-training +geo", "relabel", "gtfree_geo", True, {"gt_free": {"rounds": 2}}),
 ]
 
 

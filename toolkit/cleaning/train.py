@@ -25,6 +25,7 @@ from ..labels import CITYSCAPES
 from ..records import PointCloud
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
+from .gtfree import ContextRelabeller, VoteSmoother
 from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
 from .model_io import CleaningModel
 from .neighbourhood import chunks_with_context
@@ -243,7 +244,7 @@ TUNED_CLASS_BALANCE = 0.5   # flip, tuned: sample weights n_c^-0.5 (half-way to 
 
 
 def make_estimator(method: str, n_iter: int, seed: int, threshold: float | None = None, per_class: bool = False,
-                   classes=None, action: str = "remove", tuned: bool = False):
+                   classes=None, action: str = "remove", tuned: bool = False, gt_free: dict | None = None):
     """The estimator of ``method``. ``tuned``: decision rules chosen on the training split for the
     best mean IoU over ``classes`` (per-class removal thresholds; class-weighted flipper with
     per-class offsets) instead of the paper's p = 0.5 and plain argmax."""
@@ -260,7 +261,12 @@ def make_estimator(method: str, n_iter: int, seed: int, threshold: float | None 
                             class_balance=TUNED_CLASS_BALANCE)
     if method == "confident":
         return ConfidentCleaner(action=action, random_state=seed)
-    raise InputError("--method", f"unknown method {method!r}", "use entropy, remove, flip, remove-or-flip or confident")
+    if method == "smooth":
+        return VoteSmoother(**(gt_free or {}))
+    if method == "relabel":
+        return ContextRelabeller(random_state=seed, **(gt_free or {}))
+    raise InputError("--method", f"unknown method {method!r}",
+                     "use entropy, remove, flip, remove-or-flip, confident, smooth or relabel")
 
 
 def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int = 0, test_size: float = 0.15,
@@ -277,7 +283,8 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
     groups = None if sample.group is None else sample.group[tr]
     est = estimator or make_estimator(method, n_iter, seed, classes=classes, **kwargs)
     truth = sample.truth
-    if method != "confident" and truth is None:
+    gt_free_method = method in ("confident", "smooth", "relabel")
+    if not gt_free_method and truth is None:
         raise InputError("training data", "no ground truth", "the learned methods need gt_label")
     if method == "entropy":
         est.fit(sample.hist[tr], truth[tr])
@@ -290,6 +297,14 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
             est.fit(X[tr], sample.label[tr], truth[tr], groups=groups)
         elif est.tune and getattr(est, "thresholds_", None) is None:
             est.tune_from_oof(sample.label[tr], truth[tr])
+    elif method in ("smooth", "relabel"):
+        # GT-free as well: fitted on the given labels of the training tiles only when there is
+        # truth to score against (the test tiles stay out of sample), else on every point.
+        fit_idx = tr if truth is not None else np.arange(len(sample))
+        kw = {} if sample.group is None else {"groups": sample.group[fit_idx]}
+        if method == "relabel":
+            kw["hist"] = sample.hist[fit_idx]
+        est.fit(X[fit_idx], sample.label[fit_idx], **kw)
     elif method == "confident":
         # Confident learning wants out-of-sample probabilities: when there is truth to score
         # against, the held-out points stay out of the fit (as its out-of-fold points would);
@@ -303,7 +318,7 @@ def fit_cleaner(method: str, sample: Sample, spec: FeatureSpec, spec_index: int 
         out_classes = tuple(int(c) for c in est.classes_)
     elif method == "remove-or-flip":
         out_classes = tuple(int(c) for c in est.flipper_.classes_)
-    elif method == "confident":
+    elif gt_free_method:
         out_classes = tuple(int(c) for c in est.classes_)
         input_classes = tuple(sorted(set(input_classes) | set(out_classes)))
     model = CleaningModel(method, spec, est, input_classes, out_classes,
