@@ -6,9 +6,11 @@ Cityscapes trainIds (:data:`SEMANTICKITTI_TO_TRAINID`). Simulated geometry: one 
 profile scanners over a stretch of a preset's street, cast directly (:func:`simulated_points`).
 
 The two scanners sample space differently (a rotating 64-beam HDL-64E at one place against two
-profile scanners driven along the street), so both clouds are first **thinned to one point per
-``voxel``** (the first point of each 10 cm voxel; its label) and limited to ``max_range`` metres
-horizontally from the sensor (the trajectory for the simulator); the features are then computed
+profile scanners driven along the street), so both clouds are first limited to what an HDL-64E
+sees — ``max_range`` metres horizontally from the sensor (the scanner's position at each pulse
+for the simulator) and its vertical field of view (:data:`HDL64_ELEVATION`, +2° to -24.9° from
+the sensor; the profile scanners see whole façades and crowns above it) — then **thinned to one
+point per ``voxel``** (the first point of each 10 cm voxel; its label); the features are computed
 the same way on both: the cube covariance features of :func:`toolkit.features.geometry_features`
 (3 x 3 x 3 voxels of ``cell``) — planarity, linearity, verticality (1 - |normal z|), the height
 spread, the height over the cube's mean, the height above the local ground — and the local
@@ -45,6 +47,7 @@ SIM_CLASSES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 18)
 FEATURES = ("planarity", "linearity", "verticality", "height_spread", "height_in_cube", "height_above_ground",
             "density")
 VOID = 255
+HDL64_ELEVATION = (-24.9, 2.0)   # degrees: the HDL-64E's vertical field of view
 
 
 @dataclass
@@ -110,20 +113,24 @@ def shape_features(xyz: np.ndarray, cell: float = 0.5) -> np.ndarray:
     return out
 
 
-def prepare(name: str, xyz, label, origin_xy=None, voxel: float = 0.1, cell: float = 0.5,
-            max_range: float = 25.0, min_range: float = 2.5) -> Cloud:
-    """Range limit (horizontal distance to ``origin_xy``: one (2,) sensor position or one per
-    point), thinning, features."""
+def prepare(name: str, xyz, label, origin=None, voxel: float = 0.1, cell: float = 0.5,
+            max_range: float = 25.0, min_range: float = 2.5, elevation=HDL64_ELEVATION) -> Cloud:
+    """Range and field-of-view limits (from ``origin``: one (3,) sensor position or one per
+    point; default the coordinate origin, a Velodyne scan's sensor), thinning, features."""
     xyz, label = np.asarray(xyz, np.float64), np.asarray(label, np.uint8)
-    o = np.zeros(2) if origin_xy is None else np.asarray(origin_xy, np.float64)
-    r = np.linalg.norm(xyz[:, :2] - o, axis=1)
+    o = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
+    d = xyz - o
+    r = np.linalg.norm(d[:, :2], axis=1)
     keep = (r <= max_range) & (r >= min_range)
+    if elevation is not None:
+        el = np.degrees(np.arctan2(d[:, 2], np.maximum(r, 1e-9)))
+        keep &= (el >= elevation[0]) & (el <= elevation[1])
     xyz, label = thin(xyz[keep], label[keep], voxel)
     return Cloud(name, xyz, label, shape_features(xyz, cell))
 
 
 def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0):
-    """Street-frame points, trainIds and sensor xy of one campaign's scanners over ``seconds``
+    """Street-frame points, trainIds and sensor positions of one campaign's scanners over ``seconds``
     from ``start`` (default: the middle of the drive); the preset's range noise applies."""
     from .simulate.campaign import setup_campaign
     from .simulate.lidar import scan
@@ -137,7 +144,7 @@ def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
                          edge_mix=cfg.edge_mix):
             xyz.append(part["xyz"])
             lab.append(part["label"].astype(np.uint8))
-            org.append(part["origin"][:, :2])
+            org.append(part["origin"])
     if not xyz:
         raise InputError("simulator", "no laser returns in the chosen span", "scan a longer span")
     return np.concatenate(xyz), np.concatenate(lab), np.concatenate(org)
@@ -175,7 +182,7 @@ def _balanced(label, cap: int, rng) -> np.ndarray:
     return np.sort(np.concatenate(idx))
 
 
-def train_geometry_model(cloud: Cloud, cap: int = 8_000, seed: int = 0, n_estimators: int = 100):
+def train_geometry_model(cloud: Cloud, cap: int = 5_000, seed: int = 0, n_estimators: int = 60):
     """LightGBM multiclass on the shape features (classes the simulator has; at most ``cap`` points
     per class, weights n_c^-0.5)."""
     from lightgbm import LGBMClassifier
@@ -234,6 +241,8 @@ def realism_report(real_dir, out_dir, cfg, seed: int = 7, seconds: float = 8.0, 
         check_writable(p, overwrite)
     real = [prepare(n, xyz, lab, None, voxel, cell, max_range) for n, xyz, lab in read_semantickitti(real_dir)]
     sxyz, slab, sorg = simulated_points(cfg, seed, seconds)
+    # The HDL-64E sits 1.73 m above the road, the profile scanners at 1.45 m + the van's body.
+    sorg = sorg + np.array([0.0, 0.0, max(0.0, 1.73 - float(np.median(sorg[:, 2])))])
     sim = prepare(f"{cfg.name} (seed {seed}, {seconds:g} s)", sxyz, slab, sorg, voxel, cell, max_range)
     dist = compare(real, sim)
     transfer = transfer_scores(real, sim, seed)

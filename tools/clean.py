@@ -12,7 +12,8 @@
 Methods: entropy (threshold, 0 = single-peak histograms only; --per-class: only where it raises
 the IoU on the training split), remove (LightGBM binary: is the majority right?), flip (LightGBM
 multiclass: the true class), remove-or-flip (one decision per point), confident (no ground truth:
-confident learning on out-of-fold probabilities). Training holds out ``--test-size`` (15 %) and
+confident learning on out-of-fold probabilities), smooth (no ground truth: neighbourhood vote
+smoothing), relabel (no ground truth: own votes x a context model of the given labels). Training holds out ``--test-size`` (15 %) and
 reports train and test figures; ``--seed`` makes runs repeat. ``--protocol spatial`` (train's
 default) holds out whole tiles of ``--tile`` metres along the street (every campaign) with a
 ``--buffer`` around them, sampled with ``--test-points``, and cross-validates by tile;
@@ -34,7 +35,8 @@ from toolkit.parallel import executor_from_args
 from ._options import add_execution_options, make_parser, run_tool
 
 COMMANDS = ("train", "apply", "table", "calibrate")
-METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident")
+METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident", "smooth", "relabel")
+GT_FREE = ("confident", "smooth", "relabel")
 
 
 def build_parser():
@@ -107,15 +109,18 @@ def _train(args, ex) -> int:
     json_path = args.model.with_name(args.model.name + ".json") if args.model.suffix != ".json" else args.model
     check_writable(json_path, args.overwrite)
     paths = [p for _, p in _strips(args.inputs)]
-    need_truth = args.method != "confident"
+    need_truth = args.method not in GT_FREE
     has_v = all("v_norm" in strip_fields(p) for p in paths)
     if not args.no_v and not has_v and args.method != "entropy":
         raise InputError(paths[0], "no v_norm field (campaign occupancy)",
                          "run lt-occupancy first, or pass --no-v to train on the histogram only")
     use_v = not args.no_v and args.method != "entropy"
-    if args.method == "confident":
+    if args.method in ("confident", "relabel"):
         spec = FeatureSpec(histogram=False, v_norm=use_v, neighbourhood=True, cell=args.cell, exclude_self=True,
                            geometry=args.geometry)
+    elif args.method == "smooth":
+        spec = FeatureSpec(histogram=False, n_views=False, entropy=False, v_norm=False, neighbourhood=True,
+                           cell=args.cell, exclude_self=True)
     else:
         spec = FeatureSpec(v_norm=use_v, neighbourhood=args.neighbourhood, cell=args.cell, geometry=args.geometry,
                            derived=args.tuned and args.method in ("remove", "flip", "remove-or-flip"))
@@ -142,8 +147,9 @@ def _train(args, ex) -> int:
     path = model.save(args.model, overwrite=args.overwrite)
     for split_name, r in report.items():
         extra = "".join(f", {k} {r[k]:.4f}" for k in ("roc_auc", "f1_weighted") if k in r)
-        print(f"{split_name} ({protocol}): mean IoU {100 * r['original_mean_iou']:.2f} % -> {100 * r['mean_iou']:.2f} %, "
-              f"removed {100 * r['removed_share']:.2f} %, flipped {100 * r['flipped_share']:.2f} %{extra}")
+        print(f"{split_name}: mean IoU {100 * r['original_mean_iou']:.2f} % -> {100 * r['mean_iou']:.2f} %, "
+              f"removed {100 * r['removed_share']:.2f} %, flipped {100 * r['flipped_share']:.2f} %{extra} "
+              f"({protocol} split)")
     if not report:
         print(f"trained on {len(sample):,} points without ground truth (no scores)")
     print(f"model: {path}")

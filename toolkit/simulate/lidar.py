@@ -79,7 +79,8 @@ def scan(world: World, drive: Drive, scanner: Scanner, t_begin: float, t_end: fl
             hits.t[c] += depth
         if edge_mix > 0 and len(hits.t) > 1:
             a, b_ = hits.t[:-1], hits.t[1:]
-            edge = np.flatnonzero(hits.hit[:-1] & hits.hit[1:] & (np.abs(b_ - a) > 0.3))
+            with np.errstate(invalid="ignore"):        # misses have an infinite range
+                edge = np.flatnonzero(hits.hit[:-1] & hits.hit[1:] & (np.abs(b_ - a) > 0.3))
             mix = edge[rng.random(len(edge)) < edge_mix]
             hits.t[mix] += rng.random(len(mix)) * (hits.t[mix + 1] - hits.t[mix])
         ok = hits.hit & (hits.t >= scanner.min_range) & (hits.t <= scanner.max_range)
