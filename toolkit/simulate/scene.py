@@ -201,6 +201,7 @@ class StreetLayout:
                                      # of several kinds (one or two plates, several heights and sizes)
     hedges: float = 0.0              # share of the open garden edges with a hedge; bushes in the gardens
     terrain_roughness: float = 0.0   # m: amplitude of bumps of the gardens' ground (a 1 m heightfield)
+    road_roughness: float = 0.0      # m: bumps of the road surface and a camber of that size to the gutters
 
     def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
         """True where x lies within ``half`` metres of a crossing's centre line."""
@@ -246,7 +247,11 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
     cross_cut = [(xc - ROAD_HALF, xc + ROAD_HALF) for xc in layout.crossings]
     corner_cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
     # Road (with faint lane markings painted in the photos, see cameras.py).
-    b.rect_z(x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, ROAD)
+    if layout.road_roughness > 0:
+        _rough_ground(b, _detail_rng(seed, 5, 1.0), x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, layout.road_roughness,
+                      label=ROAD, camber=layout.road_roughness, floor=-3.0 * layout.road_roughness)
+    else:
+        b.rect_z(x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, ROAD)
     for side in (-1.0, 1.0):
         for p, q in _intervals(x0, x1, cross_cut):
             yi, yo = side * ROAD_HALF, side * SIDEWALK_OUT
@@ -289,21 +294,25 @@ def _detail_rng(seed: int, what: int, side: float) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), 0xDE7A, what, int(side > 0)]))
 
 
-def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0):
-    """Terrain as a triangulated heightfield: smooth bumps of about ``amp`` metres."""
+def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int = TERRAIN, camber: float = 0.0,
+                  floor: float = -0.05):
+    """Ground as a triangulated heightfield: smooth bumps of about ``amp`` metres (never below
+    ``z + floor``), lowered by ``camber`` towards |y| = max(|y0|, |y1|)."""
     nx, ny = max(2, int(np.ceil((x1 - x0) / step)) + 1), max(2, int(np.ceil((y1 - y0) / step)) + 1)
     xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
     coarse = rng.normal(0.0, 1.0, (nx // 4 + 2, ny // 4 + 2))
     from scipy.ndimage import zoom
     field = zoom(coarse, ((nx + 3) / coarse.shape[0], (ny + 3) / coarse.shape[1]), order=1)[:nx, :ny]
     h = z + amp * (0.7 * field + 0.3 * rng.normal(0.0, 1.0, (nx, ny)))
-    h = np.maximum(h, z - 0.05)
+    h = np.maximum(h, z + floor)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
+    if camber:
+        h = h - camber * np.abs(Y) / max(abs(y0), abs(y1))
     v = np.stack([X.ravel(), Y.ravel(), h.ravel()], axis=1)
     i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
     a = (i * ny + j).ravel()
     tri = np.concatenate([np.stack([a, a + ny, a + ny + 1], 1), np.stack([a, a + ny + 1, a + 1], 1)])
-    b.add(v, tri, TERRAIN)
+    b.add(v, tri, label)
 
 
 def _facade_detail(b, drng, p, q, yf, side, height, ground, inst, albedo):
