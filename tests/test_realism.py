@@ -1,0 +1,82 @@
+"""Realism measurement (real vs simulated geometry) and the street detail behind options."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from toolkit import realism as R
+from toolkit.simulate import scene as S
+from toolkit.simulate.presets import PRESETS, realistic
+
+
+def test_semantickitti_ids_map_to_trainids():
+    raw = np.array([40, 60, 48, 50, 51, 80, 81, 70, 71, 72, 30, 31, 10, 252, 11, 0, 44, 99], np.uint32)
+    raw[2] |= 7 << 16                                  # an instance id in the upper bits is ignored
+    assert R.map_semantickitti(raw).tolist() == [0, 0, 1, 2, 4, 5, 7, 8, 8, 9, 11, 12, 13, 13, 18, 255, 255, 255]
+
+
+def test_thinning_keeps_one_point_per_voxel_and_fov_cut():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-1, 1, (5000, 3)) * [10, 10, 1]
+    lab = rng.integers(0, 3, 5000).astype(np.uint8)
+    t, tl = R.thin(xyz, lab, 0.5)
+    keys = R.voxel_keys(t, 0.5)
+    assert len(np.unique(keys)) == len(t) == len(np.unique(R.voxel_keys(xyz, 0.5)))
+    # A point 10 m away and 8 m above the sensor is outside the HDL-64E's +2 degree limit.
+    c = R.prepare("x", np.array([[10.0, 0, 8.0], [10.0, 0, -1.5], [30.0, 0, 0]]), np.array([2, 0, 0]))
+    assert c.label.tolist() == [0]
+
+
+def test_identical_clouds_have_zero_distance_and_a_perfect_model_scores_one():
+    rng = np.random.default_rng(1)
+    xyz = np.concatenate([rng.uniform(0, 20, (4000, 3)) * [1, 1, 0], rng.uniform(0, 20, (4000, 3)) * [1, 0, 0.5]
+                          + [0, 10, 3]])                     # a wall from 3 m up: no cube holds both
+    lab = np.repeat(np.array([0, 2], np.uint8), 4000)
+    c = R.Cloud("a", xyz, lab, R.shape_features(xyz))
+    d = R.compare([c], c)
+    assert set(d) == {"road", "building"}
+    assert all(d[k][f]["ks"] == 0.0 for k in d for f in R.FEATURES)
+
+    class Oracle:
+        def predict(self, X):
+            return np.where(X[:, 2] > 0.5, 2, 0)        # vertical surfaces are the building
+    s = R.score(Oracle(), c)
+    assert s["classes"] == 2 and s["mean_iou"] > 0.95
+
+
+def test_plain_scene_is_a_subset_of_the_detailed_one():
+    # The detail draws from its own random streams: every plain triangle is still there.
+    plain = S.StreetLayout(length=120.0, crossings=(60.0,))
+    detailed = S.StreetLayout(length=120.0, crossings=(60.0,), facade_detail=True, furniture=8.0, hedges=0.8)
+    a, b = S.build_static_scene(plain, 3), S.build_static_scene(detailed, 3)
+
+    def tris(m):
+        return {tuple(np.round(m.vertices[t].ravel(), 6)) + (int(l),) for t, l in zip(m.triangles, m.label)}
+    ta, tb = tris(a), tris(b)
+    assert ta <= tb and len(tb) > len(ta)
+    extra = b.subset(np.array([t not in ta for t in (tuple(np.round(b.vertices[t].ravel(), 6)) + (int(l),)
+                                                    for t, l in zip(b.triangles, b.label))]))
+    labels = set(np.unique(extra.label).tolist())
+    assert {S.BUILDING, S.POLE, S.VEGETATION} <= labels and extra.crown[extra.label == S.VEGETATION].any()
+
+
+def test_realistic_keeps_the_presets_and_adds_detail():
+    cfg = realistic(PRESETS["small"])
+    assert PRESETS["small"].layout.furniture == 0 and not PRESETS["small"].layout.facade_detail
+    assert cfg.layout.facade_detail and cfg.noise.range >= 0.02 and cfg.edge_mix > 0
+    rough = S.build_static_scene(S.StreetLayout(length=60.0, road_roughness=0.04, terrain_roughness=0.08), 1)
+    road = rough.vertices[np.unique(rough.triangles[rough.label == S.ROAD])]
+    assert road[:, 2].std() > 0.01 and road[:, 2].min() < -0.03
+
+
+@pytest.mark.slow
+def test_realism_report_on_the_real_scans(tmp_path):
+    real_dir = shared_path("semantickitti_sample")
+    from toolkit.simulate import get_preset
+    cfg = R.short_config(get_preset("tiny"), 60.0)
+    r = R.realism_report(real_dir, tmp_path, cfg, seed=1, seconds=3.0)
+    assert (tmp_path / "realism.png").is_file() and (tmp_path / "realism.md").is_file() and r["distances"]
+    t = r["transfer"]
+    assert 0.0 <= t["sim_to_real"]["mean_iou"] <= 1.0 and t["real_to_real"]["mean_iou"] > 0.2
