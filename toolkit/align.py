@@ -231,16 +231,41 @@ def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
     if not isinstance(data, dict) or data.get("format") != TRANSFORMS_FORMAT:
         raise InputError(path, f"not an lt-align transforms file (format {data.get('format') if isinstance(data, dict) else None!r})",
                          "pass the transforms.json written by lt-align")
-    size = float(data["tile_size"])
-    origin = tuple(float(v) for v in data["tile_origin"])
+    fix = "pass the transforms.json written by lt-align (rerun lt-align if it was edited)"
+    try:
+        size = float(data["tile_size"])
+        origin = tuple(float(v) for v in data["tile_origin"])
+        campaigns = data["campaigns"]
+        if not isinstance(campaigns, dict):
+            raise TypeError("campaigns")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(path, f"tile_size, tile_origin or campaigns missing or malformed ({type(exc).__name__})",
+                         fix) from None
+    if not (np.isfinite(size) and size > 0) or len(origin) != 3 or not np.isfinite(origin).all():
+        raise InputError(path, f"tile_size {size} / tile_origin {origin} are not a positive size and 3 finite numbers", fix)
     out = {}
-    for name, entry in data["campaigns"].items():
+    for name, entry in campaigns.items():
         mats = {}
-        for t in entry["tiles"]:
-            T = np.asarray(t["matrix"], dtype=np.float64)
+        where = f"{path}: campaigns.{name}"
+        tiles = entry.get("tiles") if isinstance(entry, dict) else None
+        if not isinstance(tiles, list):
+            raise InputError(where, "has no list of tiles", fix)
+        for k, t in enumerate(tiles):
+            try:
+                T = np.asarray(t["matrix"], dtype=np.float64)
+                key = tuple(int(v) for v in t["tile"])
+                if len(key) != 2:
+                    raise ValueError("tile")
+            except (KeyError, TypeError, ValueError):
+                raise InputError(f"{where}.tiles[{k}]", "needs 'tile' [i, j] and a 4x4 'matrix'", fix) from None
             if T.shape != (4, 4) or not np.isfinite(T).all():
-                raise InputError(f"{path}: campaigns.{name}", f"tile {t['tile']} has no finite 4x4 matrix", "")
-            mats[tuple(int(v) for v in t["tile"])] = T
+                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)} has no finite 4x4 matrix", fix)
+            R = T[:3, :3]
+            if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+                    or np.linalg.det(R) < 0):
+                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)}'s matrix is not a rigid transform "
+                                 "(rotation + translation, last row 0 0 0 1)", fix)
+            mats[key] = T
         out[name] = TileTransforms(size, origin, mats)
     return str(data.get("reference")), out
 

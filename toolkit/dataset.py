@@ -51,6 +51,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import InputError, ManifestError
+from .io.names import missing_reason, name_problem, normalised
 from .io.textfiles import load_toml
 from .geometry import Camera, Pose, Trajectory
 from .labels import LabelSet, get_label_set
@@ -103,7 +104,7 @@ class Campaign:
         if self.labels_dir is None:
             raise InputError(f"campaigns[{self.index}]", f"no label image for {image.path.name}",
                              "add a 'label' column to the image list or set labels_dir (lt-segment writes there)")
-        return self.labels_dir / (image.path.stem + ".png")
+        return self.labels_dir / (image_stem(image, f"campaigns[{self.index}].images row {image.index + 2}") + ".png")
 
     def ground_truth_path(self, strip: Path) -> Path | None:
         if not self.ground_truth or self.ground_truth.startswith("field:"):
@@ -166,12 +167,34 @@ class Dataset:
                     problems.append((key, f"image {im.path} not found"))
                 if im.label_path is not None and not im.label_path.is_file():
                     problems.append((key, f"label image {im.label_path} not found"))
+                problems += self._label_problems(c, im, key)
                 if im.camera not in self.cameras:
                     problems.append((key, f"camera {im.camera!r} is not defined under [cameras]"))
                 elif traj is not None and not traj.covers(im.time + self.cameras[im.camera].time_offset)[0]:
                     problems.append((key, f"exposure time {im.time} s is outside the trajectory "
                                           f"({traj.start:.3f}..{traj.end:.3f} s)"))
         return problems
+
+
+    def _label_problems(self, campaign: "Campaign", im: ImageRecord, key: str) -> list[tuple[str, str]]:
+        """Deep check of one image's label PNG: it decodes, has the camera's size and valid trainIds
+        (the same reader lt-transfer uses, so --deep passes only what the transfer accepts)."""
+        from .io.images import read_label_image
+
+        try:
+            label = campaign.label_path_for(im)
+        except InputError as exc:
+            if im.label_path is None and campaign.labels_dir is None:
+                return []      # no labels yet (lt-segment makes them)
+            return [(key, exc.what)]
+        if not label.is_file():
+            return []          # a listed label that is missing is reported above; labels_dir fills up by lt-segment
+        cam = self.cameras.get(im.camera)
+        try:
+            read_label_image(label, None if cam is None else (cam.width, cam.height), self.label_set)
+        except InputError as exc:
+            return [(key, f"{label.name}: {exc.what}")]
+        return []
 
 
 def _vec(value, n: int, key: str, problems: list) -> np.ndarray | None:
@@ -210,6 +233,9 @@ def _camera(name: str, table: dict, problems: list) -> Camera | None:
         dist_arr = None
     else:
         dist_arr = _vec(dist, 5, f"{key}.distortion", problems)
+        if dist_arr is not None and distortion_problem(dist_arr):
+            problems.append((f"{key}.distortion", distortion_problem(dist_arr)))
+            dist_arr = None
     lever = _vec(table.get("lever_arm", [0.0, 0.0, 0.0]), 3, f"{key}.lever_arm", problems)
     R = None
     if "rotation" in table and "rotation_quaternion" in table:
@@ -245,6 +271,19 @@ def _camera(name: str, table: dict, problems: list) -> Camera | None:
                   float(vals["cx"]), float(vals["cy"]), tuple(dist_arr), Pose(R, lever), float(offset))
 
 
+#: Bounds of plausible OpenCV distortion coefficients (k1, k2, k3 radial; p1, p2 tangential).
+MAX_RADIAL, MAX_TANGENTIAL = 1e3, 1.0
+
+
+def distortion_problem(dist: np.ndarray) -> str | None:
+    """Coefficients far outside any real lens (k1 = 1e30 sends every point off the image)."""
+    k, p = np.abs(dist[[0, 1, 4]]), np.abs(dist[[2, 3]])
+    if (k > MAX_RADIAL).any() or (p > MAX_TANGENTIAL).any():
+        return (f"coefficients {dist.tolist()} are far outside any lens (|k1|, |k2|, |k3| <= {MAX_RADIAL:g}, "
+                f"|p1|, |p2| <= {MAX_TANGENTIAL:g}); give the OpenCV k1, k2, p1, p2, k3 of the calibration")
+    return None
+
+
 def image_list_missing_columns(path: Path) -> list[str]:
     """Required columns the image list's header line lacks (reads only that line)."""
     with open(path, newline="", encoding="utf-8", errors="replace") as fh:
@@ -268,9 +307,11 @@ def read_image_list(path: Path, root: Path, labels_dir: Path | None = None) -> l
             try:
                 t = float(row["time"])
             except (TypeError, ValueError):
-                raise InputError(f"{path} row {i + 2}", f"time {row['time']!r} is not a number", "") from None
+                raise InputError(f"{path} row {i + 2}", f"time {row['time']!r} is not a number",
+                                 "give the exposure time in seconds of the trajectory's clock") from None
             if not np.isfinite(t):
-                raise InputError(f"{path} row {i + 2}", "time is not finite", "")
+                raise InputError(f"{path} row {i + 2}", "time is not finite",
+                                 "give the exposure time in seconds of the trajectory's clock")
             label = row.get("label") or None
             out.append(ImageRecord(root / row["image"], row["camera"], t,
                                    root / label if label else None, i))
@@ -340,13 +381,13 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         if not isinstance(traj, str):
             problems.append((f"{key}.trajectory", "missing; name the campaign's trajectory file"))
         elif not (root / traj).is_file():
-            problems.append((f"{key}.trajectory", f"file {root / traj} not found"))
+            problems.append((f"{key}.trajectory", f"file {root / traj} {missing_reason(root / traj)}"))
         images = table.get("images")
         if images is not None and not isinstance(images, str):
             problems.append((f"{key}.images", f"expected a path, got {images!r}"))
             images = None
         elif images is not None and not (root / images).is_file():
-            problems.append((f"{key}.images", f"file {root / images} not found"))
+            problems.append((f"{key}.images", f"file {root / images} {missing_reason(root / images)}"))
         elif images is not None:
             missing = image_list_missing_columns(root / images)
             if missing:
@@ -360,7 +401,7 @@ def open_dataset(path, deep: bool = False) -> Dataset:
             if not isinstance(s, str):
                 problems.append((f"{key}.strips[{j}]", f"expected a path, got {s!r}"))
             elif not (root / s).is_file():
-                problems.append((f"{key}.strips[{j}]", f"file {root / s} not found"))
+                problems.append((f"{key}.strips[{j}]", f"file {root / s} {missing_reason(root / s)}"))
         strips = [s for s in strips if isinstance(s, str)]
         labels_dir = table.get("labels_dir")
         if labels_dir is not None and not isinstance(labels_dir, str):
@@ -377,6 +418,7 @@ def open_dataset(path, deep: bool = False) -> Dataset:
                                   root / images if images else None, [root / s for s in strips],
                                   root / labels_dir if labels_dir else None, gt,
                                   table.get("trajectory_format"), float(max_gap)))
+    problems += path_name_problems(raw)
     if problems:
         raise ManifestError(str(path), problems)
     ds = Dataset(path, str(meta.get("name", root.name)), label_set, epsg, origin, cameras, campaigns, raw)
@@ -385,6 +427,75 @@ def open_dataset(path, deep: bool = False) -> Dataset:
         if deep_problems:
             raise ManifestError(str(path), deep_problems)
     return ds
+
+
+# -- names that become output paths (see toolkit.io.names) -------------------------------------
+
+def image_stem(image: ImageRecord, where: str) -> str:
+    """The stem of an image file, refused when it cannot be a file name (label PNGs are named by it)."""
+    stem = image.path.stem
+    problem = name_problem(stem)
+    if problem:
+        raise InputError(where, f"image stem {problem}; label images are named after it",
+                         "rename the image to a plain file name")
+    return stem
+
+
+def path_name_problems(raw: dict) -> list[tuple[str, str]]:
+    """Manifest names that would become unsafe or colliding output path components.
+
+    Campaign names become output folders and strip stems output files (``<out>/<campaign>/<stem>.laz``);
+    camera names appear in file names too. Each must be one plain path component, and no two
+    campaigns (or two strips of one campaign) may map to the same output after normalisation.
+    """
+    problems: list[tuple[str, str]] = []
+    cams = raw.get("cameras", {})
+    if isinstance(cams, dict):
+        for name in cams:
+            problem = name_problem(name)
+            if problem:
+                problems.append((f"cameras.{name!r}", f"camera name {problem}; rename the camera table"))
+    tables = raw.get("campaigns", [])
+    if not isinstance(tables, list):
+        return problems
+    folders: dict[str, int] = {}
+    for i, table in enumerate(tables):
+        if not isinstance(table, dict):
+            continue
+        key = f"campaigns[{i}]"
+        name = table.get("name", f"campaign_{i}")
+        if not isinstance(name, (str, int)) or isinstance(name, bool):
+            problems.append((f"{key}.name", f"expected a text name, got {name!r}"))
+            continue
+        name = str(name)
+        problem = name_problem(name)
+        if problem:
+            problems.append((f"{key}.name", f"campaign name {problem}; it becomes an output folder "
+                             "(use letters, digits, '-', '_', '.')"))
+            continue
+        folder = normalised(name)
+        if folder in folders and name != str(tables[folders[folder]].get("name", f"campaign_{folders[folder]}")):
+            # (an exact duplicate is reported by open_dataset already)
+            problems.append((f"{key}.name", f"campaign name {name!r} names the same output folder as "
+                             f"campaigns[{folders[folder]}]; give each campaign its own name"))
+        folders.setdefault(folder, i)
+        strips = table.get("strips", [])
+        stems: dict[str, int] = {}
+        for j, s in enumerate(strips if isinstance(strips, list) else []):
+            if not isinstance(s, str):
+                continue
+            stem = Path(s).stem
+            problem = name_problem(stem)
+            if problem:
+                problems.append((f"{key}.strips[{j}]", f"file name {problem}; rename the strip file"))
+                continue
+            k = normalised(stem)
+            if k in stems:
+                problems.append((f"{key}.strips[{j}]", f"{s!r} has the same file name as strips[{stems[k]}]: "
+                                 f"both would be written to {name}/{stem}.laz; rename one, or list it in "
+                                 "another campaign"))
+            stems.setdefault(k, j)
+    return problems
 
 
 def camera_table(cam: Camera) -> dict:

@@ -11,6 +11,11 @@ see a traceback for a problem in their data.
 
 from __future__ import annotations
 
+import re
+
+# numpy 2 reprs scalars as np.float64(1.5): error lines show the plain number.
+_NP_SCALAR = re.compile(r"np\.(?:float|int|uint|bool|str)_?\d*\((.*?)\)")
+
 
 class ToolkitError(Exception):
     """Root of every exception the toolkit raises on purpose."""
@@ -30,9 +35,10 @@ class InputError(ToolkitError, ValueError):
     """
 
     def __init__(self, where: str, what: str, fix: str = ""):
-        self.where = str(where)
-        self.what = what
-        self.fix = fix
+        self.where = _NP_SCALAR.sub(r"\1", str(where))
+        self.what = _NP_SCALAR.sub(r"\1", str(what))
+        # Every error line says what to do: without a specific fix, at least which input to change.
+        self.fix = fix or f"correct {self.where} and run again"
         super().__init__(self.line())
 
     def line(self) -> str:
@@ -47,8 +53,9 @@ class ManifestError(InputError):
         self.problems = list(problems)
         first_key, first_msg = self.problems[0]
         more = f" (+{len(self.problems) - 1} more problem(s))" if len(self.problems) > 1 else ""
-        super().__init__(f"{path}: {first_key}", first_msg + more,
-                         "run `lt-info` on the manifest to list every problem")
+        fix = (f"fix {first_key} in the manifest" if len(self.problems) == 1 else
+               f"fix these in the manifest; `lt-info {path}` lists all {len(self.problems)} (one per line without -q)")
+        super().__init__(f"{path}: {first_key}", first_msg + more, fix)
 
     def report(self) -> str:
         return "\n".join(f"{key}: {msg}" for key, msg in self.problems)

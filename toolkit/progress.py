@@ -45,3 +45,26 @@ def progress(iterable=None, total=None, desc: str = "", unit: str = "it", **kwar
     disable = _state["verbosity"] < 0 or (not sys.stderr.isatty() and _state["verbosity"] < 1)
     return tqdm(iterable, total=total, desc=desc, unit=unit, disable=disable, leave=False,
                 dynamic_ncols=True, file=sys.stderr, **kwargs)
+
+
+# -- warnings that survive -q -------------------------------------------------------------------
+# A run that is legitimate but suspicious (a strip nobody saw, points left unlabelled) must not
+# pass silently: warn() prints "warning: ..." on stderr whatever the verbosity (-q hides progress
+# and info, never these) and records the text, so stages put the list into their reports.
+
+_warnings: list[str] = []
+
+
+def warn(message: str) -> None:
+    """Print ``warning: <message>`` on stderr (also with -q) and record it for the report."""
+    _warnings.append(message)
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def recorded_warnings() -> list[str]:
+    """Warnings of this process since the last :func:`reset_warnings`, in order, without repeats."""
+    return list(dict.fromkeys(_warnings))
+
+
+def reset_warnings() -> None:
+    _warnings.clear()

@@ -101,7 +101,8 @@ def _check_fits(key: str, values: np.ndarray, target: np.dtype) -> None:
     info = np.iinfo(target)
     lo, hi = values.min(), values.max()
     if values.dtype.kind == "f" and not (np.isfinite(lo) and np.isfinite(hi)):
-        raise InputError("point record", f"field {key!r} ({target}) got non-finite values", "")
+        raise InputError("point record", f"field {key!r} ({target}) got non-finite values",
+                             "replace NaN/inf by a valid value first")
     if lo < info.min or hi > info.max:
         raise InputError("point record", f"field {key!r} holds {lo}..{hi}, outside {target}'s {info.min}..{info.max}",
                          "clip or saturate the values first (see toolkit.histogram for votes)")
@@ -208,6 +209,7 @@ class PointCloud:
         """New cloud with fields added or replaced (dtype from :data:`FIELDS` where known)."""
         n = len(self)
         new = []
+        retyped = {}
         for key, values in columns.items():
             values = np.asarray(values)
             if values.shape[:1] != (n,):
@@ -215,10 +217,16 @@ class PointCloud:
                                  "give one value per point")
             if key not in self.data.dtype.names:
                 new.append((key, field_dtype(key, values.dtype).str))
-        if new:
-            out = np.zeros(n, dtype=np.dtype(self.data.dtype.descr + new))
+            elif key in FIELDS and self.data.dtype[key] != field_dtype(key):
+                # An input field of a known name but the wrong type (hist_road as float, label as
+                # int32) is replaced with the field's own type, never kept as it came.
+                retyped[key] = field_dtype(key).str
+        if new or retyped:
+            descr = [(name, retyped.get(name, self.data.dtype[name].str)) for name in self.data.dtype.names]
+            out = np.zeros(n, dtype=np.dtype(descr + new))
             for name in self.data.dtype.names:
-                out[name] = self.data[name]
+                if name not in retyped:
+                    out[name] = self.data[name]
         else:
             out = self.data.copy()
         for key, values in columns.items():

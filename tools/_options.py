@@ -61,11 +61,34 @@ def _config_defaults(parser: argparse.ArgumentParser, path: Path, section: str) 
         if dest not in dests or dest in ("help", "config", "version"):
             raise InputError(f"{path}: {key}", "unknown option for this tool",
                              f"use one of {', '.join(sorted(d for d in dests if d not in ('help', 'version', 'config')))}")
-        action = dests[dest]
-        if action.type is not None and not isinstance(value, (list, bool)):
-            value = action.type(value)
-        out[dest] = value
+        out[dest] = _config_value(dests[dest], value, f"{path}: {key}")
     return out
+
+
+def _config_value(action: argparse.Action, value, where: str):
+    """A config file value as the option's type; a wrong type is bad input (exit 2), never a crash."""
+    flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
+    if flag:
+        if not isinstance(value, bool):
+            raise InputError(where, f"expected true or false, got {value!r}", "write true or false (no quotes)")
+        return value
+    if isinstance(value, bool) and action.type in (int, float):
+        raise InputError(where, f"expected a number, got {value!r}", "write a number (true/false are not numbers)")
+    if isinstance(value, (dict, list)) and action.nargs in (None, "?"):
+        raise InputError(where, f"expected one value, got {value!r}", f"see {action.option_strings[0] if action.option_strings else 'the'} option in --help")
+    if action.type is not None and not isinstance(value, (list, bool)):
+        try:
+            value = action.type(value)
+        except (TypeError, ValueError, argparse.ArgumentTypeError, InputError) as exc:
+            what = exc.what if isinstance(exc, InputError) else f"{value!r} is not a valid {getattr(action.type, '__name__', 'value')}"
+            raise InputError(where, what, f"give a value like the default ({action.default!r}); see --help") from None
+    if action.choices is not None:
+        values = value if isinstance(value, list) else [value]
+        bad = [v for v in values if v not in action.choices]
+        if bad:
+            raise InputError(where, f"{bad[0]!r} is not one of {', '.join(map(str, action.choices))}",
+                             "use one of the listed values")
+    return value
 
 
 def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None, section: str) -> argparse.Namespace:
@@ -96,6 +119,19 @@ def run_tool(main: Callable[[argparse.Namespace], int], parser: argparse.Argumen
         line = exc.line() if hasattr(exc, "line") else str(exc)
         print(f"error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as exc:
+        known = _os_error_line(exc)
+        if known is None:
+            if verbose >= 2:
+                raise
+            print(f"error: internal error {type(exc).__name__}: {exc}; rerun with -vv and report it", file=sys.stderr)
+            return EXIT_FAILURE
+        print(f"error: {known}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        print("error: memory: the input needs more memory than this machine has; use smaller sizes or chunks "
+              "(--chunk-size), or a machine with more memory", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("error: interrupted; outputs already finished are kept, rerun to complete", file=sys.stderr)
         return 130
@@ -108,10 +144,53 @@ def run_tool(main: Callable[[argparse.Namespace], int], parser: argparse.Argumen
         return EXIT_FAILURE
 
 
+def _os_error_line(exc: OSError) -> str | None:
+    """One line for the operating-system errors a user can cause or fix (disk full, read-only, ...)."""
+    import errno
+    where = exc.filename or "output"
+    fixes = {
+        errno.ENOSPC: ("no space left on the device", "free space or choose an output on another disk, then rerun"),
+        errno.EDQUOT: ("disk quota exceeded", "free space or raise the quota, then rerun"),
+        errno.EROFS: ("read-only file system", "choose an output directory on a writable file system"),
+        errno.EACCES: ("permission denied", "choose a path you can write to, or fix its permissions"),
+        errno.EPERM: ("operation not permitted", "choose a path you can write to, or fix its permissions"),
+        errno.ELOOP: ("too many levels of symbolic links (a symlink loop)", "replace the link by the real file"),
+        errno.ENAMETOOLONG: ("file name too long", "use shorter names"),
+        errno.ENOTDIR: ("a component of the path is a file, not a directory", "fix the path"),
+        errno.EISDIR: ("is a directory, expected a file", "give a file path"),
+    }
+    if exc.errno not in fixes:
+        return None
+    what, fix = fixes[exc.errno]
+    return f"{where}: {what}; {fix}"
+
+
+def positive_int(text) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def nonneg_int(text) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def add_execution_options(parser: argparse.ArgumentParser) -> None:
     """``--scheduler`` / ``--workers`` for stages that run on Dask (see toolkit.parallel)."""
     group = parser.add_argument_group("execution")
     group.add_argument("--scheduler", default="auto",
                        help="'auto' (in-process for 1 worker, else an embedded LocalCluster), 'sync', 'local', "
                             "or the address of an existing Dask scheduler (tcp://host:8786)")
-    group.add_argument("--workers", type=int, default=1, help="worker processes for an embedded cluster")
+    group.add_argument("--workers", type=positive_int, default=1, help="worker processes for an embedded cluster (>= 1)")

@@ -19,15 +19,17 @@ sampled ground truth at random and reports train and test figures; ``--seed`` ma
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
+from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips, output_path
 from toolkit.parallel import executor_from_args
 
-from ._options import add_execution_options, make_parser, run_tool
+from ._options import add_execution_options, make_parser, nonneg_int, positive_int, run_tool
 
 COMMANDS = ("train", "apply", "table", "calibrate")
 METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident")
@@ -56,9 +58,9 @@ def build_parser():
                         "the training split for the best mean IoU (per-class thresholds, class-weighted flips) "
                         "instead of the paper's p = 0.5 / argmax")
     p.add_argument("--action", choices=("remove", "flip"), default="remove", help="confident: what to do with issues")
-    p.add_argument("--max-points", type=int, default=200_000, help="train/table: sampled points at most")
+    p.add_argument("--max-points", type=nonneg_int, default=200_000, help="train/table: sampled points at most")
     p.add_argument("--test-size", type=float, default=0.15, help="train/table: share held out for testing")
-    p.add_argument("--n-iter", type=int, default=10, help="random-search candidates (3-fold CV each; 0: defaults)")
+    p.add_argument("--n-iter", type=nonneg_int, default=10, help="random-search candidates (3-fold CV each; 0: defaults)")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling, split, search and LightGBM")
     p.add_argument("--classes", nargs="+", default=None, help="classes of the mean IoU (default: the paper's 14)")
     p.add_argument("--unknown", choices=("error", "keep", "remove"), default="error",
@@ -66,13 +68,13 @@ def build_parser():
     p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
     p.add_argument("--no-geometry", action="store_true", help="table: skip the local-shape (+geo) columns")
-    p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk")
+    p.add_argument("--chunk-size", type=positive_int, default=1_000_000, help="points per chunk")
     p.add_argument("--dask", action="store_true",
                    help="train (remove / flip): fit with lightgbm's Dask estimator on the cluster of --workers / "
                         "--scheduler, each strip's sample staying on its worker (--max-points 0: every ground-truth "
                         "point); hyper-parameters from a random search on at most --search-points in-process "
                         "(--n-iter 0: fixed defaults)")
-    p.add_argument("--search-points", type=int, default=200_000, help="train --dask: sample of the random search")
+    p.add_argument("--search-points", type=positive_int, default=200_000, help="train --dask: sample of the random search")
     add_execution_options(p)
     return p
 
@@ -174,12 +176,15 @@ def _apply(args, ex) -> int:
     if args.model is None or args.out is None:
         raise InputError("--model/--out", "apply needs --model and --out", "pass both")
     model_path = args.model if args.model.suffix == ".json" else args.model.with_name(args.model.name + ".json")
-    load_model(model_path)  # validate before any work
+    model = load_model(model_path)  # validate before any work
     items = []
     for rel, path in _strips(args.inputs):
         out = output_path(args.out, rel)
         check_writable(out, args.overwrite)
         items.append((str(path), str(out)))
+    if args.unknown == "error":      # every strip's classes before the first output is written
+        for path, _ in items:
+            check_known_classes(model, path, args.chunk_size)
     results = ex.map(apply_strip, items, desc="cleaning", unit="strip", model_path=str(model_path),
                      chunk_size=args.chunk_size, overwrite=args.overwrite, unknown=args.unknown)
     total = {k: sum(r[k] for r in results) for k in ("points", "unchanged", "flipped", "removed")}
@@ -187,6 +192,28 @@ def _apply(args, ex) -> int:
     print(f"{total['points']:,} points in {len(results)} strips: {100 * total['flipped'] / n:.2f} % flipped, "
           f"{100 * total['removed'] / n:.2f} % removed; written under {args.out}")
     return 0
+
+
+def check_known_classes(model, path, chunk_size: int) -> None:
+    """Refuse (exit 2) a strip holding majority classes the model never saw, before anything is written."""
+    import numpy as np
+
+    from toolkit.cleaning.model_io import VOID
+    from toolkit.histogram import majority_label
+    from toolkit.io.las import LasSource
+    from toolkit.labels import CITYSCAPES
+    known = np.asarray(model.input_classes, np.uint8)
+    src = LasSource(path)
+    if not all(f in src.header.point_format.dimension_names for f in CITYSCAPES.field_names):
+        raise InputError(path, "no label histogram (hist_* fields)", "run lt-transfer first")
+    for pc in src.chunks(chunk_size):
+        label = majority_label(pc.histogram())
+        bad = ~(np.isin(label, known) | (label == VOID))
+        if bad.any():
+            ids = np.unique(label[bad])[:8].tolist()
+            raise InputError(path, f"class ids {ids} ({', '.join(CITYSCAPES.names[i] for i in ids)}) are unknown to "
+                             f"the model (it was trained on {list(model.input_classes)}); nothing was written",
+                             "retrain on ground truth that has those classes, or pass --unknown keep/remove")
 
 
 def _table(args, ex) -> int:
@@ -220,7 +247,11 @@ def _calibrate(args, ex) -> int:
 
 
 def main(args) -> int:
-    with executor_from_args(args) as ex:
+    out = args.out if args.command in ("apply", "table") else None
+    with contextlib.ExitStack() as stack:
+        if out is not None:
+            stack.enter_context(output_lock(out, f"lt-clean {args.command}"))
+        ex = stack.enter_context(executor_from_args(args))
         return {"train": _train, "apply": _apply, "table": _table, "calibrate": _calibrate}[args.command](args, ex)
 
 

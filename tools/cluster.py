@@ -17,11 +17,12 @@ from toolkit.cluster import HistogramKMeans, cluster_strip, sample_strip, summar
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
 from toolkit.io.las import LasSource
+from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips, output_path
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log
 
-from ._options import add_execution_options, make_parser, run_tool
+from ._options import add_execution_options, make_parser, positive_int, run_tool
 
 
 def build_parser():
@@ -30,22 +31,23 @@ def build_parser():
     p.add_argument("--in", dest="inputs", nargs="+", required=True,
                    help="LAS/LAZ strips with hist_* fields, or directories of them (lt-transfer output)")
     p.add_argument("--out", dest="out_dir", required=True, help="output directory (mirrors the input layout)")
-    p.add_argument("--k", type=int, default=32, help="number of clusters")
-    p.add_argument("--sample", type=int, default=200_000,
+    p.add_argument("--k", type=positive_int, default=32, help="number of clusters")
+    p.add_argument("--sample", type=positive_int, default=200_000,
                    help="voted histograms sampled to fit (MiniBatchKMeans above 50 000)")
     p.add_argument("--seed", type=int, default=0, help="random seed (sampling and k-means++)")
-    p.add_argument("--n-init", type=int, default=3, help="k-means restarts")
-    p.add_argument("--chunk-size", type=int, default=1_000_000, help="points per chunk when streaming a strip")
+    p.add_argument("--n-init", type=positive_int, default=3, help="k-means restarts")
+    p.add_argument("--chunk-size", type=positive_int, default=1_000_000, help="points per chunk when streaming a strip")
     add_execution_options(p)
     return p
 
 
 def main(args) -> int:
     strips = find_strips(args.inputs)
-    if args.k < 1:
-        raise InputError("--k", f"need at least one cluster, got {args.k}", "the paper uses 32")
-    if args.chunk_size < 1:
-        raise InputError("--chunk-size", f"must be positive, got {args.chunk_size}", "")
+    with output_lock(args.out_dir, "lt-cluster"):
+        return _main(args, strips)
+
+
+def _main(args, strips) -> int:
     out_dir = Path(args.out_dir)
     jobs = [(str(src), str(output_path(out_dir, rel))) for rel, src in strips]
     for _, dst in jobs:                       # refuse before any work, not half way through

@@ -23,6 +23,8 @@ from toolkit.occupancy.stage import (DEFAULT_TILE, DEFAULT_VOXEL, OccupancyOptio
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log
 
+from toolkit.io.lock import output_lock
+
 from ._options import add_execution_options, make_parser, run_tool
 
 
@@ -54,6 +56,13 @@ def build_parser():
 
 
 def main(args) -> int:
+    if args.dataset is None and not args.inputs:
+        raise InputError("--dataset/--in", "no input given", "pass --dataset DIR and/or --in DIR")
+    with output_lock(args.out, "lt-occupancy"):
+        return _main(args)
+
+
+def _main(args) -> int:
     if args.dataset is None and not args.inputs:
         raise InputError("--dataset/--in", "no input given", "pass --dataset DIR and/or --in DIR")
     opt = OccupancyOptions(args.voxel, args.tile_size, tuple(args.grid_origin))

@@ -25,6 +25,7 @@ from pathlib import Path
 from toolkit import __version__
 from toolkit.errors import InputError
 from toolkit.io.atomic import write_text_atomic
+from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips
 from toolkit.pipeline import Stage, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
@@ -126,6 +127,8 @@ def stage_transfer(ctx) -> dict:
             "--voxel-size", o["voxel_size"], "--tracer", o["tracer"]] + _execution(ctx.config)
     if o["soft"]:
         argv.append("--soft")
+    if o.get("min_coverage"):
+        argv += ["--min-coverage", o["min_coverage"]]
     call_tool("transfer", argv, ctx.config["_logs"])
     return _read_json(ctx.out_dir / "transfer.json", "total")
 
@@ -356,7 +359,15 @@ def main(args) -> int:
     if args.config_file is None:
         raise InputError("lt-pipeline", "no configuration file given", "pass CONFIG (see lt-pipeline --example)")
     cfg = load_config(args.config_file)
+    if cfg["dataset"] and not cfg["simulate"]["enabled"]:
+        from toolkit.dataset import open_dataset
+        open_dataset(cfg["dataset"])     # the manifest's problems before the first stage, not after it
     out = Path(cfg["out_dir"])
+    with output_lock(out, "lt-pipeline", where=f"{args.config_file}: out_dir"):
+        return _run(args, cfg, out)
+
+
+def _run(args, cfg: dict, out: Path) -> int:
     cfg["_logs"] = out / "logs"
     started = time.time()
     _pin_output_date(out, started)

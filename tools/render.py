@@ -143,13 +143,29 @@ def load_points(inputs, max_points: int, seed: int, chunk_size: int = 1_000_000)
 
 # -- views ----------------------------------------------------------------------------------------
 
+#: Largest picture (pixels over all panels) lt-render draws: 100 megapixels, ~1.6 GB of buffers.
+MAX_RENDER_PIXELS = 100_000_000
+
+
+def check_render_size(args) -> None:
+    """Refuse sizes whose buffers cannot fit (a MemoryError half way), before any point is read."""
+    if args.width < 16 or (args.height is not None and args.height < 16):
+        raise InputError("--width/--height", "images must be at least 16 px", "give --width/--height >= 16")
+    height = args.height if args.height is not None else args.width
+    panels = len(args.color) * (2 if args.compare else 1)
+    pixels = args.width * height * panels
+    if pixels > MAX_RENDER_PIXELS:
+        raise InputError("--width/--height", f"{args.width}x{height} px x {panels} panel(s) = {pixels:,} pixels, more "
+                         f"than the {MAX_RENDER_PIXELS:,} a render may have", "give a smaller --width/--height")
+
+
 def make_view(args, cloud):
     from viz import views
 
     kind = args.view or ("exposure" if (args.image or args.calib) else "look-at" if args.eye else "birdseye")
     width = args.width
     if width < 16 or (args.height is not None and args.height < 16):
-        raise InputError("--width/--height", "images must be at least 16 px", "")
+        raise InputError("--width/--height", "images must be at least 16 px", "give --width/--height >= 16")
     record = None
     if kind == "exposure" and args.calib is not None:
         view, photo = view_from_calib(args.calib, args.camera)
@@ -332,7 +348,8 @@ def main(args) -> int:
         raise InputError("--out", f"{out} is not a .png file", "name the output like picture.png")
     check_writable(out, args.overwrite)
     if args.max_points < 1:
-        raise InputError("--max-points", f"must be positive, got {args.max_points}", "")
+        raise InputError("--max-points", f"must be positive, got {args.max_points}", "give a number of points >= 1")
+    check_render_size(args)
     if args.backend in ("open3d", "filament"):
         from viz.render import available_backends
         problem = available_backends()[args.backend]

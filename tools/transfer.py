@@ -25,10 +25,11 @@ from toolkit.dataset import open_dataset
 from toolkit.errors import InputError, OutputExistsError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.parallel import executor_from_args
-from toolkit.progress import log
+from toolkit.io.lock import output_lock
+from toolkit.progress import log, recorded_warnings, reset_warnings, warn
 from toolkit.transfer.core import OCCLUSION_MODES, TransferOptions
 from toolkit.transfer.occlusion import TRACERS
-from toolkit.transfer.strip import check_campaign, run_strips, strip_tasks
+from toolkit.transfer.strip import check_campaign, check_strip_fields, run_strips, strip_tasks
 
 from ._options import add_execution_options, make_parser, run_tool
 
@@ -69,6 +70,9 @@ def build_parser():
                    help="cut each strip into time blocks of at most this many consecutive images, one task each "
                    "(0: only with more workers than strips, then about two tasks per worker, each reading at "
                    "most ~2 M points where the time window allows)")
+    p.add_argument("--min-coverage", type=float, default=0.0,
+                   help="fail (exit 2) when less than this share (0..1) of all points got a label; the outputs "
+                   "are still written, so a pipeline can stop on 'nothing labelled' (e.g. 0.01)")
     add_execution_options(p)
     return p
 
@@ -87,30 +91,63 @@ def markdown(report: dict) -> str:
              f"occlusion `{report['options']['occlusion']}`"
              + (f", tracer `{report['options']['tracer']}`" if report['options']['occlusion'] == "raytrace" else "")
              + f", voxel {report['options']['voxel_size']} m", "",
-             "| campaign | strip | points | images used | votes | seen | accuracy (seen, gt) | seconds |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "| campaign | strip | points | images used | votes | seen | accuracy (seen, gt) |",
+             "|---|---|---:|---:|---:|---:|---:|"]
     for s in report["strips"]:
         acc = f"{100 * s['gt_accuracy_seen']:.2f} %" if "gt_accuracy_seen" in s else "–"
         lines.append(f"| {s['campaign']} | {s['strip']} | {s['points']:,} | {s['images_used']} | {s['votes']:,} | "
-                     f"{100 * s['seen_share']:.1f} % | {acc} | {s['seconds']['total']:.1f} |")
+                     f"{100 * s['seen_share']:.1f} % | {acc} |")
     t = report["total"]
     acc = f"{100 * t['gt_accuracy_seen']:.2f} %" if "gt_accuracy_seen" in t else "–"
     lines.append(f"| **all** | | {t['points']:,} | {t['images_used']} | {t['votes']:,} | "
-                 f"{100 * t['seen_share']:.1f} % | {acc} | {t['seconds']:.1f} |")
+                 f"{100 * t['seen_share']:.1f} % | {acc} |")
+    if report.get("warnings"):
+        lines += ["", "## Warnings", ""] + [f"- {w}" for w in report["warnings"]]
     return "\n".join(lines) + "\n"
 
 
-def main(args) -> int:
-    opts = options_from_args(args)
+def check_options(args) -> None:
+    """Every option's range before any work (config files pass here too)."""
     if args.images_per_task < 0:
         raise InputError("--images-per-task", f"must be >= 0, got {args.images_per_task}",
                          "give a number of images per task, or 0 for the automatic choice")
+    if not 0.0 <= args.min_coverage <= 1.0:
+        raise InputError("--min-coverage", f"must lie in 0..1, got {args.min_coverage}",
+                         "give a share of the points, e.g. 0.01 for 1 %")
+    if args.chunk_size < 1:
+        raise InputError("--chunk-size", f"must be >= 1, got {args.chunk_size}", "give points per block, e.g. 1000000")
+
+
+def coverage_warnings(results: list[dict]) -> None:
+    """A warning (shown also with -q, recorded in transfer.json) for every strip that kept points unlabelled."""
+    for r in results:
+        name = f"{r['campaign']}/{r['strip']}"
+        if r["points"] == 0:
+            warn(f"{name}: the strip has no points")
+        elif r["seen"] == 0:
+            why = "; ".join(r.get("why_unseen", [])) or "no image saw any of its points"
+            warn(f"{name}: no point got a label ({why})")
+        if r.get("points_time_not_finite"):
+            warn(f"{name}: {r['points_time_not_finite']:,} points have a non-finite gps_time and stay unlabelled")
+
+
+def main(args) -> int:
+    check_options(args)
+    opts = options_from_args(args)
+    with output_lock(args.out, "lt-transfer"):
+        return _main(args, opts)
+
+
+def _main(args, opts) -> int:
+    reset_warnings()
     ds = open_dataset(args.dataset)
     campaigns = ds.campaigns
     if args.campaign:
         campaigns = [ds.campaign(name) for name in args.campaign]
     for c in campaigns:                      # every problem with images, labels, times before any work
-        check_campaign(ds, c, opts.soft)
+        if not check_campaign(ds, c, opts.soft):
+            warn(f"campaign {c.name}: no images listed ({c.images_path}), so its points get no label")
+    check_strip_fields(ds, campaigns)
     keep = {c.index for c in campaigns}
     tasks = [t for t in strip_tasks(ds, args.out, opts, args.overwrite) if t.campaign in keep]
     report_path = args.out / "transfer.json"
@@ -122,19 +159,24 @@ def main(args) -> int:
         results = run_strips(ex, tasks, images_per_task=args.images_per_task or None)
     total = {k: sum(r[k] for r in results) for k in ("points", "images_used", "votes", "seen", "occluded")}
     total["seen_share"] = total["seen"] / total["points"] if total["points"] else 0.0
-    total["seconds"] = sum(r["seconds"]["total"] for r in results)
     gt_n = sum(r.get("gt_points_seen", 0) for r in results)
     if gt_n:
         total["gt_points_seen"] = gt_n
         total["gt_accuracy_seen"] = sum(r["gt_accuracy_seen"] * r["gt_points_seen"] for r in results if "gt_points_seen" in r) / gt_n
+    for r in results:     # timings stay out of the output (identical runs, identical bytes); -v logs them
+        log.info("%s/%s: %s s", r["campaign"], r["strip"], r.pop("seconds", {}))
+    coverage_warnings(results)
     report = {"dataset": str(ds.path), "options": results[0]["options"] if results else vars(opts),
-              "strips": results, "total": total}
-    args.out.mkdir(parents=True, exist_ok=True)
+              "strips": results, "total": total, "warnings": recorded_warnings()}
     write_text_atomic(report_path, json.dumps(report, indent=2, default=str) + "\n", overwrite=True)
     write_text_atomic(args.out / "transfer.md", markdown(report), overwrite=True)
     acc = f", accuracy on seen points {100 * total['gt_accuracy_seen']:.2f} %" if gt_n else ""
     log.warning("lt-transfer: %d strips, %d points, %.1f %% seen%s -> %s", len(results), total["points"],
                 100 * total["seen_share"], acc, args.out)
+    if total["seen_share"] < args.min_coverage:
+        raise InputError("--min-coverage", f"only {100 * total['seen_share']:.2f} % of the points got a label, "
+                         f"less than the {100 * args.min_coverage:.2f} % asked for (outputs are in {args.out})",
+                         "check the warnings above (trajectory, cameras, times), or lower --min-coverage")
     return 0
 
 

@@ -115,12 +115,9 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         if counts:
             rep.table(["class", "points"], [[k, f"{v:,}"] for k, v in counts.items()])
 
-    # Timings
+    # Timings are not part of the report: identical runs give identical bytes (docs/reliability.md);
+    # each stage's seconds are in provenance.json and the stage markers.
     rep.heading("Timings")
-    rows = []
-    for name, d in stage_dirs.items():
-        marker = _read(d / ".stage.json")
-        if marker:
-            rows.append([name, f"{marker.get('seconds', 0):.1f}"])
-    rep.table(["stage", "seconds (last run)"], rows)
+    rep.paragraph("Stage timings of every run are in provenance.json beside the stage folders "
+                  "(kept out of this report so that identical runs give identical reports).")
     return rep.write(out_dir)

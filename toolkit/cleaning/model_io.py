@@ -24,6 +24,7 @@ from ..features import FeatureSpec
 from ..histogram import majority_label
 from ..io.atomic import check_writable, write_text_atomic
 from ..io.las import LasSource, LasWriter
+from ..io.names import name_problem
 from ..labels import CITYSCAPES
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .confident import ConfidentCleaner
@@ -182,6 +183,7 @@ def load_model(path) -> CleaningModel:
         path = path.with_name(path.name + ".json")
     side = load_json(path, "model sidecar", "pass the .json written by `lt-clean train`",
                      "pass the .json written by `lt-clean train`")
+    check_sidecar_types(side, path)
     if side.get("format") != FORMAT:
         raise InputError(path, "not a cleaning model sidecar", "pass the .json written by `lt-clean train`")
     if int(side.get("format_version", 0)) > FORMAT_VERSION:
@@ -192,7 +194,12 @@ def load_model(path) -> CleaningModel:
         raise InputError(path, f"unknown method {method!r}", f"use one of {', '.join(METHODS)}")
     if side.get("label_set") != CITYSCAPES.name:
         raise InputError(path, f"label set {side.get('label_set')!r} is not {CITYSCAPES.name!r}", "retrain the model")
-    spec = FeatureSpec.from_dict(side.get("feature_spec", {}))
+    try:
+        spec = FeatureSpec.from_dict(side.get("feature_spec", {}))
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, f"feature_spec is not valid ({type(exc).__name__})", "the sidecar was edited; retrain") from None
     if method != "entropy" and list(spec.names()) != list(side.get("features", [])):
         raise InputError(path, "feature list does not match the feature spec", "the sidecar was edited; retrain")
     for key in ("input_classes", "classes"):
@@ -202,11 +209,23 @@ def load_model(path) -> CleaningModel:
     boosters = {}
     for role in ROLES[method]:
         name = side.get("boosters", {}).get(role)
+        if name is not None:
+            problem = name_problem(name)
+            if problem:
+                raise InputError(f"{path}: boosters.{role}", f"booster file name {problem}",
+                                 "name the LightGBM file relative to the sidecar (a plain file name beside it)")
         bpath = path.with_name(name) if name else None
         if bpath is None or not bpath.is_file():
             raise InputError(path, f"LightGBM model for {role!r} not found ({bpath})", "copy it next to the sidecar")
         try:
-            boosters[role] = lightgbm.Booster(model_str=bpath.read_text(encoding="utf-8"))
+            text = bpath.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise InputError(bpath, "not a LightGBM text model (not UTF-8 text)", "retrain or copy it again") from None
+        # LightGBM's own parser aborts the process (segfault, exit 139) on some damaged files:
+        # the text format is checked here first.
+        trees = check_lightgbm_text(text, str(bpath))
+        try:
+            boosters[role] = lightgbm.Booster(model_str=trees)
         except Exception as exc:
             raise InputError(bpath, f"not a LightGBM text model ({str(exc)[:120]})", "retrain or copy it again") from None
         if boosters[role].num_feature() != len(spec.names()):
@@ -233,6 +252,143 @@ def load_model(path) -> CleaningModel:
             raise InputError(path, "confident thresholds do not match the classes", "retrain")
     return CleaningModel(method, spec, est, tuple(side.get("input_classes", [])), classes,
                          side.get("params", {}), side.get("scores", {}), side.get("info", {}))
+
+
+def check_sidecar_types(side, path) -> None:
+    """The sidecar's shape: a JSON object whose tables are tables and lists lists (else exit 2, not a crash)."""
+    if not isinstance(side, dict):
+        raise InputError(path, f"the sidecar is a JSON {type(side).__name__}, not an object",
+                         "pass the .json written by `lt-clean train`")
+    kinds = {"boosters": dict, "decision": dict, "feature_spec": dict, "params": dict, "scores": dict, "info": dict,
+             "input_classes": list, "classes": list, "features": list}
+    for key, kind in kinds.items():
+        if key in side and not isinstance(side[key], kind):
+            raise InputError(f"{path}: {key}", f"expected a JSON {'object' if kind is dict else 'array'}, "
+                             f"got {type(side[key]).__name__}", "the sidecar was edited; retrain or restore it")
+    for key in ("format_version",):
+        if key in side and (not isinstance(side[key], int) or isinstance(side[key], bool)):
+            raise InputError(f"{path}: {key}", f"expected an integer, got {side[key]!r}", "restore the sidecar")
+    d = side.get("decision", {})
+    for key, value in d.items():
+        vals = value if isinstance(value, list) else [value]
+        if key != "action" and not all(isinstance(v, (int, float)) and not isinstance(v, bool) or
+                                       (key == "per_class" and isinstance(v, bool)) for v in vals):
+            raise InputError(f"{path}: decision.{key}", f"expected numbers, got {value!r}", "restore the sidecar; retrain")
+        if key != "action" and key != "per_class" and not all(np.isfinite(float(v)) for v in vals):
+            raise InputError(f"{path}: decision.{key}", "holds a non-finite number", "restore the sidecar; retrain")
+
+
+_TREE_ARRAYS = ("split_feature", "threshold", "decision_type", "left_child", "right_child")
+
+
+def check_lightgbm_text(text: str, where: str) -> str:
+    """Structure of a LightGBM text model before LightGBM parses it: header keys, tree count and
+    sizes, each tree's arrays complete and in range, the end marker. Raises :class:`InputError`.
+
+    Returns the part LightGBM needs to predict — the header and the trees up to ``end of trees`` —
+    without the trailing feature importances and training parameters: LightGBM 4 aborts the
+    process on a parameters section that is cut short, and prediction does not read it."""
+    fix = "the model file is truncated or damaged; copy it again or retrain (lt-clean train)"
+
+    def bad(what):
+        raise InputError(where, f"not a complete LightGBM text model: {what}", fix)
+
+    if not text.startswith("tree\n"):
+        bad("it does not start with the line 'tree'")
+    end = text.find("\nend of trees")
+    if end < 0:
+        bad("no 'end of trees' line (the file is cut short)")
+    first = text.find("\nTree=")
+    head_end = first if 0 <= first < end else end
+    header = dict(line.split("=", 1) for line in text[:head_end].splitlines()[1:] if "=" in line)
+    for key in ("version", "num_class", "num_tree_per_iteration", "max_feature_idx", "feature_names"):
+        if key not in header:
+            bad(f"header key {key!r} missing")
+    try:
+        max_feature = int(header["max_feature_idx"])
+        per_iter = int(header["num_tree_per_iteration"])
+        sizes = [int(v) for v in header["tree_sizes"].split()] if "tree_sizes" in header else None
+    except ValueError:
+        bad("a header number is not an integer")
+    if max_feature < 0 or per_iter < 1 or len(header["feature_names"].split()) != max_feature + 1:
+        bad("header feature count does not match feature_names")
+    body = text[head_end + 1:end + 1] if first >= 0 and first < end else ""
+    blocks = body.split("Tree=")[1:] if body else []
+    if sizes is not None:
+        if len(sizes) != len(blocks):
+            bad(f"tree_sizes lists {len(sizes)} trees, the file holds {len(blocks)}")
+        for i, (size, block) in enumerate(zip(sizes, blocks)):
+            if len(("Tree=" + block).encode("utf-8")) != size:
+                bad(f"tree {i} has {len(('Tree=' + block).encode('utf-8'))} bytes, tree_sizes says {size}")
+    if len(blocks) % per_iter:
+        bad(f"{len(blocks)} trees are not a multiple of num_tree_per_iteration={per_iter}")
+    for i, block in enumerate(blocks):
+        lines = block.splitlines()
+        if not lines or lines[0].strip() != str(i):
+            bad(f"tree {i} is out of order or unnamed")
+        t = dict(line.split("=", 1) for line in lines[1:] if "=" in line)
+        # LightGBM parses the trees in parallel threads, where any format error aborts the whole
+        # process: every key and array length its Tree parser demands is checked here.
+        for key in ("num_leaves", "num_cat", "leaf_value"):
+            if key not in t:
+                bad(f"tree {i}: {key} missing")
+        if t.get("is_linear", "0").strip() not in ("0", ""):
+            bad(f"tree {i}: linear trees (is_linear) are not used by lt-clean models")
+        try:
+            leaves = int(t.get("num_leaves", ""))
+            n_cat = int(t.get("num_cat", "0"))
+            arrays = {k: t.get(k, "").split() for k in _TREE_ARRAYS + ("leaf_value",)}
+            leaf_value = [float(v) for v in arrays["leaf_value"]]
+        except ValueError:
+            bad(f"tree {i}: num_leaves, num_cat or leaf_value is not a number")
+        if leaves < 1 or len(leaf_value) != leaves or n_cat < 0:
+            bad(f"tree {i}: {len(leaf_value)} leaf values for num_leaves={leaves}")
+        for key, n in (("leaf_weight", leaves), ("leaf_count", leaves), ("split_gain", leaves - 1),
+                       ("internal_value", leaves - 1), ("internal_weight", leaves - 1),
+                       ("internal_count", leaves - 1)):
+            if key in t and leaves > 1 and len(t[key].split()) != n:
+                bad(f"tree {i}: {key} has {len(t[key].split())} entries, need {n}")
+            if key in t:
+                try:
+                    [float(v) for v in t[key].split()]
+                except ValueError:
+                    bad(f"tree {i}: {key} holds a non-number")
+        if "shrinkage" in t:
+            try:
+                float(t["shrinkage"])
+            except ValueError:
+                bad(f"tree {i}: shrinkage is not a number")
+        if any(line.strip() and "=" not in line for line in lines[1:]):
+            bad(f"tree {i}: a line is not key=value")
+        if leaves == 1:
+            continue
+        for key in _TREE_ARRAYS + ("split_gain", "internal_value", "internal_weight", "internal_count",
+                                   "leaf_weight", "leaf_count", "shrinkage"):
+            if key not in t:
+                bad(f"tree {i}: {key} missing")
+        for key in _TREE_ARRAYS:
+            if len(arrays[key]) != leaves - 1:
+                bad(f"tree {i}: {key} has {len(arrays[key])} entries, need {leaves - 1}")
+        try:
+            feats = [int(v) for v in arrays["split_feature"]]
+            kids = [int(v) for v in arrays["left_child"] + arrays["right_child"]]
+            [float(v) for v in arrays["threshold"]]
+            [int(v) for v in arrays["decision_type"]]
+        except ValueError:
+            bad(f"tree {i}: a split array holds a non-number")
+        if any(f < 0 or f > max_feature for f in feats):
+            bad(f"tree {i}: a split feature lies outside 0..{max_feature}")
+        if any(k >= leaves - 1 or k < -leaves for k in kids):
+            bad(f"tree {i}: a child index lies outside the tree")
+        if n_cat:
+            try:
+                bounds = [int(v) for v in t.get("cat_boundaries", "").split()]
+                cats = t.get("cat_threshold", "").split()
+            except ValueError:
+                bad(f"tree {i}: cat_boundaries is not a list of integers")
+            if len(bounds) != n_cat + 1 or not bounds or bounds[-1] != len(cats):
+                bad(f"tree {i}: categorical split tables are incomplete")
+    return text[:end + len("\nend of trees\n")]
 
 
 def _stamp(model_path) -> tuple:

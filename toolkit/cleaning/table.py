@@ -123,6 +123,8 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
             model, report = fit_cleaner("confident", sample, specs["gtfree_geo"], idx["gtfree_geo"], test_size, seed,
                                         n_iter, classes)
             record("GT-free +geo", model, report, time.perf_counter() - t)
+    # Timings go to the log (-v), not into table1.json: identical runs give identical bytes.
+    log.info("table timings [s]: %s", {k: round(v, 2) for k, v in timings.items()})
     result = _result(rows, classes, has_v, len(sample), len(tr), len(te), timings,
                      {"max_points": max_points, "seed": seed, "n_iter": n_iter, "cell": cell, "test_size": test_size,
                       "geometry": geometry,
@@ -152,7 +154,7 @@ def _result(rows, classes, has_v, n, n_train, n_test, timings, options) -> dict:
             if extra in r["test"]:
                 columns[method][extra] = {"train": r["train"][extra], "test": r["test"][extra]}
     return {"classes": names, "columns": columns, "has_v_norm": has_v, "points": n, "train_points": n_train,
-            "test_points": n_test, "timings_s": timings, "options": options}
+            "test_points": n_test, "options": options}
 
 
 def _p(x) -> str:

@@ -57,7 +57,7 @@ class Trajectory:
         if (dt <= 0).any():
             i = int(np.flatnonzero(dt <= 0)[0])
             raise InputError(self.source, f"times are not strictly increasing (row {i + 1}: "
-                             f"{times[i + 1]!r} after {times[i]!r})", "sort the trajectory and drop duplicate times")
+                             f"{float(times[i + 1])!r} after {float(times[i])!r})", "sort the trajectory and drop duplicate times")
         self.times = times
         self.positions = positions
         self.rotations = rot

@@ -11,6 +11,44 @@ from ..errors import InputError
 from ..labels import CITYSCAPES, LabelSet
 from .atomic import atomic_path
 
+#: Largest image we decode (pixels); bigger headers are refused before OpenCV allocates for them.
+MAX_IMAGE_PIXELS = 1 << 28
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+# OpenCV writes its own warnings (a second, unprefixed stderr line) for files it cannot read;
+# the toolkit reports every such case itself, in one line.
+try:
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+except AttributeError:  # very old OpenCV builds without the logging module
+    pass
+
+
+def check_image_file(path, kind: str = "image", expected_size: tuple[int, int] | None = None) -> None:
+    """Cheap checks before decoding: a PNG's header size against :data:`MAX_IMAGE_PIXELS` (and the
+    camera's size), and that the file is complete (ends with the IEND chunk)."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(33)
+            fh.seek(max(0, size - 12))
+            tail = fh.read(12)
+    except OSError as exc:
+        raise InputError(path, f"cannot read {kind} ({exc.strerror})", "check the file and its permissions") from None
+    if not head.startswith(_PNG_SIGNATURE):
+        return
+    if len(head) < 33 or head[12:16] != b"IHDR":
+        raise InputError(path, f"{kind} is a truncated PNG (no header)", "copy it again or write it anew")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise InputError(path, f"{kind} is {width}x{height} pixels, more than the {MAX_IMAGE_PIXELS:,} this "
+                         "toolkit decodes", "scale the image down (cameras are at most a few thousand pixels wide)")
+    if expected_size is not None and (width, height) != tuple(expected_size):
+        return  # the caller reports the size mismatch with its own context after decoding
+    if b"IEND" not in tail:
+        raise InputError(path, f"{kind} is a truncated PNG (no IEND chunk at its end)",
+                         "copy it again or write it anew (lt-segment rewrites label images)")
+
 
 def read_label_image(path, expected_size: tuple[int, int] | None = None,
                      label_set: LabelSet = CITYSCAPES, as_bins: bool = True) -> np.ndarray:
@@ -22,6 +60,7 @@ def read_label_image(path, expected_size: tuple[int, int] | None = None,
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "label image not found", "run lt-segment first, or fix labels_dir in the manifest")
+    check_image_file(path, "label image")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(path, "cannot decode label image", "write labels as 8-bit single-channel PNGs")
@@ -60,6 +99,7 @@ def read_rgb(path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image not found", "check the image list")
+    check_image_file(path, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, "cannot decode image (corrupt or unsupported format)", "re-export it as PNG or JPEG")

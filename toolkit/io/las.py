@@ -26,6 +26,7 @@ from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud
 from .atomic import atomic_path
 
 DEFAULT_CHUNK = 1_000_000
+_LAZ_POINTWISE = 1        # LASzip 1.x unchunked ('pointwise') compression
 _LAZ_LAYERED = 3   # LASzip compressor id of layered chunked compression (point formats 6-10)
 _EXTRA_TYPES = {"u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"}
 
@@ -68,7 +69,10 @@ class LasSource:
         self.campaign_id = campaign_id
         where = str(self.path)
         if not self.path.is_file():
-            raise PointFileError(where, "file not found", "check the path")
+            from .names import missing_reason
+            reason = missing_reason(self.path)
+            raise PointFileError(where, "file not found" if reason == "not found" else reason,
+                                 "check the path" if reason == "not found" else "point at the real file")
         size = self.path.stat().st_size
         with open(self.path, "rb") as fh:
             head = fh.read(375)
@@ -143,6 +147,12 @@ class LasSource:
                          if getattr(v, "record_id", None) == 22204 and hasattr(v, "record_data")), None)
         if vlr_data is None:
             raise PointFileError(where, "compressed points but no LASzip VLR", "the file is corrupt; re-export it")
+        compressor = int.from_bytes(bytes(vlr_data)[:2], "little") if len(vlr_data) >= 2 else -1
+        if compressor == _LAZ_POINTWISE:
+            raise PointFileError(where, "an old unchunked LAZ (LASzip compressor 1, 'pointwise', as LASzip 1.2r0 "
+                                 "wrote it) that the LAZ reader (lazrs) does not support",
+                                 "convert it to chunked LAZ or LAS first: `laszip -i IN.laz -o OUT.laz` "
+                                 "or `pdal translate IN.laz OUT.las`")
         import lazrs
         try:
             laz_vlr = lazrs.LazVlr(bytes(vlr_data))

@@ -13,11 +13,16 @@ from ..errors import InputError
 def _read(path, what: str, missing_fix: str) -> tuple[Path, str]:
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, f"{what} not found", missing_fix)
+        from .names import missing_reason
+        reason = missing_reason(path)
+        raise InputError(path, f"{what} {reason}", missing_fix if reason == "not found" else
+                         "point at the real file (replace the link, or pass the file itself)")
     try:
         return path, path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise InputError(path, f"{what} is not UTF-8 text ({exc.reason})", "save it as UTF-8") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read {what} ({exc.strerror})", "check the file's permissions") from None
 
 
 def load_json(path, what: str = "file", missing_fix: str = "check the path", invalid_fix: str = "fix its syntax"):

@@ -23,7 +23,8 @@ DEFAULTS: dict = {
     "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
     "segment": {"enabled": False, "model": "espnet", "weights": "", "variant": "decoder", "device": "cpu",
                 "batch": 1, "probabilities": False},
-    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False},
+    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
+                 "min_coverage": 0.0},
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
@@ -66,6 +67,7 @@ occlusion = "raytrace"          # raytrace | zbuffer | none
 voxel_size = 0.10               # metres, the occlusion grid
 tracer = "pyramid"              # pyramid (ours) | open3d
 soft = false                    # sum probabilities instead of votes
+min_coverage = 0.0              # stop the pipeline (exit 2) when less than this share of the points got a label
 
 [align]                         # ICP of every campaign onto the reference campaign
 enabled = true
@@ -161,4 +163,63 @@ def load_config(path) -> dict:
     if cfg["clean"]["apply"] not in methods:
         raise InputError(f"{path}: clean.apply", f"unknown method {cfg['clean']['apply']!r}",
                          f"use one of {', '.join(methods)}")
+    problems = value_problems(cfg)
+    if problems:
+        key, msg, fix = problems[0]
+        more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise InputError(f"{path}: {key}", msg + more, fix)
     return cfg
+
+
+def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
+    """Every value's range and choice, checked before the first stage runs (a bad ``cluster.k``
+    must not wait for the transfer to finish). (key, what, fix) per problem, in file order."""
+    from ..simulate.presets import PRESETS
+    from ..transfer.core import OCCLUSION_MODES
+    from ..transfer.occlusion import TRACERS
+
+    out: list[tuple[str, str, str]] = []
+
+    def need(key: str, ok: bool, what: str, fix: str) -> None:
+        if not ok:
+            out.append((key, what, fix))
+
+    def positive(key: str, value, integer: bool = False, zero: bool = False) -> None:
+        ok = value >= 0 if zero else value > 0
+        need(key, ok and value == value and value != float("inf"),
+             f"must be {'>= 0' if zero else '> 0'}, got {value!r}",
+             f"give a {'whole ' if integer else ''}number {'>= 0' if zero else '> 0'} (see lt-pipeline --example)")
+
+    def choice(key: str, value, options) -> None:
+        need(key, value in options, f"unknown value {value!r}", f"use one of {', '.join(map(str, options))}")
+
+    ex, sim, seg, tr = cfg["execution"], cfg["simulate"], cfg["segment"], cfg["transfer"]
+    positive("execution.workers", ex["workers"], True)
+    need("seed", cfg["seed"] >= 0, f"must be >= 0, got {cfg['seed']}", "give a non-negative integer seed")
+    if sim["enabled"]:
+        choice("simulate.preset", sim["preset"], tuple(PRESETS))
+        positive("simulate.campaigns", sim["campaigns"], True)
+    if seg["enabled"]:
+        positive("segment.batch", seg["batch"], True)
+        choice("segment.variant", seg["variant"], ("decoder", "encoder"))
+    choice("transfer.occlusion", tr["occlusion"], OCCLUSION_MODES)
+    choice("transfer.tracer", tr["tracer"], TRACERS)
+    positive("transfer.voxel_size", tr["voxel_size"])
+    need("transfer.min_coverage", 0.0 <= tr["min_coverage"] <= 1.0, f"must lie in 0..1, got {tr['min_coverage']}",
+         "give a share of the points, e.g. 0.01")
+    positive("occupancy.voxel_size", cfg["occupancy"]["voxel_size"])
+    positive("cluster.k", cfg["cluster"]["k"], True)
+    cl = cfg["clean"]
+    need("clean.test_size", 0.0 < cl["test_size"] < 1.0, f"must lie strictly between 0 and 1, got {cl['test_size']}",
+         "give the held-out share, e.g. 0.15")
+    positive("clean.n_iter", cl["n_iter"], True, zero=True)
+    positive("clean.max_points", cl["max_points"], True)
+    positive("export.tile_size", cfg["export"]["tile_size"])
+    bad = [f for f in cfg["export"]["formats"] if f not in ("laz", "npy")]
+    need("export.formats", not bad and bool(cfg["export"]["formats"]), f"unknown or no formats {bad or '[]'}",
+         "use a list of laz and/or npy")
+    rd = cfg["render"]
+    for k in ("width", "height"):
+        need(f"render.{k}", 16 <= rd[k] <= 20000, f"must be 16..20000 px, got {rd[k]}", "give a picture size in pixels")
+    choice("render.backend", rd["backend"], ("auto", "splat", "open3d", "filament"))
+    return out

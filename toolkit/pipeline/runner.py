@@ -58,7 +58,7 @@ def hash_tree(path: Path, exclude: Sequence[str] = (MARKER,)) -> str:
     if not path.is_dir():
         return "missing"
     for p in sorted(path.rglob("*")):
-        if not p.is_file() or p.name in exclude or p.name.startswith(TMP_PREFIX):
+        if not p.is_file() or p.name in exclude or p.name.startswith(TMP_PREFIX) or p.name == ".lt-lock":
             continue
         rel = p.relative_to(path).as_posix()
         h.update(rel.encode() + b"\0")

@@ -576,6 +576,8 @@ def read_label_file(path) -> tuple[np.ndarray, str]:
     Palette PNGs give their palette indices (OpenCV would expand them to colours).
     """
     path = Path(path)
+    from ..io.images import check_image_file
+    check_image_file(path, "label image")
     try:
         from PIL import Image
 

@@ -204,6 +204,8 @@ def read_photo(job: SegmentJob) -> Frame:
     path = Path(job.image)
     if not path.is_file():
         raise InputError(path, "image not found", "check the image list / --images")
+    from ..io.images import check_image_file
+    check_image_file(path, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
         raise InputError(path, "cannot decode image (corrupt, truncated or unsupported format)", "re-export it as PNG or JPEG")

@@ -49,6 +49,7 @@ from ..histogram import HIST_MAX
 from ..io.atomic import TMP_PREFIX, atomic_path
 from ..io.images import read_label_image
 from ..io.las import LasSource, LasWriter
+from ..io.names import check_unique_outputs, safe_component
 from ..labels import NUM_BINS, VOID_TRAIN_ID
 from ..records import PointCloud
 from .core import Blocks, TransferOptions, View, ViewStats, accumulate_range, result_fields
@@ -66,8 +67,11 @@ class StripTask:
 
 
 def strip_output_path(out_dir, campaign: Campaign, strip: Path) -> Path:
-    """``<out>/<campaign name>/<strip stem>.laz``."""
-    return Path(out_dir) / campaign.name / (Path(strip).stem + ".laz")
+    """``<out>/<campaign name>/<strip stem>.laz`` (both names checked: one plain path component each)."""
+    where = f"campaigns[{campaign.index}]"
+    folder = safe_component(campaign.name, f"{where}.name", "campaign name")
+    stem = safe_component(Path(strip).stem, f"{where}.strips: {Path(strip).name!r}", "strip file name")
+    return Path(out_dir) / folder / (stem + ".laz")
 
 
 def soft_path_for(label_path: Path) -> Path:
@@ -161,12 +165,21 @@ class _GroundTruth:
 
     def take(self, cloud: PointCloud) -> np.ndarray:
         if self.field is not None:
-            return np.asarray(cloud[self.field]).astype(np.uint8)
+            return self._checked(np.asarray(cloud[self.field]), f"field {self.field!r}")
         n = len(cloud)
         while len(self._buf) < n:
-            self._buf = np.concatenate([self._buf, next(self._iter)["gt_label"].astype(np.uint8)])
+            self._buf = np.concatenate([self._buf, self._checked(next(self._iter)["gt_label"], "gt_label")])
         out, self._buf = self._buf[:n], self._buf[n:]
         return out
+
+    def _checked(self, values: np.ndarray, what: str) -> np.ndarray:
+        """Ground truth must be Cityscapes trainIds 0..18 or 255 (void); anything else is refused, not wrapped."""
+        ok = (values == VOID_TRAIN_ID) | ((values >= 0) & (values < NUM_BINS - 1))
+        if not ok.all():
+            bad = np.unique(values[~ok])[:5].tolist()
+            raise InputError(self.path or f"ground truth {what}", f"{what} holds {bad}, not trainIds 0..18 or 255 (void)",
+                             "convert the ground truth to Cityscapes trainIds (unlabelled points: 255)")
+        return values.astype(np.uint8)
 
 
 class _Window:
@@ -224,9 +237,11 @@ class _Tally:
         self.seen = 0
         self.gt_points = 0
         self.gt_correct = 0
+        self.time_not_finite = 0
 
     def add(self, chunk: PointCloud) -> None:
         self.points += len(chunk)
+        self.time_not_finite += int((~np.isfinite(chunk["gps_time"])).sum())
         seen = chunk["n_views"] > 0
         self.seen += int(seen.sum())
         if "gt_label" in chunk:
@@ -274,10 +289,39 @@ def _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak, s
                     "labels_io": round(stats["labels_io"], 4), **{k: round(v, 4) for k, v in seconds.items()}},
         "options": asdict(opts),
     }
+    if tally.time_not_finite:
+        summary["points_time_not_finite"] = tally.time_not_finite
+    if tally.points and not tally.seen:
+        summary["why_unseen"] = [why_unseen(stats)]
     if tally.gt_points:
         summary["gt_points_seen"] = tally.gt_points
         summary["gt_accuracy_seen"] = tally.gt_correct / tally.gt_points
     return summary
+
+
+def why_unseen(stats: dict) -> str:
+    """The stage at which a strip's points fell out of every view (for the warning of a 0 % strip)."""
+    v = stats["view"]
+    if stats["images_considered"] == 0 or v.window == 0:
+        return ("no exposure lies within the time window of the strip's points: its gps_time does not match "
+                "the image times (another campaign's trajectory, or times in another epoch)")
+    if v.in_image == 0:
+        return ("no point projects into any image within the depth limits: the points lie far from the "
+                "trajectory, the cameras face away, or the calibration is wrong")
+    if v.occluded >= v.in_image:
+        return "every point in view was occluded"
+    return "no image gave a class vote (label images all void?)"
+
+
+def check_strip_fields(ds: Dataset, campaigns) -> None:
+    """Every strip's header before any work: a strip without gps_time cannot be matched to an exposure."""
+    for c in campaigns:
+        for j, strip in enumerate(c.strips):
+            src = LasSource(strip)
+            if "gps_time" not in set(src.header.point_format.dimension_names):
+                raise InputError(f"campaigns[{c.index}].strips[{j}] ({strip.name})",
+                                 f"point format {src.header.point_format.id} has no gps_time: no point can be "
+                                 "matched to an exposure", "export the strip with GPS time (point format 1, 3 or 6-10)")
 
 
 def _relevant(images, t_lo: float, t_hi: float, w: float | None):
@@ -341,7 +385,15 @@ def _stream(task, ds, campaign, strip, images, src, origin, scale, out_path):
             chunk = _out_chunk(*part, gt, campaign.index)
             writer.write(chunk)
             tally.add(chunk)
+        if writer.count == 0:      # a strip without points still gets every transfer field, empty
+            writer.write(_empty_out(src, gt, campaign.index, opts.soft))
     return stats, tally, window.peak_points, "streamed"
+
+
+def _empty_out(src: LasSource, gt: "_GroundTruth", campaign_index: int, soft: bool) -> PointCloud:
+    empty = src.read(max_points=0)
+    hist = np.zeros((0, NUM_BINS), np.uint16)
+    return _out_chunk(empty, hist, np.zeros((0, NUM_BINS), np.float32) if soft else None, gt, campaign_index)
 
 
 def _field_names(src: LasSource) -> tuple[str, ...]:
@@ -386,10 +438,13 @@ def _whole(task, ds, campaign, strip, images, src, origin, scale, out_path):
 
 def strip_tasks(ds: Dataset, out_dir, options: TransferOptions, overwrite: bool = False) -> list[StripTask]:
     """One task per (campaign, strip) of a dataset."""
-    tasks = []
+    tasks, outputs = [], []
     for c in ds.campaigns:
         for j, s in enumerate(c.strips):
-            tasks.append(StripTask(str(ds.path), c.index, j, str(strip_output_path(out_dir, c, s)), options, overwrite))
+            out = strip_output_path(out_dir, c, s)
+            outputs.append((f"campaigns[{c.index}].strips[{j}] ({s.name})", out))
+            tasks.append(StripTask(str(ds.path), c.index, j, str(out), options, overwrite))
+    check_unique_outputs(outputs, "give the strips distinct file names, or the campaigns distinct names")
     return tasks
 
 
