@@ -241,8 +241,8 @@ def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(path, f"tile_size, tile_origin or campaigns missing or malformed ({type(exc).__name__})",
                          fix) from None
-    if not (np.isfinite(size) and size > 0) or len(origin) != 3 or not np.isfinite(origin).all():
-        raise InputError(path, f"tile_size {size} / tile_origin {origin} are not a positive size and 3 finite numbers", fix)
+    if not (np.isfinite(size) and size > 0) or len(origin) != 2 or not np.isfinite(origin).all():
+        raise InputError(path, f"tile_size {size} / tile_origin {list(origin)} are not a positive size and x, y", fix)
     out = {}
     for name, entry in campaigns.items():
         mats = {}
@@ -518,6 +518,25 @@ def _down_sampled(o3d, xyz: np.ndarray, normals, voxel: float):
     return out
 
 
+# Open3D's tensor ICP sums its normal equations in parallel threads in no fixed order, so two
+# identical runs differ in the last bits of a transform (~1e-16 relative). Outputs are rounded far
+# below any meaning — rotation entries to 1e-12, translations to 0.1 µm, statistics to 9
+# significant digits — so identical runs write identical bytes (docs/reliability.md).
+_ROT_DECIMALS, _TRANS_DECIMALS, _STAT_DIGITS = 12, 7, 9
+
+
+def stable_float(v: float) -> float:
+    return float(f"{v:.{_STAT_DIGITS}g}") if np.isfinite(v) else v
+
+
+def stable_matrix(M: np.ndarray) -> tuple:
+    M = np.asarray(M, dtype=np.float64)
+    out = np.round(M, _ROT_DECIMALS)
+    out[:3, 3] = np.round(M[:3, 3], _TRANS_DECIMALS)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return tuple(tuple(float(v) + 0.0 for v in row) for row in out)
+
+
 def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, campaign: str = "",
                   tile: tuple = (0, 0)) -> TileAlignment:
     """ICP of one tile's source samples onto the target samples (both (n, 3) world coordinates)."""
@@ -527,6 +546,7 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
     kernel_mod = reg.robust_kernel
 
     def result(status, message, **kw):
+        kw = {k: stable_float(v) if isinstance(v, float) else v for k, v in kw.items()}
         base = dict(campaign=campaign, tile=tuple(tile), status=status, message=message,
                     source_samples=len(source), target_samples=len(target), fitness=0.0, inlier_rmse=float("nan"),
                     point_to_plane_rmse=float("nan"), converged=False, iterations=0, constraint=0.0,
@@ -593,7 +613,7 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
                       **stats)
     if trans > opt.max_offset:
         return result("implausible", f"offset {trans:.3f} m exceeds --max-offset {opt.max_offset} m", **stats)
-    return result("aligned", "", matrix=tuple(tuple(float(v) for v in row) for row in M), **stats)
+    return result("aligned", "", matrix=stable_matrix(M), **stats)
 
 
 def align_tile(task: dict) -> TileAlignment:

@@ -21,6 +21,8 @@ from toolkit.io.atomic import check_writable
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log
 
+from toolkit.io.lock import output_lock
+
 from ._options import add_execution_options, make_parser, run_tool
 
 
@@ -65,6 +67,11 @@ def build_parser():
 def main(args) -> int:
     if args.dataset is None and not args.inputs:
         raise InputError("--dataset/--in", "no input given", "pass --dataset DIR and/or --in DIR")
+    with output_lock(args.out, "lt-align"):
+        return _main(args)
+
+
+def _main(args) -> int:
     out: Path = args.out
     for name in ("transforms.json", "align_report.json", "align_report.md"):
         check_writable(out / name, args.overwrite)
