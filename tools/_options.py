@@ -74,7 +74,8 @@ def _config_value(action: argparse.Action, value, where: str):
         return value
     if isinstance(value, bool) and action.type in (int, float):
         raise InputError(where, f"expected a number, got {value!r}", "write a number (true/false are not numbers)")
-    if isinstance(value, (dict, list)) and action.nargs in (None, "?"):
+    if isinstance(value, dict) or (isinstance(value, list) and action.nargs in (None, "?")
+                                   and not isinstance(action, argparse._AppendAction)):
         raise InputError(where, f"expected one value, got {value!r}", f"see {action.option_strings[0] if action.option_strings else 'the'} option in --help")
     if action.type is not None and not isinstance(value, (list, bool)):
         try:
