@@ -142,3 +142,14 @@ def edit_manifest(dataset: Path, edit) -> None:
     data = tomllib.loads(path.read_text())
     edit(data)
     path.write_text(tomli_w.dumps(data))
+
+
+def shift_strips(dataset: Path, offset) -> None:
+    """Move every strip of the dataset's campaign by ``offset`` metres (points far from the trajectory)."""
+    from toolkit.io.las import read_points, write_points
+
+    for p in sorted((Path(dataset) / "c0").glob("strip_*.laz")):
+        cloud = read_points(p)
+        for axis, v in zip("xyz", offset):
+            cloud.data[axis] += v
+        write_points(p, cloud, overwrite=True)

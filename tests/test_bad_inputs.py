@@ -268,9 +268,13 @@ def _laz_compressor(value: int):
 def _header_count(factor: int):
     def edit(path: Path):
         data = bytearray(path.read_bytes())
-        n = int.from_bytes(data[247:255], "little")          # LAS 1.4 64-bit point count
-        data[247:255] = (n * factor + 123_456_789).to_bytes(8, "little")
-        data[107:111] = (0).to_bytes(4, "little")
+        legacy = int.from_bytes(data[107:111], "little")
+        if data[25] >= 4:                                        # LAS 1.4: the 64-bit count rules
+            n = int.from_bytes(data[247:255], "little")
+            data[247:255] = (n * factor + 123_456_789).to_bytes(8, "little")
+            data[107:111] = (0).to_bytes(4, "little")
+        else:
+            data[107:111] = min(legacy * factor + 12_345, 2**32 - 1).to_bytes(4, "little")
         path.write_bytes(bytes(data))
     return edit
 
@@ -452,7 +456,7 @@ def _(world, d):
 _BOOSTER_EDITS = {
     "truncated_10pct": lambda t: t[: len(t) // 10],
     "truncated_in_trees": lambda t: t[: t.index("end of trees") - 40],
-    "truncated_in_parameters": lambda t: t[: t.index("parameters:") + 200],
+    "truncated_half": lambda t: t[: len(t) // 2],
     "truncated_tree_sizes": lambda t: t.replace("tree_sizes=", "tree_sizes=1 ", 1),
     "no_num_cat": lambda t: t.replace("num_cat=0", "nom_cat=0", 1),
     "no_split_gain": lambda t: t.replace("split_gain=", "split_gainx=", 1),
@@ -579,12 +583,9 @@ def _(world, d):
 
 @case("transfer_far_points_min_coverage")
 def _(world, d):
-    import laspy
+    from badinputs import shift_strips
     ds = _ds(world, d)
-    for p in sorted((ds / "c0").glob("strip_*.laz")):
-        las = laspy.read(str(p))
-        las.header.offsets = las.header.offsets + np.array([1e6, 1e6, 0.0])
-        las.write(str(p))
+    shift_strips(ds, [1e6, 1e6, 0.0])
     return _transfer(ds, d, "--min-coverage", "0.01")
 
 

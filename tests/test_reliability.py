@@ -72,12 +72,9 @@ def test_colliding_strips_write_nothing(world, tmp_path):
 # -- 5: warnings that survive -q, recorded in the report; --min-coverage ------------------------------
 
 def _shifted(world, tmp_path, offset):
-    import laspy
+    from badinputs import shift_strips
     ds = copy_dataset(world, tmp_path / "ds")
-    for p in sorted((ds / "c0").glob("strip_*.laz")):
-        las = laspy.read(str(p))
-        las.header.offsets = las.header.offsets + np.asarray(offset, dtype=float)
-        las.write(str(p))
+    shift_strips(ds, offset)
     return ds
 
 

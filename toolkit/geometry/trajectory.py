@@ -17,6 +17,8 @@ body -> world rotation.
 
 from __future__ import annotations
 
+import warnings
+
 import os
 from pathlib import Path
 
@@ -143,11 +145,16 @@ class Trajectory:
             raise InputError(path, f"CSV header lacks columns {missing} (has {header})",
                              "write a header line t,x,y,z,roll,pitch,yaw (radians) or *_deg columns")
         try:
-            table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+            with warnings.catch_warnings():      # "input contained no data": reported below, in one line
+                warnings.simplefilter("ignore", UserWarning)
+                table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
         except ValueError as exc:
             raise InputError(path, f"cannot parse CSV trajectory ({exc})", "every row needs numbers only") from None
+        if table.size == 0:
+            raise InputError(path, "the trajectory has no samples (only a header)", "write one row per pose sample")
         if table.shape[1] != len(header):
-            raise InputError(path, f"rows have {table.shape[1]} columns, header has {len(header)}", "")
+            raise InputError(path, f"rows have {table.shape[1]} columns, header has {len(header)}",
+                             "give every row one value per header column")
         col = {h: table[:, header.index(h)] for h in needed}
         rpy = np.stack([col[a] for a in angles], axis=1)
         if deg:
@@ -160,7 +167,11 @@ class Trajectory:
     @classmethod
     def _read_tum(cls, path: Path, max_gap: float) -> "Trajectory":
         try:
-            table = np.loadtxt(path, comments="#", ndmin=2, dtype=np.float64)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                table = np.loadtxt(path, comments="#", ndmin=2, dtype=np.float64)
+            if table.size == 0:
+                raise ValueError("no samples")
         except ValueError as exc:
             raise InputError(path, f"cannot parse TUM trajectory ({exc})", "rows are 't tx ty tz qx qy qz qw'") from None
         if table.shape[1] != 8:
