@@ -589,10 +589,26 @@ def _(world, d):
     return _transfer(ds, d, "--min-coverage", "0.01")
 
 
-SLOW = {"transfer_far_points_min_coverage", "model_unknown_classes_in_input"}
+# Each case costs one child process (~2.5 CPU-s of imports and work): the fast suite runs one or a
+# few cases per family and per defect of issue 16; `-m slow` runs the whole corpus.
+FAST = {
+    "manifest_campaign_name_dotdot", "manifest_campaign_name_absolute", "manifest_campaign_name_newline",
+    "manifest_campaign_name_subdir_dot", "manifest_campaign_names_collide_case", "manifest_two_strips_one_file_name",
+    "manifest_camera_name_separator", "manifest_image_stem_control_char", "manifest_camera_distortion_1e30",
+    "manifest_camera_width_text", "manifest_not_toml", "manifest_symlink_loop", "manifest_campaign_strip_missing",
+    "images_time_outside_trajectory", "images_header_lacks_time", "label_png_truncated", "label_png_oversized_header",
+    "info_deep_label_png_truncated", "trajectory_unsorted", "trajectory_empty", "strip_truncated_60pct",
+    "strip_no_gps_time", "strip_laz_pointwise_compressor", "strip_gt_label_200", "sample_simple_laz_truncated_50pct",
+    "sample_simple_laz_pointwise_compressor", "transfer_config_voxel_size_text", "transfer_config_voxel_size_bool",
+    "transfer_workers_zero", "transfer_out_is_a_file", "transfer_output_exists", "model_json_list",
+    "model_booster_absolute_path", "model_booster_dotdot", "booster_truncated_10pct", "booster_truncated_in_trees",
+    "booster_no_num_cat", "cluster_n_init_zero", "cluster_sample_zero", "transforms_matrix_all_zero",
+    "transforms_matrix_text", "transforms_a_list", "render_huge", "pipeline_cluster_k_negative",
+    "pipeline_transfer_voxel_bool", "pipeline_dataset_bad_manifest", "pipeline_out_dir_is_a_file",
+}
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in CASES])
+@pytest.mark.parametrize("name", [n if n in FAST else pytest.param(n, marks=pytest.mark.slow) for n in CASES])
 def test_bad_input_is_refused(world, tmp_path, name):
     d = tmp_path / "case"
     d.mkdir()
@@ -605,3 +621,4 @@ def test_bad_input_is_refused(world, tmp_path, name):
 
 def test_corpus_is_large_enough():
     assert len(CASES) >= 80, len(CASES)
+    assert FAST <= set(CASES), FAST - set(CASES)

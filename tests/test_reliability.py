@@ -332,9 +332,11 @@ def test_identical_transfer_runs_write_identical_reports(world, tmp_path):
     env = {"SOURCE_DATE_EPOCH": "1700000000"}
     for name in ("a", "b"):
         assert run_tool("transfer", ["--dataset", world.dataset, "--out", tmp_path / name, "-q"], tmp_path, env=env).rc == 0
-    for f in ("transfer.json", "transfer.md", "c0/strip_000.laz"):
+    for f in ("transfer.json", "transfer.md", "c0/strip_000.laz", "c0/strip_001.laz"):
         x, y = (tmp_path / "a" / f).read_bytes(), (tmp_path / "b" / f).read_bytes()
-        assert x.replace(b"/a/", b"/_/") == y.replace(b"/b/", b"/_/"), f
+        if f.endswith((".json", ".md")):    # reports name their own output directory
+            x, y = x.replace(str(tmp_path / "a").encode(), b""), y.replace(str(tmp_path / "b").encode(), b"")
+        assert x == y, f
     assert b'"seconds"' not in (tmp_path / "a" / "transfer.json").read_bytes()
 
 
@@ -415,6 +417,6 @@ def test_read_only_output_is_exit_2(world, tmp_path):
     try:
         res = run_tool("transfer", ["--dataset", world.dataset, "--out", disk / "out", "-q"], tmp_path)
         line = _error_line(res)
-        assert res.rc == 2 and ("read-only" in line or "not writable" in line), res
+        assert res.rc == 2 and ("read-only" in line.lower() or "not writable" in line), res
     finally:
         _umount(disk)

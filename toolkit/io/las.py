@@ -494,7 +494,12 @@ class LasWriter:
             try:
                 if self._writer is None:
                     self._open(PointCloud.empty(0))
-                self._writer.close()
+                try:
+                    self._writer.close()
+                except (OSError, PointFileError):
+                    raise
+                except Exception as write_exc:
+                    raise _write_failure(self.path, self._tmp, write_exc) from None
             except BaseException as close_exc:
                 # Finishing the file failed: discard the temporary file, keep what was there.
                 self._ctx.__exit__(type(close_exc), close_exc, close_exc.__traceback__)
@@ -590,8 +595,30 @@ class LasWriter:
             rec[std[name]] = chunk[name]
         for name in self._extras:
             rec[name] = chunk[name]
-        self._writer.write_points(rec)
+        try:
+            self._writer.write_points(rec)
+        except OSError:
+            raise
+        except Exception as exc:        # lazrs reports a failed write as its own error type
+            raise _write_failure(self.path, self._tmp, exc) from None
         self.count += n
+
+
+def _write_failure(path, tmp, exc: Exception) -> Exception:
+    """The error to raise when the LAS/LAZ writer fails: a full disk is named as such (lazrs says
+    only "IoError: Failed to call write"), anything else stays the writer's own error."""
+    import errno
+    try:
+        st = os.statvfs(Path(tmp).parent)
+        full = st.f_bavail * st.f_frsize < 1 << 20
+    except OSError:
+        full = False
+    if full or "No space left" in str(exc):
+        return OSError(errno.ENOSPC, "No space left on device", str(path))
+    if "IoError" in str(exc) or "Failed to call write" in str(exc):
+        return PointFileError(str(path), f"writing failed ({_short(exc)})",
+                              "check the output disk (space, permissions) and rerun")
+    return exc
 
 
 def write_points(path, cloud: PointCloud, overwrite: bool = False, **kwargs) -> Path:
