@@ -533,6 +533,18 @@ for _name, _a in _RENDER_ARGS.items():
             out, a = d / "out" / a[1], []
         return "render", [world.transfer / "c0", "--out", out, "-q", *a], d / "out"
     case(f"render_{_name}")(_render)
+@case("evaluate_out_is_a_file")
+def _(world, d):
+    (d / "out").write_text("precious\n")
+    return "evaluate", ["--in", world.transfer, "--out", d / "out", "-q"], d / "elsewhere"
+
+
+@case("cluster_out_is_a_file")
+def _(world, d):
+    (d / "out").write_text("precious\n")
+    return "cluster", ["--in", world.transfer, "--out", d / "out", "-q"], d / "elsewhere"
+
+
 case("evaluate_in_missing")(lambda world, d: ("evaluate", ["--in", d / "nope", "--out", d / "out", "-q"], d / "out"))
 
 

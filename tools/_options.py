@@ -159,6 +159,7 @@ def _os_error_line(exc: OSError) -> str | None:
         errno.ENAMETOOLONG: ("file name too long", "use shorter names"),
         errno.ENOTDIR: ("a component of the path is a file, not a directory", "fix the path"),
         errno.EISDIR: ("is a directory, expected a file", "give a file path"),
+        errno.EEXIST: ("exists and is not a directory", "give a directory path (new or existing) for the output"),
     }
     if exc.errno not in fixes:
         return None

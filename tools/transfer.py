@@ -8,7 +8,11 @@
 Writes ``<out>/<campaign>/<strip stem>.laz`` (all input fields + hist_road .. hist_void, n_views,
 label, entropy, never_seen, campaign_id, gt_label where the dataset has ground truth, phist_* with
 --soft) and ``<out>/transfer.json`` / ``transfer.md`` (per strip: points, images used, votes, seen
-share, timings, occlusion mode; the accuracy on seen points where ground truth exists).
+share, occlusion mode; the accuracy on seen points where ground truth exists; the run's warnings —
+timings are logged at -v, never written, so identical runs write identical bytes).
+
+A strip that ends up with no labelled point (or with points of non-finite gps_time) gives a
+``warning:`` line that -q does not hide; ``--min-coverage`` turns "too little labelled" into exit 2.
 
 With more workers than strips (or with --images-per-task),
 each strip is cut into time blocks of consecutive images that run as separate tasks and are
