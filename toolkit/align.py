@@ -242,16 +242,41 @@ def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
     if not isinstance(data, dict) or data.get("format") != TRANSFORMS_FORMAT:
         raise InputError(path, f"not an lt-align transforms file (format {data.get('format') if isinstance(data, dict) else None!r})",
                          "pass the transforms.json written by lt-align")
-    size = float(data["tile_size"])
-    origin = tuple(float(v) for v in data["tile_origin"])
+    fix = "pass the transforms.json written by lt-align (rerun lt-align if it was edited)"
+    try:
+        size = float(data["tile_size"])
+        origin = tuple(float(v) for v in data["tile_origin"])
+        campaigns = data["campaigns"]
+        if not isinstance(campaigns, dict):
+            raise TypeError("campaigns")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(path, f"tile_size, tile_origin or campaigns missing or malformed ({type(exc).__name__})",
+                         fix) from None
+    if not (np.isfinite(size) and size > 0) or len(origin) != 2 or not np.isfinite(origin).all():
+        raise InputError(path, f"tile_size {size} / tile_origin {list(origin)} are not a positive size and x, y", fix)
     out = {}
-    for name, entry in data["campaigns"].items():
+    for name, entry in campaigns.items():
         mats = {}
-        for t in entry["tiles"]:
-            T = np.asarray(t["matrix"], dtype=np.float64)
+        where = f"{path}: campaigns.{name}"
+        tiles = entry.get("tiles") if isinstance(entry, dict) else None
+        if not isinstance(tiles, list):
+            raise InputError(where, "has no list of tiles", fix)
+        for k, t in enumerate(tiles):
+            try:
+                T = np.asarray(t["matrix"], dtype=np.float64)
+                key = tuple(int(v) for v in t["tile"])
+                if len(key) != 2:
+                    raise ValueError("tile")
+            except (KeyError, TypeError, ValueError):
+                raise InputError(f"{where}.tiles[{k}]", "needs 'tile' [i, j] and a 4x4 'matrix'", fix) from None
             if T.shape != (4, 4) or not np.isfinite(T).all():
-                raise InputError(f"{path}: campaigns.{name}", f"tile {t['tile']} has no finite 4x4 matrix", "")
-            mats[tuple(int(v) for v in t["tile"])] = T
+                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)} has no finite 4x4 matrix", fix)
+            R = T[:3, :3]
+            if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6)
+                    or np.linalg.det(R) < 0):
+                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)}'s matrix is not a rigid transform "
+                                 "(rotation + translation, last row 0 0 0 1)", fix)
+            mats[key] = T
         out[name] = TileTransforms(size, origin, mats)
     return str(data.get("reference")), out
 
@@ -504,6 +529,25 @@ def _down_sampled(o3d, xyz: np.ndarray, normals, voxel: float):
     return out
 
 
+# Open3D's tensor ICP sums its normal equations in parallel threads in no fixed order, so two
+# identical runs differ in the last bits of a transform (~1e-16 relative). Outputs are rounded far
+# below any meaning — rotation entries to 1e-12, translations to 0.1 µm, statistics to 9
+# significant digits — so identical runs write identical bytes (docs/reliability.md).
+_ROT_DECIMALS, _TRANS_DECIMALS, _STAT_DIGITS = 12, 7, 9
+
+
+def stable_float(v: float) -> float:
+    return float(f"{v:.{_STAT_DIGITS}g}") if np.isfinite(v) else v
+
+
+def stable_matrix(M: np.ndarray) -> tuple:
+    M = np.asarray(M, dtype=np.float64)
+    out = np.round(M, _ROT_DECIMALS)
+    out[:3, 3] = np.round(M[:3, 3], _TRANS_DECIMALS)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return tuple(tuple(float(v) + 0.0 for v in row) for row in out)
+
+
 def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, campaign: str = "",
                   tile: tuple = (0, 0)) -> TileAlignment:
     """ICP of one tile's source samples onto the target samples (both (n, 3) world coordinates)."""
@@ -513,6 +557,7 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
     kernel_mod = reg.robust_kernel
 
     def result(status, message, **kw):
+        kw = {k: stable_float(v) if isinstance(v, float) else v for k, v in kw.items()}
         base = dict(campaign=campaign, tile=tuple(tile), status=status, message=message,
                     source_samples=len(source), target_samples=len(target), fitness=0.0, inlier_rmse=float("nan"),
                     point_to_plane_rmse=float("nan"), converged=False, iterations=0, constraint=0.0,
@@ -579,7 +624,7 @@ def register_tile(source: np.ndarray, target: np.ndarray, opt: AlignOptions, cam
                       **stats)
     if trans > opt.max_offset:
         return result("implausible", f"offset {trans:.3f} m exceeds --max-offset {opt.max_offset} m", **stats)
-    return result("aligned", "", matrix=tuple(tuple(float(v) for v in row) for row in M), **stats)
+    return result("aligned", "", matrix=stable_matrix(M), **stats)
 
 
 def align_tile(task: dict) -> TileAlignment:

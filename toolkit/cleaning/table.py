@@ -181,6 +181,8 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
                "min_support": min_support, "tuned": with_tuned, "strips": [str(p) for p in paths]}
     if sample.split is not None:
         options["tiles"] = sample.split
+    # Timings go to the log (-v), not into table1.json: identical runs give identical bytes.
+    log.info("table timings [s]: %s", {k: round(v, 2) for k, v in timings.items()})
     return _result(rows, classes, has_v, len(sample), len(tr), len(te), timings, options,
                    sample.truth[te], min_support)
 
@@ -224,7 +226,7 @@ def _result(rows, classes, has_v, n, n_train, n_test, timings, options, test_tru
             if extra in r["test"]:
                 columns[method][extra] = {"train": r["train"][extra], "test": r["test"][extra]}
     return {"classes": names, "columns": columns, "has_v_norm": has_v, "points": n, "train_points": n_train,
-            "test_points": n_test, "support": support, "scored_classes": scored, "timings_s": timings,
+            "test_points": n_test, "support": support, "scored_classes": scored,
             "options": options}
 
 
