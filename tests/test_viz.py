@@ -331,3 +331,22 @@ def test_clean_error_separates_removed_wrong_and_unseen():
     assert [tuple(c) for c in before] == [vc.CORRECT, vc.WRONG, vc.CORRECT, vc.WRONG, vc.VOID_GREY]
     assert [tuple(c) for c in after] == [vc.CORRECT, vc.CORRECT, vc.REMOVED_GREY, vc.WRONG, vc.VOID_GREY]
     assert "50.0%" in leg_b.entries[1][0] and "33.3%" in leg_a.entries[1][0] and "removed (25.0%)" in leg_a.entries[3][0]
+
+
+def test_error_colours_are_told_apart():
+    """Every colour an error map can show differs clearly from the others (issue 18: "no truth"
+    and "no votes" were 200 vs 215 grey)."""
+    from toolkit.records import PointCloud
+
+    gt = np.array([0, 0, 255, 13, 2], np.uint8)
+    label = np.array([0, 13, 0, 13, 255], np.uint8)          # right, wrong, no truth, -, never seen
+    clean = np.array([0, 13, 0, 255, 255], np.uint8)         # right, wrong, no truth, removed, -
+    pc = PointCloud.from_fields(x=np.zeros(5), y=np.zeros(5), z=np.zeros(5), label=label, gt_label=gt,
+                                clean_label=clean)
+    rgb, legend = vc.colorize(pc, "clean_error")
+    shown = [tuple(int(v) for v in c) for c in rgb]
+    assert shown == [vc.CORRECT, vc.WRONG, vc.UNKNOWN, vc.REMOVED_GREY, vc.VOID_GREY]
+    assert [col for _, col in legend.entries] == [vc.CORRECT, vc.WRONG, vc.UNKNOWN, vc.REMOVED_GREY, vc.VOID_GREY]
+    cols = np.array(shown, float)
+    gaps = [np.abs(a - b).max() for i, a in enumerate(cols) for b in cols[i + 1:]]
+    assert min(gaps) >= 40, gaps

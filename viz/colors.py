@@ -40,7 +40,8 @@ VOID_GREY = (215, 215, 215)      # no class vote: light grey rather than Citysca
 NO_CLUSTER_GREY = (200, 200, 200)
 # Okabe-Ito colours: distinguishable with colour-blindness.
 KEPT, FLIPPED, REMOVED = (190, 190, 190), (0, 114, 178), (213, 94, 0)
-CORRECT, WRONG, UNKNOWN = (0, 158, 115), (213, 0, 0), (200, 200, 200)
+# "no truth" is Okabe-Ito sky blue, so it is not mistaken for the light grey of "no votes" (VOID_GREY).
+CORRECT, WRONG, UNKNOWN = (0, 158, 115), (213, 0, 0), (86, 180, 233)
 WHITE, DARK = (255, 255, 255), (48, 48, 56)
 
 MODES = ("label", "gt", "clean", "cluster", "v_norm", "intensity", "entropy", "action", "error", "clean_error", "rgb")
