@@ -462,6 +462,10 @@ def test_lt_clean_table(tmp_path, capsys):
     for learned in ("Removed", "Flipped", "Remove-or-flip"):
         assert cols[learned]["mean_iou"] > max(cols["Original"]["mean_iou"], cols["Entropy"]["mean_iou"])
     assert "| **Avg. IoU** |" in (tmp_path / "t" / "table1.md").read_text()
+    # Per-class support: the test split's ground-truth points of each class, beside the IoUs.
+    support = res["support"]
+    assert list(support) == res["classes"] and 0 < sum(support.values()) <= res["test_points"]
+    assert "| IoU % | test points |" in (tmp_path / "t" / "table1.md").read_text()
     assert (tmp_path / "t" / "models" / "flipped.json").is_file()
     for geo in ("Removed +nb +geo", "Flipped tuned +nb +geo", "Remove-or-flip tuned +nb +geo", "GT-free +geo"):
         assert geo in cols

@@ -151,8 +151,11 @@ def _result(rows, classes, has_v, n, n_train, n_test, timings, options) -> dict:
         for extra in ("roc_auc", "f1_weighted"):
             if extra in r["test"]:
                 columns[method][extra] = {"train": r["train"][extra], "test": r["test"][extra]}
-    return {"classes": names, "columns": columns, "has_v_norm": has_v, "points": n, "train_points": n_train,
-            "test_points": n_test, "timings_s": timings, "options": options}
+    # Support: ground-truth points of each class in the test split (the same for every column).
+    truth = rows["Original"]["test"]["evaluation"].counts.truth
+    support = {c: int(truth[i]) for c, i in zip(names, ids)}
+    return {"classes": names, "columns": columns, "support": support, "has_v_norm": has_v, "points": n,
+            "train_points": n_train, "test_points": n_test, "timings_s": timings, "options": options}
 
 
 def _p(x) -> str:
@@ -161,17 +164,21 @@ def _p(x) -> str:
 
 def table_markdown(result: dict) -> str:
     cols = list(result["columns"])
-    head = "| IoU % | " + " | ".join(cols) + " |"
+    support = result.get("support") or {}
+    head = "| IoU % | test points | " + " | ".join(cols) + " |"
     lines = ["# Table 1: label-noise cleaning (test split)", "",
              f"{result['points']:,} sampled points with ground truth ({result['train_points']:,} train, "
              f"{result['test_points']:,} test); v_norm {'used' if result['has_v_norm'] else 'absent'}.", "",
-             head, "|---|" + "---:|" * len(cols)]
+             head, "|---|---:|" + "---:|" * len(cols)]
     for c in result["classes"]:
-        lines.append(f"| {c} | " + " | ".join(_p(result["columns"][m]["iou"][c]) for m in cols) + " |")
-    lines.append("| **Avg. IoU** | " + " | ".join(f"**{_p(result['columns'][m]['mean_iou'])}**" for m in cols) + " |")
-    lines.append("| Avg. IoU (train) | " + " | ".join(_p(result["columns"][m]["train_mean_iou"]) for m in cols) + " |")
-    lines.append("| removed % | " + " | ".join(_p(result["columns"][m]["removed_share"]) for m in cols) + " |")
-    lines.append("| flipped % | " + " | ".join(_p(result["columns"][m]["flipped_share"]) for m in cols) + " |")
+        n = f"{support[c]:,}" if c in support else "–"
+        lines.append(f"| {c} | {n} | " + " | ".join(_p(result["columns"][m]["iou"][c]) for m in cols) + " |")
+    total = f"{sum(support.values()):,}" if support else "–"
+    lines.append(f"| **Avg. IoU** | {total} | " + " | ".join(f"**{_p(result['columns'][m]['mean_iou'])}**"
+                                                           for m in cols) + " |")
+    for title, key in (("Avg. IoU (train)", "train_mean_iou"), ("removed %", "removed_share"),
+                       ("flipped %", "flipped_share")):
+        lines.append(f"| {title} | | " + " | ".join(_p(result["columns"][m][key]) for m in cols) + " |")
     best = result["columns"]["Original"].get("best_mean_iou")
     lines += ["", f"Best case (a vote for the true class anywhere in the histogram): {_p(best)} % mean IoU.", "",
               "## The paper's Table 1 (real data, for comparison)", "",
