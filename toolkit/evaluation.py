@@ -432,16 +432,20 @@ def plot_iou_bars(series: dict[str, dict], path, title: str = "IoU per class") -
     methods = list(series)
     classes = list(next(iter(series.values())))
     width = 0.8 / max(1, len(methods))
-    fig, ax = plt.subplots(figsize=(max(8, 0.7 * len(classes) * max(1, len(methods)) / 2), 4))
+    # At most 12 inches wide (1320 px): a report shows it at about its own size, so the legend
+    # and the labels stay legible instead of being scaled down by half.
+    fig, ax = plt.subplots(figsize=(min(12, max(8, 0.7 * len(classes) * max(1, len(methods)) / 2)), 4.6))
     x = np.arange(len(classes))
     for k, m in enumerate(methods):
         vals = [100 * (series[m].get(c) or 0.0) for c in classes]
         ax.bar(x + (k - (len(methods) - 1) / 2) * width, vals, width, label=m)
-    ax.set_xticks(x, classes, rotation=60, ha="right")
+    ax.set_xticks(x, classes, rotation=60, ha="right", fontsize=10)
     ax.set_ylabel("IoU %")
     ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.legend(fontsize=7, ncol=min(4, len(methods)))
+    ax.grid(axis="y", alpha=0.3)
+    ncol = min(5, max(1, len(methods)))
+    ax.set_title(title, fontsize=12, pad=14 + 17 * -(-len(methods) // ncol))
+    ax.legend(fontsize=10, ncol=ncol, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
