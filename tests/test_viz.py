@@ -244,6 +244,7 @@ def test_figures_from_an_evaluation(tmp_path):
     written, skipped = paper_figures(loaded, tmp_path / "figs")
     assert {"fig07_distribution", "fig08a_iou", "fig08b_best_case", "fig09a_confusion_col", "fig10_entropy"} <= set(written)
     assert "fig11_removed" in skipped
+    assert "fig_methods" in skipped          # two evaluations: it would only repeat fig_cleaned / fig10
     import cv2
     img = cv2.imread(str(written["fig09a_confusion_col"]))
     assert img is not None and img.shape[0] > 100 and (img < 250).any()
@@ -259,7 +260,8 @@ def test_figures_from_an_evaluation(tmp_path):
         load_evaluations([tmp_path / "bad.json"])
 
 
-@pytest.mark.parametrize("module", ["viz.views", "viz.colors", "viz.splat", "viz.render", "viz.overlay"])
+@pytest.mark.parametrize("module", ["viz.views", "viz.colors", "viz.splat", "viz.render", "viz.overlay",
+                                    "viz.figures", "viz.report", "viz.cloud3d"])
 def test_viz_docstring_examples(module):
     import doctest
     import importlib

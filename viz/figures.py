@@ -15,8 +15,10 @@ fig10_entropy.png          original vs entropy filtering (fig. 10)
 fig11_removed.png          original vs learned removal (fig. 11)
 fig13_entropy_vs_learned.png entropy filtering vs learned removal (fig. 13)
 fig_cleaned.png            original vs an evaluation named ``cleaned`` (any method)
-fig_methods.png            every evaluation side by side (Table 1 as bars)
+fig_methods.png            every evaluation side by side (three or more evaluations given)
 ========================== ===================================================================
+
+:func:`table1_heatmap` draws every column of ``lt-clean table``'s Table 1 as one grid.
 
 A figure whose evaluations are missing is skipped and listed with the reason.
 """
@@ -152,7 +154,66 @@ def paper_figures(evaluations: dict[str, dict], out_dir, overwrite: bool = False
         kc = roles["cleaned"]
         bars("fig_cleaned", {base_key: base["iou"], kc: evaluations[kc]["iou"]},
              f"before and after cleaning (mean {100 * base['mean_iou']:.1f} % -> {100 * evaluations[kc]['mean_iou']:.1f} %)")
-    if len(evaluations) > 1:
+    if len(evaluations) > 2:      # with two it would repeat fig_cleaned
         bars("fig_methods", {k: ev["iou"] for k, ev in evaluations.items()},
-             "IoU per class, every evaluation (Table 1)")
+             f"IoU per class, all {len(evaluations)} evaluations given")
+    else:
+        skipped["fig_methods"] = "fewer than three evaluations (Table 1's methods: table1_heatmap)"
     return written, skipped
+
+
+def table1_heatmap(table: dict, path, title: str = "") -> Path:
+    """Every Table 1 method (rows) × class IoU and the mean (columns) from ``table1.json``, as
+    one colour-coded grid with the values written in: 25 methods stay readable where grouped
+    bars would not."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    methods = list(table["columns"])
+    classes = list(table["classes"])
+    grid = np.array([[100 * (table["columns"][m]["iou"].get(c) if table["columns"][m]["iou"].get(c) is not None
+                             else np.nan) for c in classes] + [100 * (table["columns"][m]["mean_iou"] or np.nan)]
+                     for m in methods], dtype=float)
+    fig, ax = plt.subplots(figsize=(12, 0.34 * len(methods) + 2.4))
+    ax.imshow(grid, cmap="viridis", vmin=0, vmax=100, aspect="auto")
+    for (r, c), v in np.ndenumerate(grid):
+        if np.isfinite(v):
+            ax.text(c, r, f"{v:.0f}", ha="center", va="center", fontsize=8,
+                    color="black" if v > 60 else "white", fontweight="bold" if c == len(classes) else None)
+    ax.axvline(len(classes) - 0.5, color="white", lw=3)
+    for r in range(1, len(methods)):
+        if method_group(methods[r]) != method_group(methods[r - 1]):
+            ax.axhline(r - 0.5, color="white", lw=3)
+    ax.set_xticks(range(len(classes) + 1), classes + ["mean IoU"], rotation=50, ha="right", fontsize=9)
+    ax.set_yticks(range(len(methods)), methods, fontsize=9)
+    ax.tick_params(length=0)
+    ax.set_title(title or f"IoU % per class, every Table 1 method (test split, {table.get('test_points', 0):,} points)",
+                 fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+# Table 1's columns by the features they use (the report prints one table per group).
+GROUPS = ("baselines", "histogram + v", "+ neighbourhood", "+ neighbourhood + shape", "without ground truth")
+
+
+def method_group(name: str) -> str:
+    """The group of a Table 1 column name (see :data:`GROUPS`).
+
+    >>> [method_group(n) for n in ("Original", "Flipped tuned", "Removed +nb", "Remove-or-flip +nb +geo",
+    ...                            "GT-free +geo")]
+    ['baselines', 'histogram + v', '+ neighbourhood', '+ neighbourhood + shape', 'without ground truth']
+    """
+    if name.startswith("GT-free"):
+        return GROUPS[4]
+    if name in ("Original", "Entropy", "Entropy per class") or "(h only)" in name:
+        return GROUPS[0]
+    if name.endswith(" +nb +geo"):
+        return GROUPS[3]
+    if name.endswith(" +nb"):
+        return GROUPS[2]
+    return GROUPS[1]
