@@ -22,9 +22,11 @@ import numpy as np
 from toolkit.io.atomic import write_text_atomic
 
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1240px;margin:2em auto;padding:0 1em;color:#222}
 h1{border-bottom:2px solid #444}h2{margin-top:1.8em;border-bottom:1px solid #bbb}
-table{border-collapse:collapse;margin:0.8em 0;font-size:0.92em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+.tw{overflow-x:auto;max-width:100%;margin:0.8em 0}.tw table{margin:0}
+table{border-collapse:collapse;margin:0.8em 0;font-size:0.92em}
+.tw td:first-child,.tw th:first-child{position:sticky;left:0;background:#fff}.tw th:first-child{background:#f0f0f0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
 figure{display:inline-block;margin:0.5em;vertical-align:top;max-width:100%}img{max-width:100%;border:1px solid #ddd}
 figcaption{font-size:0.85em;color:#555}code,pre{background:#f6f6f6;padding:1px 4px}
@@ -61,7 +63,7 @@ def markdown_to_html(text: str) -> str:
             cells = [[c.strip() for c in r.strip().strip("|").split("|")] for r in body]
             head = "".join(f"<th>{_inline(c)}</th>" for c in cells[0])
             rest = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in row) + "</tr>" for row in cells[1:])
-            parts.append(f"<table><tr>{head}</tr>{rest}</table>")
+            parts.append(f"<div class='tw'><table><tr>{head}</tr>{rest}</table></div>")
             rows.clear()
 
     for line in text.splitlines():
@@ -109,6 +111,12 @@ class Report:
     def table(self, header, rows) -> None:
         self.blocks.append(("table", list(header), [list(r) for r in rows]))
 
+    def html_block(self, fragment: str, markdown: str, head=()) -> None:
+        """Raw HTML (an interactive view) and what Markdown says in its place; ``head``:
+        ``(key, html)`` parts the page needs once in its <head> (scripts, styles), embedded
+        once however many blocks ask for the same key."""
+        self.blocks.append(("html", fragment, markdown, tuple(head)))
+
     def image(self, path, caption: str = "") -> None:
         """Add a PNG by path (it must exist when the report is written)."""
         self.blocks.append(("img", Path(path), caption))
@@ -136,6 +144,8 @@ class Report:
                 lines.append("|" + "|".join("---" for _ in header) + "|")
                 lines += ["| " + " | ".join(_cell(v) for v in row) + " |" for row in rows]
                 lines.append("")
+            elif kind == "html":
+                lines += [block[2], ""]
             elif kind == "img":
                 path = block[1]
                 rel = path.relative_to(relative_to) if relative_to and path.is_relative_to(relative_to) else path
@@ -143,8 +153,14 @@ class Report:
         return lines
 
     def html(self) -> str:
+        once: dict[str, str] = {}
+        for block in self.blocks:
+            if block[0] == "html":
+                for key, text in block[3]:
+                    once.setdefault(key, text)
         parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(self.title)}</title>"
-                 f"<style>{_CSS}</style></head><body><h1>{html.escape(self.title)}</h1>"]
+                 f"<meta name='viewport' content='width=device-width, initial-scale=1'>"
+                 f"<style>{_CSS}</style>{''.join(once.values())}</head><body><h1>{html.escape(self.title)}</h1>"]
         for block in self.blocks:
             kind = block[0]
             if kind == "h":
@@ -159,7 +175,9 @@ class Report:
                 head = "".join(f"<th>{html.escape(str(h))}</th>" for h in block[1])
                 body = "".join("<tr>" + "".join(f"<td>{html.escape(_cell(v))}</td>" for v in row) + "</tr>"
                                for row in block[2])
-                parts.append(f"<table><tr>{head}</tr>{body}</table>")
+                parts.append(f"<div class='tw'><table><tr>{head}</tr>{body}</table></div>")
+            elif kind == "html":
+                parts.append(block[1])
             elif kind == "img":
                 data = base64.b64encode(Path(block[1]).read_bytes()).decode("ascii")
                 parts.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(block[2])}'>"
