@@ -10,13 +10,14 @@ DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgl
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: all setup system-packages test test-all demo bench clean help table1
+.PHONY: all setup system-packages test test-all demo bench clean help table1 browser test-browser
 
 help:
 	@echo "make demo      run the whole pipeline on sample_data/ and print where the report is"
 	@echo "make test      run the fast test suite (set-up included)"
 	@echo "make test-all  also the slow cases"
 	@echo "make bench     run lt-bench"
+	@echo "make test-browser  install Debian chromium (as root) and load the report in it headless"
 	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (about 1.5 h on 2 cores)"
 
 setup: $(STAMP)
@@ -62,3 +63,11 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info demo_out
+
+# The report's browser test (tests/test_report_browser.py) needs Debian's chromium; without it the
+# test skips and says so. `make browser` installs it (as root), `make test-browser` also runs the test.
+browser:
+	@command -v chromium >/dev/null 2>&1 || $(MAKE) --no-print-directory system-packages DEB_PACKAGES=chromium
+
+test-browser: $(STAMP) browser
+	$(PY) -m pytest -q tests/test_report_browser.py $(PYTEST_ARGS)
