@@ -366,6 +366,8 @@ def main(args) -> int:
         print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s")
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
+    if report.with_suffix(".md").exists():
+        print(f"report (Markdown): {report.with_suffix('.md')}")
     return 0
 
 

@@ -12,6 +12,7 @@ import shutil
 from pathlib import Path
 
 from toolkit import __version__
+from toolkit.labels import CITYSCAPES
 
 from .report import Report
 
@@ -23,6 +24,12 @@ _RENDERS = [
     ("errors.png", "Ground truth and the errors of the majority label"),
     ("overlay.png", "Labelled points projected into a photo at its exposure pose"),
 ]
+
+# Paper figures that repeat a picture of the evaluation sections: fig07 / fig09 are the original's
+# distribution and confusion matrices, fig08b is lt-evaluate's iou.png, fig_cleaned the cleaned one's.
+_REPEATED_FIGURES = {"fig07_distribution", "fig08b_best_case", "fig09a_confusion_col", "fig09b_confusion_row",
+                     "fig_cleaned"}
+DEFAULT_VIEW_POINTS = 60_000
 
 
 def _read(path: Path):
@@ -59,7 +66,10 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         if md:
             rep.markdown_text(md, shift=2)
 
+    _cloud_view(rep, stage_dirs, config)
+
     # Label quality and Table 1
+    shown_original = False
     for stage, title in (("evaluate", "Label quality after transfer"), ("evaluate_clean", "Label quality after cleaning")):
         d = stage_dirs.get(stage)
         if d is None:
@@ -67,15 +77,17 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         rep.heading(title)
         md = _read(d / "evaluation.md")
         if md:
-            rep.markdown_text(md, shift=2)
+            rep.markdown_text(_without_original(md) if shown_original else md, shift=2)
         for png in sorted(d.glob("*.png")):
+            # The original's confusion matrices and distributions once (lt-evaluate of cleaned
+            # strips draws them again).
+            if shown_original and "_original" in png.stem:
+                continue
             rep.image(_copy_image(png, out_dir, f"{stage}_{png.name}"), f"{title}: {png.stem.replace('_', ' ')}")
+        shown_original = shown_original or bool(md)
     clean = stage_dirs.get("clean")
-    if clean is not None and (clean / "table" / "table1.md").exists():
-        rep.heading("Cleaning methods compared (the paper's Table 1 layout)")
-        rep.markdown_text(_read(clean / "table" / "table1.md"), shift=2)
-        for png in sorted((clean / "table").glob("*.png")):
-            rep.image(_copy_image(png, out_dir, f"table_{png.name}"), png.stem.replace("_", " "))
+    if clean is not None and (clean / "table" / "table1.json").exists():
+        _table1(rep, _read(clean / "table" / "table1.json"), out_dir)
 
     # Renders
     render = stage_dirs.get("render")
@@ -87,6 +99,8 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
         figures = render / "figures"
         if figures.is_dir():
             for png in sorted(figures.glob("*.png")):
+                if png.stem in _REPEATED_FIGURES and stage_dirs.get("evaluate") is not None:
+                    continue
                 rep.image(_copy_image(png, out_dir, f"figure_{png.name}"), png.stem.replace("_", " "))
 
     # Alignment and occupancy
@@ -113,7 +127,12 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
                       f"export/npy/ (points.npy, features.npy, labels.npy per tile; class_map.json).")
         counts = s.get("class_counts", {})
         if counts:
-            rep.table(["class", "points"], [[k, f"{v:,}"] for k, v in counts.items()])
+            # The stage marker's JSON sorts keys by name: back into trainId order (void last).
+            order = {name: i for i, name in enumerate(CITYSCAPES.names)}
+            total = max(1, sum(counts.values()))
+            rows = sorted(counts.items(), key=lambda kv: order.get(kv[0], len(order)))
+            rep.table(["trainId", "class", "points", "share %"],
+                      [[_train_id(k), k, f"{v:,}", f"{100 * v / total:.2f}"] for k, v in rows])
 
     # Timings
     rep.heading("Timings")
@@ -124,3 +143,109 @@ def build_report(out_dir: Path, stage_dirs: dict[str, Path], config: dict) -> tu
             rows.append([name, f"{marker.get('seconds', 0):.1f}"])
     rep.table(["stage", "seconds (last run)"], rows)
     return rep.write(out_dir)
+
+
+def _train_id(name: str) -> str:
+    return str(int(CITYSCAPES.train_ids[CITYSCAPES.names.index(name)])) if name in CITYSCAPES.names else "?"
+
+
+def _without_original(md: str) -> str:
+    """evaluation.md without its "## original" section (already shown above)."""
+    out, skip = [], False
+    for line in md.splitlines():
+        if line.startswith("## "):
+            skip = line.strip() == "## original"
+        if not skip:
+            out.append(line)
+    return "\n".join(out) + "\n"
+
+
+def _latest_points(stage_dirs: dict[str, Path]) -> Path | None:
+    for name in ("clean", "cluster", "occupancy", "transfer"):
+        d = stage_dirs.get(name)
+        if d is not None:
+            d = d / "points" if name == "clean" else d
+            if d.is_dir():
+                return d
+    return None
+
+
+def _cloud_view(rep: Report, stage_dirs: dict[str, Path], config: dict) -> None:
+    """The interactive 3-D view of the first campaign's final points (a subsample)."""
+    from toolkit.errors import InputError
+    from toolkit.io.strips import find_strips
+
+    from . import cloud3d
+    from .colors import cluster_names_from_report
+
+    max_points = int((config.get("report") or {}).get("view_points", DEFAULT_VIEW_POINTS))
+    points = _latest_points(stage_dirs)
+    if max_points <= 0 or points is None:
+        return
+    try:
+        found = find_strips(points)
+    except InputError:
+        return
+    campaign = found[0][0].parts[0] if len(found[0][0].parts) > 1 else None
+    strips = [p for rel, p in found if campaign is None or rel.parts[0] == campaign]
+    names = None
+    cluster = stage_dirs.get("cluster")
+    if cluster is not None and (cluster / "clusters.json").exists():
+        names = cluster_names_from_report(cluster / "clusters.json")
+    fragment, summary = cloud3d.cloud_view_html(strips, max_points, int(config.get("seed", 0)), names)
+    rep.heading("The labelled cloud in 3-D")
+    where = f"campaign {campaign}" if campaign else "the points"
+    rep.paragraph(f"{summary['points']:,} of the {summary['total']:,} points of {where} ({points.parent.name}/"
+                  f"{points.name}), a seeded random subsample; coordinates in metres from "
+                  f"({', '.join(f'{v:.0f}' for v in summary.get('origin', []))}). Choose a colouring on the right; "
+                  "click a point for its label histogram.")
+    rep.html_block(fragment, "*An interactive 3-D view of these points is in report.html.*", cloud3d.head_parts())
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _table1(rep: Report, table: dict, out_dir: Path) -> None:
+    """Table 1 as it reads on one screen: a summary row per method, then per-class IoUs grouped
+    by the features the methods use (each group beside Original and the support), one chart of
+    every method, and the paper's table."""
+    from toolkit.evaluation import PAPER_TABLE1, PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN
+
+    from .figures import GROUPS, method_group, table1_heatmap
+
+    cols, classes = table["columns"], table["classes"]
+    support = table.get("support") or {}
+    rep.heading("Cleaning methods compared (the paper's Table 1 layout)")
+    rep.paragraph(f"{table.get('points', 0):,} sampled points with ground truth ({table.get('train_points', 0):,} "
+                  f"train, {table.get('test_points', 0):,} test); v_norm "
+                  f"{'used' if table.get('has_v_norm') else 'absent'}. IoU % on the test split; the full "
+                  "25-column table is clean's table/table1.md.")
+    best = max((m for m in cols if cols[m].get("mean_iou") is not None), key=lambda m: cols[m]["mean_iou"],
+               default=None)
+    rep.heading("Every method", 3)
+    rep.table(["method", "features", "mean IoU % (test)", "mean IoU % (train)", "removed %", "flipped %"],
+              [[m + (" (best)" if m == best else ""), method_group(m), _pct(c.get("mean_iou")),
+                _pct(c.get("train_mean_iou")), _pct(c.get("removed_share")), _pct(c.get("flipped_share"))]
+               for m, c in cols.items()])
+    for group in GROUPS:
+        members = [m for m in cols if method_group(m) == group and m != "Original"]
+        if not members:
+            continue
+        shown = ["Original"] + members if "Original" in cols else members
+        rep.heading(f"Per class: {group}", 3)
+        header = ["class", "test points"] + shown
+        rows = [[c, f"{support[c]:,}" if c in support else "–"] + [_pct(cols[m]["iou"].get(c)) for m in shown]
+                for c in classes]
+        rows.append(["mean IoU", f"{sum(support.values()):,}" if support else "–"]
+                    + [_pct(cols[m].get("mean_iou")) for m in shown])
+        rows.append(["removed %", ""] + [_pct(cols[m].get("removed_share")) for m in shown])
+        rows.append(["flipped %", ""] + [_pct(cols[m].get("flipped_share")) for m in shown])
+        rep.table(header, rows)
+    heat = out_dir / "images" / "table1_every_method.png"
+    heat.parent.mkdir(parents=True, exist_ok=True)
+    rep.image(table1_heatmap(table, heat), "IoU per class, every Table 1 method (test split)")
+    rep.heading("The paper's Table 1 (real data, for comparison)", 3)
+    rows = [[c] + [f"{v:.2f}" for v in PAPER_TABLE1[c]] for c in classes if c in PAPER_TABLE1]
+    rows.append(["mean IoU"] + [f"{v:.2f}" for v in PAPER_TABLE1_MEAN])
+    rep.table(["class"] + list(PAPER_TABLE1_COLUMNS), rows)

@@ -33,7 +33,7 @@ DEFAULTS: dict = {
     "evaluate_clean": {"enabled": True},
     "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
-    "report": {"enabled": True},
+    "report": {"enabled": True, "view_points": 60000},
 }
 
 EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
@@ -112,6 +112,7 @@ backend = "splat"               # splat (numpy; byte-identical reruns) | open3d 
 
 [report]                        # report.html + report.md
 enabled = true
+view_points = 60000             # points in the interactive 3-D view (a seeded subsample; 0: no view)
 '''
 
 
