@@ -145,8 +145,9 @@ def _figure(xyz: np.ndarray, first: dict):
                      marker=dict(size=2, color=first["codes"], colorscale=colorscale(first["palette"], first["ramp"]),
                                  cmin=-0.5 if not first["ramp"] else 0, cmax=n - 0.5 if not first["ramp"] else 255,
                                  showscale=False, line=dict(width=0))),
+        # The picked point: an open diamond, black on light backgrounds, white on dark ones.
         go.Scatter3d(x=[None], y=[None], z=[None], mode="markers", hoverinfo="none", showlegend=False,
-                     marker=dict(size=7, color="rgba(0,0,0,0)", line=dict(color="#000", width=3))),
+                     marker=dict(size=12, symbol="diamond-open", color="#000")),
     ])
     axis = dict(showbackground=False, gridcolor="#ccc", zerolinecolor="#999", color="#555")
     fig.update_layout(template="none", margin=dict(l=0, r=0, t=0, b=0), height=620, paper_bgcolor="white",
@@ -154,7 +155,7 @@ def _figure(xyz: np.ndarray, first: dict):
                                  xaxis=dict(title=dict(text="x [m]"), **axis),
                                  yaxis=dict(title=dict(text="y [m]"), **axis),
                                  zaxis=dict(title=dict(text="z [m]"), **axis),
-                                 camera=dict(eye=dict(x=-0.9, y=-1.25, z=0.75))))
+                                 camera=dict(eye=dict(x=-1.1, y=-1.6, z=1.0))))
     return fig
 
 
@@ -204,9 +205,11 @@ _JS = r"""
     current = k; var m = D.modes[k];
     box.querySelectorAll(".c3-modes button").forEach(function(b, i){ b.classList.toggle("on", i === k); });
     showLegend(m);
+    var dark = parseInt(m.background.slice(1, 3), 16) < 128;
     return Plotly.update(gd, {"marker.color": [m.arr], "marker.colorscale": [scale(m)],
                               "marker.cmin": [m.ramp ? 0 : -0.5], "marker.cmax": [m.ramp ? 255 : m.palette.length - 0.5]},
-                         {"scene.bgcolor": m.background}, [0]);
+                         {"scene.bgcolor": m.background}, [0])
+      .then(function(){ return Plotly.restyle(gd, {"marker.color": dark ? "#fff" : "#000"}, [1]); });
   }
   box.querySelectorAll(".c3-modes button").forEach(function(b, i){ b.addEventListener("click", function(){ setMode(i); }); });
   function describe(p, x, y, z){

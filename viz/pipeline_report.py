@@ -155,6 +155,8 @@ def _without_original(md: str) -> str:
     for line in md.splitlines():
         if line.startswith("## "):
             skip = line.strip() == "## original"
+            if skip:
+                out += ["The original labels (the same points, the same evaluation) are in the section above.", ""]
         if not skip:
             out.append(line)
     return "\n".join(out) + "\n"
