@@ -155,7 +155,7 @@ def _figure(xyz: np.ndarray, first: dict):
                                  xaxis=dict(title=dict(text="x [m]"), **axis),
                                  yaxis=dict(title=dict(text="y [m]"), **axis),
                                  zaxis=dict(title=dict(text="z [m]"), **axis),
-                                 camera=dict(eye=dict(x=-1.1, y=-1.6, z=1.0))))
+                                 camera=dict(eye=dict(x=-1.35, y=-1.95, z=1.3))))
     return fig
 
 
