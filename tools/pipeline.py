@@ -518,6 +518,8 @@ def _run(args, cfg: dict, out: Path) -> int:
         print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s{why}")
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
+    if report.with_suffix(".md").exists():
+        print(f"report (Markdown): {report.with_suffix('.md')}")
     return 0
 
 
