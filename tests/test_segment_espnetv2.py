@@ -220,6 +220,7 @@ def test_multiscale_averages_the_probabilities_of_each_size(segmenters):
         parse_scales("native,native")
 
 
+@pytest.mark.slow
 def test_torchscript_and_onnx_exports_segment_like_the_module(tmp_path, segmenters):
     pytest.importorskip("onnx")
     seg = segmenters("1.5")
