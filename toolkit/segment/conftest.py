@@ -2,4 +2,4 @@
 
 import importlib.util
 
-collect_ignore = [] if importlib.util.find_spec("torch") else ["espnet.py", "bench.py"]
+collect_ignore = [] if importlib.util.find_spec("torch") else ["espnet.py", "espnetv2.py", "bench.py"]
