@@ -236,3 +236,18 @@ def test_torchscript_and_onnx_exports_segment_like_the_module(tmp_path, segmente
         assert (res.labels == direct.labels).mean() >= 0.999, other.kind
         np.testing.assert_allclose(res.probabilities, direct.probabilities, atol=2e-3)
     assert detect_model_kind(ts) == "torchscript" and detect_model_kind(onnx_path) == "onnx"
+
+
+def test_only_weights_given_picks_the_model_and_its_default_sizes():
+    from tools.segment import build_parser, model_spec
+    from toolkit.segment.models import DEFAULT_SCALES
+
+    args = build_parser().parse_args(["--images", "x", "--out", "y", "--weights", str(weights("1.5"))])
+    spec = model_spec(args)
+    assert spec.kind == "espnetv2" and spec.scales == () and spec.input_scale is None
+    default = spec.build()
+    assert isinstance(default, MultiScaleSegmenter) and default.entries == DEFAULT_SCALES["espnetv2"]
+    espnet = shared_path("espnet_cityscapes", "decoder", "espnet_p_2_q_8.pth")
+    assert detect_model_kind(espnet) == "espnet"
+    args = build_parser().parse_args(["--images", "x", "--out", "y", "--weights", str(espnet)])
+    assert model_spec(args).kind == "espnet"
