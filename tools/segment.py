@@ -10,15 +10,16 @@
     lt-segment --dataset DIR --model labels --labels-from cityscapes_style_pngs/ --label-kind label_ids
     lt-segment --dataset DIR --weights W.pth --workers 16 --block 32   # blocks of 32 images as Dask tasks
 
-Network input: --input-size WxH is the size every photo is stretched to (default: the model's
-training size, 1024x512 for ESPNetv2 and ESPNet); --input-size native runs each photo at its own
+Network input: --input-size WxH is the size every photo is stretched to (the model's training
+size, 1024x512, with --input-scale train or fit); --input-size native runs each photo at its own
 size (rounded to the model's stride; the same as --input-scale native). --input-scale says how a
 photo maps into the network where that is not a stretch: focal (keep the aspect ratio, scale so
 the camera's fx matches Cityscapes' 1131 px; fx from each image's camera in the manifest, or
 --focal / KITTI calib/ files with --images), fit (keep the aspect ratio inside --input-size).
 --scales LIST runs several of these (entries WxH or a scale name) and averages the class
-probabilities at the photo's size. Without any of them the model's default is used (ESPNetv2:
-see docs/results/espnetv2_input_size.md).
+probabilities at the photo's size. Without any of them the model's default is used: ESPNetv2
+1024x512 and native fused (chosen in docs/results/espnetv2_input_size.md; --input-size 1024x512 is
+one pass, about half the time), ESPNet 1024x512.
 
 Images already done are skipped unless --overwrite; an unreadable image is reported and skipped;
 the exit status is 2 when any image failed.
@@ -61,8 +62,9 @@ def build_parser():
                    help="torch CPU threads (default: torch's, one per core, in-process; 1 per Dask worker; on cores busy "
                         "with other work 1 is often faster)")
     p.add_argument("--input-size", type=str, default=None,
-                   help="WIDTHxHEIGHT every photo is stretched to (default: the model's training size, 1024x512), or "
-                        "native: each photo at its own size rounded to the model's stride")
+                   help="WIDTHxHEIGHT every photo is stretched to, or native: each photo at its own size rounded to "
+                        "the model's stride (none of --input-size/--input-scale/--scales: the model's default, ESPNetv2 "
+                        "1024x512 and native fused, ESPNet 1024x512)")
     p.add_argument("--input-scale", choices=INPUT_SCALES, default=None,
                    help="train: stretch to --input-size; focal: keep the aspect ratio at Cityscapes' pixel scale (each "
                         "image's fx); fit: keep the aspect ratio inside --input-size; native: = --input-size native")
