@@ -96,10 +96,9 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
             per_frame[f"{name} {short_name(strip.split('/', 1)[1])}"] = BoxScore.from_counts(counts)
             pooled = counts if pooled is None else pooled + counts
     total = BoxScore.from_counts(pooled)
-    transfer = {n: ", ".join(f"{k}={o.get(k)}" for k in ("occlusion", "tracer", "voxel_size", "levels", "far_level",
-                                                            "near", "margin", "margin_rel", "camera_margin",
-                                                            "min_depth", "max_range", "time_window"))
-                for n, o in topts.items()}
+    skip = ("chunk_size",) + (() if any(o.get("occlusion") == "zbuffer" for o in topts.values())
+                              else ("zbuffer_footprint", "zbuffer_radius", "zbuffer_tol", "zbuffer_tol_rel"))
+    transfer = {n: ", ".join(f"{k}={v}" for k, v in o.items() if k not in skip) for n, o in topts.items()}
     models = {}
     for name, card in cards.items():
         m = card.get("segment", {}).get("model", {})
@@ -135,7 +134,12 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
         f"- goals (issue 15, pooled): " + "; ".join(goals), "",
         summary_table(per_frame, pooled=total), "",
         "Points are counted once per frame (a nuScenes point seen by two cameras is one point); the last column "
-        "says how many car / person truth points each row rests on.", "",
+        "says how many car / person truth points each row rests on. The truth is small — "
+        f"{total.classes.get('car', {}).get('truth_points', 0):,} car and "
+        f"{total.classes.get('person', {}).get('truth_points', 0):,} person points pooled — and boxes are partial: "
+        "an object the label file does not box (KITTI boxes only what it annotates; unboxed cars count as "
+        "background) makes its correct votes false positives, so precision here is a lower bound. The issue's goals "
+        "were set on held-out frames that are not in `../shared`.", "",
         total.markdown("Pooled over the four frames").replace("## ", "## ", 1), "",
         "## Commands", "", "```sh", *commands, "```", ""]
     return "\n".join(lines)
