@@ -35,15 +35,16 @@ def street(tmp_path_factory) -> Path:
 
 
 def strips_by_both_tracers(dataset: Path, strip: int, tmp_path: Path):
-    """Transfer one strip of the first campaign with the pyramid and the Open3D tracer: the two
-    summaries and the two output histograms."""
+    """Transfer one strip of the first campaign with the pyramid and the Open3D tracer (every
+    point traced): the two summaries and the two output histograms."""
     from toolkit.dataset import open_dataset
     from toolkit.io.las import read_points
     from toolkit.transfer.core import TransferOptions
     from toolkit.transfer.strip import StripTask, transfer_strip
 
     ds = open_dataset(dataset)
-    runs = [transfer_strip(StripTask(str(ds.path), 0, strip, str(tmp_path / f"{t}.laz"), TransferOptions(tracer=t)))
+    runs = [transfer_strip(StripTask(str(ds.path), 0, strip, str(tmp_path / f"{t}.laz"),
+                                     TransferOptions(tracer=t, trace_per_voxel=False)))      # the tracers themselves
             for t in ("pyramid", "open3d")]
     hists = [read_points(tmp_path / f"{t}.laz").histogram() for t in ("pyramid", "open3d")]
     return runs, hists

@@ -313,6 +313,18 @@ def _trace_grouped_fps(table, top, pts, order, group_start, centre, origin, inv_
                                       margin, margin_rel, camera_margin, far_level, near, near_rel)
 
 
+@numba.njit(cache=True, inline="always")
+def _lex_less(pts, i, j, a):
+    """Point i before point j comparing axis a first, then the next two axes."""
+    for q in range(3):
+        b = (a + q) % 3
+        if pts[i, b] < pts[j, b]:
+            return True
+        if pts[i, b] > pts[j, b]:
+            return False
+    return False
+
+
 @numba.njit(cache=True, parallel=True)
 def _trace_grouped_extremes(table, top, pts, order, group_start, centre, origin, inv_v, margin, margin_rel,
                             camera_margin, far_level, near, near_rel, out, refined):
@@ -331,19 +343,19 @@ def _trace_grouped_extremes(table, top, pts, order, group_start, centre, origin,
             refined[g] = False
             continue
         lo0 = lo1 = lo2 = hi0 = hi1 = hi2 = order[s]
-        for k in range(s + 1, e):
+        for k in range(s + 1, e):         # lexicographic ties: the probes do not depend on the point order
             i = order[k]
-            if pts[i, 0] < pts[lo0, 0]:
+            if _lex_less(pts, i, lo0, 0):
                 lo0 = i
-            if pts[i, 0] > pts[hi0, 0]:
+            if _lex_less(pts, hi0, i, 0):
                 hi0 = i
-            if pts[i, 1] < pts[lo1, 1]:
+            if _lex_less(pts, i, lo1, 1):
                 lo1 = i
-            if pts[i, 1] > pts[hi1, 1]:
+            if _lex_less(pts, hi1, i, 1):
                 hi1 = i
-            if pts[i, 2] < pts[lo2, 2]:
+            if _lex_less(pts, i, lo2, 2):
                 lo2 = i
-            if pts[i, 2] > pts[hi2, 2]:
+            if _lex_less(pts, hi2, i, 2):
                 hi2 = i
         probe = (lo0, hi0, lo1, hi1, lo2, hi2)
         answer = _trace_point(table, mask, top, pts[lo0, 0], pts[lo0, 1], pts[lo0, 2], centre, origin, inv_v,

@@ -80,10 +80,11 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
                              probes: int = 2):
     """:func:`occluded_pyramid` with probes per cell of pyramid level ``group_level`` (0: the voxel),
     in one compiled pass: where a cell's probes agree its other points take their answer, where
-    they differ every point of the cell is traced (see :func:`occluded_by_voxel`). ``probes``: 2
-    (the cell's first point and the one farthest from it), 6 (its extreme points along x, y and
-    z; cells of at most six points are traced point by point) or another number (farthest-point
-    sampling). Measured on the bench street's views (1.7 M points, 0.34-1.0 M queries per view):
+    they differ every point of the cell is traced (see :func:`occluded_by_voxel`). ``probes``: 6
+    (its extreme points along x, y and z, ties broken lexicographically, so the answer does not
+    depend on the order of the points; cells of at most six points are traced point by point —
+    what the transfer uses), 2 (the cell's first point and the one farthest from it) or another
+    number (farthest-point sampling). Measured on the bench street's views (1.7 M points, 0.34-1.0 M queries per view):
     level 0 / 2 probes 1.4-1.8x faster than tracing every point, 99.92-99.95 % equal decisions;
     level 2 / 6 probes 2.8-3.0x, 99.92-99.97 %; level 1 / 6 probes 1.7-2.3x, 99.99 %.
 
@@ -265,14 +266,13 @@ def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: fl
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
 
     ``per_voxel``: trace probes per cell instead of every point: with the pyramid tracer per cell
-    of ``group_level`` (:func:`occluded_pyramid_grouped`: two probes per voxel at level 0, the
-    cell's extreme points along x, y, z above), with Open3D two probes per voxel
-    (:func:`occluded_by_voxel`).
+    of ``group_level`` (:func:`occluded_pyramid_grouped`, the cell's extreme points along x, y,
+    z), with Open3D two probes per voxel (:func:`occluded_by_voxel`).
     """
     if tracer == "pyramid":
         if per_voxel:
             return occluded_pyramid_grouped(grid, points, centre, margin, margin_rel, far_level, near, camera_margin,
-                                            near_rel, group_level=group_level, probes=6 if group_level > 0 else 2)
+                                            near_rel, group_level=group_level, probes=6)
 
         def trace(p):
             return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
