@@ -14,6 +14,8 @@ from toolkit.io.las import LasSource, write_points
 
 METHODS = [("smooth", "gtsmooth", {"gt_free": {"self_weight": 0.5}}), ("relabel", "gtfree_geo", {}),
            ("relabel", "gtfree", {"gt_free": {"rounds": 2}}), ("confident", "gtfree_geo", {"action": "flip"})]
+# Each model-fitting case samples and fits three times (over 20 s on a loaded 2-core machine): slow.
+CASES = [METHODS[0]] + [pytest.param(*m, marks=pytest.mark.slow) for m in METHODS[1:]]
 
 
 def _write(root, truth: str):
@@ -32,7 +34,7 @@ def _write(root, truth: str):
     return paths
 
 
-@pytest.mark.parametrize("method,key,kw", METHODS)
+@pytest.mark.parametrize("method,key,kw", CASES)
 def test_gt_free_output_is_the_same_without_or_with_scrambled_truth(tmp_path, method, key, kw):
     specs = _specs(True, 0.5)
     outs = []
@@ -73,6 +75,7 @@ def test_relabel_corrects_context_minority_noise():
     assert (smooth.decide(nb, label, hist)[0][spilled & ~other] == 0).all()
 
 
+@pytest.mark.slow
 def test_gt_free_models_roundtrip(tmp_path):
     specs = _specs(True, 0.5)
     paths = _write(tmp_path, "kept")
