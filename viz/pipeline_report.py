@@ -196,7 +196,8 @@ def _cloud_view(rep: Report, stage_dirs: dict[str, Path], config: dict) -> None:
         names = cluster_names_from_report(cluster / "clusters.json")
     fragment, summary = cloud3d.cloud_view_html(strips, max_points, int(config.get("seed", 0)), names)
     rep.heading("The labelled cloud in 3-D")
-    where = f"campaign {campaign}" if campaign else "the points"
+    where = (campaign if campaign.lower().startswith("campaign") else f"campaign {campaign}") if campaign \
+        else "the points"
     rep.paragraph(f"{summary['points']:,} of the {summary['total']:,} points of {where} ({points.parent.name}/"
                   f"{points.name}), a seeded random subsample; coordinates in metres from "
                   f"({', '.join(f'{v:.0f}' for v in summary.get('origin', []))}). Choose a colouring on the right; "
