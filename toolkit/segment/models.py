@@ -885,16 +885,16 @@ def detect_model_kind(path) -> str:
     import zipfile
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "weight file not found", "pass --weights with an existing file")
     if path.suffix.lower() == ".onnx":
         return "onnx"
+    require_torch("the ESPNetv2 / ESPNet / TorchScript segmenters")   # every other kind runs on torch
+    if not path.is_file():
+        raise InputError(path, "weight file not found", "pass --weights with an existing file")
     if zipfile.is_zipfile(path):
         with zipfile.ZipFile(path) as z:
             names = z.namelist()
         if any("/code/" in n or n.startswith("code/") for n in names) and any(n.endswith("constants.pkl") for n in names):
             return "torchscript"
-    require_torch("reading torch weights")
     from .espnetv2 import is_espnetv2_state, read_state_dict
 
     state = read_state_dict(path)
