@@ -86,7 +86,7 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
     what the transfer uses), 2 (the cell's first point and the one farthest from it) or another
     number (farthest-point sampling). Measured on the bench street's views (1.7 M points, 0.34-1.0 M queries per view):
     level 0 / 2 probes 1.4-1.8x faster than tracing every point, 99.92-99.95 % equal decisions;
-    level 2 / 6 probes 2.8-3.0x, 99.92-99.97 %; level 1 / 6 probes 1.7-2.3x, 99.99 %.
+    level 2 / 6 probes 2.65-3.0x, 99.97-99.99 %; level 1 / 6 probes 1.7-2.3x, 99.99 %.
 
     ``return_refined``: also the share of the points that were traced one by one.
     """
