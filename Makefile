@@ -8,6 +8,8 @@ PIP    := $(PY) -m pip
 # open3d needs libusb; off-screen rendering needs Mesa EGL/GL (legacy visualizer) and Vulkan (Filament); LightGBM needs libgomp.
 DEB_PACKAGES := libusb-1.0-0 libgomp1 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libvulkan1 mesa-vulkan-drivers
 STAMP  := $(VENV)/.installed
+# torch build: auto (CPU unless an NVIDIA GPU answers nvidia-smi) | cpu | gpu | none; see tools/setup_env.py
+TORCH  ?= auto
 PYTEST_ARGS ?=
 
 .PHONY: all setup system-packages test test-all demo bench clean help table1
@@ -37,11 +39,11 @@ system-packages:
 	  fi; \
 	fi
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml tools/setup_env.py
 	@$(MAKE) --no-print-directory system-packages
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) install -q -e '.[all]'
+	$(PY) tools/setup_env.py --torch $(TORCH)
 	@touch $(STAMP)
 
 test: $(STAMP)
