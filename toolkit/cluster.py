@@ -233,7 +233,8 @@ def cluster_strip(paths: tuple[str, str], model: dict, overwrite: bool = False,
     gt_wrong = np.zeros(k + 1, dtype=np.int64)
     has_gt = False
     source = LasSource(src)
-    with LasWriter(dst, overwrite=overwrite) as writer:
+    with LasWriter(dst, overwrite=overwrite, crs=source.crs,
+                   classification_from="label" if "label" in source.extra_names else None) as writer:
         for chunk in source.chunks(chunk_size):
             hist = chunk.histogram()
             ids = km.predict(hist)

@@ -146,3 +146,47 @@ def get_label_set(name: str) -> LabelSet:
     except KeyError:
         raise InputError("label_set", f"unknown label set {name!r}",
                          f"use one of {', '.join(LABEL_SETS)}") from None
+
+
+# -- Cityscapes -> ASPRS LAS classification ------------------------------------------------------
+
+@dataclass(frozen=True)
+class AsprsTable:
+    """trainId -> ASPRS class code, read from ``asprs_classes.csv`` beside this module.
+
+    >>> ASPRS.from_train_ids([0, 2, 8, 9, 13, 255]).tolist()
+    [11, 6, 5, 2, 77, 1]
+    """
+
+    code: np.ndarray                 # (256,) uint8 LUT indexed by trainId; unknown ids -> 1
+    names: dict                      # ASPRS code -> its name
+
+    def from_train_ids(self, train_ids: np.ndarray) -> np.ndarray:
+        return self.code[np.asarray(train_ids).astype(np.intp, copy=False) & 0xFF]
+
+
+def load_asprs_table(path=None) -> AsprsTable:
+    import csv
+    from pathlib import Path
+
+    path = Path(path) if path else Path(__file__).with_name("asprs_classes.csv")
+    lut = np.ones(256, dtype=np.uint8)
+    names: dict = {}
+    seen = set()
+    with open(path, encoding="utf-8", newline="") as fh:
+        rows = csv.DictReader(line for line in fh if not line.startswith("#"))
+        for row in rows:
+            tid, code = int(row["train_id"]), int(row["asprs"])
+            if tid not in CITYSCAPES.train_ids or not 0 <= code <= 255:
+                raise InputError(str(path), f"row {row}: trainId must be 0-18 or 255 and asprs 0-255",
+                                 "fix the table")
+            lut[tid] = code
+            names[code] = row["asprs_name"]
+            seen.add(tid)
+    missing = sorted(set(int(t) for t in CITYSCAPES.train_ids) - seen)
+    if missing:
+        raise InputError(str(path), f"no ASPRS code for trainIds {missing}", "add a row for each")
+    return AsprsTable(lut, names)
+
+
+ASPRS = load_asprs_table()

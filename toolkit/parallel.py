@@ -85,8 +85,9 @@ class Executor:
                 raise InputError("--scheduler", f"cannot reach the Dask scheduler at {address} ({exc})",
                                  "start it (dask scheduler) or check the address") from None
         link = getattr(self._client, "dashboard_link", None)
-        if link and verbosity() >= 0:
-            print(f"Dask dashboard: {link}", file=sys.stderr)
+        if link and verbosity() >= 1:
+            # Only with -v: the embedded cluster (and its dashboard) ends with the stage.
+            print(f"Dask dashboard: {link} (while this stage runs)", file=sys.stderr)
         return self
 
     def __exit__(self, *exc) -> None:

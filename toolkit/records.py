@@ -31,6 +31,39 @@ class FieldSpec:
     dtype: str
     description: str
     las_dimension: str | None = None   # standard LAS dimension name, or None for an extra-byte field
+    no_data: int | float | None = None  # the value that means "none" (declared in the LAS extra-bytes VLR)
+    short: str | None = None            # LAS extra-byte description (<= 31 bytes); None: shortened description
+
+    @property
+    def las_description(self) -> str:
+        """The description as LAS stores it: at most 31 bytes (+ NUL), never cut inside a word."""
+        return short_description(self.short or self.description)
+
+
+def short_description(text: str, limit: int = 31) -> str:
+    """``text`` cut to ``limit`` bytes at a word boundary, a trailing parenthesis dropped first.
+
+    >>> short_description("number of images whose label was transferred to the point")
+    'number of images whose label'
+    >>> short_description("votes for traffic light (saturates at 65535)")
+    'votes for traffic light'
+    """
+    text = " ".join(text.split())
+    if len(text.encode()) <= limit:
+        return text
+    if "(" in text:
+        head = text[:text.index("(")].rstrip(" ,;:")
+        if head and len(head.encode()) <= limit:
+            return head
+        text = head or text
+    words, out = text.split(" "), ""
+    for w in words:
+        nxt = f"{out} {w}" if out else w
+        if len(nxt.encode()) > limit:
+            break
+        out = nxt
+    out = out.rstrip(" ,;:-/")
+    return out or text.encode()[:limit].decode(errors="ignore")
 
 
 CORE_FIELDS = (
@@ -40,7 +73,7 @@ CORE_FIELDS = (
     FieldSpec("gps_time", "f8", "time of measurement [s], the trajectory's time base", "gps_time"),
     FieldSpec("intensity", "u2", "return intensity", "intensity"),
     FieldSpec("strip_id", "u2", "scan strip / scanner id (LAS point_source_id)", "point_source_id"),
-    FieldSpec("campaign_id", "u2", "index of the campaign in the manifest"),
+    FieldSpec("campaign_id", "u2", "index of the campaign in the manifest", short="campaign index (manifest)"),
 )
 
 # Standard LAS dimensions we carry through unchanged when a file has them.
@@ -59,27 +92,38 @@ PASSTHROUGH_FIELDS = (
 HIST_FIELDS = tuple(FieldSpec(name, "u2", f"votes for {cls} (saturates at 65535)")
                     for name, cls in zip(CITYSCAPES.field_names, CITYSCAPES.names))
 
-SOFT_HIST_FIELDS = tuple(FieldSpec("p" + name, "f4", f"summed probability of {cls} (lt-transfer --soft)")
+SOFT_HIST_FIELDS = tuple(FieldSpec("p" + name, "f4", f"summed probability of {cls} (lt-transfer --soft)",
+                                   short=f"probability sum, {cls}")
                          for name, cls in zip(CITYSCAPES.field_names, CITYSCAPES.names))
 
 RESULT_FIELDS = HIST_FIELDS + SOFT_HIST_FIELDS + (
-    FieldSpec("n_views", "u2", "number of images whose label was transferred to the point"),
-    FieldSpec("label", "u1", "majority trainId (255 = void / never seen)"),
-    FieldSpec("entropy", "f4", "Shannon entropy of the normalised histogram [bits]"),
-    FieldSpec("never_seen", "u1", "1 if no image ever saw the point"),
-    FieldSpec("gt_label", "u1", "ground-truth trainId (255 = void / unknown)"),
-    FieldSpec("gt_instance", "u4", "ground-truth object instance id (0 = stuff)"),
-    FieldSpec("v_count", "u2", "number of distinct campaigns that measured the point's voxel"),
-    FieldSpec("v_norm", "f4", "v_count / number of campaigns, 0 (dynamic) .. 1 (static)"),
-    FieldSpec("cluster", "u2", "histogram k-means cluster id"),
-    FieldSpec("clean_label", "u1", "label after cleaning (255 = removed)"),
-    FieldSpec("keep", "u1", "1 if the point survives cleaning"),
-    FieldSpec("clean_action", "u1", "0 keep, 1 flipped, 2 removed"),
+    FieldSpec("n_views", "u2", "number of images whose label was transferred to the point",
+              short="images that voted for the point"),
+    FieldSpec("label", "u1", "majority trainId (255 = void / never seen)", no_data=255,
+              short="majority Cityscapes trainId"),
+    FieldSpec("entropy", "f4", "Shannon entropy of the normalised histogram [bits]", short="label entropy [bits]"),
+    FieldSpec("never_seen", "u1", "1 if no image ever saw the point", short="1 = no image saw the point"),
+    FieldSpec("gt_label", "u1", "ground-truth trainId (255 = void / unknown)", no_data=255,
+              short="ground-truth trainId"),
+    FieldSpec("gt_instance", "u4", "ground-truth object instance id (0 = stuff)", short="ground-truth instance id"),
+    FieldSpec("v_count", "u2", "number of distinct campaigns that measured the point's voxel",
+              short="campaigns that saw the voxel"),
+    FieldSpec("v_norm", "f4", "v_count / number of campaigns, 0 (dynamic) .. 1 (static)",
+              short="v_count / campaigns, 0..1"),
+    FieldSpec("cluster", "u2", "histogram k-means cluster id (65535 = no votes)", no_data=65535,
+              short="histogram k-means cluster id"),
+    FieldSpec("clean_label", "u1", "label after cleaning (255 = removed)", no_data=255,
+              short="trainId after cleaning"),
+    FieldSpec("keep", "u1", "1 if the point survives cleaning", short="1 = kept by cleaning"),
+    FieldSpec("clean_action", "u1", "0 keep, 1 flipped, 2 removed", short="0 keep, 1 flipped, 2 removed"),
+    FieldSpec("train_label", "u1", "final training label, trainId (255 = ignore: removed / void)", no_data=255,
+              short="training trainId"),
 )
 
 # Per-point sensor attributes some readers provide (stored as extra bytes).
 SENSOR_FIELDS = (
-    FieldSpec("ring", "u1", "laser beam / ring index of a multi-beam scanner (nuScenes, KITTI raw)"),
+    FieldSpec("ring", "u1", "laser beam / ring index of a multi-beam scanner (nuScenes, KITTI raw)",
+              short="laser ring / beam index"),
 )
 
 FIELDS: Mapping[str, FieldSpec] = {f.name: f for f in CORE_FIELDS + PASSTHROUGH_FIELDS + RESULT_FIELDS + SENSOR_FIELDS}

@@ -272,7 +272,7 @@ def stage_export(ctx) -> dict:
     strips = [p for _, p in find_strips(src)]
     o = ctx.options
     return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
-                               features=o["features"])
+                               features=o["features"], rgb=o["rgb"])
 
 
 def _read_json(path: Path, key: str | None = None) -> dict:
@@ -331,7 +331,8 @@ def provenance(cfg: dict, records, started: float) -> dict:
         "toolkit": __version__, "python": platform.python_version(), "platform": platform.platform(),
         "libraries": versions, "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
         "started_unix": round(started, 3), "wall_seconds": round(time.time() - started, 3),
-        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3), "key": r.key,
+        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3),
+                    "cpu_seconds": round(r.cpu_seconds, 3), "key": r.key,
                     "outputs_hash": r.outputs_hash} for r in records],
     }
 
@@ -363,7 +364,7 @@ def main(args) -> int:
     records = run_stages(build_stages(cfg), out, cfg, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:
-        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s")
+        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s  {r.cpu_seconds:8.1f} CPU-s")
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
     return 0

@@ -263,7 +263,7 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
         blocks = ((pc, None) for pc in src.chunks(chunk_size))
     else:
         blocks = strip_features(src_path, spec, chunk_size)
-    with LasWriter(out_path, overwrite=overwrite) as writer:
+    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label") as writer:
         for pc, X in blocks:
             if model.method == "entropy" and not all(f in pc for f in CITYSCAPES.field_names):
                 raise InputError(src_path, "no label histogram (hist_* fields)", "run lt-transfer first")

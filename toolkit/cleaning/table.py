@@ -32,7 +32,7 @@ from ..evaluation import PAPER_TABLE1, PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN, 
 from ..features import FeatureSpec
 from ..io.atomic import check_writable, write_text_atomic
 from ..labels import CITYSCAPES
-from ..progress import log
+from ..progress import log, progress
 from .learned import RemoveOrFlip
 from .train import collect, evaluate_decision, fit_cleaner, split, strip_fields
 
@@ -82,7 +82,11 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
     timings = {"sampling": t_collect}
     models_dir = out_dir / "models"
 
+    n_fits = 3 + 6 * len(variants) + gt_free * (1 + geometry)
+    bar = progress(total=n_fits, desc="Table 1 columns", unit="column")
+
     def record(name, model, report, elapsed):
+        bar.update(1)
         rows[name] = {"test": report["test"], "train": report["train"]}
         timings[name] = elapsed
         if model is not None:
@@ -123,6 +127,7 @@ def make_table(paths: list, out_dir, max_points: int = 60_000, test_size: float 
             model, report = fit_cleaner("confident", sample, specs["gtfree_geo"], idx["gtfree_geo"], test_size, seed,
                                         n_iter, classes)
             record("GT-free +geo", model, report, time.perf_counter() - t)
+    bar.close()
     result = _result(rows, classes, has_v, len(sample), len(tr), len(te), timings,
                      {"max_points": max_points, "seed": seed, "n_iter": n_iter, "cell": cell, "test_size": test_size,
                       "geometry": geometry,

@@ -22,7 +22,8 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import PointFileError
-from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud
+from ..labels import ASPRS
+from ..records import CORE_DTYPE, FIELDS, PASSTHROUGH_FIELDS, PointCloud, short_description
 from .atomic import atomic_path
 
 DEFAULT_CHUNK = 1_000_000
@@ -377,6 +378,14 @@ class LasSource:
             d[name] = values if element is None else values[:, element]
         return pc
 
+    @property
+    def crs(self):
+        """The file's CRS as a ``pyproj.CRS`` (WKT or GeoTIFF VLRs), or None when it has none."""
+        try:
+            return self.header.parse_crs()
+        except Exception:
+            return None
+
     def summary(self, scan: bool = False) -> LasSummary:
         """Header facts; with ``scan`` also the time span and per-extra-field ranges (reads all points)."""
         h = self.header
@@ -461,8 +470,14 @@ class LasWriter:
     """
 
     def __init__(self, path, overwrite: bool = False, offset=None, scale: float = 0.001,
-                 epsg: int | None = None, fields: tuple[str, ...] | None = None, creation_date=None):
+                 epsg: int | None = None, fields: tuple[str, ...] | None = None, creation_date=None,
+                 crs=None, classification_from: str | None = None):
         self.path = Path(path)
+        # crs: EPSG code, "EPSG:n", WKT or a pyproj.CRS (e.g. LasSource(src).crs); epsg is the old spelling.
+        self.crs = crs if crs is not None else epsg
+        # classification_from: a trainId field (label, clean_label, train_label) whose classes become
+        # the LAS `classification` through the Cityscapes -> ASPRS table (toolkit/asprs_classes.csv).
+        self.classification_from = classification_from
         self.creation_date = creation_date   # datetime.date for the header (default: today)
         self.overwrite = overwrite
         self.offset = offset
@@ -543,16 +558,16 @@ class LasWriter:
             if kind not in _EXTRA_TYPES:
                 raise PointFileError(str(self.path), f"field {name!r} has dtype {dt} that LAS extra bytes cannot hold",
                                      "cast it to an integer or float type")
-            desc = FIELDS[name].description[:31] if name in FIELDS else name[:31]
-            extras.append(laspy.ExtraBytesParams(name=name, type=np.dtype(kind), description=desc))
+            spec = FIELDS.get(name)
+            desc = spec.las_description if spec else short_description(name)
+            no_data = None
+            if spec is not None and spec.no_data is not None and np.dtype(kind) == np.dtype(spec.dtype):
+                no_data = [spec.no_data]   # declared in the descriptor (options bit 0), LAS 1.4 R15 table 24
+            extras.append(laspy.ExtraBytesParams(name=name, type=np.dtype(kind), description=desc, no_data=no_data))
         if extras:
             header.add_extra_dims(extras)
-        if self.epsg:
-            try:
-                import pyproj
-                header.add_crs(pyproj.CRS.from_epsg(int(self.epsg)))
-            except ImportError:
-                pass  # CRS is recorded in the manifest; pyproj is optional for the LAS VLR
+        if self.crs is not None:
+            _add_crs(header, self.crs, str(self.path))
         self._extras = [e.name for e in extras]
         self._names = names
         self._header = header
@@ -578,6 +593,17 @@ class LasWriter:
         std = {f.name: f.las_dimension for f in PASSTHROUGH_FIELDS}
         for name in self._std:
             rec[std[name]] = chunk[name]
+        # LAS 1.4 numbers returns from 1: a single-return scanner (or a source that left them 0)
+        # gets 1 of 1, which readers need to show "first / last / only" returns.
+        ret = np.asarray(rec.return_number)
+        if (ret == 0).any():
+            rec.return_number = np.where(ret == 0, 1, ret)
+            rec.number_of_returns = np.maximum(np.asarray(rec.number_of_returns), np.asarray(rec.return_number))
+        if self.classification_from is not None:
+            if self.classification_from not in chunk:
+                raise PointFileError(str(self.path), f"no field {self.classification_from!r} to classify from",
+                                     "write the label field, or no classification")
+            rec.classification = ASPRS.from_train_ids(chunk[self.classification_from])
         for name in self._extras:
             rec[name] = chunk[name]
         self._writer.write_points(rec)
@@ -589,6 +615,28 @@ def write_points(path, cloud: PointCloud, overwrite: bool = False, **kwargs) -> 
     with LasWriter(path, overwrite=overwrite, **kwargs) as w:
         w.write(cloud)
     return Path(path)
+
+
+def _add_crs(header, crs, where: str) -> None:
+    """Store ``crs`` the way LAS 1.4 expects for point formats 6-10: an OGC WKT VLR (LASF_Projection,
+    record 2112; WKT1, which every reader parses) and the global-encoding WKT bit, no GeoTIFF keys."""
+    try:
+        import pyproj
+    except ImportError:  # pragma: no cover - pyproj is a dependency
+        return
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    try:
+        if isinstance(crs, (int, np.integer)):
+            crs = pyproj.CRS.from_epsg(int(crs))
+        elif not isinstance(crs, pyproj.CRS):
+            crs = pyproj.CRS.from_user_input(crs)
+    except Exception as exc:
+        raise PointFileError(where, f"unknown CRS {str(crs)[:60]!r} ({_short(exc)})",
+                             "give an EPSG code or a WKT string") from None
+    wkt = crs.to_wkt("WKT1_GDAL") or crs.to_wkt()
+    header.vlrs.append(WktCoordinateSystemVlr(wkt))
+    header.global_encoding.wkt = True
 
 
 def _clean(name: str) -> str:

@@ -31,7 +31,8 @@ DEFAULTS: dict = {
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
               "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000},
     "evaluate_clean": {"enabled": True},
-    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
+    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"],
+               "rgb": "label"},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
     "report": {"enabled": True},
 }
@@ -103,6 +104,7 @@ enabled = true
 tile_size = 50.0                # metres
 formats = ["laz", "npy"]
 features = ["intensity"]
+rgb = "label"                   # LAS colour: label (Cityscapes colour of the training label) | keep | none
 
 [render]                        # off-screen pictures for the report
 enabled = true

@@ -4,7 +4,11 @@ Two forms, both cut into fixed-origin square tiles of ``tile_size`` metres (a po
 tile ``floor((x, y) / tile_size)``, so tiles line up across runs and campaigns):
 
 * ``laz/tile_<ix>_<iy>.laz`` — every point with all its fields, ``train_label`` (the final
-  trainId, 255 = removed / void) and ``keep`` (1 = usable for training);
+  trainId, 255 = removed / void) and ``keep`` (1 = usable for training); for GIS tools also the
+  strips' CRS (OGC WKT VLR), ``classification`` from ``train_label`` through the Cityscapes ->
+  ASPRS table (``toolkit/asprs_classes.csv``: road 11, building 6, vegetation 5, terrain 2, the
+  rest 64 + trainId, void / removed 1) and, with ``rgb="label"``, the Cityscapes colour of
+  ``train_label`` as 16-bit RGB (point format 7; 8 when the points carry NIR);
 * ``npy/tile_<ix>_<iy>/`` — ``points.npy`` (n, 3) float32 relative to the tile's ``origin`` (in
   ``meta.json``; float64 world coordinates would waste precision and memory in a network),
   ``features.npy`` (n, F) float32, ``labels.npy`` (n,) uint8 (255 = ignore), plus one
@@ -28,7 +32,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.atomic import atomic_path, write_text_atomic
 from ..io.las import LasSource, LasWriter
-from ..labels import CITYSCAPES, VOID_TRAIN_ID
+from ..labels import ASPRS, CITYSCAPES, VOID_TRAIN_ID
 from ..progress import progress
 from ..records import PointCloud
 
@@ -62,15 +66,39 @@ def _feature_matrix(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
     return np.stack(cols, axis=1) if cols else np.zeros((len(cloud), 0), np.float32)
 
 
+def strips_crs(strips: Sequence[Path]):
+    """The one CRS of all ``strips`` (pyproj.CRS), None when none has one; refuses a mix."""
+    found = {}
+    for strip in strips:
+        crs = LasSource(strip).crs
+        if crs is not None:
+            found.setdefault(crs.to_wkt(), (crs, strip))
+    if len(found) > 1:
+        (a, pa), (b, pb) = list(found.values())[:2]
+        raise InputError("export", f"strips in different CRS: {pa} ({a.name}) and {pb} ({b.name})",
+                         "reproject the campaigns into one CRS first")
+    return next(iter(found.values()))[0] if found else None
+
+
+def label_rgb(train_label: np.ndarray) -> dict[str, np.ndarray]:
+    """16-bit LAS red/green/blue of each trainId's Cityscapes colour (void black)."""
+    rgb = CITYSCAPES.palette()[train_label].astype(np.uint16) * 257
+    return {"red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]}
+
+
 def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float = 50.0,
                         formats: Sequence[str] = ("laz", "npy"), features: Sequence[str] = DEFAULT_FEATURES,
-                        chunk_size: int = 1_000_000) -> dict:
+                        chunk_size: int = 1_000_000, rgb: str = "label") -> dict:
     out_dir = Path(out_dir)
+    if rgb not in ("label", "none", "keep"):
+        raise InputError("export.rgb", f"unknown value {rgb!r}",
+                         "use label (Cityscapes colours), keep (the points' own RGB) or none")
     if not tile_size > 0:
         raise InputError("export.tile_size", f"must be > 0 metres, got {tile_size}", "")
     unknown = set(formats) - {"laz", "las", "npy"}
     if unknown:
         raise InputError("export.formats", f"unknown formats {sorted(unknown)}", "use laz, las and/or npy")
+    crs = strips_crs(strips)
     scratch = out_dir / ".tiles.scratch"
     if scratch.exists():
         shutil.rmtree(scratch)
@@ -80,7 +108,12 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
     for strip in progress(list(strips), desc="export: bucket", unit="strip"):
         for chunk in LasSource(strip).chunks(chunk_size):
             label, keep = final_labels(chunk)
-            chunk = chunk.with_fields(train_label=label, keep=keep.astype(np.uint8))
+            added = {"train_label": label, "keep": keep.astype(np.uint8)}
+            if rgb == "label":
+                added.update(label_rgb(label))
+            elif rgb == "none":
+                chunk = chunk.drop_fields(*[c for c in ("red", "green", "blue") if c in chunk])
+            chunk = chunk.with_fields(**added)
             ix = np.floor(chunk["x"] / tile_size).astype(np.int64)
             iy = np.floor(chunk["y"] / tile_size).astype(np.int64)
             order = np.lexsort((iy, ix))
@@ -94,7 +127,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                 tiles.setdefault(key, []).append(path)
                 piece += 1
     summary = {"tile_size": tile_size, "tiles": len(tiles), "points": 0, "kept": 0, "features": list(features),
-               "class_counts": {}}
+               "crs": (f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.name) if crs is not None else None,
+               "rgb": rgb, "class_counts": {}}
     counts = np.zeros(256, dtype=np.int64)
     for key in progress(sorted(tiles), desc="export: tiles", unit="tile"):
         data = np.concatenate([np.load(p, allow_pickle=False) for p in tiles[key]])
@@ -105,7 +139,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
         counts += np.bincount(cloud["train_label"], minlength=256)
         for fmt in formats:
             if fmt in ("laz", "las"):
-                with LasWriter(out_dir / fmt / f"{name}.{fmt}", overwrite=True) as w:
+                with LasWriter(out_dir / fmt / f"{name}.{fmt}", overwrite=True, crs=crs,
+                               classification_from="train_label") as w:
                     w.write(cloud)
         if "npy" in formats:
             tile_dir = out_dir / "npy" / name
@@ -120,8 +155,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                     with open(tmp, "wb") as fh:
                         np.save(fh, arr, allow_pickle=False)
             write_text_atomic(tile_dir / "meta.json", json.dumps(
-                {"origin": origin.tolist(), "tile": list(key), "tile_size": tile_size, "points": len(cloud)},
-                indent=2))
+                {"origin": origin.tolist(), "tile": list(key), "tile_size": tile_size, "points": len(cloud),
+                 "crs": summary["crs"], "crs_wkt": crs.to_wkt() if crs is not None else None}, indent=2))
     shutil.rmtree(scratch)
     summary["class_counts"] = {CITYSCAPES.names[CITYSCAPES.bins_from_train_ids(np.array([t]))[0]]: int(counts[t])
                                for t in range(256) if counts[t] and (t < 19 or t == VOID_TRAIN_ID)}
@@ -132,6 +167,8 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
                         for t, n, col in zip(CITYSCAPES.train_ids[:19], CITYSCAPES.names[:19], CITYSCAPES.colors[:19])],
             "features": list(features),
             "points": "float32 metres relative to meta.json origin (world CRS)",
+            "crs": summary["crs"],
+            "asprs_classification": {CITYSCAPES.names[i]: int(ASPRS.code[t]) for i, t in enumerate(CITYSCAPES.train_ids)},
         }
         write_text_atomic(out_dir / "npy" / "class_map.json", json.dumps(class_map, indent=2))
     return summary

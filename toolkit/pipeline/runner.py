@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import resource
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from typing import Any, Callable, Sequence
 
 from ..errors import InputError
 from ..io.atomic import TMP_PREFIX, write_text_atomic
-from ..progress import log
+from ..progress import heartbeat, log
 
 MARKER = ".stage.json"
 _BLOCK = 1 << 20
@@ -111,6 +112,17 @@ class StageRecord:
     key: str = ""
     outputs_hash: str = ""
     summary: dict = field(default_factory=dict)
+    cpu_seconds: float = 0.0  # user + system time of this process and its finished children (Dask workers)
+
+
+def cpu_seconds() -> float:
+    """CPU time so far of this process plus its terminated, waited-for children (the worker
+    processes of a stage's embedded Dask cluster end with the stage, so they are counted)."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        r = resource.getrusage(who)
+        total += r.ru_utime + r.ru_stime
+    return total
 
 
 def _stage_key(stage: Stage, upstream: dict[str, str]) -> str:
@@ -164,14 +176,15 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
         final.mkdir(parents=True)
         ctx = StageContext(final, dict(stage.options), dict(dirs), config, executor)
         log.warning("stage %s: running", stage.name)
-        t0 = time.perf_counter()
-        summary = stage.func(ctx) or {}
-        seconds = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), cpu_seconds()
+        with heartbeat(f"{stage.name} ({number}/{len(stages)})"):
+            summary = stage.func(ctx) or {}
+        seconds, cpu = time.perf_counter() - t0, cpu_seconds() - c0
         outputs_hash = hash_tree(final)
         write_text_atomic(final / MARKER, json.dumps(
             {"stage": stage.name, "key": key, "outputs_hash": outputs_hash, "seconds": round(seconds, 3),
-             "summary": summary}, indent=2, sort_keys=True, default=_json_default))
+             "cpu_seconds": round(cpu, 3), "summary": summary}, indent=2, sort_keys=True, default=_json_default))
         upstream[stage.name] = outputs_hash
         dirs[stage.name] = final
-        records.append(StageRecord(stage.name, "ran", seconds, key, outputs_hash, summary))
+        records.append(StageRecord(stage.name, "ran", seconds, key, outputs_hash, summary, cpu))
     return records
