@@ -123,7 +123,8 @@ def stage_segment(ctx) -> dict:
 def stage_transfer(ctx) -> dict:
     o = ctx.options
     argv = ["--dataset", _dataset_dir(ctx), "--out", ctx.out_dir, "--occlusion", o["occlusion"],
-            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"]] + _execution(ctx.config)
+            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"], "--time-window", o["time_window"]] \
+        + _execution(ctx.config)
     if o["soft"]:
         argv.append("--soft")
     call_tool("transfer", argv, ctx.config["_logs"])

@@ -135,7 +135,8 @@ def main(args) -> int:
                                        overwrite=args.overwrite, threads=args.threads or 1)
     if args.report is not None:
         write_text_atomic(args.report, json.dumps(report.to_dict(), indent=2, default=str) + "\n", overwrite=True)
-    print(report.summary())
+    if not args.quiet:
+        print(report.summary())
     if report.failed:
         print(f"error: {len(report.failed)} image(s) failed, e.g. {report.failed[0][1]}; "
               "fix or remove them and rerun (finished images are kept)", file=sys.stderr)

@@ -23,7 +23,8 @@ DEFAULTS: dict = {
     "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
     "segment": {"enabled": False, "model": "espnet", "weights": "", "variant": "decoder", "device": "cpu",
                 "batch": 1, "probabilities": False},
-    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False},
+    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
+                 "time_window": 10.0},
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
@@ -67,6 +68,7 @@ occlusion = "raytrace"          # raytrace | zbuffer | none
 voxel_size = 0.10               # metres, the occlusion grid
 tracer = "pyramid"              # pyramid (ours) | open3d
 soft = false                    # sum probabilities instead of votes
+time_window = 10.0              # seconds around each exposure (needs gps_time per point); 0: the whole strip
 
 [align]                         # ICP of every campaign onto the reference campaign
 enabled = true

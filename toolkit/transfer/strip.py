@@ -361,6 +361,12 @@ def _whole(task, ds, campaign, strip, images, src, origin, scale, out_path):
     t_lo = float(window.t[fin].min()) if fin.any() else np.inf
     t_hi = float(window.t[fin].max()) if fin.any() else -np.inf
     n_fin = int(fin.sum())
+    if opts.time_window is not None and len(cloud) and not n_fin:
+        # Without per-point times no point falls in any exposure's window: say so rather than
+        # write a strip without a single vote.
+        raise InputError(str(src.path), f"none of its {len(cloud)} points has a finite gps_time, which the time "
+                         "window needs", "pass --time-window 0 (every image sees the whole strip; pipeline: "
+                         "[transfer] time_window = 0) or write per-point gps_time into the strips")
     for ti, im in _relevant(images, t_lo, t_hi, opts.time_window):
         if opts.time_window is None:
             lo_hi = (0, len(window))
