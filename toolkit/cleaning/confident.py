@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import InputError, MissingDependencyError
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import CompiledForest
+from .learned import _fast
 
 VOID = 255
 DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
@@ -71,7 +72,7 @@ class ConfidentCleaner:
                              f"give at least {self.min_class_points} points of two classes")
         use = np.isin(label, self.classes_)
         Xu, yu = X[use], np.searchsorted(self.classes_, label[use])
-        params = {**DEFAULT_PARAMS, **(self.params or {})}
+        params = _fast({**DEFAULT_PARAMS, **(self.params or {})})
         seed = self.random_state if isinstance(self.random_state, int) else 0
         proba = np.zeros((len(yu), len(self.classes_)))
         folds = StratifiedKFold(self.n_splits, shuffle=True, random_state=seed)

@@ -51,6 +51,42 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
                   "reg_lambda": 1.0}
 
 
+# Cheaper LightGBM (issue 20, part 5), the same columns and methods: 63 histogram bins instead
+# of 255 and column-wise histograms fixed (no layout test per fit) for every fit; without a search
+# (n_iter = 0), early stopping on a stratified 10 % of the training points (patience 10 rounds,
+# at most n_estimators; the multiclass task at learning rate 0.1 instead of 0.05), and the round
+# count it found is what the out-of-fold fits of the tuned variants use; with a search, the
+# cross-validated candidates see at most SEARCH_SAMPLE points and only the best is refitted on all.
+# FAST = False restores the earlier setting (lt-bench / the measurement in docs/results).
+FAST = True
+FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
+EARLY_STOPPING = {"validation": 0.1, "patience": 10}
+SEARCH_SAMPLE = 20_000
+
+
+def _fast(params: dict) -> dict:
+    return {**FAST_PARAMS, **params} if FAST else dict(params)
+
+
+def _fit_early_stopped(base, X, y, sample_weight, seed: int):
+    """Fit ``base`` with early stopping on a stratified validation share; returns (booster, rounds)."""
+    import lightgbm
+    from sklearn.model_selection import train_test_split
+
+    idx = np.arange(len(y))
+    try:
+        tr, va = train_test_split(idx, test_size=EARLY_STOPPING["validation"], random_state=seed, stratify=y)
+    except ValueError:  # a class with a single point: an unstratified split
+        tr, va = train_test_split(idx, test_size=EARLY_STOPPING["validation"], random_state=seed)
+    base.fit(X[tr], y[tr], sample_weight=None if sample_weight is None else sample_weight[tr],
+             eval_set=[(X[va], y[va])],
+             callbacks=[lightgbm.early_stopping(EARLY_STOPPING["patience"], verbose=False)])
+    rounds = int(base.best_iteration_ or base.n_estimators)
+    # Keep only the rounds up to the best one, so the compiled forest and predict agree.
+    booster = lightgbm.Booster(model_str=base.booster_.model_to_string(num_iteration=rounds))
+    return booster, rounds
+
+
 def _check_xy(X, *arrays, where="training data"):
     X = np.asarray(X, dtype=np.float32)
     if X.ndim != 2:
@@ -83,7 +119,13 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         # with rare classes (measured: 3 % mean IoU); a damped, regularised setting inside the
         # search space does not.
         fixed = dict(params or (DEFAULT_MULTICLASS_PARAMS if objective == "multiclass" else {"max_depth": 8}))
+        if FAST and not params and objective == "multiclass":
+            fixed["learning_rate"] = 0.1
+        fixed = _fast(fixed)
         base.set_params(**fixed)
+        if FAST and len(y) >= 200:
+            booster, rounds = _fit_early_stopped(base, X, y, sample_weight, seed)
+            return booster, {**fixed, "n_estimators": rounds}, float("nan")
         base.fit(X, y, sample_weight=sample_weight)
         return base.booster_, fixed, float("nan")
     _, counts = np.unique(y, return_counts=True)
@@ -91,12 +133,26 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
     if folds < 2:
         raise InputError("training data", "a class has a single point, cross-validation needs two per class",
                          "label more points of each class")
+    if FAST:
+        base.set_params(**FAST_PARAMS)
+    Xs, ys, ws = X, y, sample_weight
+    if FAST and len(y) > SEARCH_SAMPLE:
+        # The search compares candidates on a stratified sample; the winner is refitted on all points.
+        from sklearn.model_selection import train_test_split
+        keep, _ = train_test_split(np.arange(len(y)), train_size=SEARCH_SAMPLE, random_state=seed,
+                                   stratify=y if counts.min() >= 2 else None)
+        Xs, ys = X[keep], y[keep]
+        ws = None if sample_weight is None else sample_weight[keep]
     search = RandomizedSearchCV(base, search_space or SEARCH_SPACE, n_iter=n_iter, scoring=scoring,
                                 cv=StratifiedKFold(folds, shuffle=True, random_state=seed),
-                                random_state=seed, refit=True, error_score="raise")
-    search.fit(X, y, **({} if sample_weight is None else {"sample_weight": sample_weight}))
+                                random_state=seed, refit=Xs is X, error_score="raise")
+    search.fit(Xs, ys, **({} if ws is None else {"sample_weight": ws}))
     best = {k: (v.item() if hasattr(v, "item") else v) for k, v in search.best_params_.items()}
-    return search.best_estimator_.booster_, best, float(search.best_score_)
+    if Xs is X:
+        return search.best_estimator_.booster_, _fast(best) if FAST else best, float(search.best_score_)
+    final = base.set_params(**best)
+    final.fit(X, y, sample_weight=sample_weight)
+    return final.booster_, _fast(best), float(search.best_score_)
 
 
 # -- decision rules chosen on the training split -----------------------------------------------
