@@ -78,9 +78,12 @@ def _fit_early_stopped(base, X, y, sample_weight, seed: int):
         tr, va = train_test_split(idx, test_size=EARLY_STOPPING["validation"], random_state=seed, stratify=y)
     except ValueError:  # a class with a single point: an unstratified split
         tr, va = train_test_split(idx, test_size=EARLY_STOPPING["validation"], random_state=seed)
+    import inspect
+    # lightgbm >= 4.7 takes eval_X / eval_y (eval_set is deprecated there); older ones eval_set
+    evals = ({"eval_X": (X[va],), "eval_y": (y[va],)} if "eval_X" in inspect.signature(base.fit).parameters
+             else {"eval_set": [(X[va], y[va])]})
     base.fit(X[tr], y[tr], sample_weight=None if sample_weight is None else sample_weight[tr],
-             eval_set=[(X[va], y[va])],
-             callbacks=[lightgbm.early_stopping(EARLY_STOPPING["patience"], verbose=False)])
+             callbacks=[lightgbm.early_stopping(EARLY_STOPPING["patience"], verbose=False)], **evals)
     rounds = int(base.best_iteration_ or base.n_estimators)
     # Keep only the rounds up to the best one, so the compiled forest and predict agree.
     booster = lightgbm.Booster(model_str=base.booster_.model_to_string(num_iteration=rounds))
