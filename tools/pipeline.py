@@ -193,7 +193,8 @@ def stage_transfer(ctx) -> dict:
     if "segment" not in ctx.stage_dirs:
         _check_label_images(ctx)
     argv = ["--dataset", _dataset_dir(ctx), "--out", ctx.out_dir, "--occlusion", o["occlusion"],
-            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"]] + _execution(ctx.config)
+            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"], "--time-window", o["time_window"]] \
+        + _execution(ctx.config)
     if o["soft"]:
         argv.append("--soft")
     if o.get("min_coverage"):
@@ -409,7 +410,7 @@ def stage_export(ctx) -> dict:
     o = ctx.options
     frames = all(c.is_frames for c in _dataset(ctx).campaigns)
     return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
-                               features=o["features"], per_strip=frames)
+                               features=o["features"], per_strip=frames, rgb=o["rgb"])
 
 
 def _read_json(path: Path, key: str | None = None) -> dict:
@@ -474,7 +475,8 @@ def provenance(cfg: dict, records, started: float) -> dict:
         "toolkit": __version__, "python": platform.python_version(), "platform": platform.platform(),
         "libraries": versions, "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
         "started_unix": round(started, 3), "wall_seconds": round(time.time() - started, 3),
-        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3), "key": r.key,
+        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3),
+                    "cpu_seconds": round(r.cpu_seconds, 3), "key": r.key,
                     "outputs_hash": r.outputs_hash} for r in records],
     }
 
@@ -515,7 +517,7 @@ def _run(args, cfg: dict, out: Path) -> int:
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:
         why = f"  ({r.summary['reason']})" if r.status == "n/a" else ""
-        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s{why}")
+        print(f"{r.name:<15} {r.status:<8} {r.seconds:8.1f} s  {r.cpu_seconds:8.1f} CPU-s{why}")
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
     if report.with_suffix(".md").exists():

@@ -35,7 +35,7 @@ from ..evaluation import PAPER_TABLE1, PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN, 
 from ..features import FeatureSpec
 from ..io.atomic import check_writable, write_text_atomic
 from ..labels import CITYSCAPES
-from ..progress import log
+from ..progress import log, progress
 from .learned import RemoveOrFlip
 from .train import collect, evaluate_decision, fit_cleaner, strip_fields
 
@@ -137,7 +137,12 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
     rows: dict[str, dict] = {}
     timings = {"sampling": t_collect}
 
+    # Columns: Entropy x2, Removed (h only), then per variant Removed / Flipped / Remove-or-flip (x2 tuned).
+    n_fits = 3 + len(variants) * (3 + 3 * with_tuned) + len(gt_free_methods)
+    bar = progress(total=n_fits, desc="Table 1 columns", unit="column")
+
     def record(name, model, report, elapsed):
+        bar.update(1)
         rows[name] = {"test": report["test"], "train": report["train"]}
         timings[name] = elapsed
         if model is not None and models_dir is not None:
@@ -181,6 +186,7 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
                "min_support": min_support, "tuned": with_tuned, "strips": [str(p) for p in paths]}
     if sample.split is not None:
         options["tiles"] = sample.split
+    bar.close()
     # Timings go to the log (-v), not into table1.json: identical runs give identical bytes.
     log.info("table timings [s]: %s", {k: round(v, 2) for k, v in timings.items()})
     return _result(rows, classes, has_v, len(sample), len(tr), len(te), timings, options,

@@ -24,7 +24,8 @@ DEFAULTS: dict = {
     "segment": {"enabled": False, "model": "auto", "weights": "", "variant": "decoder", "input_size": "",
                 "device": "cpu", "batch": 1, "probabilities": False},
     "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
-                 "min_coverage": 0.0},
+                 "min_coverage": 0.0,
+                 "time_window": 10.0},
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
@@ -32,7 +33,8 @@ DEFAULTS: dict = {
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
               "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000},
     "evaluate_clean": {"enabled": True},
-    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"]},
+    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"],
+               "rgb": "label"},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
     "report": {"enabled": True, "view_points": 60000},
 }
@@ -70,6 +72,7 @@ voxel_size = 0.10               # metres, the occlusion grid
 tracer = "pyramid"              # pyramid (ours) | open3d
 soft = false                    # sum probabilities instead of votes
 min_coverage = 0.0              # stop the pipeline (exit 2) when less than this share of the points got a label
+time_window = 10.0              # seconds around each exposure (needs gps_time per point); 0: the whole strip
 
 [align]                         # ICP of every campaign onto the reference campaign
 enabled = true
@@ -107,6 +110,7 @@ enabled = true
 tile_size = 50.0                # metres
 formats = ["laz", "npy"]
 features = ["intensity"]
+rgb = "label"                   # LAS colour: label (Cityscapes colour of the training label) | keep | none
 
 [render]                        # off-screen pictures for the report
 enabled = true
