@@ -38,7 +38,7 @@ def check_image_file(path, kind: str = "image", expected_size: tuple[int, int] |
     if not head.startswith(_PNG_SIGNATURE):
         return
     if len(head) < 33 or head[12:16] != b"IHDR":
-        raise InputError(path, f"{kind} is a truncated PNG (no header)", "copy it again or write it anew")
+        raise InputError(path, f"cannot decode {kind}: a truncated PNG (no header)", "copy it again or write it anew")
     width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     if width * height > MAX_IMAGE_PIXELS:
         raise InputError(path, f"{kind} is {width}x{height} pixels, more than the {MAX_IMAGE_PIXELS:,} this "
@@ -46,7 +46,7 @@ def check_image_file(path, kind: str = "image", expected_size: tuple[int, int] |
     if expected_size is not None and (width, height) != tuple(expected_size):
         return  # the caller reports the size mismatch with its own context after decoding
     if b"IEND" not in tail:
-        raise InputError(path, f"{kind} is a truncated PNG (no IEND chunk at its end)",
+        raise InputError(path, f"cannot decode {kind}: a truncated PNG (no IEND chunk at its end)",
                          "copy it again or write it anew (lt-segment rewrites label images)")
 
 
