@@ -122,11 +122,14 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         # with rare classes (measured: 3 % mean IoU); a damped, regularised setting inside the
         # search space does not.
         fixed = dict(params or (DEFAULT_MULTICLASS_PARAMS if objective == "multiclass" else {"max_depth": 8}))
-        if FAST and not params and objective == "multiclass":
+        # Parameters given by the caller are used as they are; the cheaper setting replaces defaults only.
+        fast = FAST and not params
+        if fast and objective == "multiclass":
             fixed["learning_rate"] = 0.1
-        fixed = _fast(fixed)
+        if fast:
+            fixed = _fast(fixed)
         base.set_params(**fixed)
-        if FAST and len(y) >= 200:
+        if fast and len(y) >= 200:
             booster, rounds = _fit_early_stopped(base, X, y, sample_weight, seed)
             return booster, {**fixed, "n_estimators": rounds}, float("nan")
         base.fit(X, y, sample_weight=sample_weight)
