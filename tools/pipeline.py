@@ -321,7 +321,8 @@ def stage_clean(ctx) -> dict:
     common = ["--seed", seed, "--test-size", o["test_size"], "--n-iter", o["n_iter"], "--max-points", o["max_points"]]
     logs = ctx.config["_logs"]
     if o["table"] and has_truth:      # Table 1 scores every method against the truth
-        argv = ["table", "--in", src, "--out", ctx.out_dir / "table"] + common + _execution(ctx.config)
+        argv = (["table", "--in", src, "--out", ctx.out_dir / "table", "--protocol", o.get("protocol", "both")]
+                + common + _execution(ctx.config))
         if not o["neighbourhood"]:
             argv.append("--no-neighbourhood")
         if not o["gt_free"]:

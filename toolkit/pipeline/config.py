@@ -31,7 +31,7 @@ DEFAULTS: dict = {
     "cluster": {"enabled": True, "k": 32},
     "evaluate": {"enabled": True},
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
-              "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000},
+              "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000, "protocol": "both"},
     "evaluate_clean": {"enabled": True},
     "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"],
                "rgb": "label"},
@@ -101,6 +101,8 @@ geometry = true                 # local shape features (with neighbourhood): the
 test_size = 0.15                # held-out share of the ground-truth points
 n_iter = 8                      # random-search candidates per learned method (3-fold CV each)
 max_points = 200000             # ground-truth points sampled for training
+protocol = "both"               # Table 1's test split: spatial (whole tiles along the street) | random
+                                # (the paper's 15 % of points; leaks between neighbours) | both
 
 [evaluate_clean]                # IoU again, after cleaning
 enabled = true
@@ -167,6 +169,9 @@ def load_config(path) -> dict:
         raise InputError(f"{path}: dataset", "no dataset given and [simulate] is off",
                          "set dataset = \"DIR\" or enable [simulate]")
     methods = ("entropy", "remove", "flip", "remove-or-flip", "confident", "none")
+    if cfg["clean"]["protocol"] not in ("spatial", "random", "both"):
+        raise InputError(f"{path}: clean.protocol", f"unknown protocol {cfg['clean']['protocol']!r}",
+                         "use spatial, random or both")
     if cfg["clean"]["apply"] not in methods:
         raise InputError(f"{path}: clean.apply", f"unknown method {cfg['clean']['apply']!r}",
                          f"use one of {', '.join(methods)}")
