@@ -59,7 +59,7 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
 # count it found is what the out-of-fold fits of the tuned variants use; with a search, the
 # cross-validated candidates see at most SEARCH_SAMPLE points and only the best is refitted on all.
 # FAST = False restores the earlier setting (lt-bench / the measurement in docs/results).
-FAST = True
+FAST = False  # off: with the GT-free cleaners (confident learning, relabel) early stopping broke their known answers (tests); see docs/results/demo_setup.md
 FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
 EARLY_STOPPING = {"validation": 0.1, "patience": 10}
 SEARCH_SAMPLE = 20_000
