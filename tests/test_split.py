@@ -99,4 +99,4 @@ def test_axis_follows_the_strips_tracks_when_their_boxes_coincide():
     tracks = [[[5.0, 5.0], [95.0, 95.0]], [[96.0, 94.0], [4.0, 6.0]], [[5.0, 6.0], [94.0, 95.0]]]
     s = TileSplit.from_boxes(boxes, [100] * 3, 0.15, 0, tile=20.0, buffer=2.0, tracks=tracks)
     assert np.allclose(s.axis, [np.sqrt(0.5), np.sqrt(0.5)], atol=0.02)
-    assert s.length == pytest.approx(100 * np.sqrt(2), rel=1e-6)
+    assert s.length == pytest.approx(100 * np.sqrt(2), rel=1e-3)     # the tracks give the axis to ~0.3 deg
