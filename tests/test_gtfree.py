@@ -50,29 +50,32 @@ def test_gt_free_output_is_the_same_without_or_with_scrambled_truth(tmp_path, me
             assert np.array_equal(a, b)
 
 
-def test_relabel_corrects_context_minority_noise():
-    # Known answer: flat ground whose votes are 60 % car on a tenth of its points; the context
-    # model (neighbour votes) sees road around them, so the relabelled points return to road.
-    rng = np.random.default_rng(0)
-    n = 4000
+def _spill(seed, n=4000):
+    rng = np.random.default_rng(seed)
     hist = np.zeros((n, 20), np.uint16)
     hist[:, 0] = 5
     spilled = rng.random(n) < 0.1
     hist[spilled, 0], hist[spilled, 13] = 2, 3
     X = np.column_stack([np.full(n, 0.9) + rng.normal(0, 0.01, n), np.full(n, 0.1) + rng.normal(0, 0.01, n)])
-    # a second class elsewhere so the model has two classes
-    other = rng.random(n) < 0.3
-    hist[other], X[other] = 0, np.column_stack([np.full(other.sum(), 0.1), np.full(other.sum(), 0.9)])
+    other = rng.random(n) < 0.3                  # a second class elsewhere, so the model has two contexts
+    hist[other] = 0
     hist[other, 2] = 5
-    label = np.argmax(hist, axis=1).astype(np.uint8)
-    est = ContextRelabeller(beta=1.0).fit(X, label)
+    X[other] = np.column_stack([np.full(other.sum(), 0.1), np.full(other.sum(), 0.9)])
+    return X, hist, np.argmax(hist, axis=1).astype(np.uint8), spilled & ~other, other
+
+
+def test_relabel_corrects_context_minority_noise():
+    # Known answer: flat ground whose votes are 60 % car on a tenth of its points; the context
+    # model (fitted on other points of the same kind) sees road there, so they return to road.
+    X, hist, label, _, _ = _spill(0)
+    est = ContextRelabeller(beta=1.0, params={"min_child_samples": 200}).fit(X, label)
+    X, hist, label, spilled, other = _spill(1)
     new, keep, _ = est.decide(X, label, hist)
-    assert keep.all() and (new[spilled & ~other] == 0).mean() > 0.95 and (new[other] == 2).all()
+    assert keep.all() and (new[spilled] == 0).mean() > 0.95 and (new[other] == 2).all()
     smooth = VoteSmoother(0.5).fit(np.zeros((1, 22)), label[:1])
-    nb = np.zeros((n, 22))
-    nb[:, 0] = 0.9
-    nb[:, 13] = 0.1
-    assert (smooth.decide(nb, label, hist)[0][spilled & ~other] == 0).all()
+    nb = np.zeros((len(X), 22))
+    nb[:, 0], nb[:, 13] = 0.9, 0.1
+    assert (smooth.decide(nb, label, hist)[0][spilled] == 0).all()
 
 
 @pytest.mark.slow
