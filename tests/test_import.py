@@ -408,5 +408,7 @@ def test_align_and_occupancy_skip_frames_campaigns(kitti_ds, tmp_path, capsys, c
     for tool_, name in ((align, "align"), (occupancy, "occupancy")):
         assert tool_.run(["--dataset", str(kitti_ds), "--out", str(tmp_path / name)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "frames campaign(s) skipped" in err[0], err
-    assert sum("single frames (no trajectory), skipped" in m for m in caplog.messages) == 2
+        # one error line naming the skipped frames, after the skip line of each frames campaign
+        assert sum(line.startswith("error:") for line in err) == 1, err
+        assert err[-1].startswith("error:") and "frames campaign(s) skipped" in err[-1], err
+        assert any("single frames (no trajectory), skipped" in line for line in err[:-1]), err

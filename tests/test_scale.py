@@ -187,10 +187,13 @@ def _numba_threads(_) -> int:
 def test_local_cluster_prints_its_dashboard_and_shares_the_cores(capsys):
     from toolkit.parallel import default_workers
     from toolkit.progress import set_verbosity
-    set_verbosity(0)
-    with Executor("local", workers=2) as ex:
-        threads = ex.map(_numba_threads, [0, 1])
-        link = ex.dashboard_link
+    set_verbosity(1)          # the dashboard link is printed with -v only (it dies with the stage)
+    try:
+        with Executor("local", workers=2) as ex:
+            threads = ex.map(_numba_threads, [0, 1])
+            link = ex.dashboard_link
+    finally:
+        set_verbosity(0)
     err = capsys.readouterr().err
     assert link and link.startswith("http://") and f"Dask dashboard: {link}" in err
     # numba kernels in each worker use its share of the cores, not all of them (no oversubscription).

@@ -473,7 +473,9 @@ def test_lt_segment_folder_and_pass_through(tmp_path, model_file, rng, capsys):
     argv = ["--images", str(photos), "--out", str(out), "--model", "torchscript", "--weights", str(model_file[1]), "-q"]
     assert run(argv) == 0
     assert (out / "a.png").is_file() and (out / "sub" / "b.png").is_file()
-    assert run(argv) == 0 and "2 already done" in capsys.readouterr().out
+    capsys.readouterr()
+    assert run(argv) == 0 and capsys.readouterr().out == ""          # -q: no summary line
+    assert run(argv[:-1]) == 0 and "2 already done" in capsys.readouterr().out
     assert run(["--images", str(photos), "--out", str(photos), "--weights", str(model_file[1]),
                 "--model", "torchscript"]) == 2
     assert "other than --images" in capsys.readouterr().err

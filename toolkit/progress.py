@@ -35,11 +35,27 @@ class _Formatter(logging.Formatter):
         return ("debug: " + text) if record.levelno < logging.INFO else text
 
 
+class _CurrentStderr(logging.StreamHandler):
+    """A handler that writes to whatever ``sys.stderr`` is when a record is emitted: a stream
+    bound once goes stale when a caller (a notebook, pytest's capture) swaps stderr and closes it."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
 def set_verbosity(level: int) -> None:
     """-1 quiet, 0 normal, 1 verbose, 2 debug."""
     _state["verbosity"] = level
     if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _CurrentStderr()
         handler.setFormatter(_Formatter("%(message)s"))
         log.addHandler(handler)
         log.propagate = False

@@ -522,7 +522,7 @@ def _run(args, cfg: dict, out: Path) -> int:
     report = out / f"{len(STAGE_ORDER):02d}_report" / "report.html"
     print(f"report: {report}" if report.exists() else f"outputs: {out}")
     if report.with_suffix(".md").exists():
-        print(f"report (Markdown): {report.with_suffix('.md')}")
+        print(f"Markdown report: {report.with_suffix('.md')}")
     return 0
 
 

@@ -193,7 +193,7 @@ def _main(args, opts) -> int:
     for c in campaigns:                      # every problem with images, labels, times before any work
         if not check_campaign(ds, c, opts.soft, opts.time_window):
             warn(f"campaign {c.name}: no images listed ({c.images_path}), so its points get no label")
-    check_strip_fields(ds, campaigns)
+    check_strip_fields(ds, campaigns, opts.time_window)
     keep = {c.index for c in campaigns}
     tasks = [t for t in strip_tasks(ds, args.out, opts, args.overwrite) if t.campaign in keep]
     report_path = args.out / "transfer.json"

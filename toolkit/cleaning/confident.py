@@ -80,7 +80,15 @@ class ConfidentCleaner:
         gu = None if groups is None else np.asarray(groups)[use]
         folds = cv_splitter(self.n_splits, seed, gu)
         for k, (tr, te) in enumerate(folds.split(Xu, yu, gu)):
-            m = LGBMClassifier(objective="multiclass", verbose=-1, n_jobs=self.n_jobs, random_state=seed + k, **params)
+            seen = np.unique(yu[tr])
+            if len(seen) < 2:
+                # A fold of whole tiles may hold one class only (LightGBM cannot fit it): the
+                # fold's model is that class, certain.
+                proba[te, seen] = 1.0
+                continue
+            # LightGBM's multiclass objective needs three or more classes; a fold of whole tiles may hold two.
+            objective = "multiclass" if len(seen) > 2 else "binary"
+            m = LGBMClassifier(objective=objective, verbose=-1, n_jobs=self.n_jobs, random_state=seed + k, **params)
             m.fit(Xu[tr], yu[tr])
             p = np.zeros((len(te), len(self.classes_)))
             p[:, m.classes_] = m.predict_proba(Xu[te])

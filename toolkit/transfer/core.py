@@ -172,6 +172,9 @@ def scanner_baseline(centre, times: np.ndarray | None = None, trajectory=None, s
     if trajectory is None or times is None or not len(times):
         return float(np.linalg.norm(c))
     t = np.sort(np.asarray(times, dtype=np.float64))
+    t = t[np.isfinite(t)]
+    if not len(t):       # no point time (--time-window 0 on strips without gps_time): anywhere on the drive
+        t = np.asarray(trajectory.times, dtype=np.float64)
     t = t[np.linspace(0, len(t) - 1, min(len(t), int(sample))).astype(np.int64)]
     t = np.clip(t, trajectory.start, trajectory.end)
     pos = trajectory.pose_at(t).t

@@ -317,15 +317,19 @@ def why_unseen(stats: dict) -> str:
     return "no image gave a class vote (label images all void?)"
 
 
-def check_strip_fields(ds: Dataset, campaigns) -> None:
-    """Every strip's header before any work: a strip without gps_time cannot be matched to an exposure."""
+def check_strip_fields(ds: Dataset, campaigns, time_window=10.0) -> None:
+    """Every strip's header before any work: a strip without gps_time cannot be matched to an exposure
+    (with ``time_window`` None, ``--time-window 0``, every image votes on the whole strip: no check)."""
+    if time_window is None:
+        return
     for c in campaigns:
         for j, strip in enumerate(c.strips):
             src = LasSource(strip)
             if "gps_time" not in set(src.header.point_format.dimension_names):
                 raise InputError(f"campaigns[{c.index}].strips[{j}] ({strip.name})",
                                  f"point format {src.header.point_format.id} has no gps_time: no point can be "
-                                 "matched to an exposure", "export the strip with GPS time (point format 1, 3 or 6-10)")
+                                 "matched to an exposure", "export the strip with GPS time (point format 1, 3 or 6-10), or "
+                                 "run with --time-window 0 (every image then votes on the whole strip)")
 
 
 def _relevant(images, t_lo: float, t_hi: float, w: float | None):
