@@ -237,6 +237,17 @@ def check_frames_window(campaign: Campaign, time_window: float | None, option: s
                          f"use a window below {FRAME_SPACING:g} s (the default 10 s keeps frames apart)")
 
 
+def _optional_file(table: dict, name: str, key: str, root: Path, problems: list, expected: str) -> str | None:
+    """An optional campaign key naming a file: its value, or None (absent, or not a string: a problem)."""
+    value = table.get(name)
+    if value is not None and not isinstance(value, str):
+        problems.append((f"{key}.{name}", f"expected {expected}, got {value!r}"))
+        return None
+    if value is not None and not (root / value).is_file():
+        problems.append((f"{key}.{name}", f"file {root / value} {missing_reason(root / value)}"))
+    return value
+
+
 def _vec(value, n: int, key: str, problems: list) -> np.ndarray | None:
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -433,19 +444,9 @@ def open_dataset(path, deep: bool = False) -> Dataset:
                              "(or mark single frames with kind = \"frames\")"))
         elif not (root / traj).is_file():
             problems.append((f"{key}.trajectory", f"file {root / traj} {missing_reason(root / traj)}"))
-        boxes = table.get("boxes")
-        if boxes is not None and not isinstance(boxes, str):
-            problems.append((f"{key}.boxes", f"expected a path to a JSON box file, got {boxes!r}"))
-            boxes = None
-        elif boxes is not None and not (root / boxes).is_file():
-            problems.append((f"{key}.boxes", f"file {root / boxes} {missing_reason(root / boxes)}"))
-        images = table.get("images")
-        if images is not None and not isinstance(images, str):
-            problems.append((f"{key}.images", f"expected a path, got {images!r}"))
-            images = None
-        elif images is not None and not (root / images).is_file():
-            problems.append((f"{key}.images", f"file {root / images} {missing_reason(root / images)}"))
-        elif images is not None:
+        boxes = _optional_file(table, "boxes", key, root, problems, "a path to a JSON box file")
+        images = _optional_file(table, "images", key, root, problems, "a path")
+        if images is not None and (root / images).is_file():
             missing = image_list_missing_columns(root / images)
             if missing:
                 problems.append((f"{key}.images", f"{root / images} lacks column(s) {', '.join(missing)}; "
