@@ -196,3 +196,44 @@ def add_execution_options(parser: argparse.ArgumentParser) -> None:
                        help="'auto' (in-process for 1 worker, else an embedded LocalCluster), 'sync', 'local', "
                             "or the address of an existing Dask scheduler (tcp://host:8786)")
     group.add_argument("--workers", type=positive_int, default=1, help="worker processes for an embedded cluster (>= 1)")
+
+
+# -- the same name for the same thing in every tool ------------------------------------------------
+# Every command declares its common options through these, so `--in`, `--out`, `--dataset`,
+# `--chunk-size` and `--seed` mean one thing everywhere (the README's option table lists them).
+
+def add_dataset(parser: argparse.ArgumentParser, required: bool = True,
+                help: str = "dataset directory or its dataset.toml") -> None:
+    parser.add_argument("--dataset", type=Path, required=required, default=None, help=help)
+
+
+def add_inputs(parser: argparse.ArgumentParser, required: bool = True,
+               help: str = "LAS/LAZ strips or directories of strips") -> None:
+    parser.add_argument("--in", dest="inputs", type=Path, nargs="+", required=required, default=None,
+                        metavar="PATH", help=help)
+
+
+def add_out(parser: argparse.ArgumentParser, required: bool = True, help: str = "output directory") -> None:
+    parser.add_argument("--out", type=Path, required=required, default=None, help=help)
+
+
+def add_chunk_size(parser: argparse.ArgumentParser, default: int = 1_000_000) -> None:
+    parser.add_argument("--chunk-size", type=positive_int, default=default,
+                        help="points per read / write block (memory grows with it)")
+
+
+def add_seed(parser: argparse.ArgumentParser, default: int = 0,
+             help: str = "random seed; the same seed gives the same outputs") -> None:
+    parser.add_argument("--seed", type=nonneg_int, default=default, help=help)
+
+
+def options_from_args(cls, args: argparse.Namespace, **overrides):
+    """The stage's options object from parsed arguments: every dataclass field whose name is an
+    argument ``dest`` is taken from ``args`` (the parser's defaults come from the same dataclass,
+    see :func:`toolkit.options.default_of`), ``overrides`` win."""
+    import dataclasses
+
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+              if f.init and hasattr(args, f.name)}
+    values.update(overrides)
+    return cls(**values)
