@@ -495,6 +495,14 @@ def _pin_output_date(out: Path, started: float) -> None:
     os.environ["SOURCE_DATE_EPOCH"] = stamp.read_text().strip()
 
 
+def _output_date(out: Path):
+    """The creation date stamped on this output directory's first run (see StageContext.creation_date)."""
+    import datetime
+
+    stamp = out / ".run_epoch"
+    return datetime.datetime.fromtimestamp(int(stamp.read_text().strip()), datetime.timezone.utc).date()
+
+
 def main(args) -> int:
     if args.example:
         sys.stdout.write(EXAMPLE)
@@ -514,6 +522,8 @@ def _run(args, cfg: dict, out: Path) -> int:
     cfg["_logs"] = out / "logs"
     started = time.time()
     _pin_output_date(out, started)
+    if (out / ".run_epoch").exists():
+        cfg["_creation_date"] = _output_date(out)
     records = run_stages(build_stages(cfg), out, cfg, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:

@@ -99,6 +99,13 @@ class StageContext:
     config: dict
     executor: Any = None
 
+    @property
+    def creation_date(self):
+        """The LAS header date of every file this run writes (``datetime.date``): the date of the
+        output directory's first run, so a run resumed on another day writes the same bytes. Stage
+        functions take it as ``creation_date=``; nothing reads it from the environment."""
+        return self.config.get("_creation_date")
+
     def input_dir(self, stage: str) -> Path:
         if stage not in self.stage_dirs:
             raise InputError(f"pipeline stage {stage!r}", "is switched off or has not run",
