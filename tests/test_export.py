@@ -3,7 +3,7 @@ import json
 import numpy as np
 
 from toolkit.io.las import LasSource, write_points
-from toolkit.pipeline.export import export_training_set
+from toolkit.export import export_training_set
 from toolkit.records import PointCloud
 
 

@@ -17,7 +17,7 @@ import pytest
 
 from toolkit.io.las import LasSource, write_points
 from toolkit.labels import ASPRS, CITYSCAPES
-from toolkit.pipeline.export import export_training_set
+from toolkit.export import export_training_set
 from toolkit.records import FIELDS, PointCloud
 
 ROOT = Path(__file__).resolve().parents[1]

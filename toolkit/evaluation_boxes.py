@@ -568,18 +568,31 @@ def write_scorecard(out_dir, scores: dict[str, BoxScore], per_strip: dict[str, B
     for p in (json_path, md_path):
         check_writable(p, overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(json_path, json.dumps(scorecard_dict(scores, per_strip, meta), indent=1) + "\n",
+                      overwrite=True)
+    write_text_atomic(md_path, scorecard_markdown(scores, per_strip, meta), overwrite=True)
+    return {"json": json_path, "markdown": md_path}
+
+
+def scorecard_dict(scores: dict[str, BoxScore], per_strip: dict[str, BoxScore] | None = None,
+                   meta: dict | None = None) -> dict:
+    """The content of ``scorecard.json``."""
     data = {"meta": meta or {}, **{k: s.to_dict() for k, s in scores.items()}}
     if per_strip:
         data["strips"] = {k: s.to_dict() for k, s in per_strip.items()}
-    write_text_atomic(json_path, json.dumps(data, indent=1) + "\n", overwrite=True)
+    return data
+
+
+def scorecard_markdown(scores: dict[str, BoxScore], per_strip: dict[str, BoxScore] | None = None,
+                       meta: dict | None = None) -> str:
+    """The text of ``scorecard.md``."""
     md = ["# Scorecard: transferred labels against 3-D boxes", ""]
     if meta:
         md += [f"- {k}: {v}" for k, v in meta.items()] + [""]
     if per_strip:
         md += [summary_table(per_strip, pooled=scores.get("original")), ""]
     md += [s.markdown(f"{k} labels" if len(scores) > 1 else "Pooled over every strip") for k, s in scores.items()]
-    write_text_atomic(md_path, "\n".join(md), overwrite=True)
-    return {"json": json_path, "markdown": md_path}
+    return "\n".join(md)
 
 
 def summary_table(rows: dict[str, BoxScore], pooled: BoxScore | None = None) -> str:

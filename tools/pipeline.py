@@ -36,7 +36,7 @@ from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips
 from toolkit.pipeline import Stage, StageNotApplicable, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
-from toolkit.pipeline.export import export_training_set
+from toolkit.options import options_from_mapping
 
 from ._options import make_parser, run_tool
 
@@ -404,14 +404,15 @@ def stage_report(ctx) -> dict:
 
 
 def stage_export(ctx) -> dict:
+    from toolkit import export
+
     src = _latest_points(ctx, "clean", "cluster", "occupancy", "transfer")
     if "clean" in ctx.stage_dirs and (src / "points").is_dir():
         src = src / "points"
-    strips = [p for _, p in find_strips(src)]
-    o = ctx.options
     frames = all(c.is_frames for c in _dataset(ctx).campaigns)
-    return export_training_set(strips, ctx.out_dir, tile_size=o["tile_size"], formats=o["formats"],
-                               features=o["features"], per_strip=frames, rgb=o["rgb"])
+    options = options_from_mapping(export.ExportOptions, ctx.options, f"{ctx.config.get('_config', 'pipeline')}: "
+                                   "[export]", per_strip=frames)
+    return export.run(src, ctx.out_dir, options, overwrite=True, creation_date=ctx.creation_date).to_dict()
 
 
 def _read_json(path: Path, key: str | None = None) -> dict:

@@ -22,23 +22,28 @@ coordinates, overlapping the others) every strip is one tile ``frame_<strip stem
 
 Streaming: points are bucketed by tile into scratch pieces chunk by chunk, then each tile is
 assembled on its own, so memory is bounded by one tile.
+
+The stage: :func:`run` ``(inputs, out, ExportOptions(...))`` checks the options and the output
+directory before writing anything and returns an :class:`ExportReport` (the pipeline's export
+stage and notebooks call it; :func:`export_training_set` is the work itself).
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..io.atomic import atomic_path, write_text_atomic
-from ..io.las import LasSource, LasWriter
-from ..labels import ASPRS, CITYSCAPES, VOID_TRAIN_ID
-from ..progress import progress
-from ..records import PointCloud
+from .errors import InputError
+from .io.atomic import atomic_path, write_text_atomic
+from .io.las import LasSource, LasWriter
+from .labels import ASPRS, CITYSCAPES, VOID_TRAIN_ID
+from .progress import progress
+from .records import PointCloud
 
 DEFAULT_FEATURES = ("intensity",)
 
@@ -90,10 +95,8 @@ def label_rgb(train_label: np.ndarray) -> dict[str, np.ndarray]:
     return {"red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]}
 
 
-def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float = 50.0,
-                        formats: Sequence[str] = ("laz", "npy"), features: Sequence[str] = DEFAULT_FEATURES,
-                        chunk_size: int = 1_000_000, per_strip: bool = False, rgb: str = "label") -> dict:
-    out_dir = Path(out_dir)
+def check_values(tile_size: float, formats: Sequence[str], rgb: str) -> None:
+    """The export options' values: one line per problem, before anything is written."""
     if rgb not in ("label", "none", "keep"):
         raise InputError("export.rgb", f"unknown value {rgb!r}",
                          "use label (Cityscapes colours), keep (the points' own RGB) or none")
@@ -102,6 +105,16 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
     unknown = set(formats) - {"laz", "las", "npy"}
     if unknown:
         raise InputError("export.formats", f"unknown formats {sorted(unknown)}", "use laz, las and/or npy")
+
+
+def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float = 50.0,
+                        formats: Sequence[str] = ("laz", "npy"), features: Sequence[str] = DEFAULT_FEATURES,
+                        chunk_size: int = 1_000_000, per_strip: bool = False, rgb: str = "label",
+                        creation_date=None) -> dict:
+    """Cut ``strips`` into tiles under ``out_dir`` (see the module docstring); the summary as a dict.
+    ``creation_date`` (a ``datetime.date``) goes into every LAS header (None: LasWriter's default)."""
+    out_dir = Path(out_dir)
+    check_values(tile_size, formats, rgb)
     crs = strips_crs(strips)
     scratch = out_dir / ".tiles.scratch"
     if scratch.exists():
@@ -151,7 +164,7 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
         for fmt in formats:
             if fmt in ("laz", "las"):
                 with LasWriter(out_dir / fmt / f"{name}.{fmt}", overwrite=True, crs=crs,
-                               classification_from="train_label") as w:
+                               classification_from="train_label", creation_date=creation_date) as w:
                     w.write(cloud)
         if "npy" in formats:
             tile_dir = out_dir / "npy" / name
@@ -185,3 +198,81 @@ def export_training_set(strips: Sequence[Path], out_dir: Path, tile_size: float 
         }
         write_text_atomic(out_dir / "npy" / "class_map.json", json.dumps(class_map, indent=2))
     return summary
+
+
+# -- the stage -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """Options of the training-set export (the pipeline's ``[export]`` table).
+
+    tile_size: tile edge in metres (tiles start at multiples of it).
+    formats: any of ``laz``, ``las``, ``npy``.
+    features: point fields stacked into ``features.npy`` (intensity scaled to 0..1).
+    rgb: LAS colour: ``label`` (Cityscapes colour of the training label), ``keep`` (the points' own) or ``none``.
+    per_strip: one tile per strip (``frame_<stem>``), for single-frame datasets.
+    chunk_size: points per read block.
+    """
+
+    tile_size: float = 50.0
+    formats: tuple[str, ...] = ("laz", "npy")
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    rgb: str = "label"
+    per_strip: bool = False
+    chunk_size: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    """What :func:`run` exported: ``to_dict()`` is the summary the pipeline's marker records."""
+
+    summary: dict
+
+    @property
+    def tiles(self) -> int:
+        return int(self.summary["tiles"])
+
+    @property
+    def points(self) -> int:
+        return int(self.summary["points"])
+
+    @property
+    def kept(self) -> int:
+        return int(self.summary["kept"])
+
+    def to_dict(self) -> dict:
+        return dict(self.summary)
+
+    def summary_line(self) -> str:
+        return f"{self.points:,} points in {self.tiles} tiles, {self.kept:,} kept for training"
+
+    def markdown(self) -> str:
+        rows = "\n".join(f"| {k} | {v:,} |" for k, v in self.summary.get("class_counts", {}).items())
+        return (f"# Training set\n\n{self.summary_line()} (tile size {self.summary['tile_size']} m).\n\n"
+                f"| class | points |\n|---|---:|\n{rows}\n")
+
+
+def run(inputs, out, options: ExportOptions | None = None, *, overwrite: bool = False,
+        creation_date=None) -> ExportReport:
+    """Export the strips ``inputs`` (files or directories of strips) as the training set in ``out``.
+
+    Every option is checked and every collision found before anything is written (an existing
+    ``laz/``, ``las/`` or ``npy/`` tree needs ``overwrite=True``); the output directory is locked
+    while it is written. ``creation_date`` goes into every LAS header.
+    """
+    from .io.lock import output_lock
+    from .io.strips import find_strips
+
+    options = ExportOptions() if options is None else options
+    check_values(options.tile_size, options.formats, options.rgb)
+    strips = [p for _, p in find_strips(inputs, "export")]
+    out = Path(out)
+    if not overwrite:
+        for sub in set(options.formats):
+            if (out / sub).exists():
+                raise OutputExistsError(str(out / sub))
+    with output_lock(out, "export"):
+        summary = export_training_set(strips, out, tile_size=options.tile_size, formats=options.formats,
+                                      features=options.features, chunk_size=options.chunk_size,
+                                      per_strip=options.per_strip, rgb=options.rgb, creation_date=creation_date)
+    return ExportReport(summary)
