@@ -23,26 +23,21 @@ from __future__ import annotations
 
 import contextlib
 import json
-import platform
 import sys
 import time
-from importlib import import_module, metadata
+from importlib import import_module
 from pathlib import Path
 
-from toolkit import __version__
 from toolkit.errors import InputError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips
 from toolkit.pipeline import Stage, StageNotApplicable, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
+from toolkit.pipeline.provenance import provenance
 from toolkit.options import options_from_mapping
 
 from ._options import make_parser, run_tool
-
-LIBRARIES = ("numpy", "scipy", "open3d-cpu", "open3d", "torch", "lightgbm", "laspy", "lazrs", "scikit-learn",
-             "opencv-python-headless", "dask", "distributed", "numba")
-
 
 def build_parser():
     p = make_parser("lt-pipeline", "Run the whole chain from campaigns to a clean, evaluated training set; "
@@ -275,39 +270,65 @@ def stage_cluster(ctx) -> dict:
     return {}
 
 
+def _executor(ctx):
+    """The run's executor, else one from the config's [execution] table (opened per map)."""
+    from toolkit.parallel import Executor
+
+    ex = ctx.config["execution"]
+    return ctx.executor or Executor(ex["scheduler"], ex["workers"])
+
+
+def _where(ctx, name: str) -> str:
+    return f"{ctx.config.get('_config_file', 'pipeline')}: [{name}]"
+
+
+def _log(ctx, name: str, lines) -> None:
+    """Append a stage's printed lines to <out>/logs/<name>.log (what its lt-<name> command prints)."""
+    logs = Path(ctx.config["_logs"])
+    logs.mkdir(parents=True, exist_ok=True)
+    with open(logs / f"{name}.log", "a", encoding="utf-8") as fh:
+        fh.write("".join(f"{line}\n" for line in lines))
+
+
+def _evaluate(ctx, name: str, src: Path, **kw):
+    from toolkit import evaluation
+
+    options = options_from_mapping(evaluation.EvaluateOptions, ctx.options, _where(ctx, name))
+    _log(ctx, "evaluate", [f"# [{name}] evaluation.run({src}{', boxes' if kw.get('boxes') else ''})"])
+    report = evaluation.run(src, ctx.out_dir, options, executor=_executor(ctx), overwrite=True,
+                            creation_date=ctx.creation_date, **kw)
+    _log(ctx, "evaluate", report.summary_lines())
+    return report
+
+
 def stage_evaluate(ctx) -> dict:
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
     scorecard = _box_scorecard(ctx)
     if scorecard and "gt_label" not in _strip_fields(src):      # real data with boxes, no per-point truth
         return scorecard
-    call_tool("evaluate", ["--in", src, "--out", ctx.out_dir] + _execution(ctx.config), ctx.config["_logs"])
-    return {**_summary_of_evaluation(ctx.out_dir / "evaluation.json"), **scorecard}
+    return {**_summary_of_evaluation(_evaluate(ctx, "evaluate", src)), **scorecard}
 
 
 def _box_scorecard(ctx) -> dict:
-    """lt-evaluate --boxes on the transferred strips when the dataset's campaigns name boxes
-    (scorecard.json / .md beside evaluation.json); {} otherwise."""
+    """The scorecard against 3-D boxes of the transferred strips when the dataset's campaigns name
+    boxes (scorecard.json / .md beside evaluation.json); {} otherwise."""
     from toolkit.evaluation_boxes import has_boxes
 
     if "transfer" not in ctx.stage_dirs or not has_boxes(_dataset(ctx)):
         return {}
-    call_tool("evaluate", ["--in", ctx.stage_dirs["transfer"], "--dataset", _dataset_dir(ctx), "--boxes",
-                           "--out", ctx.out_dir, "--overwrite"] + _execution(ctx.config), ctx.config["_logs"])
-    data = _read_json(ctx.out_dir / "scorecard.json", "original")
-    return {"box_coverage": data.get("coverage"),
-            **{f"box_{k}_iou": v.get("iou") for k, v in data.get("classes", {}).items()}}
+    report = _evaluate(ctx, "evaluate", ctx.stage_dirs["transfer"], dataset=_dataset_dir(ctx), boxes=True)
+    data = report.results["original"]
+    return {"box_coverage": data.coverage, **{f"box_{k}_iou": v.get("iou") for k, v in data.classes.items()}}
 
 
 def stage_evaluate_clean(ctx) -> dict:
     src = ctx.input_dir("clean") / "points"
-    call_tool("evaluate", ["--in", src, "--out", ctx.out_dir, "--unlabelled", "exclude"] + _execution(ctx.config),
-              ctx.config["_logs"])
-    return _summary_of_evaluation(ctx.out_dir / "evaluation.json")
+    return _summary_of_evaluation(_evaluate(ctx, "evaluate_clean", src))
 
 
-def _summary_of_evaluation(path: Path) -> dict:
-    data = _read_json(path)
-    keep = ("mean_iou", "best_case_mean_iou", "points", "removed", "removed_share")
+def _summary_of_evaluation(report) -> dict:
+    data = report.results["original"].to_dict()
+    keep = ("mean_iou", "best_mean_iou", "points", "removed", "removed_share")
     return {k: data[k] for k in keep if k in data}
 
 
@@ -466,42 +487,20 @@ def build_stages(cfg: dict) -> list[Stage]:
     return stages
 
 
-def provenance(cfg: dict, records, started: float) -> dict:
-    versions = {}
-    for lib in LIBRARIES:
-        try:
-            versions[lib] = metadata.version(lib)
-        except metadata.PackageNotFoundError:
-            pass
-    return {
-        "toolkit": __version__, "python": platform.python_version(), "platform": platform.platform(),
-        "libraries": versions, "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
-        "started_unix": round(started, 3), "wall_seconds": round(time.time() - started, 3),
-        "stages": [{"stage": r.name, "status": r.status, "seconds": round(r.seconds, 3),
-                    "cpu_seconds": round(r.cpu_seconds, 3), "key": r.key,
-                    "outputs_hash": r.outputs_hash} for r in records],
-    }
-
-
-def _pin_output_date(out: Path, started: float) -> None:
-    """Stamp every file of this output directory with the date of its first run, so a run resumed
-    on another day writes the same bytes (LasWriter honours SOURCE_DATE_EPOCH)."""
+def _output_date(out: Path, started: float):
+    """The LAS creation date of every file this output directory gets (StageContext.creation_date):
+    a user's SOURCE_DATE_EPOCH, else the date of the directory's first run, stamped in
+    ``<out>/.run_epoch`` so a run resumed on another day writes the same bytes."""
+    import datetime
     import os
 
-    stamp = out / ".run_epoch"
-    if "SOURCE_DATE_EPOCH" in os.environ:
-        return
-    if not stamp.exists():
-        write_text_atomic(stamp, str(int(started)))
-    os.environ["SOURCE_DATE_EPOCH"] = stamp.read_text().strip()
-
-
-def _output_date(out: Path):
-    """The creation date stamped on this output directory's first run (see StageContext.creation_date)."""
-    import datetime
-
-    stamp = out / ".run_epoch"
-    return datetime.datetime.fromtimestamp(int(stamp.read_text().strip()), datetime.timezone.utc).date()
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "")
+    if not epoch.isdigit():
+        stamp = out / ".run_epoch"
+        if not stamp.exists():
+            write_text_atomic(stamp, str(int(started)))
+        epoch = stamp.read_text().strip()
+    return datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc).date()
 
 
 def main(args) -> int:
@@ -521,10 +520,9 @@ def main(args) -> int:
 
 def _run(args, cfg: dict, out: Path) -> int:
     cfg["_logs"] = out / "logs"
+    cfg["_config_file"] = str(args.config_file)
     started = time.time()
-    _pin_output_date(out, started)
-    if (out / ".run_epoch").exists():
-        cfg["_creation_date"] = _output_date(out)
+    cfg["_creation_date"] = _output_date(out, started)
     records = run_stages(build_stages(cfg), out, cfg, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:

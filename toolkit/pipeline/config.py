@@ -10,7 +10,16 @@ import copy
 from pathlib import Path
 
 from ..errors import InputError
+from ..evaluation import EvaluateOptions
+from ..export import ExportOptions
 from ..io.textfiles import load_toml
+from ..options import options_to_dict
+
+def _from_options(options, *keys: str) -> dict:
+    """A stage table's defaults read from its options dataclass (the one place they live)."""
+    values = options_to_dict(options)
+    return {k: values[k] for k in keys}
+
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
@@ -29,12 +38,11 @@ DEFAULTS: dict = {
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
-    "evaluate": {"enabled": True},
+    "evaluate": {"enabled": True, **_from_options(EvaluateOptions(), "unlabelled", "figures")},
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
               "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000, "protocol": "both"},
-    "evaluate_clean": {"enabled": True},
-    "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"],
-               "rgb": "label"},
+    "evaluate_clean": {"enabled": True, **_from_options(EvaluateOptions(), "unlabelled", "figures")},
+    "export": {"enabled": True, **_from_options(ExportOptions(), "tile_size", "formats", "features", "rgb")},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
     "report": {"enabled": True, "view_points": 60000},
 }
@@ -88,6 +96,8 @@ k = 32
 
 [evaluate]                      # IoU against ground truth (datasets that have it)
 enabled = true
+unlabelled = "exclude"          # points without a class vote: exclude (reported) | wrong (counted as misses)
+figures = true                  # confusion matrices, distributions and IoU bars as PNG
 
 [clean]                         # label-noise cleaning, trained on the ground-truth subset
 enabled = true
@@ -106,6 +116,8 @@ protocol = "both"               # Table 1's test split: spatial (whole tiles alo
 
 [evaluate_clean]                # IoU again, after cleaning
 enabled = true
+unlabelled = "exclude"
+figures = true
 
 [export]                        # the training set: tiles as LAZ and as .npy arrays
 enabled = true
