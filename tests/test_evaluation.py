@@ -178,3 +178,32 @@ def test_a_class_whose_points_were_all_removed_scores_zero():
     # a class without ground truth and without predictions stays out of the mean
     ev2 = Evaluation.from_counts(count_labels(truth, pred), classes=[0, 1, 2, 5])
     assert ev2.iou["pole"] is None
+
+
+def test_library_run_is_the_tool(tmp_path, rng):
+    """toolkit.evaluation.run writes the bytes lt-evaluate writes, returns them as its report,
+    refuses to replace them, writes nothing on bad input and takes its options from EvaluateOptions."""
+    from toolkit import OutputExistsError, evaluation
+    from tools.evaluate import run as tool
+    _strip(tmp_path / "in" / "c0" / "s0.las", rng)
+    _strip(tmp_path / "in" / "c0" / "s1.las", rng)
+    assert tool(["--in", str(tmp_path / "in"), "--out", str(tmp_path / "cli"), "-q", "--no-figures",
+                 "--classes", "road", "car"]) == 0
+    options = evaluation.EvaluateOptions(classes=("road", "car"), figures=False)
+    report = evaluation.run(tmp_path / "in", tmp_path / "lib", options)
+    for name in ("evaluation.json", "evaluation.md"):
+        assert (tmp_path / "lib" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes()
+    assert report.to_dict() == json.loads((tmp_path / "lib" / "evaluation.json").read_text())
+    assert report.markdown() == (tmp_path / "lib" / "evaluation.md").read_text()
+    assert report.original.classes == ("road", "car") and report.kind == "points"
+    assert report.summary_lines()[-1] == f"report: {tmp_path / 'lib' / 'evaluation.md'}"
+    assert not list((tmp_path / "lib").glob("*.png"))
+    before = (tmp_path / "lib" / "evaluation.json").stat().st_mtime_ns
+    with pytest.raises(OutputExistsError):
+        evaluation.run(tmp_path / "in", tmp_path / "lib", options)
+    assert (tmp_path / "lib" / "evaluation.json").stat().st_mtime_ns == before
+    with pytest.raises(InputError, match="no ground-truth strip"):
+        evaluation.run(tmp_path / "in", tmp_path / "lib2", truth=tmp_path / "nowhere")
+    assert not (tmp_path / "lib2").exists()
+    with pytest.raises(InputError, match="needs --dataset"):
+        evaluation.run(tmp_path / "in", tmp_path / "lib3", boxes=True)
