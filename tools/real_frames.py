@@ -3,12 +3,14 @@
     python -m tools.real_frames                       # what `make real` runs
     python -m tools.real_frames --segment-args "--model espnet --weights W.pth" --md /tmp/x.md
 
-Runs, each step through the lt-* command's own entry point (so with its checks):
-lt-import (KITTI object training 000000–000002, the nuScenes keyframe) → lt-segment → lt-transfer
-→ lt-evaluate --boxes, into ``--out`` (git-ignored ``real_out/``), then writes ``--md``
+Runs, each step as the library call its lt-* command makes (so with its checks):
+``toolkit.importers.run`` (KITTI object training 000000–000002, the nuScenes keyframe) →
+``toolkit.segment.run`` → ``toolkit.transfer.run`` → ``toolkit.evaluation.run(boxes=True)``, into ``--out`` (git-ignored ``real_out/``), then writes ``--md``
 (``docs/results/real_frames.md``): car IoU, car precision / recall, person IoU and coverage per
 frame and pooled over all frames, the coverage by distance band, and exactly what made it (model,
-input size, transfer options, the commands, the commit). Not a console script: a reproducible
+input size, transfer options, the equivalent lt-* commands, the commit). ``--segment-args`` and
+``--transfer-args`` are the lt-segment / lt-transfer options, read by those commands' own parsers
+into the options objects. Not a console script: a reproducible
 lab run.
 """
 
@@ -20,7 +22,6 @@ import json
 import shlex
 import subprocess
 import sys
-from importlib import import_module
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,15 +34,20 @@ def default_segment_args(shared: Path) -> str:
     return f"--model espnetv2 --weights {shared / 'espnetv2_cityscapes' / 'espnetv2_s_2.0_city_1024x512.pth'}"
 
 
-def _call(name: str, argv: list[str], commands: list[str]) -> None:
-    """Run ``lt-<name> argv`` in-process (its own parse + main); stop on a non-zero exit."""
-    module = import_module("tools.import_" if name == "import" else f"tools.{name}")
+def _command(name: str, argv: list, commands: list[str]) -> None:
+    """Record (and print) the lt-* command line that does what the next library call does."""
     line = f"lt-{name} " + " ".join(shlex.quote(_shown(a)) for a in argv)
     print(f"$ {line}", flush=True)
     commands.append(line)
-    code = module.run([str(a) for a in argv])
-    if code:
-        raise SystemExit(f"error: lt-{name} failed with exit code {code}; see its message above")
+
+
+def _options(tool: str, cls, argv: list):
+    """``cls`` from lt-<tool> options: parsed by that command's own parser (its checks, its defaults)."""
+    from tools._options import options_from_args
+
+    module = __import__(f"tools.{tool}", fromlist=["build_parser"])
+    args = module.build_parser().parse_args([str(a) for a in argv])
+    return options_from_args(cls, args)
 
 
 def _shown(arg) -> str:
@@ -63,6 +69,8 @@ def _commit() -> str:
 
 def run_sources(args) -> tuple[dict, list[str], dict]:
     """Import, segment, transfer and score every source; returns (scorecards, commands, transfer options)."""
+    from toolkit import evaluation, importers, segment, transfer
+
     shared, out = Path(args.shared), Path(args.out)
     sources = {"kitti": ("kitti-object", shared / "kitti_object" / "training", args.transfer_args),
                "nuscenes": ("nuscenes", shared / "nuscenes_sample",
@@ -73,14 +81,26 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
         if not src.is_dir():
             raise SystemExit(f"error: {src}: not found; real frames live in ../shared/data beside the checkout")
         ds = out / name
-        _call("import", [fmt, src, "--out", ds, "--name", name, "--overwrite", "-q"], commands)
-        _call("segment", ["--dataset", ds, *shlex.split(args.segment_args), "--report", out / f"{name}_segment.json",
-                          "--overwrite", "-q"], commands)
-        _call("transfer", ["--dataset", ds, "--out", out / f"{name}_transfer", *shlex.split(transfer_args),
-                           "--overwrite", "-q"], commands)
-        _call("evaluate", ["--in", out / f"{name}_transfer", "--dataset", ds, "--boxes", "--out",
-                           out / f"{name}_score", "--overwrite", "-q"], commands)
-        cards[name] = json.loads((out / f"{name}_score" / "scorecard.json").read_text(encoding="utf-8"))
+        _command("import", [fmt, src, "--out", ds, "--name", name, "--overwrite", "-q"], commands)
+        importers.run(src, ds, importers.ImportOptions(format=fmt, name=name), overwrite=True)
+        seg_args = shlex.split(args.segment_args)
+        _command("segment", ["--dataset", ds, *seg_args, "--report", out / f"{name}_segment.json", "--overwrite", "-q"],
+                 commands)
+        report = segment.run(ds, _options("segment", segment.SegmentOptions, ["--dataset", ds, *seg_args]),
+                             overwrite=True, report=out / f"{name}_segment.json")
+        if report.failed:
+            raise SystemExit(f"error: segment: {len(report.failed)} image(s) failed, e.g. {report.failed[0][1]}")
+        tr_args = shlex.split(transfer_args)
+        _command("transfer", ["--dataset", ds, "--out", out / f"{name}_transfer", *tr_args, "--overwrite", "-q"],
+                 commands)
+        transfer.run(ds, out / f"{name}_transfer",
+                     _options("transfer", transfer.TransferOptions, ["--dataset", ds, "--out", out, *tr_args]),
+                     overwrite=True)
+        _command("evaluate", ["--in", out / f"{name}_transfer", "--dataset", ds, "--boxes", "--out",
+                              out / f"{name}_score", "--overwrite", "-q"], commands)
+        score = evaluation.run(out / f"{name}_transfer", out / f"{name}_score", dataset=ds, boxes=True,
+                               overwrite=True)
+        cards[name] = json.loads(json.dumps(score.to_dict()))
         cards[name]["segment"] = json.loads((out / f"{name}_segment.json").read_text(encoding="utf-8"))
         topts[name] = json.loads((out / f"{name}_transfer" / "transfer.json").read_text(encoding="utf-8"))["options"]
     return cards, commands, topts
@@ -172,7 +192,12 @@ def main(argv=None) -> int:
     else:
         args.commit = _commit()
         args.run_date = f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
-        cards, commands, topts = run_sources(args)
+        from toolkit.errors import ToolkitError
+        try:
+            cards, commands, topts = run_sources(args)
+        except ToolkitError as exc:
+            print(f"error: {exc.line() if hasattr(exc, 'line') else exc}", file=sys.stderr)
+            return 2
         record.write_text(json.dumps({"segment_args": args.segment_args, "commit": args.commit, "date": args.run_date,
                                       "cards": cards, "commands": commands, "transfer_options": topts}) + "\n",
                           encoding="utf-8")
