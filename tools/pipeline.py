@@ -183,6 +183,22 @@ def _check_label_images(ctx) -> None:
                                  f"lt-segment --dataset {ds.root} first")
 
 
+def _executor(ctx):
+    """The run's executor, or one from the config's [execution] table."""
+    from toolkit.parallel import Executor
+
+    ex = ctx.config["execution"]
+    return ctx.executor or Executor(ex["scheduler"], ex["workers"])
+
+
+def _write_stage_log(ctx, name: str, *lines: str) -> None:
+    """Append lines to <out>/logs/<name>.log (what a stage called, what it said)."""
+    log_dir = ctx.config["_logs"]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh:
+        fh.writelines(line + "\n" for line in lines)
+
+
 def stage_transfer(ctx) -> dict:
     o = ctx.options
     if "segment" not in ctx.stage_dirs:
@@ -270,34 +286,19 @@ def stage_cluster(ctx) -> dict:
     return {}
 
 
-def _executor(ctx):
-    """The run's executor, else one from the config's [execution] table (opened per map)."""
-    from toolkit.parallel import Executor
-
-    ex = ctx.config["execution"]
-    return ctx.executor or Executor(ex["scheduler"], ex["workers"])
-
-
 def _where(ctx, name: str) -> str:
     return f"{ctx.config.get('_config_file', 'pipeline')}: [{name}]"
-
-
-def _log(ctx, name: str, lines) -> None:
-    """Append a stage's printed lines to <out>/logs/<name>.log (what its lt-<name> command prints)."""
-    logs = Path(ctx.config["_logs"])
-    logs.mkdir(parents=True, exist_ok=True)
-    with open(logs / f"{name}.log", "a", encoding="utf-8") as fh:
-        fh.write("".join(f"{line}\n" for line in lines))
 
 
 def _evaluate(ctx, name: str, src: Path, **kw):
     from toolkit import evaluation
 
     options = options_from_mapping(evaluation.EvaluateOptions, ctx.options, _where(ctx, name))
-    _log(ctx, "evaluate", [f"# [{name}] evaluation.run({src}{', boxes' if kw.get('boxes') else ''})"])
+    _write_stage_log(ctx, "evaluate", f"$ toolkit.evaluation.run({str(src)!r}, {str(ctx.out_dir)!r}, {options!r}"
+                     + "".join(f", {k}={str(v)!r}" for k, v in kw.items()) + ")")
     report = evaluation.run(src, ctx.out_dir, options, executor=_executor(ctx), overwrite=True,
                             creation_date=ctx.creation_date, **kw)
-    _log(ctx, "evaluate", report.summary_lines())
+    _write_stage_log(ctx, "evaluate", *report.summary_lines())
     return report
 
 
