@@ -37,3 +37,40 @@ def test_tiles_partition_points_and_keep_labels(tmp_path, rng):
     assert laz == n
     cmap = json.loads((tmp_path / "out" / "npy" / "class_map.json").read_text())
     assert cmap["ignore_index"] == 255 and cmap["classes"][13]["name"] == "car"
+
+
+def test_run_is_the_export_with_checks_first_and_the_given_date(tmp_path, rng):
+    """toolkit.export.run: the same files as export_training_set, every LAS header dated as asked,
+    bad options and an existing export refused before anything is written."""
+    import datetime
+
+    import pytest
+
+    from toolkit import ExportOptions, OutputExistsError, export
+    from toolkit.errors import InputError
+    from toolkit.pipeline.runner import hash_tree
+
+    n = 3000
+    xyz = rng.uniform([0, 0, 0], [90, 40, 5], (n, 3))
+    label = rng.choice([0, 8, 13], n).astype(np.uint8)
+    pc = PointCloud.from_fields(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2],
+                                intensity=rng.integers(0, 65535, n).astype(np.uint16)).with_fields(label=label)
+    write_points(tmp_path / "in" / "c0" / "s.laz", pc)
+    day = datetime.date(2020, 2, 29)
+    summary = export_training_set([tmp_path / "in" / "c0" / "s.laz"], tmp_path / "ref", tile_size=30.0,
+                                  creation_date=day)
+    report = export.run(tmp_path / "in", tmp_path / "out", ExportOptions(tile_size=30.0), creation_date=day)
+    assert report.to_dict() == summary and report.tiles == 6 and report.points == n
+    assert hash_tree(tmp_path / "out" / "npy") == hash_tree(tmp_path / "ref" / "npy")
+    assert hash_tree(tmp_path / "out" / "laz") == hash_tree(tmp_path / "ref" / "laz")
+    for tile in (tmp_path / "out" / "laz").glob("*.laz"):
+        assert LasSource(tile).header.creation_date == day
+    before = hash_tree(tmp_path / "out")
+    with pytest.raises(OutputExistsError):
+        export.run(tmp_path / "in", tmp_path / "out", ExportOptions(tile_size=30.0))
+    with pytest.raises(InputError, match="export.rgb"):
+        export.run(tmp_path / "in", tmp_path / "out", ExportOptions(rgb="rainbow"), overwrite=True)
+    assert hash_tree(tmp_path / "out") == before
+    with pytest.raises(InputError, match="export.tile_size"):
+        export.run(tmp_path / "in", tmp_path / "new", ExportOptions(tile_size=0.0))
+    assert not (tmp_path / "new").exists()

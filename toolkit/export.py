@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, OutputExistsError
 from .io.atomic import atomic_path, write_text_atomic
 from .io.las import LasSource, LasWriter
 from .labels import ASPRS, CITYSCAPES, VOID_TRAIN_ID
