@@ -238,6 +238,8 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
          "give the held-out share, e.g. 0.15")
     positive("clean.n_iter", cl["n_iter"], True, zero=True)
     positive("clean.max_points", cl["max_points"], True)
+    for name in ("evaluate", "evaluate_clean"):
+        choice(f"{name}.unlabelled", cfg[name]["unlabelled"], ("exclude", "wrong"))
     positive("export.tile_size", cfg["export"]["tile_size"])
     bad = [f for f in cfg["export"]["formats"] if f not in ("laz", "npy")]
     need("export.formats", not bad and bool(cfg["export"]["formats"]), f"unknown or no formats {bad or '[]'}",
