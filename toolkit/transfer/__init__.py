@@ -6,11 +6,15 @@
 * :mod:`.views` — candidate points of a view: time window and frustum.
 * :mod:`.core` — :func:`transfer_labels` on any geometry; per-view accumulation.
 * :mod:`.strip` — the dataset driver: one strip of one campaign, streamed, written as LAS/LAZ.
+* :mod:`.stage` — :func:`run`, the whole stage on a dataset (what lt-transfer and the pipeline
+  call): ``toolkit.transfer.run(open_dataset(path), out)``; :func:`load_options` reads the
+  options of a finished transfer back.
 * :mod:`.bench` — the measurements of the issue (throughput ratios, tracer agreement, memory).
 """
 
 from .core import OCCLUSION_MODES, TransferOptions, View, accumulate_view, result_fields, transfer_labels
+from .stage import TransferReport, load_options, run
 from .voxels import VoxelGrid
 
-__all__ = ["OCCLUSION_MODES", "TransferOptions", "View", "VoxelGrid", "accumulate_view", "result_fields",
-           "transfer_labels"]
+__all__ = ["OCCLUSION_MODES", "TransferOptions", "TransferReport", "View", "VoxelGrid", "accumulate_view",
+           "load_options", "result_fields", "run", "transfer_labels"]

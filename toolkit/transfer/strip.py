@@ -40,6 +40,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,6 +65,7 @@ class StripTask:
     out_path: str
     options: TransferOptions
     overwrite: bool = False
+    creation_date: Any = None    # datetime.date of the LAS header (None: LasWriter's default)
 
 
 def strip_output_path(out_dir, campaign: Campaign, strip: Path) -> Path:
@@ -367,7 +369,8 @@ def _stream(task, ds, campaign, strip, images, src, origin, scale, out_path):
     queue = list(images)
     last_t = -np.inf
     first = True
-    with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale, epsg=ds.epsg) as writer:
+    with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale, epsg=ds.epsg,
+                   creation_date=task.creation_date) as writer:
         for cloud in src.chunks(opts.chunk_size):
             t = cloud["gps_time"]
             if len(t) and not (np.isfinite(t).all() and t[0] >= last_t and (np.diff(t) >= 0).all()):
@@ -439,7 +442,8 @@ def _whole(task, ds, campaign, strip, images, src, origin, scale, out_path):
     hist = window.hist[inverse]
     phist = None if window.phist is None else window.phist[inverse]
     gt = _GroundTruth(campaign, strip, src.point_count, cloud.field_names)
-    with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale, epsg=ds.epsg) as writer:
+    with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale, epsg=ds.epsg,
+                   creation_date=task.creation_date) as writer:
         for s in range(0, len(cloud), opts.chunk_size):
             e = min(s + opts.chunk_size, len(cloud))
             chunk = _out_chunk(cloud[s:e], hist[s:e],
@@ -451,14 +455,15 @@ def _whole(task, ds, campaign, strip, images, src, origin, scale, out_path):
     return stats, tally, len(cloud), "whole (times unsorted)" if opts.time_window is not None else "whole (no time window)"
 
 
-def strip_tasks(ds: Dataset, out_dir, options: TransferOptions, overwrite: bool = False) -> list[StripTask]:
-    """One task per (campaign, strip) of a dataset."""
+def strip_tasks(ds: Dataset, out_dir, options: TransferOptions, overwrite: bool = False,
+                creation_date=None) -> list[StripTask]:
+    """One task per (campaign, strip) of a dataset; ``creation_date`` goes into every output's LAS header."""
     tasks, outputs = [], []
     for c in ds.campaigns:
         for j, s in enumerate(c.strips):
             out = strip_output_path(out_dir, c, s)
             outputs.append((f"campaigns[{c.index}].strips[{j}] ({s.name})", out))
-            tasks.append(StripTask(str(ds.path), c.index, j, str(out), options, overwrite))
+            tasks.append(StripTask(str(ds.path), c.index, j, str(out), options, overwrite, creation_date))
     check_unique_outputs(outputs, "give the strips distinct file names, or the campaigns distinct names")
     return tasks
 
@@ -689,7 +694,7 @@ def merge_blocks(merge: MergeTask) -> dict:
         gt = _GroundTruth(campaign, strip, src.point_count, _field_names(src))
         tally = _Tally()
         with LasWriter(out_path, overwrite=task.overwrite, offset=src.header.offsets, scale=scale,
-                       epsg=ds.epsg) as writer:
+                       epsg=ds.epsg, creation_date=task.creation_date) as writer:
             pos = 0
             for cloud in src.chunks(opts.chunk_size):     # the chunks the streamed path writes
                 s, e = pos, pos + len(cloud)
