@@ -188,19 +188,37 @@ def _check_label_images(ctx) -> None:
                                  f"lt-segment --dataset {ds.root} first")
 
 
+def _executor(ctx):
+    """The run's executor, or one from the config's [execution] table."""
+    from toolkit.parallel import Executor
+
+    ex = ctx.config["execution"]
+    return ctx.executor or Executor(ex["scheduler"], ex["workers"])
+
+
+def _write_stage_log(ctx, name: str, *lines: str) -> None:
+    """Append lines to <out>/logs/<name>.log (what a stage called, what it said)."""
+    log_dir = ctx.config["_logs"]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh:
+        fh.writelines(line + "\n" for line in lines)
+
+
 def stage_transfer(ctx) -> dict:
+    from toolkit import transfer
+    from toolkit.pipeline.config import TRANSFER_MIN_COVERAGE, transfer_options
+
     o = ctx.options
     if "segment" not in ctx.stage_dirs:
         _check_label_images(ctx)
-    argv = ["--dataset", _dataset_dir(ctx), "--out", ctx.out_dir, "--occlusion", o["occlusion"],
-            "--voxel-size", o["voxel_size"], "--tracer", o["tracer"], "--time-window", o["time_window"]] \
-        + _execution(ctx.config)
-    if o["soft"]:
-        argv.append("--soft")
-    if o.get("min_coverage"):
-        argv += ["--min-coverage", o["min_coverage"]]
-    call_tool("transfer", argv, ctx.config["_logs"])
-    return _read_json(ctx.out_dir / "transfer.json", "total")
+    opts = transfer_options(o, "pipeline [transfer]")
+    dataset = _dataset_dir(ctx)
+    _write_stage_log(ctx, "transfer", f"$ toolkit.transfer.run({str(dataset)!r}, {str(ctx.out_dir)!r}, {opts!r})")
+    report = transfer.run(dataset, ctx.out_dir, opts, executor=_executor(ctx), overwrite=True,
+                          creation_date=ctx.creation_date,
+                          min_coverage=o.get("min_coverage", TRANSFER_MIN_COVERAGE))
+    _write_stage_log(ctx, "transfer", report.summary_line())
+    return dict(report.total)
 
 
 def check_align(ctx) -> str | None:
@@ -348,9 +366,13 @@ def stage_clean(ctx) -> dict:
 
 def stage_render(ctx) -> dict:
     """The report's pictures: labelled, clusters, v, before/after cleaning, an overlay, evaluation figures."""
-    from toolkit.dataset import open_dataset
+    from dataclasses import replace
 
-    o, logs = ctx.options, ctx.config["_logs"]
+    from toolkit.dataset import open_dataset
+    from toolkit.options import options_from_mapping
+    from viz.render import RenderOptions, run as render_run
+
+    o = ctx.options
     ds_path = _dataset_dir(ctx)
     ds = open_dataset(ds_path)
     campaign = ds.campaigns[0]
@@ -358,40 +380,47 @@ def stage_render(ctx) -> dict:
     if "clean" in ctx.stage_dirs and (points / "points").is_dir():
         points = points / "points"
     first = points / campaign.name
-    base = ["--dataset", ds_path, "--backend", o["backend"], "--width", o["width"], "--height", o["height"],
-            "--seed", ctx.config["seed"]]
-    chase = base + ["--view", "trajectory", "--campaign", campaign.name]
+    base = options_from_mapping(RenderOptions, {**o, "dataset": str(ds_path), "seed": ctx.config["seed"]},
+                                "pipeline [render]")
+    chase = replace(base, view="trajectory", campaign=campaign.name)
     if campaign.is_frames:
         # single frames overlap in their sensor coordinates: show the first one, from above
         first = first / (campaign.strips[0].stem + ".laz")
         chase = base
     made = {}
 
-    def render(name, argv):
-        call_tool("render", argv + ["--out", ctx.out_dir / f"{name}.png"], logs)
+    def render(name, inputs, options):
+        out = ctx.out_dir / f"{name}.png"
+        _write_stage_log(ctx, "render", f"$ viz.render.run({[str(i) for i in inputs]!r}, {str(out)!r}, {options!r})")
+        report = render_run(inputs, out, options, overwrite=True)
+        _write_stage_log(ctx, "render", *report.lines)
         made[name] = f"{name}.png"
 
-    render("labels", [first, "--color", "label"] + chase)
+    render("labels", [first], replace(chase, color=("label",)))
     names = _strip_fields(first)
     if "cluster" in names:
-        render("clusters", [first, "--color", "cluster"] + chase)
+        render("clusters", [first], replace(chase, color=("cluster",)))
     if "v_norm" in names:
-        render("v_norm", [first, "--color", "v_norm"] + chase)
+        render("v_norm", [first], replace(chase, color=("v_norm",)))
     if "clean_label" in names:
-        render("cleaning", [first, "--color", "label", "clean", "action", "--columns", "3"] + chase)
+        render("cleaning", [first], replace(chase, color=("label", "clean", "action"), columns=3))
     if "gt_label" in names:
-        render("errors", [first, "--color", "gt", "error"] + chase)
+        render("errors", [first], replace(chase, color=("gt", "error")))
     images = campaign.images
     if images and campaign.is_frames:
         images = [im for im in images if im.time == min(i.time for i in images)]   # the frame drawn above
     if images:
         image = images[len(images) // 2]
-        render("overlay", [first, "--overlay", "--image", image.path.stem, "--color", "label"] + base)
+        render("overlay", [first], replace(base, overlay=True, image=image.path.stem, color=("label",)))
         made["overlay_image"] = image.path.name
     evaluations = [ctx.stage_dirs[s] / "evaluation.json" for s in ("evaluate", "evaluate_clean")
                    if s in ctx.stage_dirs and (ctx.stage_dirs[s] / "evaluation.json").exists()]
     if evaluations:
-        call_tool("render", ["--figures", *evaluations, "--out", ctx.out_dir / "figures"], logs)
+        figures = ctx.out_dir / "figures"
+        _write_stage_log(ctx, "render", f"$ viz.render.run({[str(e) for e in evaluations]!r}, {str(figures)!r}, "
+                         "figures=True)")
+        report = render_run(evaluations, figures, RenderOptions(figures=True), overwrite=True)
+        _write_stage_log(ctx, "render", *report.lines)
         made["figures"] = "figures"
     return made
 

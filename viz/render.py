@@ -231,3 +231,7 @@ def benchmark_backends(n_points: int = 1_000_000, width: int = 640, height: int 
                                  "points_per_s": round(n_points / float(np.median(times))),
                                  "covered": round(float((img != 255).any(axis=2).mean()), 3)}
     return out
+
+
+# The render stage (viz.stage), here as the rest of the toolkit names its stages: viz.render.run.
+from .stage import RenderOptions, RenderReport, run  # noqa: E402

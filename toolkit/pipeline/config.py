@@ -7,13 +7,21 @@ fills in defaults and reports unknown keys with their table, so a typo never pas
 from __future__ import annotations
 
 import copy
+import inspect
 from pathlib import Path
 
 from ..errors import InputError
 from ..io.textfiles import load_toml
+from ..options import options_to_dict
+from ..transfer.core import TransferOptions
+from ..transfer.stage import run as _transfer_run
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
+
+TRANSFER_MIN_COVERAGE = inspect.signature(_transfer_run).parameters["min_coverage"].default
+#: [transfer] keys that are not TransferOptions fields.
+TRANSFER_RUN_KEYS = ("enabled", "min_coverage")
 
 DEFAULTS: dict = {
     "out_dir": "pipeline_out",
@@ -23,9 +31,9 @@ DEFAULTS: dict = {
     "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
     "segment": {"enabled": False, "model": "auto", "weights": "", "variant": "decoder", "input_size": "",
                 "device": "cpu", "batch": 1, "probabilities": False},
-    "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
-                 "min_coverage": 0.0,
-                 "time_window": 10.0},
+    # Every TransferOptions field (the dataclass is the one place its defaults live), plus the
+    # run's min_coverage and the pipeline's own `enabled`; time_window = 0 means the whole strip.
+    "transfer": {"enabled": True, **options_to_dict(TransferOptions()), "min_coverage": TRANSFER_MIN_COVERAGE},
     "align": {"enabled": True, "reference": ""},
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
@@ -39,7 +47,7 @@ DEFAULTS: dict = {
     "report": {"enabled": True, "view_points": 60000},
 }
 
-EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
+_EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
 out_dir = "pipeline_out"        # every stage writes into out_dir/NN_stage/
 dataset = ""                    # an existing dataset (directory with dataset.toml) ...
 seed = 0                        # ... or let the simulator make one (enable [simulate])
@@ -65,15 +73,7 @@ device = "cpu"
 batch = 1
 probabilities = false           # also write per-class probabilities (for transfer.soft)
 
-[transfer]                      # pixel labels -> per-point 20-bin histograms
-enabled = true
-occlusion = "raytrace"          # raytrace | zbuffer | none
-voxel_size = 0.10               # metres, the occlusion grid
-tracer = "pyramid"              # pyramid (ours) | open3d
-soft = false                    # sum probabilities instead of votes
-min_coverage = 0.0              # stop the pipeline (exit 2) when less than this share of the points got a label
-time_window = 10.0              # seconds around each exposure (needs gps_time per point); 0: the whole strip
-
+@TRANSFER@
 [align]                         # ICP of every campaign onto the reference campaign
 enabled = true
 reference = ""                  # campaign name; empty: the first campaign
@@ -126,11 +126,46 @@ view_points = 60000             # points in the interactive 3-D view (a seeded s
 '''
 
 
+
+def _example_line(key: str, value, comment: str) -> str:
+    text = f'"{value}"' if isinstance(value, str) else str(value).lower() if isinstance(value, bool) else (
+        f"{value:.2f}" if key == "voxel_size" else repr(value))
+    return f"{key} = {text}".ljust(32) + f"# {comment}\n"
+
+
+def _transfer_example() -> str:
+    """The [transfer] table of :data:`EXAMPLE`, its values read from :class:`TransferOptions`."""
+    d = TransferOptions()
+    return ("[transfer]                      # pixel labels -> per-point 20-bin histograms\nenabled = true\n"
+            + _example_line("occlusion", d.occlusion, "raytrace | zbuffer | none")
+            + _example_line("voxel_size", d.voxel_size, "metres, the occlusion grid")
+            + _example_line("tracer", d.tracer, "pyramid (ours) | open3d")
+            + _example_line("soft", d.soft, "sum probabilities instead of votes")
+            + _example_line("min_coverage", TRANSFER_MIN_COVERAGE,
+                            "stop the pipeline (exit 2) when less than this share of the points got a label")
+            + _example_line("time_window", d.time_window,
+                            "seconds around each exposure (needs gps_time per point); 0: the whole strip")
+            + "\n")
+
+
+EXAMPLE = _EXAMPLE.replace("@TRANSFER@\n", _transfer_example())
+
+
+def transfer_options(table: dict, where: str = "transfer") -> TransferOptions:
+    """The :class:`TransferOptions` of a [transfer] table (pipeline-only keys left out)."""
+    from ..transfer.stage import options_from_table
+
+    return options_from_table({k: v for k, v in table.items() if k not in TRANSFER_RUN_KEYS}, where)
+
+
 def _merge(defaults: dict, given: dict, where: str, problems: list) -> dict:
     out = copy.deepcopy(defaults)
     for key, value in given.items():
         if key not in defaults:
             problems.append((f"{where}{key}", f"unknown key (known: {', '.join(sorted(defaults))})"))
+            continue
+        if defaults[key] is None:      # an options field whose default is None: its dataclass checks it
+            out[key] = value
             continue
         if isinstance(defaults[key], dict):
             if not isinstance(value, dict):
@@ -219,6 +254,13 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
     positive("transfer.voxel_size", tr["voxel_size"])
     need("transfer.min_coverage", 0.0 <= tr["min_coverage"] <= 1.0, f"must lie in 0..1, got {tr['min_coverage']}",
          "give a share of the points, e.g. 0.01")
+    if not any(key.startswith("transfer.") for key, _, _ in out):
+        try:                          # every other field as TransferOptions checks it
+            transfer_options(tr)
+        except InputError as exc:
+            where = str(exc.where)
+            key = where.split(": ", 1)[1] if where.startswith("transfer: ") else where.lstrip("-").replace("-", "_")
+            out.append((f"transfer.{key}", exc.what, exc.fix or "see lt-transfer --help"))
     positive("occupancy.voxel_size", cfg["occupancy"]["voxel_size"])
     positive("cluster.k", cfg["cluster"]["k"], True)
     cl = cfg["clean"]
