@@ -21,9 +21,9 @@ import argparse
 from pathlib import Path
 
 from toolkit.options import default_of
-from viz.render import RenderOptions, run as render
-from viz.stage import (CLOUD_MODES, EXTRA_MODES, OCCL_ASKED, OCCL_HIDDEN, VIEWS, find_transfer_options,  # noqa: F401
-                       load_points, read_scan, with_decisions)
+from viz.render import (CLOUD_MODES, EXTRA_MODES, OCCL_ASKED, OCCL_HIDDEN, VIEWS, RenderOptions,  # noqa: F401
+                        find_transfer_options, load_points, read_scan, with_decisions)
+from viz.render import run as render
 
 from ._options import add_seed, make_parser, options_from_args, run_tool
 
