@@ -266,3 +266,28 @@ def test_residual_colours_against_a_reference(strip, tmp_path):
     assert drawn_a.mean() > 0.3 and drawn_b.mean() > 0.3
     # magma: zero residual is nearly black; 20 cm against a ~5 cm point spacing is much brighter
     assert a[drawn_a].sum(axis=1).mean() < 60 < b[drawn_b].sum(axis=1).mean()
+
+
+def test_library_render_is_the_tool(strip, tmp_path):
+    """viz.render.run draws the bytes lt-render writes; --in and the old --voxel spelling mean the same."""
+    import viz.render
+    from toolkit.errors import InputError, OutputExistsError
+
+    argv = ["--color", "label", "entropy", "--width", "200", "--view", "look-at", "--eye", "0,0,1.5",
+            "--target", "20,0,1", "-q"]
+    assert run([str(strip), *argv, "--out", str(tmp_path / "cli.png")]) == 0
+    assert run(["--in", str(strip), *argv, "--out", str(tmp_path / "in.png")]) == 0
+    opts = viz.render.RenderOptions(color=["label", "entropy"], width=200, view="look-at", eye="0,0,1.5",
+                                    target="20,0,1")
+    report = viz.render.run([strip], tmp_path / "lib.png", opts)
+    cli = (tmp_path / "cli.png").read_bytes()
+    assert (tmp_path / "lib.png").read_bytes() == cli == (tmp_path / "in.png").read_bytes()
+    assert report.size == (2 * 200 + 4, 200 * 9 // 16) and report.points == len(read_points(strip / "c0" / "s0.laz"))
+    with pytest.raises(OutputExistsError):
+        viz.render.run([strip], tmp_path / "lib.png", opts)
+    for spelling in ("--voxel", "--voxel-size"):
+        out = tmp_path / f"slice{spelling}.png"
+        assert run([str(strip), "--slice", "z=0.05", spelling, "0.5", "--out", str(out), "-q"]) == 0
+    assert (tmp_path / "slice--voxel.png").read_bytes() == (tmp_path / "slice--voxel-size.png").read_bytes()
+    with pytest.raises(InputError, match="view"):
+        viz.render.RenderOptions(view="sideways")

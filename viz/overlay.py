@@ -109,7 +109,7 @@ def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level
     if axis not in axes:
         raise InputError("--axis", f"slice axis must be x, y or z, got {axis!r}", "")
     if not voxel_size > 0:
-        raise InputError("--voxel", f"voxel size must be > 0, got {voxel_size}", "the paper uses 0.1 m")
+        raise InputError("--voxel-size", f"voxel size must be > 0, got {voxel_size}", "the paper uses 0.1 m")
     a = axes[axis]
     u_ax, v_ax = [i for i in range(3) if i != a]
     level = float(np.median(xyz[:, a])) if level is None else float(level)
@@ -126,7 +126,7 @@ def voxel_slice(xyz: np.ndarray, voxel_size: float = 0.1, axis: str = "z", level
     u0, v0 = int(cu.min()), int(cv.min())
     nu, nv = int(cu.max()) - u0 + 1, int(cv.max()) - v0 + 1
     if nu * nv > max_cells:
-        raise InputError("--voxel", f"the slice has {nu} x {nv} cells, more than {max_cells:,}",
+        raise InputError("--voxel-size", f"the slice has {nu} x {nv} cells, more than {max_cells:,}",
                          "use bigger voxels or crop the cloud")
     flat = (cu - u0) * nv + (cv - v0)
     counts = np.bincount(flat, minlength=nu * nv)
