@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from toolkit.align import (AlignOptions, TileTransforms, align_campaigns, collect_strips, load_transforms,
-                           register_tile, write_report)
+from toolkit.align import AlignOptions, align_campaigns, register_tile, write_report
+from toolkit.geometry.transforms import TileTransforms, load_transforms
+from toolkit.strips import collect_strips
 from toolkit.errors import InputError
 from toolkit.io.las import read_points, write_points
 from toolkit.records import PointCloud
@@ -167,7 +168,7 @@ def test_campaigns_align_to_truth_per_tile(campaigns3, tmp_path):
 
 
 def test_dynamic_labels_are_dropped_from_samples(campaigns3, tmp_path):
-    from toolkit.align import sample_strip
+    from toolkit.align import voxel_sample_strip as sample_strip
 
     root, _, _ = campaigns3
     strips, _, _ = collect_strips(inputs=[root])

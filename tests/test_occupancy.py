@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from test_align import E0, N0, make_campaigns
-from toolkit.align import collect_strips
+from toolkit.strips import collect_strips
 from toolkit.errors import InputError
 from toolkit.io.las import read_points, write_points
-from toolkit.occupancy import Grid, count_distinct_campaigns, count_distinct_reference
+from toolkit.geometry.grid import Grid
+from toolkit.occupancy import count_distinct_campaigns, count_distinct_reference
 from toolkit.occupancy.kernel import benchmark_counting, synthetic_scan_keys
 from toolkit.occupancy.stage import OccupancyOptions, compute_occupancy
 from toolkit.parallel import Executor
@@ -103,7 +104,7 @@ def _split_runs(campaigns4, tmp_path, splits):
         out = tmp_path / label
         ex = Executor("local" if workers == 2 else "sync", workers)
         with ex:
-            rep = compute_occupancy(strips, names, out, OccupancyOptions(tile=tile), ex)
+            rep = compute_occupancy(strips, names, out, OccupancyOptions(tile_size=tile), ex)
         runs[label] = [read_points(out / s.relative) for s in strips]
         assert rep.points == sum(len(p) for p in runs[label])
     first = runs[splits[0][0]]
@@ -118,7 +119,7 @@ def test_a_retried_bucket_task_counts_nothing_twice(campaigns4, tmp_path):
 
     root, _ = campaigns4
     strips, names, _ = collect_strips(inputs=[root])
-    opt = OccupancyOptions(tile=5.0, chunk_size=7_000)     # several chunks per strip
+    opt = OccupancyOptions(tile_size=5.0, chunk_size=7_000)     # several chunks per strip
     counts = {}
     for label, tries in (("once", 1), ("twice", 2)):
         work = tmp_path / label
@@ -160,7 +161,7 @@ def test_fields_are_kept_and_moving_cars_score_low(campaigns4, tmp_path):
     root, _ = campaigns4
     strips, names, _ = collect_strips(inputs=[root])
     # Voxels of 0.4 m: the synthetic street is sampled sparsely, so most campaigns hit most voxels.
-    compute_occupancy(strips, names, tmp_path, OccupancyOptions(voxel=0.4, tile=20.0))
+    compute_occupancy(strips, names, tmp_path, OccupancyOptions(voxel_size=0.4, tile_size=20.0))
     for s in strips:
         src, out = read_points(s.path), read_points(tmp_path / s.relative)
         assert out.field_names == src.field_names + ("v_count", "v_norm")
@@ -180,14 +181,14 @@ def test_transforms_are_applied_before_voxelising(tmp_path):
     truth, _ = make_campaigns(root, 3, n_points=30_000, seed=8, offsets=offsets, length=40.0)
     strips, names, _ = collect_strips(inputs=[root])
     tf = {}
-    from toolkit.align import TileTransforms
+    from toolkit.geometry.transforms import TileTransforms
 
     for name, G in truth.items():
         # Exact truth as the alignment: every tile of a 100 m grid gets inv(G).
         tf[name] = TileTransforms(100.0, (0.0, 0.0), {(a, b): np.linalg.inv(G) for a in range(5499, 5502)
                                                       for b in range(57999, 58002)})
-    compute_occupancy(strips, names, tmp_path / "al", OccupancyOptions(voxel=0.25, tile=20.0), transforms=tf)
-    compute_occupancy(strips, names, tmp_path / "raw", OccupancyOptions(voxel=0.25, tile=20.0))
+    compute_occupancy(strips, names, tmp_path / "al", OccupancyOptions(voxel_size=0.25, tile_size=20.0), transforms=tf)
+    compute_occupancy(strips, names, tmp_path / "raw", OccupancyOptions(voxel_size=0.25, tile_size=20.0))
     static_al = np.concatenate([read_points(tmp_path / "al" / s.relative)["v_norm"] for s in strips])
     static_raw = np.concatenate([read_points(tmp_path / "raw" / s.relative)["v_norm"] for s in strips])
     assert static_al.mean() > static_raw.mean() + 0.1

@@ -8,7 +8,7 @@ error that drifts along a long trajectory is followed tile by tile.
 The work is three maps over independent units (each a module-level function with plain arguments
 that writes its own output, so :class:`toolkit.parallel.Executor` can run them anywhere):
 
-1. :func:`sample_strip` (per strip): streams the strip, drops points whose label is a dynamic class
+1. :func:`voxel_sample_strip` (per strip): streams the strip, drops points whose label is a dynamic class
    (when a label field exists), and keeps one centroid per ``sample_voxel`` voxel, written per tile;
 2. :func:`align_tile` (per campaign and tile): merges the samples, keeps planar-looking ones
    (ground, facades: static structure), runs multi-scale ICP against the reference's samples of the
@@ -17,268 +17,45 @@ that writes its own output, so :class:`toolkit.parallel.Executor` can run them a
    that fails is reported with the reason and left unaligned (identity), never silently mis-aligned;
 3. :func:`write_aligned_strip` (per strip, on request): applies the tile transforms.
 
-Transforms map a campaign's world coordinates onto the reference's: ``p_ref = T @ p``.
+Transforms map a campaign's world coordinates onto the reference's: ``p_ref = T @ p``
+(:class:`toolkit.geometry.transforms.TileTransforms`, ``transforms.json``).
 
->>> T = np.eye(4); T[:3, 3] = [0.1, 0.0, 0.0]
->>> tiles = TileTransforms(50.0, (0.0, 0.0), {(0, 0): T})
->>> tiles.apply(np.array([[1.0, 2.0, 3.0], [60.0, 2.0, 3.0]])).round(3).tolist()
-[[1.1, 2.0, 3.0], [60.0, 2.0, 3.0]]
+:func:`run` is the stage (what ``lt-align`` and the pipeline call): strips from a dataset and/or
+strip directories (:func:`toolkit.strips.collect_strips`), one :class:`AlignOptions`, the reports
+written into the output directory, an :class:`AlignReport` returned.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError, MissingDependencyError
-from .io.atomic import TMP_PREFIX, write_text_atomic
+from .geometry.grid import Grid
+from .geometry.transforms import TRANSFORMS_FORMAT, TileTransforms
+from .io.atomic import TMP_PREFIX, check_writable, write_text_atomic
 from .io.las import LasSource, LasWriter
-from .io.strips import find_strips, output_path
+from .io.lock import output_lock
+from .io.strips import StripRef, campaign_extents, check_common_frame, output_path
 from .labels import CITYSCAPES
-from .occupancy.grid import Grid
+from .parallel import Executor
 from .progress import log
+from .strips import collect_strips, dataset_and_inputs
 
 # Classes whose objects move between (or during) campaigns: their points are no static structure.
 DYNAMIC_CLASSES = ("person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle")
-TRANSFORMS_FORMAT = "lt-align-transforms/1"
-# Campaign bounding boxes farther apart than this are taken for different coordinate systems.
-FAR_APART_M = 1000.0
+REPORT_FILES = ("transforms.json", "align_report.json", "align_report.md")
 
 
 def dynamic_train_ids() -> np.ndarray:
     """trainIds of :data:`DYNAMIC_CLASSES` (from the one label table)."""
     return np.array([CITYSCAPES.train_ids[CITYSCAPES.index(n)] for n in DYNAMIC_CLASSES], dtype=np.uint8)
-
-
-# ---------------------------------------------------------------------------------------------
-# Inputs: strips with their campaign
-# ---------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class StripRef:
-    """One input strip: its index in the run, its campaign, its file and its path relative to the input."""
-
-    index: int
-    campaign: str
-    campaign_index: int
-    path: str
-    relative: str
-
-
-def collect_strips(dataset=None, inputs=None) -> tuple[list[StripRef], list[str], int | None]:
-    """Strips of every campaign, the campaign names (in index order) and the manifest's EPSG.
-
-    From a dataset manifest (campaign names and strips from it), from stage-output directories
-    (``<dir>/<campaign>/<strip>.laz``: the campaign is the first directory; a strip directly under
-    ``<dir>`` takes its ``campaign_id`` field), or both (strips from the directories, campaign order
-    and EPSG from the manifest).
-    """
-    epsg = None
-    manifest_names: list[str] = []
-    pairs: list[tuple[str, Path, Path]] = []
-    if dataset is not None:
-        from .dataset import open_dataset
-
-        ds = open_dataset(dataset)
-        epsg = ds.epsg
-        frames = [c.name for c in ds.campaigns if c.is_frames]
-        for name in frames:   # single frames in their own sensor coordinates: nothing to align or count
-            log.warning("campaign %s: single frames (no trajectory), skipped", name)
-        manifest_names = [c.name for c in ds.campaigns if not c.is_frames]
-        if not inputs:
-            for c in ds.campaigns:
-                if c.is_frames:
-                    continue
-                for s in c.strips:
-                    pairs.append((c.name, Path(c.name) / s.name, s))
-    if inputs:
-        for rel, path in find_strips(inputs):
-            if len(rel.parts) >= 2:
-                name = rel.parts[0]
-            else:
-                name = _campaign_from_field(path)
-            if dataset is not None and name in frames:
-                continue
-            pairs.append((name, rel, path))
-    if not pairs and dataset is not None and frames:
-        raise InputError("--dataset", f"no campaign with a trajectory: {len(frames)} frames campaign(s) skipped",
-                         "alignment and occupancy compare campaigns of one place; single frames have nothing to compare")
-    if not pairs:
-        raise InputError("--in/--dataset", "no input strips", "pass --dataset DIR and/or --in DIR")
-    found = sorted({name for name, _, _ in pairs})
-    if manifest_names:
-        unknown = [n for n in found if n not in manifest_names]
-        if unknown:
-            raise InputError(unknown[0], f"campaign directory {unknown[0]!r} is not a campaign of the manifest",
-                             f"name the directories after the manifest's campaigns {manifest_names}")
-        names = [n for n in manifest_names if n in found]
-    else:
-        names = found
-    if len(names) < 2:
-        skipped = f"; {len(frames)} frames campaign(s) skipped" if dataset is not None and frames else ""
-        raise InputError("--in/--dataset", f"only {len(names)} campaign(s) with a trajectory found ({names}){skipped}",
-                         "give strips of at least two campaigns as <dir>/<campaign>/<strip>.laz")
-    index = {n: i for i, n in enumerate(names)}
-    pairs.sort(key=lambda p: (index[p[0]], str(p[1])))
-    strips = [StripRef(i, name, index[name], str(path), str(rel)) for i, (name, rel, path) in enumerate(pairs)]
-    return strips, names, epsg
-
-
-def _campaign_from_field(path: Path) -> str:
-    src = LasSource(path)
-    if "campaign_id" not in src.extra_names:
-        raise InputError(path, "strip lies directly in the input directory and has no campaign_id field",
-                         "lay strips out as <dir>/<campaign>/<strip>.laz")
-    first = next(src.chunks(1), None)
-    return f"campaign_{int(first['campaign_id'][0]) if first is not None and len(first) else 0}"
-
-
-@dataclass(frozen=True)
-class CampaignExtent:
-    campaign: str
-    points: int
-    bounds_min: tuple
-    bounds_max: tuple
-    crs: str | None
-
-
-def campaign_extents(strips: list[StripRef], names: list[str]) -> list[CampaignExtent]:
-    """Bounding box, point count and CRS of every campaign from the strip headers (no points read)."""
-    lo = {n: np.full(3, np.inf) for n in names}
-    hi = {n: np.full(3, -np.inf) for n in names}
-    count = {n: 0 for n in names}
-    crs: dict[str, set] = {n: set() for n in names}
-    for s in strips:
-        src = LasSource(s.path)
-        if src.point_count:
-            lo[s.campaign] = np.minimum(lo[s.campaign], np.asarray(src.header.mins, dtype=float))
-            hi[s.campaign] = np.maximum(hi[s.campaign], np.asarray(src.header.maxs, dtype=float))
-        count[s.campaign] += src.point_count
-        crs[s.campaign].add(src.summary().crs)
-    out = []
-    for n in names:
-        known = sorted(c for c in crs[n] if c)
-        if len(known) > 1:
-            raise InputError(n, f"strips of campaign {n!r} are in different coordinate systems ({', '.join(known)})",
-                             "reproject them to one CRS first (e.g. pdal translate with filters.reprojection)")
-        out.append(CampaignExtent(n, count[n], tuple(lo[n]), tuple(hi[n]), known[0] if known else None))
-    return out
-
-
-def check_common_frame(extents: list[CampaignExtent], reference: str, margin: float) -> None:
-    """Refuse campaigns in another CRS or without any overlap with the reference (one clear line)."""
-    ref = next(e for e in extents if e.campaign == reference)
-    for e in extents:
-        if e.points == 0:
-            raise InputError(e.campaign, "campaign has no points", "leave it out or check its strips")
-        if e.crs and ref.crs and e.crs != ref.crs:
-            raise InputError(e.campaign, f"campaign is in {e.crs} but the reference {reference!r} is in {ref.crs}",
-                             "reproject the campaigns into one coordinate system first")
-        if e is ref:
-            continue
-        gap = np.maximum(0.0, np.maximum(np.subtract(e.bounds_min[:2], ref.bounds_max[:2]),
-                                         np.subtract(ref.bounds_min[:2], e.bounds_max[:2])))
-        dist = float(np.hypot(*gap))
-        if dist > FAR_APART_M:
-            raise InputError(e.campaign, f"campaign lies {dist / 1000:.1f} km from the reference {reference!r} "
-                             "(bounding boxes): different coordinate systems?",
-                             "check the campaigns' CRS / EPSG and reproject them into one")
-        if dist > margin:
-            raise InputError(e.campaign, f"campaign does not overlap the reference {reference!r} "
-                             f"(bounding boxes {dist:.1f} m apart)",
-                             "align only campaigns that cover the same route, or choose another --reference")
-
-
-# ---------------------------------------------------------------------------------------------
-# Transforms per tile
-# ---------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class TileTransforms:
-    """One campaign's transforms: a 4x4 matrix per aligned tile; other tiles stay as they are."""
-
-    tile_size: float
-    tile_origin: tuple
-    matrices: dict = field(default_factory=dict)   # (tx, ty) -> (4, 4) array
-
-    def tiles_of(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        xyz = np.asarray(xyz, dtype=np.float64)
-        return (np.floor((xyz[:, 0] - self.tile_origin[0]) / self.tile_size).astype(np.int64),
-                np.floor((xyz[:, 1] - self.tile_origin[1]) / self.tile_size).astype(np.int64))
-
-    def apply(self, xyz: np.ndarray) -> np.ndarray:
-        """Each point moved by the transform of the tile it lies in (identity where none)."""
-        xyz = np.asarray(xyz, dtype=np.float64)
-        out = xyz.copy()
-        if not self.matrices or not len(xyz):
-            return out
-        tx, ty = self.tiles_of(xyz)
-        for (a, b), T in self.matrices.items():
-            sel = (tx == a) & (ty == b)
-            if sel.any():
-                T = np.asarray(T, dtype=np.float64)
-                out[sel] = xyz[sel] @ T[:3, :3].T + T[:3, 3]
-        return out
-
-    def to_json(self) -> dict:
-        return {"tiles": [{"tile": [int(a), int(b)], "matrix": np.asarray(T).tolist()}
-                          for (a, b), T in sorted(self.matrices.items())]}
-
-
-def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
-    """Read ``transforms.json`` written by lt-align: (reference name, campaign -> TileTransforms)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "transforms file not found", "run lt-align first and pass its transforms.json")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})", "pass the transforms.json written by lt-align") from None
-    if not isinstance(data, dict) or data.get("format") != TRANSFORMS_FORMAT:
-        raise InputError(path, f"not an lt-align transforms file (format {data.get('format') if isinstance(data, dict) else None!r})",
-                         "pass the transforms.json written by lt-align")
-    fix = "pass the transforms.json written by lt-align (rerun lt-align if it was edited)"
-    try:
-        size = float(data["tile_size"])
-        origin = tuple(float(v) for v in data["tile_origin"])
-        campaigns = data["campaigns"]
-        if not isinstance(campaigns, dict):
-            raise TypeError("campaigns")
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(path, f"tile_size, tile_origin or campaigns missing or malformed ({type(exc).__name__})",
-                         fix) from None
-    if not (np.isfinite(size) and size > 0) or len(origin) != 2 or not np.isfinite(origin).all():
-        raise InputError(path, f"tile_size {size} / tile_origin {list(origin)} are not a positive size and x, y", fix)
-    out = {}
-    for name, entry in campaigns.items():
-        mats = {}
-        where = f"{path}: campaigns.{name}"
-        tiles = entry.get("tiles") if isinstance(entry, dict) else None
-        if not isinstance(tiles, list):
-            raise InputError(where, "has no list of tiles", fix)
-        for k, t in enumerate(tiles):
-            try:
-                T = np.asarray(t["matrix"], dtype=np.float64)
-                key = tuple(int(v) for v in t["tile"])
-                if len(key) != 2:
-                    raise ValueError("tile")
-            except (KeyError, TypeError, ValueError):
-                raise InputError(f"{where}.tiles[{k}]", "needs 'tile' [i, j] and a 4x4 'matrix'", fix) from None
-            if T.shape != (4, 4) or not np.isfinite(T).all():
-                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)} has no finite 4x4 matrix", fix)
-            R = T[:3, :3]
-            if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6)
-                    or np.linalg.det(R) < 0):
-                raise InputError(f"{where}.tiles[{k}]", f"tile {list(key)}'s matrix is not a rigid transform "
-                                 "(rotation + translation, last row 0 0 0 1)", fix)
-            mats[key] = T
-        out[name] = TileTransforms(size, origin, mats)
-    return str(data.get("reference")), out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,7 +105,7 @@ def _voxel_centroids(xyz: np.ndarray, grid: Grid, weights: np.ndarray | None = N
     return tx[starts], ty[starts], cent, wsum
 
 
-def sample_strip(strip: StripRef, work_dir: str, sample_voxel: float, tile_size: float, tile_origin: tuple,
+def voxel_sample_strip(strip: StripRef, work_dir: str, sample_voxel: float, tile_size: float, tile_origin: tuple,
                  label_field: str | None = "auto", chunk_size: int = 1_000_000) -> SampleSummary:
     """Pass 1: one centroid per occupied ``sample_voxel`` voxel, written per tile under ``work_dir``."""
     grid = Grid(sample_voxel, tile_size, (tile_origin[0], tile_origin[1], 0.0))
@@ -387,7 +164,14 @@ def _load_samples(work_dir: str, campaign_index: int, tiles) -> np.ndarray:
 
 @dataclass(frozen=True)
 class AlignOptions:
-    """How tiles are aligned and when a tile's result is accepted."""
+    """The alignment stage's options: how tiles are aligned, when a tile's result is accepted, and
+    what the stage writes. The one place their defaults live (lt-align's ``--help``, the pipeline's
+    ``[align]`` table and :func:`run` all read them from here).
+
+    ``reference``: the campaign the others are aligned onto ("" = the first); ``grid_origin``: x, y
+    of a tile corner [m]; ``write_strips``: also write the aligned strips; ``chunk_size``: points
+    per read / write block. ``align_report.json`` records the fields before ``reference``.
+    """
 
     tile_size: float = 50.0
     sample_voxel: float = 0.1        # finest ICP scale [m]; the coarser scales are 2x and 4x
@@ -401,6 +185,29 @@ class AlignOptions:
     neighbours: int = 16
     max_source_samples: int = 50_000  # source samples ICP uses per tile (a fixed random subset beyond)
     label_field: str | None = "auto"
+    reference: str = ""
+    grid_origin: tuple = (0.0, 0.0)
+    write_strips: bool = False
+    chunk_size: int = 1_000_000
+
+    def __post_init__(self):
+        origin = tuple(self.grid_origin)
+        if len(origin) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin) \
+                or not np.isfinite(origin).all():
+            raise InputError("--grid-origin", f"expected 'X,Y' in metres, got {self.grid_origin!r}",
+                             "e.g. --grid-origin 0,0")
+        object.__setattr__(self, "grid_origin", tuple(float(v) for v in origin))
+
+
+# The options align_report.json records (what decides the transforms; as written before the stage
+# options were one object).
+_REPORTED_OPTIONS = ("tile_size", "sample_voxel", "max_offset", "min_points", "min_fitness", "min_planarity",
+                     "min_constraint", "max_iterations", "support", "neighbours", "max_source_samples",
+                     "label_field")
+
+
+def _reported_options(opt: AlignOptions) -> dict:
+    return {f.name: getattr(opt, f.name) for f in fields(opt) if f.name in _REPORTED_OPTIONS}
 
 
 @dataclass(frozen=True)
@@ -675,7 +482,13 @@ class CampaignSummary:
 
 
 @dataclass(frozen=True)
-class AlignmentReport:
+class AlignReport:
+    """What the alignment found: per campaign and tile, the transform or why there is none.
+
+    :meth:`to_dict` is ``align_report.json``, :meth:`markdown` ``align_report.md``,
+    :meth:`transforms_json` ``transforms.json``; ``outputs`` names the files :func:`run` wrote.
+    """
+
     reference: str
     campaigns: tuple
     options: dict
@@ -683,9 +496,17 @@ class AlignmentReport:
     summaries: tuple                 # CampaignSummary per campaign
     tiles: tuple                     # TileAlignment per (campaign, tile)
     strips: tuple                    # SampleSummary per strip
+    outputs: dict = field(default_factory=dict, compare=False)   # name -> path written by run()
 
-    def as_dict(self) -> dict:
-        return asdict(self)
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        del out["outputs"]
+        return out
+
+    def summary_lines(self) -> list[str]:
+        """One line per campaign: tiles aligned, median shift and rotation (what lt-align prints)."""
+        return [f"{s.campaign}: {s.aligned}/{s.tiles} tiles aligned, median shift {s.median_translation_m:.4f} m, "
+                f"rotation {s.median_rotation_deg:.5f} deg" for s in self.summaries]
 
     def transforms(self) -> dict[str, TileTransforms]:
         out = {}
@@ -731,7 +552,7 @@ def _summaries(campaigns, tiles) -> tuple:
 
 
 def align_campaigns(strips: list[StripRef], campaigns: list[str], reference: str | None, opt: AlignOptions,
-                    work_root, executor=None, tile_origin: tuple = (0.0, 0.0)) -> AlignmentReport:
+                    work_root, executor=None, tile_origin: tuple = (0.0, 0.0)) -> AlignReport:
     """Align every campaign to ``reference`` (default: the first); returns the report (nothing written)."""
     from .parallel import Executor
 
@@ -746,9 +567,9 @@ def align_campaigns(strips: list[StripRef], campaigns: list[str], reference: str
     work.mkdir(parents=True)
     ex = executor or Executor("sync")
     try:
-        samples = ex.map(sample_strip, strips, desc="sample strips", unit="strip", work_dir=str(work),
+        samples = ex.map(voxel_sample_strip, strips, desc="sample strips", unit="strip", work_dir=str(work),
                          sample_voxel=opt.sample_voxel, tile_size=opt.tile_size, tile_origin=tile_origin,
-                         label_field=opt.label_field)
+                         label_field=opt.label_field, chunk_size=opt.chunk_size)
         tiles_of: dict[int, set] = {i: set() for i in range(len(campaigns))}
         for s, ref in zip(samples, strips):
             tiles_of[ref.campaign_index].update(s.tiles)
@@ -762,11 +583,11 @@ def align_campaigns(strips: list[StripRef], campaigns: list[str], reference: str
         results += ex.map(align_tile, tasks, desc="align tiles", unit="tile")
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return AlignmentReport(reference, tuple(campaigns), asdict(opt), tuple(tile_origin),
+    return AlignReport(reference, tuple(campaigns), _reported_options(opt), tuple(tile_origin),
                            _summaries(campaigns, results), tuple(results), tuple(samples))
 
 
-def check_every_campaign_aligned(report: AlignmentReport, report_path) -> None:
+def check_every_campaign_aligned(report: AlignReport, report_path) -> None:
     """A campaign with no aligned tile at all is an input problem: say so (after the report is written)."""
     for s in report.summaries:
         if s.campaign != report.reference and s.aligned == 0:
@@ -775,12 +596,12 @@ def check_every_campaign_aligned(report: AlignmentReport, report_path) -> None:
                              f"see {report_path}; the campaign may not overlap the reference")
 
 
-def write_report(report: AlignmentReport, out_dir, overwrite: bool = False) -> dict[str, Path]:
+def write_report(report: AlignReport, out_dir, overwrite: bool = False) -> dict[str, Path]:
     out_dir = Path(out_dir)
     paths = {"transforms": out_dir / "transforms.json", "report": out_dir / "align_report.json",
              "markdown": out_dir / "align_report.md"}
     write_text_atomic(paths["transforms"], json.dumps(report.transforms_json(), indent=1), overwrite=overwrite)
-    write_text_atomic(paths["report"], json.dumps(report.as_dict(), indent=1, default=_json_default),
+    write_text_atomic(paths["report"], json.dumps(report.to_dict(), indent=1, default=_json_default),
                       overwrite=overwrite)
     write_text_atomic(paths["markdown"], report.markdown(), overwrite=overwrite)
     return paths
@@ -801,11 +622,11 @@ def _json_default(v):
 # ---------------------------------------------------------------------------------------------
 
 def write_aligned_strip(strip: StripRef, out_dir: str, transforms: TileTransforms, overwrite: bool = False,
-                        chunk_size: int = 1_000_000) -> str:
+                        chunk_size: int = 1_000_000, creation_date=None) -> str:
     """Write ``strip`` with every point moved by its tile's transform; all fields kept."""
     dst = output_path(out_dir, Path(strip.relative))
     src = LasSource(strip.path)
-    with LasWriter(dst, overwrite=overwrite, epsg=_epsg_of(src)) as w:
+    with LasWriter(dst, overwrite=overwrite, epsg=_epsg_of(src), creation_date=creation_date) as w:
         for chunk in src.chunks(chunk_size):
             xyz = transforms.apply(chunk.xyz)
             chunk["x"], chunk["y"], chunk["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
@@ -818,3 +639,54 @@ def _epsg_of(src: LasSource) -> int | None:
     if crs and crs.startswith("EPSG:"):
         return int(crs.split(":")[1])
     return None
+
+
+def _write_aligned(item, out_dir: str, overwrite: bool, chunk_size: int, creation_date) -> str:
+    strip, transforms = item
+    return write_aligned_strip(strip, out_dir, transforms, overwrite, chunk_size, creation_date)
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage
+# ---------------------------------------------------------------------------------------------
+
+def run(inputs=None, out=None, options: AlignOptions | None = None, *, dataset=None, executor=None,
+        overwrite: bool = False, creation_date=None) -> AlignReport:
+    """Align every campaign onto the reference; write ``transforms.json``, ``align_report.json`` /
+    ``.md`` (and with ``options.write_strips`` the aligned strips) into ``out``.
+
+    ``inputs``: strip directories laid out ``<dir>/<campaign>/<strip>.laz`` (a path or a list), or a
+    dataset (an opened :class:`~toolkit.dataset.Dataset`, its directory or its ``dataset.toml``);
+    ``dataset=`` adds a manifest to strip directories (campaign order and names from it).
+    ``executor``: a :class:`~toolkit.parallel.Executor` (None: in-process). ``creation_date``: the
+    LAS header date of the aligned strips (None: today). Every output is checked for collisions
+    before anything is written (:class:`~toolkit.errors.OutputExistsError` unless ``overwrite``).
+    A campaign none of whose tiles could be aligned is an :class:`~toolkit.errors.InputError`,
+    raised after the reports are written.
+    """
+    opt = AlignOptions() if options is None else options
+    dataset, inputs = dataset_and_inputs(inputs, dataset)
+    if out is None:
+        raise InputError("--out", "no output directory given", "pass --out DIR")
+    out = Path(out)
+    with output_lock(out, "lt-align"):
+        for name in REPORT_FILES:
+            check_writable(out / name, overwrite)
+        strips, campaigns, _ = collect_strips(dataset, inputs)
+        if opt.write_strips:
+            for s in strips:
+                check_writable(output_path(out, Path(s.relative)), overwrite)
+        out.mkdir(parents=True, exist_ok=True)
+        ex = executor or Executor("sync")
+        with ex if ex.client is None else contextlib.nullcontext():
+            report = align_campaigns(strips, campaigns, opt.reference or None, opt, out, ex, tuple(opt.grid_origin))
+            paths = write_report(report, out, overwrite=overwrite)
+            for line in report.summary_lines():
+                log.warning("%s", line)
+            check_every_campaign_aligned(report, paths["report"])
+            if opt.write_strips:
+                transforms = report.transforms()
+                ex.map(_write_aligned, [(s, transforms[s.campaign]) for s in strips], desc="write aligned strips",
+                       unit="strip", out_dir=str(out), overwrite=overwrite, chunk_size=opt.chunk_size,
+                       creation_date=creation_date)
+    return replace(report, outputs=paths)

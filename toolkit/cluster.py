@@ -16,9 +16,11 @@ chunks, so memory is bounded whatever the number of points. Clusters are numbere
 order (by the dominant class of the centre, then by how pure it is), so cluster ids mean the
 same thing across runs with the same seed.
 
-Per strip, :func:`cluster_strip` streams a LAS/LAZ file, writes it again with the ``cluster``
-field and returns per-cluster sums; :func:`summarize` turns those sums into the report of each
-cluster's mean histogram (which classes it mixes).
+Per strip, :func:`sample_voted_histograms` draws the fitting sample, :func:`cluster_strip` streams
+a LAS/LAZ file, writes it again with the ``cluster`` field and returns per-cluster sums;
+:func:`summarize` turns those sums into the report of each cluster's mean histogram (which classes
+it mixes). :func:`run` is the stage (what ``lt-cluster`` and the pipeline call): sample every
+strip, fit, assign every point, write ``clusters.json`` / ``.md``, return a :class:`ClusterReport`.
 
 >>> rng = np.random.default_rng(0)
 >>> pure = np.zeros((50, 20), np.uint16); pure[:, 2] = 4                 # building only
@@ -31,8 +33,9 @@ cluster's mean histogram (which classes it mixes).
 
 from __future__ import annotations
 
+import contextlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +43,7 @@ import numpy as np
 from .errors import InputError
 from .histogram import normalize
 from .labels import CITYSCAPES, NUM_BINS
+from .progress import log
 
 NO_CLUSTER = 65535          # cluster id of points with no votes (the ``cluster`` field is uint16)
 MAX_CLUSTERS = 65535
@@ -199,7 +203,7 @@ class HistogramKMeans:
 
 # -- per-strip work (pure functions of paths and plain data, mappable on Dask) ------------------
 
-def sample_strip(path: str, rate: float, seed: int, chunk_size: int = 1_000_000) -> np.ndarray:
+def sample_voted_histograms(path: str, rate: float, seed: int, chunk_size: int = 1_000_000) -> np.ndarray:
     """A Bernoulli(``rate``) sample of the voted histograms of one strip, (m, 20) uint16."""
     from .io.las import LasSource
 
@@ -214,7 +218,7 @@ def sample_strip(path: str, rate: float, seed: int, chunk_size: int = 1_000_000)
 
 
 def cluster_strip(paths: tuple[str, str], model: dict, overwrite: bool = False,
-                  chunk_size: int = 1_000_000) -> dict:
+                  chunk_size: int = 1_000_000, creation_date=None) -> dict:
     """Assign every point of one strip to a cluster and write the strip with a ``cluster`` field.
 
     ``paths`` is (input, output); ``model`` is :meth:`HistogramKMeans.to_dict`. Returns small sums
@@ -233,7 +237,7 @@ def cluster_strip(paths: tuple[str, str], model: dict, overwrite: bool = False,
     gt_wrong = np.zeros(k + 1, dtype=np.int64)
     has_gt = False
     source = LasSource(src)
-    with LasWriter(dst, overwrite=overwrite, crs=source.crs,
+    with LasWriter(dst, overwrite=overwrite, crs=source.crs, creation_date=creation_date,
                    classification_from="label" if "label" in source.extra_names else None) as writer:
         for chunk in source.chunks(chunk_size):
             hist = chunk.histogram()
@@ -300,13 +304,11 @@ def summarize(strip_results: list[dict], mix_threshold: float = 0.1) -> list[Clu
     return out
 
 
-def report_dict(model: HistogramKMeans, summaries: list[ClusterSummary], strips: list[dict]) -> dict:
-    return {"model": model.to_dict(), "points": int(sum(s.points for s in summaries)),
-            "strips": [{"input": r["input"], "output": r["output"], "points": r["points"]} for r in strips],
-            "clusters": [{"cluster": s.cluster, "points": s.points, "share": s.share, "dominant": s.dominant,
-                          "mixes": [list(m) for m in s.mixes], "wrong_share": s.wrong_share,
-                          "mean_histogram": dict(zip(CITYSCAPES.names, s.mean_histogram))}
-                         for s in summaries]}
+def _clusters_dict(summaries) -> list[dict]:
+    return [{"cluster": s.cluster, "points": s.points, "share": s.share, "dominant": s.dominant,
+             "mixes": [list(m) for m in s.mixes], "wrong_share": s.wrong_share,
+             "mean_histogram": dict(zip(CITYSCAPES.names, s.mean_histogram))}
+            for s in summaries]
 
 
 def report_markdown(summaries: list[ClusterSummary], mixed_min: float = 0.2) -> str:
@@ -329,13 +331,117 @@ def report_markdown(summaries: list[ClusterSummary], mixed_min: float = 0.2) -> 
     return "\n".join(lines) + "\n"
 
 
-def write_report(out_dir, model: HistogramKMeans, summaries: list[ClusterSummary], strips: list[dict],
-                 overwrite: bool = False) -> tuple[Path, Path]:
+# -- the stage -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ClusterOptions:
+    """The clustering stage's options, the one place their defaults live (lt-cluster's ``--help``,
+    the pipeline's ``[cluster]`` table, :func:`run`).
+
+    ``k``: clusters (the paper uses 32); ``sample``: voted histograms sampled to fit
+    (MiniBatchKMeans above 50 000 distinct ones); ``seed``: sampling and k-means++; ``n_init``:
+    k-means restarts; ``chunk_size``: points per read / write block.
+    """
+
+    k: int = 32
+    sample: int = 200_000
+    seed: int = 0
+    n_init: int = 3
+    chunk_size: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class ClusterReport:
+    """The fitted model and each cluster's summary: :meth:`to_dict` is ``clusters.json``,
+    :meth:`markdown` ``clusters.md``; ``outputs`` names the files :func:`run` wrote."""
+
+    model: dict                      # HistogramKMeans.to_dict()
+    summaries: tuple                 # ClusterSummary per cluster (the voteless last)
+    strips: tuple                    # cluster_strip results
+    outputs: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def points(self) -> int:
+        return int(sum(s.points for s in self.summaries))
+
+    def to_dict(self) -> dict:
+        return {"model": self.model, "points": self.points,
+                "strips": [{"input": r["input"], "output": r["output"], "points": r["points"]} for r in self.strips],
+                "clusters": _clusters_dict(self.summaries)}
+
+    def markdown(self) -> str:
+        return report_markdown(list(self.summaries))
+
+    def summary_line(self) -> str:
+        """What lt-cluster prints."""
+        n = sum(r["points"] for r in self.strips)
+        return (f"clustered {n:,} points of {len(self.strips)} strip(s) into {self.model['n_clusters']} clusters "
+                f"({self.model['algorithm']} k-means on {self.model['n_samples_fit']:,} histograms); "
+                f"summary: {self.outputs.get('markdown')}")
+
+
+def write_report(report: ClusterReport, out_dir, overwrite: bool = False) -> dict[str, Path]:
     """Write ``clusters.json`` and ``clusters.md`` into ``out_dir`` atomically."""
     from .io.atomic import write_text_atomic
 
     out_dir = Path(out_dir)
-    js, md = out_dir / "clusters.json", out_dir / "clusters.md"
-    write_text_atomic(js, json.dumps(report_dict(model, summaries, strips), indent=2), overwrite)
-    write_text_atomic(md, report_markdown(summaries), overwrite)
-    return js, md
+    paths = {"report": out_dir / "clusters.json", "markdown": out_dir / "clusters.md"}
+    write_text_atomic(paths["report"], json.dumps(report.to_dict(), indent=2), overwrite)
+    write_text_atomic(paths["markdown"], report.markdown(), overwrite)
+    return paths
+
+
+def _sample_task(item, rate: float, chunk_size: int) -> np.ndarray:
+    path, seed = item
+    return sample_voted_histograms(path, rate, seed, chunk_size)
+
+
+def run(inputs, out, options: ClusterOptions | None = None, *, executor=None, overwrite: bool = False,
+        creation_date=None) -> ClusterReport:
+    """k-means on the strips' label histograms: every strip written again with a ``cluster`` field
+    (``<out>/<campaign>/<strip>.laz``, mirroring the input layout) plus ``clusters.json`` / ``.md``.
+
+    ``inputs``: LAS/LAZ strips with ``hist_*`` fields or directories of them (a path or a list).
+    The model is fitted on a Bernoulli sample of every strip's voted histograms, each strip in
+    proportion to its size, seeded by ``options.seed``. ``executor``: a
+    :class:`~toolkit.parallel.Executor` (None: in-process); ``creation_date``: the LAS header date
+    (None: today). Every output is checked for collisions before anything is written
+    (:class:`~toolkit.errors.OutputExistsError` unless ``overwrite``).
+    """
+    from .io.atomic import check_writable
+    from .io.las import LasSource
+    from .io.lock import output_lock
+    from .io.strips import find_strips, output_path
+    from .parallel import Executor
+
+    opt = ClusterOptions() if options is None else options
+    inputs = list(inputs) if isinstance(inputs, (list, tuple)) else [inputs]
+    strips = find_strips(inputs)
+    out_dir = Path(out)
+    with output_lock(out_dir, "lt-cluster"):
+        jobs = [(str(src), str(output_path(out_dir, rel))) for rel, src in strips]
+        for _, dst in jobs:                       # refuse before any work, not half way through
+            check_writable(dst, overwrite)
+        for name in ("clusters.json", "clusters.md"):
+            check_writable(out_dir / name, overwrite)
+        # Each strip contributes to the fitting sample in proportion to its size.
+        sizes = [LasSource(src).point_count for src, _ in jobs]
+        total = max(sum(sizes), 1)
+        rate = min(1.0, 1.5 * opt.sample / total)   # a margin: not every point has votes
+        seeds = np.random.SeedSequence(opt.seed).generate_state(len(jobs))
+        ex = executor or Executor("sync")
+        with ex if ex.client is None else contextlib.nullcontext():
+            parts = ex.map(_sample_task, list(zip([s for s, _ in jobs], [int(s) for s in seeds])),
+                           desc="sampling", unit="strip", rate=rate, chunk_size=opt.chunk_size)
+            sample = np.concatenate(parts) if parts else np.zeros((0, 20), np.uint16)
+            if len(sample) == 0:
+                raise InputError(", ".join(map(str, inputs)), "no point has any label vote",
+                                 "run lt-transfer first (or check that images saw the strips)")
+            km = HistogramKMeans(opt.k, max_sample=opt.sample, n_init=opt.n_init, random_state=opt.seed)
+            km.fit(sample)
+            log.info("fitted %d clusters (%s) on %d histograms", opt.k, km.algorithm_, km.n_samples_fit_)
+            results = ex.map(cluster_strip, jobs, desc="clustering", unit="strip", model=km.to_dict(),
+                             overwrite=overwrite, chunk_size=opt.chunk_size, creation_date=creation_date)
+        report = ClusterReport(km.to_dict(), tuple(summarize(results)), tuple(results))
+        paths = write_report(report, out_dir, overwrite=overwrite)
+    return ClusterReport(report.model, report.summaries, report.strips, paths)

@@ -6,26 +6,24 @@
 
 Writes ``<out>/<campaign>/<strip>.laz`` (the input strips with every field kept, plus ``v_count``
 and ``v_norm = v_count / N``), ``occupancy_report.json`` and ``occupancy_report.md``. Voxels lie on
-one fixed-origin grid (``--voxel``, ``--grid-origin``); the work streams by tiles (``--tile-size``):
-memory is bounded by the points of one tile, and the result is the same for any tile size.
+one fixed-origin grid (``--voxel-size``, ``--grid-origin``); the work streams by tiles
+(``--tile-size``): memory is bounded by the points of one tile, and the result is the same for any
+tile size. The stage is :func:`toolkit.occupancy.run`.
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from toolkit.align import FAR_APART_M, campaign_extents, check_common_frame, collect_strips, load_transforms
+from toolkit import occupancy
 from toolkit.errors import InputError
-from toolkit.io.atomic import check_writable
-from toolkit.io.strips import output_path
-from toolkit.occupancy.stage import (DEFAULT_TILE, DEFAULT_VOXEL, OccupancyOptions, compute_occupancy,
-                                     write_occupancy_report)
+from toolkit.occupancy import OccupancyOptions
+from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
-from toolkit.progress import log
 
-from toolkit.io.lock import output_lock
-
-from ._options import add_execution_options, make_parser, run_tool
+from ._options import (add_chunk_size, add_dataset, add_execution_options, add_inputs, add_out, make_parser,
+                       options_from_args, run_tool)
 
 
 def _triple(text: str) -> tuple[float, float, float]:
@@ -39,57 +37,34 @@ def _triple(text: str) -> tuple[float, float, float]:
 
 
 def build_parser():
+    def d(name):
+        return default_of(OccupancyOptions, name)
+
     p = make_parser("lt-occupancy", "Count in how many distinct campaigns each 5 cm voxel was measured and "
                                     "write v_count and v_norm per point.")
-    p.add_argument("--dataset", type=Path, default=None, help="dataset manifest (dataset.toml or its directory)")
-    p.add_argument("--in", dest="inputs", type=Path, nargs="+", default=None,
-                   help="strip directories laid out <dir>/<campaign>/<strip>.laz (raw, transferred or aligned)")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    add_dataset(p, required=False, help="dataset manifest (dataset.toml or its directory)")
+    add_inputs(p, required=False,
+               help="strip directories laid out <dir>/<campaign>/<strip>.laz (raw, transferred or aligned)")
+    add_out(p)
     p.add_argument("--transforms", type=Path, default=None,
                    help="transforms.json from lt-align: points are aligned on the fly before voxelising")
-    p.add_argument("--voxel", type=float, default=DEFAULT_VOXEL, help="voxel edge [m]")
-    p.add_argument("--tile-size", type=float, default=DEFAULT_TILE,
-                   help="tile edge [m] (a multiple of --voxel); memory is bounded by one tile's points")
-    p.add_argument("--grid-origin", type=_triple, default=(0.0, 0.0, 0.0), help="x,y,z of a voxel corner [m]")
+    p.add_argument("--voxel-size", type=float, default=d("voxel_size"), help="voxel edge [m]")
+    p.add_argument("--voxel", dest="voxel", type=float, default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)                      # the old spelling of --voxel-size
+    p.add_argument("--tile-size", type=float, default=d("tile_size"),
+                   help="tile edge [m] (a multiple of --voxel-size); memory is bounded by one tile's points")
+    p.add_argument("--grid-origin", type=_triple, default=d("grid_origin"), help="x,y,z of a voxel corner [m]")
+    add_chunk_size(p, default=d("chunk_size"))
     add_execution_options(p)
     return p
 
 
 def main(args) -> int:
-    if args.dataset is None and not args.inputs:
-        raise InputError("--dataset/--in", "no input given", "pass --dataset DIR and/or --in DIR")
-    with output_lock(args.out, "lt-occupancy"):
-        return _main(args)
-
-
-def _main(args) -> int:
-    if args.dataset is None and not args.inputs:
-        raise InputError("--dataset/--in", "no input given", "pass --dataset DIR and/or --in DIR")
-    opt = OccupancyOptions(args.voxel, args.tile_size, tuple(args.grid_origin))
-    opt.grid
-    strips, campaigns, epsg = collect_strips(args.dataset, args.inputs)
-    for name in ("occupancy_report.json", "occupancy_report.md"):
-        check_writable(args.out / name, args.overwrite)
-    for s in strips:
-        check_writable(output_path(args.out, Path(s.relative)), args.overwrite)
-    extents = campaign_extents(strips, campaigns)
-    check_common_frame(extents, campaigns[0], FAR_APART_M)
-    transforms, aligned_with = None, None
-    if args.transforms is not None:
-        reference, transforms = load_transforms(args.transforms)
-        missing = [c for c in campaigns if c not in transforms]
-        if missing:
-            raise InputError(args.transforms, f"no transforms for campaign(s) {missing}",
-                             "run lt-align over the same campaigns")
-        aligned_with = f"{args.transforms} (onto {reference})"
-    args.out.mkdir(parents=True, exist_ok=True)
-    with executor_from_args(args) as ex:
-        report = compute_occupancy(strips, campaigns, args.out, opt, ex, transforms, aligned_with,
-                                   overwrite=args.overwrite, epsg=epsg)
-    paths = write_occupancy_report(report, args.out, overwrite=True)
-    log.warning("%d points in %d tiles over %d campaigns; largest tile %d points (%.0f MiB)", report.points,
-                len(report.tiles), report.n_campaigns, report.max_tile_points, report.max_tile_peak_bytes / 2**20)
-    print(paths["report"])
+    aliases = {"voxel_size": args.voxel} if hasattr(args, "voxel") else {}
+    report = occupancy.run(args.inputs, args.out, options_from_args(OccupancyOptions, args, **aliases),
+                           dataset=args.dataset, transforms=args.transforms, executor=executor_from_args(args),
+                           overwrite=args.overwrite)
+    print(report.outputs["report"])
     return 0
 
 

@@ -1,8 +1,11 @@
-"""Voxel occupancy across campaigns (paper section 3.2.3): v_count and v_norm per point."""
+"""Voxel occupancy across campaigns (paper section 3.2.3): v_count and v_norm per point.
 
-from .grid import Grid
+``toolkit.occupancy.run(inputs, out, OccupancyOptions(...))`` is the stage (see :mod:`.stage`).
+"""
+
 from .kernel import (CountingBenchmark, CountStats, bench_counting, benchmark_counting, count_distinct_campaigns,
                      count_distinct_reference)
+from .stage import OccupancyOptions, OccupancyReport, run
 
-__all__ = ["Grid", "CountingBenchmark", "CountStats", "bench_counting", "benchmark_counting", "count_distinct_campaigns",
-           "count_distinct_reference"]
+__all__ = ["CountingBenchmark", "CountStats", "bench_counting", "benchmark_counting", "count_distinct_campaigns",
+           "count_distinct_reference", "OccupancyOptions", "OccupancyReport", "run"]

@@ -1,6 +1,6 @@
 """Counting distinct campaigns per voxel: the compiled kernel, its reference and its benchmark.
 
-Each point carries a packed voxel key (int64, see :class:`toolkit.occupancy.grid.Grid`) and the
+Each point carries a packed voxel key (int64, see :class:`toolkit.geometry.grid.Grid`) and the
 index of its campaign. :func:`count_distinct_campaigns` answers, for every point, in how many
 distinct campaigns its voxel was measured, holding a bitmask of campaigns per voxel
 (``ceil(N / 64)`` 64-bit words, so any number of campaigns works). No sort is needed: the cost is
@@ -367,7 +367,7 @@ def synthetic_scan_keys(n_points: int, n_campaigns: int, voxel: float = 0.05, ti
     scan order, with a random shift per campaign and centimetre noise, so the key stream has the
     locality and the voxel sharing of real mobile-mapping strips.
     """
-    from .grid import Grid
+    from ..geometry.grid import Grid
 
     rng = np.random.default_rng(seed)
     grid = Grid(voxel=voxel, tile=tile)

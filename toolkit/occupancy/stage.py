@@ -13,40 +13,70 @@
 
 A voxel lies in exactly one tile, so every point gets the same counts whatever the tile size or
 the number of workers.
+
+:func:`run` is the stage (what ``lt-occupancy`` and the pipeline call): strips from a dataset
+and/or strip directories, one :class:`OccupancyOptions`, optional lt-align transforms, the strips
+and ``occupancy_report.json`` / ``.md`` written, an :class:`OccupancyReport` returned.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from ..io.atomic import TMP_PREFIX, write_text_atomic
+from ..geometry.grid import Grid
+from ..geometry.transforms import load_transforms
+from ..io.atomic import TMP_PREFIX, check_writable, write_text_atomic
 from ..io.las import LasSource, LasWriter
-from ..io.strips import output_path
-from .grid import Grid
+from ..io.lock import output_lock
+from ..io.strips import FAR_APART_M, campaign_extents, check_common_frame, output_path
+from ..parallel import Executor
+from ..progress import log
+from ..strips import collect_strips, dataset_and_inputs
 from .kernel import count_distinct_campaigns
 
-DEFAULT_VOXEL = 0.05
-DEFAULT_TILE = 25.0
+REPORT_FILES = ("occupancy_report.json", "occupancy_report.md")
 
 
 @dataclass(frozen=True)
 class OccupancyOptions:
-    voxel: float = DEFAULT_VOXEL
-    tile: float = DEFAULT_TILE
+    """The occupancy stage's options, the one place their defaults live (lt-occupancy's
+    ``--help``, the pipeline's ``[occupancy]`` table, :func:`run`).
+
+    ``voxel_size``: voxel edge [m]; ``tile_size``: tile edge [m], a whole number of voxels (memory
+    is bounded by one tile's points; the counts do not depend on it); ``grid_origin``: x, y, z of a
+    voxel corner [m]; ``chunk_size``: points per read / write block.
+    """
+
+    voxel_size: float = 0.05
+    tile_size: float = 25.0
     grid_origin: tuple = (0.0, 0.0, 0.0)
     chunk_size: int = 1_000_000
 
+    def __post_init__(self):
+        origin = tuple(self.grid_origin)
+        if len(origin) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin) \
+                or not np.isfinite(origin).all():
+            raise InputError("--grid-origin", f"expected 'X,Y,Z' in metres, got {self.grid_origin!r}",
+                             "e.g. --grid-origin 0,0,0")
+        object.__setattr__(self, "grid_origin", tuple(float(v) for v in origin))
+
     @property
     def grid(self) -> Grid:
-        return Grid(self.voxel, self.tile, tuple(self.grid_origin))
+        return Grid(self.voxel_size, self.tile_size, tuple(self.grid_origin))
+
+    def reported(self) -> dict:
+        """The options as ``occupancy_report.json`` records them (its key names since version 1)."""
+        return {"voxel": self.voxel_size, "tile": self.tile_size, "grid_origin": self.grid_origin,
+                "chunk_size": self.chunk_size}
 
 
 def _tile_codes(xyz: np.ndarray, grid: Grid):
@@ -156,7 +186,7 @@ class StripResult:
 
 
 def write_strip(strip, work_dir: str, out_dir: str, opt: OccupancyOptions, n_campaigns: int, transforms=None,
-                overwrite: bool = False, epsg: int | None = None) -> StripResult:
+                overwrite: bool = False, epsg: int | None = None, creation_date=None) -> StripResult:
     """Pass 3: the strip with ``v_count`` / ``v_norm`` added, every field kept."""
     grid = opt.grid
     dst = output_path(out_dir, Path(strip.relative))
@@ -167,7 +197,7 @@ def write_strip(strip, work_dir: str, out_dir: str, opt: OccupancyOptions, n_cam
     if epsg is None:
         crs = src.summary().crs
         epsg = int(crs.split(":")[1]) if crs and crs.startswith("EPSG:") else None
-    with LasWriter(dst, overwrite=overwrite, epsg=epsg) as w:
+    with LasWriter(dst, overwrite=overwrite, epsg=epsg, creation_date=creation_date) as w:
         for chunk in src.chunks(opt.chunk_size):
             tx, ty, _ = _tile_codes(_moved(chunk, transforms), grid)
             order, runs = _tile_runs(tx, ty)
@@ -189,6 +219,9 @@ def write_strip(strip, work_dir: str, out_dir: str, opt: OccupancyOptions, n_cam
 
 @dataclass(frozen=True)
 class OccupancyReport:
+    """Counts over the run: :meth:`to_dict` is ``occupancy_report.json``, :meth:`markdown` its
+    ``.md``; ``outputs`` names the report files :func:`run` wrote."""
+
     campaigns: tuple
     n_campaigns: int
     options: dict
@@ -199,9 +232,17 @@ class OccupancyReport:
     count_histogram: tuple
     max_tile_points: int
     max_tile_peak_bytes: int
+    outputs: dict = field(default_factory=dict, compare=False)   # name -> path written by run()
 
-    def as_dict(self) -> dict:
-        return asdict(self)
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        del out["outputs"]
+        return out
+
+    def summary_line(self) -> str:
+        """What lt-occupancy prints: points, tiles, campaigns and the largest tile."""
+        return (f"{self.points} points in {len(self.tiles)} tiles over {self.n_campaigns} campaigns; largest tile "
+                f"{self.max_tile_points} points ({self.max_tile_peak_bytes / 2**20:.0f} MiB)")
 
     def markdown(self) -> str:
         n = self.n_campaigns
@@ -219,10 +260,8 @@ class OccupancyReport:
 
 def compute_occupancy(strips, campaigns: list[str], out_dir, opt: OccupancyOptions, executor=None,
                       transforms: dict | None = None, aligned_with: str | None = None, overwrite: bool = False,
-                      epsg: int | None = None, work_root=None) -> OccupancyReport:
-    """Run the three passes; strips are :class:`toolkit.align.StripRef`; returns the report."""
-    from ..parallel import Executor
-
+                      epsg: int | None = None, work_root=None, creation_date=None) -> OccupancyReport:
+    """Run the three passes; strips are :class:`toolkit.io.strips.StripRef`; returns the report."""
     opt.grid  # validates voxel / tile sizes before any work
     n = len(campaigns)
     ex = executor or Executor("sync")
@@ -237,13 +276,14 @@ def compute_occupancy(strips, campaigns: list[str], out_dir, opt: OccupancyOptio
         tile_results = ex.map(count_tile, tiles, desc="count tiles", unit="tile", work_dir=str(work),
                               strip_campaigns=strip_campaigns, n_campaigns=n)
         results = ex.map(_write_task, list(zip(strips, tf)), desc="write strips", unit="strip", work_dir=str(work),
-                         out_dir=str(out_dir), opt=opt, n_campaigns=n, overwrite=overwrite, epsg=epsg)
+                         out_dir=str(out_dir), opt=opt, n_campaigns=n, overwrite=overwrite, epsg=epsg,
+                         creation_date=creation_date)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     hist = np.zeros(n + 1, dtype=np.int64)
     for t in tile_results:
         hist += np.asarray(t.count_histogram)
-    return OccupancyReport(tuple(campaigns), n, asdict(opt), aligned_with, tuple(results), tuple(tile_results),
+    return OccupancyReport(tuple(campaigns), n, opt.reported(), aligned_with, tuple(results), tuple(tile_results),
                            int(hist.sum()), tuple(int(v) for v in hist),
                            max((t.points for t in tile_results), default=0),
                            max((t.peak_bytes for t in tile_results), default=0))
@@ -255,14 +295,68 @@ def _bucket_task(item, work_dir: str, opt: OccupancyOptions) -> BucketSummary:
 
 
 def _write_task(item, work_dir: str, out_dir: str, opt: OccupancyOptions, n_campaigns: int, overwrite: bool,
-                epsg) -> StripResult:
+                epsg, creation_date=None) -> StripResult:
     strip, transforms = item
-    return write_strip(strip, work_dir, out_dir, opt, n_campaigns, transforms, overwrite, epsg)
+    return write_strip(strip, work_dir, out_dir, opt, n_campaigns, transforms, overwrite, epsg, creation_date)
 
 
 def write_occupancy_report(report: OccupancyReport, out_dir, overwrite: bool = True) -> dict[str, Path]:
     out_dir = Path(out_dir)
     paths = {"report": out_dir / "occupancy_report.json", "markdown": out_dir / "occupancy_report.md"}
-    write_text_atomic(paths["report"], json.dumps(report.as_dict(), indent=1), overwrite=overwrite)
+    write_text_atomic(paths["report"], json.dumps(report.to_dict(), indent=1), overwrite=overwrite)
     write_text_atomic(paths["markdown"], report.markdown(), overwrite=overwrite)
     return paths
+
+
+def run(inputs=None, out=None, options: OccupancyOptions | None = None, *, dataset=None, transforms=None,
+        executor=None, overwrite: bool = False, creation_date=None) -> OccupancyReport:
+    """v_count / v_norm for every point of every strip: ``<out>/<campaign>/<strip>.laz`` plus
+    ``occupancy_report.json`` / ``.md``.
+
+    ``inputs``: strip directories laid out ``<dir>/<campaign>/<strip>.laz`` (a path or a list), or a
+    dataset (an opened :class:`~toolkit.dataset.Dataset`, its directory or its ``dataset.toml``);
+    ``dataset=`` adds a manifest to strip directories. ``transforms``: lt-align's
+    ``transforms.json`` (a path), or a mapping campaign -> :class:`~toolkit.geometry.transforms.TileTransforms`
+    (e.g. ``toolkit.align.run(...).transforms()``), applied before voxelising; None: coordinates as
+    given. ``executor``: a :class:`~toolkit.parallel.Executor` (None: in-process);
+    ``creation_date``: the LAS header date (None: today). Every output is checked for collisions
+    before anything is written (:class:`~toolkit.errors.OutputExistsError` unless ``overwrite``).
+    """
+    opt = OccupancyOptions() if options is None else options
+    dataset, inputs = dataset_and_inputs(inputs, dataset)
+    if out is None:
+        raise InputError("--out", "no output directory given", "pass --out DIR")
+    out = Path(out)
+    with output_lock(out, "lt-occupancy"):
+        opt.grid   # the voxel and tile sizes before anything is read
+        strips, campaigns, epsg = collect_strips(dataset, inputs)
+        for name in REPORT_FILES:
+            check_writable(out / name, overwrite)
+        for s in strips:
+            check_writable(output_path(out, Path(s.relative)), overwrite)
+        extents = campaign_extents(strips, campaigns)
+        check_common_frame(extents, campaigns[0], FAR_APART_M)
+        tiles, aligned_with = _transforms(transforms, campaigns)
+        out.mkdir(parents=True, exist_ok=True)
+        ex = executor or Executor("sync")
+        with ex if ex.client is None else contextlib.nullcontext():
+            report = compute_occupancy(strips, campaigns, out, opt, ex, tiles, aligned_with, overwrite=overwrite,
+                                       epsg=epsg, creation_date=creation_date)
+        paths = write_occupancy_report(report, out, overwrite=True)
+        log.warning("%s", report.summary_line())
+    return replace(report, outputs=paths)
+
+
+def _transforms(transforms, campaigns: list[str]):
+    """(campaign -> TileTransforms or None, the report's ``aligned_with``) of :func:`run`'s argument."""
+    if transforms is None:
+        return None, None
+    if isinstance(transforms, (str, Path)):
+        reference, tiles = load_transforms(transforms)
+        where, aligned_with = transforms, f"{transforms} (onto {reference})"
+    else:
+        tiles, where, aligned_with = dict(transforms), "transforms", "transforms given by the caller"
+    missing = [c for c in campaigns if c not in tiles]
+    if missing:
+        raise InputError(where, f"no transforms for campaign(s) {missing}", "run lt-align over the same campaigns")
+    return tiles, aligned_with

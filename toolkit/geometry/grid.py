@@ -39,7 +39,7 @@ class Grid:
 
     def __post_init__(self):
         if not (self.voxel > 0 and np.isfinite(self.voxel)):
-            raise InputError("--voxel", f"voxel size {self.voxel!r} must be a positive number of metres", "e.g. 0.05")
+            raise InputError("--voxel-size", f"voxel size {self.voxel!r} must be a positive number of metres", "e.g. 0.05")
         n = self.tile / self.voxel
         if not (self.tile > 0 and abs(n - round(n)) < 1e-6 and round(n) >= 1):
             raise InputError("--tile-size", f"tile size {self.tile} m is not a whole number of {self.voxel} m voxels",
