@@ -293,3 +293,66 @@ def test_simulator_five_campaigns_recovered(tmp_path):
     report = align_campaigns(strips, names, "campaign_02", AlignOptions(), tmp_path)
     assert all(s.aligned >= 2 for s in report.summaries)
     assert check_against_truth(report, ds, truth) >= 8
+
+
+# --- the stage as a library call ----------------------------------------------------------------
+
+def _tree_bytes(root: Path) -> dict:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != ".lt-lock"}
+
+
+def test_library_run_writes_the_cli_bytes(campaigns3, tmp_path):
+    import shutil
+
+    from toolkit import align
+    from tools.align import run as cli
+
+    root, _, _ = campaigns3
+    out = tmp_path / "out"
+    assert cli(["--in", str(root), "--out", str(out), "--min-points", "300", "--write-strips", "-q"]) == 0
+    by_cli = _tree_bytes(out)
+    shutil.rmtree(out)
+    report = align.run(root, out, AlignOptions(min_points=300, write_strips=True))
+    assert _tree_bytes(out) == by_cli and "c2/strip_0.laz" in by_cli
+    assert report.outputs["transforms"] == out / "transforms.json"
+    assert json.loads(by_cli["align_report.json"])["tiles"][0]["tile"] == list(report.to_dict()["tiles"][0]["tile"])
+    assert set(json.loads(by_cli["align_report.json"])) == set(report.to_dict())
+    assert report.markdown() == by_cli["align_report.md"].decode()
+    # Without overwrite the second call is refused before anything is written.
+    from toolkit.errors import OutputExistsError
+    with pytest.raises(OutputExistsError):
+        align.run([root], out, AlignOptions(min_points=300))
+
+
+def test_creation_date_reaches_the_aligned_strips(campaigns3, tmp_path):
+    import datetime
+
+    from toolkit import align
+    from toolkit.io.las import LasSource
+
+    root, _, _ = campaigns3
+    day = datetime.date(2011, 3, 4)
+    align.run([root], tmp_path, AlignOptions(min_points=300, write_strips=True), creation_date=day)
+    assert LasSource(tmp_path / "c1" / "strip_0.laz").header.creation_date == day
+
+
+def test_options_from_a_mapping_name_the_bad_key():
+    from toolkit.options import options_from_mapping
+
+    opt = options_from_mapping(AlignOptions, {"tile-size": 25, "grid_origin": [10, 20], "support": 5.0}, "[align]")
+    assert opt.tile_size == 25.0 and opt.grid_origin == (10.0, 20.0) and opt.support == 5.0
+    with pytest.raises(InputError, match=r"\[align\]: min_points.*expected int"):
+        options_from_mapping(AlignOptions, {"min_points": "many"}, "[align]")
+    with pytest.raises(InputError, match="grid-origin"):
+        AlignOptions(grid_origin=(1.0, 2.0, 3.0))
+
+
+def test_the_old_tile_origin_spelling_still_works():
+    from tools.align import build_parser
+    from tools._options import options_from_args
+
+    args = build_parser().parse_args(["--in", "x", "--out", "y", "--tile-origin", "5,6"])
+    assert args.tile_origin == (5.0, 6.0)
+    assert "--tile-origin" not in build_parser().format_help()
+    assert options_from_args(AlignOptions, build_parser().parse_args(["--out", "y", "--grid-origin", "1,2"])).grid_origin == (1.0, 2.0)

@@ -168,3 +168,31 @@ def test_lt_cluster_without_histograms(tmp_path, rng, capsys):
     write_points(tmp_path / "plain.laz", pc)
     assert run(["--in", str(tmp_path / "plain.laz"), "--out", str(tmp_path / "o"), "-q"]) == 2
     assert "lt-transfer" in capsys.readouterr().err
+
+
+def test_library_run_writes_the_cli_bytes(tmp_path, rng):
+    import datetime
+    import shutil
+
+    from toolkit import cluster
+    from toolkit.options import options_from_mapping
+    from tools.cluster import run
+
+    hist, _ = planted_histograms(rng, 150)
+    (tmp_path / "in" / "c0").mkdir(parents=True)
+    _write_strip(tmp_path / "in" / "c0" / "s0.laz", hist[::2], rng)
+    _write_strip(tmp_path / "in" / "c0" / "s1.laz", hist[1::2], rng)
+    out = tmp_path / "out"
+    assert run(["--in", str(tmp_path / "in"), "--out", str(out), "--k", "3", "--seed", "2", "-q"]) == 0
+    files = ("clusters.json", "clusters.md", "c0/s0.laz", "c0/s1.laz")
+    by_cli = {f: (out / f).read_bytes() for f in files}
+    shutil.rmtree(out)
+    options = options_from_mapping(cluster.ClusterOptions, {"k": 3, "seed": 2}, "[cluster]")
+    report = cluster.run(tmp_path / "in", out, options)
+    assert {f: (out / f).read_bytes() for f in files} == by_cli
+    assert report.points == len(hist) and report.outputs["markdown"] == out / "clusters.md"
+    with pytest.raises(InputError, match=r"\[cluster\]: k.*expected int"):
+        options_from_mapping(cluster.ClusterOptions, {"k": 3.5}, "[cluster]")
+    day = datetime.date(2013, 7, 8)
+    cluster.run([tmp_path / "in"], tmp_path / "dated", options, creation_date=day)
+    assert LasSource(tmp_path / "dated" / "c0" / "s0.laz").header.creation_date == day

@@ -255,3 +255,51 @@ def test_transfer_outputs_keep_their_histograms(tmp_path):
     out = read_points(tmp_path / "occ" / "2017-04" / "strip_000.laz")
     assert np.array_equal(out.histogram(), hist) and "label" in out
     assert (out["v_count"] == 2).all() and np.allclose(out["v_norm"], 1.0)   # the same points twice
+
+
+# --- the stage as a library call ----------------------------------------------------------------
+
+def _tree_bytes(root) -> dict:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != ".lt-lock"}
+
+
+def test_library_run_writes_the_cli_bytes(campaigns4, tmp_path):
+    import datetime
+    import shutil
+
+    from toolkit import occupancy
+    from toolkit.io.las import LasSource
+    from tools.occupancy import run
+
+    root, _ = campaigns4
+    out = tmp_path / "occ"
+    # The old spelling --voxel still works (a hidden alias of --voxel-size).
+    assert run(["--in", str(root), "--out", str(out), "--voxel", "0.1", "--tile-size", "10", "-q"]) == 0
+    by_cli = _tree_bytes(out)
+    shutil.rmtree(out)
+    report = occupancy.run(root, out, OccupancyOptions(voxel_size=0.1, tile_size=10.0))
+    assert _tree_bytes(out) == by_cli and "c3/strip_0.laz" in by_cli
+    assert json.loads(by_cli["occupancy_report.json"]) == json.loads(json.dumps(report.to_dict()))
+    assert json.loads(by_cli["occupancy_report.json"])["options"]["voxel"] == 0.1     # the file's own key names
+    shutil.rmtree(out)
+    assert run(["--in", str(root), "--out", str(out), "--voxel-size", "0.1", "--tile-size", "10", "-q"]) == 0
+    assert _tree_bytes(out) == by_cli
+    day = datetime.date(2012, 5, 6)
+    occupancy.run([root], tmp_path / "dated", OccupancyOptions(voxel_size=0.1, tile_size=10.0), creation_date=day)
+    assert LasSource(tmp_path / "dated" / "c0" / "strip_0.laz").header.creation_date == day
+
+
+def test_options_from_a_mapping_name_the_bad_key(tmp_path):
+    from toolkit.options import options_from_mapping
+    from toolkit.pipeline.config import load_config
+
+    opt = options_from_mapping(OccupancyOptions, {"voxel_size": 0.1, "grid_origin": [1, 2, 3]}, "[occupancy]")
+    assert opt.voxel_size == 0.1 and opt.grid_origin == (1.0, 2.0, 3.0)
+    with pytest.raises(InputError, match=r"\[occupancy\]: tile_size.*expected float"):
+        options_from_mapping(OccupancyOptions, {"tile_size": "25"}, "[occupancy]")
+    # In a pipeline config the key is named before any stage runs (align.support may be None or a number).
+    cfg = tmp_path / "p.toml"
+    cfg.write_text('dataset = "x"\n[align]\nsupport = "wide"\n')
+    with pytest.raises(InputError, match=r"align\.support.*expected float"):
+        load_config(cfg)

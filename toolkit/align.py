@@ -186,7 +186,7 @@ class AlignOptions:
     max_source_samples: int = 50_000  # source samples ICP uses per tile (a fixed random subset beyond)
     label_field: str | None = "auto"
     reference: str = ""
-    grid_origin: tuple = (0.0, 0.0)
+    grid_origin: tuple[float, float] = (0.0, 0.0)
     write_strips: bool = False
     chunk_size: int = 1_000_000
 

@@ -239,19 +239,47 @@ def check_evaluate_clean(ctx) -> str | None:
     return None if "gt_label" in _strip_fields(src) else _no_truth_reason(_dataset(ctx))
 
 
+@contextlib.contextmanager
+def _stage_call(ctx, name: str, options):
+    """The executor for a stage's library call, with the call and its stdout logged to
+    ``<out>/logs/<name>.log``."""
+    from toolkit.parallel import Executor
+
+    log_dir = ctx.config["_logs"]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    ex = ctx.executor or Executor(ctx.config["execution"]["scheduler"], ctx.config["execution"]["workers"])
+    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh, contextlib.redirect_stdout(fh):
+        print(f"toolkit.{name}.run: {options!r}")
+        yield ex
+
+
+def _stage_options(ctx, cls, name: str):
+    from toolkit.options import options_from_mapping
+
+    table = {k: v for k, v in ctx.options.items() if k != "enabled"}
+    return options_from_mapping(cls, table, f"pipeline [{name}]")
+
+
 def stage_align(ctx) -> dict:
-    argv = ["--dataset", _dataset_dir(ctx), "--in", ctx.input_dir("transfer"), "--out", ctx.out_dir]
-    if ctx.options["reference"]:
-        argv += ["--reference", ctx.options["reference"]]
-    call_tool("align", argv, ctx.config["_logs"])
+    from toolkit import align
+
+    options = _stage_options(ctx, align.AlignOptions, "align")
+    with _stage_call(ctx, "align", options) as ex:
+        report = align.run([ctx.input_dir("transfer")], ctx.out_dir, options, dataset=_dataset_dir(ctx), executor=ex,
+                           overwrite=True, creation_date=ctx.creation_date)
+        print(report.outputs["transforms"])
     return {}
 
 
 def stage_occupancy(ctx) -> dict:
-    argv = ["--in", ctx.input_dir("transfer"), "--out", ctx.out_dir, "--voxel", ctx.options["voxel_size"]]
-    if "align" in ctx.stage_dirs:
-        argv += ["--transforms", ctx.stage_dirs["align"] / "transforms.json"]
-    call_tool("occupancy", argv + _execution(ctx.config), ctx.config["_logs"])
+    from toolkit import occupancy
+
+    options = _stage_options(ctx, occupancy.OccupancyOptions, "occupancy")
+    transforms = ctx.stage_dirs["align"] / "transforms.json" if "align" in ctx.stage_dirs else None
+    with _stage_call(ctx, "occupancy", options) as ex:
+        report = occupancy.run([ctx.input_dir("transfer")], ctx.out_dir, options, transforms=transforms, executor=ex,
+                               overwrite=True, creation_date=ctx.creation_date)
+        print(report.outputs["report"])
     return {}
 
 
@@ -264,10 +292,15 @@ def _latest_points(ctx, *order: str) -> Path:
 
 
 def stage_cluster(ctx) -> dict:
+    from toolkit import cluster
+
     src = _latest_points(ctx, "occupancy", "transfer")
+    options = _stage_options(ctx, cluster.ClusterOptions, "cluster")   # seed: the config's (build_stages)
     try:
-        call_tool("cluster", ["--in", src, "--out", ctx.out_dir, "--k", ctx.options["k"], "--seed", ctx.config["seed"]]
-                  + _execution(ctx.config), ctx.config["_logs"])
+        with _stage_call(ctx, "cluster", options) as ex:
+            report = cluster.run([src], ctx.out_dir, options, executor=ex, overwrite=True,
+                                 creation_date=ctx.creation_date)
+            print(report.summary_line())
     except InputError as exc:
         if "distinct voted histograms" not in exc.what:
             raise

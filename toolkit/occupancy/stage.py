@@ -58,7 +58,7 @@ class OccupancyOptions:
 
     voxel_size: float = 0.05
     tile_size: float = 25.0
-    grid_origin: tuple = (0.0, 0.0, 0.0)
+    grid_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     chunk_size: int = 1_000_000
 
     def __post_init__(self):

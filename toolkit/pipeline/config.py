@@ -9,8 +9,12 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+from ..align import AlignOptions
+from ..cluster import ClusterOptions
 from ..errors import InputError
 from ..io.textfiles import load_toml
+from ..occupancy import OccupancyOptions
+from ..options import options_from_mapping, options_to_dict
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
@@ -26,9 +30,11 @@ DEFAULTS: dict = {
     "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
                  "min_coverage": 0.0,
                  "time_window": 10.0},
-    "align": {"enabled": True, "reference": ""},
-    "occupancy": {"enabled": True, "voxel_size": 0.05},
-    "cluster": {"enabled": True, "k": 32},
+    # align / occupancy / cluster: every field of the stage's options (defaults from the dataclass);
+    # the cluster seed is the top-level one.
+    "align": {"enabled": True, **options_to_dict(AlignOptions())},
+    "occupancy": {"enabled": True, **options_to_dict(OccupancyOptions())},
+    "cluster": {"enabled": True, **{k: v for k, v in options_to_dict(ClusterOptions()).items() if k != "seed"}},
     "evaluate": {"enabled": True},
     "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
               "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000, "protocol": "both"},
@@ -74,17 +80,21 @@ soft = false                    # sum probabilities instead of votes
 min_coverage = 0.0              # stop the pipeline (exit 2) when less than this share of the points got a label
 time_window = 10.0              # seconds around each exposure (needs gps_time per point); 0: the whole strip
 
-[align]                         # ICP of every campaign onto the reference campaign
+[align]                         # ICP of every campaign onto the reference campaign (lt-align's options)
 enabled = true
 reference = ""                  # campaign name; empty: the first campaign
+tile_size = 50.0                # metres; one transform per tile
+max_offset = 1.0                # largest offset searched for [m]
 
-[occupancy]                     # in how many campaigns was each voxel seen
+[occupancy]                     # in how many campaigns was each voxel seen (lt-occupancy's options)
 enabled = true
 voxel_size = 0.05
+tile_size = 25.0                # metres, a multiple of voxel_size; memory is bounded by one tile
 
-[cluster]                       # k-means on the histograms (paper fig. 4)
+[cluster]                       # k-means on the histograms (paper fig. 4; lt-cluster's options)
 enabled = true
 k = 32
+sample = 200000                 # voted histograms sampled to fit
 
 [evaluate]                      # IoU against ground truth (datasets that have it)
 enabled = true
@@ -138,6 +148,9 @@ def _merge(defaults: dict, given: dict, where: str, problems: list) -> dict:
                 continue
             out[key] = _merge(defaults[key], value, f"{where}{key}.", problems)
         else:
+            if defaults[key] is None:   # an optional stage option: the stage's options check it
+                out[key] = value
+                continue
             want = type(defaults[key])
             if want is float and isinstance(value, int) and not isinstance(value, bool):
                 value = float(value)
@@ -221,6 +234,13 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
          "give a share of the points, e.g. 0.01")
     positive("occupancy.voxel_size", cfg["occupancy"]["voxel_size"])
     positive("cluster.k", cfg["cluster"]["k"], True)
+    for name, cls in (("align", AlignOptions), ("occupancy", OccupancyOptions), ("cluster", ClusterOptions)):
+        table = {k: v for k, v in cfg[name].items() if k != "enabled"}
+        try:
+            options_from_mapping(cls, table, name)
+        except InputError as exc:   # "align: support" -> "align.support"; a value check names its option
+            key = exc.where.replace(f"{name}: ", f"{name}.", 1) if exc.where.startswith(f"{name}: ") else name
+            out.append((key, exc.what, exc.fix))
     cl = cfg["clean"]
     need("clean.test_size", 0.0 < cl["test_size"] < 1.0, f"must lie strictly between 0 and 1, got {cl['test_size']}",
          "give the held-out share, e.g. 0.15")
