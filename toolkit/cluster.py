@@ -415,6 +415,8 @@ def run(inputs, out, options: ClusterOptions | None = None, *, executor=None, ov
     from .parallel import Executor
 
     opt = ClusterOptions() if options is None else options
+    if inputs is None or (isinstance(inputs, (list, tuple)) and not inputs):
+        raise InputError("--in", "no input given", "pass strips or directories of them (lt-transfer output)")
     inputs = list(inputs) if isinstance(inputs, (list, tuple)) else [inputs]
     strips = find_strips(inputs)
     out_dir = Path(out)

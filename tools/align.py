@@ -48,7 +48,7 @@ def build_parser():
     p.add_argument("--tile-origin", dest="tile_origin", type=_pair, default=argparse.SUPPRESS,
                    help=argparse.SUPPRESS)                      # the old spelling of --grid-origin
     p.add_argument("--support", type=float, default=d("support"),
-                   help="margin [m] around a tile whose samples also inform its transform; none: half a tile")
+                   help="margin [m] around a tile whose samples also inform its transform (not given: half a tile)")
     p.add_argument("--sample-voxel", type=float, default=d("sample_voxel"), help="finest ICP scale [m]")
     p.add_argument("--max-offset", type=float, default=d("max_offset"), help="largest offset searched for [m]")
     p.add_argument("--min-points", type=int, default=d("min_points"),
