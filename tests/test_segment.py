@@ -22,7 +22,7 @@ from toolkit.labels import CITYSCAPES
 from toolkit.segment.models import (Frame, ModelConfig, ModelSpec, NetworkSegmenter, OnnxSegmenter,
                                     PassThroughSegmenter, TorchScriptSegmenter, convert_label_image,
                                     train_ids_from_colors)
-from toolkit.segment.run import probability_path, preview_path, read_probabilities
+from toolkit.segment.jobs import probability_path, preview_path, read_probabilities
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
@@ -587,7 +587,7 @@ def test_lt_segment_on_two_dask_workers_gives_the_same_labels(tmp_path, model_fi
 def test_segment_blocks_build_the_model_once_per_process(tmp_path, model_file):
     from toolkit.parallel import Executor
     from toolkit.segment.models import ModelSpec
-    from toolkit.segment.run import jobs_for_dataset, segment_in_blocks, segmenter_for
+    from toolkit.segment.jobs import jobs_for_dataset, segment_in_blocks, segmenter_for
 
     _, model = model_file
     spec = ModelSpec("torchscript", str(model))

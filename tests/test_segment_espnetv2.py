@@ -23,7 +23,7 @@ from toolkit.errors import InputError  # noqa: E402
 from toolkit.segment import espnetv2  # noqa: E402
 from toolkit.segment.models import (ESPNetv2Segmenter, Frame, ModelSpec, MultiScaleSegmenter,  # noqa: E402
                                     OnnxSegmenter, TorchScriptSegmenter, detect_model_kind, parse_scales)
-from toolkit.segment.run import jobs_for_folder  # noqa: E402
+from toolkit.segment.jobs import jobs_for_folder  # noqa: E402
 
 pytestmark = pytest.mark.shared_data
 

@@ -36,7 +36,7 @@ from toolkit.io.atomic import write_text_atomic
 from toolkit.segment.models import (CHANNEL_ORDERS, INPUT_SCALES, LABEL_KINDS, MODEL_KINDS,
                                     OUTPUT_KINDS, ModelSpec, detect_model_kind, parse_scales, parse_size)
 from toolkit.parallel import executor_from_args
-from toolkit.segment.run import jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
+from toolkit.segment.jobs import jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
 
 from ._options import EXIT_BAD_INPUT, add_execution_options, make_parser, run_tool
 

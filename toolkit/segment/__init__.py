@@ -1,6 +1,6 @@
 """Image segmentation: Cityscapes CNNs (ESPNetv2, ESPNet / ESPNet-C), TorchScript and ONNX models, and label
 images made elsewhere, behind one interface (:mod:`toolkit.segment.models`); the run over a dataset
-or a folder (:mod:`toolkit.segment.run`). torch is optional (extra ``segment``) and imported only
+or a folder (:mod:`toolkit.segment.jobs`). torch is optional (extra ``segment``) and imported only
 when a torch model is built.
 """
 

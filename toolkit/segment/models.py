@@ -528,13 +528,13 @@ class ESPNetSegmenter(_TorchForward, NetworkSegmenter):
 
     def __init__(self, weights, variant: str | None = None, device: str = "cpu", input_scale: str = "train"):
         self._torch = require_torch("the ESPNet segmenter")
-        from . import espnet
+        from .espnet import MEAN_BGR, SIZE_MULTIPLE, STD_BGR, TRAIN_SIZE, load_espnet
 
         self.device = _torch_device(self._torch, device)
-        self.module, self.info = espnet.load_espnet(weights, variant, self.device)
-        config = ModelConfig(channel_order="bgr", scale=1.0, mean=espnet.MEAN_BGR,
-                             std=tuple(255.0 * s for s in espnet.STD_BGR), input_size=espnet.TRAIN_SIZE,
-                             size_multiple=espnet.SIZE_MULTIPLE, output="logits", classes="train_ids")
+        self.module, self.info = load_espnet(weights, variant, self.device)
+        config = ModelConfig(channel_order="bgr", scale=1.0, mean=MEAN_BGR,
+                             std=tuple(255.0 * s for s in STD_BGR), input_size=TRAIN_SIZE,
+                             size_multiple=SIZE_MULTIPLE, output="logits", classes="train_ids")
         super().__init__(config, input_scale, where=str(weights))
 
     def _forward(self, batch):
@@ -560,17 +560,17 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
     def __init__(self, weights, device: str = "cpu", input_scale: str = "train",
                  input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True):
         self._torch = require_torch("the ESPNetv2 segmenter")
-        from . import espnetv2
+        from .espnetv2 import MEAN_RGB, SIZE_MULTIPLE, STD_RGB, TRAIN_SIZE, load_espnetv2
 
         self.device = _torch_device(self._torch, device)
-        self.module, self.info = espnetv2.load_espnetv2(weights, self.device, fuse=fuse)
+        self.module, self.info = load_espnetv2(weights, self.device, fuse=fuse)
         self.fused = fuse
         self.channels_last = channels_last
         if channels_last:
             self.module = self.module.to(memory_format=self._torch.channels_last)
-        config = ModelConfig(channel_order="rgb", scale=1.0 / 255.0, mean=espnetv2.MEAN_RGB, std=espnetv2.STD_RGB,
-                             input_size=tuple(input_size) if input_size else espnetv2.TRAIN_SIZE,
-                             size_multiple=espnetv2.SIZE_MULTIPLE, output="logits", classes="train_ids",
+        config = ModelConfig(channel_order="rgb", scale=1.0 / 255.0, mean=MEAN_RGB, std=STD_RGB,
+                             input_size=tuple(input_size) if input_size else TRAIN_SIZE,
+                             size_multiple=SIZE_MULTIPLE, output="logits", classes="train_ids",
                              resize_first=True, size_rounding="nearest")
         super().__init__(config, input_scale, where=str(weights))
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import Camera, Pose, rotation_from_rpy
-from . import scene as S
+from .scene import BUILDING, ROAD, SIDEWALK, TERRAIN, VEGETATION
 from .raycast import Hits, World
 
 
@@ -124,18 +124,18 @@ def shade(hits: Hits, origins: np.ndarray, dirs: np.ndarray, rng: np.random.Gene
         return np.mod(v / s, 1.0)
 
     # Facade windows (faces looking across the street).
-    i, p = at(hit & (lab == S.BUILDING) & (np.abs(hits.normal[:, 1]) > 0.7))
+    i, p = at(hit & (lab == BUILDING) & (np.abs(hits.normal[:, 1]) > 0.7))
     fx, fz = fr(p[:, 0], 3.0), fr(p[:, 2], 3.2)
     col[i[(fx > 0.3) & (fx < 0.7) & (fz > 0.35) & (fz < 0.8) & (p[:, 2] > 1.0)]] = (55, 66, 84)
     # Lane markings: dashed centre line, solid lines along the parking strips.
-    i, p = at(hit & (lab == S.ROAD))
+    i, p = at(hit & (lab == ROAD))
     ay = np.abs(p[:, 1])
     col[i[((ay < 0.07) & (fr(p[:, 0], 6.0) < 0.5)) | (np.abs(ay - 3.5) < 0.06)]] = (225, 225, 220)
     # Paving joints on sidewalks.
-    i, p = at(hit & (lab == S.SIDEWALK))
+    i, p = at(hit & (lab == SIDEWALK))
     tex[i[(fr(p[:, 0], 0.6) < 0.06) | (fr(p[:, 1], 0.6) < 0.06)]] *= 0.75
     # Foliage and grass: blotchy value noise; everything else a fine grain.
-    green = hit & ((lab == S.VEGETATION) | (lab == S.TERRAIN))
+    green = hit & ((lab == VEGETATION) | (lab == TERRAIN))
     i, p = at(green)
     tex[i] *= 0.7 + 0.6 * _hash01(np.floor(p * 5.0)).astype(np.float32)
     i, p = at(hit & ~green)

@@ -40,7 +40,8 @@ from ..io.las import LasWriter
 from ..labels import CITYSCAPES
 from ..progress import log, progress
 from ..records import PointCloud
-from . import scene as S
+from .scene import (CampaignObjects, LANE, Mesh, StreetLayout, build_static_scene, campaign_objects,
+                    static_instance_table)
 from .cameras import boresight_error, render, rig, world_dirs
 from .lidar import Scanner, scan
 from .motion import Drive, georef_error, sampled_trajectory, trajectory_noise
@@ -88,8 +89,8 @@ class CampaignSetup:
     drive: Drive
     t_start: float           # GPS time of campaign time 0
     G: np.ndarray            # 4x4: maps this campaign's coordinates to the true frame
-    static: S.Mesh
-    objects: S.CampaignObjects
+    static: Mesh
+    objects: CampaignObjects
     trajectory_clean: Trajectory   # body -> campaign frame, no trajectory noise
     trajectory_written: Trajectory
     cameras: dict
@@ -102,7 +103,7 @@ class CampaignSetup:
     def world(self) -> World:
         """The ray-casting world (built on first use, so a parent process never touches Open3D)."""
         if self._world is None:
-            self._world = World(S.Mesh.concatenate([self.static, self.objects.parked]), self.objects.moving)
+            self._world = World(Mesh.concatenate([self.static, self.objects.parked]), self.objects.moving)
         return self._world
 
     @property
@@ -136,8 +137,8 @@ def affine(p: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _static_scene(layout: S.StreetLayout, seed: int) -> S.Mesh:
-    return S.build_static_scene(layout, seed)
+def _static_scene(layout: StreetLayout, seed: int) -> Mesh:
+    return build_static_scene(layout, seed)
 
 
 def calibration_truth(cfg: SimConfig, seed: int) -> dict[str, CameraTruth]:
@@ -164,11 +165,11 @@ def setup_campaign(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
     rng = np.random.default_rng(_seq(seed, 0xC0, k))
     L = cfg.layout.length
     drive = Drive(speed=cfg.speed, start_x=0.0, end_x=L, phase=float(rng.uniform(0, 2 * np.pi)),
-                  lane_y=-S.LANE + float(rng.uniform(-0.15, 0.15)))
+                  lane_y=-LANE + float(rng.uniform(-0.15, 0.15)))
     t_start = cfg.first_gps_time + k * cfg.campaign_interval + float(np.round(rng.uniform(0, 3600), 3))
     centre = cfg.frame.to_world(np.array([[L / 2, 0.0, 0.0]]))[0]
     G = georef_error(rng, cfg.noise.georef, centre)
-    objects = S.campaign_objects(cfg.layout, cfg.traffic, seed, k, drive.time_at, cfg.noise.capture_time)
+    objects = campaign_objects(cfg.layout, cfg.traffic, seed, k, drive.time_at, cfg.noise.capture_time)
     static = _static_scene(cfg.layout, seed)
     true_traj = sampled_trajectory(drive, cfg.frame, t_start, cfg.trajectory_rate)
     Gi = Pose.from_matrix(np.linalg.inv(G))
@@ -382,7 +383,7 @@ def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False
     out = Path(out_dir)
     _clear(out, overwrite)
     manifest_campaigns, truth_campaigns, summary = [], [], []
-    instances = {str(i): v for i, v in S.static_instance_table(_static_scene(cfg.layout, seed)).items()}
+    instances = {str(i): v for i, v in static_instance_table(_static_scene(cfg.layout, seed)).items()}
     setups = [setup_campaign(cfg, seed, k) for k in range(cfg.campaigns)]
     units, owners = [], []
     batch = 8

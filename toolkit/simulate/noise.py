@@ -55,7 +55,8 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError
-from . import scene as S
+from .scene import (BICYCLE, BUILDING, CAR, FENCE, LIGHT, PERSON, POLE, RIDER, ROAD, SIDEWALK, SIGN, TERRAIN,
+                    VEGETATION, WALL)
 
 
 @dataclass(frozen=True)
@@ -146,17 +147,17 @@ def parse_noise(text: str | None, base: NoiseConfig | None = None, where: str = 
 
 # (from class, to class, relative rate): directions a Cityscapes CNN typically confuses.
 CONFUSIONS = (
-    (S.SIDEWALK, S.ROAD, 1.0), (S.ROAD, S.SIDEWALK, 0.25), (S.TERRAIN, S.VEGETATION, 0.8),
-    (S.VEGETATION, S.TERRAIN, 0.3), (S.WALL, S.BUILDING, 1.0), (S.BUILDING, S.WALL, 0.1),
+    (SIDEWALK, ROAD, 1.0), (ROAD, SIDEWALK, 0.25), (TERRAIN, VEGETATION, 0.8),
+    (VEGETATION, TERRAIN, 0.3), (WALL, BUILDING, 1.0), (BUILDING, WALL, 0.1),
     # Fence is the class Cityscapes CNNs segment worst (thin, see-through, often taken for what is
     # behind it), so its rates are the highest.
-    (S.FENCE, S.VEGETATION, 1.0), (S.FENCE, S.BUILDING, 0.6), (S.FENCE, S.WALL, 0.5),
+    (FENCE, VEGETATION, 1.0), (FENCE, BUILDING, 0.6), (FENCE, WALL, 0.5),
 )
-GROUND_CLASSES = (S.ROAD, S.SIDEWALK, S.TERRAIN)
+GROUND_CLASSES = (ROAD, SIDEWALK, TERRAIN)
 # Whole objects that flip (per instance): rider -> person and back, bicycle -> rider.
-OBJECT_CONFUSIONS = ((S.RIDER, S.PERSON, 1.0), (S.PERSON, S.RIDER, 0.15), (S.BICYCLE, S.RIDER, 0.2))
-THIN_CLASSES = (S.POLE, S.LIGHT, S.SIGN, S.PERSON, S.RIDER, S.BICYCLE)
-SMALL_CLASSES = (S.POLE, S.LIGHT, S.SIGN, S.PERSON, S.RIDER, S.BICYCLE, S.CAR)
+OBJECT_CONFUSIONS = ((RIDER, PERSON, 1.0), (PERSON, RIDER, 0.15), (BICYCLE, RIDER, 0.2))
+THIN_CLASSES = (POLE, LIGHT, SIGN, PERSON, RIDER, BICYCLE)
+SMALL_CLASSES = (POLE, LIGHT, SIGN, PERSON, RIDER, BICYCLE, CAR)
 
 
 def _smooth_field(rng, shape, cell: float) -> np.ndarray:
@@ -186,12 +187,12 @@ def _spill_cars(label: np.ndarray, pixels: float) -> np.ndarray:
     down, side = int(round(pixels)), int(round(pixels / 2))
     if down < 1:
         return label
-    car = (label == S.CAR).astype(np.uint8)
+    car = (label == CAR).astype(np.uint8)
     # The anchor on the kernel's bottom row makes the dilation reach below the mask, not above it.
     kernel = np.ones((down + 1, 2 * side + 1), np.uint8)
     grown = cv2.dilate(car, kernel, anchor=(side, down)).astype(bool)
     out = label.copy()
-    out[grown & np.isin(label, GROUND_CLASSES)] = S.CAR
+    out[grown & np.isin(label, GROUND_CLASSES)] = CAR
     return out
 
 
