@@ -603,3 +603,63 @@ def test_segment_blocks_build_the_model_once_per_process(tmp_path, model_file):
     assert segmenter_for(spec) is not first
     with pytest.raises(InputError, match="--block"):
         segment_in_blocks(spec, jobs_for_dataset(ds), Executor("sync"), block=0)
+
+
+# -- the stage as a library call -------------------------------------------------------------------
+
+@pytest.mark.parametrize("label", ["../outside/0000.png", "/tmp/lt-outside-{uid}/0000.png"])
+def test_label_column_outside_the_dataset_is_refused_before_writing(tmp_path, rng, capsys, label):
+    """A 'label' path in images.csv that leaves the dataset directory (.. or absolute) is one error line
+    naming the row, and nothing is written anywhere."""
+    from tools.segment import run
+
+    ds = make_dataset(tmp_path / "ds", n=2)
+    made = tmp_path / "made"
+    made.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(made / f"{i:04d}.png"), rng.integers(0, 19, (40, 64)).astype(np.uint8))
+    label = label.format(uid=tmp_path.name)
+    rows = (ds / "c1" / "images.csv").read_text().splitlines()
+    rows = [rows[0] + ",label", rows[1] + ",c1/labels/0000.png", rows[2] + f",{label}"]
+    (ds / "c1" / "images.csv").write_text("\n".join(rows) + "\n")
+    assert run(["--dataset", str(ds), "--model", "labels", "--labels-from", str(made), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "images.csv row 3" in err[0]
+    assert "outside the dataset directory" in err[0] and "labels_dir" in err[0]
+    target = (ds / label) if not label.startswith("/") else Path(label)
+    assert not target.exists() and not target.parent.exists()
+    assert not (ds / "c1" / "labels").exists()        # checked before the first image is written
+
+
+def test_segment_run_is_the_cli_without_argv(tmp_path, model_file):
+    """toolkit.segment.run with SegmentOptions writes the same label PNGs as lt-segment, for a dataset
+    and for a folder; the options' defaults are the CLI's."""
+    from tools.segment import build_parser, run as cli
+    from toolkit import segment
+    from toolkit.options import options_from_mapping
+
+    _, model = model_file
+    args = build_parser().parse_args(["--dataset", "x"])
+    for name in ("model", "batch", "block", "device", "label_kind", "threads"):
+        assert getattr(args, name) == getattr(segment.SegmentOptions(), name), name
+    a, b = make_dataset(tmp_path / "a", n=3), make_dataset(tmp_path / "b", n=3)
+    assert cli(["--dataset", str(a), "--model", "torchscript", "--weights", str(model), "--probabilities", "-q"]) == 0
+    opts = options_from_mapping(segment.SegmentOptions, {"model": "torchscript", "weights": str(model),
+                                                         "probabilities": True}, "test")
+    rep = segment.run(b, opts, report=tmp_path / "rep.json")
+    assert isinstance(rep, segment.SegmentReport) and (rep.total, rep.segmented, rep.failed) == (3, 3, ())
+    assert json.loads((tmp_path / "rep.json").read_text())["segmented"] == 3
+    files = lambda root: {p.name: p.read_bytes() for p in sorted((root / "c1" / "labels").glob("*"))}  # noqa: E731
+    assert files(a) == files(b) and len(files(a)) == 6
+    again = segment.run(b, opts)                               # done images are skipped
+    assert (again.segmented, again.skipped) == (0, 3)
+    with pytest.raises(InputError, match="report exists already"):
+        segment.run(b, opts, report=tmp_path / "rep.json")
+    folder = segment.run(images=a / "c1" / "img", out=tmp_path / "folder", options=opts)
+    assert folder.segmented == 3
+    assert (tmp_path / "folder" / "0000.png").read_bytes() == (a / "c1" / "labels" / "0000.png").read_bytes()
+    with pytest.raises(InputError, match="needs --out"):
+        segment.run(images=a / "c1" / "img", options=opts)
+    with pytest.raises(InputError, match="one source"):
+        segment.run(options=opts)
+    assert "Segmentation" in rep.markdown() and rep.summary_line() == rep.summary()

@@ -29,7 +29,7 @@ import io
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -82,7 +82,7 @@ class SegmentJob:
     camera: str | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class SegmentReport:
     """What a run did: counts, the images that failed with their one-line reasons, timings."""
 
@@ -90,7 +90,7 @@ class SegmentReport:
     total: int = 0
     segmented: int = 0
     skipped: int = 0
-    failed: list[tuple[str, str]] = field(default_factory=list)
+    failed: tuple[tuple[str, str], ...] = ()
     seconds: float = 0.0
     outputs: dict = field(default_factory=dict)
 
@@ -99,12 +99,10 @@ class SegmentReport:
         return self.segmented / self.seconds if self.seconds > 0 else 0.0
 
     def merge(self, other: "SegmentReport") -> "SegmentReport":
-        self.total += other.total
-        self.segmented += other.segmented
-        self.skipped += other.skipped
-        self.failed += other.failed
-        self.seconds += other.seconds
-        return self
+        """This report and ``other`` added up (a new report)."""
+        return replace(self, total=self.total + other.total, segmented=self.segmented + other.segmented,
+                       skipped=self.skipped + other.skipped, failed=tuple(self.failed) + tuple(other.failed),
+                       seconds=self.seconds + other.seconds)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -119,6 +117,16 @@ class SegmentReport:
             line += f" ({self.images_per_second:.2f} images/s)"
         return line
 
+    summary_line = summary
+
+    def markdown(self) -> str:
+        """The report as a short Markdown section."""
+        where = self.model.get("path", self.model.get("weights", ""))
+        lines = ["# Segmentation", "", f"Model: {self.model.get('kind', '?')} ({where})", "", self.summary() + ".", ""]
+        if self.failed:
+            lines += ["| image | error |", "|---|---|"] + [f"| {p} | {e} |" for p, e in self.failed] + [""]
+        return "\n".join(lines)
+
 
 # ---------------------------------------------------------------------------------------------
 # Jobs
@@ -129,6 +137,7 @@ def jobs_for_dataset(dataset, campaigns: Sequence[str] | None = None) -> list[Se
     ds = open_dataset(dataset) if not hasattr(dataset, "campaigns") else dataset
     chosen = [ds.campaign(c) for c in campaigns] if campaigns else ds.campaigns
     jobs = []
+    root = Path(ds.root).resolve()
     for c in chosen:
         if c.images_path is None:
             raise InputError(f"{ds.path}: campaigns[{c.index}].images", "this campaign lists no images",
@@ -138,7 +147,13 @@ def jobs_for_dataset(dataset, campaigns: Sequence[str] | None = None) -> list[Se
             if cam is None:
                 raise InputError(f"{c.images_path} row {im.index + 2}", f"camera {im.camera!r} is not in the manifest",
                                  f"use one of {', '.join(ds.cameras)}")
-            jobs.append(SegmentJob(str(im.path), str(c.label_path_for(im)), float(cam.fx),
+            label = c.label_path_for(im)
+            if im.label_path is not None and not _is_under(label.resolve(), root):
+                raise InputError(f"{c.images_path} row {im.index + 2}",
+                                 f"label {label} lies outside the dataset directory {ds.root}",
+                                 "give a label path inside the dataset (relative, no '..'), or drop the 'label' "
+                                 "column so labels go to the campaign's labels_dir")
+            jobs.append(SegmentJob(str(im.path), str(label), float(cam.fx),
                                    (int(cam.width), int(cam.height)), im.camera))
     _check_unique_labels(jobs)
     return jobs
@@ -293,17 +308,16 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
     if batch < 1:
         raise InputError("--batch", f"must be >= 1, got {batch}", "")
     segmenter = model.build() if isinstance(model, ModelSpec) else model
-    report = SegmentReport(segmenter.describe(), total=len(jobs),
-                           outputs={"labels": True, "probabilities": probabilities, "previews": previews})
     pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews)]
-    report.skipped = len(jobs) - len(pending)
+    failed: list[tuple[str, str]] = []
+    segmented = 0
     start = time.perf_counter()
     bar = progress(total=len(pending), desc="segment", unit="img") if show_progress else None
 
     def fail(job: SegmentJob, exc: ToolkitError) -> None:
         line = exc.line() if hasattr(exc, "line") else str(exc)
         log.warning("skipped %s: %s", job.image, line)
-        report.failed.append((job.image, line))
+        failed.append((job.image, line))
 
     try:
         for chunk in _batches(pending, batch):
@@ -317,7 +331,7 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
                 for job, result in _segment_isolating(segmenter, ready, probabilities, fail):
                     try:
                         write_outputs(job, result, probabilities, previews)
-                        report.segmented += 1
+                        segmented += 1
                     except ToolkitError as exc:
                         fail(job, exc)
             if bar is not None:
@@ -325,9 +339,9 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
     finally:
         if bar is not None:
             bar.close()
-        report.seconds = time.perf_counter() - start
-        report.model = segmenter.describe()
-    return report
+    return SegmentReport(segmenter.describe(), total=len(jobs), segmented=segmented, skipped=len(jobs) - len(pending),
+                         failed=tuple(failed), seconds=time.perf_counter() - start,
+                         outputs={"labels": True, "probabilities": probabilities, "previews": previews})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,12 +400,8 @@ def segment_in_blocks(spec: ModelSpec, jobs: Sequence[SegmentJob], executor, blo
     start = time.perf_counter()
     parts = executor.map(segment_block, blocks, desc="segment", unit="block", spec=spec, batch=batch,
                          probabilities=probabilities, previews=previews, overwrite=overwrite, threads=threads)
-    report = SegmentReport(parts[0].model if parts else {"kind": spec.kind, "path": spec.path}, total=len(jobs),
-                           skipped=len(jobs) - len(pending),
-                           outputs={"labels": True, "probabilities": probabilities, "previews": previews})
-    for part in parts:
-        report.segmented += part.segmented
-        report.failed += part.failed
-    report.seconds = time.perf_counter() - start
-    report.outputs["blocks"] = len(blocks)
-    return report
+    return SegmentReport(parts[0].model if parts else {"kind": spec.kind, "path": spec.path}, total=len(jobs),
+                         segmented=sum(p.segmented for p in parts), skipped=len(jobs) - len(pending),
+                         failed=tuple(f for p in parts for f in p.failed), seconds=time.perf_counter() - start,
+                         outputs={"labels": True, "probabilities": probabilities, "previews": previews,
+                                  "blocks": len(blocks)})
