@@ -479,3 +479,46 @@ def test_picket_fence_is_slats_of_one_instance_and_walls_take_their_height():
     garden = (low.label == S.WALL) & (np.abs(low.vertices[low.triangles][:, :, 1]).max(axis=1) < S.FACADE - 0.5)
     assert garden.any()
     assert low.vertices[low.triangles[garden]][..., 2].max() == pytest.approx(0.1 + 0.6)
+
+
+# -- the stage as a library call -------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_simulate_run_writes_the_same_bytes_and_threads_the_creation_date(tiny, tmp_path, capsys):
+    """toolkit.simulate.run(out, SimulateOptions) is lt-simulate without argv: lt-simulate writes the
+    same files as simulate_dataset for the same preset and seed; the library call (on an executor)
+    differs only in the creation_date it was given, which reaches every strip's LAS header."""
+    import datetime
+
+    from toolkit import simulate
+    from toolkit.io.las import LasSource
+    from toolkit.parallel import Executor
+    from tools.simulate import build_parser, run as cli
+
+    def hashes(root):
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file()}
+
+    args = build_parser().parse_args(["--out", "x"])
+    assert all(getattr(args, k) == getattr(simulate.SimulateOptions(), k)
+               for k in ("preset", "seed", "campaigns", "noise", "workers", "realistic"))
+    assert cli(["--preset", "tiny", "--seed", "1", "--out", str(tmp_path / "a"), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    ha = hashes(tmp_path / "a")
+    assert ha == hashes(tiny)
+    day = datetime.date(2020, 2, 29)
+    opts = simulate.SimulateOptions(preset="tiny", seed=1)
+    report = simulate.run(tmp_path / "b", opts, executor=Executor("sync"), creation_date=day)
+    assert report.to_dict()["campaigns"] == printed["campaigns"] and len(report.campaigns) == 2
+    assert report.points > 0 and report.summary_line().startswith(f"wrote {tmp_path / 'b'}: 2 campaigns")
+    hb = hashes(tmp_path / "b")
+    strips = [k for k in ha if k.endswith(".laz")]
+    assert strips and all(ha[k] != hb[k] for k in strips)
+    assert {k: v for k, v in ha.items() if k not in strips} == {k: v for k, v in hb.items() if k not in strips}
+    for k in strips:
+        assert LasSource(tmp_path / "b" / k).header.creation_date == day
+        assert LasSource(tmp_path / "a" / k).header.creation_date != day
+        pa, pb = read_points(tmp_path / "a" / k), read_points(tmp_path / "b" / k)
+        assert pa.field_names == pb.field_names and all(np.array_equal(pa[n], pb[n]) for n in pa.field_names)
+    with pytest.raises(InputError, match="not empty"):
+        simulate.run(tmp_path / "b", opts)

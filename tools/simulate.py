@@ -21,26 +21,31 @@ georef; groups: segmenter, calibration. See toolkit/simulate/noise.py for what e
 from __future__ import annotations
 
 import json
-import os
-import time
 from pathlib import Path
 
+from toolkit import simulate
 from toolkit.errors import InputError
-from toolkit.simulate import PRESETS, get_preset, parse_noise, simulate_dataset
+from toolkit.options import default_of
+from toolkit.simulate import PRESETS, SimulateOptions
 
-from ._options import make_parser, run_tool
+from ._options import add_out, make_parser, options_from_args, run_tool
+
+
+def _default(name):
+    return default_of(SimulateOptions, name)
 
 
 def build_parser():
     p = make_parser("lt-simulate", "Simulate mobile-mapping campaigns (strips, trajectory, images, label images, "
                     "ground truth) over one procedural street and write them as a dataset directory.")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="tiny", help="size of the simulation")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
-    p.add_argument("--out", type=Path, required=True, help="dataset directory to write (must be empty or new)")
-    p.add_argument("--campaigns", type=int, default=None, help="number of campaigns (default: the preset's)")
-    p.add_argument("--noise", default="all",
+    p.add_argument("--preset", choices=sorted(PRESETS), default=_default("preset"), help="size of the simulation")
+    p.add_argument("--seed", type=int, default=_default("seed"),
+                   help="random seed; the same seed gives byte-identical files")
+    add_out(p, help="dataset directory to write (must be empty or new)")
+    p.add_argument("--campaigns", type=int, default=_default("campaigns"), help="number of campaigns (None: the preset's)")
+    p.add_argument("--noise", default=_default("noise"),
                    help="noise sources, e.g. 'none', 'all', 'none,label_policy=0.7', 'capture_time=off,boundary=3'")
-    p.add_argument("--workers", type=int, default=0,
+    p.add_argument("--workers", type=int, default=_default("workers"),
                    help="processes for strips and image batches (0: one per core, at most 4; tiny: 1); any number "
                         "gives the same files")
     p.add_argument("--realistic", action="store_true",
@@ -56,30 +61,14 @@ def build_parser():
 
 
 def main(args) -> int:
-    # --noise items apply on top of the preset's own default strengths.
-    noise = parse_noise(args.noise, base=get_preset(args.preset).noise)
-    if args.seed < 0:
-        raise InputError("--seed", f"{args.seed} is negative", "use a seed >= 0")
-    if args.workers < 0:
-        raise InputError("--workers", f"{args.workers} is negative", "use 0 (automatic) or a positive number")
-    # Automatic: one process per core (at most 4); tiny is done before workers would have started.
-    workers = args.workers or (1 if args.preset == "tiny" else min(4, os.cpu_count() or 1))
-    cfg = get_preset(args.preset, args.campaigns, noise)
-    if args.realistic:
-        from toolkit.simulate.presets import realistic
-        cfg = realistic(cfg)
+    options = options_from_args(SimulateOptions, args)
     if args.realism is not None:
-        return _realism(args, cfg)
-    t0 = time.perf_counter()
-    summary = simulate_dataset(cfg, args.seed, args.out, overwrite=args.overwrite, workers=workers)
-    summary["seconds"] = round(time.perf_counter() - t0, 2)
+        return _realism(args, simulate.sim_config(options))
+    report = simulate.run(args.out, options, overwrite=args.overwrite)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(report.to_dict(), indent=2))
     elif not args.quiet:
-        pts = sum(c["points"] for c in summary["campaigns"])
-        imgs = sum(c["images"] for c in summary["campaigns"])
-        print(f"wrote {args.out}: {len(summary['campaigns'])} campaigns, {pts:,} points, {imgs} images "
-              f"in {summary['seconds']:.1f} s (noise: {noise.describe()})")
+        print(report.summary_line())
     return 0
 
 

@@ -37,6 +37,7 @@ from ..geometry import Camera, Pose, Trajectory
 from ..io.atomic import write_text_atomic
 from ..io.images import write_label_image, write_rgb
 from ..io.las import LasWriter
+from ..io.lock import LOCK_NAME
 from ..labels import CITYSCAPES
 from ..progress import log, progress
 from ..records import PointCloud
@@ -274,8 +275,11 @@ def occlusion_affected(setup: CampaignSetup, xyz_campaign: np.ndarray, times: np
     return affected
 
 
-def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
-    """Scan one strip and write ``<campaign>/strips/strip_NNN.laz``; returns its summary."""
+def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path, creation_date=None) -> dict:
+    """Scan one strip and write ``<campaign>/strips/strip_NNN.laz``; returns its summary.
+
+    ``creation_date``: the LAS header date (``datetime.date``); None: the campaign's own day (GPS
+    epoch + its start time), so the same seed gives the same bytes whenever it runs."""
     cfg, noise = setup.cfg, setup.cfg.noise
     spans = {s[0]: s for s in setup.strip_spans()}
     _, s_idx, t0, t1 = spans[strip]
@@ -304,7 +308,7 @@ def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
         gt_label=cat["label"][keep].astype(np.uint8),
         gt_instance=cat["instance"][keep].astype(np.uint32))
     path = Path(out_dir) / setup.name / "strips" / f"strip_{strip:03d}.laz"
-    date = GPS_EPOCH + _dt.timedelta(seconds=float(setup.t_start))
+    date = creation_date if creation_date is not None else GPS_EPOCH + _dt.timedelta(seconds=float(setup.t_start))
     with LasWriter(path, overwrite=True, offset=offset, scale=LAS_SCALE, epsg=cfg.epsg,
                    creation_date=date) as w:
         for a in range(0, len(pc), 1_000_000):
@@ -316,12 +320,19 @@ def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
 
 # -- the whole dataset --------------------------------------------------------------------------
 
-def _clear(out: Path, overwrite: bool) -> None:
+def check_output_dir(out, overwrite: bool) -> None:
+    """The output collisions, checked before anything is written: ``out`` must be a new or empty
+    directory, or ``overwrite`` given."""
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory", "choose a directory for --out")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise InputError(out, "directory is not empty", "pass --overwrite to replace a simulated dataset, or choose another --out")
+    if out.is_dir() and not overwrite and any(p.name != LOCK_NAME for p in out.iterdir()):
+        raise InputError(out, "directory is not empty", "pass --overwrite to replace a simulated dataset, or choose another --out")
+
+
+def _clear(out: Path, overwrite: bool) -> None:
+    check_output_dir(out, overwrite)
+    if out.is_dir():
         for p in out.iterdir():
             if p.is_dir() and re.fullmatch(r"campaign_\d+", p.name):
                 shutil.rmtree(p)
@@ -349,16 +360,23 @@ def _cached_setup(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
     return setup_campaign(cfg, seed, k)
 
 
-def run_unit(cfg: SimConfig, seed: int, k: int, kind: str, arg, out_dir: str):
+def run_unit(cfg: SimConfig, seed: int, k: int, kind: str, arg, out_dir: str, creation_date=None):
     """One unit of work (a strip, or a batch of exposures) of campaign k; pure in its arguments."""
     setup = _cached_setup(cfg, seed, k)
     if kind == "strip":
-        return simulate_strip(setup, arg, Path(out_dir))
+        return simulate_strip(setup, arg, Path(out_dir), creation_date)
     return simulate_images(setup, Path(out_dir), indices=arg, truth_labels=cfg.truth_labels)
 
 
-def _map_units(units, workers: int):
-    """Run (fn args) units, in worker processes when workers > 1; results in submission order."""
+def _run_unit_tuple(unit):
+    return run_unit(*unit)
+
+
+def _map_units(units, workers: int, executor=None):
+    """Run (fn args) units, in worker processes when workers > 1 (or on ``executor``, a
+    :class:`toolkit.parallel.Executor`, when given); results in submission order."""
+    if executor is not None:
+        return executor.map(_run_unit_tuple, units, desc="simulating", unit="unit")
     if workers <= 1 or len(units) <= 1:
         return [run_unit(*u) for u in progress(units, desc="simulating", unit="unit")]
     import multiprocessing as mp
@@ -375,10 +393,13 @@ def _map_units(units, workers: int):
         return [f.result() for f in futures]
 
 
-def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False, workers: int = 1) -> dict:
+def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False, workers: int = 1,
+                     executor=None, creation_date=None) -> dict:
     """Simulate ``cfg.campaigns`` campaigns and write the dataset; returns a summary dict.
 
-    ``workers`` > 1 runs strips and image batches in that many processes (same files as 1).
+    ``workers`` > 1 runs strips and image batches in that many processes (same files as 1);
+    ``executor`` (a :class:`toolkit.parallel.Executor`) runs them there instead. ``creation_date``:
+    the LAS header date of every strip (None: each campaign's own day, see :func:`simulate_strip`).
     """
     out = Path(out_dir)
     _clear(out, overwrite)
@@ -389,13 +410,13 @@ def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False
     batch = 8
     for setup in setups:
         for s in setup.strip_spans():
-            units.append((cfg, seed, setup.index, "strip", s[0], str(out)))
+            units.append((cfg, seed, setup.index, "strip", s[0], str(out), creation_date))
             owners.append((setup.index, "strip"))
         n = len(setup.exposures)
         for a in range(0, n, batch):
             units.append((cfg, seed, setup.index, "images", tuple(range(a, min(a + batch, n))), str(out)))
             owners.append((setup.index, "images"))
-    results = _map_units(units, workers)
+    results = _map_units(units, workers, executor)
     cams = setups[0].cameras
     for setup in setups:
         k = setup.index
