@@ -412,3 +412,37 @@ def test_align_and_occupancy_skip_frames_campaigns(kitti_ds, tmp_path, capsys, c
         assert sum(line.startswith("error:") for line in err) == 1, err
         assert err[-1].startswith("error:") and "frames campaign(s) skipped" in err[-1], err
         assert any("single frames (no trajectory), skipped" in line for line in err[:-1]), err
+
+
+# -- the stage as a library call -------------------------------------------------------------------
+
+def test_importers_run_is_lt_import_without_argv(kitti_src, kitti_ds, tmp_path):
+    """toolkit.importers.run writes the same dataset as lt-import (manifest, import.json, strips' points)
+    and returns import.json's content; creation_date reaches every strip's LAS header."""
+    import datetime
+
+    from toolkit import importers
+    from toolkit.errors import InputError, OutputExistsError
+    from toolkit.io.las import LasSource
+
+    root, _ = kitti_src
+    day = datetime.date(2021, 6, 1)
+    report = importers.run("kitti-object", root, tmp_path / "ds", creation_date=day)
+    assert isinstance(report, importers.ImportReport) and Path(report.manifest) == tmp_path / "ds" / "dataset.toml"
+    assert report.to_dict() == json.loads((kitti_ds / "import.json").read_text())
+    assert (tmp_path / "ds" / "dataset.toml").read_bytes() == (kitti_ds / "dataset.toml").read_bytes()
+    assert report.summary_line().startswith(f"wrote {report.manifest}; next: lt-segment --dataset")
+    strips = sorted((kitti_ds / "strips").glob("*.laz"))
+    assert len(strips) == 3
+    for strip in strips:
+        mine = tmp_path / "ds" / "strips" / strip.name
+        assert LasSource(mine).header.creation_date == day != LasSource(strip).header.creation_date
+        a, b = read_points(strip), read_points(mine)
+        assert all(np.array_equal(a[n], b[n]) for n in a.field_names)
+    one = importers.run("kitti-object", root, tmp_path / "one", importers.ImportOptions(frames=("000001",),
+                                                                                       name="solo"))
+    assert (one.content["frames"], one.content["name"]) == (1, "solo")
+    with pytest.raises(OutputExistsError):
+        importers.run("kitti-object", root, tmp_path / "one")
+    with pytest.raises(InputError, match="unknown source format"):
+        importers.run("kitti", root, tmp_path / "x")

@@ -594,3 +594,186 @@ def write_image_list(path, rows: list[dict], overwrite: bool = True) -> None:
     for r in rows:
         w.writerow({k: (f"{r[k]:.9f}" if k == "time" else r.get(k, "")) for k in cols})
     write_text_atomic(path, buf.getvalue(), overwrite=overwrite)
+
+
+def write_relocated_manifest(ds: "Dataset", out_dir, labels_dir: str = "labels") -> Path:
+    """A manifest in ``out_dir`` for the dataset ``ds``, whose label images go to ``out_dir``.
+
+    Everything the source lists is referenced back by absolute path (strips, trajectory, a ground
+    truth directory); the files whose content names other files are rewritten under
+    ``out_dir/<campaign>/``: the image list (photo paths absolute, the ``label`` column dropped) and
+    the ``lt-boxes-1`` boxes (strip paths absolute, as the new manifest lists them). Each campaign's
+    ``labels_dir`` becomes ``<labels_dir>/<campaign>`` inside ``out_dir``, so a segmentation run on the
+    returned manifest writes nothing into the source dataset. Returns the manifest's path
+    (``out_dir/dataset.toml``); every file is written atomically.
+    """
+    import json
+
+    import tomli_w
+    from .io.atomic import write_text_atomic
+
+    out_dir = Path(out_dir)
+    raw = json.loads(json.dumps(ds.raw))
+    for i, table in enumerate(raw["campaigns"]):
+        campaign = ds.campaigns[i]
+        if "trajectory" in table:
+            table["trajectory"] = str((ds.root / table["trajectory"]).resolve())
+        if "boxes" in table:
+            # lt-boxes-1 names strips exactly as the manifest lists them: rewrite them for this one
+            data = json.loads(campaign.boxes_path.read_text(encoding="utf-8"))
+            for box in data.get("boxes", []):
+                box["strip"] = str((ds.root / box["strip"]).resolve())
+            boxes = out_dir / campaign.name / "boxes.json"
+            write_text_atomic(boxes, json.dumps(data, indent=1) + "\n")
+            table["boxes"] = str(boxes.relative_to(out_dir))
+        if "images" in table:
+            # Image paths in the list are relative to the source manifest: list them absolutely.
+            rows = [{"image": str(im.path.resolve()), "camera": im.camera, "time": im.time} for im in campaign.images]
+            listed = out_dir / campaign.name / "images.csv"
+            write_image_list(listed, rows)
+            table["images"] = str(listed.relative_to(out_dir))
+        table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
+        if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
+            table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
+        table["labels_dir"] = f"{labels_dir}/{campaign.name}"
+    manifest = out_dir / MANIFEST_NAME
+    write_text_atomic(manifest, tomli_w.dumps(raw))
+    return manifest
+
+
+# -- lt-info: what a dataset, a LAS/LAZ file or a raw scan holds ------------------------------------
+
+def _fmt_bounds(lo, hi) -> str:
+    return "  ".join(f"{a:.3f}..{b:.3f}" for a, b in zip(lo, hi))
+
+
+def las_report(path: Path, scan: bool) -> dict:
+    """A LAS/LAZ file's header summary (``scan``: also read the points: time span, field ranges)."""
+    from .io.las import LasSource
+
+    s = LasSource(path).summary(scan=scan)
+    out = {
+        "file": s.path, "version": s.version, "point_format": s.point_format, "points": s.point_count,
+        "compressed": s.compressed, "bounds_min": s.bounds_min, "bounds_max": s.bounds_max,
+        "scales": s.scales, "offsets": s.offsets, "crs": s.crs, "vlrs": s.vlr_count,
+        "standard_fields": list(s.standard_fields), "extra_fields": list(s.extra_fields),
+    }
+    if scan:
+        out["time_span"] = s.time_span
+        out["non_finite_times"] = s.non_finite_times
+        out["field_ranges"] = {k: list(v) for k, v in s.field_ranges.items()}
+    return out
+
+
+def bin_report(path: Path, features: int | None) -> dict:
+    """A raw float32 scan: KITTI velodyne (x, y, z, reflectance) or nuScenes (x, y, z, intensity, ring)."""
+    from .io import kitti, nuscenes
+
+    if features is None:
+        features = 5 if path.name.lower().endswith(".pcd.bin") else 4
+    if features == 4:
+        cloud, kind = kitti.read_velodyne(path), "KITTI velodyne (x, y, z, reflectance)"
+    elif 3 <= features <= 5:
+        cloud, kind = nuscenes.read_sweep(path, features), f"float32 x {features} (nuScenes layout)"
+    else:
+        raise InputError("--bin-features", f"must be 3, 4 or 5, got {features}", "give the float32 values per point")
+    xyz = cloud.xyz
+    ranges = {k: [float(cloud[k].min()), float(cloud[k].max())] for k in cloud.field_names
+              if k not in ("gps_time", "strip_id", "campaign_id") and len(cloud)}
+    return {"file": str(path), "format": kind, "features": features, "points": len(cloud), "bytes": path.stat().st_size,
+            "bounds_min": xyz.min(axis=0).tolist() if len(cloud) else None,
+            "bounds_max": xyz.max(axis=0).tolist() if len(cloud) else None, "field_ranges": ranges}
+
+
+def dataset_report(path: Path, deep: bool) -> dict:
+    """A dataset's summary: cameras, and per campaign strips, points, bytes, trajectory, images."""
+    from .io.las import LasSource
+
+    ds = open_dataset(path, deep=deep)
+    campaigns = []
+    for c in ds.campaigns:
+        traj = c.trajectory
+        images = c.images
+        sizes = [p.stat().st_size for p in c.strips]
+        points = sum(LasSource(p).point_count for p in c.strips)
+        campaigns.append({
+            "name": c.name, "strips": len(c.strips), "points": points, "bytes": sum(sizes),
+            "kind": c.kind,
+            "trajectory": None if c.is_frames else {"samples": len(traj), "start": traj.start, "end": traj.end,
+                                                    "rate_hz": (len(traj) - 1) / (traj.end - traj.start)},
+            "boxes": str(c.boxes_path) if c.boxes_path else None,
+            "images": len(images), "cameras": sorted({im.camera for im in images}),
+            "ground_truth": c.ground_truth,
+        })
+    return {
+        "manifest": str(ds.path), "name": ds.name, "label_set": ds.label_set.name, "epsg": ds.epsg,
+        "origin": ds.origin.tolist(),
+        "cameras": {n: {"size": [c.width, c.height], "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+                        "distortion": list(c.distortion), "lever_arm": c.mounting.t.tolist()}
+                    for n, c in ds.cameras.items()},
+        "campaigns": campaigns,
+    }
+
+
+def describe_text(rep: dict) -> str:
+    """The text lt-info prints for a :func:`describe` result (no trailing newline)."""
+    lines: list[str] = []
+    if "features" in rep:
+        lines.append(f"file      {rep['file']}")
+        lines.append(f"format    {rep['format']}, {rep['bytes']:,} bytes")
+        lines.append(f"points    {rep['points']:,}")
+        if rep["bounds_min"] is not None:
+            lines.append(f"bounds    {_fmt_bounds(rep['bounds_min'], rep['bounds_max'])}")
+        for k, (lo, hi) in rep["field_ranges"].items():
+            lines.append(f"  {k:<20} {lo:g} .. {hi:g}")
+        return "\n".join(lines)
+    if "manifest" in rep:
+        lines.append(f"dataset   {rep['name']}  ({rep['manifest']})")
+        lines.append(f"labels    {rep['label_set']}   crs EPSG:{rep['epsg']}   origin {rep['origin']}")
+        for n, c in rep["cameras"].items():
+            lines.append(f"camera    {n}: {c['size'][0]}x{c['size'][1]} f=({c['fx']:.1f},{c['fy']:.1f}) "
+                         f"c=({c['cx']:.1f},{c['cy']:.1f}) dist={c['distortion']} lever={c['lever_arm']}")
+        for c in rep["campaigns"]:
+            t = c["trajectory"]
+            motion = (f"trajectory {t['samples']} samples {t['start']:.3f}..{t['end']:.3f} s at {t['rate_hz']:.0f} Hz"
+                      if t else "single frames (no trajectory)")
+            boxes = f"; boxes: {c['boxes']}" if c["boxes"] else ""
+            lines.append(f"campaign  {c['name']}: {c['strips']} strips, {c['points']:,} points, "
+                         f"{c['bytes'] / 1e6:.1f} MB; {c['images']} images ({', '.join(c['cameras'])}); {motion}; "
+                         f"ground truth: {c['ground_truth'] or 'none'}{boxes}")
+        return "\n".join(lines)
+    lines.append(f"file      {rep['file']}")
+    compressed = "LAZ (compressed)" if rep["compressed"] else "uncompressed"
+    lines.append(f"format    LAS {rep['version']}, point format {rep['point_format']}, "
+                 f"{compressed}, {rep['vlrs']} VLRs, crs {rep['crs'] or 'unknown'}")
+    lines.append(f"points    {rep['points']:,}")
+    lines.append(f"bounds    {_fmt_bounds(rep['bounds_min'], rep['bounds_max'])}")
+    lines.append(f"scale     {rep['scales']}  offset {rep['offsets']}")
+    lines.append(f"fields    {', '.join(rep['standard_fields'])}")
+    if rep["extra_fields"]:
+        lines.append(f"extra     {', '.join(rep['extra_fields'])}")
+    if "time_span" in rep:
+        ts = rep["time_span"]
+        lines.append(f"time      {'%.6f..%.6f s' % tuple(ts) if ts else 'none'}"
+                     + (f"  ({rep['non_finite_times']} non-finite)" if rep["non_finite_times"] else ""))
+        for k, (lo, hi) in rep["field_ranges"].items():
+            lines.append(f"  {k:<20} {lo:g} .. {hi:g}")
+    return "\n".join(lines)
+
+
+def describe(path, scan: bool = False, deep: bool = False, bin_features: int | None = None) -> dict:
+    """What ``lt-info`` reports about ``path``: a dataset (its directory or ``dataset.toml``; ``deep``:
+    also check every image, label and exposure time), a LAS/LAZ file (``scan``: read all points) or a
+    raw ``.bin`` scan (KITTI, or nuScenes for ``*.pcd.bin``; ``bin_features`` float32 values per point).
+    A dataset with problems raises :class:`~toolkit.errors.ManifestError` listing all of them."""
+    path = Path(path)
+    if path.is_dir() or path.suffix.lower() == ".toml":
+        return dataset_report(path, deep)
+    if path.suffix.lower() in (".las", ".laz"):
+        return las_report(path, scan)
+    if path.suffix.lower() == ".bin" and path.is_file():
+        return bin_report(path, bin_features)
+    if not path.exists():
+        raise InputError(path, "not found", "pass a dataset directory, dataset.toml, a LAS/LAZ file or a .bin scan")
+    raise InputError(path, f"unknown file type {path.suffix!r}",
+                     "pass a dataset directory, dataset.toml, .las/.laz or a .bin scan")

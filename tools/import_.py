@@ -15,12 +15,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from toolkit.importers import import_kitti_object, import_kitti_odometry, import_nuscenes
+from toolkit import importers
+from toolkit.importers import FORMATS, ImportOptions
+from toolkit.options import default_of
 from toolkit.progress import verbosity
 
-from ._options import make_parser, run_tool
-
-FORMATS = ("kitti-object", "kitti-odometry", "nuscenes")
+from ._options import add_out, make_parser, options_from_args, run_tool
 
 
 def build_parser():
@@ -28,26 +28,21 @@ def build_parser():
                                  "nuScenes keyframe as a dataset (dataset.toml, strips, image list, boxes).")
     p.add_argument("format", choices=FORMATS, help="the source layout")
     p.add_argument("source", type=Path, help="the source directory (KITTI training/testing, a sequence, a keyframe)")
-    p.add_argument("--out", type=Path, required=True, help="the dataset directory to write")
+    add_out(p, help="the dataset directory to write")
     p.add_argument("--name", default=None, help="dataset and campaign name (default: the source directory's name)")
     p.add_argument("--frames", nargs="+", default=None, help="kitti-object: only these frames (e.g. 000000 000007)")
     p.add_argument("--calib", type=Path, default=None,
                    help="kitti-odometry: the calibration file (default SOURCE/calib.txt)")
-    p.add_argument("--scans-per-strip", type=int, default=100,
+    p.add_argument("--scans-per-strip", type=int, default=default_of(ImportOptions, "scans_per_strip"),
                    help="kitti-odometry with poses: scans written into one strip")
     return p
 
 
 def main(args) -> int:
-    if args.format == "kitti-object":
-        manifest = import_kitti_object(args.source, args.out, args.overwrite, args.name, args.frames)
-    elif args.format == "kitti-odometry":
-        manifest = import_kitti_odometry(args.source, args.out, args.overwrite, args.name, args.calib,
-                                         args.scans_per_strip)
-    else:
-        manifest = import_nuscenes(args.source, args.out, args.overwrite, args.name)
+    report = importers.run(args.format, args.source, args.out, options_from_args(ImportOptions, args),
+                           overwrite=args.overwrite)
     if verbosity() >= 0:
-        print(f"wrote {manifest}; next: lt-segment --dataset {manifest.parent} (label images), then lt-transfer")
+        print(report.summary_line())
     return 0
 
 

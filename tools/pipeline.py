@@ -114,60 +114,56 @@ def _multi_campaign_reason(ds, stage: str) -> str | None:
     return None
 
 
+def _stage_executor(ctx):
+    """The executor a library stage runs on: the run's own, else one from [execution]."""
+    from toolkit.parallel import Executor
+
+    return ctx.executor or Executor(ctx.config["execution"]["scheduler"], ctx.config["execution"]["workers"])
+
+
+def _append_stage_log(ctx, name: str, options, summary: str) -> None:
+    """One call line (the options as JSON) and the stage's summary line in <out>/logs/<name>.log."""
+    from toolkit.options import options_to_dict
+
+    log_dir = ctx.config["_logs"]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh:
+        fh.write(f"$ toolkit.{name}.run {json.dumps(options_to_dict(options), sort_keys=True)}\n{summary}\n")
+
+
 def stage_simulate(ctx) -> dict:
-    o = ctx.options
-    call_tool("simulate", ["--preset", o["preset"], "--seed", ctx.config["seed"], "--campaigns", o["campaigns"],
-                           "--noise", o["noise"], "--out", ctx.out_dir / "dataset", "--workers",
-                           ctx.config["execution"]["workers"], "-q"], ctx.config["_logs"])
+    from toolkit import simulate
+    from toolkit.options import options_from_mapping
+
+    table = dict(ctx.options, workers=ctx.config["execution"]["workers"])
+    options = options_from_mapping(simulate.SimulateOptions, table, "pipeline [simulate]")
+    # No creation_date: the simulator stamps each campaign's own simulated day, the same for every
+    # run of a seed, so the pipeline's dataset is byte for byte lt-simulate's.
+    report = simulate.run(ctx.out_dir / "dataset", options, executor=_stage_executor(ctx), overwrite=True)
+    _append_stage_log(ctx, "simulate", options, report.summary_line())
     return {"dataset": "dataset"}
 
 
 def stage_segment(ctx) -> dict:
     """Segment every image into this stage's directory, through a derived manifest pointing here."""
-    import tomli_w
-    from toolkit.dataset import open_dataset, write_image_list
+    from toolkit import segment
+    from toolkit.dataset import open_dataset, write_relocated_manifest
+    from toolkit.options import options_from_mapping
 
     source = ctx.stage_dirs.get("simulate")
     ds = open_dataset(source / "dataset" if source else Path(ctx.config["dataset"]))
-    raw = json.loads(json.dumps(ds.raw))
-    for i, table in enumerate(raw["campaigns"]):
-        if "trajectory" in table:
-            table["trajectory"] = str((ds.root / table["trajectory"]).resolve())
-        if "boxes" in table:
-            # lt-boxes-1 names strips exactly as the manifest lists them: rewrite them for this one
-            data = json.loads(ds.campaigns[i].boxes_path.read_text(encoding="utf-8"))
-            for box in data.get("boxes", []):
-                box["strip"] = str((ds.root / box["strip"]).resolve())
-            boxes = ctx.out_dir / ds.campaigns[i].name / "boxes.json"
-            write_text_atomic(boxes, json.dumps(data, indent=1) + "\n")
-            table["boxes"] = str(boxes.relative_to(ctx.out_dir))
-        if "images" in table:
-            # Image paths in the list are relative to the source manifest: list them absolutely.
-            rows = [{"image": str(im.path.resolve()), "camera": im.camera, "time": im.time}
-                    for im in ds.campaigns[i].images]
-            listed = ctx.out_dir / ds.campaigns[i].name / "images.csv"
-            write_image_list(listed, rows)
-            table["images"] = str(listed.relative_to(ctx.out_dir))
-        table["strips"] = [str((ds.root / s).resolve()) for s in table["strips"]]
-        if table.get("ground_truth") and not str(table["ground_truth"]).startswith("field:"):
-            table["ground_truth"] = str((ds.root / table["ground_truth"]).resolve())
-        table["labels_dir"] = f"labels/{ds.campaigns[i].name}"
-    write_text_atomic(ctx.out_dir / "dataset.toml", tomli_w.dumps(raw))
-    o = ctx.options
-    argv = ["--dataset", ctx.out_dir / "dataset.toml", "--model", o["model"], "--device", o["device"],
-            "--batch", o["batch"]]
-    if o["weights"]:
-        argv += ["--weights", o["weights"]]
-    if o["model"] == "espnet":
-        argv += ["--variant", o["variant"]]
-    if o.get("input_size"):
-        argv += ["--input-size", o["input_size"]]
-    if o["probabilities"]:
-        argv += ["--probabilities"]
-    if o["device"] == "cpu":
-        # Blocks of images on the stage's workers; one GPU is better served by one process.
-        argv += _execution(ctx.config)
-    call_tool("segment", argv, ctx.config["_logs"])
+    manifest = write_relocated_manifest(ds, ctx.out_dir, labels_dir="labels")
+    table = dict(ctx.options)
+    if table.get("model") != "espnet":
+        table["variant"] = ""      # the pipeline's variant applies to an explicit espnet model only
+    options = options_from_mapping(segment.SegmentOptions, table, "pipeline [segment]")
+    # Blocks of images on the stage's workers; one GPU is better served by one process.
+    executor = _stage_executor(ctx) if options.device == "cpu" else None
+    report = segment.run(manifest, options, executor=executor, overwrite=True)
+    _append_stage_log(ctx, "segment", options, report.summary())
+    if report.failed:
+        raise InputError("lt-segment", f"{len(report.failed)} image(s) failed, e.g. {report.failed[0][1]}",
+                         f"see {ctx.config['_logs'] / 'segment.log'}")
     return {}
 
 

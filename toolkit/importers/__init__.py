@@ -81,6 +81,7 @@ from ._writer import BOXES_FORMAT, KITTI_TRAIN_IDS, NUSCENES_TRAIN_IDS, read_box
 from .kitti import import_kitti_object
 from .nuscenes import import_nuscenes
 from .odometry import import_kitti_odometry
+from .stage import FORMATS, ImportOptions, ImportReport, run
 
-__all__ = ["BOXES_FORMAT", "KITTI_TRAIN_IDS", "NUSCENES_TRAIN_IDS", "import_kitti_object", "import_kitti_odometry",
-           "import_nuscenes", "read_boxes"]
+__all__ = ["BOXES_FORMAT", "FORMATS", "ImportOptions", "ImportReport", "KITTI_TRAIN_IDS", "NUSCENES_TRAIN_IDS",
+           "import_kitti_object", "import_kitti_odometry", "import_nuscenes", "read_boxes", "run"]

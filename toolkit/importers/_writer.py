@@ -42,8 +42,9 @@ def frame_time(k: int) -> float:
 class DatasetBuilder:
     """Collects a dataset in a temporary directory beside ``out``; :meth:`commit` renames it."""
 
-    def __init__(self, out, overwrite: bool = False, name: str | None = None):
+    def __init__(self, out, overwrite: bool = False, name: str | None = None, creation_date=None):
         self.out = Path(out)
+        self.creation_date = creation_date      # LAS header date of every strip (None: LasWriter's default)
         if self.out.exists() and not overwrite:
             raise OutputExistsError(str(self.out))
         if self.out.exists() and not self.out.is_dir():
@@ -93,7 +94,7 @@ class DatasetBuilder:
     def add_strip(self, stem: str, cloud: PointCloud) -> str:
         rel = f"strips/{stem}.laz"
         offset = np.floor([cloud["x"].min(), cloud["y"].min(), cloud["z"].min()]) if len(cloud) else np.zeros(3)
-        write_points(self.tmp / rel, cloud, overwrite=False, offset=offset)
+        write_points(self.tmp / rel, cloud, overwrite=False, offset=offset, creation_date=self.creation_date)
         self.strips.append(rel)
         self.points += len(cloud)
         return rel

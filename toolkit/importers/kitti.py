@@ -33,7 +33,7 @@ def _check_dir(root: Path) -> None:
 
 
 def import_kitti_object(root, out, overwrite: bool = False, name: str | None = None,
-                        frames: list[str] | None = None) -> Path:
+                        frames: list[str] | None = None, creation_date=None) -> Path:
     """Import every frame of a KITTI object directory (or the ``frames`` given) as one dataset."""
     root = Path(root)
     _check_dir(root)
@@ -48,7 +48,7 @@ def import_kitti_object(root, out, overwrite: bool = False, name: str | None = N
     if not all_frames:
         raise InputError(root / "velodyne", "no .bin scans", "pass a KITTI object directory with velodyne/NNNNNN.bin")
     with_boxes = (root / "label_2").is_dir()
-    with DatasetBuilder(out, overwrite, name or root.name) as b:
+    with DatasetBuilder(out, overwrite, name or root.name, creation_date) as b:
         for k, f in enumerate(progress(all_frames, desc="import kitti-object", unit="frame")):
             if not f.calib.is_file():
                 raise InputError(f.calib, f"frame {f.frame} has a scan but no calibration",

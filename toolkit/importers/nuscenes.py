@@ -20,7 +20,7 @@ from ..io.kitti import image_size
 from ._writer import NUSCENES_TRAIN_IDS, DatasetBuilder, frame_time
 
 
-def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None) -> Path:
+def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None, creation_date=None) -> Path:
     root = Path(root)
     calib_path = root / "calib.json"
     if not calib_path.is_file():
@@ -29,7 +29,7 @@ def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None)
     if not sweep.is_file():
         raise InputError(sweep, "the LiDAR sweep named by calib.json is missing", "restore it beside calib.json")
     feats = json.loads(calib_path.read_text(encoding="utf-8")).get("lidar", {}).get("num_pts_feats", 5)
-    with DatasetBuilder(out, overwrite, name or root.name) as b:
+    with DatasetBuilder(out, overwrite, name or root.name, creation_date) as b:
         # read every image's size first: a missing or unreadable image is one error line
         raw = nuscenes.read_calib(calib_path, image_size=(1, 1))
         sizes = {}

@@ -62,7 +62,7 @@ def velodyne_poses(poses: np.ndarray, Tr: np.ndarray) -> np.ndarray:
 
 
 def import_kitti_odometry(seq, out, overwrite: bool = False, name: str | None = None, calib: Path | None = None,
-                          scans_per_strip: int = 100) -> Path:
+                          scans_per_strip: int = 100, creation_date=None) -> Path:
     seq = Path(seq)
     if not (seq / "velodyne").is_dir():
         raise InputError(seq, "lacks velodyne/", "pass a KITTI odometry sequence directory (velodyne/, calib.txt, ...)")
@@ -100,7 +100,7 @@ def import_kitti_odometry(seq, out, overwrite: bool = False, name: str | None = 
     has_labels = labels_dir.is_dir()
     calib_obj = None
     max_gap = None
-    with DatasetBuilder(out, overwrite, name or seq.name) as b:
+    with DatasetBuilder(out, overwrite, name or seq.name, creation_date) as b:
         if calib_path.is_file():
             # the image size comes from the images; without images only Tr is used
             size = kitti.image_size(images_dir / f"{scans[0].stem}.png") if has_images else (1, 1)

@@ -11,18 +11,30 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..io.textfiles import load_toml
+from ..options import options_to_dict
+from ..segment.stage import SegmentOptions
+from ..simulate.stage import SimulateOptions
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
+
+def _stage_table(options, pipeline_keys: dict, drop: tuple[str, ...] = ()) -> dict:
+    """A stage's config table from its options object: the pipeline-only keys (``enabled``), then every
+    option with a value TOML can write (an option whose default is None stays at its default)."""
+    return {**pipeline_keys, **{k: v for k, v in options_to_dict(options).items() if v is not None and k not in drop}}
+
+
+#: The pipeline simulates a small 3-campaign street unless told otherwise; the seed is the top-level
+#: ``seed`` and the processes come from [execution].
+PIPELINE_SIMULATE = SimulateOptions(preset="small", campaigns=3)
 
 DEFAULTS: dict = {
     "out_dir": "pipeline_out",
     "dataset": "",                 # an existing dataset directory; empty when `simulate` makes one
     "seed": 0,
     "execution": {"scheduler": "auto", "workers": 1},
-    "simulate": {"enabled": False, "preset": "small", "campaigns": 3, "noise": "all"},
-    "segment": {"enabled": False, "model": "auto", "weights": "", "variant": "decoder", "input_size": "",
-                "device": "cpu", "batch": 1, "probabilities": False},
+    "simulate": _stage_table(PIPELINE_SIMULATE, {"enabled": False}, drop=("seed", "workers")),
+    "segment": _stage_table(SegmentOptions(), {"enabled": False}),
     "transfer": {"enabled": True, "occlusion": "raytrace", "voxel_size": 0.10, "tracer": "pyramid", "soft": False,
                  "min_coverage": 0.0,
                  "time_window": 10.0},
@@ -59,7 +71,7 @@ enabled = false
 model = "auto"                  # auto: from the weights file (ESPNetv2 / ESPNet by its keys, TorchScript, .onnx) |
                                 # espnetv2 | espnet | torchscript | onnx | labels (existing label images)
 weights = ""                    # e.g. ../shared/data/espnetv2_cityscapes/espnetv2_s_2.0_city_1024x512.pth (ESPNetv2)
-variant = "decoder"             # ESPNet weights only: decoder (ESPNet) | encoder (ESPNet-C)
+variant = ""                    # model = "espnet" only: decoder (ESPNet) | encoder (ESPNet-C) | "": from the weights
 input_size = ""                 # "": the model's default; 1024x512 | native | WxH (lt-segment --input-size)
 device = "cpu"
 batch = 1
@@ -163,8 +175,9 @@ def load_config(path) -> dict:
     cfg["out_dir"] = str((base / cfg["out_dir"]).resolve())
     if cfg["dataset"]:
         cfg["dataset"] = str((base / cfg["dataset"]).resolve())
-    if cfg["segment"]["weights"]:
-        cfg["segment"]["weights"] = str((base / cfg["segment"]["weights"]).resolve())
+    for key in ("weights", "model_config", "labels_from"):     # [segment]'s paths
+        if cfg["segment"][key]:
+            cfg["segment"][key] = str((base / cfg["segment"][key]).resolve())
     if not cfg["dataset"] and not cfg["simulate"]["enabled"]:
         raise InputError(f"{path}: dataset", "no dataset given and [simulate] is off",
                          "set dataset = \"DIR\" or enable [simulate]")
@@ -213,7 +226,7 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
         positive("simulate.campaigns", sim["campaigns"], True)
     if seg["enabled"]:
         positive("segment.batch", seg["batch"], True)
-        choice("segment.variant", seg["variant"], ("decoder", "encoder"))
+        choice("segment.variant", seg["variant"], ("", "decoder", "encoder"))
     choice("transfer.occlusion", tr["occlusion"], OCCLUSION_MODES)
     choice("transfer.tracer", tr["tracer"], TRACERS)
     positive("transfer.voxel_size", tr["voxel_size"])
