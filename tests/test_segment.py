@@ -663,3 +663,34 @@ def test_segment_run_is_the_cli_without_argv(tmp_path, model_file):
     with pytest.raises(InputError, match="one source"):
         segment.run(options=opts)
     assert "Segmentation" in rep.markdown() and rep.summary_line() == rep.summary()
+
+
+def test_pipeline_segment_stage_writes_into_its_own_directory(tmp_path, model_file):
+    """The pipeline's [segment] stage (library call, no argv) segments through a relocated manifest:
+    labels in the stage directory, byte-identical to lt-segment's on the source, the source untouched."""
+    import copy
+
+    from tools.pipeline import stage_segment
+    from tools.segment import run as cli
+    from toolkit.dataset import open_dataset
+    from toolkit.pipeline import StageContext
+    from toolkit.pipeline.config import DEFAULTS
+
+    _, model = model_file
+    src, ref = make_dataset(tmp_path / "src", n=3), make_dataset(tmp_path / "ref", n=3)
+    before = sorted(p.relative_to(src) for p in src.rglob("*"))
+    options = {k: v for k, v in copy.deepcopy(DEFAULTS["segment"]).items() if k != "enabled"}
+    options.update(model="torchscript", weights=str(model), variant="decoder", probabilities=True)
+    stage = tmp_path / "out" / "02_segment"
+    stage.mkdir(parents=True)
+    config = {"dataset": str(src), "_logs": tmp_path / "out" / "logs",
+              "execution": {"scheduler": "sync", "workers": 1}}
+    assert stage_segment(StageContext(stage, options, {}, config, None)) == {}
+    assert sorted(p.relative_to(src) for p in src.rglob("*")) == before
+    ds = open_dataset(stage / "dataset.toml")
+    assert ds.campaigns[0].labels_dir == stage / "labels" / "c1"
+    assert [im.path for im in ds.campaigns[0].images] == [im.path.resolve() for im in open_dataset(src).campaigns[0].images]
+    assert cli(["--dataset", str(ref), "--model", "torchscript", "--weights", str(model), "--probabilities", "-q"]) == 0
+    made = {p.name: p.read_bytes() for p in sorted((stage / "labels" / "c1").glob("*"))}
+    assert made == {p.name: p.read_bytes() for p in sorted((ref / "c1" / "labels").glob("*"))} and len(made) == 6
+    assert "3 segmented" in (tmp_path / "out" / "logs" / "segment.log").read_text()

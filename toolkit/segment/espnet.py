@@ -21,6 +21,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ._deps import require_torch
+from ._layers import BR as _BR, CBR as _CBR, flush_subnormals, read_state_dict  # noqa: F401 - part of the API
 
 torch = require_torch("the ESPNet segmenter")
 nn = torch.nn
@@ -36,29 +37,14 @@ TRAIN_SIZE = (1024, 512)  # width, height
 SIZE_MULTIPLE = 8
 
 
-class CBR(nn.Module):
-    """conv k x k (padding (k-1)/2, no bias) -> BatchNorm -> PReLU(per channel)."""
-
-    def __init__(self, n_in: int, n_out: int, k: int, stride: int = 1):
-        super().__init__()
-        self.conv = nn.Conv2d(n_in, n_out, k, stride=stride, padding=(k - 1) // 2, bias=False)
-        self.bn = nn.BatchNorm2d(n_out, eps=BN_EPS)
-        self.act = nn.PReLU(n_out)
-
-    def forward(self, x):
-        return self.act(self.bn(self.conv(x)))
+def CBR(n_in: int, n_out: int, k: int, stride: int = 1):
+    """conv k x k (padding (k-1)/2, no bias) -> BatchNorm (ESPNet's eps) -> PReLU(per channel)."""
+    return _CBR(n_in, n_out, k, stride, eps=BN_EPS)
 
 
-class BR(nn.Module):
-    """BatchNorm -> PReLU(per channel)."""
-
-    def __init__(self, n: int):
-        super().__init__()
-        self.bn = nn.BatchNorm2d(n, eps=BN_EPS)
-        self.act = nn.PReLU(n)
-
-    def forward(self, x):
-        return self.act(self.bn(x))
+def BR(n: int):
+    """BatchNorm (ESPNet's eps) -> PReLU(per channel)."""
+    return _BR(n, eps=BN_EPS)
 
 
 class Conv(nn.Module):
@@ -233,19 +219,6 @@ def inspect_state_dict(state: dict, where: str = "weights") -> tuple[str, int, i
     return variant, p, q
 
 
-def flush_subnormals(t):
-    """Zero float32 values below the smallest normal number (~1.2e-38).
-
-    The authors' checkpoints hold thousands of subnormal weights (10 % of the decoder's last 3x3
-    conv); x86 CPUs compute with subnormals up to ~100x slower, which made that one conv take 40x
-    longer than the rest of the network. Their contribution to any sum is below float32 rounding.
-    """
-    if not t.is_floating_point():
-        return t
-    tiny = torch.finfo(t.dtype).tiny
-    return torch.where(t.abs() < tiny, torch.zeros_like(t), t)
-
-
 def load_espnet(path, variant: str | None = None, device: str = "cpu"):
     """Build the network that matches the checkpoint at ``path`` and load it strictly.
 
@@ -253,17 +226,7 @@ def load_espnet(path, variant: str | None = None, device: str = "cpu"):
     ``(model in eval mode on device, CheckpointInfo)``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "weight file not found", "pass --weights with the path of an espnet_p_2_q_N.pth")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a bad file; the user's file is the cause
-        raise InputError(path, f"cannot read as torch weights ({type(exc).__name__}: {str(exc)[:120]})",
-                         "pass a state-dict checkpoint saved by torch") from None
-    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict):
-        raise InputError(path, f"holds a {type(state).__name__}, not a state dict", "pass a state-dict checkpoint")
+    state = read_state_dict(path, "pass --weights with the path of an espnet_p_2_q_N.pth")
     found, p, q = inspect_state_dict(state, str(path))
     state = {k: flush_subnormals(v) if isinstance(v, torch.Tensor) else v for k, v in state.items()}
     if variant is not None and variant != found:

@@ -17,12 +17,12 @@ does so lazily).
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
 from ._deps import require_torch
+from ._layers import BR, CB, CBR, flush_subnormals, read_state_dict  # noqa: F401 - part of this module's API
 
 torch = require_torch("the ESPNetv2 segmenter")
 nn = torch.nn
@@ -47,43 +47,6 @@ SIGNATURE_KEYS = ("base_net.level1.conv.weight", "base_net.level4_0.eesp.proj_1x
 
 
 # -- encoder building blocks (keys <name>.conv / .bn / .act) ---------------------------------------
-
-class CBR(nn.Module):
-    """conv (no bias, padding (k-1)/2) -> BatchNorm -> PReLU(per channel)."""
-
-    def __init__(self, n_in: int, n_out: int, k: int, stride: int = 1, groups: int = 1):
-        super().__init__()
-        self.conv = nn.Conv2d(n_in, n_out, k, stride=stride, padding=(k - 1) // 2, bias=False, groups=groups)
-        self.bn = nn.BatchNorm2d(n_out, eps=BN_EPS)
-        self.act = nn.PReLU(n_out)
-
-    def forward(self, x):
-        return self.act(self.bn(self.conv(x)))
-
-
-class CB(nn.Module):
-    """conv (no bias) -> BatchNorm."""
-
-    def __init__(self, n_in: int, n_out: int, k: int, stride: int = 1, groups: int = 1):
-        super().__init__()
-        self.conv = nn.Conv2d(n_in, n_out, k, stride=stride, padding=(k - 1) // 2, bias=False, groups=groups)
-        self.bn = nn.BatchNorm2d(n_out, eps=BN_EPS)
-
-    def forward(self, x):
-        return self.bn(self.conv(x))
-
-
-class BR(nn.Module):
-    """BatchNorm -> PReLU(per channel)."""
-
-    def __init__(self, n: int):
-        super().__init__()
-        self.bn = nn.BatchNorm2d(n, eps=BN_EPS)
-        self.act = nn.PReLU(n)
-
-    def forward(self, x):
-        return self.act(self.bn(x))
-
 
 class DilatedDW(nn.Module):
     """Depthwise 3x3 convolution (no bias, no BN) with dilation d, padding d."""
@@ -365,38 +328,6 @@ def inspect_state_dict(state: dict, where: str = "weights") -> tuple[float | Non
         raise InputError(where, "ESPNetv2 keys without the DownSampler activations", "pass an unmodified checkpoint") from None
     width = next((s for s, c in WIDTHS.items() if c == channels), None)
     return width, channels
-
-
-def flush_subnormals(t):
-    """Zero float values below the smallest normal number (x86 computes with subnormals ~100x slower)."""
-    if not t.is_floating_point():
-        return t
-    return torch.where(t.abs() < torch.finfo(t.dtype).tiny, torch.zeros_like(t), t)
-
-
-def read_state_dict(path) -> dict:
-    """``torch.load(path, map_location="cpu", weights_only=True)`` with one-line errors; a pickled
-    object (anything but tensors and containers) is refused by ``weights_only``."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "weight file not found", "pass --weights with the path of a checkpoint (.pth)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a bad or unsafe file; the user's file is the cause
-        text = str(exc)
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
-        if found:
-            raise InputError(path, f"holds a pickled object ({found.group(1)}) that weights_only loading refuses",
-                             "pass a plain state dict (torch.save(model.state_dict(), path))") from None
-        detail = re.search(r"WeightsUnpickler error: \s*(.+)", text)
-        first = detail.group(1).strip() if detail else (text.strip().splitlines() or [""])[0]
-        raise InputError(path, f"cannot read as torch weights ({type(exc).__name__}: {first[:140]})",
-                         "pass a state-dict checkpoint saved by torch") from None
-    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict):
-        raise InputError(path, f"holds a {type(state).__name__}, not a state dict", "pass a state-dict checkpoint")
-    return state
 
 
 def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
