@@ -49,7 +49,7 @@ def build_parser():
     src.add_argument("--dataset", type=Path, help="dataset directory or dataset.toml: labels go where its manifest expects them")
     src.add_argument("--images", type=Path, help="a folder of photos (recursive); needs --out")
     add_out(p, required=False, help="with --images: output folder (mirrors the photo tree)")
-    p.add_argument("--campaign", dest="campaigns", action="append", default=None,
+    p.add_argument("--campaign", action="append", default=None,
                    help="with --dataset: only this campaign (repeatable)")
     p.add_argument("--model", choices=("auto",) + MODEL_KINDS, default=_default("model"),
                    help="auto: from --weights (ESPNetv2 or ESPNet by the checkpoint's keys, TorchScript "
@@ -100,13 +100,18 @@ def build_parser():
     return p
 
 
+def options(args) -> SegmentOptions:
+    """The stage's options from parsed arguments (--campaign, repeatable, is ``campaigns``)."""
+    return options_from_args(SegmentOptions, args, campaigns=args.campaign)
+
+
 def model_spec(args) -> ModelSpec:
     """The model spec of parsed arguments (see :func:`toolkit.segment.stage.model_spec`)."""
-    return segment.model_spec(options_from_args(SegmentOptions, args))
+    return segment.model_spec(options(args))
 
 
 def main(args) -> int:
-    report = segment.run(args.dataset, options_from_args(SegmentOptions, args), images=args.images, out=args.out,
+    report = segment.run(args.dataset, options(args), images=args.images, out=args.out,
                          executor=executor_from_args(args), overwrite=args.overwrite, report=args.report)
     if not args.quiet:
         print(report.summary())
