@@ -37,10 +37,12 @@ from ..geometry import Camera, Pose, Trajectory
 from ..io.atomic import write_text_atomic
 from ..io.images import write_label_image, write_rgb
 from ..io.las import LasWriter
+from ..io.lock import LOCK_NAME
 from ..labels import CITYSCAPES
 from ..progress import log, progress
 from ..records import PointCloud
-from . import scene as S
+from .scene import (CampaignObjects, LANE, Mesh, StreetLayout, build_static_scene, campaign_objects,
+                    static_instance_table)
 from .cameras import boresight_error, render, rig, world_dirs
 from .lidar import Scanner, scan
 from .motion import Drive, georef_error, sampled_trajectory, trajectory_noise
@@ -88,8 +90,8 @@ class CampaignSetup:
     drive: Drive
     t_start: float           # GPS time of campaign time 0
     G: np.ndarray            # 4x4: maps this campaign's coordinates to the true frame
-    static: S.Mesh
-    objects: S.CampaignObjects
+    static: Mesh
+    objects: CampaignObjects
     trajectory_clean: Trajectory   # body -> campaign frame, no trajectory noise
     trajectory_written: Trajectory
     cameras: dict
@@ -102,7 +104,7 @@ class CampaignSetup:
     def world(self) -> World:
         """The ray-casting world (built on first use, so a parent process never touches Open3D)."""
         if self._world is None:
-            self._world = World(S.Mesh.concatenate([self.static, self.objects.parked]), self.objects.moving)
+            self._world = World(Mesh.concatenate([self.static, self.objects.parked]), self.objects.moving)
         return self._world
 
     @property
@@ -136,8 +138,8 @@ def affine(p: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _static_scene(layout: S.StreetLayout, seed: int) -> S.Mesh:
-    return S.build_static_scene(layout, seed)
+def _static_scene(layout: StreetLayout, seed: int) -> Mesh:
+    return build_static_scene(layout, seed)
 
 
 def calibration_truth(cfg: SimConfig, seed: int) -> dict[str, CameraTruth]:
@@ -164,11 +166,11 @@ def setup_campaign(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
     rng = np.random.default_rng(_seq(seed, 0xC0, k))
     L = cfg.layout.length
     drive = Drive(speed=cfg.speed, start_x=0.0, end_x=L, phase=float(rng.uniform(0, 2 * np.pi)),
-                  lane_y=-S.LANE + float(rng.uniform(-0.15, 0.15)))
+                  lane_y=-LANE + float(rng.uniform(-0.15, 0.15)))
     t_start = cfg.first_gps_time + k * cfg.campaign_interval + float(np.round(rng.uniform(0, 3600), 3))
     centre = cfg.frame.to_world(np.array([[L / 2, 0.0, 0.0]]))[0]
     G = georef_error(rng, cfg.noise.georef, centre)
-    objects = S.campaign_objects(cfg.layout, cfg.traffic, seed, k, drive.time_at, cfg.noise.capture_time)
+    objects = campaign_objects(cfg.layout, cfg.traffic, seed, k, drive.time_at, cfg.noise.capture_time)
     static = _static_scene(cfg.layout, seed)
     true_traj = sampled_trajectory(drive, cfg.frame, t_start, cfg.trajectory_rate)
     Gi = Pose.from_matrix(np.linalg.inv(G))
@@ -273,8 +275,11 @@ def occlusion_affected(setup: CampaignSetup, xyz_campaign: np.ndarray, times: np
     return affected
 
 
-def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
-    """Scan one strip and write ``<campaign>/strips/strip_NNN.laz``; returns its summary."""
+def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path, creation_date=None) -> dict:
+    """Scan one strip and write ``<campaign>/strips/strip_NNN.laz``; returns its summary.
+
+    ``creation_date``: the LAS header date (``datetime.date``); None: the campaign's own day (GPS
+    epoch + its start time), so the same seed gives the same bytes whenever it runs."""
     cfg, noise = setup.cfg, setup.cfg.noise
     spans = {s[0]: s for s in setup.strip_spans()}
     _, s_idx, t0, t1 = spans[strip]
@@ -303,7 +308,7 @@ def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
         gt_label=cat["label"][keep].astype(np.uint8),
         gt_instance=cat["instance"][keep].astype(np.uint32))
     path = Path(out_dir) / setup.name / "strips" / f"strip_{strip:03d}.laz"
-    date = GPS_EPOCH + _dt.timedelta(seconds=float(setup.t_start))
+    date = creation_date if creation_date is not None else GPS_EPOCH + _dt.timedelta(seconds=float(setup.t_start))
     with LasWriter(path, overwrite=True, offset=offset, scale=LAS_SCALE, epsg=cfg.epsg,
                    creation_date=date) as w:
         for a in range(0, len(pc), 1_000_000):
@@ -315,12 +320,19 @@ def simulate_strip(setup: CampaignSetup, strip: int, out_dir: Path) -> dict:
 
 # -- the whole dataset --------------------------------------------------------------------------
 
-def _clear(out: Path, overwrite: bool) -> None:
+def check_output_dir(out, overwrite: bool) -> None:
+    """The output collisions, checked before anything is written: ``out`` must be a new or empty
+    directory, or ``overwrite`` given."""
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a directory", "choose a directory for --out")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise InputError(out, "directory is not empty", "pass --overwrite to replace a simulated dataset, or choose another --out")
+    if out.is_dir() and not overwrite and any(p.name != LOCK_NAME for p in out.iterdir()):
+        raise InputError(out, "directory is not empty", "pass --overwrite to replace a simulated dataset, or choose another --out")
+
+
+def _clear(out: Path, overwrite: bool) -> None:
+    check_output_dir(out, overwrite)
+    if out.is_dir():
         for p in out.iterdir():
             if p.is_dir() and re.fullmatch(r"campaign_\d+", p.name):
                 shutil.rmtree(p)
@@ -348,16 +360,23 @@ def _cached_setup(cfg: SimConfig, seed: int, k: int) -> CampaignSetup:
     return setup_campaign(cfg, seed, k)
 
 
-def run_unit(cfg: SimConfig, seed: int, k: int, kind: str, arg, out_dir: str):
+def run_unit(cfg: SimConfig, seed: int, k: int, kind: str, arg, out_dir: str, creation_date=None):
     """One unit of work (a strip, or a batch of exposures) of campaign k; pure in its arguments."""
     setup = _cached_setup(cfg, seed, k)
     if kind == "strip":
-        return simulate_strip(setup, arg, Path(out_dir))
+        return simulate_strip(setup, arg, Path(out_dir), creation_date)
     return simulate_images(setup, Path(out_dir), indices=arg, truth_labels=cfg.truth_labels)
 
 
-def _map_units(units, workers: int):
-    """Run (fn args) units, in worker processes when workers > 1; results in submission order."""
+def _run_unit_tuple(unit):
+    return run_unit(*unit)
+
+
+def _map_units(units, workers: int, executor=None):
+    """Run (fn args) units, in worker processes when workers > 1 (or on ``executor``, a
+    :class:`toolkit.parallel.Executor`, when given); results in submission order."""
+    if executor is not None:
+        return executor.map(_run_unit_tuple, units, desc="simulating", unit="unit")
     if workers <= 1 or len(units) <= 1:
         return [run_unit(*u) for u in progress(units, desc="simulating", unit="unit")]
     import multiprocessing as mp
@@ -374,27 +393,30 @@ def _map_units(units, workers: int):
         return [f.result() for f in futures]
 
 
-def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False, workers: int = 1) -> dict:
+def simulate_dataset(cfg: SimConfig, seed: int, out_dir, overwrite: bool = False, workers: int = 1,
+                     executor=None, creation_date=None) -> dict:
     """Simulate ``cfg.campaigns`` campaigns and write the dataset; returns a summary dict.
 
-    ``workers`` > 1 runs strips and image batches in that many processes (same files as 1).
+    ``workers`` > 1 runs strips and image batches in that many processes (same files as 1);
+    ``executor`` (a :class:`toolkit.parallel.Executor`) runs them there instead. ``creation_date``:
+    the LAS header date of every strip (None: each campaign's own day, see :func:`simulate_strip`).
     """
     out = Path(out_dir)
     _clear(out, overwrite)
     manifest_campaigns, truth_campaigns, summary = [], [], []
-    instances = {str(i): v for i, v in S.static_instance_table(_static_scene(cfg.layout, seed)).items()}
+    instances = {str(i): v for i, v in static_instance_table(_static_scene(cfg.layout, seed)).items()}
     setups = [setup_campaign(cfg, seed, k) for k in range(cfg.campaigns)]
     units, owners = [], []
     batch = 8
     for setup in setups:
         for s in setup.strip_spans():
-            units.append((cfg, seed, setup.index, "strip", s[0], str(out)))
+            units.append((cfg, seed, setup.index, "strip", s[0], str(out), creation_date))
             owners.append((setup.index, "strip"))
         n = len(setup.exposures)
         for a in range(0, n, batch):
             units.append((cfg, seed, setup.index, "images", tuple(range(a, min(a + batch, n))), str(out)))
             owners.append((setup.index, "images"))
-    results = _map_units(units, workers)
+    results = _map_units(units, workers, executor)
     cams = setups[0].cameras
     for setup in setups:
         k = setup.index
