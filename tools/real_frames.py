@@ -82,7 +82,7 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
             raise SystemExit(f"error: {src}: not found; real frames live in ../shared/data beside the checkout")
         ds = out / name
         _command("import", [fmt, src, "--out", ds, "--name", name, "--overwrite", "-q"], commands)
-        importers.run(src, ds, importers.ImportOptions(format=fmt, name=name), overwrite=True)
+        importers.run(fmt, src, ds, importers.ImportOptions(name=name), overwrite=True)
         seg_args = shlex.split(args.segment_args)
         _command("segment", ["--dataset", ds, *seg_args, "--report", out / f"{name}_segment.json", "--overwrite", "-q"],
                  commands)
