@@ -18,7 +18,7 @@ help:
 	@echo "make demo      run the whole pipeline on sample_data/ and print where the report is"
 	@echo "make test      run the fast test suite (set-up included)"
 	@echo "make test-all  also the slow cases"
-	@echo "make bench     run lt-bench"
+	@echo "make bench     run every lt-bench case (lt-bench --all)"
 	@echo "make test-browser  install Debian chromium (as root) and load the report in it headless"
 	@echo "make table1    the paper's Table 1 on the 14-campaign benchmark preset (about 1.5 h on 2 cores)"
 	@echo "make real      import, segment, transfer and score the real frames in ../shared/data -> docs/results/real_frames.md"
@@ -67,7 +67,7 @@ real: $(STAMP)
 	$(PY) -m tools.real_frames
 
 bench: $(STAMP)
-	$(VENV)/bin/lt-bench
+	$(VENV)/bin/lt-bench --all
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info demo_out

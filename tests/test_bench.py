@@ -218,3 +218,23 @@ def test_combine_saved_runs_into_one_report(tmp_path, capsys):
     assert bench.run(["--combine", str(bad), "-q"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.json" in err[0] and "lt-bench output" in err[0]
+
+
+def test_lt_bench_without_arguments_prints_help_and_runs_nothing(capsys, monkeypatch):
+    from tools import bench
+
+    ran = []
+    monkeypatch.setattr(bench, "run_cases", lambda *a, **k: ran.append(a) or [])
+    assert bench.run([]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: lt-bench") and "--all" in out and ran == []
+    # --all is the explicit full run (every case, through run_cases with no selection).
+    assert bench.run(["--all", "-q"]) == 0
+    assert len(ran) == 1 and ran[0][0] is None
+    assert json.loads(capsys.readouterr().out)["cases"] == []
+    assert bench.run(["--all", "--cases", "laz_io"]) == 2          # one or the other
+
+
+def test_no_stage_module_imports_the_bench_package():
+    # The harness and the cases live in toolkit/bench/; the case modules named in CASES are there.
+    assert all(module.startswith("toolkit.bench.") for module, _ in CASES)

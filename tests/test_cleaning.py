@@ -8,10 +8,12 @@ import lightgbm as lgb
 import numpy as np
 import pytest
 
+from toolkit.arrays import unique_rows
+from toolkit.bench.cleaning import benchmark
 from toolkit.cleaning import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from toolkit.cleaning.confident import ConfidentCleaner, confident_issues
 from toolkit.cleaning.entropy import EntropyFilter
-from toolkit.cleaning.inference import CompiledForest, benchmark, unique_rows
+from toolkit.cleaning.inference import CompiledForest
 from toolkit.cleaning.learned import LabelFlipper, NoiseRemover, RemoveOrFlip
 from toolkit.cleaning.model_io import CleaningModel, apply_strip, load_model
 from toolkit.cleaning.neighbourhood import strip_features
@@ -195,7 +197,7 @@ def test_features_for_many_specs_equal_each_computed_alone():
 
 
 def test_geometry_bench_case_agrees_with_open3d():
-    from toolkit.bench import bench_geometry_features
+    from toolkit.bench.features import bench_geometry_features
     m = bench_geometry_features(scale=0.025)
     assert m.extra["points"] == 50_000 and m.ours > 0 and m.baseline > 0
     # Cube vs ball neighbourhoods: the normals still agree on a street of planes and boxes.

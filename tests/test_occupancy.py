@@ -12,7 +12,8 @@ from toolkit.align import collect_strips
 from toolkit.errors import InputError
 from toolkit.io.las import read_points, write_points
 from toolkit.occupancy import Grid, count_distinct_campaigns, count_distinct_reference
-from toolkit.occupancy.kernel import benchmark_counting, synthetic_scan_keys
+from toolkit.bench.occupancy import benchmark_counting
+from toolkit.occupancy.kernel import synthetic_scan_keys
 from toolkit.occupancy.stage import OccupancyOptions, compute_occupancy
 from toolkit.parallel import Executor
 from toolkit.records import PointCloud

@@ -518,7 +518,7 @@ def test_missing_torch_raises_with_install_hint(monkeypatch):
 
 
 def test_throughput_function_and_input_scale_copy(tmp_path):
-    from toolkit.segment.bench import segmenter_throughput
+    from toolkit.bench.segment import segmenter_throughput
 
     path = save_torchscript(tiny_net(), tmp_path / "b.pt")
     write_sidecar(path, size_multiple=2)
@@ -533,7 +533,7 @@ def test_throughput_function_and_input_scale_copy(tmp_path):
 
 @pytest.mark.slow
 def test_lt_bench_segmentation_case():
-    from toolkit.segment.bench import bench_segmentation
+    from toolkit.bench.segment import bench_espnet_variants as bench_segmentation
 
     m = bench_segmentation(0.3)       # real weights when ../shared/data is there, random ones otherwise
     assert m.name == "segmentation" and m.ours > 0 and m.baseline > 0

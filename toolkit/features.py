@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from .arrays import pack_voxel_keys, unique_rows
 from .errors import InputError
 from .histogram import entropy as hist_entropy
 from .histogram import majority_label, normalize
@@ -155,7 +156,7 @@ def voxel_keys(xyz: np.ndarray, cell: float) -> np.ndarray:
     if (idx.max(axis=0) >= (1 << 21) - 1).any():
         raise InputError("neighbourhood", f"block spans more than {(1 << 21) - 2} voxels of {cell} m on one axis",
                          "use a larger cell or smaller chunks")
-    return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+    return pack_voxel_keys(idx[:, 0], idx[:, 1], idx[:, 2], 21, 21)
 
 
 _OFFSETS = np.array([(dx << 42) + (dy << 21) + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)],
@@ -290,7 +291,6 @@ def point_features(pc: PointCloud, spec: FeatureSpec, context: PointCloud | None
     that count as neighbours but get no features themselves.
     """
     check_fields(pc, spec, where)
-    from .cleaning.inference import unique_rows
     hist = pc.histogram()
     # The histogram columns are functions of the vote counts alone, and few distinct vote
     # histograms occur: compute them once per distinct histogram and scatter back.

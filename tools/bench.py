@@ -1,6 +1,7 @@
 """lt-bench: measure every stage against a baseline in the same run; print JSON.
 
-    lt-bench                                   # all cases, 3 repeats each, medians, 1 thread per case
+    lt-bench                                   # this help (the full run takes long: ask for it)
+    lt-bench --all                             # all cases, 3 repeats each, medians, 1 thread per case
     lt-bench --cases laz_io dask_workers --repeats 5 --out bench.json    # also bench.md beside it
     lt-bench --scale 0.1 --repeats 1           # a quick look (smaller workloads)
     lt-bench --combine a.json b.json --out all.json   # one table + projection from runs made apart
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 from pathlib import Path
 
 from toolkit import __version__
@@ -44,8 +46,11 @@ def bench_render(scale: float = 1.0) -> Measurement:
 
 def build_parser():
     p = make_parser("lt-bench", "Benchmark each stage against a baseline measured in the same run (JSON on stdout).")
-    p.add_argument("--cases", nargs="*", default=None,
-                   help="case names (default: all): " + ", ".join(case_key(f) for _, f in TOOL_CASES))
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--all", action="store_true",
+                       help="run every case (lt-bench without arguments only prints this help)")
+    which.add_argument("--cases", nargs="*", default=None,
+                       help="case names (default: all): " + ", ".join(case_key(f) for _, f in TOOL_CASES))
     p.add_argument("--repeats", type=int, default=3, help="runs per case (medians reported)")
     p.add_argument("--scale", type=float, default=1.0, help="workload size factor")
     p.add_argument("--threads", type=int, default=1, help="numba / torch threads per case (1: per-core rates)")
@@ -181,7 +186,12 @@ def main(args) -> int:
 
 
 def run(argv=None) -> int:
-    return run_tool(main, build_parser(), argv, "bench")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    if not argv:                          # the full run takes the better part of an hour: never by accident
+        parser.print_help()
+        return 0
+    return run_tool(main, parser, argv, "bench")
 
 
 if __name__ == "__main__":

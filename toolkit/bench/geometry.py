@@ -2,7 +2,7 @@
 
 A benchmark function, not a test (speed is never asserted in tests): ``lt-bench`` can call
 :func:`projection_throughput` and report its dict. Run it alone with
-``python -m toolkit.geometry.bench [n_points]``.
+``python -m toolkit.bench.geometry [n_points]``.
 
 All three project the same float64 points through the same distorted camera; the result also
 records how far the pixels of the kernel and of numpy lie from OpenCV's.
@@ -15,8 +15,9 @@ import time
 
 import numpy as np
 
-from .camera import Camera
-from .pose import Pose, rotation_from_rpy
+from ..geometry.camera import Camera
+from ..geometry.pose import Pose, rotation_from_rpy
+from .harness import Measurement
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -85,6 +86,15 @@ def main(argv=None) -> int:
     print(f"  max |pixel difference| vs cv2 (in-image points): kernel {rep['max_px_vs_cv2']['kernel']:.2e} px, "
           f"numpy {rep['max_px_vs_cv2']['numpy']:.2e} px")
     return 0
+
+
+def bench_projection(scale: float = 1.0) -> Measurement:
+    """Camera projection with Brown distortion: the compiled kernel vs numpy (cv2 in extra)."""
+    r = projection_throughput(n=max(100_000, int(10_000_000 * scale)), repeats=1)
+    rate = {name.split(" ")[0]: v["mpoints_per_s"] * 1e6 for name, v in r["paths"].items()}
+    return Measurement("projection", "points/s", rate["numba"], rate["numpy"], "numpy (Camera.project_numpy)",
+                       extra={"points": r["points"], "cv2_points_per_s": rate["cv2.projectPoints"],
+                              "max_px_vs_cv2": r["max_px_vs_cv2"], "camera": r["camera"]})
 
 
 if __name__ == "__main__":

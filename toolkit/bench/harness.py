@@ -1,9 +1,11 @@
-"""The benchmark behind ``lt-bench``: each stage's throughput next to a baseline in the same run.
+"""The harness behind ``lt-bench``: each stage's throughput next to a baseline in the same run.
 
 The machines are shared and noisy, so every figure is a ratio against a baseline measured in the
 same process a moment before or after, and each case is repeated (medians reported). A case is a
-function ``case(scale) -> Measurement``; stage modules contribute theirs (``toolkit.*.bench``)
-and :data:`CASES` lists them in pipeline order. Cases whose module is missing report why.
+function ``case(scale) -> Measurement`` in one module per case family (``toolkit.bench.transfer``,
+``.segment``, ``.geometry``, ``.occupancy``, ``.cleaning``, ``.features``, ``.storage``,
+``.workers``) and :data:`CASES` lists them in pipeline order. Cases whose module is missing
+report why. This package sits on top of the toolkit: it imports the stages, no stage imports it.
 """
 
 from __future__ import annotations
@@ -12,14 +14,10 @@ import gc
 import importlib
 import resource
 import statistics
-import tempfile
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import numpy as np
-
-from .progress import progress
+from ..progress import progress
 
 
 @dataclass
@@ -50,307 +48,6 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-# -- cases that belong to no single stage -----------------------------------------------------
-
-def bench_laz_io(scale: float = 1.0) -> Measurement:
-    """LAZ write and read throughput (lazrs), against uncompressed LAS in the same run."""
-    from .io.las import LasSource, write_points
-    from .records import PointCloud
-
-    n = int(2_000_000 * scale)
-    rng = np.random.default_rng(0)
-    pc = PointCloud.from_fields(x=rng.uniform(5e5, 5e5 + 200, n), y=rng.uniform(5.8e6, 5.8e6 + 50, n),
-                                z=rng.uniform(30, 60, n), gps_time=np.sort(rng.uniform(0, 100, n)),
-                                intensity=rng.integers(0, 4000, n).astype(np.uint16))
-    pc = pc.with_fields(label=rng.integers(0, 19, n).astype(np.uint8))
-    with tempfile.TemporaryDirectory() as tmp:
-        res = {}
-        for suffix in ("las", "laz"):
-            path = Path(tmp) / f"b.{suffix}"
-            c0 = time.process_time()
-            tw, _ = timed(write_points, path, pc, overwrite=True)
-            c1 = time.process_time()
-            tr, _ = timed(lambda: sum(len(c) for c in LasSource(path).chunks()))
-            c2 = time.process_time()
-            res[suffix] = (n / tw, n / tr, path.stat().st_size, n / (c1 - c0), n / (c2 - c1))
-    # CPU-time rates are per core whatever the machine's load (and count lazrs' own threads, if any).
-    return Measurement("laz_read", "points/s", res["laz"][1], res["las"][1], "LAS read (uncompressed)",
-                       extra={"laz_write_points_per_s": res["laz"][0], "las_write_points_per_s": res["las"][0],
-                              "laz_read_cpu_points_per_s": res["laz"][4], "laz_write_cpu_points_per_s": res["laz"][3],
-                              "laz_bytes_per_point": res["laz"][2] / n, "las_bytes_per_point": res["las"][2] / n,
-                              "points": n})
-
-
-_STREAM_WRITE = """
-import sys, numpy as np, pathlib
-from toolkit.io.las import LasWriter
-from toolkit.records import PointCloud
-path, n = pathlib.Path(sys.argv[1]), int(sys.argv[2])
-rng = np.random.default_rng(1)
-with LasWriter(path, overwrite=True, offset=[5e5, 5.8e6, 0]) as w:
-    for i in range(0, n, 1_000_000):
-        m = min(1_000_000, n - i)
-        w.write(PointCloud.from_fields(x=rng.uniform(5e5, 5e5 + 1000, m), y=rng.uniform(5.8e6, 5.8e6 + 30, m),
-                z=rng.uniform(0, 30, m), gps_time=np.arange(i, i + m, dtype=float),
-                intensity=rng.integers(0, 4000, m).astype(np.uint16)))
-"""
-
-# A stage pass: stream the strip in chunks, add per-point fields, write it again. The peak is
-# VmHWM of the process itself: ru_maxrss would start at the parent's peak (Linux carries it
-# across exec), which is lt-bench's own.
-_STREAM_PASS = """
-import sys, numpy as np
-from toolkit.io.las import LasSource, LasWriter
-def hwm_kb():
-    with open("/proc/self/status") as f:
-        return int(next(line for line in f if line.startswith("VmHWM")).split()[1])
-src = LasSource(sys.argv[1])
-base = hwm_kb()
-total = 0
-with LasWriter(sys.argv[2], overwrite=True) as w:
-    for c in src.chunks(int(sys.argv[3])):
-        hist = np.zeros((len(c), 20), np.uint16)
-        hist[np.arange(len(c)), c["intensity"] % 20] = 1
-        w.write(c.with_histogram(hist).with_fields(label=(c["intensity"] % 19).astype(np.uint8)))
-        total += len(c)
-print(total, hwm_kb(), base)
-"""
-
-
-def _stream_peak(n: int, tmp: Path, chunk: int) -> dict:
-    import subprocess
-    import sys
-
-    src, dst = tmp / f"in{n}.laz", tmp / f"out{n}.laz"
-    subprocess.run([sys.executable, "-c", _STREAM_WRITE, str(src), str(n)], check=True)
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _STREAM_PASS, str(src), str(dst), str(chunk)], capture_output=True,
-                         text=True, check=True).stdout.split()
-    seconds = time.perf_counter() - t0
-    src.unlink()
-    dst.unlink()
-    total, peak, base = int(out[0]), float(out[1]) / 1024, float(out[2]) / 1024
-    return {"points": total, "peak_mb": peak, "rss_after_imports_mb": base, "growth_mb": peak - base,
-            "seconds": seconds}
-
-
-def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
-    """Peak RSS of one stage pass over a LAZ strip (read in chunks, add hist_* and label, write),
-    at two strip sizes of several chunks each; the peak is extrapolated linearly to 1e8 points.
-
-    Chunks of 1 M points (the stages' default) at ``scale >= 1``; smaller scales shrink the chunk
-    with the strip (n / 10) so both sizes still span several chunks.
-
-    Writing the input and the pass run in separate processes so the pass's peak is its own.
-    Baseline: the whole strip as an in-memory PointCloud with the same fields (62 bytes a point).
-    """
-    n = max(200_000, int(10_000_000 * scale))
-    chunk = min(1_000_000, n // 10)
-    with tempfile.TemporaryDirectory() as tmp:
-        small = _stream_peak(n // 5, Path(tmp), chunk)
-        large = _stream_peak(n, Path(tmp), chunk)
-    slope = max(0.0, (large["peak_mb"] - small["peak_mb"]) / (large["points"] - small["points"]))
-    projected = large["peak_mb"] + slope * (1e8 - large["points"])
-    in_memory = large["points"] * 62 / 1e6
-    return Measurement("streamed_strip_peak_rss", "MB", large["peak_mb"], in_memory,
-                       "the whole strip as one PointCloud", goal="a 1e8-point strip streams in <= 4 GB RSS",
-                       extra={"small": small, "large": large, "chunk_points": chunk,
-                              "mb_per_million_points": slope * 1e6,
-                              "projected_peak_mb_1e8_points": projected,
-                              "pass_points_per_s": large["points"] / large["seconds"]})
-
-
-def _same_strips(a: Path, b: Path) -> bool:
-    """Whether two stage outputs hold the same strips with the same fields, bit for bit."""
-    from .io.las import LasSource
-    from .io.strips import find_strips
-
-    sa, sb = find_strips(a), find_strips(b)
-    if [r for r, _ in sa] != [r for r, _ in sb]:
-        return False
-    for (_, pa), (_, pb) in zip(sa, sb):
-        ca, cb = LasSource(pa).read(), LasSource(pb).read()
-        if ca.field_names != cb.field_names:
-            return False
-        if any(np.ascontiguousarray(ca[f]).tobytes() != np.ascontiguousarray(cb[f]).tobytes() for f in ca.field_names):
-            return False
-    return True
-
-
-def _transfer_job(dataset: Path, out: Path, executor, strips: int | None = None) -> dict:
-    """lt-transfer's execution (run_strips: one task per strip, or time blocks of a strip when
-    there are few strips for the workers) of ``dataset`` (its first ``strips``) into ``out``."""
-    from .dataset import open_dataset
-    from .transfer.core import TransferOptions
-    from .transfer.strip import run_strips, strip_tasks
-
-    tasks = strip_tasks(open_dataset(dataset), out, TransferOptions(chunk_size=50_000), True)[:strips]
-    results = run_strips(executor, tasks)
-    return {"strips": len(results), "points": sum(r["points"] for r in results),
-            "votes": sum(r["votes"] for r in results), "blocks": sum(r.get("blocks", 1) for r in results)}
-
-
-def simulated_dataset(root: Path, preset: str = "tiny", campaigns: int | None = None, seed: int = 5) -> Path:
-    """A simulator dataset for the benchmark jobs (exact truth, deterministic)."""
-    from .simulate import get_preset, parse_noise, simulate_dataset
-
-    simulate_dataset(get_preset(preset, campaigns, parse_noise("all")), seed, root, overwrite=True, workers=1)
-    return root
-
-
-def bench_dask_workers(scale: float = 1.0) -> Measurement:
-    """A real stage job — lt-transfer of a simulated dataset, one task per strip — on a LocalCluster
-    of 1 and of 2 worker processes (identical strips required); also one strip alone, which two
-    workers run as time blocks."""
-    from .parallel import Executor
-
-    campaigns = max(2, int(round(4 * scale)))
-    with tempfile.TemporaryDirectory() as tmp:
-        root = simulated_dataset(Path(tmp) / "sim", "tiny", campaigns)
-        seconds, stats, one_s, one = {}, {}, {}, {}
-        for workers in (1, 2):
-            with Executor("local", workers=workers) as ex:
-                ex.map(_warm_worker, range(workers))          # imports and compiled kernels outside the timing
-                out = Path(tmp) / f"w{workers}"
-                seconds[workers], stats[workers] = timed(_transfer_job, root, out, ex)
-                one_s[workers], one[workers] = timed(_transfer_job, root, Path(tmp) / f"one{workers}", ex, 1)
-        identical = _same_strips(Path(tmp) / "w1", Path(tmp) / "w2") and stats[1] == stats[2]
-        one_identical = _same_strips(Path(tmp) / "one1", Path(tmp) / "one2")
-    pts = stats[1]["points"]
-    return Measurement("dask_2_workers", "points/s", pts / seconds[2], pts / seconds[1],
-                       "the same job on 1 Dask worker", goal="identical strips for 1 and 2 workers",
-                       extra={"job": f"lt-transfer of the simulator's tiny preset, {campaigns} campaigns",
-                              "strips": stats[1]["strips"], "points": pts, "votes": stats[1]["votes"],
-                              "views_per_point": stats[1]["votes"] / max(pts, 1),
-                              "seconds_1_worker": seconds[1], "seconds_2_workers": seconds[2],
-                              "identical_results": identical and one_identical,
-                              "single_strip": {"points": one[1]["points"], "blocks_2_workers": one[2]["blocks"],
-                                               "seconds_1_worker": one_s[1], "seconds_2_workers": one_s[2],
-                                               "speedup": one_s[1] / one_s[2], "identical_results": one_identical}})
-
-
-def _warm_worker(_: int) -> bool:
-    from .transfer import strip  # noqa: F401  (imports numba kernels from their cache)
-    return True
-
-
-# -- adapters: stage modules' own benchmark functions as Measurements ----------------------------
-
-def bench_projection(scale: float = 1.0) -> Measurement:
-    """Camera projection with Brown distortion: the compiled kernel vs numpy (cv2 in extra)."""
-    from .geometry.bench import projection_throughput
-
-    r = projection_throughput(n=max(100_000, int(10_000_000 * scale)), repeats=1)
-    rate = {name.split(" ")[0]: v["mpoints_per_s"] * 1e6 for name, v in r["paths"].items()}
-    return Measurement("projection", "points/s", rate["numba"], rate["numpy"], "numpy (Camera.project_numpy)",
-                       extra={"points": r["points"], "cv2_points_per_s": rate["cv2.projectPoints"],
-                              "max_px_vs_cv2": r["max_px_vs_cv2"], "camera": r["camera"]})
-
-
-# A paper-like photo: the VMX-250's cameras take 5-megapixel images (2452 x 2056 is an assumption
-# of this benchmark; the cost beyond the network grows with the photo's pixels).
-PHOTO_SIZE = (2452, 2056)
-
-
-def bench_segmentation(scale: float = 1.0) -> Measurement:
-    """What lt-segment does per image with the pipeline's model — ESPNet (decoder, p = 2, q = 8) at its
-    default input scale ``train`` (the network runs at 1024 x 512) — on a paper-sized JPEG photo
-    (:data:`PHOTO_SIZE`): decode, resize, network, argmax, labels back at the photo's size, label PNG.
-    Images per CPU-second of one thread; baseline: the bare network forward in the same run.
-
-    The authors' Cityscapes weights when they lie beside the checkout, else random ones (a forward
-    pass costs the same whatever the weights: the benchmark runs where the checkpoints are absent).
-    """
-    import cv2
-    import torch
-
-    from .io.images import write_label_image
-    from .segment.bench import _photo, _random_weights, default_weights
-    from .segment.espnet import TRAIN_SIZE
-    from .segment.models import ESPNetSegmenter, Frame
-
-    repeats = max(1, int(round(3 * scale)))
-    with tempfile.TemporaryDirectory() as tmp:
-        found = default_weights("decoder")
-        weights = found or _random_weights("decoder", Path(tmp))
-        seg = ESPNetSegmenter(weights, "decoder", "cpu", "train")
-        ok, jpeg = cv2.imencode(".jpg", _photo(PHOTO_SIZE), [cv2.IMWRITE_JPEG_QUALITY, 90])
-        photo_path = Path(tmp) / "photo.jpg"
-        photo_path.write_bytes(jpeg.tobytes())
-
-        def one_image(i: int) -> None:
-            img = cv2.imread(str(photo_path), cv2.IMREAD_COLOR)
-            result = seg.segment([Frame(img, 2262.0, "photo")])[0]
-            write_label_image(Path(tmp) / f"label_{i}.png", result.labels)
-
-        x = torch.zeros(1, 3, TRAIN_SIZE[1], TRAIN_SIZE[0])
-
-        def forward() -> None:
-            with torch.inference_mode():
-                seg.module(x)
-
-        one_image(-1)                       # warm-up: allocations, first-call costs
-        forward()
-        c0 = time.process_time()
-        t_e2e, _ = timed(lambda: [one_image(i) for i in range(repeats)])
-        c1 = time.process_time()
-        t_net, _ = timed(lambda: [forward() for _ in range(repeats)])
-        c2 = time.process_time()
-    return Measurement("segmentation", "images/s", repeats / (c1 - c0), repeats / (c2 - c1),
-                       "ESPNet network forward alone at 1024 x 512",
-                       extra={"model": "ESPNet p=2 q=8 (decoder)",
-                              "weights": "authors' Cityscapes" if found else "random (same cost)",
-                              "photo_size": list(PHOTO_SIZE), "photo_format": "JPEG (quality 90)",
-                              "input_scale": "train", "network_size": list(TRAIN_SIZE),
-                              "cpu_seconds_per_image": (c1 - c0) / repeats,
-                              "wall_images_per_s": repeats / t_e2e, "wall_network_images_per_s": repeats / t_net,
-                              "torch_threads": torch.get_num_threads(), "images": repeats})
-
-
-def _street_cloud(n: int, seed: int = 0) -> np.ndarray:
-    """A mobile-mapping-like cloud in map coordinates: road, curbs, two facades, poles, car boxes."""
-    rng = np.random.default_rng(seed)
-    parts = []
-    k = n // 8
-    length = max(20.0, n / 20_000.0)                 # about 20 k points per metre of street
-    parts.append(np.c_[rng.uniform(0, length, 4 * k), rng.uniform(-8, 8, 4 * k), rng.normal(0, 0.01, 4 * k)])
-    for y in (-11.5, 11.5):                          # facades
-        parts.append(np.c_[rng.uniform(0, length, k), rng.normal(y, 0.01, k), rng.uniform(0, 12, k)])
-    cars = rng.uniform(0, length, (max(1, int(length / 8)), 1))
-    m = n - sum(len(p) for p in parts)
-    c = cars[rng.integers(0, len(cars), m)][:, 0]
-    parts.append(np.c_[c + rng.uniform(0, 4.5, m), rng.uniform(3.6, 5.4, m), rng.uniform(0.3, 1.5, m)])
-    return np.concatenate(parts) + [690_000.0, 5_330_000.0, 512.0]
-
-
-def bench_geometry_features(scale: float = 1.0) -> Measurement:
-    """Local shape features (features.geometry_features) vs Open3D's covariance estimation.
-
-    Both find every point's neighbourhood and its covariance: ours over the 3 x 3 x 3 cube of
-    0.5 m voxels from per-voxel sums (then eigenvalues and the column floor), Open3D with its KD
-    tree (radius 0.75 m, at most 30 neighbours, ``estimate_point_covariances``) followed by the
-    same eigen-decomposition. CPU seconds, so Open3D's threads count as what they cost.
-    """
-    import open3d as o3d
-
-    from .features import geometry_features
-
-    xyz = _street_cloud(max(50_000, int(2_000_000 * scale)))
-    c0 = time.process_time()
-    ours = geometry_features(xyz, 0.5)
-    c1 = time.process_time()
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz - xyz.mean(axis=0)))
-    cov = np.asarray(o3d.geometry.PointCloud.estimate_point_covariances(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=0.75, max_nn=30)))
-    _, vec = np.linalg.eigh(cov)
-    c2 = time.process_time()
-    normal_z = np.abs(vec[:, 2, 0])
-    return Measurement("geometry_features", "points/s", len(xyz) / (c1 - c0), len(xyz) / (c2 - c1),
-                       "Open3D estimate_point_covariances (KD tree, r 0.75 m, 30 nn) + eigh, CPU s",
-                       extra={"points": len(xyz),
-                              "normal_z_median_abs_difference": float(np.median(np.abs(ours[:, 0] - normal_z)))})
-
-
 # -- goals, cases, the run, the campaign projection ----------------------------------------------
 
 # case name -> (quantity, comparison, value): what the issue asks of each figure.
@@ -367,20 +64,20 @@ GOALS = {
 
 # (module, function) in pipeline order; each returns a Measurement.
 CASES = [
-    ("toolkit.bench", "bench_projection"),
-    ("toolkit.bench", "bench_segmentation"),
-    ("toolkit.segment.bench", "bench_segmentation_espnetv2"),
-    ("toolkit.transfer.bench", "bench_projection_histogram"),
-    ("toolkit.transfer.bench", "bench_transfer_vs_naive"),
-    ("toolkit.transfer.bench", "bench_tracer_vs_open3d"),
-    ("toolkit.transfer.bench", "bench_zbuffer_vs_raytrace"),
-    ("toolkit.occupancy", "bench_counting"),
-    ("toolkit.bench", "bench_geometry_features"),
-    ("toolkit.cleaning.inference", "bench_inference"),
-    ("toolkit.bench", "bench_laz_io"),
-    ("toolkit.bench", "bench_dask_workers"),
-    ("toolkit.bench", "bench_streamed_strip_memory"),
-    ("toolkit.transfer.bench", "bench_transfer_memory"),
+    ("toolkit.bench.geometry", "bench_projection"),
+    ("toolkit.bench.segment", "bench_segmentation"),
+    ("toolkit.bench.segment", "bench_segmentation_espnetv2"),
+    ("toolkit.bench.transfer", "bench_projection_histogram"),
+    ("toolkit.bench.transfer", "bench_transfer_vs_naive"),
+    ("toolkit.bench.transfer", "bench_tracer_vs_open3d"),
+    ("toolkit.bench.transfer", "bench_zbuffer_vs_raytrace"),
+    ("toolkit.bench.occupancy", "bench_counting"),
+    ("toolkit.bench.features", "bench_geometry_features"),
+    ("toolkit.bench.cleaning", "bench_inference"),
+    ("toolkit.bench.storage", "bench_laz_io"),
+    ("toolkit.bench.workers", "bench_dask_workers"),
+    ("toolkit.bench.storage", "bench_streamed_strip_memory"),
+    ("toolkit.bench.transfer", "bench_transfer_memory"),
 ]
 
 

@@ -8,7 +8,7 @@ and process CPU time; the machine's load average is recorded because shared CPUs
 numbers noisy (and torch's spinning worker threads make multi-threaded runs on busy cores slow:
 compare ``threads=1``).
 
-    python -m toolkit.segment.bench ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
+    python -m toolkit.bench.segment ../shared/data/espnet_cityscapes/decoder/espnet_p_2_q_8.pth
 """
 
 from __future__ import annotations
@@ -16,13 +16,15 @@ from __future__ import annotations
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .models import ESPNetSegmenter, Frame, Segmenter
+from ..segment.models import ESPNetSegmenter, Frame, Segmenter
+from .harness import Measurement, timed
 
 
 def _median_seconds(fn, repeats: int, warmup: int) -> tuple[float, float]:
@@ -99,7 +101,7 @@ def default_weights(variant: str = "decoder", q: int = 8) -> Path | None:
 
 def _random_weights(variant: str, directory: Path) -> Path:
     """A checkpoint of a randomly initialised network (same cost per image as the trained one)."""
-    from . import espnet
+    from ..segment import espnet
 
     torch = espnet.torch
     torch.manual_seed(0)
@@ -109,13 +111,12 @@ def _random_weights(variant: str, directory: Path) -> Path:
     return path
 
 
-def bench_segmentation(scale: float = 1.0):
-    """lt-bench case ``segmentation``: ESPNet (q = 8) end to end at 1024 x 512 on one thread, images/s
-    per core, against the bare network forward in the same run (the ratio is the pre/post-processing
-    overhead); ESPNet-C and torch's default thread count in ``extra``."""
+def bench_espnet_variants(scale: float = 1.0):
+    """ESPNet (q = 8) end to end at 1024 x 512 on one thread, images/s per core, against the bare
+    network forward in the same run (the ratio is the pre/post-processing overhead); ESPNet-C and
+    torch's default thread count in ``extra``. Not in ``CASES`` (:func:`bench_segmentation` is the
+    pipeline's photo-sized case); kept for comparing the two variants."""
     import tempfile
-
-    from ..bench import Measurement
 
     repeats = max(1, round(3 * scale))
     with tempfile.TemporaryDirectory() as tmp:
@@ -163,10 +164,9 @@ def bench_segmentation_espnetv2(scale: float = 1.0):
     what fusing and channels-last gain. Random weights where the checkpoint is absent (same cost)."""
     import tempfile
 
-    from ..bench import Measurement
-    from . import espnetv2
-    from .models import ModelSpec
-    from .run import SegmentJob, segment_jobs
+    from ..segment import espnetv2
+    from ..segment.models import ModelSpec
+    from ..segment.run import SegmentJob, segment_jobs
 
     torch = espnetv2.torch
     repeats = max(1, round(4 * scale))
@@ -219,3 +219,61 @@ def bench_segmentation_espnetv2(scale: float = 1.0):
                               "unfused_nchw_network_images_per_s": 1.0 / plain_cpu,
                               "wall_images_per_s": 1.0 / e2e_wall, "wall_network_images_per_s": 1.0 / net_wall,
                               "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None})
+
+
+# A paper-like photo: the VMX-250's cameras take 5-megapixel images (2452 x 2056 is an assumption
+# of this benchmark; the cost beyond the network grows with the photo's pixels).
+PHOTO_SIZE = (2452, 2056)
+
+
+def bench_segmentation(scale: float = 1.0) -> Measurement:
+    """What lt-segment does per image with the pipeline's model — ESPNet (decoder, p = 2, q = 8) at its
+    default input scale ``train`` (the network runs at 1024 x 512) — on a paper-sized JPEG photo
+    (:data:`PHOTO_SIZE`): decode, resize, network, argmax, labels back at the photo's size, label PNG.
+    Images per CPU-second of one thread; baseline: the bare network forward in the same run.
+
+    The authors' Cityscapes weights when they lie beside the checkout, else random ones (a forward
+    pass costs the same whatever the weights: the benchmark runs where the checkpoints are absent).
+    """
+    import cv2
+    import torch
+
+    from ..io.images import write_label_image
+    from ..segment.espnet import TRAIN_SIZE
+
+    repeats = max(1, int(round(3 * scale)))
+    with tempfile.TemporaryDirectory() as tmp:
+        found = default_weights("decoder")
+        weights = found or _random_weights("decoder", Path(tmp))
+        seg = ESPNetSegmenter(weights, "decoder", "cpu", "train")
+        ok, jpeg = cv2.imencode(".jpg", _photo(PHOTO_SIZE), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        photo_path = Path(tmp) / "photo.jpg"
+        photo_path.write_bytes(jpeg.tobytes())
+
+        def one_image(i: int) -> None:
+            img = cv2.imread(str(photo_path), cv2.IMREAD_COLOR)
+            result = seg.segment([Frame(img, 2262.0, "photo")])[0]
+            write_label_image(Path(tmp) / f"label_{i}.png", result.labels)
+
+        x = torch.zeros(1, 3, TRAIN_SIZE[1], TRAIN_SIZE[0])
+
+        def forward() -> None:
+            with torch.inference_mode():
+                seg.module(x)
+
+        one_image(-1)                       # warm-up: allocations, first-call costs
+        forward()
+        c0 = time.process_time()
+        t_e2e, _ = timed(lambda: [one_image(i) for i in range(repeats)])
+        c1 = time.process_time()
+        t_net, _ = timed(lambda: [forward() for _ in range(repeats)])
+        c2 = time.process_time()
+    return Measurement("segmentation", "images/s", repeats / (c1 - c0), repeats / (c2 - c1),
+                       "ESPNet network forward alone at 1024 x 512",
+                       extra={"model": "ESPNet p=2 q=8 (decoder)",
+                              "weights": "authors' Cityscapes" if found else "random (same cost)",
+                              "photo_size": list(PHOTO_SIZE), "photo_format": "JPEG (quality 90)",
+                              "input_scale": "train", "network_size": list(TRAIN_SIZE),
+                              "cpu_seconds_per_image": (c1 - c0) / repeats,
+                              "wall_images_per_s": repeats / t_e2e, "wall_network_images_per_s": repeats / t_net,
+                              "torch_threads": torch.get_num_threads(), "images": repeats})

@@ -30,14 +30,14 @@ import time
 
 import numpy as np
 
-from ..bench import Measurement, timed
 from ..geometry import Camera, Pose
 from ..histogram import add_votes, majority_label
 from ..labels import NUM_BINS
-from .core import TransferOptions, View, add_pixel_votes, add_projected_votes, transfer_labels
-from .occlusion import Open3DTracer, occluded_pyramid
-from .synthetic import Scene, camera_rig, render_labels, scan, street_scene, van_trajectory
-from .voxels import VoxelGrid
+from ..transfer.core import TransferOptions, View, add_pixel_votes, add_projected_votes, transfer_labels
+from ..transfer.occlusion import Open3DTracer, occluded_pyramid
+from ..transfer.synthetic import Scene, camera_rig, render_labels, scan, street_scene, van_trajectory
+from ..transfer.voxels import VoxelGrid
+from .harness import Measurement, timed
 
 
 def _boxes_within(scene: Scene, lo: np.ndarray, hi: np.ndarray) -> Scene:
@@ -217,9 +217,9 @@ NAIVE_VIEW_SAMPLE = 16
 
 def _decision_agreement(xyz, t, views, opts: TransferOptions, n_views: int = 4) -> dict:
     """Per-voxel probes vs tracing every point vs Open3D, on the queries of a few views."""
-    from .core import _bounds
-    from .occlusion import Open3DTracer, occluded
-    from .views import frustum_mask
+    from ..transfer.core import _bounds
+    from ..transfer.occlusion import Open3DTracer, occluded
+    from ..transfer.views import frustum_mask
     origin = opts.grid_origin(xyz.min(axis=0))
     same_point = same_o3d = same_o3d_point = total = 0
     for v in views[len(views) // 4: 3 * len(views) // 4: max(1, len(views) // (2 * n_views))][:n_views]:
@@ -468,7 +468,7 @@ def error_breakdown(points_gt: np.ndarray, label: np.ndarray, seen: np.ndarray, 
             zip(pairs[order], counts[order])]
 
 
-def _main() -> None:  # pragma: no cover - manual use: python -m toolkit.transfer.bench
+def _main() -> None:  # pragma: no cover - manual use: python -m toolkit.bench.transfer
     import json
     for case in (bench_projection_histogram, bench_tracer_vs_open3d, bench_transfer_vs_naive, bench_zbuffer_vs_raytrace,
                  bench_transfer_memory):

@@ -32,7 +32,7 @@ The predictions are the same as LightGBM's: thresholds are compared exactly as L
 float32 not above the threshold, which is what the kernel stores), missing values follow each
 node's ``missing_type`` / ``default_left``, and trees are summed in LightGBM's order in float64.
 Bitwise-equal rows get bitwise-equal scores, so deduplication changes nothing.
-:func:`benchmark` measures both and checks that they agree.
+:func:`toolkit.bench.cleaning.benchmark` measures both and checks that they agree.
 
 >>> import lightgbm as lgb
 >>> rng = np.random.default_rng(0)
@@ -44,7 +44,6 @@ True
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numba
@@ -53,6 +52,7 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
+from ..arrays import unique_rows
 from ..errors import InputError
 
 _MISSING_NONE, _MISSING_ZERO, _MISSING_NAN = 0, 1, 2
@@ -61,70 +61,6 @@ _BLOCK = 256
 _LANES = 16
 MAX_COMPLETE_DEPTH = 10
 DEDUP_MAX_SHARE = 0.8  # walk all rows directly when more than this share of them are distinct
-
-
-@numba.njit(cache=True, nogil=True)
-def _unique_rows_kernel(words, inverse, first):
-    """Open-addressing hash table over rows of uint32 words; returns the number of distinct rows."""
-    n, d = words.shape
-    size = 16
-    while size < 2 * n:
-        size <<= 1
-    mask = np.uint64(size - 1)
-    table = np.full(size, -1, np.int64)
-    m = 0
-    for i in range(n):
-        h = np.uint64(14695981039346656037)
-        for k in range(d):
-            h = (h ^ np.uint64(words[i, k])) * np.uint64(1099511628211)
-        h ^= h >> np.uint64(29)
-        h *= np.uint64(0xBF58476D1CE4E5B9)
-        h ^= h >> np.uint64(32)
-        slot = np.int64(h & mask)
-        while True:
-            g = table[slot]
-            if g < 0:
-                table[slot] = m
-                first[m] = i
-                inverse[i] = m
-                m += 1
-                break
-            r = first[g]
-            same = True
-            for k in range(d):
-                if words[r, k] != words[i, k]:
-                    same = False
-                    break
-            if same:
-                inverse[i] = g
-                break
-            slot = (slot + 1) & np.int64(mask)
-    return m
-
-
-def unique_rows(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(first, inverse)``: index of each distinct row's first occurrence, and each row's group.
-
-    Float rows are compared as float32, integer rows as they are (e.g. uint16 vote histograms),
-    bit for bit (so ``X[first][inverse]`` equals ``X`` exactly; 0.0 and -0.0,
-    or two NaN payloads, count as different rows, which only costs a few extra evaluations).
-
-    >>> X = np.array([[1, 2], [3, 4], [1, 2]], np.float32)
-    >>> first, inverse = unique_rows(X)
-    >>> first.tolist(), inverse.tolist()
-    ([0, 1], [0, 1, 0])
-    """
-    X = np.asarray(X)
-    X = np.ascontiguousarray(X, dtype=np.float32 if X.dtype.kind == "f" else None)  # integers: as they are
-    n = X.shape[0]
-    inverse = np.empty(n, np.int64)
-    first = np.empty(n, np.int64)
-    if n == 0:
-        return first, inverse
-    row = X.reshape(n, -1)
-    words = row.view(np.uint32) if row.nbytes % (4 * n) == 0 and X.dtype.itemsize <= 4 else row.view(np.uint8)
-    m = _unique_rows_kernel(words, inverse, first)
-    return first[:m].copy(), inverse
 
 
 def _f32_floor(t: np.ndarray) -> np.ndarray:
@@ -458,150 +394,3 @@ def _forest_kernel(X, feature, threshold, left, right, missing, default_left, le
                     else:
                         node = right[node]
                 out[i, c] += leaf_value[-node - 1]
-
-
-def benchmark(booster, X: np.ndarray, repeats: int = 3, threads: int = 1, rows: str = "given rows") -> dict:
-    """Points/s of :class:`CompiledForest` vs ``Booster.predict`` on the same rows (medians).
-
-    Ours runs on one core (serial kernels), both with the distinct-row pass (``compiled_points_per_s``,
-    the rate ``lt-clean apply`` gets) and without (``compiled_direct_points_per_s``, the rate on
-    rows that are all distinct; ``compiled_scalar_direct_points_per_s``: the same with the scalar
-    complete-tree kernel, the vector kernel's predecessor); LightGBM runs with ``threads`` threads.
-    With one thread the rates are per CPU-second of this process. ``rows`` labels where the
-    rows come from. The result says whether the predictions agree (max absolute difference,
-    identical argmax / 0.5-threshold decisions). ``lt-bench`` calls this via :func:`bench_inference`.
-    """
-    forest = CompiledForest.from_booster(booster)
-    X = np.ascontiguousarray(X, dtype=np.float32)
-    forest.predict(X[:64])  # compile / load from cache
-    forest.predict(X[:64], dedup=False)
-    scalar_ok = forest.depth > 0 and not np.isnan(X).any() and not (forest.missing == _MISSING_ZERO).any()
-    if scalar_ok:
-        forest.raw_score(X[:64], kernel="complete_scalar", dedup=False)
-    ours, direct, scalar, theirs = [], [], [], []
-    # CPU time of this process: the kernels are single-threaded, and a shared machine's load
-    # does not stretch CPU time the way it stretches wall time (LightGBM gets 1 thread here too
-    # when threads == 1).
-    clock = time.process_time if threads == 1 else time.perf_counter
-    for _ in range(repeats):
-        t0 = clock()
-        p_ours = forest.predict(X)
-        ours.append(clock() - t0)
-        t0 = clock()
-        p_direct = forest.predict(X, dedup=False)
-        direct.append(clock() - t0)
-        if scalar_ok:
-            t0 = clock()
-            forest.raw_score(X, kernel="complete_scalar", dedup=False)
-            scalar.append(clock() - t0)
-        t0 = clock()
-        p_lgb = booster.predict(X, num_threads=threads)
-        theirs.append(clock() - t0)
-    diff = float(np.max(np.abs(p_ours - p_lgb))) if len(X) else 0.0
-    if p_ours.ndim == 2:
-        same = bool((p_ours.argmax(1) == p_lgb.argmax(1)).all())
-    else:
-        same = bool(((p_ours >= 0.5) == (p_lgb >= 0.5)).all())
-    n = len(X)
-    t_ours, t_direct, t_lgb = float(np.median(ours)), float(np.median(direct)), float(np.median(theirs))
-
-    def rate(t):
-        return n / t if t else float("inf")
-    return {"rows": rows, "points": n, "distinct_rows": int(len(unique_rows(X)[0])) if n else 0,
-            "trees": forest.num_trees, "classes": forest.num_class, "threads": threads, "compiled_threads": 1,
-            "compiled_points_per_s": rate(t_ours), "compiled_direct_points_per_s": rate(t_direct),
-            "compiled_scalar_direct_points_per_s": rate(float(np.median(scalar))) if scalar else None,
-            "lightgbm_points_per_s": rate(t_lgb), "speedup": t_lgb / t_ours if t_ours else float("inf"),
-            "max_abs_difference": diff, "same_decisions": same and bool(np.array_equal(p_ours, p_direct))}
-
-
-def realistic_rows(n: int, seed: int = 1, campaigns: int = 3) -> np.ndarray:
-    """Feature rows like a transfer's: planted-noise vote histograms (integer votes, so normalised
-    histograms, n_views and entropy repeat) with ``v_norm`` on the grid a ``campaigns``-campaign
-    occupancy produces (k / campaigns)."""
-    from .synthetic import planted_noise
-    d = planted_noise(n, seed=seed)
-    X = d.X.copy()
-    col = list(d.spec.names()).index("v_norm")
-    X[:, col] = np.round(X[:, col] * campaigns) / campaigns
-    return X
-
-
-_MODELS: dict = {}
-
-
-def _bench_models():
-    """The benchmark's models, trained once per process: the search space's largest binary model
-    (150 trees, 63 leaves, depth 8) and the flip model the pipeline fits without a search
-    (``DEFAULT_MULTICLASS_PARAMS``: 100 rounds x one tree per class, depth 6)."""
-    if not _MODELS:
-        import lightgbm as lgb
-
-        from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
-        from .synthetic import planted_noise
-
-        train = planted_noise(40_000, seed=0)
-        d = (train.label == train.truth).astype(int)
-        binary = lgb.train({"objective": "binary", "num_leaves": 63, "max_depth": 8, "learning_rate": 0.1,
-                            "verbose": -1, "num_threads": 1, "seed": 0}, lgb.Dataset(train.X, d), 150)
-        flip = LabelFlipper(n_iter=0, random_state=0).fit(train.X, train.truth)
-        _MODELS.update(train=train, binary=binary,
-                       remove_or_flip=RemoveOrFlip.from_models(NoiseRemover.from_booster(binary), flip))
-    return _MODELS
-
-
-def bench_remove_or_flip(n: int, models: dict, campaigns: int = 3) -> dict:
-    """Points/s per core of what ``lt-clean apply`` does per chunk with the pipeline's method,
-    remove-or-flip: features from the point record (``point_features``) and both models' decisions
-    (one distinct-row pass for both), on transfer-like points (planted-noise vote histograms,
-    ``v_norm`` on a ``campaigns``-campaign grid). CPU time of this process (serial kernels)."""
-    from ..features import point_features
-    from .synthetic import planted_noise
-
-    d = planted_noise(n, seed=3)
-    v = d.cloud["v_norm"]
-    cloud = d.cloud.with_fields(v_norm=(np.round(v * campaigns) / campaigns).astype(v.dtype))
-    rof = models["remove_or_flip"]
-    spec = models["train"].spec
-    rof.decide(models["train"].X[:2000], models["train"].label[:2000])   # compiled kernels loaded
-    c0 = time.process_time()
-    X = point_features(cloud, spec)
-    c1 = time.process_time()
-    clean, keep, action = rof.decide(X, d.label)
-    c2 = time.process_time()
-    trees = {"remove": rof.remover_.forest_.num_trees, "flip": rof.flipper_.forest_.num_trees}
-    return {"points": n, "points_per_s": n / (c2 - c0), "features_points_per_s": n / (c1 - c0),
-            "decisions_points_per_s": n / (c2 - c1), "distinct_rows": int(len(unique_rows(X)[0])),
-            "trees": trees, "flip_classes": int(rof.flipper_.forest_.num_class),
-            "kept_share": float(np.mean(keep))}
-
-
-def bench_inference(scale: float = 1.0):
-    """lt-bench case: points/s per core of the compiled forest vs ``Booster.predict`` (one thread each),
-    on transfer-like rows (the headline: what ``lt-clean apply`` sees) and on all-distinct rows
-    (``extra.unique_rows``; ``extra.slowest_points_per_s`` is the smaller of the two, which the goal
-    is checked on); ``extra.remove_or_flip``: the pipeline's method per chunk, features included
-    (what the campaign projection uses)."""
-    from ..bench import Measurement
-
-    models = _bench_models()
-    train, booster = models["train"], models["binary"]
-    n = max(20_000, int(1_000_000 * scale))
-    real = benchmark(booster, realistic_rows(n), repeats=1, threads=1,
-                     rows="planted-noise vote histograms, v_norm on a 3-campaign grid")
-    rng = np.random.default_rng(2)
-    unique = benchmark(booster, rng.random((max(20_000, n // 5), train.X.shape[1])).astype(np.float32),
-                       repeats=1, threads=1, rows="uniform random rows, all distinct")
-    rof = bench_remove_or_flip(n, models)
-    return Measurement("cleaning_inference", "points/s", real["compiled_points_per_s"], real["lightgbm_points_per_s"],
-                       "LightGBM Booster.predict (1 thread)", goal=">= 1 M points/s per core (all-distinct rows too)",
-                       extra={k: real[k] for k in ("rows", "points", "distinct_rows", "trees", "threads",
-                                                   "compiled_direct_points_per_s", "max_abs_difference",
-                                                   "same_decisions")}
-                       | {"features": int(train.X.shape[1]),
-                          "slowest_points_per_s": min(real["compiled_points_per_s"], unique["compiled_points_per_s"]),
-                          "unique_rows": {k: unique[k] for k in ("rows", "points", "compiled_points_per_s",
-                                                                 "compiled_scalar_direct_points_per_s",
-                                                                 "lightgbm_points_per_s", "max_abs_difference",
-                                                                 "same_decisions")},
-                          "remove_or_flip": rof})

@@ -1,8 +1,6 @@
 """Voxel occupancy across campaigns (paper section 3.2.3): v_count and v_norm per point."""
 
 from .grid import Grid
-from .kernel import (CountingBenchmark, CountStats, bench_counting, benchmark_counting, count_distinct_campaigns,
-                     count_distinct_reference)
+from .kernel import CountStats, count_distinct_campaigns, count_distinct_reference
 
-__all__ = ["Grid", "CountingBenchmark", "CountStats", "bench_counting", "benchmark_counting", "count_distinct_campaigns",
-           "count_distinct_reference"]
+__all__ = ["Grid", "CountStats", "count_distinct_campaigns", "count_distinct_reference"]

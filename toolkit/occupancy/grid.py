@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import pack_voxel_keys
 from ..errors import InputError
 
 _LOCAL_BITS = 20
@@ -70,4 +71,4 @@ class Grid:
         if len(z) and (int(z.min()) < 0 or int(z.max()) >= (1 << _Z_BITS)):
             raise InputError("points", f"heights span more than {(1 << _Z_BITS) * self.voxel / 1000:.0f} km "
                              "of voxels around the grid origin", "set the grid origin near the data (--grid-origin)")
-        return ((ix % n) << np.int64(_LOCAL_BITS + _Z_BITS)) | ((iy % n) << np.int64(_Z_BITS)) | z
+        return pack_voxel_keys(ix % n, iy % n, z, _LOCAL_BITS, _Z_BITS)
