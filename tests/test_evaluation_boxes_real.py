@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from toolkit.io import kitti
+from toolkit.geometry import kitti
 from toolkit.io.images import read_label_image
 from toolkit.labels import CITYSCAPES
 from tools import evaluate as evaluate_tool

@@ -16,7 +16,7 @@ from PIL import Image
 from conftest import shared_path
 from toolkit.dataset import FRAME_SPACING, open_dataset
 from toolkit.importers import read_boxes, synthetic
-from toolkit.io import kitti
+from toolkit.geometry import kitti
 from toolkit.io.las import read_points
 from toolkit.label_maps import SEMANTICKITTI_TO_TRAIN_ID
 from tools import import_ as tool
@@ -287,7 +287,7 @@ def test_nuscenes_synthetic_import(tmp_path):
 
 @pytest.mark.shared_data
 def test_nuscenes_sample_import(tmp_path):
-    from toolkit.io import nuscenes
+    from toolkit.geometry import nuscenes
 
     src = shared_path("nuscenes_sample")
     out = tmp_path / "nus"

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import shared_path
 from toolkit.errors import InputError, PointFileError
-from toolkit.io import kitti, nuscenes
+from toolkit.geometry import kitti, nuscenes
 
 # A point inside a label_2 3D box must project inside the box's 2D rectangle grown by this margin.
 # Why a margin at all: the 2D rectangle is annotated in the image, the 3D box in the point cloud,

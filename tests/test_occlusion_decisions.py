@@ -97,7 +97,7 @@ def test_occlusion_decisions_match_the_transfer_per_view(street):
 
 @pytest.mark.shared_data
 def test_render_shows_the_transfers_decisions_on_a_kitti_frame(tmp_path):
-    from toolkit.io import kitti
+    from toolkit.geometry import kitti
     from toolkit.transfer.frames import write_frame_dataset
 
     frame = kitti.frames(shared_path("kitti_object", "training"))[0]
@@ -123,7 +123,7 @@ def test_parallax_margins_stop_hiding_a_single_scan_but_keep_the_strip_decisions
     about a third of the in-image points (the coarse cells of the ground block grazing rays), the
     parallax margins hide a few per cent. A mobile-mapping strip (cameras metres from where the
     points were scanned) keeps nearly the same decisions."""
-    from toolkit.io import kitti
+    from toolkit.geometry import kitti
     from toolkit.io.las import LasSource
     from toolkit.transfer.core import scanner_baseline
     from toolkit.transfer.strip import _load_view
@@ -189,7 +189,7 @@ def test_per_voxel_probes_agree_with_the_exact_tracer_on_the_street(street):
 
 @pytest.mark.shared_data
 def test_per_voxel_probes_agree_with_the_exact_tracer_on_real_frames():
-    from toolkit.io import kitti, nuscenes
+    from toolkit.geometry import kitti, nuscenes
     from toolkit.transfer.core import scanner_baseline
 
     for frame in kitti.frames(shared_path("kitti_object", "training")):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from toolkit.io import kitti
+from toolkit.geometry import kitti
 from toolkit.labels import CITYSCAPES
 from toolkit.segment.kitti_check import EXPECTED, box_shares, check_frame, label_points, summarise, to_markdown
 from toolkit.segment.models import Segmentation, Segmenter

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from toolkit.io import kitti, nuscenes
+from toolkit.geometry import kitti, nuscenes
 from toolkit.io.images import read_label_image, write_label_image
 from toolkit.io.las import read_points
 from toolkit.labels import CITYSCAPES

@@ -170,7 +170,7 @@ def test_real_scan_birds_eye(scan, tmp_path):
 @pytest.mark.shared_data
 def test_real_frame_overlay_kitti(tmp_path):
     root = shared_path("kitti_object", "training")
-    kitti = pytest.importorskip("toolkit.io.kitti")
+    kitti = pytest.importorskip("toolkit.geometry.kitti")
     calib = kitti.read_calib(root / "calib" / "000000.txt")
     scan = kitti.read_velodyne(root / "velodyne" / "000000.bin")
     proj = calib.camera.project(scan.xyz, calib.pose)
@@ -196,13 +196,13 @@ def _real_transferred_strip(tmp_path, which: str):
     transfer = pytest.importorskip("tools.transfer")
     ref = shared_path("espnet_cityscapes", "reference")
     if which == "kitti":
-        kitti = pytest.importorskip("toolkit.io.kitti")
+        kitti = pytest.importorskip("toolkit.geometry.kitti")
         root = shared_path("kitti_object", "training")
         calib = kitti.read_calib(root / "calib" / "000000.txt")
         cloud = kitti.read_velodyne(root / "velodyne" / "000000.bin")
         cams = [("image_2", calib.camera, calib.pose, ref / "kitti_000000__decoder_q8.png", root / "image_2" / "000000.png")]
     else:
-        nus = pytest.importorskip("toolkit.io.nuscenes")
+        nus = pytest.importorskip("toolkit.geometry.nuscenes")
         base = shared_path("nuscenes_sample")
         rig = nus.read_calib(base / "calib.json")
         cloud = nus.read_sweep(next(base.glob("*LIDAR_TOP*.pcd.bin")))

@@ -290,13 +290,13 @@ def view_from_calib(path: Path, camera: str):
     if not path.is_file():
         raise InputError(path, "calibration file not found", "pass a KITTI calib/NNNNNN.txt or a nuScenes calib.json")
     if path.suffix.lower() == ".json":
-        from toolkit.io.nuscenes import read_calib
+        from toolkit.geometry.nuscenes import read_calib
         cams = read_calib(path)
         if camera not in cams:
             raise InputError("--camera", f"no camera {camera!r} in {path}", f"use one of {', '.join(cams)}")
         cam = cams[camera]
         return View(cam.camera, cam.pose, camera), cam.image
-    from toolkit.io.kitti import read_calib
+    from toolkit.geometry.kitti import read_calib
     calib = read_calib(path)
     photo = path.parent.parent / "image_2" / (path.stem + ".png")
     return View(calib.camera, calib.pose, f"kitti {path.stem}"), (photo if photo.is_file() else None)

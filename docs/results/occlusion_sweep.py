@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from toolkit.io import kitti, nuscenes  # noqa: E402
+from toolkit.geometry import kitti, nuscenes  # noqa: E402
 from toolkit.io.images import read_label_image  # noqa: E402
 from toolkit.labels import CITYSCAPES  # noqa: E402
 from toolkit.transfer.core import TransferOptions, occlusion_decisions, scanner_baseline  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import kitti
+from ..geometry import kitti
 from ..progress import progress
 from ._writer import KITTI_TRAIN_IDS, DatasetBuilder, frame_time
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import nuscenes
+from ..geometry import nuscenes
 from ..io.kitti import image_size
 from ._writer import NUSCENES_TRAIN_IDS, DatasetBuilder, frame_time
 

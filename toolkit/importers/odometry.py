@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import InputError, PointFileError
 from ..geometry import Trajectory
-from ..io import kitti
+from ..geometry import kitti
 from ..label_maps import semantickitti_train_ids
 from ..progress import progress
 from ..records import PointCloud

@@ -5,17 +5,11 @@ axes (x right, y down, z forward); **cam2** = the left colour camera (``image_2`
 shifted by its stereo baseline. The calibration maps a Velodyne point X (homogeneous) to a pixel
 as ``x = P2 · R0_rect · Tr_velo_to_cam · X``.
 
-:func:`read_calib` turns that into the toolkit's model: a :class:`~toolkit.geometry.Camera` with
-``K = P2[:, :3]`` (no distortion: KITTI images are rectified) and a :class:`~toolkit.geometry.Pose`
-camera -> velodyne, such that ``camera.project(velodyne_points, pose)`` reproduces the matrix
-formula. P2's fourth column is ``K · b`` with ``b`` the baseline offset of camera 2 from the
-rect frame; it is folded into the pose (``b = K⁻¹ · P2[:, 3]``), so depth is measured along
-camera 2's own axis.
-
-The calibrated rotation ``R0_rect · Tr_velo_to_cam[:, :3]`` is orthonormal only to about 1e-6.
-The pose keeps it exactly (``pose.R`` is its transpose, so ``pose.R.T`` *is* the calibrated
-matrix, and ``pose.t`` the exact camera centre): projections then match KITTI's formula to
-float precision instead of drifting by ~1e-3 px at 80 m.
+:func:`read_calib_matrices` parses the file (matrices, checked, and the image size: from the
+frame's ``image_2`` header or the caller, never a default) into a plain :class:`KittiMatrices`;
+turning them into the toolkit's camera model — a ``Camera`` with ``K = P2[:, :3]`` and a ``Pose``
+camera -> velodyne, P2's fourth column (the stereo baseline) folded into the pose — is geometry's
+job: :func:`toolkit.geometry.kitti.read_calib` (io sits below geometry and never imports it).
 
 Velodyne ``.bin`` files carry no per-point time: ``gps_time`` is NaN (the record's "no time"
 value; LAS output writes it as 0). Reflectance 0..1 becomes ``intensity`` = round(r · 65535).
@@ -33,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, PointFileError
-from ..geometry import Camera, Pose
 from ..records import PointCloud
 
 _CALIB_SHAPES = {"P2": (3, 4), "R0_rect": (3, 3), "Tr_velo_to_cam": (3, 4)}
@@ -63,17 +56,15 @@ def read_velodyne(path) -> PointCloud:
 
 
 @dataclass(frozen=True)
-class KittiCalib:
-    """One frame's calibration: the raw matrices and the toolkit camera model for ``image_2``.
-
-    ``pose`` maps camera-2 coordinates to Velodyne coordinates (camera -> "world" = Velodyne).
-    """
+class KittiMatrices:
+    """One frame's calibration as the file gives it: ``P2``, ``R0_rect``, ``Tr_velo_to_cam`` and the
+    size (width, height) of ``image_2``. :class:`toolkit.geometry.kitti.KittiCalib` adds the
+    camera model."""
 
     P2: np.ndarray
     R0_rect: np.ndarray
     Tr_velo_to_cam: np.ndarray
-    camera: Camera
-    pose: Pose
+    image_size: tuple[int, int]
 
     def velo_to_rect(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) Velodyne points -> rectified camera-0 coordinates (the frame of ``label_2``)."""
@@ -136,16 +127,16 @@ def _read_matrices(path: Path, shapes: dict, fix: str) -> dict:
     return mats
 
 
-def read_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+def read_calib_matrices(path, image_size: tuple[int, int] | None = None) -> KittiMatrices:
     """Read ``calib/NNNNNN.txt``; ``image_size`` (width, height) defaults to the frame's ``image_2``
     PNG (read from its header). Without either the size is unknown: an :class:`InputError`, never
     a guess (KITTI frames are 1224..1242 px wide)."""
     path = Path(path)
     mats = _read_matrices(path, _CALIB_SHAPES, "use an unmodified KITTI object calib file")
-    return _calib(path, mats["P2"], mats["R0_rect"], mats["Tr_velo_to_cam"], image_size)
+    return _matrices(path, mats["P2"], mats["R0_rect"], mats["Tr_velo_to_cam"], image_size)
 
 
-def read_odometry_calib(path, image_size: tuple[int, int] | None = None) -> KittiCalib:
+def read_odometry_matrices(path, image_size: tuple[int, int] | None = None) -> KittiMatrices:
     """Read a KITTI odometry ``calib.txt`` (``P0..P3``, ``Tr`` = Velodyne -> camera 0; the images are
     already rectified, so ``R0_rect`` is the identity). ``image_size`` is needed for the camera model
     (there is no per-frame image beside an odometry calibration): pass the size read from an image."""
@@ -154,20 +145,15 @@ def read_odometry_calib(path, image_size: tuple[int, int] | None = None) -> Kitt
     if image_size is None:
         raise InputError(path, "image size unknown for an odometry calibration",
                          "pass image_size=(width, height) read from one of the sequence's images")
-    return _calib(path, mats["P2"], np.eye(3), mats["Tr"], image_size)
+    return _matrices(path, mats["P2"], np.eye(3), mats["Tr"], image_size)
 
 
-def _calib(path: Path, P2: np.ndarray, R0: np.ndarray, Tr: np.ndarray, image_size) -> KittiCalib:
+def _matrices(path: Path, P2: np.ndarray, R0: np.ndarray, Tr: np.ndarray, image_size) -> KittiMatrices:
     K = P2[:, :3]
     if abs(K[1, 0]) > 1e-9 or abs(K[2, 0]) > 1e-9 or abs(K[2, 1]) > 1e-9 or abs(K[2, 2] - 1.0) > 1e-9 or abs(K[0, 1]) > 1e-9:
         raise InputError(path, "P2[:, :3] is not an upper-triangular K with zero skew", "")
     size = image_size or _image_size(path)
-    camera = Camera("image_2", int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    # Velodyne -> camera 2:  X_cam2 = A · X + c, with A = R0 · Tr_rot and c = R0 · Tr_t + K⁻¹ · P2[:, 3].
-    A = R0 @ Tr[:, :3]
-    c = R0 @ Tr[:, 3] + np.linalg.solve(K, P2[:, 3])
-    pose = Pose(A.T.copy(), -np.linalg.solve(A, c))
-    return KittiCalib(P2, R0, Tr, camera, pose)
+    return KittiMatrices(P2, R0, Tr, (int(size[0]), int(size[1])))
 
 
 @dataclass(frozen=True)
@@ -233,7 +219,7 @@ def read_labels(path) -> list[KittiObject]:
             for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if line.strip()]
 
 
-def points_in_box(velodyne_points: np.ndarray, obj: KittiObject, calib: KittiCalib) -> np.ndarray:
+def points_in_box(velodyne_points: np.ndarray, obj: KittiObject, calib: KittiMatrices) -> np.ndarray:
     """Boolean mask: which (n, 3) Velodyne points lie inside ``obj``'s 3D box."""
     return obj.contains_rect(calib.velo_to_rect(velodyne_points))
 

@@ -4,10 +4,11 @@ Reads the plain-JSON export used in ``../shared/data/nuscenes_sample`` (``calib.
 ``boxes.json``; see its README). Frames: **lidar** = LIDAR_TOP (x right, y forward, z up), the
 "world" of one keyframe; every camera is OpenCV-oriented (x right, y down, z forward).
 ``lidar2cam`` maps LiDAR -> camera and already contains the ego motion between the LiDAR and
-camera time stamps, so one pose per camera suffices: :func:`read_calib` returns cameras whose
-pose (camera -> lidar) makes ``camera.project(lidar_points, pose)`` equal
-``K · (lidar2cam · [x y z 1])[:3] / depth``. As for KITTI, the pose keeps the calibrated rotation
-exactly (``pose.R.T`` is ``lidar2cam[:3, :3]``) rather than re-orthonormalising it.
+camera time stamps, so one pose per camera suffices. :func:`read_calib_matrices` returns each
+camera's matrices as the file gives them (plus its image size); the camera model — a pose
+camera -> lidar such that ``camera.project(lidar_points, pose)`` equals
+``K · (lidar2cam · [x y z 1])[:3] / depth``, the calibrated rotation kept exactly — is made in
+geometry: :func:`toolkit.geometry.nuscenes.read_calib`.
 
 The sweep has no per-point time (``gps_time`` is NaN); ``intensity`` keeps nuScenes' 0..255 scale
 and the beam index goes to the ``ring`` field.
@@ -25,9 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, PointFileError
-from .textfiles import load_json
-from ..geometry import Camera, Pose
 from ..records import PointCloud
+from .textfiles import load_json
 
 CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 _MAX_SWEEP_BYTES = 256 * 2 ** 20
@@ -59,13 +59,16 @@ def read_sweep(path, features: int = 5) -> PointCloud:
 
 
 @dataclass(frozen=True)
-class NuscenesCamera:
-    """One camera of the rig: the toolkit camera, its pose camera -> lidar, its image file."""
+class NuscenesMatrices:
+    """One camera of the rig as ``calib.json`` gives it: intrinsics ``K`` (3 x 3), ``lidar2cam``
+    (4 x 4), its image file and time stamp, and the image size (width, height)."""
 
-    camera: Camera
-    pose: Pose
+    name: str
+    K: np.ndarray
+    lidar2cam: np.ndarray
     image: Path | None
     timestamp: float | None
+    image_size: tuple[int, int]
 
 
 def _matrix(value, shape, key: str) -> np.ndarray:
@@ -78,8 +81,8 @@ def _matrix(value, shape, key: str) -> np.ndarray:
     return arr
 
 
-def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, NuscenesCamera]:
-    """Read ``calib.json`` -> {camera name: :class:`NuscenesCamera`}, poses in the LiDAR frame.
+def read_calib_matrices(path, image_size: tuple[int, int] | None = None) -> dict[str, NuscenesMatrices]:
+    """Read ``calib.json`` -> {camera name: :class:`NuscenesMatrices`}.
 
     ``image_size`` (width, height) defaults to each camera's image file (read from its header); a
     camera without either is an :class:`InputError`, never a guessed size.
@@ -104,10 +107,7 @@ def read_calib(path, image_size: tuple[int, int] | None = None) -> dict[str, Nus
                                  "keep the camera images beside calib.json, or pass image_size=(width, height)")
             from .kitti import image_size as _size   # reads only the header
             size = _size(image)
-        camera = Camera(name, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-        A, b = T[:3, :3], T[:3, 3]
-        pose = Pose(A.T.copy(), -np.linalg.solve(A, b))
-        out[name] = NuscenesCamera(camera, pose, image, table.get("timestamp"))
+        out[name] = NuscenesMatrices(name, K, T, image, table.get("timestamp"), (int(size[0]), int(size[1])))
     return out
 
 

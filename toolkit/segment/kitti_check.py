@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, ToolkitError
-from ..io import kitti
+from ..geometry import kitti
 from ..labels import CITYSCAPES
 from .models import Frame, ModelSpec, NetworkSegmenter, Segmenter, detect_model_kind, parse_scales
 
@@ -162,7 +162,7 @@ NUSCENES_EXPECTED = {"car": ("car",), "truck": ("truck",), "bus": ("bus",), "ped
 def nuscenes_box_check(sample_dir, spec: ModelSpec, scales: Sequence[str] = ("train", "focal")) -> dict:
     """The same check on a nuScenes keyframe (six cameras, ``calib.json``, ``boxes.json``): one row
     per (camera, box) with in-image points; a point seen by two cameras counts in both views."""
-    from ..io import nuscenes
+    from ..geometry import nuscenes
 
     sample_dir = Path(sample_dir)
     calib_path = sample_dir / "calib.json"

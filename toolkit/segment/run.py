@@ -162,7 +162,7 @@ def kitti_focal(image_path) -> float | None:
     calib = path.parent.parent / "calib" / f"{path.stem}.txt"
     if not calib.is_file():
         return None
-    from ..io import kitti
+    from ..geometry import kitti
 
     return float(kitti.read_calib(calib).camera.fx)
 
