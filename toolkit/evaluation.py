@@ -35,9 +35,7 @@ import numpy as np
 
 from .errors import InputError
 from .histogram import majority_label
-from .labels import CITYSCAPES, NUM_BINS, PAPER_EVAL_CLASSES, VOID_BIN, VOID_TRAIN_ID
-
-NUM_CLASSES = NUM_BINS - 1  # 19 trainIds; void is never a class of the evaluation
+from .labels import CITYSCAPES, NUM_BINS, NUM_CLASSES, PAPER_EVAL_CLASSES, VOID_BIN, VOID_TRAIN_ID
 
 # Figures the paper reports for its own (real) data set, for side-by-side comparisons.
 PAPER_ORIGINAL_MIOU = 34.91

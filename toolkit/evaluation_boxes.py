@@ -49,14 +49,13 @@ import numpy as np
 
 from .errors import InputError
 from .histogram import majority_label
-from .labels import CITYSCAPES, VOID_TRAIN_ID
+from .labels import CITYSCAPES, NUM_CLASSES, VOID_TRAIN_ID
 
 BOXES_FORMAT = "lt-boxes-1"
 MARGIN = 0.3                                   # [m] ignored shell around every box
 BANDS = (0.0, 10.0, 20.0, 40.0, float("inf"))  # distance bands [m] of the coverage table
-NUM_CLASSES = 19
-BACKGROUND = 19                                # truth row: in view, in no box
-VOID_COL, NO_VOTE = 19, 20                     # prediction columns: void majority, no vote at all
+BACKGROUND = NUM_CLASSES                       # truth row: in view, in no box
+VOID_COL, NO_VOTE = NUM_CLASSES, NUM_CLASSES + 1  # prediction columns: void majority, no vote at all
 DEFAULT_CLASSES = ("car", "person")            # shown first; every class the boxes give follows
 
 

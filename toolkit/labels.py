@@ -18,9 +18,12 @@ import numpy as np
 
 from .errors import InputError
 
-VOID_TRAIN_ID = 255
-NUM_BINS = 20
-VOID_BIN = 19
+# The one definition of these numbers: every module imports them from here (VOID_TRAIN_ID is
+# imported as VOID where a module says VOID).
+VOID_TRAIN_ID = 255                 # void / unlabelled in label images and label fields
+NUM_CLASSES = 19                    # Cityscapes trainIds 0..18, the evaluated classes
+NUM_BINS = NUM_CLASSES + 1          # histogram bins: the classes and void
+VOID_BIN = NUM_CLASSES              # the void bin's index
 
 # (trainId, name, RGB colour) for the 19 evaluated Cityscapes classes, in trainId order.
 _TRAIN_CLASSES = [

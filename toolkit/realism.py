@@ -36,7 +36,7 @@ from .errors import InputError
 from .evaluation import iou_from_confusion
 from .features import geometry_features, neighbourhood_sums, voxel_keys
 from .io.atomic import write_text_atomic
-from .labels import CITYSCAPES
+from .labels import CITYSCAPES, VOID_TRAIN_ID as VOID
 
 # SemanticKITTI semantic id -> Cityscapes trainId (the sample's README; 255 ignore).
 SEMANTICKITTI_TO_TRAINID = {40: 0, 60: 0, 48: 1, 50: 2, 51: 4, 80: 5, 81: 7, 70: 8, 71: 8, 72: 9, 30: 11, 254: 11,
@@ -46,7 +46,6 @@ SEMANTICKITTI_TO_TRAINID = {40: 0, 60: 0, 48: 1, 50: 2, 51: 4, 80: 5, 81: 7, 70:
 SIM_CLASSES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 18)
 FEATURES = ("planarity", "linearity", "verticality", "height_spread", "height_in_cube", "height_above_ground",
             "density")
-VOID = 255
 HDL64_ELEVATION = (-24.9, 2.0)   # degrees: the HDL-64E's vertical field of view
 
 

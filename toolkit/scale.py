@@ -20,8 +20,8 @@ import numpy as np
 
 from .errors import InputError
 from .features import FeatureSpec
+from .labels import VOID_TRAIN_ID as VOID
 
-VOID = 255
 DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
                   "min_child_samples": 20}
 

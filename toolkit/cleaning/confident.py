@@ -17,11 +17,11 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError, MissingDependencyError
+from ..labels import VOID_TRAIN_ID as VOID
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import CompiledForest
 from .learned import _fast
 
-VOID = 255
 DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
                   "min_child_samples": 20, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8}
 

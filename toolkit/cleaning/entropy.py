@@ -15,9 +15,9 @@ import numpy as np
 
 from ..evaluation import class_ids, count_labels, iou_from_confusion
 from ..histogram import entropy, majority_label
+from ..labels import VOID_TRAIN_ID as VOID
 from . import ACTION_KEEP, ACTION_REMOVE
 
-VOID = 255
 _TOLERANCE = 1e-6  # entropies are float32: "zero" means below this
 
 

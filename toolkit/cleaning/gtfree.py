@@ -22,11 +22,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..histogram import normalize
+from ..labels import NUM_CLASSES as K
+from ..labels import VOID_TRAIN_ID as VOID
 from . import ACTION_FLIP, ACTION_KEEP
 from .inference import CompiledForest
 
-VOID = 255
-K = 19
 DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
                   "min_child_samples": 20, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8}
 

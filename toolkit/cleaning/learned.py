@@ -26,11 +26,11 @@ from scipy.stats import loguniform, uniform
 
 from ..errors import InputError
 from ..evaluation import iou_from_confusion
+from ..labels import NUM_CLASSES as K_CLASSES
+from ..labels import VOID_TRAIN_ID as VOID
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
 from .split import cv_splitter
-
-VOID = 255
 
 SEARCH_SPACE = {
     "n_estimators": [50, 100, 150],
@@ -174,7 +174,6 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
 # removal thresholds, and per-class offsets added to the flipper's log-probabilities, each by
 # coordinate ascent on the mean IoU.
 
-K_CLASSES = 19
 THRESHOLD_GRID = np.concatenate([[0.0], np.linspace(0.05, 0.95, 19)])
 BIAS_GRID = np.arange(-2.0, 2.01, 0.25)
 

@@ -25,7 +25,7 @@ from ..histogram import majority_label
 from ..io.atomic import check_writable, write_text_atomic
 from ..io.las import LasSource, LasWriter
 from ..io.names import name_problem
-from ..labels import CITYSCAPES
+from ..labels import CITYSCAPES, VOID_TRAIN_ID as VOID
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
@@ -39,7 +39,6 @@ METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident", "smooth",
 ROLES = {"entropy": (), "remove": ("remove",), "flip": ("flip",), "remove-or-flip": ("remove", "flip"),
          "confident": ("confident",), "smooth": (), "relabel": ("context",)}
 GT_FREE = ("confident", "smooth", "relabel")   # methods that never read a truth field
-VOID = 255
 
 
 @dataclass

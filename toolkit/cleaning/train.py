@@ -21,7 +21,7 @@ from ..evaluation import Evaluation, count_labels
 from ..features import FeatureSpec, point_features
 from ..histogram import majority_label
 from ..io.las import LasSource
-from ..labels import CITYSCAPES
+from ..labels import CITYSCAPES, VOID_TRAIN_ID as VOID
 from ..records import PointCloud
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
@@ -29,8 +29,6 @@ from .gtfree import ContextRelabeller, VoteSmoother
 from .learned import LabelFlipper, NoiseRemover, RemoveOrFlip
 from .model_io import CleaningModel
 from .neighbourhood import chunks_with_context
-
-VOID = 255
 
 
 @dataclass

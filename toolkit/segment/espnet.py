@@ -20,12 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from ..labels import NUM_BINS as NUM_CLASSES  # 19 Cityscapes trainIds + the extra "ignore" channel (19)
 from ._deps import require_torch
 
 torch = require_torch("the ESPNet segmenter")
 nn = torch.nn
 
-NUM_CLASSES = 20          # 19 Cityscapes trainIds + the extra "ignore" channel (19)
 BN_EPS = 1e-3
 # Pre-processing the weights were trained with (BGR order, 0..255): ((pixel - mean) / std) / 255.
 MEAN_BGR = (72.3923111, 82.90893555, 73.15840149)

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from ..labels import NUM_BINS as NUM_CLASSES  # 19 Cityscapes trainIds + "background" (channel 19 -> 255)
 from ._deps import require_torch
 
 torch = require_torch("the ESPNetv2 segmenter")
 nn = torch.nn
 F = torch.nn.functional
 
-NUM_CLASSES = 20          # 19 Cityscapes trainIds + "background" (channel 19 -> 255)
 BN_EPS = 1e-5
 MEAN_RGB = (0.485, 0.456, 0.406)   # ImageNet, on pixels / 255
 STD_RGB = (0.229, 0.224, 0.225)
