@@ -39,6 +39,7 @@ from .errors import InputError, MissingDependencyError
 from .io.atomic import TMP_PREFIX, write_text_atomic
 from .io.las import LasSource, LasWriter
 from .io.strips import find_strips, output_path
+from .io.textfiles import load_json
 from .labels import CITYSCAPES
 from .occupancy.grid import Grid
 from .progress import log
@@ -233,12 +234,8 @@ class TileTransforms:
 def load_transforms(path) -> tuple[str, dict[str, TileTransforms]]:
     """Read ``transforms.json`` written by lt-align: (reference name, campaign -> TileTransforms)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "transforms file not found", "run lt-align first and pass its transforms.json")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not valid JSON ({exc})", "pass the transforms.json written by lt-align") from None
+    data = load_json(path, "transforms file", "run lt-align first and pass its transforms.json",
+                     "pass the transforms.json written by lt-align")
     if not isinstance(data, dict) or data.get("format") != TRANSFORMS_FORMAT:
         raise InputError(path, f"not an lt-align transforms file (format {data.get('format') if isinstance(data, dict) else None!r})",
                          "pass the transforms.json written by lt-align")

@@ -167,26 +167,24 @@ def _os_error_line(exc: OSError) -> str | None:
     return f"{where}: {what}; {fix}"
 
 
-def positive_int(text) -> int:
-    """argparse type: an integer >= 1."""
+def _whole_number_at_least(text, minimum: int) -> int:
     try:
         value = int(text)
     except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
     return value
+
+
+def positive_int(text) -> int:
+    """argparse type: an integer >= 1."""
+    return _whole_number_at_least(text, 1)
 
 
 def nonneg_int(text) -> int:
     """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    return _whole_number_at_least(text, 0)
 
 
 def add_execution_options(parser: argparse.ArgumentParser) -> None:

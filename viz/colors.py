@@ -111,10 +111,9 @@ def distinct_colors(n: int, seed: int = 0) -> np.ndarray:
 
 def cluster_names_from_report(path) -> dict:
     """{cluster id: "building 58% + vegetation 41%"} from an lt-cluster ``clusters.json``."""
-    import json
-    from pathlib import Path
+    from toolkit.io.textfiles import load_json
 
-    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    data = load_json(path, "cluster report", "pass the clusters.json lt-cluster wrote")
     out = {}
     for c in data.get("clusters", []):
         mixes = c.get("mixes") or []

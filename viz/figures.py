@@ -25,10 +25,10 @@ A figure whose evaluations are missing is skipped and listed with the reason.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from toolkit.errors import InputError
+from toolkit.io.textfiles import load_json
 
 # Names an evaluation may have in evaluation.json, per role (first match wins).
 ROLES = {
@@ -57,12 +57,8 @@ def load_evaluations(paths) -> dict[str, dict]:
         p = Path(text)
         if p.is_dir():
             p = p / "evaluation.json"
-        if not p.is_file():
-            raise InputError(p, "evaluation file not found", "run lt-evaluate first and pass its evaluation.json")
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(p, f"not valid JSON ({exc})", "pass the evaluation.json that lt-evaluate wrote") from None
+        data = load_json(p, "evaluation file", "run lt-evaluate first and pass its evaluation.json",
+                         "pass the evaluation.json that lt-evaluate wrote")
         if not isinstance(data, dict) or not data:
             raise InputError(p, "holds no evaluations", "pass the evaluation.json that lt-evaluate wrote")
         if "iou" in data:                       # a single evaluation, not a {name: evaluation} map

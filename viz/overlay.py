@@ -75,10 +75,6 @@ def overlay_on_photo(photo: np.ndarray, xyz: np.ndarray, camera, pose, colors: n
     return Overlay(np.clip(out + 0.5, 0, 255).astype(np.uint8), legend, int(len(idx)))
 
 
-def label_overlay_colors(train_ids: np.ndarray) -> np.ndarray:
-    return CITYSCAPES.palette()[np.asarray(train_ids, dtype=np.uint8)]
-
-
 def occlusion_colors(occluded: np.ndarray, in_view: np.ndarray | None = None) -> tuple[np.ndarray, Legend]:
     """Green = kept (the camera sees the point), red = occluded, for one image's decisions.
 

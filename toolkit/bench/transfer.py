@@ -455,19 +455,6 @@ def bench_transfer_memory(scale: float = 1.0) -> Measurement:
                        extra=out)
 
 
-def error_breakdown(points_gt: np.ndarray, label: np.ndarray, seen: np.ndarray, top: int = 8) -> list:
-    """The most frequent (truth, transferred) confusions among seen points, as (names, count, share)."""
-    from ..labels import CITYSCAPES
-
-    ok = seen & (points_gt != 255)
-    err = ok & (points_gt != label)
-    pairs, counts = np.unique(np.stack([points_gt[err], label[err]], 1), axis=0, return_counts=True)
-    order = np.argsort(-counts)[:top]
-    name = lambda i: CITYSCAPES.names[i] if i < 19 else "void"   # noqa: E731
-    return [(name(int(a)), name(int(b)), int(c), float(c / max(ok.sum(), 1))) for (a, b), c in
-            zip(pairs[order], counts[order])]
-
-
 def _main() -> None:  # pragma: no cover - manual use: python -m toolkit.bench.transfer
     import json
     for case in (bench_projection_histogram, bench_tracer_vs_open3d, bench_transfer_vs_naive, bench_zbuffer_vs_raytrace,

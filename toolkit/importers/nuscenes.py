@@ -9,7 +9,6 @@ hold the ego vehicle's own roof around the cameras: run ``lt-transfer --camera-m
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import nuscenes
 from ..io.kitti import image_size
+from ..io.textfiles import load_json
 from ._writer import NUSCENES_TRAIN_IDS, DatasetBuilder, frame_time
 
 
@@ -28,7 +28,7 @@ def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None)
     sweep = nuscenes.sweep_path(calib_path)
     if not sweep.is_file():
         raise InputError(sweep, "the LiDAR sweep named by calib.json is missing", "restore it beside calib.json")
-    feats = json.loads(calib_path.read_text(encoding="utf-8")).get("lidar", {}).get("num_pts_feats", 5)
+    feats = load_json(calib_path, "calibration file").get("lidar", {}).get("num_pts_feats", 5)
     with DatasetBuilder(out, overwrite, name or root.name) as b:
         # read every image's size first: a missing or unreadable image is one error line
         raw = nuscenes.read_calib(calib_path, image_size=(1, 1))

@@ -38,10 +38,6 @@ def kitti_p2(f: float, size: tuple[int, int]) -> np.ndarray:
     return np.array([[f, 0, size[0] / 2, 4.4e-2 * f], [0, f, size[1] / 2, 2.0e-4 * f], [0, 0, 1, 3.0e-3]])
 
 
-def _velo_to_rect(points: np.ndarray) -> np.ndarray:
-    return (points @ KITTI_TR[:, :3].T + KITTI_TR[:, 3]) @ KITTI_R0.T
-
-
 def _rect_to_velo(rect: np.ndarray) -> np.ndarray:
     cam0 = np.linalg.solve(KITTI_R0, rect.T).T
     return np.linalg.solve(KITTI_TR[:, :3], (cam0 - KITTI_TR[:, 3]).T).T

@@ -265,41 +265,14 @@ class LasSource:
         ``start`` / ``stop``: only the points [start, stop) (a LAZ reader seeks to the LASzip
         chunk holding ``start`` and decodes from there, not from the file's beginning).
         """
-        laspy = _laspy()
         where = str(self.path)
-        stop = self.point_count if stop is None else min(int(stop), self.point_count)
-        start = min(max(int(start), 0), stop)
-        seen = 0
-        try:
-            with laspy.open(str(self.path), read_evlrs=False) as reader:
-                if start:
-                    reader.seek(start)
-                remaining = stop - start
-                while remaining > 0:
-                    n = min(chunk_size, remaining)
-                    try:
-                        rec = reader.read_points(n)
-                    except Exception as exc:
-                        raise PointFileError(where, f"cannot decode points {start + seen}..{start + seen + n} "
-                                             f"({_short(exc)})",
-                                             "the point data is corrupt or its compressor is not supported "
-                                             "(LAZ needs lazrs: pip install lazrs)") from None
-                    got = len(rec)
-                    if got == 0:
-                        break
-                    seen += got
-                    remaining -= got
-                    cloud = self._to_cloud(rec)
-                    cloud.check_finite(where)   # a huge scale can still overflow to inf
-                    yield cloud
-        except PointFileError:
-            raise
-        except Exception as exc:
-            raise PointFileError(where, f"read failed after {start + seen} points ({_short(exc)})",
-                                 "the file is corrupt or truncated") from None
-        if seen != stop - start:
-            raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be decoded",
-                                 "the file is truncated; copy it again or repair its header")
+
+        def cloud_of(rec) -> PointCloud:
+            cloud = self._to_cloud(rec)
+            cloud.check_finite(where)   # a huge scale can still overflow to inf
+            return cloud
+
+        yield from self._blocks(chunk_size, start, stop, cloud_of)
 
     def coordinates(self, chunk_size: int = DEFAULT_CHUNK, start: int = 0, stop: int | None = None,
                     xyz: bool = True) -> Iterator[tuple[np.ndarray | None, np.ndarray]]:
@@ -311,15 +284,35 @@ class LasSource:
         """
         laspy = _laspy()
         where = str(self.path)
-        stop = self.point_count if stop is None else min(int(stop), self.point_count)
-        start = min(max(int(start), 0), stop)
         sel = laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.GPS_TIME
         if xyz:
             sel |= laspy.DecompressionSelection.Z
         has_time = "gps_time" in set(self.header.point_format.dimension_names)
+
+        def where_and_when(rec):
+            t = np.asarray(rec.gps_time, dtype=np.float64) if has_time else np.full(len(rec), np.nan)
+            pts = None
+            if xyz:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
+                if not np.isfinite(pts).all():
+                    raise PointFileError(where, "non-finite coordinates (the header's scale overflows)",
+                                         "remove or repair those points (e.g. pdal filters.expression)")
+            return pts, t
+
+        yield from self._blocks(chunk_size, start, stop, where_and_when, decompression_selection=sel)
+
+    def _blocks(self, chunk_size: int, start: int, stop: int | None, convert, **open_options) -> Iterator:
+        """``convert(records)`` of each block of at most ``chunk_size`` points in [start, stop): the one
+        read loop of :meth:`chunks` and :meth:`coordinates`, with its error lines (a block that does
+        not decode, a failure while converting, fewer points than the header says)."""
+        laspy = _laspy()
+        where = str(self.path)
+        stop = self.point_count if stop is None else min(int(stop), self.point_count)
+        start = min(max(int(start), 0), stop)
         seen = 0
         try:
-            with laspy.open(str(self.path), read_evlrs=False, decompression_selection=sel) as reader:
+            with laspy.open(str(self.path), read_evlrs=False, **open_options) as reader:
                 if start:
                     reader.seek(start)
                 while seen < stop - start:
@@ -328,28 +321,21 @@ class LasSource:
                         rec = reader.read_points(n)
                     except Exception as exc:
                         raise PointFileError(where, f"cannot decode points {start + seen}..{start + seen + n} "
-                                             f"({_short(exc)})", "the point data is corrupt or its compressor is "
-                                             "not supported (LAZ needs lazrs: pip install lazrs)") from None
+                                             f"({_short(exc)})",
+                                             "the point data is corrupt or its compressor is not supported "
+                                             "(LAZ needs lazrs: pip install lazrs)") from None
                     if len(rec) == 0:
                         break
                     seen += len(rec)
-                    t = np.asarray(rec.gps_time, dtype=np.float64) if has_time else np.full(len(rec), np.nan)
-                    pts = None
-                    if xyz:
-                        with np.errstate(over="ignore", invalid="ignore"):
-                            pts = np.stack([np.asarray(rec.x), np.asarray(rec.y), np.asarray(rec.z)], axis=1)
-                        if not np.isfinite(pts).all():
-                            raise PointFileError(where, "non-finite coordinates (the header's scale overflows)",
-                                                 "remove or repair those points (e.g. pdal filters.expression)")
-                    yield pts, t
+                    yield convert(rec)
         except PointFileError:
             raise
         except Exception as exc:
             raise PointFileError(where, f"read failed after {start + seen} points ({_short(exc)})",
                                  "the file is corrupt or truncated") from None
         if seen != stop - start:
-            raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be decoded",
-                                 "the file is truncated; copy it again or repair its header")
+            raise PointFileError(where, f"header says {self.point_count} points but only {start + seen} could be "
+                                 "decoded", "the file is truncated; copy it again or repair its header")
 
     def read(self, max_points: int | None = None) -> PointCloud:
         """All points as one cloud (refuses files larger than ``max_points``)."""

@@ -70,17 +70,6 @@ def check_unique_outputs(items: Iterable[tuple[str, Path]], fix: str = "rename o
         seen[key] = where
 
 
-def check_inside(path, root, where: str, kind: str = "path") -> Path:
-    """``path`` unchanged when it lies inside directory ``root`` (after resolving ``..`` and links)."""
-    path, root = Path(path), Path(root)
-    try:
-        Path(os.path.realpath(path)).relative_to(os.path.realpath(root))
-    except ValueError:
-        raise InputError(where, f"{kind} {path} lies outside {root}",
-                         f"give a path inside {root} (no '..' or absolute paths)") from None
-    return path
-
-
 def missing_reason(path) -> str:
     """Why ``path`` is not a readable file: "not found", "is a directory", a symlink loop or a
     dangling link (``Path.is_file`` says False to all of them alike)."""

@@ -19,7 +19,6 @@ the heading, yaw about +z; :meth:`NuscenesBox.contains` tests points against the
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,7 +161,7 @@ def points_in_boxes(points: np.ndarray, boxes: list[NuscenesBox]) -> np.ndarray:
 def sweep_path(calib_path) -> Path:
     """The LiDAR sweep named by ``calib.json`` (``lidar.file``)."""
     calib_path = Path(calib_path)
-    data = json.loads(calib_path.read_text(encoding="utf-8"))
+    data = load_json(calib_path, "calibration file", "check the path", "use an unmodified calib.json")
     try:
         return calib_path.parent / data["lidar"]["file"]
     except (KeyError, TypeError):

@@ -8,15 +8,14 @@ per kind.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from ..io.las import LasSource
 from ..io.strips import find_strips
+from ..io.textfiles import load_json
 
 
 @dataclass(frozen=True)
@@ -33,10 +32,7 @@ class Separation:
 
 def instance_kinds(truth_path) -> dict[int, str]:
     """gt_instance -> kind, from a simulator truth.json (instance 0, stuff, is ``static``)."""
-    path = Path(truth_path)
-    if not path.is_file():
-        raise InputError(path, "truth file not found", "pass the truth.json that lt-simulate wrote")
-    data = json.loads(path.read_text(encoding="utf-8"))
+    data = load_json(truth_path, "truth file", "pass the truth.json that lt-simulate wrote")
     kinds = {0: "static"}
     for key, v in data.get("instances", {}).items():
         kinds[int(key)] = str(v.get("kind", "static"))

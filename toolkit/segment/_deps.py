@@ -13,8 +13,3 @@ def require_torch(feature: str = "running a torch segmentation model"):
         raise MissingDependencyError("torch", feature, extra="segment") from exc
     return torch
 
-
-def torch_available() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("torch") is not None

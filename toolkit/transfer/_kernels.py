@@ -513,19 +513,6 @@ def _vote_rows(hist, rows, sel, u, v, labels):
 
 
 @numba.njit(cache=True)
-def _vote_projected_rows(hist, rows, u, v, valid, depth, min_depth, max_depth, labels):
-    n_votes = 0
-    for i in range(u.shape[0]):
-        if valid[i] and depth[i] >= min_depth and depth[i] <= max_depth:
-            b = labels[int(np.floor(v[i] + 0.5)), int(np.floor(u[i] + 0.5))]
-            r = rows[i]
-            if hist[r, b] < 65535:
-                hist[r, b] += 1
-            n_votes += 1
-    return n_votes
-
-
-@numba.njit(cache=True)
 def _gather_rows3(xyz, rows, out):
     for n in range(rows.shape[0]):
         r = rows[n]

@@ -27,7 +27,7 @@ Two layers:
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from typing import Iterable
 
 import numpy as np
@@ -539,8 +539,4 @@ def result_fields(hist: np.ndarray, phist: np.ndarray | None = None) -> dict[str
     if phist is not None:
         out.update({name: phist[:, i] for i, name in enumerate(SOFT_FIELD_NAMES)})
     return out
-
-
-def options_dict(opts: TransferOptions) -> dict:
-    return asdict(opts)
 
