@@ -20,15 +20,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError, PointFileError  # noqa: F401  (re-exported with the readers)
+from ..errors import InputError, PointFileError  # re-exported with the readers
 from ..io.kitti import (KittiFrame, KittiMatrices, KittiObject, frames, image_size, parse_label_line,
                         points_in_box, read_calib_matrices, read_labels, read_odometry_matrices, read_velodyne)
 from .camera import Camera
 from .pose import Pose
 
-__all__ = ["KittiCalib", "KittiFrame", "KittiMatrices", "KittiObject", "camera_model", "frames", "image_size",
-           "parse_label_line", "points_in_box", "read_calib", "read_calib_matrices", "read_labels",
-           "read_odometry_calib", "read_odometry_matrices", "read_velodyne"]
+__all__ = ["InputError", "PointFileError", "KittiCalib", "KittiFrame", "KittiMatrices", "KittiObject",
+           "camera_model", "frames", "image_size", "parse_label_line", "points_in_box", "read_calib",
+           "read_calib_matrices", "read_labels", "read_odometry_calib", "read_odometry_matrices",
+           "read_velodyne"]
 
 
 @dataclass(frozen=True)

@@ -16,14 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, PointFileError  # noqa: F401  (re-exported with the readers)
+from ..errors import InputError, PointFileError  # re-exported with the readers
 from ..io.nuscenes import (CAMERA_NAMES, NuscenesBox, NuscenesMatrices, points_in_boxes, read_boxes,
                            read_calib_matrices, read_sweep, sweep_path)
 from .camera import Camera
 from .pose import Pose
 
-__all__ = ["CAMERA_NAMES", "NuscenesBox", "NuscenesCamera", "NuscenesMatrices", "camera_model", "points_in_boxes",
-           "read_boxes", "read_calib", "read_calib_matrices", "read_sweep", "sweep_path"]
+__all__ = ["CAMERA_NAMES", "InputError", "PointFileError", "NuscenesBox", "NuscenesCamera",
+           "NuscenesMatrices", "camera_model", "points_in_boxes", "read_boxes", "read_calib",
+           "read_calib_matrices", "read_sweep", "sweep_path"]
 
 
 @dataclass(frozen=True)
