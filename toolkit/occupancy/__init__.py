@@ -3,9 +3,8 @@
 ``toolkit.occupancy.run(inputs, out, OccupancyOptions(...))`` is the stage (see :mod:`.stage`).
 """
 
-from .kernel import (CountingBenchmark, CountStats, bench_counting, benchmark_counting, count_distinct_campaigns,
-                     count_distinct_reference)
+from .kernel import CountStats, count_distinct_campaigns, count_distinct_reference
 from .stage import OccupancyOptions, OccupancyReport, run
 
-__all__ = ["CountingBenchmark", "CountStats", "bench_counting", "benchmark_counting", "count_distinct_campaigns",
-           "count_distinct_reference", "OccupancyOptions", "OccupancyReport", "run"]
+__all__ = ["CountStats", "count_distinct_campaigns", "count_distinct_reference", "OccupancyOptions", "OccupancyReport",
+           "run"]

@@ -1,0 +1,305 @@
+"""The harness behind ``lt-bench``: each stage's throughput next to a baseline in the same run.
+
+The machines are shared and noisy, so every figure is a ratio against a baseline measured in the
+same process a moment before or after, and each case is repeated (medians reported). A case is a
+function ``case(scale) -> Measurement`` in one module per case family (``toolkit.bench.transfer``,
+``.segment``, ``.geometry``, ``.occupancy``, ``.cleaning``, ``.features``, ``.storage``,
+``.workers``) and :data:`CASES` lists them in pipeline order. Cases whose module is missing
+report why. This package sits on top of the toolkit: it imports the stages, no stage imports it.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib
+import resource
+import statistics
+import time
+from dataclasses import dataclass, field
+
+from ..progress import progress
+
+
+@dataclass
+class Measurement:
+    """One benchmark case: our rate, the baseline's rate (same units), and context."""
+
+    name: str
+    unit: str
+    ours: float
+    baseline: float | None = None
+    baseline_name: str = ""
+    goal: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ratio(self) -> float | None:
+        return self.ours / self.baseline if self.baseline else None
+
+
+def timed(func, *args, **kwargs) -> tuple[float, object]:
+    gc.collect()
+    t0 = time.perf_counter()
+    out = func(*args, **kwargs)
+    return time.perf_counter() - t0, out
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# -- goals, cases, the run, the campaign projection ----------------------------------------------
+
+# case name -> (quantity, comparison, value): what the issue asks of each figure.
+GOALS = {
+    "projection_histogram": ("ours", ">=", 20e6),
+    "segmentation_espnetv2": ("ours", ">=", 3.0),
+    "tracer_pyramid_vs_open3d": ("ratio", ">=", 2.0),
+    "transfer_end_to_end": ("ratio", ">=", 10.0),
+    "occupancy_counting": ("ours", ">=", 40e6),
+    "cleaning_inference": ("extra.slowest_points_per_s", ">=", 1e6),
+    "streamed_strip_peak_rss": ("extra.projected_peak_mb_1e8_points", "<=", 4096.0),
+    "dask_2_workers": ("extra.identical_results", "==", True),
+}
+
+# (module, function) in pipeline order; each returns a Measurement.
+CASES = [
+    ("toolkit.bench.geometry", "bench_projection"),
+    ("toolkit.bench.segment", "bench_segmentation"),
+    ("toolkit.bench.segment", "bench_segmentation_espnetv2"),
+    ("toolkit.bench.transfer", "bench_projection_histogram"),
+    ("toolkit.bench.transfer", "bench_transfer_vs_naive"),
+    ("toolkit.bench.transfer", "bench_tracer_vs_open3d"),
+    ("toolkit.bench.transfer", "bench_zbuffer_vs_raytrace"),
+    ("toolkit.bench.occupancy", "bench_counting"),
+    ("toolkit.bench.features", "bench_geometry_features"),
+    ("toolkit.bench.cleaning", "bench_inference"),
+    ("toolkit.bench.storage", "bench_laz_io"),
+    ("toolkit.bench.workers", "bench_dask_workers"),
+    ("toolkit.bench.storage", "bench_streamed_strip_memory"),
+    ("toolkit.bench.transfer", "bench_transfer_memory"),
+]
+
+
+def case_key(func_name: str) -> str:
+    return func_name.removeprefix("bench_")
+
+
+def _value(result: dict, quantity: str):
+    if quantity.startswith("extra."):
+        return result.get("extra", {}).get(quantity[len("extra."):])
+    return result.get(quantity)
+
+
+def goal_met(result: dict, goal=None) -> bool | None:
+    """Whether a summarised case meets its goal from :data:`GOALS` (None: no goal or no value).
+
+    >>> goal_met({"case": "occupancy_counting", "ours": 5e7})
+    True
+    >>> goal_met({"case": "tracer_pyramid_vs_open3d", "ratio": 1.5})
+    False
+    """
+    goal = goal or GOALS.get(result.get("case"))
+    if goal is None:
+        return None
+    quantity, op, target = goal
+    value = _value(result, quantity)
+    if value is None:
+        return None
+    return {">=": value >= target, "<=": value <= target, "==": value == target}[op]
+
+
+class threads_per_core:
+    """Run the enclosed block with ``n`` numba and torch threads, so that rates are per core."""
+
+    def __init__(self, n: int = 1):
+        self.n = n
+
+    def __enter__(self):
+        import numba
+        self._numba = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(self.n, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            import torch
+            self._torch = torch.get_num_threads()
+            torch.set_num_threads(self.n)
+        except ImportError:  # pragma: no cover - torch is an optional extra
+            self._torch = None
+        return self
+
+    def __exit__(self, *exc):
+        import numba
+        numba.set_num_threads(self._numba)
+        if self._torch is not None:
+            import torch
+            torch.set_num_threads(self._torch)
+
+
+def summarize_runs(runs: list[Measurement]) -> dict:
+    """Medians over repeats of one case (``extra`` from the run whose ``ours`` is the median).
+
+    >>> r = summarize_runs([Measurement("c", "x/s", v, 2.0 * v) for v in (1.0, 3.0, 2.0)])
+    >>> r["ours"], r["baseline"], r["ratio"], r["ours_runs"]
+    (2.0, 4.0, 0.5, [1.0, 3.0, 2.0])
+    """
+    first = runs[0]
+    ours = [float(r.ours) for r in runs]
+    bases = [float(r.baseline) for r in runs if r.baseline is not None]
+    ratios = [r.ratio for r in runs if r.ratio is not None]
+    mid = sorted(range(len(runs)), key=lambda i: ours[i])[(len(runs) - 1) // 2]
+    return {"case": first.name, "unit": first.unit, "ours": statistics.median(ours),
+            "baseline": statistics.median(bases) if bases else None, "baseline_name": first.baseline_name,
+            "ratio": statistics.median(ratios) if ratios else None, "goal": first.goal,
+            "repeats": len(runs), "ours_runs": ours, "baseline_runs": bases, "extra": runs[mid].extra,
+            "status": "ok"}
+
+
+def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, threads: int = 1,
+              on_result=None) -> list[dict]:
+    """Run the selected cases ``repeats`` times each with ``threads`` threads; one summary per case.
+
+    A case whose module is missing or that fails is reported with its reason, not raised: one
+    stage's problem leaves the rest of the table. ``on_result(results so far)`` is called after
+    each case (the tool saves partial tables with it, so an interrupted run keeps what it measured).
+    """
+    results = []
+    selected = [(m, f) for m, f in (cases or CASES)
+                if not names or f in names or case_key(f) in names]
+    for module_name, func_name in progress(selected, desc="bench", unit="case"):
+        try:
+            func = getattr(importlib.import_module(module_name), func_name)
+        except (ImportError, AttributeError) as exc:
+            results.append({"case": case_key(func_name), "status": f"unavailable ({exc})"})
+            if on_result:
+                on_result(results)
+            continue
+        t0 = time.perf_counter()
+        try:
+            with threads_per_core(threads):
+                runs = [func(scale) for _ in range(repeats)]
+        except Exception as exc:  # noqa: BLE001 - reported in the table
+            results.append({"case": case_key(func_name), "status": f"failed ({type(exc).__name__}: {exc})"})
+            if on_result:
+                on_result(results)
+            continue
+        summary = summarize_runs(runs)
+        summary["function"] = f"{module_name}:{func_name}"
+        summary["seconds"] = time.perf_counter() - t0
+        summary["threads"] = threads
+        met = goal_met(summary)
+        if met is not None:
+            summary["goal_met"] = met
+        results.append(summary)
+        if on_result:
+            on_result(results)
+    return results
+
+
+# LAZ passes (reads, writes) over the whole campaign per pipeline stage (lt-pipeline's chain; the
+# evaluations and the training sample touch only the ground-truth subset and are left out).
+LAZ_PASSES = {
+    "transfer": (1, 1),     # raw strips in, strips with hist_* out
+    "align": (1, 0),        # sample_strip: one voxel sample per strip (ICP runs on the samples)
+    "occupancy": (2, 1),    # bucket_strip reads; write_strip replays and writes v_count / v_norm
+    "cluster": (2, 1),      # a bounded sample per strip, then the assignment pass
+    "clean": (1, 1),        # apply_strip
+    "export": (1, 1),       # the training tiles
+}
+
+
+def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]:
+    """Votes per point for the projection, where it came from, and every measured alternative."""
+    measured = {}
+    t = rate.get("transfer_end_to_end", {}).get("extra", {})
+    if t.get("raytrace", {}).get("votes") and t.get("points"):
+        measured["transfer_street"] = t["raytrace"]["votes"] / t["points"]
+    sim = rate.get("dask_2_workers", {}).get("extra", {}).get("views_per_point")
+    if sim:
+        measured["simulator_tiny"] = sim
+    if given is not None:
+        return float(given), "given", measured
+    if "transfer_street" in measured:
+        return measured["transfer_street"], ("measured on the transfer case's street (the workload its rate is "
+                                             "measured on: a forward and a rear camera, an exposure pair every 4 m, votes to "
+                                             "80 m, ray tracing)"), measured
+    if "simulator_tiny" in measured:
+        return measured["simulator_tiny"], "measured (simulator tiny preset, votes per point)", measured
+    return 4.0, "assumed (nothing measured)", measured
+
+
+def projected_campaign_hours(results: list[dict], points: float = 1e9, images: float = 1e4,
+                             views_per_point: float | None = None, cores: int = 16,
+                             laz_reads: int | None = None, laz_writes: int | None = None) -> dict:
+    """Projected wall time of one campaign on ``cores`` cores from the measured per-core rates.
+
+    Core-seconds per stage a campaign runs: segmentation ``images / images_per_s`` (the pipeline's
+    model end to end on a paper-sized photo); transfer ``points * views_per_point / point_views_per_s``
+    with the end-to-end rate (time windows, culling, projection, ray tracing, votes; never the
+    projection kernel alone: without ``transfer_end_to_end`` the transfer is reported missing);
+    occupancy counting ``points / rate``; cleaning ``points / rate`` of the pipeline's method
+    (remove-or-flip, features included, when measured); LAZ ``points * (reads / read_rate + writes /
+    write_rate)`` over :data:`LAZ_PASSES` (CPU-time rates when measured). ``views_per_point``:
+    measured on the transfer case's street unless given. Linear in cores: every stage is a map
+    over independent strips / tiles / chunks / image blocks.
+
+    >>> r = [{"case": "segmentation", "status": "ok", "ours": 10.0},
+    ...      {"case": "occupancy_counting", "status": "ok", "ours": 1e8}]
+    >>> p = projected_campaign_hours(r, points=1e9, images=1e4, views_per_point=4, cores=10)
+    >>> p["core_seconds"], round(p["hours_on_cores"] * 3600, 6), p["goal_met"]
+    ({'segment': 1000.0, 'occupancy': 10.0}, 101.0, None)
+    >>> p["missing"][0].split(":")[0]
+    'transfer'
+    """
+    rate = {r["case"]: r for r in results if r.get("status") == "ok"}
+    views, views_source, views_measured = _views_per_point(rate, views_per_point)
+    reads = sum(r for r, _ in LAZ_PASSES.values()) if laz_reads is None else laz_reads
+    writes = sum(w for _, w in LAZ_PASSES.values()) if laz_writes is None else laz_writes
+    parts, rates, missing = {}, {}, []
+
+    def use(part, case, quantity, value=None, what=""):
+        r = rate.get(case)
+        v = value if value is not None else (r.get("ours") if r else None)
+        if r and v:
+            parts[part] = quantity / v
+            rates[part] = f"{case}{what}: {v:.4g} {r.get('unit', '')}".strip()
+        else:
+            missing.append(f"{part}: case {case} not measured")
+
+    seg = rate.get("segmentation", {})
+    use("segment", "segmentation", images)
+    use("transfer", "transfer_end_to_end", points * views)
+    use("occupancy", "occupancy_counting", points)
+    rof = rate.get("cleaning_inference", {}).get("extra", {}).get("remove_or_flip", {})
+    if rof.get("points_per_s"):
+        use("clean", "cleaning_inference", points, rof["points_per_s"], " (remove-or-flip, features included)")
+    else:
+        use("clean", "cleaning_inference", points)
+    laz = rate.get("laz_read")
+    if laz and laz.get("ours"):
+        e = laz.get("extra", {})
+        read = e.get("laz_read_cpu_points_per_s") or laz["ours"]
+        write = e.get("laz_write_cpu_points_per_s") or e.get("laz_write_points_per_s")
+        if write:
+            parts["laz_io"] = points * (reads / read + writes / write)
+            rates["laz_io"] = f"laz_read: {read:.4g} points/s, write {write:.4g} points/s"
+    if "laz_io" not in parts:
+        missing.append("laz_io: case laz_read not measured")
+    assumptions = {
+        "points": points, "images": images, "views_per_point": views, "views_per_point_source": views_source,
+        "views_per_point_measured": views_measured, "cores": cores,
+        "segmentation": {k: seg.get("extra", {}).get(k) for k in ("model", "photo_size", "network_size", "input_scale",
+                                                                  "weights") if seg.get("extra", {}).get(k)},
+        "laz_passes": {k: {"reads": r, "writes": w} for k, (r, w) in LAZ_PASSES.items()},
+        "laz_reads": reads, "laz_writes": writes,
+        "rates": "per core: CPU seconds of one single-threaded process where the case measures them",
+        "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks / image blocks)",
+        "not_included": ["lt-align's ICP (on at most 50 k samples per tile)", "k-means assignment (lt-cluster)",
+                         "occupancy's key bucketing beyond its LAZ passes", "the evaluations (ground-truth subset)",
+                         "training the cleaners (a bounded sample)"],
+    }
+    total = sum(parts.values())
+    hours = total / cores / 3600.0
+    dominant = max(parts, key=parts.get) if parts else None
+    return {"assumptions": assumptions, "rates": rates, "core_seconds": parts, "missing": missing,
+            "dominant": dominant, "core_hours": total / 3600.0, "hours_on_cores": hours,
+            "goal": "< 1 hour on 16 cores", "goal_met": (hours < 1.0) if parts and not missing else None}
