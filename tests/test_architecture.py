@@ -149,7 +149,7 @@ def graph():
     return modules, import_edges(modules)
 
 
-def test_the_graph_sees_relative_and_function_level_imports(graph):
+def test_the_graph_sees_relative_and_function_level_imports(graph, tmp_path):
     modules, edges = graph
     # toolkit/io/las.py: `from ..records import ...` at the top (a relative import resolved).
     assert "toolkit.records" in edges["toolkit.io.las"]
@@ -157,8 +157,17 @@ def test_the_graph_sees_relative_and_function_level_imports(graph):
     assert "viz.render" in edges["tools.bench"]
     assert _resolve("toolkit.io", True, 1, "las") == "toolkit.io.las"
     assert _resolve("toolkit.io.las", False, 2, None) == "toolkit"
-    # ``from . import scene`` in toolkit/simulate/cameras.py: the package and its submodule.
-    assert {"toolkit.simulate", "toolkit.simulate.scene"} <= set(edges["toolkit.simulate.cameras"])
+    # ``from . import b`` in a submodule imports the package (its __init__) and the submodule b.
+    (tmp_path / "pkg").mkdir()
+    files = {"pkg": "from . import a\n", "pkg.a": "def f():\n    from . import b\n", "pkg.b": ""}
+    paths = {}
+    for name, text in files.items():
+        path = tmp_path / (name.replace(".", "/") + ".py" if "." in name else "pkg/__init__.py")
+        path.write_text(text)
+        paths[name] = path
+    toy = import_edges(paths)
+    assert set(toy["pkg.a"]) == {"pkg", "pkg.b"} and set(toy["pkg"]) == {"pkg.a"}
+    assert circles(toy) == [["pkg", "pkg.a"]]
     table = layer_table()
     assert layer_of("toolkit", table)[2] == "toolkit.__init__" and layer_of("toolkit.io.las", table)[2] == "toolkit.io"
     # A circle is found however long it is; a chain without one is not.

@@ -22,7 +22,7 @@ Data flows one way through the subpackages (``docs/architecture.md`` has the imp
 ``viz`` and ``tools`` sit on top and import from here, never the reverse.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 #: public name -> "module" (a stage module) or "module:attribute"
 _API = {

@@ -72,3 +72,18 @@ class Pose:
     def centre(self) -> np.ndarray:
         """Origin of the child frame in parent coordinates (the camera centre for a camera pose)."""
         return self.t
+
+
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation nearest to ``R`` (SVD): calibrations are orthonormal only to ~1e-6, manifests check 1e-6."""
+    u, _, vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        u[:, -1] *= -1
+        r = u @ vt
+    return r
+
+
+def orthonormal_pose(pose: Pose) -> Pose:
+    """``pose`` with its rotation made exactly orthonormal (what a frame dataset's manifest stores)."""
+    return Pose(nearest_rotation(pose.R), np.asarray(pose.t, dtype=float))

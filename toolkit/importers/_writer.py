@@ -17,7 +17,7 @@ from ..geometry import Camera, Pose
 from ..io.atomic import TMP_PREFIX, write_text_atomic
 from ..io.las import write_points
 from ..records import PointCloud
-from ..transfer.frames import camera_pose
+from ..geometry.pose import orthonormal_pose
 
 BOXES_FORMAT = "lt-boxes-1"
 
@@ -72,7 +72,7 @@ class DatasetBuilder:
     # -- content ---------------------------------------------------------------------------------
     def camera(self, base: str, cam: Camera, pose: Pose) -> str:
         """The manifest name of a camera with this calibration (camera -> body pose), added once."""
-        pose = camera_pose(pose)
+        pose = orthonormal_pose(pose)
         table = {"width": int(cam.width), "height": int(cam.height), "fx": float(cam.fx), "fy": float(cam.fy),
                  "cx": float(cam.cx), "cy": float(cam.cy), "distortion": [float(d) for d in cam.distortion],
                  "lever_arm": [float(v) for v in pose.t], "rotation": [[float(v) for v in row] for row in pose.R]}

@@ -6,7 +6,7 @@ import platform
 import time
 from importlib import metadata
 
-from .. import __version__
+from .._version import __version__
 
 #: The libraries whose versions a run records (those installed).
 LIBRARIES = ("numpy", "scipy", "open3d-cpu", "open3d", "torch", "lightgbm", "laspy", "lazrs", "scikit-learn",

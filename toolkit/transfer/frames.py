@@ -21,19 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import Camera, Pose, Trajectory
+from ..geometry import Camera, Trajectory
+from ..geometry.pose import nearest_rotation
 from ..io.las import write_points
 from ..records import PointCloud
-
-
-def _orthonormal(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation (calibrations are orthonormal only to ~1e-6; manifests check 1e-6)."""
-    u, _, vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        u[:, -1] *= -1
-        r = u @ vt
-    return r
 
 
 def write_frame_dataset(root, points: PointCloud, cameras, name: str = "frame") -> Path:
@@ -65,7 +56,7 @@ def write_frame_dataset(root, points: PointCloud, cameras, name: str = "frame") 
         table[cam_name] = {"width": cam.width, "height": cam.height, "fx": float(cam.fx), "fy": float(cam.fy),
                            "cx": float(cam.cx), "cy": float(cam.cy), "distortion": [float(d) for d in cam.distortion],
                            "lever_arm": np.asarray(pose.t, dtype=float).tolist(),
-                           "rotation": _orthonormal(pose.R).tolist()}
+                           "rotation": nearest_rotation(pose.R).tolist()}
     (root / "images.csv").write_text("\n".join(rows) + "\n")
     manifest = {"dataset": {"name": name, "format_version": 1, "label_set": "cityscapes"},
                 "cameras": table,
@@ -73,8 +64,3 @@ def write_frame_dataset(root, points: PointCloud, cameras, name: str = "frame") 
                                "labels_dir": "labels", "strips": ["strip_000.laz"]}]}
     (root / "dataset.toml").write_text(tomli_w.dumps(manifest))
     return root / "dataset.toml"
-
-
-def camera_pose(pose: Pose) -> Pose:
-    """The pose a frame dataset stores (rotation made exactly orthonormal)."""
-    return Pose(_orthonormal(pose.R), np.asarray(pose.t, dtype=float))
