@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..evaluation import PAPER_BEST_CASE_MIOU, PAPER_TABLE1, Evaluation, normalise
+from ..metrics import PAPER_BEST_CASE_MIOU, PAPER_TABLE1, Evaluation, normalise
 from ..labels import CITYSCAPES
 
 # (predicted class, true class): the confusions figure 9(a) points out; the paper gives numbers for car only.

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..evaluation import class_ids, count_labels, iou_from_confusion
+from ..metrics import class_ids, count_labels, iou_from_confusion
 from ..histogram import entropy, majority_label
 from . import ACTION_KEEP, ACTION_REMOVE
 

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.stats import loguniform, uniform
 
 from ..errors import InputError
-from ..evaluation import iou_from_confusion
+from ..metrics import class_ids, iou_from_confusion
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
 from .split import cv_splitter
@@ -335,7 +335,6 @@ class NoiseRemover:
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
-            from ..evaluation import class_ids
             self.oof_ = out_of_fold(X, d, "binary", self.best_params_, self.cv, self.random_state, self.n_jobs,
                                     groups=groups)
             self.thresholds_ = tune_thresholds(self.oof_, label, truth, class_ids(self.classes),
@@ -404,7 +403,6 @@ class LabelFlipper:
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
-            from ..evaluation import class_ids
             self.oof_ = out_of_fold(X, y, "multiclass", self.best_params_, self.cv, self.random_state, self.n_jobs,
                                     sample_weight=weights, groups=groups)
             self.bias_ = tune_bias(self.oof_, self.classes_, truth, class_ids(self.classes))
@@ -510,7 +508,6 @@ class RemoveOrFlip:
     def tune_from_oof(self, label, truth) -> "RemoveOrFlip":
         """Choose the per-class thresholds of the tuned rule on the two models' out-of-fold
         probabilities of the training points (both fitted on the same rows)."""
-        from ..evaluation import class_ids
         r, f = self.remover_, self.flipper_
         if not (hasattr(r, "oof_") and hasattr(f, "oof_")):
             raise InputError("remove-or-flip", "the models carry no out-of-fold probabilities",

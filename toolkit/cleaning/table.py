@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..evaluation import PAPER_TABLE1, PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN, class_ids, plot_iou_bars
+from ..metrics import PAPER_TABLE1, PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN, class_ids, plot_iou_bars
 from ..features import FeatureSpec
 from ..io.atomic import check_writable, write_text_atomic
 from ..labels import CITYSCAPES

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..evaluation import Evaluation, count_labels
+from ..metrics import Evaluation, count_labels
 from ..features import FeatureSpec, point_features
 from ..histogram import majority_label
 from ..io.las import LasSource
