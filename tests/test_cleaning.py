@@ -181,7 +181,7 @@ def test_geometry_features_equal_brute_force(rng):
 
 
 def test_features_for_many_specs_equal_each_computed_alone():
-    from toolkit.cleaning.train import features_for_specs
+    from toolkit.cleaning.training import features_for_specs
     d = planted_noise(3000, seed=3)
     pc, ctx = d.cloud[:2000], d.cloud[2000:]
     specs = [FeatureSpec(v_norm=False), FeatureSpec(), FeatureSpec(derived=True),
@@ -314,7 +314,7 @@ def test_random_search_is_repeatable_and_tunes_on_roc_auc(planted):
     a = NoiseRemover(n_iter=2, random_state=7).fit(d.X[sub], d.label[sub], d.truth[sub])
     b = NoiseRemover(n_iter=2, random_state=7).fit(d.X[sub], d.label[sub], d.truth[sub])
     assert a.best_params_ == b.best_params_ and a.cv_score_ == b.cv_score_
-    assert np.array_equal(a.score(d.X[:500]), b.score(d.X[:500]))
+    assert np.array_equal(a.label_quality(d.X[:500]), b.label_quality(d.X[:500]))
     assert 0.5 < a.cv_score_ <= 1.0
     assert a.best_params_["max_depth"] <= 8  # the compiled kernel's fast path stays available
 
@@ -573,3 +573,78 @@ def test_tuned_models_roundtrip_with_their_rules(tmp_path, planted, tuned):
     (tmp_path / "bad.json").write_text(json.dumps(side))
     with pytest.raises(InputError, match="class offsets"):
         load_model(tmp_path / "bad.json")
+
+
+# -- cleaners as scikit-learn estimators (issue 17) -------------------------------------------
+
+def _estimators():
+    from toolkit.cleaning.gtfree import ContextRelabeller, VoteSmoother
+    small = {"n_estimators": 20, "num_leaves": 15, "max_depth": 5}
+    return {
+        "entropy": EntropyFilter(threshold=0.2, per_class=True, classes=("road", "car", "building")),
+        "remove": NoiseRemover(n_iter=0, params=FAST, random_state=3),
+        "flip": LabelFlipper(n_iter=0, params=FAST, random_state=3),
+        "remove-or-flip": RemoveOrFlip(n_iter=0, random_state=3),
+        "confident": ConfidentCleaner(params=small, action="flip", random_state=3),
+        "smooth": VoteSmoother(self_weight=0.7),
+        "relabel": ContextRelabeller(rounds=2, params=small, random_state=3),
+    }
+
+
+def _fit(name, est, d, rows):
+    X, label, truth, hist = d.X[rows], d.label[rows], d.truth[rows], d.cloud.histogram()[rows]
+    if name == "entropy":
+        return est.fit(hist, truth)
+    if name in ("remove", "remove-or-flip"):
+        return est.fit(X, label, truth)
+    if name == "flip":
+        return est.fit(X, truth)
+    if name == "relabel":
+        return est.fit(X, label, hist=hist)
+    return est.fit(X, label)
+
+
+@pytest.mark.parametrize("name", list(_estimators()))
+def test_cleaners_clone_and_decide_the_same(planted, name):
+    """sklearn.base.clone / get_params / set_params work on every cleaner, a clone fitted on the
+    same rows decides every point the same, and label_quality has one polarity (high = right)."""
+    from sklearn.base import BaseEstimator, clone
+    d, tr, te = planted
+    tr = tr[:3000]
+    est = _estimators()[name]
+    params = est.get_params()
+    twin = clone(est)
+    assert isinstance(est, BaseEstimator) and twin is not est and twin.get_params() == params
+    assert not any(k.endswith("_") for k in vars(twin))           # nothing fitted travels with a clone
+    _fit(name, est, d, tr)
+    assert est.get_params() == params                             # fit leaves the parameters as given
+    _fit(name, clone(twin), d, tr)                                # a clone of a clone is fine too
+    _fit(name, twin, d, tr)
+    hist, label = d.cloud.histogram()[te], d.label[te]
+    X = hist if name == "entropy" else d.X[te]
+    for a, b in zip(est.decide(X, label, hist=hist), twin.decide(X, label, hist=hist)):
+        assert np.array_equal(a, b)
+    # label left out: the majority label of the histograms
+    for a, b in zip(est.decide(X, label, hist=hist), est.decide(X, hist=hist)):
+        assert np.array_equal(a, b)
+    q = est.label_quality(X, label, hist=hist)
+    assert q.shape == (len(te),) and np.all((q >= 0) & (q <= 1))
+    right = label == d.truth[te]
+    if name != "relabel":   # its context model sees the own votes here (no neighbourhood): see test_gtfree
+        assert q[right].mean() > q[~right].mean()                 # high = the label is likely right
+    key = sorted(params)[0]
+    changed = clone(est).set_params(**{key: params[key]})
+    assert changed.get_params() == params and not hasattr(changed, "n_features_in_")
+
+
+def test_cleaning_model_decides_through_the_one_signature(planted, fitted):
+    """CleaningModel.decide calls every cleaner as decide(X, label, hist=hist): a learned model gives
+    what its estimator gives directly."""
+    d, tr, te = planted
+    rof = RemoveOrFlip.from_models(*fitted)
+    model = CleaningModel("remove-or-flip", d.spec, rof, tuple(range(19)))
+    hist = d.cloud.histogram()[te]
+    voted = d.label[te] != 255
+    assert voted.any()
+    for a, b in zip(model.decide(hist, d.X[te], unknown="keep"), rof.decide(d.X[te], hist=hist)):
+        assert np.array_equal(a[voted], b[voted])

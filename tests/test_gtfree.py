@@ -8,8 +8,8 @@ import pytest
 from toolkit.cleaning.gtfree import ContextRelabeller, VoteSmoother
 from toolkit.cleaning.model_io import load_model
 from toolkit.cleaning.synthetic import planted_noise
-from toolkit.cleaning.table import _specs
-from toolkit.cleaning.train import collect, fit_cleaner
+from toolkit.cleaning.table1 import _specs
+from toolkit.cleaning.training import collect, fit_cleaner
 from toolkit.io.las import LasSource, write_points
 
 METHODS = [("smooth", "gtsmooth", {"gt_free": {"self_weight": 0.5}}), ("relabel", "gtfree_geo", {}),
@@ -72,6 +72,9 @@ def test_relabel_corrects_context_minority_noise():
     X, hist, label, spilled, other = _spill(1)
     new, keep, _ = est.decide(X, label, hist)
     assert keep.all() and (new[spilled] == 0).mean() > 0.95 and (new[other] == 2).all()
+    # label_quality: high = the given label is likely right; the spilled car labels are the doubtful ones
+    q = est.label_quality(X, label, hist)
+    assert q[spilled].max() < 0.5 < q[~spilled].min()
     smooth = VoteSmoother(0.5).fit(np.zeros((1, 22)), label[:1])
     nb = np.zeros((len(X), 22))
     nb[:, 0], nb[:, 13] = 0.9, 0.1

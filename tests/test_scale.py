@@ -222,9 +222,9 @@ def planted_strips(tmp_path_factory) -> list[Path]:
 def _local_reference_accuracy(paths, method: str, params: dict, classes) -> float:
     """The same training rows (same per-strip split) fitted by single-machine LightGBM."""
     from lightgbm import LGBMClassifier
-    from toolkit.cleaning.train import collect_strip
+    from toolkit.cleaning.training import collect_strip
     from toolkit.features import FeatureSpec
-    from toolkit.scale import _split_part
+    from toolkit.cleaning.dask_fit import _split_part
     parts = [_split_part(collect_strip((i, str(p)), [FeatureSpec().to_dict()], 1.0, 0), i, 0, 0.15, method, classes)
              for i, p in enumerate(paths)]
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
@@ -237,7 +237,7 @@ def test_dask_lightgbm_cleaner_trains_and_predicts(method, planted_strips, clust
     from distributed import Client
     from toolkit.cleaning.model_io import apply_strip, load_model
     from toolkit.features import FeatureSpec
-    from toolkit.scale import dask_fit_cleaner
+    from toolkit.cleaning.dask_fit import dask_fit_cleaner
     params = {"n_estimators": 30, "num_leaves": 15, "max_depth": 6}
     with Client(cluster_address) as client:
         model, report = dask_fit_cleaner(method, planted_strips, FeatureSpec(), client, params=params)

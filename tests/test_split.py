@@ -7,7 +7,7 @@ import pytest
 
 from toolkit.cleaning.split import BUFFER, TEST, TRAIN, TileSplit, cv_splitter, split_from_strips
 from toolkit.cleaning.synthetic import planted_noise
-from toolkit.cleaning.train import collect, fit_cleaner
+from toolkit.cleaning.training import collect, fit_cleaner
 from toolkit.errors import InputError
 from toolkit.features import FeatureSpec
 from toolkit.io.las import write_points

@@ -104,7 +104,7 @@ def _strips(inputs):
 
 
 def _train(args, ex) -> int:
-    from toolkit.cleaning.train import collect, fit_cleaner, strip_fields
+    from toolkit.cleaning.training import collect, fit_cleaner, strip_fields
     from toolkit.features import FeatureSpec
     if args.model is None:
         raise InputError("--model", "no model prefix given", "pass --model models/NAME")
@@ -163,8 +163,8 @@ def _train_dask(args, ex, paths, spec) -> int:
     import numpy as np
 
     from toolkit.cleaning.learned import search_booster
-    from toolkit.cleaning.train import collect
-    from toolkit.scale import DEFAULT_PARAMS, VOID, dask_fit_cleaner
+    from toolkit.cleaning.training import collect
+    from toolkit.cleaning.dask_fit import DEFAULT_PARAMS, VOID, dask_fit_cleaner
     if args.method not in ("remove", "flip"):
         raise InputError("--dask", f"covers --method remove and flip, not {args.method}", "drop --dask for this method")
     if ex.client is None:
@@ -243,7 +243,7 @@ def check_known_classes(model, path, chunk_size: int) -> None:
 
 
 def _table(args, ex) -> int:
-    from toolkit.cleaning.table import make_table
+    from toolkit.cleaning.table1 import make_table
     if args.out is None:
         raise InputError("--out", "table needs --out", "pass a report directory")
     paths = [p for _, p in _strips(args.inputs)]
@@ -262,7 +262,7 @@ def _table(args, ex) -> int:
 
 
 def _calibrate(args, ex) -> int:
-    from toolkit.cleaning.calibrate import calibration_report
+    from toolkit.cleaning.calibration import calibration_report
     from toolkit.evaluation import Evaluation, evaluate_strip, sum_counts
     paths = [str(p) for _, p in _strips(args.inputs)]
     parts = ex.map(evaluate_strip, paths, desc="evaluating", unit="strip", chunk_size=args.chunk_size)

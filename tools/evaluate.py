@@ -94,7 +94,7 @@ def main(args) -> int:
         print(f"{key}: mean IoU {100 * ev.mean_iou:.2f} % over {len(ev.classes)} classes{best}; "
               f"{ev.evaluated:,} points evaluated, {ev.removed:,} removed ({100 * ev.removed_share:.2f} %)")
     if args.calibration:
-        from toolkit.cleaning.calibrate import calibration_report
+        from toolkit.cleaning.calibration import calibration_report
         print(calibration_report(evaluations["original"]))
     print(f"report: {written['markdown']}")
     return 0

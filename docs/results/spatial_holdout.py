@@ -6,8 +6,8 @@ are the test area and the rest train: 80 k / 20 k sampled points, LightGBM defau
 Run after `make table1`: `.venv/bin/python docs/results/spatial_holdout.py`.
 """
 import glob, numpy as np, laspy
-from toolkit.cleaning.table import _specs
-from toolkit.cleaning.train import collect, make_estimator, evaluate_decision
+from toolkit.cleaning.table1 import _specs
+from toolkit.cleaning.training import collect, make_estimator, evaluate_decision
 from toolkit.cleaning.model_io import CleaningModel
 from toolkit.parallel import Executor
 

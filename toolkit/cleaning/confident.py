@@ -18,12 +18,9 @@ import numpy as np
 
 from ..errors import InputError, MissingDependencyError
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
-from .inference import CompiledForest
+from .base import GIVEN_LABEL_PARAMS as DEFAULT_PARAMS  # noqa: F401  (the name callers know)
+from .base import VOID, GivenLabelModel, given_labels, probability_of
 from .learned import _fast
-
-VOID = 255
-DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
-                  "min_child_samples": 20, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8}
 
 
 def _cleanlab():
@@ -45,8 +42,12 @@ def confident_issues(label_index: np.ndarray, proba: np.ndarray, thresholds: np.
     return issue, best
 
 
-class ConfidentCleaner:
-    """Confident learning on out-of-fold LightGBM probabilities of the majority labels."""
+class ConfidentCleaner(GivenLabelModel):
+    """Confident learning on out-of-fold LightGBM probabilities of the majority labels.
+
+    ``label_quality`` is cleanlab's self-confidence: the model's probability of the point's own
+    label (1 for a label the model does not cover, which it keeps as it is).
+    """
 
     def __init__(self, n_splits: int = 3, action: str = "remove", params: dict | None = None,
                  min_class_points: int = 30, n_jobs: int = 1, random_state: int | None = 0):
@@ -67,15 +68,10 @@ class ConfidentCleaner:
         cl = _cleanlab()
         X = np.asarray(X, np.float32)
         label = np.asarray(label, np.uint8)
-        classes, counts = np.unique(label[label != VOID], return_counts=True)
-        self.classes_ = classes[counts >= self.min_class_points].astype(np.uint8)
-        if len(self.classes_) < 2:
-            raise InputError("training data", "fewer than two classes with enough points",
-                             f"give at least {self.min_class_points} points of two classes")
-        use = np.isin(label, self.classes_)
+        use = self._given_classes(label)
         Xu, yu = X[use], np.searchsorted(self.classes_, label[use])
-        params = _fast({**DEFAULT_PARAMS, **(self.params or {})})
-        seed = self.random_state if isinstance(self.random_state, int) else 0
+        params = _fast(self._lightgbm_params())
+        seed = self._seed()
         proba = np.zeros((len(yu), len(self.classes_)))
         gu = None if groups is None else np.asarray(groups)[use]
         folds = cv_splitter(self.n_splits, seed, gu)
@@ -102,28 +98,25 @@ class ConfidentCleaner:
         self.used_ = use
         final = LGBMClassifier(objective="multiclass", verbose=-1, n_jobs=self.n_jobs, random_state=seed, **params)
         final.fit(Xu, yu)
-        self.booster_ = final.booster_
-        self.forest_ = CompiledForest.from_booster(self.booster_)
+        self._set_booster(final.booster_)
         self.n_features_in_ = X.shape[1]
         return self
 
     @classmethod
     def from_booster(cls, booster, classes, thresholds, action: str = "remove") -> "ConfidentCleaner":
         self = cls(action=action)
-        self.booster_, self.forest_ = booster, CompiledForest.from_booster(booster)
-        self.classes_ = np.asarray(classes, np.uint8)
+        self._set_booster(booster, classes)
         self.thresholds_ = np.asarray(thresholds, np.float64)
-        self.n_features_in_ = self.forest_.num_features
         return self
 
-    def predict_proba(self, X) -> np.ndarray:
-        p = self.forest_.predict(X)
-        return p[:, None] if p.ndim == 1 else p
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        label = given_labels(label, hist, "confident")
+        return np.where(np.isin(label, self.classes_), probability_of(self.classes_, self.predict_proba(X), label), 1.0)
 
-    def decide(self, X, label, proba=None):
+    def decide(self, X, label=None, hist=None):
         """Points whose label is not among the model's classes are kept as they are."""
-        label = np.asarray(label, np.uint8)
-        p = self.predict_proba(X) if proba is None else proba
+        label = given_labels(label, hist, "confident")
+        p = self.predict_proba(X)
         known = np.isin(label, self.classes_)
         idx = np.searchsorted(self.classes_, label)
         idx = np.minimum(idx, len(self.classes_) - 1)

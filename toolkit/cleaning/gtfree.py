@@ -23,12 +23,10 @@ import numpy as np
 from ..errors import InputError
 from ..histogram import normalize
 from . import ACTION_FLIP, ACTION_KEEP
-from .inference import CompiledForest
+from .base import GIVEN_LABEL_PARAMS as DEFAULT_PARAMS  # noqa: F401  (the name callers know)
+from .base import VOID, Cleaner, GivenLabelModel, given_labels, probability_of
 
-VOID = 255
 K = 19
-DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
-                  "min_child_samples": 20, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8}
 
 
 def _decision(new, label):
@@ -38,7 +36,7 @@ def _decision(new, label):
     return new, keep, np.where(new != label, ACTION_FLIP, ACTION_KEEP).astype(np.uint8)
 
 
-class VoteSmoother:
+class VoteSmoother(Cleaner):
     """argmax of ``self_weight`` x own normalised votes + the neighbours' mean normalised votes.
 
     Its features are the neighbourhood means without the point itself (``nb_h_*`` first, as
@@ -58,17 +56,33 @@ class VoteSmoother:
         self.n_features_in_ = X.shape[1]
         return self
 
-    def decide(self, X, label, hist=None):
+    def _scores(self, X, hist):
         if hist is None:
             raise InputError("smooth", "no histograms given", "pass the points' label histograms")
-        score = self.self_weight * normalize(hist)[:, :K] + np.asarray(X, np.float64)[:, :K]
+        return self.self_weight * normalize(hist)[:, :K] + np.asarray(X, np.float64)[:, :K]
+
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """The given label's share of the smoothed votes (1 where there are none)."""
+        label = given_labels(label, hist, "smooth")
+        score = self._scores(X, hist)
+        total = score.sum(axis=1)
+        own = np.where(label < K, score[np.arange(len(label)), np.minimum(label, K - 1)], 0.0)
+        return np.divide(own, total, out=np.ones(len(label)), where=total > 0)
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "smooth")
+        score = self._scores(X, hist)
         new = np.argmax(score, axis=1).astype(np.uint8)
         none = score.max(axis=1) <= 0
         return _decision(np.where(none, label, new), label)
 
 
-class ContextRelabeller:
-    """Own votes x a context model of the given labels (see the module docstring)."""
+class ContextRelabeller(GivenLabelModel):
+    """Own votes x a context model of the given labels (see the module docstring).
+
+    ``label_quality``: the given label's share of ``(h + eps) * p ** beta`` over the model's
+    classes (0 for a label outside them).
+    """
 
     needs_hist = True
 
@@ -87,42 +101,40 @@ class ContextRelabeller:
         from lightgbm import LGBMClassifier
         X = np.asarray(X, np.float32)
         y = np.asarray(label, np.uint8)
-        seed = self.random_state if isinstance(self.random_state, int) else 0
+        seed = self._seed()
         for r in range(max(1, self.rounds)):
-            classes, counts = np.unique(y[y != VOID], return_counts=True)
-            self.classes_ = classes[counts >= self.min_class_points].astype(np.uint8)
-            if len(self.classes_) < 2:
-                raise InputError("training data", "fewer than two classes with enough points",
-                                 f"give at least {self.min_class_points} points of two classes")
-            use = np.isin(y, self.classes_)
+            use = self._given_classes(y)
             m = LGBMClassifier(objective="multiclass", verbose=-1, n_jobs=self.n_jobs, random_state=seed + r,
-                               **{**DEFAULT_PARAMS, **(self.params or {})})
+                               **self._lightgbm_params())
             m.fit(X[use], np.searchsorted(self.classes_, y[use]))
-            self.booster_ = m.booster_
-            self.forest_ = CompiledForest.from_booster(self.booster_)
+            self._set_booster(m.booster_)
             if r + 1 < self.rounds and hist is not None:
                 y, _, _ = self.decide(X, label, hist)
         self.n_features_in_ = X.shape[1]
         return self
 
     @classmethod
-    def from_booster(cls, booster, classes, beta: float = 1.0, eps: float = 0.05) -> "ContextRelabeller":
-        self = cls(beta=beta, eps=eps)
-        self.booster_, self.forest_ = booster, CompiledForest.from_booster(booster)
-        self.classes_ = np.asarray(classes, np.uint8)
-        self.n_features_in_ = self.forest_.num_features
+    def from_booster(cls, booster, classes, beta: float = 1.0, eps: float = 0.05,
+                     rounds: int = 1) -> "ContextRelabeller":
+        self = cls(beta=beta, eps=eps, rounds=rounds)
+        self._set_booster(booster, classes)
         return self
 
-    def predict_proba(self, X) -> np.ndarray:
-        p = self.forest_.predict(np.ascontiguousarray(X, dtype=np.float32))
-        return p[:, None] if p.ndim == 1 else p
-
-    def decide(self, X, label, hist=None):
+    def _scores(self, X, hist):
         if hist is None:
             raise InputError("relabel", "no histograms given", "pass the points' label histograms")
-        label = np.asarray(label, np.uint8)
         p = self.predict_proba(X)
         h = normalize(hist)[:, self.classes_.astype(np.intp)]
-        score = np.log(h + self.eps) + self.beta * np.log(np.clip(p, 1e-4, 1.0))
+        return np.log(h + self.eps) + self.beta * np.log(np.clip(p, 1e-4, 1.0))
+
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        label = given_labels(label, hist, "relabel")
+        score = self._scores(X, hist)
+        post = np.exp(score - score.max(axis=1, keepdims=True))
+        return probability_of(self.classes_, post / post.sum(axis=1, keepdims=True), label)
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "relabel")
+        score = self._scores(X, hist)
         new = self.classes_[np.argmax(score, axis=1)]
         return _decision(new, label)

@@ -8,14 +8,14 @@
 * :class:`RemoveOrFlip` — one decision per point from both models: keep the majority when the
   remover trusts it, else flip when the flipper is confident of another class, else remove.
 
-Each scores every point first (``score`` / ``predict_proba``) and decides afterwards
+Each rates every point first (``label_quality`` / ``predict_proba``) and decides afterwards
 (``decide``), so thresholds can be changed without retraining. The search space keeps trees at
 most 8 deep so the compiled inference (:mod:`.inference`) can use its fast complete-tree kernel.
 
 >>> from toolkit.cleaning.synthetic import planted_noise
 >>> d = planted_noise(3000, seed=1)
 >>> r = NoiseRemover(n_iter=2, random_state=0).fit(d.X, d.label, d.truth)
->>> r.score(d.X).shape, 0.5 < r.cv_score_ <= 1.0
+>>> r.label_quality(d.X).shape, 0.5 < r.cv_score_ <= 1.0
 ((3000,), True)
 """
 
@@ -27,6 +27,7 @@ from scipy.stats import loguniform, uniform
 from ..errors import InputError
 from ..metrics import class_ids, iou_from_confusion
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from .base import Cleaner, given_labels, probability_of
 from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
 from .split import cv_splitter
 
@@ -302,7 +303,7 @@ def out_of_fold(X, y, objective: str, params: dict, cv: int, random_state, n_job
     return out
 
 
-class NoiseRemover:
+class NoiseRemover(Cleaner):
     """Learns whether a point's majority label is right; removes the points it doubts.
 
     ``tune`` (None, "global" or "per_class") replaces the fixed ``threshold`` by thresholds chosen
@@ -353,8 +354,8 @@ class NoiseRemover:
             self.thresholds_ = t
         return self
 
-    def score(self, X) -> np.ndarray:
-        """Probability that each point's majority label is right."""
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """Probability that each point's majority label is right (needs neither label nor hist)."""
         return self.forest_.predict(X)
 
     def point_thresholds(self, label) -> np.ndarray | float:
@@ -364,16 +365,16 @@ class NoiseRemover:
             return self.threshold
         return t[np.minimum(np.asarray(label, np.int64), K_CLASSES - 1)]
 
-    def decide(self, X, label, scores=None):
-        label = np.asarray(label, np.uint8)
-        p = self.score(X) if scores is None else scores
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "remove")
+        p = self.label_quality(X)
         keep = p >= self.point_thresholds(label)
         clean = np.where(keep, label, VOID).astype(np.uint8)
         action = np.where(keep, ACTION_KEEP, ACTION_REMOVE).astype(np.uint8)
         return clean, keep, action
 
 
-class LabelFlipper:
+class LabelFlipper(Cleaner):
     """Learns the true class of each point; every point gets the predicted class."""
 
     def __init__(self, n_iter: int = 10, cv: int = 3, params: dict | None = None, n_jobs: int = 1,
@@ -439,15 +440,19 @@ class LabelFlipper:
         p = self.predict_proba(X) if proba is None else proba
         return self.classes_[self.predict_index(p)]
 
-    def decide(self, X, label, proba=None):
-        label = np.asarray(label, np.uint8)
-        new = self.predict(X, proba).astype(np.uint8)
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """The flipper's probability of each point's given label (0 for a class it never saw)."""
+        return probability_of(self.classes_, self.predict_proba(X), given_labels(label, hist, "flip"))
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "flip")
+        new = self.predict(X).astype(np.uint8)
         keep = np.ones(len(label), bool)
         action = np.where(new != label, ACTION_FLIP, ACTION_KEEP).astype(np.uint8)
         return new, keep, action
 
 
-class RemoveOrFlip:
+class RemoveOrFlip(Cleaner):
     """One decision per point: keep, flip or remove (the paper's proposed combination).
 
     Keep the majority label where the remover's probability that it is right is at least
@@ -482,8 +487,11 @@ class RemoveOrFlip:
 
     @classmethod
     def from_models(cls, remover: NoiseRemover, flipper: LabelFlipper, keep_threshold=0.5, flip_threshold=0.5,
-                    thresholds=None, classes=None):
-        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold, classes=classes)
+                    thresholds=None, classes=None, tune: bool | None = None):
+        """A remove-or-flip over two fitted models; ``tune`` (default: whether ``thresholds`` are
+        given) asks :func:`~toolkit.cleaning.training.fit_cleaner` to choose the tuned rule."""
+        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold, classes=classes,
+                   tune=thresholds is not None if tune is None else tune)
         self.remover_, self.flipper_ = remover, flipper
         self.n_features_in_ = remover.n_features_in_
         if thresholds is not None:
@@ -491,7 +499,6 @@ class RemoveOrFlip:
             if t.shape != (K_CLASSES,):
                 raise InputError("model", f"{t.size} remove-or-flip thresholds, need {K_CLASSES}", "retrain")
             self.thresholds_ = t
-            self.tune = True
         return self
 
     def _choice(self, proba):
@@ -515,11 +522,14 @@ class RemoveOrFlip:
         label = np.asarray(label, np.uint8)
         new, p_right = self._final(label, r.oof_, *self._choice(f.oof_))
         self.thresholds_ = tune_thresholds(p_right, new, np.asarray(truth), class_ids(self.classes))
-        self.tune = True
         return self
 
-    def decide(self, X, label):
-        label = np.asarray(label, np.uint8)
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """The remover's probability that each point's given label is right."""
+        return self.remover_.label_quality(X)
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "remove-or-flip")
         # Both models see the same rows: find the distinct rows once and score only those.
         X = np.ascontiguousarray(X, dtype=np.float32)
         first, inverse = unique_rows(X)

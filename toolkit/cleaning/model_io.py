@@ -78,14 +78,10 @@ class CleaningModel:
             if unknown not in ("keep", "remove"):
                 raise InputError("--unknown", f"unknown policy {unknown!r}", "use error, keep or remove")
         if self.method == "entropy":
-            clean, keep, action = self.estimator.decide(hist, label)
-        else:
-            if X is None or X.shape[1] != len(self.features):
-                raise InputError(where, "feature matrix does not match the model", "compute the model's features")
-            if getattr(self.estimator, "needs_hist", False):
-                clean, keep, action = self.estimator.decide(X, label, hist=hist)
-            else:
-                clean, keep, action = self.estimator.decide(X, label)
+            X = None    # its features are the histograms
+        elif X is None or X.shape[1] != len(self.features):
+            raise InputError(where, "feature matrix does not match the model", "compute the model's features")
+        clean, keep, action = self.estimator.decide(X, label, hist=hist)
         # Points without any class vote have no label to clean: they stay as they are.
         none = label == VOID
         if none.any():
@@ -260,8 +256,8 @@ def load_model(path) -> CleaningModel:
         est = VoteSmoother(d.get("self_weight", 0.5))
         est.classes_ = np.arange(19, dtype=np.uint8)
     elif method == "relabel":
-        est = ContextRelabeller.from_booster(boosters["context"], classes, d.get("beta", 1.0), d.get("eps", 0.05))
-        est.rounds = int(d.get("rounds", 1))
+        est = ContextRelabeller.from_booster(boosters["context"], classes, d.get("beta", 1.0), d.get("eps", 0.05),
+                                             int(d.get("rounds", 1)))
     else:
         est = ConfidentCleaner.from_booster(boosters["confident"], classes, d.get("thresholds", []),
                                             d.get("action", "remove"))

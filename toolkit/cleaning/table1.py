@@ -12,7 +12,7 @@ neighbourhood columns are repeated with the local shape features added ("+geo": 
 linearity, planarity, height above the local ground; see :mod:`toolkit.features`). "+v" methods use v_norm when the strips
 have it (after ``lt-occupancy``); without it those columns use the histogram only and say so.
 
-*Tuned* (``tuned=True`` in :func:`~toolkit.cleaning.train.make_estimator`): features plus the
+*Tuned* (``tuned=True`` in :func:`~toolkit.cleaning.training.make_estimator`): features plus the
 histogram's top share, top-2 margin and runner-up class; the remover's thresholds per majority
 class and the class-weighted flipper's per-class offsets chosen on out-of-fold probabilities of
 the training split for the best mean IoU over the class list; remove-or-flip takes the tuned
@@ -37,7 +37,7 @@ from ..io.atomic import check_writable, write_text_atomic
 from ..labels import CITYSCAPES
 from ..progress import log, progress
 from .learned import RemoveOrFlip
-from .train import collect, evaluate_decision, fit_cleaner, strip_fields
+from .training import collect, evaluate_decision, fit_cleaner, strip_fields
 
 
 def _specs(has_v: bool, cell: float) -> dict[str, FeatureSpec]:
@@ -170,8 +170,7 @@ def _table_one(paths, models_dir, protocol, has_v, max_points, test_size, seed, 
                               for sfx, plain, tuned in variants
                               for k, t in ((plain, False), (tuned, True))[:2 if with_tuned else 1]]:
         r, f = fitted[f"Removed{v}{suffix}"], fitted[f"Flipped{v}{suffix}"]
-        est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes)
-        est.tune = tune
+        est = RemoveOrFlip.from_models(r.estimator, f.estimator, classes=classes, tune=tune)
         t = time.perf_counter()
         model, report = fit_cleaner("remove-or-flip", sample, specs[key], idx[key], test_size, seed, n_iter,
                                     classes, estimator=est)

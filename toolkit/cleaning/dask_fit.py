@@ -3,7 +3,7 @@
 The in-process trainers (:mod:`toolkit.cleaning.learned`) search hyper-parameters on a bounded
 sample. For ground-truth sets too large for one process, :func:`dask_fit_cleaner` keeps the
 training rows where they were read — each strip's sample is computed by
-:func:`toolkit.cleaning.train.collect_strip` on a worker and stays there as one partition —
+:func:`toolkit.cleaning.training.collect_strip` on a worker and stays there as one partition —
 and fits ``lightgbm.DaskLGBMClassifier`` over the partitions (LightGBM's data-parallel
 training: each worker builds histograms of its rows, the workers exchange them). Only the
 partition sizes, class lists and counts come back to the client; the result is an ordinary
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
-from .features import FeatureSpec
+from ..errors import InputError
+from ..features import FeatureSpec
 
 VOID = 255
 DEFAULT_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
@@ -69,7 +69,7 @@ def _test_counts(part: dict, model_text: str, method: str, classes, threshold: f
     """Decisions on one partition's held-out rows; returns counts only."""
     import lightgbm as lgb
 
-    from .cleaning.inference import CompiledForest
+    from .inference import CompiledForest
 
     n = len(part["y_test"])
     if n == 0:
@@ -99,10 +99,10 @@ def dask_fit_cleaner(method: str, paths, spec: FeatureSpec, executor, max_points
     from lightgbm import DaskLGBMClassifier
     import dask.array as da
 
-    from .cleaning.learned import LabelFlipper, NoiseRemover
-    from .cleaning.model_io import CleaningModel
-    from .cleaning.train import check_training_fields, collect_strip
-    from .io.las import LasSource
+    from .learned import LabelFlipper, NoiseRemover
+    from .model_io import CleaningModel
+    from .training import check_training_fields, collect_strip
+    from ..io.las import LasSource
 
     if method not in ("remove", "flip"):
         raise InputError("--method", f"Dask training covers 'remove' and 'flip', not {method!r}",

@@ -355,7 +355,7 @@ def _method_scores(method, est, X, label, truth) -> dict:
     from sklearn.metrics import f1_score, roc_auc_score
     out = {}
     if method == "remove" and len(np.unique(label == truth)) == 2:
-        out["roc_auc"] = float(roc_auc_score(label == truth, est.score(X)))
+        out["roc_auc"] = float(roc_auc_score(label == truth, est.label_quality(X)))
     if method == "flip":
         out["f1_weighted"] = float(f1_score(truth, est.predict(X), average="weighted"))
     return out
