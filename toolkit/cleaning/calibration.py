@@ -56,8 +56,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..metrics import PAPER_BEST_CASE_MIOU, PAPER_TABLE1, Evaluation, normalise
+from ..errors import InputError
+from ..histogram import majority_label
+from ..io.las import LasSource
 from ..labels import CITYSCAPES
+from ..metrics import PAPER_BEST_CASE_MIOU, PAPER_TABLE1, Counts, Evaluation, count_labels, normalise
 
 # (predicted class, true class): the confusions figure 9(a) points out; the paper gives numbers for car only.
 _PAIRS = [("person", "sidewalk"), ("bicycle", "sidewalk"), ("person", "road"), ("bicycle", "road"),
@@ -90,3 +93,23 @@ def calibration_report(ev: Evaluation) -> str:
         p = "–" if paper is None else f"{paper:.1f}"
         lines.append(f"{what:<40} {o:>8} {p:>8}")
     return "\n".join(lines)
+
+
+def original_counts(path: str, chunk_size: int = 1_000_000) -> dict:
+    """Counts (as a dict) of one strip's untouched labels against its ``gt_label``: the histogram's
+    majority, or the ``label`` field of a strip without histograms. Map it over strips and sum
+    (:func:`toolkit.metrics.sum_counts`); the same figures as lt-evaluate's "original"."""
+    src = LasSource(path)
+    names = set(src.extra_names)
+    if "gt_label" not in names:
+        raise InputError(path, "no gt_label field", "pass --truth with strips that carry gt_label, "
+                         "or evaluate a dataset that has ground truth")
+    has_hist = all(n in names for n in CITYSCAPES.field_names)
+    if not has_hist and "label" not in names:
+        raise InputError(path, "no label histogram and no label field", "run lt-transfer first")
+    total = Counts()
+    for pc in src.chunks(chunk_size):
+        hist = pc.histogram() if has_hist else None
+        total += count_labels(pc["gt_label"], majority_label(hist) if has_hist else pc["label"], hist=hist,
+                              where=f"{path}: gt_label")
+    return total.to_dict()

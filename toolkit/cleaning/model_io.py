@@ -419,8 +419,9 @@ def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
 
 
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
-                unknown: str = "error") -> dict:
-    """Clean one strip: ``item = (input path, output path)``; returns a small summary."""
+                unknown: str = "error", creation_date=None) -> dict:
+    """Clean one strip: ``item = (input path, output path)``; returns a small summary.
+    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default)."""
     src_path, out_path = Path(item[0]), Path(item[1])
     check_writable(out_path, overwrite)
     model = _load_model_cached(str(Path(model_path).resolve()), *_stamp(model_path))
@@ -432,7 +433,8 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
         blocks = ((pc, None) for pc in src.chunks(chunk_size))
     else:
         blocks = strip_features(src_path, spec, chunk_size)
-    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label") as writer:
+    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label",
+                   creation_date=creation_date) as writer:
         for pc, X in blocks:
             if model.method == "entropy" and not all(f in pc for f in CITYSCAPES.field_names):
                 raise InputError(src_path, "no label histogram (hist_* fields)", "run lt-transfer first")
