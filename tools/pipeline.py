@@ -312,37 +312,42 @@ def _summary_of_evaluation(path: Path) -> dict:
 
 
 def stage_clean(ctx) -> dict:
-    """Table 1 over every method (optional), then train the chosen method and apply it to every point."""
-    o, seed = ctx.options, ctx.config["seed"]
+    """Table 1 over every method (optional), then train the chosen method and apply it to every point
+    (toolkit.cleaning.table / train / apply, options from the [clean] table)."""
+    from toolkit import cleaning
+    from toolkit.options import options_from_mapping
+    from toolkit.parallel import Executor
+
+    o, where = ctx.options, "pipeline config: [clean]"
     src = _latest_points(ctx, "cluster", "occupancy", "transfer")
     fields = _strip_fields(src)
-    has_truth = "gt_label" in fields
-    no_v = [] if "v_norm" in fields else ["--no-v"]
-    common = ["--seed", seed, "--test-size", o["test_size"], "--n-iter", o["n_iter"], "--max-points", o["max_points"]]
-    logs = ctx.config["_logs"]
-    if o["table"] and has_truth:      # Table 1 scores every method against the truth
-        argv = (["table", "--in", src, "--out", ctx.out_dir / "table", "--protocol", o.get("protocol", "both")]
-                + common + _execution(ctx.config))
-        if not o["neighbourhood"]:
-            argv.append("--no-neighbourhood")
-        if not o["gt_free"]:
-            argv.append("--no-gt-free")
-        if not o["geometry"]:
-            argv.append("--no-geometry")
-        call_tool("clean", argv, logs)
-    if o["apply"] == "none":  # Table 1 only (sample_data/table1.toml): nothing applied to every point
-        return {"method": "none"}
-    model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
-    # The applied model gets the features whose columns the table shows (they raise its IoU most).
-    # Not the GT-free one: with shape features it removed 20 % of the demo's points and lost 18
-    # points of mIoU (it gains only on strong noise), so it keeps its neighbourhood-only features.
-    features = (["--neighbourhood"] if o["neighbourhood"] else []) + (["--geometry"] if o["geometry"] else [])
-    if o["apply"] == "confident":
-        features = []
-    call_tool("clean", ["train", "--in", src, "--method", o["apply"], "--model", model] + common + features + no_v,
-              logs)
-    call_tool("clean", ["apply", "--in", src, "--model", model, "--out", ctx.out_dir / "points", "--unknown", "keep"]
-              + _execution(ctx.config), logs)
+    shared = {"seed": ctx.config["seed"], **{k: o[k] for k in ("test_size", "n_iter", "max_points")}}
+    log_dir = ctx.config["_logs"]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    ex = ctx.executor or Executor(ctx.config["execution"]["scheduler"], ctx.config["execution"]["workers"])
+    with open(log_dir / "clean.log", "a", encoding="utf-8") as log, contextlib.ExitStack() as stack:
+        if ctx.executor is None:
+            stack.enter_context(ex)
+        if o["table"] and "gt_label" in fields:      # Table 1 scores every method against the truth
+            table = options_from_mapping(cleaning.TableOptions, {**shared, "protocol": o.get("protocol", "both"),
+                                         **{k: o[k] for k in ("neighbourhood", "gt_free", "geometry")}}, where)
+            report = cleaning.table([src], ctx.out_dir / "table", table, executor=ex, overwrite=True)
+            log.write("".join(line + "\n" for line in report.lines()))
+        if o["apply"] == "none":  # Table 1 only (sample_data/table1.toml): nothing applied to every point
+            return {"method": "none"}
+        model = ctx.out_dir / "model" / o["apply"].replace("-", "_")
+        # The applied model gets the features whose columns the table shows (they raise its IoU most).
+        # Not the GT-free one: with shape features it removed 20 % of the demo's points and lost 18
+        # points of mIoU (it gains only on strong noise), so it keeps its neighbourhood-only features.
+        gt_free = o["apply"] == "confident"
+        train = options_from_mapping(cleaning.TrainOptions, {
+            **shared, "method": o["apply"], "v_norm": "v_norm" in fields,
+            "neighbourhood": o["neighbourhood"] and not gt_free, "geometry": o["geometry"] and not gt_free}, where)
+        report = cleaning.train([src], model, train, executor=ex, overwrite=True)
+        log.write("".join(line + "\n" for line in report.lines()))
+        report = cleaning.apply([src], model, ctx.out_dir / "points", cleaning.ApplyOptions(unknown="keep"),
+                                executor=ex, overwrite=True, creation_date=ctx.creation_date)
+        log.write("".join(line + "\n" for line in report.lines()))
     return {"method": o["apply"]}
 
 

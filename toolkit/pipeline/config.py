@@ -9,8 +9,12 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+from ..cleaning.stage import TableOptions
 from ..errors import InputError
 from ..io.textfiles import load_toml
+from ..options import options_to_dict
+
+_TABLE = options_to_dict(TableOptions())   # [clean]'s defaults come from the cleaning stage's options
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
@@ -30,8 +34,10 @@ DEFAULTS: dict = {
     "occupancy": {"enabled": True, "voxel_size": 0.05},
     "cluster": {"enabled": True, "k": 32},
     "evaluate": {"enabled": True},
-    "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
-              "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000, "protocol": "both"},
+    "clean": {"enabled": True, "apply": "remove-or-flip", "table": True,   # pipeline-only keys, then TableOptions'
+              **{k: _TABLE[k] for k in ("neighbourhood", "gt_free", "geometry", "test_size")},
+              "n_iter": 8,                 # the pipeline's own default (lt-clean: TableOptions.n_iter)
+              **{k: _TABLE[k] for k in ("max_points", "protocol")}},
     "evaluate_clean": {"enabled": True},
     "export": {"enabled": True, "tile_size": 50.0, "formats": ["laz", "npy"], "features": ["intensity"],
                "rgb": "label"},
