@@ -648,3 +648,30 @@ def test_cleaning_model_decides_through_the_one_signature(planted, fitted):
     assert voted.any()
     for a, b in zip(model.decide(hist, d.X[te], unknown="keep"), rof.decide(d.X[te], hist=hist)):
         assert np.array_equal(a[voted], b[voted])
+
+
+def test_stage_calls_take_one_options_object_and_the_creation_date(tmp_path):
+    """toolkit.cleaning.train / apply as a notebook calls them: options objects (also from a mapping, as
+    the pipeline builds them), no silent overwrite, and the LAS header date passed explicitly."""
+    import datetime
+    import os
+
+    from toolkit import cleaning
+    from toolkit.errors import OutputExistsError
+    from toolkit.options import options_from_mapping
+    _write_planted(tmp_path / "in", n=2000)
+    env = os.environ.get("SOURCE_DATE_EPOCH")
+    opts = options_from_mapping(cleaning.TrainOptions, {"n_iter": 0, "protocol": "random", "max_points": 3000}, "t")
+    report = cleaning.train([tmp_path / "in"], tmp_path / "m" / "rem", opts)
+    assert report.model == str(tmp_path / "m" / "rem.json") and set(report.splits) == {"train", "test"}
+    assert report.lines()[-1] == f"model: {report.model}" and "(random split)" in report.lines()[0]
+    with pytest.raises(OutputExistsError):
+        cleaning.train([tmp_path / "in"], tmp_path / "m" / "rem", opts)
+    day = datetime.date(2021, 3, 4)
+    applied = cleaning.apply([tmp_path / "in"], tmp_path / "m" / "rem", tmp_path / "out",
+                             cleaning.ApplyOptions(unknown="keep"), creation_date=day)
+    assert applied.strips == 2 and applied.points == 4000
+    assert applied.unchanged + applied.flipped + applied.removed == applied.points and applied.removed > 0
+    for s in (0, 1):
+        assert LasSource(tmp_path / "out" / "c0" / f"s{s}.las").header.creation_date == day
+    assert os.environ.get("SOURCE_DATE_EPOCH") == env           # nothing process-wide was set
