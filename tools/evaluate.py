@@ -78,7 +78,7 @@ def main(args) -> int:
     for line in lines[:-1]:
         print(line)
     if args.calibration and report.kind == "points":
-        from toolkit.cleaning.calibrate import calibration_report
+        from toolkit.cleaning.calibration import calibration_report
         print(calibration_report(report.original))
     print(lines[-1])
     return 0

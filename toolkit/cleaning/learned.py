@@ -8,14 +8,14 @@
 * :class:`RemoveOrFlip` — one decision per point from both models: keep the majority when the
   remover trusts it, else flip when the flipper is confident of another class, else remove.
 
-Each scores every point first (``score`` / ``predict_proba``) and decides afterwards
+Each rates every point first (``label_quality`` / ``predict_proba``) and decides afterwards
 (``decide``), so thresholds can be changed without retraining. The search space keeps trees at
 most 8 deep so the compiled inference (:mod:`.inference`) can use its fast complete-tree kernel.
 
 >>> from toolkit.cleaning.synthetic import planted_noise
 >>> d = planted_noise(3000, seed=1)
 >>> r = NoiseRemover(n_iter=2, random_state=0).fit(d.X, d.label, d.truth)
->>> r.score(d.X).shape, 0.5 < r.cv_score_ <= 1.0
+>>> r.label_quality(d.X).shape, 0.5 < r.cv_score_ <= 1.0
 ((3000,), True)
 """
 
@@ -25,11 +25,13 @@ import numpy as np
 from scipy.stats import loguniform, uniform
 
 from ..errors import InputError
-from ..evaluation import iou_from_confusion
+from ..arrays import unique_rows
 from ..labels import NUM_CLASSES as K_CLASSES
 from ..labels import VOID_TRAIN_ID as VOID
+from ..metrics import class_ids, iou_from_confusion
 from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
-from .inference import DEDUP_MAX_SHARE, CompiledForest, unique_rows
+from .base import Cleaner, given_labels, probability_of
+from .inference import DEDUP_MAX_SHARE, CompiledForest
 from .split import cv_splitter
 
 SEARCH_SPACE = {
@@ -301,7 +303,7 @@ def out_of_fold(X, y, objective: str, params: dict, cv: int, random_state, n_job
     return out
 
 
-class NoiseRemover:
+class NoiseRemover(Cleaner):
     """Learns whether a point's majority label is right; removes the points it doubts.
 
     ``tune`` (None, "global" or "per_class") replaces the fixed ``threshold`` by thresholds chosen
@@ -334,7 +336,6 @@ class NoiseRemover:
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
-            from ..evaluation import class_ids
             self.oof_ = out_of_fold(X, d, "binary", self.best_params_, self.cv, self.random_state, self.n_jobs,
                                     groups=groups)
             self.thresholds_ = tune_thresholds(self.oof_, label, truth, class_ids(self.classes),
@@ -353,8 +354,8 @@ class NoiseRemover:
             self.thresholds_ = t
         return self
 
-    def score(self, X) -> np.ndarray:
-        """Probability that each point's majority label is right."""
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """Probability that each point's majority label is right (needs neither label nor hist)."""
         return self.forest_.predict(X)
 
     def point_thresholds(self, label) -> np.ndarray | float:
@@ -364,16 +365,16 @@ class NoiseRemover:
             return self.threshold
         return t[np.minimum(np.asarray(label, np.int64), K_CLASSES - 1)]
 
-    def decide(self, X, label, scores=None):
-        label = np.asarray(label, np.uint8)
-        p = self.score(X) if scores is None else scores
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "remove")
+        p = self.label_quality(X)
         keep = p >= self.point_thresholds(label)
         clean = np.where(keep, label, VOID).astype(np.uint8)
         action = np.where(keep, ACTION_KEEP, ACTION_REMOVE).astype(np.uint8)
         return clean, keep, action
 
 
-class LabelFlipper:
+class LabelFlipper(Cleaner):
     """Learns the true class of each point; every point gets the predicted class."""
 
     def __init__(self, n_iter: int = 10, cv: int = 3, params: dict | None = None, n_jobs: int = 1,
@@ -403,7 +404,6 @@ class LabelFlipper:
         self.forest_ = CompiledForest.from_booster(self.booster_)
         self.n_features_in_ = X.shape[1]
         if self.tune:
-            from ..evaluation import class_ids
             self.oof_ = out_of_fold(X, y, "multiclass", self.best_params_, self.cv, self.random_state, self.n_jobs,
                                     sample_weight=weights, groups=groups)
             self.bias_ = tune_bias(self.oof_, self.classes_, truth, class_ids(self.classes))
@@ -440,15 +440,19 @@ class LabelFlipper:
         p = self.predict_proba(X) if proba is None else proba
         return self.classes_[self.predict_index(p)]
 
-    def decide(self, X, label, proba=None):
-        label = np.asarray(label, np.uint8)
-        new = self.predict(X, proba).astype(np.uint8)
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """The flipper's probability of each point's given label (0 for a class it never saw)."""
+        return probability_of(self.classes_, self.predict_proba(X), given_labels(label, hist, "flip"))
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "flip")
+        new = self.predict(X).astype(np.uint8)
         keep = np.ones(len(label), bool)
         action = np.where(new != label, ACTION_FLIP, ACTION_KEEP).astype(np.uint8)
         return new, keep, action
 
 
-class RemoveOrFlip:
+class RemoveOrFlip(Cleaner):
     """One decision per point: keep, flip or remove (the paper's proposed combination).
 
     Keep the majority label where the remover's probability that it is right is at least
@@ -483,8 +487,11 @@ class RemoveOrFlip:
 
     @classmethod
     def from_models(cls, remover: NoiseRemover, flipper: LabelFlipper, keep_threshold=0.5, flip_threshold=0.5,
-                    thresholds=None, classes=None):
-        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold, classes=classes)
+                    thresholds=None, classes=None, tune: bool | None = None):
+        """A remove-or-flip over two fitted models; ``tune`` (default: whether ``thresholds`` are
+        given) asks :func:`~toolkit.cleaning.training.fit_cleaner` to choose the tuned rule."""
+        self = cls(keep_threshold=keep_threshold, flip_threshold=flip_threshold, classes=classes,
+                   tune=thresholds is not None if tune is None else tune)
         self.remover_, self.flipper_ = remover, flipper
         self.n_features_in_ = remover.n_features_in_
         if thresholds is not None:
@@ -492,7 +499,6 @@ class RemoveOrFlip:
             if t.shape != (K_CLASSES,):
                 raise InputError("model", f"{t.size} remove-or-flip thresholds, need {K_CLASSES}", "retrain")
             self.thresholds_ = t
-            self.tune = True
         return self
 
     def _choice(self, proba):
@@ -509,7 +515,6 @@ class RemoveOrFlip:
     def tune_from_oof(self, label, truth) -> "RemoveOrFlip":
         """Choose the per-class thresholds of the tuned rule on the two models' out-of-fold
         probabilities of the training points (both fitted on the same rows)."""
-        from ..evaluation import class_ids
         r, f = self.remover_, self.flipper_
         if not (hasattr(r, "oof_") and hasattr(f, "oof_")):
             raise InputError("remove-or-flip", "the models carry no out-of-fold probabilities",
@@ -517,11 +522,14 @@ class RemoveOrFlip:
         label = np.asarray(label, np.uint8)
         new, p_right = self._final(label, r.oof_, *self._choice(f.oof_))
         self.thresholds_ = tune_thresholds(p_right, new, np.asarray(truth), class_ids(self.classes))
-        self.tune = True
         return self
 
-    def decide(self, X, label):
-        label = np.asarray(label, np.uint8)
+    def label_quality(self, X, label=None, hist=None) -> np.ndarray:
+        """The remover's probability that each point's given label is right."""
+        return self.remover_.label_quality(X)
+
+    def decide(self, X, label=None, hist=None):
+        label = given_labels(label, hist, "remove-or-flip")
         # Both models see the same rows: find the distinct rows once and score only those.
         X = np.ascontiguousarray(X, dtype=np.float32)
         first, inverse = unique_rows(X)

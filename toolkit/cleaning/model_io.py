@@ -77,14 +77,10 @@ class CleaningModel:
             if unknown not in ("keep", "remove"):
                 raise InputError("--unknown", f"unknown policy {unknown!r}", "use error, keep or remove")
         if self.method == "entropy":
-            clean, keep, action = self.estimator.decide(hist, label)
-        else:
-            if X is None or X.shape[1] != len(self.features):
-                raise InputError(where, "feature matrix does not match the model", "compute the model's features")
-            if getattr(self.estimator, "needs_hist", False):
-                clean, keep, action = self.estimator.decide(X, label, hist=hist)
-            else:
-                clean, keep, action = self.estimator.decide(X, label)
+            X = None    # its features are the histograms
+        elif X is None or X.shape[1] != len(self.features):
+            raise InputError(where, "feature matrix does not match the model", "compute the model's features")
+        clean, keep, action = self.estimator.decide(X, label, hist=hist)
         # Points without any class vote have no label to clean: they stay as they are.
         none = label == VOID
         if none.any():
@@ -259,8 +255,8 @@ def load_model(path) -> CleaningModel:
         est = VoteSmoother(d.get("self_weight", 0.5))
         est.classes_ = np.arange(19, dtype=np.uint8)
     elif method == "relabel":
-        est = ContextRelabeller.from_booster(boosters["context"], classes, d.get("beta", 1.0), d.get("eps", 0.05))
-        est.rounds = int(d.get("rounds", 1))
+        est = ContextRelabeller.from_booster(boosters["context"], classes, d.get("beta", 1.0), d.get("eps", 0.05),
+                                             int(d.get("rounds", 1)))
     else:
         est = ConfidentCleaner.from_booster(boosters["confident"], classes, d.get("thresholds", []),
                                             d.get("action", "remove"))
@@ -422,8 +418,9 @@ def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
 
 
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
-                unknown: str = "error") -> dict:
-    """Clean one strip: ``item = (input path, output path)``; returns a small summary."""
+                unknown: str = "error", creation_date=None) -> dict:
+    """Clean one strip: ``item = (input path, output path)``; returns a small summary.
+    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default)."""
     src_path, out_path = Path(item[0]), Path(item[1])
     check_writable(out_path, overwrite)
     model = _load_model_cached(str(Path(model_path).resolve()), *_stamp(model_path))
@@ -435,7 +432,8 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
         blocks = ((pc, None) for pc in src.chunks(chunk_size))
     else:
         blocks = strip_features(src_path, spec, chunk_size)
-    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label") as writer:
+    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label",
+                   creation_date=creation_date) as writer:
         for pc, X in blocks:
             if model.method == "entropy" and not all(f in pc for f in CITYSCAPES.field_names):
                 raise InputError(src_path, "no label histogram (hist_* fields)", "run lt-transfer first")

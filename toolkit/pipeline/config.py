@@ -11,6 +11,7 @@ import inspect
 from pathlib import Path
 
 from ..align import AlignOptions
+from ..cleaning.stage import TableOptions
 from ..cluster import ClusterOptions
 from ..errors import InputError
 from ..evaluation import EvaluateOptions
@@ -29,6 +30,8 @@ def _from_options(options, *keys: str) -> dict:
     values = options_to_dict(options)
     return {k: values[k] for k in keys}
 
+
+_TABLE = options_to_dict(TableOptions())   # [clean]'s defaults come from the cleaning stage's options
 
 STAGE_ORDER = ("simulate", "segment", "transfer", "align", "occupancy", "cluster", "evaluate",
                "clean", "evaluate_clean", "export", "render", "report")
@@ -64,8 +67,10 @@ DEFAULTS: dict = {
     "occupancy": {"enabled": True, **options_to_dict(OccupancyOptions())},
     "cluster": {"enabled": True, **{k: v for k, v in options_to_dict(ClusterOptions()).items() if k != "seed"}},
     "evaluate": {"enabled": True, **_from_options(EvaluateOptions(), "unlabelled", "figures")},
-    "clean": {"enabled": True, "apply": "remove-or-flip", "table": True, "neighbourhood": True, "gt_free": True,
-              "geometry": True, "test_size": 0.15, "n_iter": 8, "max_points": 200000, "protocol": "both"},
+    "clean": {"enabled": True, "apply": "remove-or-flip", "table": True,   # pipeline-only keys, then TableOptions'
+              **{k: _TABLE[k] for k in ("neighbourhood", "gt_free", "geometry", "test_size")},
+              "n_iter": 8,                 # the pipeline's own default (lt-clean: TableOptions.n_iter)
+              **{k: _TABLE[k] for k in ("max_points", "protocol")}},
     "evaluate_clean": {"enabled": True, **_from_options(EvaluateOptions(), "unlabelled", "figures")},
     "export": {"enabled": True, **_from_options(ExportOptions(), "tile_size", "formats", "features", "rgb")},
     "render": {"enabled": True, "width": 960, "height": 600, "backend": "splat"},
