@@ -25,7 +25,6 @@ import contextlib
 import json
 import sys
 import time
-from importlib import import_module
 from pathlib import Path
 
 from toolkit.errors import InputError
@@ -49,24 +48,7 @@ def build_parser():
     return p
 
 
-# -- running the stage tools in-process ----------------------------------------------------------
-
-def call_tool(name: str, argv: list[str], log_dir: Path) -> None:
-    """Run ``lt-<name>``'s own parse + main in-process; its stdout goes to <out>/logs/<name>.log."""
-    module = import_module(f"tools.{name}")
-    args = module.build_parser().parse_args([str(a) for a in argv])
-    args.verbose, args.quiet = 0, False
-    log_dir.mkdir(parents=True, exist_ok=True)
-    with open(log_dir / f"{name}.log", "a", encoding="utf-8") as fh, contextlib.redirect_stdout(fh):
-        print(f"$ lt-{name} " + " ".join(str(a) for a in argv))
-        code = module.main(args)
-    if code:
-        raise InputError(f"lt-{name}", f"stage failed with exit code {code}", f"see {log_dir / (name + '.log')}")
-
-
-def _execution(cfg: dict) -> list[str]:
-    return ["--scheduler", cfg["execution"]["scheduler"], "--workers", cfg["execution"]["workers"]]
-
+# -- the stages: each builds its options object and calls one library function ------------------
 
 def _dataset_dir(ctx) -> Path:
     if "segment" in ctx.stage_dirs:

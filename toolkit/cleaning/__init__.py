@@ -19,9 +19,8 @@ Cleaners are scikit-learn estimators (``BaseEstimator``: parameters in ``__init_
   :func:`calibrate`, each with its options object (what ``lt-clean`` and the pipeline run).
 """
 
-ACTION_KEEP, ACTION_FLIP, ACTION_REMOVE = 0, 1, 2
-
-from .stage import (ApplyOptions, ApplyReport, CalibrateOptions, CalibrationReport, TableOptions,  # noqa: E402
+from .base import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from .stage import (ApplyOptions, ApplyReport, CalibrateOptions, CalibrationReport, TableOptions,
                     TableReport, TrainOptions, TrainReport, apply, calibrate, table, train)
 
 __all__ = ["ACTION_KEEP", "ACTION_FLIP", "ACTION_REMOVE", "train", "apply", "table", "calibrate", "TrainOptions",

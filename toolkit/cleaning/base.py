@@ -28,6 +28,9 @@ from ..histogram import majority_label
 from ..labels import VOID_TRAIN_ID as VOID
 from .inference import CompiledForest
 
+#: The decision a cleaner makes per point (the ``action`` field of a cleaned strip).
+ACTION_KEEP, ACTION_FLIP, ACTION_REMOVE = 0, 1, 2
+
 # LightGBM settings of the models of the given labels (confident learning, the context relabeller).
 GIVEN_LABEL_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth": 8, "learning_rate": 0.1,
                       "min_child_samples": 20, "subsample": 0.8, "subsample_freq": 1, "colsample_bytree": 0.8}

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError, MissingDependencyError
-from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from .base import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .base import GIVEN_LABEL_PARAMS as DEFAULT_PARAMS  # noqa: F401  (the name callers know)
 from .base import VOID, GivenLabelModel, given_labels, probability_of
 from .learned import _fast

@@ -19,7 +19,7 @@ from ..metrics import class_ids, count_labels, iou_from_confusion
 from ..errors import InputError
 from ..histogram import entropy, majority_label
 from ..labels import VOID_TRAIN_ID as VOID
-from . import ACTION_KEEP, ACTION_REMOVE
+from .base import ACTION_KEEP, ACTION_REMOVE
 from .base import Cleaner
 
 _TOLERANCE = 1e-6  # entropies are float32: "zero" means below this

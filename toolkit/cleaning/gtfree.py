@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import InputError
 from ..histogram import normalize
 from ..labels import NUM_CLASSES as K
-from . import ACTION_FLIP, ACTION_KEEP
+from .base import ACTION_FLIP, ACTION_KEEP
 from .base import GIVEN_LABEL_PARAMS as DEFAULT_PARAMS  # noqa: F401  (the name callers know)
 from .base import VOID, Cleaner, GivenLabelModel, given_labels, probability_of
 

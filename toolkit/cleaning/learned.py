@@ -29,7 +29,7 @@ from ..arrays import unique_rows
 from ..labels import NUM_CLASSES as K_CLASSES
 from ..labels import VOID_TRAIN_ID as VOID
 from ..metrics import class_ids, iou_from_confusion
-from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from .base import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .base import Cleaner, given_labels, probability_of
 from .inference import DEDUP_MAX_SHARE, CompiledForest
 from .split import cv_splitter

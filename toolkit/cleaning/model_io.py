@@ -26,7 +26,7 @@ from ..io.atomic import check_writable, write_text_atomic
 from ..io.las import LasSource, LasWriter
 from ..io.names import name_problem
 from ..labels import CITYSCAPES, VOID_TRAIN_ID as VOID
-from . import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
+from .base import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .confident import ConfidentCleaner
 from .entropy import EntropyFilter
 from .gtfree import ContextRelabeller, VoteSmoother
