@@ -66,7 +66,7 @@ from scipy.spatial.transform import Rotation
 
 from .errors import InputError, ManifestError
 from .io.names import missing_reason, name_problem, normalised
-from .io.textfiles import load_toml
+from .io.textfiles import load_json, load_toml
 from .geometry import Camera, Pose, Trajectory
 from .labels import LabelSet, get_label_set
 
@@ -620,7 +620,7 @@ def write_relocated_manifest(ds: "Dataset", out_dir, labels_dir: str = "labels")
             table["trajectory"] = str((ds.root / table["trajectory"]).resolve())
         if "boxes" in table:
             # lt-boxes-1 names strips exactly as the manifest lists them: rewrite them for this one
-            data = json.loads(campaign.boxes_path.read_text(encoding="utf-8"))
+            data = load_json(campaign.boxes_path, "boxes file", "restore it or rerun lt-import")
             for box in data.get("boxes", []):
                 box["strip"] = str((ds.root / box["strip"]).resolve())
             boxes = out_dir / campaign.name / "boxes.json"

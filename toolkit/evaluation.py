@@ -36,6 +36,7 @@ import numpy as np
 from .errors import InputError
 from .evaluation_boxes import MARGIN
 from .histogram import majority_label
+from .io.textfiles import read_json_or
 from .labels import CITYSCAPES, NUM_BINS, VOID_TRAIN_ID
 from .metrics import (NUM_CLASSES, PAPER_BEST_CASE_MIOU, PAPER_ORIGINAL_MIOU, PAPER_TABLE1,  # noqa: F401
                       PAPER_TABLE1_COLUMNS, PAPER_TABLE1_MEAN, Counts, Evaluation, _name, _plt, check_truth,
@@ -348,10 +349,8 @@ def transfer_options(inputs) -> dict:
     for item in _as_list(inputs):
         path = Path(item) / "transfer.json"
         if path.is_file():
-            try:
-                return json.loads(path.read_text(encoding="utf-8")).get("options", {}) or {}
-            except (OSError, ValueError):
-                return {}
+            data = read_json_or(path, {})
+            return (data.get("options", {}) or {}) if isinstance(data, dict) else {}
     return {}
 
 

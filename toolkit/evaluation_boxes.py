@@ -50,6 +50,7 @@ import numpy as np
 from .errors import InputError
 from .histogram import majority_label
 from .labels import CITYSCAPES, NUM_CLASSES, VOID_TRAIN_ID
+from .metrics import sum_parts
 
 BOXES_FORMAT = "lt-boxes-1"
 MARGIN = 0.3                                   # [m] ignored shell around every box
@@ -548,13 +549,7 @@ def score_strip(strip_path, dataset_path, campaign: int, strip: int, boxes: list
 
 
 def sum_box_counts(parts: Iterable[dict | None]) -> BoxCounts | None:
-    total = None
-    for p in parts:
-        if p is None:
-            continue
-        c = BoxCounts.from_dict(p)
-        total = c if total is None else total + c
-    return total
+    return sum_parts(BoxCounts, parts)
 
 
 def write_scorecard(out_dir, scores: dict[str, BoxScore], per_strip: dict[str, BoxScore] | None = None,

@@ -310,14 +310,20 @@ def _pct(x) -> str:
 
 
 
-def sum_counts(parts: Iterable[dict | None]) -> Counts | None:
+def sum_parts(cls, parts: Iterable[dict | None]):
+    """The sum of additive counts given as ``to_dict()`` parts (None parts skipped; None if none):
+    what the strips' tasks return, summed on the client. ``cls`` has ``from_dict`` and ``+``."""
     total = None
     for p in parts:
         if p is None:
             continue
-        c = Counts.from_dict(p)
+        c = cls.from_dict(p)
         total = c if total is None else total + c
     return total
+
+
+def sum_counts(parts: Iterable[dict | None]) -> Counts | None:
+    return sum_parts(Counts, parts)
 
 
 # -- figures of these numbers (matplotlib, imported when drawn) ---------------------------

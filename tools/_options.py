@@ -104,7 +104,28 @@ def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None, section: 
         for action in parser._actions:
             if action.required and action.dest in given:
                 action.required = False
-    return parser.parse_args(argv)
+    return _resolve_old_spellings(parser, parser.parse_args(argv))
+
+
+def add_old_spelling(container, flag: str, new_dest: str, **kwargs) -> None:
+    """A hidden option ``flag`` that is the old name of the option stored in ``new_dest``
+    (``--voxel`` for ``--voxel-size``): old scripts and ``--config`` files keep working, ``--help``
+    shows one name. The value moves to ``new_dest`` after parsing (an explicitly given new name wins)."""
+    action = container.add_argument(flag, dest=flag.lstrip("-").replace("-", "_"), default=argparse.SUPPRESS,
+                                    help=argparse.SUPPRESS, **kwargs)
+    action.old_spelling_of = new_dest
+
+
+def _resolve_old_spellings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    for action in parser._actions:
+        new = getattr(action, "old_spelling_of", None)
+        if new is None or not hasattr(args, action.dest):
+            continue
+        old_value = getattr(args, action.dest)
+        delattr(args, action.dest)
+        if getattr(args, new, None) == parser.get_default(new):     # the new name was not given
+            setattr(args, new, old_value)
+    return args
 
 
 def run_tool(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,

@@ -12,7 +12,6 @@ unaligned) and ``align_report.md``; with ``--write-strips`` the aligned strips a
 
 from __future__ import annotations
 
-import argparse
 
 from toolkit import align
 from toolkit.align import AlignOptions
@@ -20,8 +19,8 @@ from toolkit.errors import InputError
 from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
 
-from ._options import (add_chunk_size, add_dataset, add_execution_options, add_inputs, add_out, make_parser,
-                       options_from_args, run_tool)
+from ._options import (add_chunk_size, add_dataset, add_execution_options, add_inputs, add_old_spelling, add_out,
+                       make_parser, options_from_args, run_tool)
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -45,8 +44,7 @@ def build_parser():
     p.add_argument("--reference", default=d("reference"), help="campaign to align onto; empty: the first")
     p.add_argument("--tile-size", type=float, default=d("tile_size"), help="tile edge [m]; one transform per tile")
     p.add_argument("--grid-origin", type=_pair, default=d("grid_origin"), help="x,y of a tile corner [m]")
-    p.add_argument("--tile-origin", dest="tile_origin", type=_pair, default=argparse.SUPPRESS,
-                   help=argparse.SUPPRESS)                      # the old spelling of --grid-origin
+    add_old_spelling(p, "--tile-origin", "grid_origin", type=_pair)
     p.add_argument("--support", type=float, default=d("support"),
                    help="margin [m] around a tile whose samples also inform its transform (not given: half a tile)")
     p.add_argument("--sample-voxel", type=float, default=d("sample_voxel"), help="finest ICP scale [m]")
@@ -69,8 +67,7 @@ def build_parser():
 
 
 def main(args) -> int:
-    aliases = {"grid_origin": args.tile_origin} if hasattr(args, "tile_origin") else {}
-    report = align.run(args.inputs, args.out, options_from_args(AlignOptions, args, **aliases), dataset=args.dataset,
+    report = align.run(args.inputs, args.out, options_from_args(AlignOptions, args), dataset=args.dataset,
                        executor=executor_from_args(args), overwrite=args.overwrite)
     print(report.outputs["transforms"])
     return 0

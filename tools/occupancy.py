@@ -13,7 +13,6 @@ tile size. The stage is :func:`toolkit.occupancy.run`.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 from toolkit import occupancy
@@ -22,8 +21,8 @@ from toolkit.occupancy import OccupancyOptions
 from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
 
-from ._options import (add_chunk_size, add_dataset, add_execution_options, add_inputs, add_out, make_parser,
-                       options_from_args, run_tool)
+from ._options import (add_chunk_size, add_dataset, add_execution_options, add_inputs, add_old_spelling, add_out,
+                       make_parser, options_from_args, run_tool)
 
 
 def _triple(text: str) -> tuple[float, float, float]:
@@ -49,8 +48,7 @@ def build_parser():
     p.add_argument("--transforms", type=Path, default=None,
                    help="transforms.json from lt-align: points are aligned on the fly before voxelising")
     p.add_argument("--voxel-size", type=float, default=d("voxel_size"), help="voxel edge [m]")
-    p.add_argument("--voxel", dest="voxel", type=float, default=argparse.SUPPRESS,
-                   help=argparse.SUPPRESS)                      # the old spelling of --voxel-size
+    add_old_spelling(p, "--voxel", "voxel_size", type=float)
     p.add_argument("--tile-size", type=float, default=d("tile_size"),
                    help="tile edge [m] (a multiple of --voxel-size); memory is bounded by one tile's points")
     p.add_argument("--grid-origin", type=_triple, default=d("grid_origin"), help="x,y,z of a voxel corner [m]")
@@ -60,8 +58,7 @@ def build_parser():
 
 
 def main(args) -> int:
-    aliases = {"voxel_size": args.voxel} if hasattr(args, "voxel") else {}
-    report = occupancy.run(args.inputs, args.out, options_from_args(OccupancyOptions, args, **aliases),
+    report = occupancy.run(args.inputs, args.out, options_from_args(OccupancyOptions, args),
                            dataset=args.dataset, transforms=args.transforms, executor=executor_from_args(args),
                            overwrite=args.overwrite)
     print(report.outputs["report"])

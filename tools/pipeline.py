@@ -31,6 +31,7 @@ from toolkit.errors import InputError
 from toolkit.io.atomic import write_text_atomic
 from toolkit.io.lock import output_lock
 from toolkit.io.strips import find_strips
+from toolkit.io.textfiles import read_json_or
 from toolkit.pipeline import Stage, StageNotApplicable, run_stages
 from toolkit.pipeline.config import EXAMPLE, STAGE_ORDER, load_config
 from toolkit.pipeline.provenance import provenance
@@ -455,9 +456,8 @@ def stage_export(ctx) -> dict:
 
 
 def _read_json(path: Path, key: str | None = None) -> dict:
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    data = read_json_or(path, {})
+    if not isinstance(data, dict):
         return {}
     return data.get(key, {}) if key else data
 

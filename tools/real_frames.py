@@ -24,6 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from toolkit.io.textfiles import load_json
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 GOALS = {"car IoU": ("car", "iou", 0.85), "person IoU": ("person", "iou", 0.55)}
@@ -101,8 +103,8 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
         score = evaluation.run(out / f"{name}_transfer", out / f"{name}_score", dataset=ds, boxes=True,
                                overwrite=True)
         cards[name] = json.loads(json.dumps(score.to_dict()))
-        cards[name]["segment"] = json.loads((out / f"{name}_segment.json").read_text(encoding="utf-8"))
-        topts[name] = json.loads((out / f"{name}_transfer" / "transfer.json").read_text(encoding="utf-8"))["options"]
+        cards[name]["segment"] = load_json(out / f"{name}_segment.json", "segment report")
+        topts[name] = load_json(out / f"{name}_transfer" / "transfer.json", "transfer report")["options"]
     return cards, commands, topts
 
 
@@ -186,7 +188,7 @@ def main(argv=None) -> int:
     if args.page_only:
         if not record.is_file():
             raise SystemExit(f"error: {record}: not found; run without --page-only first")
-        run = json.loads(record.read_text(encoding="utf-8"))
+        run = load_json(record, "run record")
         args.segment_args, args.commit, args.run_date = run["segment_args"], run["commit"], run["date"]
         cards, commands, topts = run["cards"], run["commands"], run["transfer_options"]
     else:

@@ -17,7 +17,6 @@ be laid over the photo), ``trajectory`` (chase view at ``--time``), ``look-at`` 
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 from toolkit.options import default_of
@@ -25,7 +24,7 @@ from viz.render import (CLOUD_MODES, EXTRA_MODES, OCCL_ASKED, OCCL_HIDDEN, VIEWS
                         find_transfer_options, load_points, read_scan, with_decisions)
 from viz.render import run as render
 
-from ._options import add_seed, make_parser, options_from_args, run_tool
+from ._options import add_old_spelling, add_seed, make_parser, options_from_args, run_tool
 
 
 def _d(name):
@@ -78,7 +77,7 @@ def build_parser():
     o.add_argument("--overlay", action="store_true", help="draw the points over the photo of --image")
     o.add_argument("--max-depth", type=float, default=_d("max_depth"), help="overlay: only points nearer than this [m]")
     o.add_argument("--voxel-size", type=float, default=_d("voxel_size"), help="voxel size [m] for --slice")
-    o.add_argument("--voxel", type=float, default=None, help=argparse.SUPPRESS)     # the old spelling
+    add_old_spelling(o, "--voxel", "voxel_size", type=float)
     o.add_argument("--transfer-options", type=Path, default=_d("transfer_options"), metavar="FILE",
                    help="--color occlusion: the options the transfer used, a transfer.json or an lt-transfer "
                    "--config TOML (None: the transfer.json beside or above the inputs, else lt-transfer's "
@@ -97,9 +96,8 @@ def build_parser():
 
 
 def main(args) -> int:
-    voxel = args.voxel if args.voxel is not None else args.voxel_size
     report = render(list(args.inputs or []) + list(args.inputs_in or []), args.out,
-                    options_from_args(RenderOptions, args, voxel_size=voxel), overwrite=args.overwrite)
+                    options_from_args(RenderOptions, args), overwrite=args.overwrite)
     for line in report.lines:
         print(line)
     return 0

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from .atomic import TMP_PREFIX
+from .textfiles import read_json_or
 
 LOCK_NAME = ".lt-lock"
 _held: list[Path] = []
@@ -76,10 +77,7 @@ def sweep_temporaries(out_dir) -> int:
 
 
 def read_holder(out_dir) -> dict:
-    try:
-        return json.loads((Path(out_dir) / LOCK_NAME).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
+    return read_json_or(Path(out_dir) / LOCK_NAME, {})
 
 
 def _describe(holder: dict) -> str:

@@ -34,6 +34,16 @@ def load_json(path, what: str = "file", missing_fix: str = "check the path", inv
         raise InputError(path, f"{what} is not valid JSON ({exc})", invalid_fix) from None
 
 
+def read_json_or(path, default=None):
+    """Parsed JSON of ``path``, or ``default`` when it is missing, unreadable or not JSON: for
+    records that are optional by design (a stage marker, a lock's holder, a report an earlier stage
+    may not have written). Anything a user gave us goes through :func:`load_json`, which says why."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return default
+
+
 def load_toml(path, what: str = "file", missing_fix: str = "check the path", invalid_fix: str = "fix its syntax") -> dict:
     """Parsed TOML of ``path``; a missing or malformed file is an :class:`InputError`."""
     path, text = _read(path, what, missing_fix)

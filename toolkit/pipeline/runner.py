@@ -37,6 +37,7 @@ from typing import Any, Callable, Sequence
 
 from ..errors import InputError, ToolkitError
 from ..io.atomic import TMP_PREFIX, write_text_atomic
+from ..io.textfiles import read_json_or
 from ..progress import heartbeat, log
 
 MARKER = ".stage.json"
@@ -159,10 +160,7 @@ def _stage_key(stage: Stage, upstream: dict[str, str]) -> str:
 
 
 def _read_marker(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
+    return read_json_or(path, None)
 
 
 def _not_applicable(stage: Stage, final: Path, reason: str, config: dict, upstream: dict, records: list,

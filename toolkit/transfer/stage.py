@@ -236,17 +236,15 @@ def options_from_table(table: Mapping[str, Any] | None, where: str = "options") 
 def load_options(path) -> TransferOptions:
     """The options a transfer used: a ``transfer.json`` (its ``options``) or an lt-transfer
     ``--config`` TOML (keys = lt-transfer's long option names, top level or under ``[transfer]``)."""
-    from ..io.textfiles import load_toml
+    from ..io.textfiles import load_json, load_toml
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "transfer options file not found", "pass the transfer.json lt-transfer wrote, "
                          "or the TOML config it ran with")
     if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"not readable JSON ({exc})", "pass the transfer.json lt-transfer wrote") from None
+        data = load_json(path, "transfer options", "pass the transfer.json lt-transfer wrote",
+                         "pass the transfer.json lt-transfer wrote")
         opts = data.get("options") if isinstance(data, dict) else None
         if not isinstance(opts, dict):
             raise InputError(path, "has no 'options' table", "pass the transfer.json lt-transfer wrote")
