@@ -209,3 +209,19 @@ def test_no_import_against_the_layers(graph):
                        f"import layer {theirs[0]} ({theirs[1]}); rule: lower layers never import higher ones")
     assert not bad, (f"{len(bad)} import(s) against the layer table of docs/architecture.md (Import rule):\n  "
                      + "\n  ".join(bad))
+
+
+def test_void_and_the_class_count_are_defined_only_in_labels(graph):
+    """VOID (255) and the class count (19 classes, 20 bins) have one definition, in toolkit/labels.py;
+    every other module imports them, so they cannot drift apart."""
+    modules, _ = graph
+    found = []
+    for name, path in modules.items():
+        if name == "toolkit.labels":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant) and node.value.value in (255, 19, 20):
+                for target in node.targets:
+                    if isinstance(target, ast.Name) and re.search(r"VOID|NUM_(CLASSES|BINS)|^K(_CLASSES)?$", target.id):
+                        found.append(f"{_file(modules, name)}:{node.lineno} {target.id} = {node.value.value}")
+    assert not found, "define these in toolkit/labels.py and import them:\n  " + "\n  ".join(found)

@@ -35,13 +35,13 @@ from ..io.las import LasSource
 from ..io.lock import output_lock
 from ..io.strips import find_strips, output_path
 from ..labels import CITYSCAPES
+from ..labels import VOID_TRAIN_ID as VOID
 from ..metrics import Evaluation, sum_counts
 from ..parallel import Executor
 
 METHODS = ("entropy", "remove", "flip", "remove-or-flip", "confident", "smooth", "relabel")
 GT_FREE = ("confident", "smooth", "relabel")   # methods that never read a truth field
 LEARNED = ("remove", "flip", "remove-or-flip")
-VOID = 255
 
 
 # -- options ----------------------------------------------------------------------------------
