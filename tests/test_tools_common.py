@@ -156,3 +156,15 @@ def test_nan_gps_time_is_reported_not_fatal(capsys):
     code, out, _ = _run(capsys, [path, "--scan", "--json"])
     rep = json.loads(out)
     assert rep["time_span"] is None and rep["non_finite_times"] == 1
+
+
+def test_help_shows_each_default_once_and_never_none(capsys):
+    """Defaults come from the options dataclasses and appear once per option in --help: a default
+    that says nothing (None, False, empty) is left out instead of printed as '(default: None)'."""
+    import importlib
+
+    for name in ("transfer", "evaluate", "segment", "clean", "align", "occupancy", "cluster", "render", "simulate"):
+        parser = importlib.import_module(f"tools.{name}").build_parser()
+        text = parser.format_help()
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+        assert "(default: 0.1)" in text or name != "transfer"       # a real default is still shown

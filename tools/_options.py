@@ -35,9 +35,20 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_BAD_INPUT)
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default once, from the options dataclass: appended as "(default: X)" unless
+    it says nothing (None, an empty value, a flag's False) or the help text already explains it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.default in (None, False, "", (), []) or action.default is argparse.SUPPRESS
+                or "default" in text or "%(default)" in text):
+            return text
+        return super()._get_help_string(action)
+
+
 def make_parser(prog: str, description: str, overwrite: bool = True) -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description=description,
-                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = _Parser(prog=prog, description=description, formatter_class=_HelpFormatter)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more output (-vv: debug, tracebacks)")
     parser.add_argument("-q", "--quiet", action="store_true", help="errors only, no progress bars")
