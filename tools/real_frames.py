@@ -174,9 +174,10 @@ def main(argv=None) -> int:
                    "the tool's default input size)")
     p.add_argument("--transfer-args", default="", help="lt-transfer options for every source (default: none, "
                    "the tool's defaults)")
-    p.add_argument("--nuscenes-transfer-args", default="--camera-margin 1.5",
-                   help="added for the nuScenes keyframe (its sweep holds the ego vehicle around the cameras; "
-                        "lt-import says so)")
+    p.add_argument("--nuscenes-transfer-args", default="",
+                   help="added for the nuScenes keyframe (default: none; its sweep holds the ego vehicle around "
+                        "the cameras, and the transfer's derived camera margin, --no-ego-margin to switch off, "
+                        "stops the traced segments beyond it)")
     p.add_argument("--page-only", action="store_true", help="rewrite --md from the last run in --out (no rerun)")
     args = p.parse_args(argv)
     if args.segment_args is None:

@@ -61,7 +61,11 @@ def build_parser():
                    "pyramid level blocks (closes gaps between scan lines; 0: voxels only)")
     p.add_argument("--near", type=float, default=_d("near"), help="[m] see --far-level")
     p.add_argument("--camera-margin", type=float, default=_d("camera_margin"), help="[m] the traced segment stops "
-                   "this far short of the camera (when the scan holds the vehicle itself)")
+                   "this far short of the camera (a floor for the margin derived from the scan, --no-ego-margin)")
+    p.add_argument("--no-ego-margin", dest="ego_margin", action="store_false", default=_d("ego_margin"),
+                   help="use --camera-margin as given; by default a view whose nearest occluders form a body around "
+                   "the camera (within 1 m of it, then an empty shell >= 1 m thick within 5 m: the scan holds the "
+                   "vehicle, as nuScenes' does) stops its segments just beyond that body; 0 on KITTI and strips")
     p.add_argument("--no-parallax", dest="parallax", action="store_false", default=_d("parallax"),
                    help="use --margin-rel / --near as given; by default each view's margins follow its camera <-> "
                    "scanner distance b (pull-back >= voxel * range / b, coarse level beyond near + cell * range / b): "

@@ -76,6 +76,17 @@ class TransferOptions:
         the points were scanned, b of tens of metres) keep their margins nearly unchanged; a
         single rotating scan with the camera beside the LiDAR (KITTI: b = 0.33 m) traces voxels
         only, and only where the camera's ray has left the laser's. False: the options as given.
+    camera_margin : [m] the traced segment stops this far short of the camera (a floor for the
+        derived margin below).
+    ego_margin : derive each view's camera margin from its scan (:func:`ego_margin`): the
+        occluders that sit on the camera's own vehicle — a chain of points that starts within
+        ``ego_gap`` metres of the camera centre, in steps under ``ego_gap``, and ends in an empty
+        shell at least ``ego_gap`` thick within ``ego_reach`` metres — are the vehicle body, and the
+        segment stops one coarse cell's diagonal beyond the farthest of them (never into the scene
+        beyond the shell). A rotating scan with the LiDAR on the roof (nuScenes) sees the roof
+        and not the ground beside the car, so its body is such a chain; a scan that does not
+        hold the vehicle (KITTI, mobile-mapping strips: nothing within ``ego_gap`` of a camera)
+        gets 0. False: ``camera_margin`` only.
     edge_px, edge_tol, edge_tol_rel : silhouette guard (0: off): a point that passed the occlusion
         test gets no vote where a surface nearer by more than ``edge_tol + edge_tol_rel * depth``
         lies within ``edge_px`` pixels of it in the image (a min-depth buffer of the occluders,
@@ -102,6 +113,9 @@ class TransferOptions:
     far_level: int = 2
     near: float = 2.0
     camera_margin: float = 0.0
+    ego_margin: bool = True
+    ego_gap: float = 1.0
+    ego_reach: float = 5.0
     time_window: float | None = 10.0
     zbuffer_footprint: float | None = None
     zbuffer_radius: int = 4
@@ -125,7 +139,7 @@ class TransferOptions:
             if not getattr(self, key) > 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be > 0, got {getattr(self, key)}", "")
         for key in ("margin_rel", "min_depth", "zbuffer_tol", "zbuffer_tol_rel", "camera_margin", "near", "edge_tol",
-                    "edge_tol_rel", "edge_px"):
+                    "edge_tol_rel", "edge_px", "ego_gap", "ego_reach"):
             if not getattr(self, key) >= 0:
                 raise InputError(f"--{key.replace('_', '-')}", f"must be >= 0, got {getattr(self, key)}", "")
         if self.margin is not None and not self.margin >= 0:
@@ -161,6 +175,44 @@ class TransferOptions:
             return self.margin_rel, 0.0
         cell = self.voxel_size * (1 << int(min(self.far_level, self.levels)))
         return max(self.margin_rel, self.voxel_size / baseline), (cell / baseline if self.far_level > 0 else 0.0)
+
+
+def ego_margin(occluders: np.ndarray, centre, opts: "TransferOptions") -> float:
+    """The camera margin [m] a view's own vehicle needs (``TransferOptions.ego_margin``), 0 when
+    the view's occluders hold no vehicle body.
+
+    ``occluders``: (n, 3) the points that enter the view's grid; ``centre``: the camera centre.
+    Sorted by distance d from the centre, the body is the run of points from the first (which
+    must lie within ``ego_gap``: the camera sits on the body) up to the first step of at least
+    ``ego_gap`` (the shell the body's shadow leaves empty), and that step must begin within
+    ``ego_reach``; else (no point near the camera, or the scene reaches the camera without a
+    shell — a road under a low camera) there is no body. The margin is the body's last distance
+    plus the diagonal of a level-``far_level`` cell (a body point's coarse cell reaches that far),
+    but at most the scene's first distance less a voxel diagonal (no scene voxel is dropped).
+
+    >>> body = np.array([[0.0, 0.2, 0.3], [0.0, 0.5, 1.2]])          # roof ahead of the camera
+    >>> scene = np.array([[0.0, -1.5, 8.0], [1.0, -1.5, 9.0]])
+    >>> round(ego_margin(np.vstack([body, scene]), np.zeros(3), TransferOptions()), 3)
+    1.993
+    >>> ego_margin(scene, np.zeros(3), TransferOptions())
+    0.0
+    """
+    pts = np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
+    gap, reach = float(opts.ego_gap), float(opts.ego_reach)
+    if not len(pts) or not gap > 0:
+        return 0.0
+    d = np.linalg.norm(pts - np.asarray(centre, dtype=np.float64).reshape(1, 3), axis=1)
+    d = np.sort(d[d < reach + gap])
+    if not len(d) or not d[0] < gap:
+        return 0.0
+    steps = np.flatnonzero(np.diff(np.append(d, np.inf)) >= gap)
+    k = int(steps[0])
+    if not d[k] < reach:
+        return 0.0
+    diag = np.sqrt(3.0) * opts.voxel_size
+    cell = np.sqrt(3.0) * opts.voxel_size * (1 << int(min(opts.far_level, opts.levels)))
+    scene = float(d[k + 1]) if k + 1 < len(d) else np.inf
+    return float(max(float(d[k]) + diag, min(float(d[k]) + cell, scene - diag)))
 
 
 def scanner_baseline(centre, times: np.ndarray | None = None, trajectory=None, sample: int = 2001) -> float:
@@ -253,12 +305,14 @@ class ViewStats:
     votes: int = 0
     occluders: int = 0        # points in the view's voxel grid / depth buffer
     grid_bytes: int = 0
+    camera_margin: float = 0.0   # the largest camera margin a view used (TransferOptions.ego_margin)
     seconds: dict = field(default_factory=lambda: {"project": 0.0, "occlusion": 0.0, "vote": 0.0})
 
     def add(self, other: "ViewStats") -> None:
         for k in ("window", "candidates", "in_image", "occluded", "votes", "occluders"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.grid_bytes = max(self.grid_bytes, other.grid_bytes)
+        self.camera_margin = max(self.camera_margin, other.camera_margin)
         for k, v in other.seconds.items():
             self.seconds[k] = self.seconds.get(k, 0.0) + v
 
@@ -298,8 +352,13 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
         if st is not None:
             st.grid_bytes = grid.nbytes
         margin_rel, near_rel = opts.margins_for(baseline)
+        camera_margin = opts.camera_margin
+        if opts.ego_margin:
+            camera_margin = max(camera_margin, ego_margin(xyz[occ], pose.t, opts))
+        if st is not None:
+            st.camera_margin = max(st.camera_margin, camera_margin)
         blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, margin_rel, opts.tracer,
-                           opts.far_level, opts.near, opts.camera_margin, per_voxel=opts.trace_per_voxel,
+                           opts.far_level, opts.near, camera_margin, per_voxel=opts.trace_per_voxel,
                            near_rel=near_rel, group_level=opts.trace_group_level)
     else:
         visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,

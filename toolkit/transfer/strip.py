@@ -291,6 +291,7 @@ def _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak, s
         "seen": tally.seen, "seen_share": tally.seen / tally.points if tally.points else 0.0,
         "occlusion": opts.occlusion, "tracer": opts.tracer if opts.occlusion == "raytrace" else None,
         "mode": mode, "window_peak_points": window_peak, "grid_peak_bytes": stats["view"].grid_bytes,
+        "camera_margin_max_m": round(stats["view"].camera_margin, 3),
         "seconds": {**{k: round(v, 4) for k, v in stats["view"].seconds.items()},
                     "labels_io": round(stats["labels_io"], 4), **{k: round(v, 4) for k, v in seconds.items()}},
         "options": asdict(opts),
