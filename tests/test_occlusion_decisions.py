@@ -205,3 +205,107 @@ def test_per_voxel_probes_agree_with_the_exact_tracer_on_real_frames():
     share, total = _agreement(xyz, [(c.camera, c.pose, {"baseline": scanner_baseline(c.pose.t)}) for c in cams.values()],
                               opts)
     assert total > 10_000 and share >= 0.999, share
+
+
+def _body_scene():
+    """A camera (at a voxel centre, looking +z, y down) on a vehicle whose hood the scan holds: a
+    sheet of points 7 cm below the camera from 1 cm to 1 m ahead, 2 m wide; a wall at 10 m seen
+    over the hood; a pillar at 5 m in front of part of the wall. Every segment from a wall point
+    to the camera crosses the hood's plane (y = 0.12) beyond its end (z > 1.27 m) or never, so the
+    hood hides nothing; the pillar hides what lies behind it."""
+    from toolkit.geometry import Camera, Pose
+
+    cam = Camera("c", 160, 120, 100.0, 100.0, 79.5, 59.5)
+    pose = Pose(np.eye(3), np.array([0.05, 0.05, 0.05]))
+    g = np.arange(-1.0, 1.0001, 0.04)
+    hx, hz = np.meshgrid(g, np.arange(0.06, 1.0001, 0.04))
+    hood = np.column_stack([hx.ravel(), np.full(hx.size, 0.12), hz.ravel()])
+    wx, wy = np.meshgrid(np.arange(-4.0, 4.0001, 0.05), np.arange(-3.0, 0.6001, 0.05))
+    wall = np.column_stack([wx.ravel(), wy.ravel(), np.full(wx.size, 10.0)])
+    px, py, pz = np.meshgrid(np.arange(-0.5, 0.5001, 0.04), np.arange(-2.0, 0.2001, 0.04), np.arange(4.9, 5.1001, 0.04))
+    pillar = np.column_stack([px.ravel(), py.ravel(), pz.ravel()])
+    return cam, pose, hood, wall, pillar
+
+
+def _behind_pillar(wall, centre, shrink):
+    """Exact truth: does the segment from each wall point to the camera cross the pillar's slab
+    (z 4.9..5.1) inside its x/y extent, shrunk (> 0) or grown (< 0) by ``shrink`` metres?"""
+    t = (5.0 - wall[:, 2]) / (centre[2] - wall[:, 2])
+    at = wall + t[:, None] * (centre - wall)
+    return ((np.abs(at[:, 0]) <= 0.5 - shrink) & (at[:, 1] >= -2.0 + shrink) & (at[:, 1] <= 0.2 - shrink))
+
+
+def test_the_camera_margin_follows_a_vehicle_body_around_the_camera():
+    from toolkit.transfer.core import ego_margin
+
+    cam, pose, hood, wall, pillar = _body_scene()
+    xyz = np.vstack([hood, wall, pillar])
+    n_hood, n_wall = len(hood), len(wall)
+    on_wall = slice(n_hood, n_hood + n_wall)
+    opts = TransferOptions()
+    far = np.hypot(1.0, 1.0) + 0.01                 # the hood's farthest point from the camera
+    m = ego_margin(xyz, pose.t, opts)
+    assert far < m < 4.0                            # beyond the body, short of the pillar (4.85 m)
+    new = occlusion_decisions(xyz, cam, pose, opts)
+    old = occlusion_decisions(xyz, cam, pose, replace(opts, ego_margin=False))
+    in_image = new.in_image[on_wall]
+    assert in_image.sum() > 10_000 and (old.in_image == new.in_image).all()
+    hidden_new, hidden_old = new.hidden[on_wall], old.hidden[on_wall]
+    clear = ~_behind_pillar(wall, pose.t, -0.6)     # rays that pass the pillar by more than 0.6 m
+    behind = _behind_pillar(wall, pose.t, 0.3)      # rays through its core
+    assert (in_image & clear).sum() > 5_000 and (in_image & behind).sum() > 500
+    # Without the margin the hood's cells around the camera hide (nearly) every wall point.
+    assert hidden_old[in_image & clear].mean() > 0.9
+    # With it: the body hides nothing, the pillar still hides what is behind it.
+    assert not hidden_new[in_image & clear].any()
+    assert hidden_new[in_image & behind].all()
+    # A hand-set margin is a floor: a larger one drops the pillar as an occluder.
+    wide = occlusion_decisions(xyz, cam, pose, replace(opts, camera_margin=6.0))
+    assert not wide.hidden[on_wall][in_image & behind].any()
+    # No body: the same scene without the hood has margin 0 and the same decisions either way.
+    scene = np.vstack([wall, pillar])
+    assert ego_margin(scene, pose.t, opts) == 0.0
+    a = occlusion_decisions(scene, cam, pose, opts)
+    b = occlusion_decisions(scene, cam, pose, replace(opts, ego_margin=False))
+    assert (a.hidden == b.hidden).all() and (a.in_image == b.in_image).all()
+
+
+def test_the_derived_camera_margin_is_zero_on_kitti_and_on_the_street(street):
+    """Neither a KITTI scan nor a mobile-mapping strip holds the vehicle: every view's derived
+    margin is 0 and its decisions are the old ones, point for point."""
+    from toolkit.io.las import LasSource
+    from toolkit.transfer.core import _bounds, ego_margin, scanner_baseline
+    from toolkit.transfer.strip import _load_view
+    from toolkit.transfer.views import frustum_mask
+
+    opts = TransferOptions()
+    ds = open_dataset(street)
+    checked = 0
+    for camp in ds.campaigns:
+        src = LasSource(camp.strips[0])
+        cloud = src.read()
+        t = cloud["gps_time"]
+        for im in camp.images[::3]:
+            v = _load_view(ds, camp, im, False)
+            near = np.linalg.norm(cloud.xyz - v.pose.t, axis=1) < opts.ego_reach + opts.ego_gap
+            assert ego_margin(cloud.xyz[near], v.pose.t, opts) == 0.0
+            checked += 1
+        v = _load_view(ds, camp, camp.images[0], False)
+        kw = dict(grid_origin=opts.grid_origin(src.header.mins), times=t, exposure_time=v.time, baseline=10.0)
+        a = occlusion_decisions(cloud, v.camera, v.pose, opts, **kw)
+        b = occlusion_decisions(cloud, v.camera, v.pose, replace(opts, ego_margin=False), **kw)
+        assert a.in_image.sum() > 1000 and (a.hidden == b.hidden).all()
+    assert checked >= 4
+    root = shared_path("kitti_object", "training")
+    from toolkit.geometry import kitti
+
+    for frame in kitti.frames(root):
+        cal = kitti.read_calib(frame.calib)
+        xyz = kitti.read_velodyne(frame.velodyne).xyz
+        occ = frustum_mask(xyz, cal.camera, cal.pose, far=80.0, margin=np.sqrt(3) * opts.voxel_size,
+                           bounds=_bounds(cal.camera))
+        assert ego_margin(xyz[occ], cal.pose.t, opts) == 0.0, frame.frame
+        b = scanner_baseline(cal.pose.t)
+        new = occlusion_decisions(xyz, cal.camera, cal.pose, opts, baseline=b)
+        old = occlusion_decisions(xyz, cal.camera, cal.pose, replace(opts, ego_margin=False), baseline=b)
+        assert (new.hidden == old.hidden).all() and (new.in_image == old.in_image).all()

@@ -17,7 +17,7 @@ from toolkit.geometry import kitti, nuscenes
 from toolkit.io.images import read_label_image, write_label_image
 from toolkit.io.las import read_points
 from toolkit.labels import CITYSCAPES
-from toolkit.transfer.core import transfer_labels
+from toolkit.transfer.core import TransferOptions, transfer_labels
 from toolkit.transfer.frames import write_frame_dataset
 from toolkit.transfer.occlusion import Open3DTracer, occluded_pyramid
 from toolkit.transfer.voxels import VoxelGrid
@@ -107,7 +107,7 @@ def test_nuscenes_raytrace_needs_the_camera_margin_and_tracers_agree(nuscenes_ri
     xyz = sweep.xyz
     views = [(c.camera, c.pose, np.full((900, 1600), i, np.uint8)) for i, c in enumerate(cams.values())]
     # The sweep holds the ego car around the cameras: without a camera margin it hides everything.
-    blind = transfer_labels(xyz, views, occlusion="raytrace")
+    blind = transfer_labels(xyz, views, occlusion="raytrace", ego_margin=False)
     seen = transfer_labels(xyz, views, occlusion="raytrace", camera_margin=1.5)
     assert (blind.sum(1) > 0).sum() < 0.5 * (seen.sum(1) > 0).sum()
     assert (seen.sum(1) == 2).sum() > 1000
@@ -118,6 +118,36 @@ def test_nuscenes_raytrace_needs_the_camera_margin_and_tracers_agree(nuscenes_ri
         ours = occluded_pyramid(grid, q, c.pose.t, 0.2, 0.03, 2, 2.0, 1.5)
         ref = Open3DTracer(grid, c.pose.t, far_level=2).occluded(q, c.pose.t, 0.2, 0.03, 2.0, 1.5)
         assert (ours == ref).mean() >= 0.999
+
+
+def test_nuscenes_keyframe_gets_its_coverage_without_a_hand_set_camera_margin(nuscenes_rig):
+    """The default derives each camera's margin from the sweep (the ego body around it): the
+    keyframe's coverage (in-image points within range that got a vote) is that of the hand-set
+    1.5 m, where without a margin the body hides most of it."""
+    from toolkit.transfer.core import _bounds, ego_margin
+    from toolkit.transfer.views import frustum_mask
+
+    cams, sweep, raw = nuscenes_rig
+    xyz = sweep.xyz
+    views = [(c.camera, c.pose, np.full((900, 1600), i, np.uint8)) for i, c in enumerate(cams.values())]
+    in_image = transfer_labels(xyz, views, occlusion="none").sum(1) > 0
+    origin = np.zeros(3)                            # a frame: the LiDAR at the origin, as lt-transfer takes it
+    cover = {}
+    for name, kw in {"default": {}, "hand-set 1.5 m": {"camera_margin": 1.5},
+                     "no margin": {"ego_margin": False}}.items():
+        seen = transfer_labels(xyz, views, occlusion="raytrace", scanner=origin, **kw).sum(1) > 0
+        assert not (seen & ~in_image).any()
+        cover[name] = seen.sum() / in_image.sum()
+    assert in_image.sum() > 15_000
+    assert cover["default"] >= 0.95 and cover["default"] >= cover["hand-set 1.5 m"] - 0.01, cover
+    assert cover["no margin"] < 0.6, cover
+    opts = TransferOptions()
+    margins = {}
+    for name, c in cams.items():
+        occ = frustum_mask(xyz, c.camera, c.pose, far=80.0, margin=np.sqrt(3) * 0.1, bounds=_bounds(c.camera))
+        margins[name] = ego_margin(xyz[occ], c.pose.t, opts)
+    # Each camera sits on the body (the roof within centimetres); none needs more than 2.5 m.
+    assert sum(m > 0 for m in margins.values()) >= 4 and max(margins.values()) < 2.5, margins
 
 
 def test_lt_transfer_on_real_frames(kitti_frame, nuscenes_rig, tmp_path):
