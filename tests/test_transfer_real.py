@@ -133,7 +133,7 @@ def test_nuscenes_keyframe_gets_its_coverage_without_a_hand_set_camera_margin(nu
     in_image = transfer_labels(xyz, views, occlusion="none").sum(1) > 0
     origin = np.zeros(3)                            # a frame: the LiDAR at the origin, as lt-transfer takes it
     cover = {}
-    for name, kw in {"default": {}, "hand-set 1.5 m": {"camera_margin": 1.5},
+    for name, kw in {"default": {}, "hand-set 1.5 m": {"camera_margin": 1.5, "ego_margin": False},
                      "no margin": {"ego_margin": False}}.items():
         seen = transfer_labels(xyz, views, occlusion="raytrace", scanner=origin, **kw).sum(1) > 0
         assert not (seen & ~in_image).any()

@@ -4,7 +4,8 @@ The layout is the plain-JSON export read by :mod:`toolkit.io.nuscenes`. The swee
 ``kind = "frames"`` campaign in the LiDAR frame; each camera keeps its own calibration (its
 ``lidar2cam`` already holds the ego motion to its exposure), so all six images are at time 0.
 Boxes (gravity centre, l w h, yaw about +z, LiDAR frame) are carried unchanged. nuScenes sweeps
-hold the ego vehicle's own roof around the cameras: run ``lt-transfer --camera-margin 1.5`` on it.
+hold the ego vehicle's own roof around the cameras; ``lt-transfer`` derives each camera's margin from
+the sweep (``TransferOptions.ego_margin``), so no ``--camera-margin`` is needed.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None,
                 if box.label not in NUSCENES_TRAIN_IDS:
                     b.notes.append(f"boxes.json: unknown label {box.label!r} kept as an ignore box")
                 b.add_box(strip, box.label, NUSCENES_TRAIN_IDS.get(box.label), box.center, box.size, box.yaw)
-        b.notes.append("nuScenes sweeps hold the ego vehicle around the cameras: run lt-transfer --camera-margin 1.5")
+        b.notes.append("nuScenes sweeps hold the ego vehicle around the cameras: lt-transfer derives each camera's "
+                       "margin from the sweep (--no-ego-margin to switch off)")
         return b.commit("frames", {"source": "nuscenes", "dir": str(root.resolve()), "frames": 1},
                         with_boxes=with_boxes)
