@@ -40,7 +40,7 @@ def main(argv=None) -> int:
         ds = args.out / name
         for label, kw in SETTINGS.items():
             dest = args.out / f"variant_{name}_{len(rows)}"
-            rep = transfer.run(ds, dest, replace(transfer.TransferOptions(), **kw), overwrite=True)
+            transfer.run(ds, dest, replace(transfer.TransferOptions(), **kw), overwrite=True)
             score = evaluation.run(dest, args.out / f"variant_{name}_{len(rows)}_score", dataset=ds, boxes=True,
                                    overwrite=True).to_dict()
             pooled = None
@@ -54,7 +54,6 @@ def main(argv=None) -> int:
             rows.append(f"| {name} | {label} | {_pct(t.coverage)} | "
                         + " | ".join(f"{_pct(f[k].get('precision'))} / {_pct(f[k].get('iou'))}" for k in f)
                         + f" | {'–' if cm is None else f'{cm:.2f}'} |")
-            del rep
     print("\n".join(rows))
     return 0
 
