@@ -223,6 +223,107 @@ def test_pipeline_refuses_a_locked_output(world, tmp_path):
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == []
 
 
+def _refused_while_held(lock, tool, argv, cwd):
+    """Run ``tool`` while this process holds ``lock``: one error line naming the holder."""
+    with lock:
+        res = run_tool(tool, argv, cwd)
+    line = _error_line(res)
+    assert res.rc == 2 and "in use by test-holder" in line and f"pid {os.getpid()}" in line, res
+    return res
+
+
+def test_segment_into_a_folder_is_locked(world, tmp_path):
+    from toolkit.io.lock import output_lock
+    out = tmp_path / "labels"
+    photos = world.dataset / "c0" / "images"
+    _refused_while_held(output_lock(out, "test-holder"), "segment",
+                        ["--images", photos, "--out", out, "--model", "labels",
+                         "--labels-from", world.dataset / "c0" / "labels", "-q"], tmp_path)
+    assert not list(out.rglob("*.png"))
+
+
+def test_segment_into_a_dataset_locks_the_dataset(world, tmp_path):
+    import shutil
+
+    from toolkit.io.lock import output_lock
+    ds = copy_dataset(world, tmp_path / "ds")
+    given = tmp_path / "given"
+    shutil.move(ds / "c0" / "labels", given)
+    (ds / "c0" / "labels").mkdir()
+    _refused_while_held(output_lock(ds, "test-holder", sweep=False), "segment",
+                        ["--dataset", ds, "--model", "labels", "--labels-from", given, "-q"], tmp_path)
+    assert not list((ds / "c0" / "labels").iterdir())
+
+
+def test_simulate_is_locked(tmp_path):
+    from toolkit.io.lock import LOCK_NAME, output_lock
+    out = tmp_path / "sim"
+    _refused_while_held(output_lock(out, "test-holder"), "simulate", ["--preset", "tiny", "--out", out, "-q"], tmp_path)
+    assert sorted(p.name for p in out.iterdir()) == [] and not (out / LOCK_NAME).exists()
+
+
+def test_render_locks_its_png_only(world, tmp_path):
+    from toolkit.io.lock import output_file_lock
+    png = tmp_path / "out" / "r.png"
+    _refused_while_held(output_file_lock(png, "test-holder"), "render",
+                        [world.transfer / "c0", "--out", png, "-q"], tmp_path)
+    assert sorted(p.name for p in png.parent.iterdir()) == []
+
+
+def test_render_figures_directory_is_locked(world, tmp_path):
+    from toolkit.io.lock import output_lock
+    ev = tmp_path / "ev"
+    assert run_tool("evaluate", ["--in", world.transfer, "--out", ev, "-q"], tmp_path).rc == 0
+    figs = tmp_path / "figs"
+    _refused_while_held(output_lock(figs, "test-holder"), "render",
+                        [ev / "evaluation.json", "--figures", "--out", figs, "-q"], tmp_path)
+    assert sorted(p.name for p in figs.iterdir()) == []
+
+
+def test_clean_calibrate_is_locked(world, tmp_path):
+    from toolkit.io.lock import output_lock
+    out = tmp_path / "cal"
+    _refused_while_held(output_lock(out, "test-holder"), "clean",
+                        ["calibrate", "--in", world.transfer, "--out", out, "-q"], tmp_path)
+    assert not (out / "calibration.json").exists()
+
+
+def test_import_locks_a_sibling_and_does_not_make_its_output(tmp_path):
+    from toolkit.importers.synthetic import write_kitti_object
+    from toolkit.io.lock import output_file_lock
+    src = tmp_path / "training"
+    write_kitti_object(src, frames=1, points=500)
+    out = tmp_path / "ds"
+    lock = output_file_lock(out, "test-holder")
+    with lock:
+        assert not out.exists() and (tmp_path / ".lt-lock.ds").is_file()
+    _refused_while_held(output_file_lock(out, "test-holder"), "import_",
+                        ["kitti-object", src, "--out", out, "-q"], tmp_path)
+    assert not out.exists() and not temporaries(tmp_path)
+
+
+def test_file_lock_sweeps_only_its_own_temporaries(tmp_path):
+    from toolkit.io.lock import output_file_lock
+    png = tmp_path / "r.png"
+    mine = [tmp_path / ".lt-tmp-1234abcd-r.png", tmp_path / ".lt-tmp-1234abcd-old-r.png"]
+    others = [tmp_path / ".lt-tmp-1234abcd-x-r.png", tmp_path / ".lt-tmp-1234abcd-s.png", tmp_path / "r.png.bak"]
+    for p in mine + others:
+        p.write_bytes(b"left by a killed writer")
+    (tmp_path / ".lt-tmp-5678abcd-r.png.d").mkdir()
+    with output_file_lock(png, "test-holder"):
+        assert not png.exists()
+    assert not any(p.exists() for p in mine) and all(p.exists() for p in others)
+    assert (tmp_path / ".lt-tmp-5678abcd-r.png.d").is_dir()
+    assert not (tmp_path / ".lt-lock.r.png").exists()
+
+
+def test_file_lock_inside_a_held_directory_is_reentrant(tmp_path):
+    from toolkit.io.lock import output_file_lock, output_lock
+    with output_lock(tmp_path / "out", "pipeline"):
+        with output_file_lock(tmp_path / "out" / "r.png", "render"):
+            assert not (tmp_path / "out" / ".lt-lock.r.png").exists()
+
+
 # -- 11: the whole pipeline config is checked before the first stage ------------------------------------
 
 def test_pipeline_bad_cluster_k_fails_before_any_stage(world, tmp_path):

@@ -28,6 +28,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
+from toolkit.io.lock import output_file_lock, output_lock
 from toolkit.progress import log
 
 from .drawing import (BACKENDS, available_backends, benchmark_backends, draw_legend, draw_title,  # noqa: F401
@@ -412,7 +413,9 @@ def _background(args, legend):
 def _figures(args) -> "RenderReport":
     from viz.figures import load_evaluations, paper_figures
 
-    written, skipped = paper_figures(load_evaluations(args.inputs), args.out, overwrite=args.overwrite)
+    evaluations = load_evaluations(args.inputs)
+    with output_lock(args.out, "lt-render --figures"):
+        written, skipped = paper_figures(evaluations, args.out, overwrite=args.overwrite)
     lines = [f"{name}: {path}" for name, path in written.items()]
     lines += [f"{name}: skipped ({why})" for name, why in skipped.items()]
     return RenderReport(str(args.out), "figures", tuple(lines), figures={k: str(v) for k, v in written.items()},
@@ -500,6 +503,11 @@ def _run(args) -> RenderReport:
             where, _, rest = problem.partition(": ")
             what, _, fix = rest.partition("; ")
             raise InputError(f"--backend {args.backend}", what, (fix + ", or use --backend splat").lstrip(", "))
+    with output_file_lock(out, "lt-render"):
+        return _draw(args, out)
+
+
+def _draw(args, out: Path) -> RenderReport:
     read = None
     if "occlusion" in args.color and not args.slice:
         if not (args.image or args.calib):

@@ -414,11 +414,12 @@ def calibrate(inputs, out=None, options: CalibrateOptions | None = None, *, exec
     from .calibration import original_counts
     o = options or CalibrateOptions()
     paths = [str(p) for _, p in _strip_items(inputs)]
-    with _opened(executor) as ex:
-        parts = ex.map(original_counts, paths, desc="evaluating", unit="strip", chunk_size=o.chunk_size)
-    ev = Evaluation.from_counts(sum_counts(parts), None if o.classes is None else list(o.classes))
-    if out is not None:
-        target = Path(out) / "calibration.json"
-        check_writable(target, overwrite)
-        write_text_atomic(target, json.dumps(ev.to_dict(), indent=1), overwrite=True)
+    with (output_lock(out, "lt-clean calibrate") if out is not None else contextlib.nullcontext()):
+        if out is not None:
+            check_writable(Path(out) / "calibration.json", overwrite)
+        with _opened(executor) as ex:
+            parts = ex.map(original_counts, paths, desc="evaluating", unit="strip", chunk_size=o.chunk_size)
+        ev = Evaluation.from_counts(sum_counts(parts), None if o.classes is None else list(o.classes))
+        if out is not None:
+            write_text_atomic(Path(out) / "calibration.json", json.dumps(ev.to_dict(), indent=1), overwrite=True)
     return CalibrationReport(ev)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import InputError
+from ..io.lock import output_file_lock
 from ..io.textfiles import load_json
 from .kitti import import_kitti_object
 from .nuscenes import import_nuscenes
@@ -78,6 +79,16 @@ def run(kind: str, source, out, options: ImportOptions | None = None, *, overwri
     (None: LasWriter's default).
     """
     options = ImportOptions() if options is None else options
+    if kind not in FORMATS:
+        raise InputError("format", f"unknown source format {kind!r}", f"use one of {', '.join(FORMATS)}")
+    # The sibling lock .lt-lock.<name>: ``out`` must not exist before the rename (toolkit.io.lock).
+    with output_file_lock(out, "lt-import"):
+        manifest = _import(kind, source, out, options, overwrite, creation_date)
+    content = load_json(Path(manifest).parent / "import.json", "import report")
+    return ImportReport(str(manifest), content)
+
+
+def _import(kind, source, out, options: ImportOptions, overwrite: bool, creation_date):
     name = options.name or None
     if kind == "kitti-object":
         manifest = import_kitti_object(source, out, overwrite, name, list(options.frames) or None,
@@ -89,5 +100,4 @@ def run(kind: str, source, out, options: ImportOptions | None = None, *, overwri
         manifest = import_nuscenes(source, out, overwrite, name, creation_date=creation_date)
     else:
         raise InputError("format", f"unknown source format {kind!r}", f"use one of {', '.join(FORMATS)}")
-    content = load_json(Path(manifest).parent / "import.json", "import report")
-    return ImportReport(str(manifest), content)
+    return manifest

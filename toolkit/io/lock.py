@@ -11,6 +11,9 @@ While it holds the lock a writer also removes what killed writers left in that d
 temporary files and folders named ``.lt-tmp-*`` (see :mod:`toolkit.io.atomic`). No one else can
 be writing them, because every writer of the directory holds its lock first.
 
+:func:`output_file_lock` does the same for one output path (a PNG, a dataset an importer renames
+into place) with the sibling lock file ``.lt-lock.<name>``, leaving the path itself alone.
+
 Locks are re-entrant within one process: a stage tool that the pipeline calls in-process on a
 directory inside the pipeline's locked output does not lock again.
 """
@@ -21,6 +24,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import shutil
 import socket
 import time
@@ -76,10 +80,15 @@ def sweep_temporaries(out_dir) -> int:
 
 
 def read_holder(out_dir) -> dict:
+    return _read_lock(Path(out_dir) / LOCK_NAME)
+
+
+def _read_lock(lock_path: Path) -> dict:
     try:
-        return json.loads((Path(out_dir) / LOCK_NAME).read_text(encoding="utf-8"))
+        holder = json.loads(Path(lock_path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+    return holder if isinstance(holder, dict) else {}
 
 
 def _describe(holder: dict) -> str:
@@ -98,17 +107,63 @@ def output_lock(out_dir, tool: str, where: str = "--out", sweep: bool = True):
     if _inside_held(real):
         yield out_dir
         return
-    lock_path = out_dir / LOCK_NAME
-    fd = _acquire(lock_path, out_dir, where)
+    with _holding(out_dir / LOCK_NAME, real, out_dir, tool, where):
+        if sweep:
+            sweep_temporaries(out_dir)
+        yield out_dir
+
+
+@contextlib.contextmanager
+def output_file_lock(path, tool: str, where: str = "--out", sweep: bool = True):
+    """Hold one output ``path`` (a file, or a directory that appears by rename) for ``tool``.
+
+    The lock file is the sibling ``.lt-lock.<name>``, so ``path`` itself is not created (a dataset
+    that an importer renames into place must not exist before the rename) and writers of other
+    names in the same folder are not held up. Only the parent folder is created. While holding it,
+    ``sweep`` removes what killed writers of this name left beside it: ``.lt-tmp-XXXXXXXX-<name>``
+    and ``.lt-tmp-XXXXXXXX-old-<name>`` (the names :mod:`toolkit.io.atomic` and the importers use).
+    """
+    path = Path(path)
+    parent = prepare_output_dir(path.parent, where)
+    real = Path(os.path.realpath(path))
+    if _inside_held(real):
+        yield path
+        return
+    with _holding(parent / f"{LOCK_NAME}.{path.name}", real, path, tool, where):
+        if sweep:
+            sweep_siblings(path)
+        yield path
+
+
+def sweep_siblings(path) -> int:
+    """Remove the temporaries of ``path`` that killed writers left beside it; returns how many."""
+    path = Path(path)
+    pattern = re.compile(re.escape(TMP_PREFIX) + r"[0-9a-f]{8}-(old-)?" + re.escape(path.name))
+    n = 0
+    for p in sorted(path.parent.glob(f"{TMP_PREFIX}*")):
+        if not pattern.fullmatch(p.name):
+            continue
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            n += 1
+        except FileNotFoundError:
+            pass
+    return n
+
+
+@contextlib.contextmanager
+def _holding(lock_path: Path, real: Path, target: Path, tool: str, where: str):
+    fd = _acquire(lock_path, target, where)
     try:
         holder = {"tool": tool, "pid": os.getpid(), "host": socket.gethostname(), "started": round(time.time(), 3)}
         os.ftruncate(fd, 0)
         os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
         _held.append(real)
         try:
-            if sweep:
-                sweep_temporaries(out_dir)
-            yield out_dir
+            yield
         finally:
             _held.remove(real)
             # Unlinked while still locked: whoever opens the path next gets a new file (see _acquire).
@@ -134,7 +189,7 @@ def _acquire(lock_path: Path, out_dir: Path, where: str) -> int:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = read_holder(out_dir)
+            holder = _read_lock(lock_path)
             os.close(fd)
             raise InputError(where, f"{out_dir} is in use by {_describe(holder)}",
                              "wait for it to finish, or give another output directory; if that process is gone "

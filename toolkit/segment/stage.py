@@ -14,14 +14,17 @@ the report are :mod:`toolkit.segment.jobs`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from ..dataset import open_dataset
 from ..io.atomic import write_text_atomic
-from .jobs import SegmentReport, jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
+from ..io.lock import output_lock
+from .jobs import SegmentReport, is_done, jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
 from .models import ModelSpec, detect_model_kind, parse_scales, parse_size
 
 __all__ = ["SegmentOptions", "SegmentReport", "input_choice", "model_spec", "run"]
@@ -171,6 +174,7 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
         if out is not None or options.focal is not None:
             raise InputError("--dataset", "labels go where the manifest says and fx comes from its cameras",
                              "drop --out / --focal, or use --images")
+        dataset = dataset if hasattr(dataset, "campaigns") else open_dataset(dataset)
         jobs = jobs_for_dataset(dataset, list(options.campaigns) or None)
     wants_focal = options.input_scale == "focal" or (bool(options.scales) and "focal" in parse_scales(options.scales))
     if wants_focal and any(j.focal is None for j in jobs):
@@ -184,14 +188,26 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
     spec = model_spec(options)
     kwargs = dict(batch=options.batch, probabilities=options.probabilities, previews=options.previews,
                   overwrite=overwrite)
-    if executor is None or executor.mode == "sync":
-        if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
-            from ._deps import require_torch
+    with _lock(dataset, out, jobs, options, overwrite):
+        if executor is None or executor.mode == "sync":
+            if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
+                from ._deps import require_torch
 
-            require_torch().set_num_threads(max(1, options.threads))
-        result = segment_jobs(spec, jobs, **kwargs)
-    else:
-        result = segment_in_blocks(spec, jobs, executor, block=options.block, threads=options.threads or 1, **kwargs)
+                require_torch().set_num_threads(max(1, options.threads))
+            result = segment_jobs(spec, jobs, **kwargs)
+        else:
+            result = segment_in_blocks(spec, jobs, executor, block=options.block, threads=options.threads or 1, **kwargs)
     if report is not None:
         write_text_atomic(report, json.dumps(result.to_dict(), indent=2, default=str) + "\n", overwrite=True)
     return result
+
+
+def _lock(dataset, out, jobs, options: SegmentOptions, overwrite: bool):
+    """One writer of the label PNGs: the ``out`` folder, or the dataset directory (labels go inside
+    it). The dataset is not swept for temporaries (other tools' outputs may live in it) and is not
+    locked when every label exists already (a read-only dataset that is done stays usable)."""
+    if out is not None:
+        return output_lock(out, "lt-segment")
+    if not overwrite and all(is_done(j, options.probabilities, options.previews) for j in jobs):
+        return contextlib.nullcontext()
+    return output_lock(dataset.root, "lt-segment", where="--dataset", sweep=False)

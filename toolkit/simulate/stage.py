@@ -106,9 +106,9 @@ def run(out, options: SimulateOptions | None = None, *, executor=None, overwrite
     cfg = sim_config(options)
     # Automatic: one process per core (at most 4); tiny is done before workers would have started.
     workers = options.workers or (1 if options.preset == "tiny" else min(4, os.cpu_count() or 1))
-    check_output_dir(out, overwrite)
     t0 = time.perf_counter()
     with output_lock(out, "lt-simulate"):
+        check_output_dir(out, overwrite)    # under the lock: a second writer hears who holds it, not "not empty"
         summary = simulate_dataset(cfg, options.seed, out, overwrite=overwrite, workers=workers, executor=executor,
                                    creation_date=creation_date)
     return SimulateReport(str(summary["out"]), tuple(summary["campaigns"]), round(time.perf_counter() - t0, 2),
