@@ -591,6 +591,131 @@ def _(world, d):
     return "pipeline", [d / "p.toml", "-q"], d / "elsewhere"
 
 
+# Wrong types and values in each stage table (toolkit.options.options_from_mapping, value_problems).
+_PIPELINE_TYPES = {
+    "execution_workers_text": '[execution]\nworkers = "two"\n',
+    "execution_scheduler_unknown": '[execution]\nscheduler = "nope"\n',
+    "simulate_campaigns_text": '[simulate]\nenabled = true\ncampaigns = "x"\n',
+    "segment_batch_float": '[segment]\nenabled = true\nmodel = "labels"\nlabels_from = "x"\nbatch = 1.5\n',
+    "transfer_time_window_text": '[transfer]\ntime_window = "x"\n',
+    "transfer_margin_list": "[transfer]\nmargin = [1, 2]\n",
+    "align_support_text": '[align]\nsupport = "x"\n',
+    "align_grid_origin_text": '[align]\ngrid_origin = ["a", "b"]\n',
+    "align_max_offset_negative": "[align]\nmax_offset = -1.0\n",
+    "occupancy_tile_size_text": '[occupancy]\ntile_size = "x"\n',
+    "occupancy_tile_not_a_voxel_multiple": "[occupancy]\ntile_size = 0.07\n",
+    "cluster_sample_float": "[cluster]\nsample = 1.5\n",
+    "evaluate_figures_text": '[evaluate]\nfigures = "yes"\n',
+    "clean_table_int": "[clean]\ntable = 1\n",
+    "evaluate_clean_unlabelled_int": "[evaluate_clean]\nunlabelled = 3\n",
+    "export_features_int": "[export]\nfeatures = [3]\n",
+    "export_features_text": '[export]\nfeatures = "intensity"\n',
+    "export_rgb_unknown": '[export]\nrgb = "rainbow"\n',
+    "render_width_float": "[render]\nwidth = 1.5\n",
+    "report_view_points_text": '[report]\nview_points = "x"\n',
+    "report_view_points_negative": "[report]\nview_points = -1\n",
+}
+for _name, _text in _PIPELINE_TYPES.items():
+    case(f"pipeline_{_name}")(lambda world, d, t=_text: _pipeline(world, d, t))
+
+
+# -- lt-import on spoiled KITTI / nuScenes sources ---------------------------------------------------------
+
+def _import(kind, write, spoil):
+    def make(world, d):
+        src = d / "src"
+        write(src)
+        spoil(src)
+        return "import_", [kind, src, "--out", d / "out", "-q"], d / "out"
+    return make
+
+
+def _kitti_object(src):
+    from toolkit.importers.synthetic import write_kitti_object
+    write_kitti_object(src, frames=2, points=400)
+
+
+def _nuscenes(src):
+    from toolkit.importers.synthetic import write_nuscenes
+    write_nuscenes(src, points=300)
+
+
+def _kitti_odometry(src):
+    from toolkit.importers.synthetic import write_kitti_odometry
+    write_kitti_odometry(src, scans=3, points=300)
+
+
+def _cut(rel, keep):
+    """Keep ``keep`` bytes of ``src/rel`` (negative: drop that many from the end)."""
+    def spoil(src):
+        data = (src / rel).read_bytes()
+        (src / rel).write_bytes(data[:keep] if keep >= 0 else data[:len(data) + keep])
+    return spoil
+
+
+def _write(rel, text):
+    return lambda src: (src / rel).write_text(text)
+
+
+def _cams_2x2(src):
+    calib = json.loads((src / "calib.json").read_text())
+    for cam in calib["cameras"].values():
+        cam["cam2img"] = [[1, 0], [0, 1]]
+    (src / "calib.json").write_text(json.dumps(calib))
+
+
+_IMPORTS = {
+    "kitti_object_empty_source": ("kitti-object", lambda s: s.mkdir(), lambda s: None),
+    "kitti_object_velodyne_truncated": ("kitti-object", _kitti_object, _cut("velodyne/000000.bin", -5)),
+    "kitti_object_velodyne_empty": ("kitti-object", _kitti_object, _cut("velodyne/000000.bin", 0)),
+    "kitti_object_calib_empty": ("kitti-object", _kitti_object, _write("calib/000000.txt", "")),
+    "kitti_object_calib_truncated": ("kitti-object", _kitti_object, _cut("calib/000000.txt", 120)),
+    "kitti_object_calib_missing": ("kitti-object", _kitti_object, lambda s: (s / "calib/000000.txt").unlink()),
+    "kitti_object_label_short_row": ("kitti-object", _kitti_object, _write("label_2/000000.txt", "Car 0 0\n")),
+    "kitti_object_label_text": ("kitti-object", _kitti_object, _write("label_2/000000.txt", "Car " + "a " * 14 + "\n")),
+    "kitti_object_image_missing": ("kitti-object", _kitti_object, lambda s: (s / "image_2/000000.png").unlink()),
+    "nuscenes_empty_source": ("nuscenes", lambda s: s.mkdir(), lambda s: None),
+    "nuscenes_calib_truncated": ("nuscenes", _nuscenes, _cut("calib.json", 200)),
+    "nuscenes_calib_list": ("nuscenes", _nuscenes, _write("calib.json", "[]")),
+    "nuscenes_cam2img_2x2": ("nuscenes", _nuscenes, _cams_2x2),
+    "nuscenes_sweep_truncated": ("nuscenes", _nuscenes, _cut("x__LIDAR_TOP__1.pcd.bin", -7)),
+    "nuscenes_sweep_empty": ("nuscenes", _nuscenes, _cut("x__LIDAR_TOP__1.pcd.bin", 0)),
+    "nuscenes_boxes_truncated": ("nuscenes", _nuscenes, _cut("boxes.json", 100)),
+    "kitti_odometry_empty_source": ("kitti-odometry", lambda s: s.mkdir(), lambda s: None),
+    "kitti_odometry_poses_short_rows": ("kitti-odometry", _kitti_odometry, _write("poses.txt", "1 0 0\n")),
+    "kitti_odometry_poses_truncated": ("kitti-odometry", _kitti_odometry,
+                                       lambda s: _cut("poses.txt", len((s / "poses.txt").read_bytes()) // 2)(s)),
+    "kitti_odometry_label_truncated": ("kitti-odometry", _kitti_odometry, _cut("labels/000001.label", -3)),
+    "kitti_odometry_times_short": ("kitti-odometry", _kitti_odometry, _write("times.txt", "0.0\n")),
+    "kitti_odometry_calib_empty": ("kitti-odometry", _kitti_odometry, _write("calib.txt", "")),
+    "kitti_odometry_velodyne_empty": ("kitti-odometry", _kitti_odometry, _cut("velodyne/000000.bin", 0)),
+}
+for _name, (_kind, _w, _s) in _IMPORTS.items():
+    case(f"import_{_name}")(_import(_kind, _w, _s))
+case("import_source_missing")(lambda world, d: ("import_", ["kitti-object", d / "nope", "--out", d / "out", "-q"],
+                                                d / "out"))
+
+
+# -- --config with a key the tool does not know, for every tool that reads one ---------------------------
+
+_CONFIG_TOOLS = {
+    "segment": lambda w, d: ["--dataset", w.dataset, "--model", "labels", "--labels-from", w.dataset / "c0" / "labels"],
+    "simulate": lambda w, d: ["--out", d / "out"],
+    "clean": lambda w, d: ["calibrate", "--in", w.transfer, "--out", d / "out"],
+    "import_": lambda w, d: ["kitti-object", d, "--out", d / "out"],
+    "cluster": lambda w, d: ["--in", w.transfer, "--out", d / "out"],
+    "occupancy": lambda w, d: ["--in", w.transfer, "--out", d / "out"],
+    "align": lambda w, d: ["--in", w.transfer, "--out", d / "out"],
+    "evaluate": lambda w, d: ["--in", w.transfer, "--out", d / "out"],
+    "render": lambda w, d: [w.transfer / "c0", "--out", d / "out" / "r.png"],
+    "info": lambda w, d: [w.dataset],
+}
+for _tool, _argv in _CONFIG_TOOLS.items():
+    def _unknown_key(world, d, tool=_tool, argv=_argv):
+        return tool, [*argv(world, d), "-q", "--config", _config(d, "no_such_option = 3\n")], d / "out"
+    case(f"config_unknown_key_{_tool}")(_unknown_key)
+
+
 # -- a legitimate run that labels nothing: warned, and refused with --min-coverage -------------------------
 
 @case("transfer_far_points_min_coverage")
@@ -617,6 +742,9 @@ FAST = {
     "booster_no_num_cat", "cluster_n_init_zero", "cluster_sample_zero", "transforms_matrix_all_zero",
     "transforms_matrix_text", "transforms_a_list", "render_huge", "pipeline_cluster_k_negative",
     "pipeline_transfer_voxel_bool", "pipeline_dataset_bad_manifest", "pipeline_out_dir_is_a_file",
+    "pipeline_execution_scheduler_unknown", "pipeline_export_rgb_unknown", "pipeline_occupancy_tile_not_a_voxel_multiple",
+    "import_kitti_object_velodyne_empty", "import_nuscenes_sweep_empty", "import_kitti_odometry_velodyne_empty",
+    "import_kitti_object_velodyne_truncated", "config_unknown_key_segment", "config_unknown_key_import_",
 }
 
 

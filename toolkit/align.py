@@ -197,6 +197,9 @@ class AlignOptions:
             raise InputError("--grid-origin", f"expected 'X,Y' in metres, got {self.grid_origin!r}",
                              "e.g. --grid-origin 0,0")
         object.__setattr__(self, "grid_origin", tuple(float(v) for v in origin))
+        if not (isinstance(self.max_offset, (int, float)) and 0 < self.max_offset < float("inf")):
+            raise InputError("--max-offset", f"must be > 0 metres, got {self.max_offset!r}",
+                             "give the largest offset to search for, e.g. --max-offset 1.0")
 
 
 # The options align_report.json records (what decides the transforms; as written before the stage

@@ -81,6 +81,9 @@ class Executor:
             address = self.scheduler if "://" in self.scheduler else f"tcp://{self.scheduler}"
             try:
                 self._client = Client(address, timeout="10s")
+            except ValueError as exc:       # distributed's parse of a malformed address
+                raise InputError("--scheduler", f"{self.scheduler!r} is not auto, sync, local or a scheduler address ({exc})",
+                                 "give auto, sync, local or host:port of a running Dask scheduler") from None
             except (OSError, TimeoutError) as exc:
                 raise InputError("--scheduler", f"cannot reach the Dask scheduler at {address} ({exc})",
                                  "start it (dask scheduler) or check the address") from None

@@ -39,6 +39,14 @@ def frame_time(k: int) -> float:
     return float(k) * FRAME_SPACING
 
 
+def require_points(cloud, path):
+    """A scan with no points is a file cut short or a placeholder, not a frame to import."""
+    if len(cloud) == 0:
+        raise InputError(path, "scan holds no points (an empty file)",
+                         "copy the scan again from the source, or remove this frame")
+    return cloud
+
+
 class DatasetBuilder:
     """Collects a dataset in a temporary directory beside ``out``; :meth:`commit` renames it."""
 

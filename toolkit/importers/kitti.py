@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import kitti
 from ..progress import progress
-from ._writer import KITTI_TRAIN_IDS, DatasetBuilder, frame_time
+from ._writer import KITTI_TRAIN_IDS, DatasetBuilder, frame_time, require_points
 
 
 def box_in_velodyne(obj: kitti.KittiObject, calib: kitti.KittiCalib) -> tuple[np.ndarray, tuple, float]:
@@ -60,7 +60,7 @@ def import_kitti_object(root, out, overwrite: bool = False, name: str | None = N
             calib = kitti.read_calib(f.calib, image_size=size)
             cam = b.camera("image_2", calib.camera, calib.pose)
             t = frame_time(k)
-            cloud = kitti.read_velodyne(f.velodyne)
+            cloud = require_points(kitti.read_velodyne(f.velodyne), f.velodyne)
             strip = b.add_strip(f.frame, cloud.with_fields(gps_time=np.full(len(cloud), t)))
             image = b.add_image(f.image, cam, t)
             if with_boxes:

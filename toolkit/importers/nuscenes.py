@@ -17,7 +17,7 @@ from ..errors import InputError
 from ..geometry import nuscenes
 from ..io.kitti import image_size
 from ..io.textfiles import load_json
-from ._writer import NUSCENES_TRAIN_IDS, DatasetBuilder, frame_time
+from ._writer import NUSCENES_TRAIN_IDS, DatasetBuilder, frame_time, require_points
 
 
 def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None, creation_date=None) -> Path:
@@ -38,7 +38,7 @@ def import_nuscenes(root, out, overwrite: bool = False, name: str | None = None,
                 raise InputError(f"{calib_path}: cameras.{cam_name}.file", "missing", "use an unmodified calib.json")
             sizes[cam_name] = image_size(cam.image)
         t = frame_time(0)
-        cloud = nuscenes.read_sweep(sweep, features=int(feats))
+        cloud = require_points(nuscenes.read_sweep(sweep, features=int(feats)), sweep)
         stem = sweep.name.split(".")[0]
         strip = b.add_strip(stem, cloud.with_fields(gps_time=np.full(len(cloud), t)))
         for cam_name in raw:

@@ -27,7 +27,7 @@ from ..geometry import kitti
 from ..label_maps import semantickitti_train_ids
 from ..progress import progress
 from ..records import PointCloud
-from ._writer import DatasetBuilder, frame_time
+from ._writer import DatasetBuilder, frame_time, require_points
 
 
 def _read_table(path: Path, columns: int, what: str) -> np.ndarray:
@@ -119,7 +119,7 @@ def import_kitti_odometry(seq, out, overwrite: bool = False, name: str | None = 
         group_stem = None
         for k, (scan, i) in enumerate(progress(list(zip(scans, index)), desc="import kitti-odometry", unit="scan")):
             t = float(times[i]) if trajectory_kind else frame_time(k)
-            cloud = kitti.read_velodyne(scan)
+            cloud = require_points(kitti.read_velodyne(scan), scan)
             fields = {"gps_time": np.full(len(cloud), t)}
             if has_labels:
                 label_path = labels_dir / f"{scan.stem}.label"

@@ -281,6 +281,8 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
 
     ex, sim, seg, tr = cfg["execution"], cfg["simulate"], cfg["segment"], cfg["transfer"]
     positive("execution.workers", ex["workers"], True)
+    need("execution.scheduler", ex["scheduler"] in ("auto", "sync", "local") or ":" in ex["scheduler"],
+         f"unknown value {ex['scheduler']!r}", "use auto, sync, local or host:port of a running Dask scheduler")
     need("seed", cfg["seed"] >= 0, f"must be >= 0, got {cfg['seed']}", "give a non-negative integer seed")
     if sim["enabled"]:
         choice("simulate.preset", sim["preset"], tuple(PRESETS))
@@ -305,7 +307,9 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
     for name, cls in (("align", AlignOptions), ("occupancy", OccupancyOptions), ("cluster", ClusterOptions)):
         table = {k: v for k, v in cfg[name].items() if k != "enabled"}
         try:
-            options_from_mapping(cls, table, name)
+            opts = options_from_mapping(cls, table, name)
+            if name == "occupancy":
+                opts.grid               # the tile must be a whole number of voxels
         except InputError as exc:   # "align: support" -> "align.support"; a value check names its option
             key = exc.where.replace(f"{name}: ", f"{name}.", 1) if exc.where.startswith(f"{name}: ") else name
             out.append((key, exc.what, exc.fix))
@@ -320,6 +324,10 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
     bad = [f for f in cfg["export"]["formats"] if f not in ("laz", "npy")]
     need("export.formats", not bad and bool(cfg["export"]["formats"]), f"unknown or no formats {bad or '[]'}",
          "use a list of laz and/or npy")
+    choice("export.rgb", cfg["export"]["rgb"], ("label", "keep", "none"))
+    need("export.features", all(isinstance(f, str) for f in cfg["export"]["features"]),
+         f"must be a list of point field names, got {cfg['export']['features']!r}", 'e.g. features = ["intensity"]')
+    positive("report.view_points", cfg["report"]["view_points"], True, zero=True)
     rd = cfg["render"]
     for k in ("width", "height"):
         need(f"render.{k}", 16 <= rd[k] <= 20000, f"must be 16..20000 px, got {rd[k]}", "give a picture size in pixels")
