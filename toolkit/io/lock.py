@@ -65,10 +65,10 @@ def prepare_output_dir(out_dir, where: str = "--out") -> Path:
     return out_dir
 
 
-def sweep_temporaries(out_dir) -> int:
-    """Remove ``.lt-tmp-*`` files and folders under ``out_dir``; returns how many."""
+def _remove_all(paths) -> int:
+    """Remove these files and folders (a symlink itself, never its target); returns how many went."""
     n = 0
-    for p in sorted(Path(out_dir).rglob(f"{TMP_PREFIX}*"), reverse=True):
+    for p in paths:
         try:
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -78,6 +78,11 @@ def sweep_temporaries(out_dir) -> int:
         except FileNotFoundError:
             pass
     return n
+
+
+def sweep_temporaries(out_dir) -> int:
+    """Remove ``.lt-tmp-*`` files and folders under ``out_dir``; returns how many."""
+    return _remove_all(sorted(Path(out_dir).rglob(f"{TMP_PREFIX}*"), reverse=True))
 
 
 def read_holder(out_dir) -> dict:
@@ -137,19 +142,7 @@ def sweep_siblings(path) -> int:
     """Remove the temporaries of ``path`` that killed writers left beside it; returns how many."""
     path = Path(path)
     pattern = re.compile(re.escape(TMP_PREFIX) + r"[0-9a-f]{8}-(old-)?" + re.escape(path.name))
-    n = 0
-    for p in sorted(path.parent.glob(f"{TMP_PREFIX}*")):
-        if not pattern.fullmatch(p.name):
-            continue
-        try:
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-            n += 1
-        except FileNotFoundError:
-            pass
-    return n
+    return _remove_all([p for p in sorted(path.parent.glob(f"{TMP_PREFIX}*")) if pattern.fullmatch(p.name)])
 
 
 @contextlib.contextmanager
