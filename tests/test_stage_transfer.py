@@ -81,6 +81,9 @@ def test_options_clone_and_travel():
     ({"voxel": 0.1}, "voxel"),
     ({"levels": "five"}, "levels"),
     ({"time_window": -1.0}, "--time-window"),
+    ({"ego_gap": -1.0}, "--ego-gap"),
+    ({"ego_reach": -0.5}, "--ego-reach"),
+    ({"ego_margin": "yes"}, "ego_margin"),
 ])
 def test_bad_option_names_it(table, where):
     with pytest.raises(InputError) as exc:
