@@ -396,7 +396,8 @@ def stage_render(ctx) -> dict:
     chase = replace(base, view="trajectory", campaign=campaign.name)
     if campaign.is_frames:
         # single frames overlap in their sensor coordinates: show the first one, from above
-        first = first / (campaign.strips[0].stem + ".laz")
+        stem = campaign.strips[0].stem        # .las or .laz: the pipeline's intermediate format
+        first = next(p for _, p in find_strips(first) if p.stem == stem)
         chase = base
     made = {}
 
@@ -484,6 +485,12 @@ STAGE_CHECKS = {"align": check_align, "occupancy": check_occupancy, "evaluate": 
                 "clean": check_clean, "evaluate_clean": check_evaluate_clean}
 
 
+#: Stages that write strips, and where (relative to their directory): they write them in the
+#: config's ``intermediate`` format. Not the transfer: it names its outputs ``<strip stem>.laz``
+#: itself (toolkit/transfer/strip.py:strip_output_path), so its strips stay LAZ.
+POINT_STAGE_DIRS = {"align": (".",), "occupancy": (".",), "cluster": (".",), "clean": ("points",)}
+
+
 def build_stages(cfg: dict) -> list[Stage]:
     stages = []
     for name in STAGE_ORDER:
@@ -500,8 +507,10 @@ def build_stages(cfg: dict) -> list[Stage]:
             paths = paths + (Path(options["weights"]),)
         if name in ("simulate", "cluster"):
             options["seed"] = cfg["seed"]
+        points = {"points_format": "." + cfg["intermediate"], "points_dirs": POINT_STAGE_DIRS[name]} \
+            if name in POINT_STAGE_DIRS else {}
         stages.append(Stage(name, func, reads_stages=reads, reads_paths=paths, options=options, enabled=enabled,
-                            check=STAGE_CHECKS.get(name)))
+                            check=STAGE_CHECKS.get(name), **points))
     return stages
 
 

@@ -74,7 +74,9 @@ CASES = [
     ("toolkit.bench.occupancy", "bench_counting"),
     ("toolkit.bench.features", "bench_geometry_features"),
     ("toolkit.bench.cleaning", "bench_inference"),
+    ("toolkit.bench.align", "bench_icp_tile"),
     ("toolkit.bench.storage", "bench_laz_io"),
+    ("toolkit.bench.storage", "bench_storage_passes"),
     ("toolkit.bench.workers", "bench_dask_workers"),
     ("toolkit.bench.storage", "bench_streamed_strip_memory"),
     ("toolkit.bench.transfer", "bench_transfer_memory"),
@@ -195,16 +197,28 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
     return results
 
 
-# LAZ passes (reads, writes) over the whole campaign per pipeline stage (lt-pipeline's chain; the
-# evaluations and the training sample touch only the ground-truth subset and are left out).
-LAZ_PASSES = {
-    "transfer": (1, 1),     # raw strips in, strips with hist_* out
-    "align": (1, 0),        # sample_strip: one voxel sample per strip (ICP runs on the samples)
-    "occupancy": (2, 1),    # bucket_strip reads; write_strip replays and writes v_count / v_norm
-    "cluster": (2, 1),      # a bounded sample per strip, then the assignment pass
-    "clean": (1, 1),        # apply_strip
-    "export": (1, 1),       # the training tiles
+# Point-file passes over the whole campaign per pipeline stage, as lt-pipeline runs with its default
+# ``intermediate = "las"``: (LAZ reads, LAZ writes, LAS reads, LAS writes). The evaluations and the
+# training sample touch only the ground-truth subset and are left out. The transfer names its
+# strips ``.laz`` itself (toolkit/transfer/strip.py), so it and the stages reading its output
+# (align, occupancy) still pay LAZ; occupancy, cluster and clean write uncompressed LAS; the
+# export reads LAS and writes the LAZ tiles.
+POINT_PASSES = {
+    "transfer": (1, 1, 0, 0),   # raw strips in, strips with hist_* out
+    "align": (1, 0, 0, 0),      # sample_strip: one voxel sample per strip (ICP runs on the samples)
+    "occupancy": (2, 0, 0, 1),  # bucket_strip reads; write_strip replays and writes v_count / v_norm
+    "cluster": (0, 0, 2, 1),    # a bounded sample per strip, then the assignment pass
+    "clean": (0, 0, 1, 1),      # apply_strip
+    "export": (0, 1, 1, 0),     # the training tiles
 }
+#: (LAZ reads, LAZ writes) per stage: the compressed passes of :data:`POINT_PASSES`.
+LAZ_PASSES = {k: (v[0], v[1]) for k, v in POINT_PASSES.items()}
+#: Every pass compressed: the chain before intermediate strips were LAS (8 reads + 5 writes).
+ALL_LAZ_PASSES = {"transfer": (1, 1), "align": (1, 0), "occupancy": (2, 1), "cluster": (2, 1), "clean": (1, 1),
+                  "export": (1, 1)}
+#: Points in one (campaign, tile) unit of lt-align: a 50 m tile of the 1 km lt-bench street holds
+#: 18.5 M / 20 = 0.93 M points of one campaign; ICP cost per tile is bounded by max_source_samples.
+ICP_TILE_POINTS = 1e6
 
 
 def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]:
@@ -229,20 +243,25 @@ def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]
 
 def projected_campaign_hours(results: list[dict], points: float = 1e9, images: float = 1e4,
                              views_per_point: float | None = None, cores: int = 16,
-                             laz_reads: int | None = None, laz_writes: int | None = None) -> dict:
+                             laz_reads: int | None = None, laz_writes: int | None = None,
+                             las_reads: int | None = None, las_writes: int | None = None,
+                             tile_points: float = ICP_TILE_POINTS) -> dict:
     """Projected wall time of one campaign on ``cores`` cores from the measured per-core rates.
 
-    Core-seconds per stage a campaign runs: segmentation ``images / images_per_s`` (the pipeline's
-    model end to end on a paper-sized photo); transfer ``points * views_per_point / point_views_per_s``
-    with the end-to-end rate (time windows, culling, projection, ray tracing, votes; never the
-    projection kernel alone: without ``transfer_end_to_end`` the transfer is reported missing);
-    occupancy counting ``points / rate``; cleaning ``points / rate`` of the pipeline's method
-    (remove-or-flip, features included, when measured); LAZ ``points * (reads / read_rate + writes /
-    write_rate)`` over :data:`LAZ_PASSES` (CPU-time rates when measured). ``views_per_point``:
-    measured on the transfer case's street unless given. Linear in cores: every stage is a map
-    over independent strips / tiles / chunks / image blocks.
+    Core-seconds per stage a campaign runs: segmentation ``images / images_per_s`` with lt-bench's
+    own ESPNetv2 case (the pipeline's model, end to end in lt-segment's path; never ESPNet's rate:
+    without ``segmentation_espnetv2`` segmentation is reported missing); transfer
+    ``points * views_per_point / point_views_per_s`` with the end-to-end rate (time windows,
+    culling, projection, ray tracing, votes; never the projection kernel alone: without
+    ``transfer_end_to_end`` the transfer is reported missing); occupancy counting ``points / rate``;
+    cleaning ``points / rate`` of the pipeline's method (remove-or-flip, features included, when
+    measured); ICP ``points / tile_points`` tiles at the ``icp_tile`` case's CPU seconds per tile;
+    point I/O over :data:`POINT_PASSES`: LAZ ``points * (reads / read_rate + writes / write_rate)``
+    and the same for the uncompressed LAS passes (CPU-time rates when measured).
+    ``views_per_point``: measured on the transfer case's street unless given. Linear in cores:
+    every stage is a map over independent strips / tiles / chunks / image blocks.
 
-    >>> r = [{"case": "segmentation", "status": "ok", "ours": 10.0},
+    >>> r = [{"case": "segmentation_espnetv2", "status": "ok", "ours": 10.0},
     ...      {"case": "occupancy_counting", "status": "ok", "ours": 1e8}]
     >>> p = projected_campaign_hours(r, points=1e9, images=1e4, views_per_point=4, cores=10)
     >>> p["core_seconds"], round(p["hours_on_cores"] * 3600, 6), p["goal_met"]
@@ -252,8 +271,10 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
     """
     rate = {r["case"]: r for r in results if r.get("status") == "ok"}
     views, views_source, views_measured = _views_per_point(rate, views_per_point)
-    reads = sum(r for r, _ in LAZ_PASSES.values()) if laz_reads is None else laz_reads
-    writes = sum(w for _, w in LAZ_PASSES.values()) if laz_writes is None else laz_writes
+    given = {"laz_reads": laz_reads, "laz_writes": laz_writes, "las_reads": las_reads, "las_writes": las_writes}
+    counts = {key: sum(v[i] for v in POINT_PASSES.values()) if given[key] is None else given[key]
+              for i, key in enumerate(given)}
+    reads, writes = counts["laz_reads"], counts["laz_writes"]
     parts, rates, missing = {}, {}, []
 
     def use(part, case, quantity, value=None, what=""):
@@ -265,8 +286,8 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
         else:
             missing.append(f"{part}: case {case} not measured")
 
-    seg = rate.get("segmentation", {})
-    use("segment", "segmentation", images)
+    seg = rate.get("segmentation_espnetv2", {})
+    use("segment", "segmentation_espnetv2", images)
     use("transfer", "transfer_end_to_end", points * views)
     use("occupancy", "occupancy_counting", points)
     rof = rate.get("cleaning_inference", {}).get("extra", {}).get("remove_or_flip", {})
@@ -274,6 +295,7 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
         use("clean", "cleaning_inference", points, rof["points_per_s"], " (remove-or-flip, features included)")
     else:
         use("clean", "cleaning_inference", points)
+    use("icp", "icp_tile", points / tile_points, what=f" ({points / tile_points:.4g} tiles of {tile_points:.3g} points)")
     laz = rate.get("laz_read")
     if laz and laz.get("ours"):
         e = laz.get("extra", {})
@@ -281,25 +303,46 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
         write = e.get("laz_write_cpu_points_per_s") or e.get("laz_write_points_per_s")
         if write:
             parts["laz_io"] = points * (reads / read + writes / write)
-            rates["laz_io"] = f"laz_read: {read:.4g} points/s, write {write:.4g} points/s"
+            rates["laz_io"] = f"laz_read: {read:.4g} points/s, write {write:.4g} points/s ({reads} + {writes} passes)"
+        las_read = e.get("las_read_cpu_points_per_s") or laz.get("baseline")
+        las_write = e.get("las_write_cpu_points_per_s") or e.get("las_write_points_per_s")
+        n_las = counts["las_reads"] + counts["las_writes"]
+        if n_las and las_read and las_write:
+            parts["las_io"] = points * (counts["las_reads"] / las_read + counts["las_writes"] / las_write)
+            rates["las_io"] = (f"laz_read (LAS): {las_read:.4g} points/s, write {las_write:.4g} points/s "
+                               f"({counts['las_reads']} + {counts['las_writes']} passes)")
+        elif n_las:
+            missing.append("las_io: case laz_read without LAS rates")
     if "laz_io" not in parts:
         missing.append("laz_io: case laz_read not measured")
     assumptions = {
         "points": points, "images": images, "views_per_point": views, "views_per_point_source": views_source,
         "views_per_point_measured": views_measured, "cores": cores,
-        "segmentation": {k: seg.get("extra", {}).get(k) for k in ("model", "photo_size", "network_size", "input_scale",
+        "segmentation": {k: seg.get("extra", {}).get(k) for k in ("model", "photo_size", "photo_format", "network_size",
                                                                   "weights") if seg.get("extra", {}).get(k)},
-        "laz_passes": {k: {"reads": r, "writes": w} for k, (r, w) in LAZ_PASSES.items()},
-        "laz_reads": reads, "laz_writes": writes,
+        "laz_passes": {k: {"reads": v[0], "writes": v[1]} for k, v in POINT_PASSES.items()},
+        "las_passes": {k: {"reads": v[2], "writes": v[3]} for k, v in POINT_PASSES.items()},
+        "laz_reads": reads, "laz_writes": writes, "las_reads": counts["las_reads"], "las_writes": counts["las_writes"],
+        "laz_passes_before": {"reads": sum(r for r, _ in ALL_LAZ_PASSES.values()),
+                              "writes": sum(w for _, w in ALL_LAZ_PASSES.values())},
+        "icp_tile_points": tile_points,
         "rates": "per core: CPU seconds of one single-threaded process where the case measures them",
         "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks / image blocks)",
-        "not_included": ["lt-align's ICP (on at most 50 k samples per tile)", "k-means assignment (lt-cluster)",
-                         "occupancy's key bucketing beyond its LAZ passes", "the evaluations (ground-truth subset)",
-                         "training the cleaners (a bounded sample)"],
+        "not_included": [
+            "k-means fit and assignment (lt-cluster): a fit on at most `sample` histograms, the assignment "
+            "a nearest-centre search per point; no lt-bench case measures it",
+            "occupancy's key bucketing and tile files beyond its point passes (no case measures it)",
+            "lt-align's voxel sampling beyond its LAZ read (no case measures it)",
+            "the evaluations (ground-truth subset only)",
+            "training the cleaners (a bounded sample, independent of the campaign's size)",
+            "segmentation photo decoding beyond the ESPNetv2 case's KITTI-sized PNG (a 5 MP JPEG decodes "
+            "and resizes ~10x more pixels)",
+            "the export's tiling and .npy arrays beyond its point passes",
+            "process start-up, imports, scheduling and disk latency (CPU time of the kernels only)"],
     }
     total = sum(parts.values())
     hours = total / cores / 3600.0
     dominant = max(parts, key=parts.get) if parts else None
     return {"assumptions": assumptions, "rates": rates, "core_seconds": parts, "missing": missing,
             "dominant": dominant, "core_hours": total / 3600.0, "hours_on_cores": hours,
-            "goal": "< 1 hour on 16 cores", "goal_met": (hours < 1.0) if parts and not missing else None}
+            "goal": "< 0.25 h on 16 cores", "goal_met": (hours < 0.25) if parts and not missing else None}

@@ -36,6 +36,7 @@ def bench_laz_io(scale: float = 1.0) -> Measurement:
     return Measurement("laz_read", "points/s", res["laz"][1], res["las"][1], "LAS read (uncompressed)",
                        extra={"laz_write_points_per_s": res["laz"][0], "las_write_points_per_s": res["las"][0],
                               "laz_read_cpu_points_per_s": res["laz"][4], "laz_write_cpu_points_per_s": res["laz"][3],
+                              "las_read_cpu_points_per_s": res["las"][4], "las_write_cpu_points_per_s": res["las"][3],
                               "laz_bytes_per_point": res["laz"][2] / n, "las_bytes_per_point": res["las"][2] / n,
                               "points": n})
 
@@ -117,3 +118,94 @@ def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
                               "mb_per_million_points": slope * 1e6,
                               "projected_peak_mb_1e8_points": projected,
                               "pass_points_per_s": large["points"] / large["seconds"]})
+
+
+# The chain the storage case runs: lt-pipeline's stages from the transfer to the export on the
+# simulator's tiny preset (2 campaigns), the renders and the report left out (no point passes).
+_CHAIN_CONFIG = """
+out_dir = "{out}"
+seed = 3
+intermediate = "{fmt}"
+[execution]
+scheduler = "sync"
+workers = 1
+[simulate]
+enabled = true
+preset = "{preset}"
+campaigns = 2
+[cluster]
+k = 8
+[clean]
+table = false
+n_iter = 2
+max_points = 20000
+[render]
+enabled = false
+[report]
+enabled = false
+"""
+
+#: The stages between import and export, both included, whose CPU the chain's figure counts.
+CHAIN_STAGES = ("transfer", "align", "occupancy", "cluster", "evaluate", "clean", "evaluate_clean", "export")
+
+
+def _run_chain(root: Path, fmt: str, preset: str) -> dict:
+    """One lt-pipeline run (a child process, one thread) with intermediate strips in ``fmt``."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    config = root / f"{fmt}.toml"
+    config.write_text(_CHAIN_CONFIG.format(out=f"out_{fmt}", fmt=fmt, preset=preset))
+    env = dict(os.environ, SOURCE_DATE_EPOCH="1700000000", NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1",
+               PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    done = subprocess.run([sys.executable, "-m", "tools.pipeline", str(config), "-q"], cwd=repo, env=env,
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"lt-pipeline ({fmt}) failed: {done.stderr.strip()[-300:]}")
+    out = root / f"out_{fmt}"
+    stages = {s["stage"]: s for s in json.loads((out / "provenance.json").read_text())["stages"]}
+    points = json.loads(next(out.glob("*_transfer/transfer.json")).read_text())["total"]["points"]
+    by_stage, suffixes = {}, set()
+    for p in sorted(out.rglob("*")):
+        rel = p.relative_to(out)
+        if p.is_file() and p.suffix.lower() in (".las", ".laz") and not rel.parts[0].endswith(("_simulate", "_export")):
+            stage = rel.parts[0].split("_", 1)[1]
+            by_stage[stage] = by_stage.get(stage, 0) + p.stat().st_size
+            suffixes.add(f"{stage}{p.suffix.lower()}")
+    export = next(out.glob("*_export"))
+    from ..pipeline.runner import hash_tree
+    return {"points": points, "cpu_seconds": {s: stages[s]["cpu_seconds"] for s in CHAIN_STAGES if s in stages},
+            "chain_cpu_seconds": sum(stages[s]["cpu_seconds"] for s in CHAIN_STAGES if s in stages),
+            "intermediate_bytes": by_stage, "intermediate_bytes_total": sum(by_stage.values()),
+            "intermediate_files": sorted(suffixes),
+            "export_bytes": sum(p.stat().st_size for p in export.rglob("*") if p.is_file() and p.name != ".stage.json"),
+            "export_hash": hash_tree(export)}
+
+
+def bench_storage_passes(scale: float = 1.0) -> Measurement:
+    """The whole chain (lt-pipeline, transfer .. export, simulator tiny preset; ``scale >= 1``: demo)
+    with its intermediate strips as uncompressed LAS (``intermediate = "las"``, ours) against LAZ
+    (the format before, baseline), in the same run: points per CPU-second of the chain's stages
+    (their CPU time as provenance.json records it, one thread), bytes of the intermediate strips
+    on disk per point, and whether the export (LAZ tiles, .npy) is byte-identical."""
+    preset = "demo" if scale >= 1 else "tiny"
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = {fmt: _run_chain(Path(tmp), fmt, preset) for fmt in ("laz", "las")}
+    las, laz = runs["las"], runs["laz"]
+    n = las["points"]
+    return Measurement(
+        "storage_passes", "points/CPU-s", n / las["chain_cpu_seconds"], n / laz["chain_cpu_seconds"],
+        "the same chain with LAZ intermediates",
+        extra={"preset": preset, "points": n, "export_identical": las["export_hash"] == laz["export_hash"],
+               "cpu_s_per_m_points": {k: 1e6 * v["chain_cpu_seconds"] / n for k, v in runs.items()},
+               "bytes_per_point": {k: v["intermediate_bytes_total"] / n for k, v in runs.items()},
+               "bytes_ratio_las_over_laz": las["intermediate_bytes_total"] / max(laz["intermediate_bytes_total"], 1),
+               "stage_cpu_seconds": {k: v["cpu_seconds"] for k, v in runs.items()},
+               "intermediate_bytes": {k: v["intermediate_bytes"] for k, v in runs.items()},
+               "intermediate_files": {k: v["intermediate_files"] for k, v in runs.items()},
+               "export_bytes": {k: v["export_bytes"] for k, v in runs.items()},
+               # per point, the align stage as the pipeline runs it (voxel sampling, ICP per tile)
+               "align_cpu_s_per_point": las["cpu_seconds"].get("align", 0.0) / n})

@@ -2,7 +2,10 @@
 
 Every stage reads LAS/LAZ strips and writes the same strips with more fields. A stage's output
 directory mirrors its input's layout — ``<out>/<campaign>/<strip>.laz`` — so the next stage can
-take it as input, and files are matched across stages by that relative path.
+take it as input, and files are matched across stages by that relative path. A strip keeps its
+input's suffix unless the output directory declares a format (``.lt-points.json``, see
+:func:`declare_points_format`): the pipeline writes its intermediate strips as uncompressed LAS
+that way, and every reader takes ``.las`` and ``.laz`` alike.
 
 Stages that compare campaigns (lt-align, lt-occupancy) see each strip as a :class:`StripRef` (its
 campaign from the directory layout, or from the strip's ``campaign_id`` field) and check from the
@@ -53,9 +56,53 @@ def find_strips(inputs, where: str = "--in") -> list[tuple[Path, Path]]:
     return found
 
 
+#: The file in an output directory that fixes the format of the strips written into it
+#: (:func:`declare_points_format`); without it an output strip keeps its input's suffix.
+POINTS_FORMAT_FILE = ".lt-points.json"
+
+
+def declare_points_format(out_dir, suffix: str) -> Path:
+    """Say that strips written into ``out_dir`` are ``.las`` (uncompressed) or ``.laz`` files,
+    whatever their inputs were: what the pipeline does for its intermediate stages, so only the
+    export pays LAZ compression. Written atomically; returns the declaration's path."""
+    import json
+
+    from .atomic import write_text_atomic
+
+    suffix = _checked_suffix(suffix, f"{out_dir}: points format")
+    path = Path(out_dir) / POINTS_FORMAT_FILE
+    write_text_atomic(path, json.dumps({"suffix": suffix}) + "\n", overwrite=True)
+    return path
+
+
+def declared_points_format(out_dir) -> str | None:
+    """The suffix ``out_dir`` declares for its strips (``.las`` / ``.laz``), or None."""
+    import json
+
+    path = Path(out_dir) / POINTS_FORMAT_FILE
+    if not path.is_file():
+        return None
+    try:
+        value = json.loads(path.read_text(encoding="utf-8")).get("suffix")
+    except (OSError, ValueError, AttributeError):
+        value = None
+    return _checked_suffix(value, str(path))
+
+
+def _checked_suffix(suffix, where: str) -> str:
+    if not isinstance(suffix, str) or suffix.lower() not in POINT_SUFFIXES:
+        raise InputError(where, f"points format {suffix!r} is neither .las nor .laz",
+                         f'write {{"suffix": ".las"}} or {{"suffix": ".laz"}} there, or remove the file')
+    return suffix.lower()
+
+
 def output_path(out_dir, relative: Path, suffix: str | None = None) -> Path:
-    """Where a stage writes the strip that has ``relative`` path in its input."""
+    """Where a stage writes the strip that has ``relative`` path in its input: the same relative
+    path under ``out_dir``, with ``suffix`` if given, else the suffix ``out_dir`` declares
+    (:func:`declare_points_format`), else the input's own."""
     rel = Path(relative)
+    if suffix is None:
+        suffix = declared_points_format(out_dir)
     if suffix is not None:
         rel = rel.with_suffix(suffix)
     return Path(out_dir) / rel

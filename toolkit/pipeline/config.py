@@ -55,6 +55,9 @@ DEFAULTS: dict = {
     "out_dir": "pipeline_out",
     "dataset": "",                 # an existing dataset directory; empty when `simulate` makes one
     "seed": 0,
+    # Strips between the stages (occupancy, cluster, clean): "las" (uncompressed, no LAZ coding
+    # cost, ~5x the bytes) or "laz"; the export's tiles are LAZ either way, byte for byte the same.
+    "intermediate": "las",
     "execution": {"scheduler": "auto", "workers": 1},
     "simulate": _stage_table(PIPELINE_SIMULATE, {"enabled": False}, drop=("seed", "workers")),
     "segment": _stage_table(SegmentOptions(), {"enabled": False}),
@@ -81,6 +84,7 @@ _EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
 out_dir = "pipeline_out"        # every stage writes into out_dir/NN_stage/
 dataset = ""                    # an existing dataset (directory with dataset.toml) ...
 seed = 0                        # ... or let the simulator make one (enable [simulate])
+intermediate = "las"            # strips between the stages: las (uncompressed: faster, ~5x the bytes) | laz
 
 [execution]
 scheduler = "auto"              # auto | sync | local | tcp://host:8786 (an existing Dask cluster)
@@ -284,6 +288,7 @@ def value_problems(cfg: dict) -> list[tuple[str, str, str]]:
     need("execution.scheduler", ex["scheduler"] in ("auto", "sync", "local") or ":" in ex["scheduler"],
          f"unknown value {ex['scheduler']!r}", "use auto, sync, local or host:port of a running Dask scheduler")
     need("seed", cfg["seed"] >= 0, f"must be >= 0, got {cfg['seed']}", "give a non-negative integer seed")
+    choice("intermediate", cfg["intermediate"], ("las", "laz"))
     if sim["enabled"]:
         choice("simulate.preset", sim["preset"], tuple(PRESETS))
         positive("simulate.campaigns", sim["campaigns"], True)

@@ -17,6 +17,11 @@ a finished one, and a rerun after a crash gives the same outputs as an uninterru
 
 Timings are kept in the marker and the provenance record, never in the hashed outputs.
 
+A stage with a ``points_format`` gets that format declared in its directory before it runs
+(:func:`toolkit.io.strips.declare_points_format`): the strips it writes there are ``.las`` or
+``.laz`` whatever its inputs were. The pipeline uses it to keep LAZ compression out of the stages
+between import and export; the format is part of the stage's key.
+
 A stage that cannot apply to the input (alignment with one campaign, evaluation without ground
 truth, ...) says so through its ``check`` (a function of the context returning the reason, or
 None), or by raising :class:`StageNotApplicable` from its function: its directory is removed,
@@ -37,6 +42,7 @@ from typing import Any, Callable, Sequence
 
 from ..errors import InputError, ToolkitError
 from ..io.atomic import TMP_PREFIX, write_text_atomic
+from ..io.strips import declare_points_format
 from ..io.textfiles import read_json_or
 from ..progress import heartbeat, log
 
@@ -125,6 +131,10 @@ class Stage:
     options: dict = field(default_factory=dict)
     enabled: bool = True
     check: Callable[[StageContext], str | None] | None = None   # -> why the stage cannot apply, or None
+    # The format (".las" / ".laz") of the strips the stage writes, declared in each of
+    # ``points_dirs`` (relative to its directory) before it runs; None: its inputs' format.
+    points_format: str | None = None
+    points_dirs: tuple[str, ...] = (".",)
 
 
 @dataclass
@@ -156,6 +166,8 @@ def _stage_key(stage: Stage, upstream: dict[str, str]) -> str:
         h.update(f"{name}={upstream.get(name, 'off')}".encode())
     for p in stage.reads_paths:
         h.update(f"{Path(p).name}={hash_tree(Path(p))}".encode())
+    if stage.points_format is not None:
+        h.update(f"points_format={stage.points_format}".encode())
     return h.hexdigest()
 
 
@@ -209,6 +221,9 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
         if final.exists():
             shutil.rmtree(final)
         final.mkdir(parents=True)
+        if stage.points_format is not None:
+            for sub in stage.points_dirs:
+                declare_points_format(final / sub, stage.points_format)
         log.warning("stage %s: running", stage.name)
         t0, c0 = time.perf_counter(), cpu_seconds()
         try:
