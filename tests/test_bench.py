@@ -106,50 +106,72 @@ def test_every_goal_names_a_case_that_exists():
 
 
 def test_projection_arithmetic():
-    from toolkit.bench import LAZ_PASSES
+    from toolkit.bench.harness import ALL_LAZ_PASSES, POINT_PASSES
     results = [
-        {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s",
+        {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s",     # ESPNet: never used
          "extra": {"model": "ESPNet", "photo_size": [2452, 2056]}},
+        {"case": "segmentation_espnetv2", "status": "ok", "ours": 4.0, "unit": "images/s",
+         "extra": {"model": "ESPNetv2 s=2.0", "photo_size": [1242, 375]}},
         {"case": "transfer_end_to_end", "status": "ok", "ours": 1e7, "unit": "point-views/s",
          "extra": {"points": 1000, "raytrace": {"votes": 6000}}},
         {"case": "projection_histogram", "status": "ok", "ours": 1e9, "unit": "point-views/s"},  # never used
         {"case": "occupancy_counting", "status": "ok", "ours": 5e7, "unit": "points/s"},
         {"case": "cleaning_inference", "status": "ok", "ours": 2e6, "unit": "points/s",
          "extra": {"remove_or_flip": {"points_per_s": 1e6}}},
-        {"case": "laz_read", "status": "ok", "ours": 2e6, "unit": "points/s",
-         "extra": {"laz_write_points_per_s": 1e6, "laz_read_cpu_points_per_s": 4e6, "laz_write_cpu_points_per_s": 2e6}},
+        {"case": "icp_tile", "status": "ok", "ours": 0.5, "unit": "tiles/s"},
+        {"case": "laz_read", "status": "ok", "ours": 2e6, "unit": "points/s", "baseline": 2e7,
+         "extra": {"laz_write_points_per_s": 1e6, "laz_read_cpu_points_per_s": 4e6, "laz_write_cpu_points_per_s": 2e6,
+                   "las_read_cpu_points_per_s": 4e7, "las_write_cpu_points_per_s": 2e7}},
         {"case": "dask_2_workers", "status": "ok", "ours": 1.0, "unit": "points/s",
          "extra": {"views_per_point": 3.0}},
         {"case": "render", "status": "failed (x)"},
     ]
     p = projected_campaign_hours(results, points=1e9, images=1e4, cores=16)
     cs = p["core_seconds"]
-    reads, writes = sum(r for r, _ in LAZ_PASSES.values()), sum(w for _, w in LAZ_PASSES.values())
-    assert (reads, writes) == (8, 5) and p["assumptions"]["laz_passes"]["occupancy"] == {"reads": 2, "writes": 1}
-    assert cs["segment"] == pytest.approx(1e4 / 2.0)
+    # Every stage's passes: 13 before, now the transfer's LAZ strips (read by align and occupancy)
+    # and the export's tiles compressed, the rest LAS.
+    assert [sum(v[i] for v in POINT_PASSES.values()) for i in range(4)] == [4, 2, 4, 3]
+    assert sum(map(sum, ALL_LAZ_PASSES.values())) == 13 == sum(map(sum, POINT_PASSES.values()))
+    a = p["assumptions"]
+    assert (a["laz_reads"], a["laz_writes"], a["las_reads"], a["las_writes"]) == (4, 2, 4, 3)
+    assert a["laz_passes"]["occupancy"] == {"reads": 2, "writes": 0} and a["las_passes"]["cluster"] == {"reads": 2, "writes": 1}
+    assert a["laz_passes_before"] == {"reads": 8, "writes": 5}
+    assert cs["segment"] == pytest.approx(1e4 / 4.0)             # lt-bench's own ESPNetv2, not ESPNet
     assert cs["transfer"] == pytest.approx(1e9 * 6.0 / 1e7)   # views of the transfer case's own street
     assert cs["occupancy"] == pytest.approx(1e9 / 5e7)
     assert cs["clean"] == pytest.approx(1e9 / 1e6)              # the pipeline's method, features included
-    assert cs["laz_io"] == pytest.approx(1e9 * (8 / 4e6 + 5 / 2e6))   # CPU-time rates
-    total = 5000 + 600 + 20 + 1000 + 4500
+    assert cs["icp"] == pytest.approx(1e9 / 1e6 / 0.5)          # 1000 tiles of 1e6 points, 2 CPU-s each
+    assert cs["laz_io"] == pytest.approx(1e9 * (4 / 4e6 + 2 / 2e6))   # CPU-time rates
+    assert cs["las_io"] == pytest.approx(1e9 * (4 / 4e7 + 3 / 2e7))
+    total = 2500 + 600 + 20 + 1000 + 2000 + 2000 + 250
     assert p["core_hours"] == pytest.approx(total / 3600) and p["dominant"] == "segment"
     assert p["hours_on_cores"] == pytest.approx(total / 16 / 3600)
-    assert p["goal_met"] is (total / 16 / 3600 < 1.0) and p["missing"] == []
-    a = p["assumptions"]
+    assert p["goal_met"] is (total / 16 / 3600 < 0.25) and p["missing"] == []
     assert a["views_per_point"] == 6.0 and a["views_per_point_source"].startswith("measured on the transfer case")
     assert a["views_per_point_measured"] == {"transfer_street": 6.0, "simulator_tiny": 3.0}
-    assert a["segmentation"]["photo_size"] == [2452, 2056]
+    assert a["segmentation"]["photo_size"] == [1242, 375] and a["segmentation"]["model"] == "ESPNetv2 s=2.0"
+    assert any("k-means" in x for x in a["not_included"])
     # Given views per point win; without the end-to-end transfer the transfer is missing (never the
-    # projection kernel's rate), and no goal is claimed.
-    q = projected_campaign_hours([r for r in results if r["case"] != "transfer_end_to_end"], views_per_point=4.0)
-    assert "transfer" not in q["core_seconds"] and q["missing"] == ["transfer: case transfer_end_to_end not measured"]
+    # projection kernel's rate), and no goal is claimed; without ESPNetv2, ESPNet does not stand in.
+    q = projected_campaign_hours([r for r in results if r["case"] not in ("transfer_end_to_end", "segmentation_espnetv2")],
+                                 views_per_point=4.0)
+    assert "transfer" not in q["core_seconds"] and "segment" not in q["core_seconds"]
+    assert q["missing"] == ["segment: case segmentation_espnetv2 not measured",
+                            "transfer: case transfer_end_to_end not measured"]
     assert q["assumptions"]["views_per_point_source"] == "given" and q["goal_met"] is None
-    # Without the remove-or-flip figure the plain inference rate is used; wall LAZ rates without CPU ones.
+    # Without the remove-or-flip figure the plain inference rate is used; wall LAZ rates without CPU
+    # ones, and the LAS read rate is the case's baseline.
     plain = [dict(r, extra={}) if r["case"] in ("cleaning_inference",) else r for r in results]
-    plain = [dict(r, extra={"laz_write_points_per_s": 1e6}) if r["case"] == "laz_read" else r for r in plain]
+    plain = [dict(r, extra={"laz_write_points_per_s": 1e6, "las_write_points_per_s": 1e7}) if r["case"] == "laz_read"
+             else r for r in plain]
     r = projected_campaign_hours(plain)
     assert r["core_seconds"]["clean"] == pytest.approx(1e9 / 2e6)
-    assert r["core_seconds"]["laz_io"] == pytest.approx(1e9 * (8 / 2e6 + 5 / 1e6))
+    assert r["core_seconds"]["laz_io"] == pytest.approx(1e9 * (4 / 2e6 + 2 / 1e6))
+    assert r["core_seconds"]["las_io"] == pytest.approx(1e9 * (4 / 2e7 + 3 / 1e7))
+    # Pass counts can be given (e.g. every pass compressed, as before).
+    before = projected_campaign_hours(results, laz_reads=8, laz_writes=5, las_reads=0, las_writes=0)
+    assert before["core_seconds"]["laz_io"] == pytest.approx(1e9 * (8 / 4e6 + 5 / 2e6))
+    assert "las_io" not in before["core_seconds"]
 
 
 def test_projection_with_nothing_measured():
@@ -178,7 +200,7 @@ def test_lt_bench_prints_json_and_writes_markdown(tmp_path, capsys):
     assert case["ratio"] == pytest.approx(float(np.median([a / b for a, b in zip(case["ours_runs"],
                                                                                    case["baseline_runs"])])))
     proj = printed["projection"]
-    assert set(proj["core_seconds"]) == {"laz_io"} and proj["assumptions"]["cores"] == 16
+    assert set(proj["core_seconds"]) == {"laz_io", "las_io"} and proj["assumptions"]["cores"] == 16
     md = out.with_suffix(".md").read_text()
     assert "| laz_read | points/s |" in md and "Projected campaign" in md
     # Refuses to overwrite without --overwrite.
@@ -205,7 +227,7 @@ def test_combine_saved_runs_into_one_report(tmp_path, capsys):
     assert [c["case"] for c in rep["cases"]] == ["laz_read", "occupancy_counting"]
     for c in rep["cases"]:
         assert c["ours_runs"] == saved[c["case"]]["ours_runs"] and c["source"]
-    assert set(rep["projection"]["core_seconds"]) == {"laz_io", "occupancy"}
+    assert set(rep["projection"]["core_seconds"]) == {"laz_io", "las_io", "occupancy"}
     assert "Cases combined from" in out.with_suffix(".md").read_text()
     # A case measured now replaces the saved one in place.
     assert bench.run(["--combine", str(a), str(b), "--cases", "laz_io", "--scale", "0.01", "--repeats", "2", "-q"]) == 0
