@@ -193,13 +193,15 @@ def bench_storage_passes(scale: float = 1.0) -> Measurement:
     on disk per point, and whether the export (LAZ tiles, .npy) is byte-identical."""
     preset = "demo" if scale >= 1 else "tiny"
     with tempfile.TemporaryDirectory() as tmp:
-        runs = {fmt: _run_chain(Path(tmp), fmt, preset) for fmt in ("laz", "las")}
+        # LAS first: a run that compiles numba kernels into a cold cache is the slower one, so
+        # the order can only understate the gain.
+        runs = {fmt: _run_chain(Path(tmp), fmt, preset) for fmt in ("las", "laz")}
     las, laz = runs["las"], runs["laz"]
     n = las["points"]
     return Measurement(
         "storage_passes", "points/CPU-s", n / las["chain_cpu_seconds"], n / laz["chain_cpu_seconds"],
         "the same chain with LAZ intermediates",
-        extra={"preset": preset, "points": n, "export_identical": las["export_hash"] == laz["export_hash"],
+        extra={"preset": preset, "points": n, "order": ["las", "laz"], "export_identical": las["export_hash"] == laz["export_hash"],
                "cpu_s_per_m_points": {k: 1e6 * v["chain_cpu_seconds"] / n for k, v in runs.items()},
                "bytes_per_point": {k: v["intermediate_bytes_total"] / n for k, v in runs.items()},
                "bytes_ratio_las_over_laz": las["intermediate_bytes_total"] / max(laz["intermediate_bytes_total"], 1),
