@@ -127,6 +127,8 @@ def markdown(report: dict) -> str:
               "- segmentation: " + (", ".join(f"{k} {v}" for k, v in a.get("segmentation", {}).items()) or "–"),
               f"- LAZ passes: {a['laz_reads']} reads + {a['laz_writes']} writes of every point ("
               + ", ".join(f"{k} {v['reads']}+{v['writes']}" for k, v in a.get("laz_passes", {}).items()) + ")",
+              f"- LAS passes (uncompressed intermediates): {a.get('las_reads', 0)} reads + {a.get('las_writes', 0)} "
+              "writes (" + ", ".join(f"{k} {v['reads']}+{v['writes']}" for k, v in a.get("las_passes", {}).items()) + ")",
               f"- {a.get('rates', '')}; {a['scaling']}",
               "- not included: " + "; ".join(a.get("not_included", []))]
     return "\n".join(lines) + "\n"
