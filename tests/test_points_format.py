@@ -95,6 +95,7 @@ def test_runner_declares_the_format_before_the_stage_and_keys_on_it(tmp_path):
     assert run_stages([stage(".las")], tmp_path, {})[0].status == "skipped"
     assert run_stages([stage(".laz", ("points",))], tmp_path, {})[0].status == "ran"   # a new key
     assert seen[-1] == (None, ".laz") and (tmp_path / "01_s" / MARKER).exists()
+    assert not (tmp_path / "01_s" / "points").exists()      # declared, nothing written: removed again
     assert run_stages([Stage("s", func)], tmp_path, {})[0].status == "ran"
     assert seen[-1] == (None, None)
 

@@ -185,6 +185,17 @@ def _not_applicable(stage: Stage, final: Path, reason: str, config: dict, upstre
     records.append(StageRecord(stage.name, "n/a", 0.0, key, "", {"reason": reason}))
 
 
+def _drop_unused_declarations(final: Path, stage: Stage) -> None:
+    """A declared subdirectory the stage wrote nothing into (clean with ``apply = "none"`` writes no
+    ``points/``) goes again, so later stages see no empty strip directory."""
+    from ..io.strips import POINTS_FORMAT_FILE
+
+    for sub in stage.points_dirs if stage.points_format is not None else ():
+        folder = final / sub
+        if sub not in (".", "") and folder.is_dir() and [p.name for p in folder.iterdir()] == [POINTS_FORMAT_FILE]:
+            shutil.rmtree(folder)
+
+
 def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=None,
                force: Sequence[str] = ()) -> list[StageRecord]:
     """Run (or skip) each stage in order; returns one record per stage."""
@@ -233,6 +244,7 @@ def run_stages(stages: Sequence[Stage], out_dir: Path, config: dict, executor=No
             _not_applicable(stage, final, exc.reason, config, upstream, records, key)
             continue
         seconds, cpu = time.perf_counter() - t0, cpu_seconds() - c0
+        _drop_unused_declarations(final, stage)
         outputs_hash = hash_tree(final)
         write_text_atomic(final / MARKER, json.dumps(
             {"stage": stage.name, "key": key, "outputs_hash": outputs_hash, "seconds": round(seconds, 3),
