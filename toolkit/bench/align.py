@@ -32,7 +32,7 @@ def bench_icp_tile(scale: float = 1.0) -> Measurement:
 
     rng = np.random.default_rng(0)
     opt = AlignOptions()
-    step = 0.2 if scale >= 0.5 else 0.4
+    step = 0.2          # every scale: more samples than max_source_samples, the stage's bound per tile
     target = _street_tile(rng, 100.0, 16.0, 8.0, step)
     angle = np.deg2rad(0.05)
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
@@ -40,7 +40,7 @@ def bench_icp_tile(scale: float = 1.0) -> Measurement:
     keep = rng.permutation(len(source))[:opt.max_source_samples]
     source = source[np.sort(keep)]
     register_tile(source[:2000], target[:2000], opt)      # Open3D's first call loads its kernels
-    repeats = max(1, round(2 * scale))
+    repeats = max(1, round(2 * scale))     # the scale sets only the repeats
     c0 = time.process_time()
     for _ in range(repeats):
         result = register_tile(source, target, opt, "bench", (0, 0))
