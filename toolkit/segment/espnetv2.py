@@ -345,6 +345,135 @@ def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
     return model
 
 
+# -- the CPU inference graph -----------------------------------------------------------------------
+#
+# The same arithmetic as ESPNetv2 (BatchNorm folded), rearranged for one CPU core; see
+# docs/results/espnetv2_speed.md for what each change measured. Built from a loaded model by
+# :func:`optimize_for_cpu`; the plain graph stays what ``load_espnetv2`` returns.
+
+class FastConv(nn.Module):
+    """A convolution run through oneDNN directly on CPU float32 input. torch sends single-threaded
+    1x1 convolutions to its im2col path instead (and channels-last input through two layout copies),
+    which measured 1.5-2x slower than oneDNN on ESPNetv2's grouped 1x1 convolutions."""
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
+        self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach().clone(), requires_grad=False)
+        self.stride, self.padding = tuple(conv.stride), tuple(conv.padding)
+        self.dilation, self.groups = tuple(conv.dilation), int(conv.groups)
+
+    def forward(self, x):
+        if x.device.type == "cpu" and x.dtype == torch.float32 and not torch.jit.is_tracing():
+            return torch.ops.aten.mkldnn_convolution(x, self.weight, self.bias, list(self.padding), list(self.stride),
+                                                     list(self.dilation), self.groups)
+        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
+
+
+def _scaled_conv(conv, scale, shift) -> nn.Conv2d:
+    """``conv`` followed by the per-channel affine ``y * scale + shift``, as one convolution."""
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                    conv.dilation, conv.groups, bias=True)
+    with torch.no_grad():
+        out.weight.copy_(conv.weight * scale.view(-1, 1, 1, 1))
+        bias = conv.bias if conv.bias is not None else torch.zeros_like(shift)
+        out.bias.copy_(bias * scale + shift)
+    return out
+
+
+def _bn_affine(bn: nn.BatchNorm2d):
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return scale.detach(), (bn.bias - bn.running_mean * scale).detach()
+
+
+class FastPyrPool(nn.Module):
+    """:class:`EfficientPyrPool` without its concatenation and channel shuffle.
+
+    The shuffle makes group a of the grouped 3x3 merge convolution read channel a of every pyramid
+    stage, so that convolution is a sum over the stages of one depthwise 3x3 convolution each (its
+    weights ``[:, b]``). The BatchNorm of the concatenation is folded into each stage's depthwise
+    convolution (bilinear resampling and average pooling have weights summing to 1, so a per-channel
+    affine commutes with them); its PReLU is applied per stage; the final 1x1 convolution takes the
+    BatchNorm that follows it. In channels-last memory the shuffle alone was a 5-way strided copy of
+    the 50 channels at half the input resolution: the most expensive single operation of the network."""
+
+    def __init__(self, pool: EfficientPyrPool):
+        super().__init__()
+        n = len(PYRAMID_SCALES)
+        self.last = pool.last
+        self.projection_layer = pool.projection_layer        # SeqCBR, BatchNorm already folded
+        bn50, prelu50 = pool.merge_layer[0].br[0], pool.merge_layer[0].br[1]
+        scale, shift = _bn_affine(bn50)
+        merge = pool.merge_layer[2].cbr            # (conv 50 -> 10, groups 10) [+ BN folded] -> PReLU
+        conv3, act3 = merge[0], merge[-1]
+        if isinstance(merge[1], nn.BatchNorm2d):
+            s3, t3 = _bn_affine(merge[1])
+            conv3 = _scaled_conv(conv3, s3, t3)
+        stages, acts, merges = [], [], []
+        for b, stage in enumerate(pool.stages):
+            sl = slice(b * PROJ, (b + 1) * PROJ)
+            stages.append(FastConv(_scaled_conv(stage, scale[sl], shift[sl])))
+            act = nn.PReLU(PROJ)
+            with torch.no_grad():
+                act.weight.copy_(prelu50.weight[sl])
+            acts.append(act)
+            dw = nn.Conv2d(PROJ, PROJ, 3, padding=1, groups=PROJ, bias=b == 0)
+            with torch.no_grad():
+                dw.weight.copy_(conv3.weight[:, b:b + 1])
+                if b == 0 and conv3.bias is not None:
+                    dw.bias.copy_(conv3.bias)
+                elif b == 0:
+                    dw.bias.zero_()
+            merges.append(FastConv(dw))
+        self.stages, self.acts, self.merges = nn.ModuleList(stages), nn.ModuleList(acts), nn.ModuleList(merges)
+        self.merge_act = act3
+        last = pool.merge_layer[3]
+        if not pool.last:
+            s4, t4 = _bn_affine(pool.br.br[0])
+            last = _scaled_conv(last, s4, t4)
+            self.out_act = pool.br.br[1]
+        self.out_conv = FastConv(last)
+
+    def forward(self, x):
+        x = self.projection_layer(x)
+        h, w = int(x.shape[2]), int(x.shape[3])
+        total = None
+        for scale, stage, act, merge in zip(PYRAMID_SCALES, self.stages, self.acts, self.merges):
+            hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
+            if scale > 1.0:
+                y = F.interpolate(x, size=(hs, ws), mode="bilinear", align_corners=True)
+                y = adaptive_avg_pool(stage(y), (h, w))
+            elif scale < 1.0:
+                y = stage(adaptive_avg_pool(x, (hs, ws)))
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=True)
+            else:
+                y = stage(x)
+            y = merge(act(y))
+            total = y if total is None else total.add_(y)
+        out = self.out_conv(self.merge_act(total))
+        return out if self.last else self.out_act(out)
+
+
+def optimize_for_cpu(model: "ESPNetv2") -> "ESPNetv2":
+    """The inference graph of an eval-mode ESPNetv2, changed in place: BatchNorm folded
+    (:func:`fuse_batchnorm`), the pyramid poolings as :class:`FastPyrPool`, every convolution as
+    :class:`FastConv`, channels-last memory. The same function as the plain graph up to float
+    rounding (tests/test_segment_speed.py); its state dict no longer has the checkpoint's keys."""
+    fuse_batchnorm(model)
+    for name in ("bu_dec_l1", "bu_dec_l2", "bu_dec_l3", "bu_dec_l4"):
+        setattr(model, name, FastPyrPool(getattr(model, name)))
+
+    def swap(parent):
+        for key, child in parent.named_children():
+            if isinstance(child, nn.Conv2d):
+                setattr(parent, key, FastConv(child))
+            else:
+                swap(child)
+    swap(model)
+    model.optimized = True
+    return model.to(memory_format=torch.channels_last).eval()
+
+
 def sidecar(input_size: tuple[int, int]) -> dict:
     """The JSON sidecar (:class:`~toolkit.segment.models.ModelConfig`) of an exported ESPNetv2."""
     return {"channel_order": "rgb", "scale": 1.0 / 255.0, "mean": list(MEAN_RGB), "std": list(STD_RGB),

@@ -552,18 +552,26 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
     RGB resized as uint8 (INTER_LINEAR), / 255, ImageNet mean/std; ``native`` and the other
     aspect-keeping scales stretch to the nearest multiple of 16. BatchNorms are folded into the
     convolutions at load (``fuse``) and the network runs in channels-last memory order: the same
-    labels up to float rounding, faster on CPUs.
+    labels up to float rounding, faster on CPUs. On the CPU, ``optimized`` (default) runs the
+    inference graph of :func:`~toolkit.segment.espnetv2.optimize_for_cpu` (no channel shuffle,
+    oneDNN convolutions); ``optimized=False, fuse=False, channels_last=False`` is the network
+    exactly as specified (for checking).
     """
 
     kind = "espnetv2"
 
     def __init__(self, weights, device: str = "cpu", input_scale: str = "train",
-                 input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True):
+                 input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True,
+                 optimized: bool = True):
         self._torch = require_torch("the ESPNetv2 segmenter")
-        from .espnetv2 import MEAN_RGB, SIZE_MULTIPLE, STD_RGB, TRAIN_SIZE, load_espnetv2
+        from .espnetv2 import MEAN_RGB, SIZE_MULTIPLE, STD_RGB, TRAIN_SIZE, load_espnetv2, optimize_for_cpu
 
         self.device = _torch_device(self._torch, device)
-        self.module, self.info = load_espnetv2(weights, self.device, fuse=fuse)
+        self.optimized = bool(optimized and self.device == "cpu")
+        self.module, self.info = load_espnetv2(weights, self.device, fuse=fuse and not self.optimized)
+        if self.optimized:
+            optimize_for_cpu(self.module)
+            fuse = channels_last = True
         self.fused = fuse
         self.channels_last = channels_last
         if channels_last:
@@ -590,7 +598,8 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
     def describe(self) -> dict:
         d = super().describe()
         d.update(weights=self.info.path, width=self.info.width, channels=list(self.info.channels),
-                 parameters=self.info.parameters, device=self.device, fused_batchnorm=self.fused, channels_last=self.channels_last)
+                 parameters=self.info.parameters, device=self.device, fused_batchnorm=self.fused, channels_last=self.channels_last,
+                 optimized=self.optimized)
         return d
 
 
