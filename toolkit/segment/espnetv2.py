@@ -124,6 +124,8 @@ class DownSampler(nn.Module):
             k += 1
             if reinforced.shape[2] == h:
                 break
+        if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+            reinforced = reinforced.contiguous(memory_format=torch.channels_last)
         return self.act(out + self.inp_reinf(reinforced))
 
 
@@ -281,11 +283,14 @@ class ESPNetv2(nn.Module):
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
         pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
-        l2 = enc.level2_0(l1, x, pyramid)        # /4
-        l3 = enc.level3_0(l2, x, pyramid)        # /8
+        # The optimized graph pools the 3-channel image planar (NCHW): channels-last pooling of 3
+        # channels measured several times slower; each pooled level is made channels-last for its conv.
+        image = x.contiguous() if getattr(self, "optimized", False) else x
+        l2 = enc.level2_0(l1, image, pyramid)    # /4
+        l3 = enc.level3_0(l2, image, pyramid)    # /8
         for block in enc.level3:
             l3 = block(l3)
-        l4 = enc.level4_0(l3, x, pyramid)        # /16
+        l4 = enc.level4_0(l3, image, pyramid)    # /16
         for block in enc.level4:
             l4 = block(l4)
         d = self.bu_dec_l1(l4)
@@ -363,8 +368,20 @@ class FastConv(nn.Module):
         self.stride, self.padding = tuple(conv.stride), tuple(conv.padding)
         self.dilation, self.groups = tuple(conv.dilation), int(conv.groups)
 
+        k = tuple(conv.kernel_size)
+        # A 1x1 convolution of a channels-last map is one matrix product (N*H*W, C_in) x (C_in, C_out):
+        # for the few-channel inputs (the RGB reinforcement, the decoder's 10 channels) oneDNN measured
+        # several times slower than MKL's product.
+        self.matmul = k == (1, 1) and self.groups == 1 and self.stride == (1, 1) and self.padding == (0, 0)
+
     def forward(self, x):
         if x.device.type == "cpu" and x.dtype == torch.float32 and not torch.jit.is_tracing():
+            if self.matmul and x.is_contiguous(memory_format=torch.channels_last):
+                n, c, h, w = x.shape
+                flat = x.permute(0, 2, 3, 1).reshape(n * h * w, c)
+                wt = self.weight.view(self.weight.shape[0], c).t()
+                out = torch.addmm(self.bias, flat, wt) if self.bias is not None else torch.mm(flat, wt)
+                return out.view(n, h, w, -1).permute(0, 3, 1, 2)
             return torch.ops.aten.mkldnn_convolution(x, self.weight, self.bias, list(self.padding), list(self.stride),
                                                      list(self.dilation), self.groups)
         return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
@@ -379,6 +396,33 @@ def _scaled_conv(conv, scale, shift) -> nn.Conv2d:
         bias = conv.bias if conv.bias is not None else torch.zeros_like(shift)
         out.bias.copy_(bias * scale + shift)
     return out
+
+
+def _pooled_by_two(conv: nn.Conv2d) -> nn.Conv2d:
+    """A stride-1 3x3 depthwise convolution (padding 1) followed by 2x2 average pooling, as one
+    4x4 depthwise convolution of stride 2 (padding 1): the same sums, a quarter of the outputs and
+    no full-size intermediate (the s = 2.0 pyramid stage works at twice the input size)."""
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, 4, stride=2, padding=1, groups=conv.groups,
+                    bias=conv.bias is not None)
+    with torch.no_grad():
+        k = conv.weight
+        w = torch.zeros(k.shape[0], k.shape[1], 4, 4, dtype=k.dtype)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                w[:, :, dy:dy + 3, dx:dx + 3] += k / 4.0
+        out.weight.copy_(w)
+        if conv.bias is not None:
+            out.bias.copy_(conv.bias)
+    return out
+
+
+def _avg_pool(x, size):
+    """Adaptive average pooling; plain ``avg_pool2d`` (the same windows, faster) when the size divides."""
+    h, w = int(x.shape[2]), int(x.shape[3])
+    if h % size[0] == 0 and w % size[1] == 0:
+        kh, kw = h // size[0], w // size[1]
+        return x if (kh, kw) == (1, 1) else F.avg_pool2d(x, (kh, kw))
+    return F.adaptive_avg_pool2d(x, size)
 
 
 def _bn_affine(bn: nn.BatchNorm2d):
@@ -412,7 +456,10 @@ class FastPyrPool(nn.Module):
         stages, acts, merges = [], [], []
         for b, stage in enumerate(pool.stages):
             sl = slice(b * PROJ, (b + 1) * PROJ)
-            stages.append(FastConv(_scaled_conv(stage, scale[sl], shift[sl])))
+            conv = _scaled_conv(stage, scale[sl], shift[sl])
+            if PYRAMID_SCALES[b] == 2.0:
+                conv = _pooled_by_two(conv)
+            stages.append(FastConv(conv))
             act = nn.PReLU(PROJ)
             with torch.no_grad():
                 act.weight.copy_(prelu50.weight[sl])
@@ -442,9 +489,9 @@ class FastPyrPool(nn.Module):
             hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
             if scale > 1.0:
                 y = F.interpolate(x, size=(hs, ws), mode="bilinear", align_corners=True)
-                y = adaptive_avg_pool(stage(y), (h, w))
+                y = stage(y) if scale == 2.0 else _avg_pool(stage(y), (h, w))   # 2.0: pooled in the conv
             elif scale < 1.0:
-                y = stage(adaptive_avg_pool(x, (hs, ws)))
+                y = stage(_avg_pool(x, (hs, ws)))
                 y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=True)
             else:
                 y = stage(x)
