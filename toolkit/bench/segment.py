@@ -157,16 +157,20 @@ KITTI_PHOTO_SIZE = (1242, 375)
 
 def bench_segmentation_espnetv2(scale: float = 1.0):
     """lt-bench case ``segmentation_espnetv2``: ESPNetv2 s = 2.0 at 1024 x 512 on one thread, end to
-    end in lt-segment's path (:func:`~toolkit.segment.run.segment_jobs`: read a KITTI-sized PNG,
-    resize, normalise, network, argmax, labels back at the photo's size, label PNG written) in images
-    per CPU-second, against the bare forward pass of the same loaded network in the same run.
-    ``extra`` also gives the forward of the network as specified (BatchNorm not folded, NCHW), i.e.
-    what fusing and channels-last gain. Random weights where the checkpoint is absent (same cost)."""
+    end in lt-segment's path (:func:`~toolkit.segment.jobs.segment_jobs` with the default segmenter,
+    i.e. the CPU inference graph of :func:`~toolkit.segment.espnetv2.optimize_for_cpu`: read a
+    KITTI-sized PNG, resize, normalise, network, argmax, labels back at the photo's size, label PNG
+    written) in images per CPU-second, against the bare forward pass of the network as specified
+    (BatchNorm separate, NCHW, torch's own kernels) in the same run. ``extra`` gives the optimized
+    graph's bare forward and the earlier default (BatchNorm folded, channels-last), and how many
+    label pixels the optimized and the plain graph share on the photo. Random weights where the
+    checkpoint is absent (same cost)."""
     import tempfile
 
+    from ..io.images import read_label_image
     from ..segment import espnetv2
-    from ..segment.models import ModelSpec
     from ..segment.jobs import SegmentJob, segment_jobs
+    from ..segment.models import ESPNetv2Segmenter, Frame, ModelSpec
 
     torch = espnetv2.torch
     repeats = max(1, round(4 * scale))
@@ -184,7 +188,8 @@ def bench_segmentation_espnetv2(scale: float = 1.0):
             spec = ModelSpec("espnetv2", str(weights), input_scale="train", input_size=espnetv2.TRAIN_SIZE)
             seg = spec.build()
             photo = Path(tmp) / "000000.png"
-            cv2.imwrite(str(photo), _photo(KITTI_PHOTO_SIZE))
+            image = _photo(KITTI_PHOTO_SIZE)
+            cv2.imwrite(str(photo), image)
             job = SegmentJob(str(photo), str(Path(tmp) / "labels" / "000000.png"))
 
             def one_image():
@@ -192,32 +197,41 @@ def bench_segmentation_espnetv2(scale: float = 1.0):
                 assert report.segmented == 1, report.failed
 
             w, h = espnetv2.TRAIN_SIZE
-            x = torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last)
-            plain, _ = espnetv2.load_espnetv2(weights)
+            x_cl = torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last)
             x_plain = torch.zeros(1, 3, h, w)
+            plain, _ = espnetv2.load_espnetv2(weights)
+            folded, _ = espnetv2.load_espnetv2(weights, fuse=True)
+            folded = folded.to(memory_format=torch.channels_last)
 
-            def forward():
-                with torch.inference_mode():
-                    seg.module(x)
-
-            def forward_plain():
-                with torch.inference_mode():
-                    plain(x_plain)
+            def forward(module, x):
+                def run():
+                    with torch.inference_mode():
+                        module(x)
+                return run
 
             e2e_wall, e2e_cpu = _median_seconds(one_image, repeats, 1)
-            net_wall, net_cpu = _median_seconds(forward, repeats, 1)
-            plain_wall, plain_cpu = _median_seconds(forward_plain, repeats, 1)
+            net_wall, net_cpu = _median_seconds(forward(seg.module, x_cl), repeats, 1)
+            plain_wall, plain_cpu = _median_seconds(forward(plain, x_plain), repeats, 1)
+            _, folded_cpu = _median_seconds(forward(folded, x_cl), repeats, 1)
+            ours_labels = read_label_image(job.label)
+            reference = ESPNetv2Segmenter(weights, input_size=espnetv2.TRAIN_SIZE, optimized=False, fuse=False,
+                                          channels_last=False)
+            plain_labels = reference.segment([Frame(image, name="photo")])[0].labels
+            agreement = float((ours_labels == plain_labels).mean())
     finally:
         torch.set_num_threads(previous)
-    return Measurement("segmentation_espnetv2", "images/s", 1.0 / e2e_cpu, 1.0 / net_cpu,
-                       "ESPNetv2 network forward alone (fused BN, channels-last) at 1024 x 512",
+    return Measurement("segmentation_espnetv2", "images/s", 1.0 / e2e_cpu, 1.0 / plain_cpu,
+                       "ESPNetv2 as specified (BatchNorm separate, NCHW), bare forward at 1024 x 512",
                        ">= 3 images/s per core at 1024 x 512",
                        extra={"model": "ESPNetv2 s=2.0", "weights": "authors' Cityscapes" if found else "random (same cost)",
                               "photo_size": list(KITTI_PHOTO_SIZE), "photo_format": "PNG", "network_size": [w, h],
                               "threads": 1, "images": repeats, "cpu_seconds_per_image": e2e_cpu,
-                              "network_cpu_seconds": net_cpu,
-                              "unfused_nchw_network_images_per_s": 1.0 / plain_cpu,
+                              "optimized_network_images_per_s": 1.0 / net_cpu,
+                              "folded_channels_last_network_images_per_s": 1.0 / folded_cpu,
+                              "plain_network_cpu_seconds": plain_cpu,
+                              "label_agreement_with_plain_graph": agreement,
                               "wall_images_per_s": 1.0 / e2e_wall, "wall_network_images_per_s": 1.0 / net_wall,
+                              "wall_plain_network_images_per_s": 1.0 / plain_wall,
                               "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None})
 
 

@@ -279,7 +279,9 @@ class ESPNetv2(nn.Module):
         self.bu_br_l4 = nn.Sequential(nn.BatchNorm2d(d3, eps=BN_EPS), nn.PReLU(d3))
         self.bu_dec_l4 = EfficientPyrPool(d3, d4, last=True)
 
-    def forward(self, x):
+    def forward(self, x, full_size: bool = True):
+        """20 logits at the input's resolution; ``full_size=False``: at half of it, before the final
+        bilinear up-sampling (:func:`labels_from_half` finishes a label map from those)."""
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
         pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
@@ -297,7 +299,73 @@ class ESPNetv2(nn.Module):
         d = self.bu_dec_l2(self.bu_br_l2(_up2(d) + self.merge_enc_dec_l2(l3)))
         d = self.bu_dec_l3(self.bu_br_l3(_up2(d) + self.merge_enc_dec_l3(l2)))
         d = self.bu_dec_l4(self.bu_br_l4(_up2(d) + self.merge_enc_dec_l4(l1)))   # /2
+        if not full_size:
+            return d
         return F.interpolate(d, size=(int(x.shape[2]), int(x.shape[3])), mode="bilinear", align_corners=True)
+
+
+def _labels_kernel():
+    """The compiled kernel of :func:`labels_from_half` (numba, imported on first use)."""
+    global _LABELS_KERNEL
+    if _LABELS_KERNEL is None:
+        import numba as nb
+        import numpy as np
+
+        @nb.njit(cache=True)
+        def kernel(logits, rows, cols, out_h, out_w, lut):
+            h, w, c = logits.shape
+            one = np.float32(1.0)
+            sy = np.float32((h - 1) / (out_h - 1)) if out_h > 1 else np.float32(0.0)
+            sx = np.float32((w - 1) / (out_w - 1)) if out_w > 1 else np.float32(0.0)
+            x0s = np.empty(cols.size, np.int64)
+            x1s = np.empty(cols.size, np.int64)
+            axs = np.empty(cols.size, np.float32)
+            for j in range(cols.size):
+                fx = sx * np.float32(cols[j])
+                x0 = min(int(fx), w - 1)
+                x0s[j], x1s[j], axs[j] = x0, min(x0 + 1, w - 1), fx - np.float32(x0)
+            out = np.empty((rows.size, cols.size), np.uint8)
+            for i in range(rows.size):
+                fy = sy * np.float32(rows[i])
+                y0 = min(int(fy), h - 1)
+                y1 = min(y0 + 1, h - 1)
+                ay = fy - np.float32(y0)
+                by = one - ay
+                for j in range(cols.size):
+                    x0, x1, ax = x0s[j], x1s[j], axs[j]
+                    bx = one - ax
+                    best = -np.inf
+                    arg = 0
+                    for k in range(c):
+                        v = (by * (bx * logits[y0, x0, k] + ax * logits[y0, x1, k])
+                             + ay * (bx * logits[y1, x0, k] + ax * logits[y1, x1, k]))
+                        if v > best:
+                            best, arg = v, k
+                    out[i, j] = lut[arg]
+            return out
+        _LABELS_KERNEL = kernel
+    return _LABELS_KERNEL
+
+
+_LABELS_KERNEL = None
+
+
+def labels_from_half(half, net_size: tuple[int, int], out_size: tuple[int, int], lut):
+    """The label map at ``out_size`` (width, height) that lt-segment's post-processing makes, from
+    one image's half-resolution logits ``half`` (C, h, w) (``ESPNetv2.forward(x, full_size=False)``):
+    bilinear up-sampling (align_corners) to ``net_size``, argmax, ``lut`` (channel -> trainId), then
+    ``cv2.INTER_NEAREST`` to ``out_size`` -- computed only at the network pixels that the nearest
+    resize picks, without the full-size logits (20 floats per pixel written and read again)."""
+    import cv2
+    import numpy as np
+
+    (net_w, net_h), (out_w, out_h) = net_size, out_size
+    # cv2's own nearest mapping, read off index images (one per axis).
+    cols = cv2.resize(np.arange(net_w, dtype=np.float32)[None, :], (out_w, 1), interpolation=cv2.INTER_NEAREST)[0]
+    rows = cv2.resize(np.arange(net_h, dtype=np.float32)[:, None], (1, out_h), interpolation=cv2.INTER_NEAREST)[:, 0]
+    hwc = np.ascontiguousarray(np.asarray(half, dtype=np.float32).transpose(1, 2, 0))
+    return _labels_kernel()(hwc, rows.astype(np.int64), cols.astype(np.int64), int(net_h), int(net_w),
+                            np.asarray(lut, dtype=np.uint8))
 
 
 # -- checkpoints -----------------------------------------------------------------------------------

@@ -588,12 +588,28 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
             x = torch.from_numpy(batch).to(self.device)
             if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
-            out = self.module(x).float().cpu()
+            # The optimized graph stops before the final up-sampling: finish() does it, for labels
+            # only at the pixels the label map needs.
+            out = (self.module(x, full_size=False) if self.optimized else self.module(x)).float().cpu()
             if self.channels_last:
                 # The channels-last output as an (N, C, h, w) view of its NHWC memory: no copy here,
                 # and the (h, w, C) transpose that post-processing makes is contiguous already.
                 return out.permute(0, 2, 3, 1).contiguous().numpy().transpose(0, 3, 1, 2)
             return out.contiguous().numpy()
+
+    def finish(self, output, frame, geom, probabilities):
+        if output.shape[-2:] == (geom.padded[1], geom.padded[0]):
+            return super().finish(output, frame, geom, probabilities)
+        from .espnetv2 import labels_from_half
+
+        if probabilities or geom.valid != geom.padded:
+            torch = self._torch
+            full = torch.nn.functional.interpolate(torch.from_numpy(np.ascontiguousarray(output))[None],
+                                                   size=(geom.padded[1], geom.padded[0]), mode="bilinear",
+                                                   align_corners=True)[0].numpy()
+            return super().finish(full, frame, geom, probabilities)
+        lut = channel_train_ids(self.config.classes, output.shape[0], self.label_set, self.where)
+        return Segmentation(labels_from_half(output, geom.padded, frame.size, lut))
 
     def describe(self) -> dict:
         d = super().describe()
