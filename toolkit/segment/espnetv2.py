@@ -124,6 +124,8 @@ class DownSampler(nn.Module):
             k += 1
             if reinforced.shape[2] == h:
                 break
+        if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+            reinforced = reinforced.contiguous(memory_format=torch.channels_last)
         return self.act(out + self.inp_reinf(reinforced))
 
 
@@ -277,22 +279,93 @@ class ESPNetv2(nn.Module):
         self.bu_br_l4 = nn.Sequential(nn.BatchNorm2d(d3, eps=BN_EPS), nn.PReLU(d3))
         self.bu_dec_l4 = EfficientPyrPool(d3, d4, last=True)
 
-    def forward(self, x):
+    def forward(self, x, full_size: bool = True):
+        """20 logits at the input's resolution; ``full_size=False``: at half of it, before the final
+        bilinear up-sampling (:func:`labels_from_half` finishes a label map from those)."""
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
         pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
-        l2 = enc.level2_0(l1, x, pyramid)        # /4
-        l3 = enc.level3_0(l2, x, pyramid)        # /8
+        # The optimized graph pools the 3-channel image planar (NCHW): channels-last pooling of 3
+        # channels measured several times slower; each pooled level is made channels-last for its conv.
+        image = x.contiguous() if getattr(self, "optimized", False) else x
+        l2 = enc.level2_0(l1, image, pyramid)    # /4
+        l3 = enc.level3_0(l2, image, pyramid)    # /8
         for block in enc.level3:
             l3 = block(l3)
-        l4 = enc.level4_0(l3, x, pyramid)        # /16
+        l4 = enc.level4_0(l3, image, pyramid)    # /16
         for block in enc.level4:
             l4 = block(l4)
         d = self.bu_dec_l1(l4)
         d = self.bu_dec_l2(self.bu_br_l2(_up2(d) + self.merge_enc_dec_l2(l3)))
         d = self.bu_dec_l3(self.bu_br_l3(_up2(d) + self.merge_enc_dec_l3(l2)))
         d = self.bu_dec_l4(self.bu_br_l4(_up2(d) + self.merge_enc_dec_l4(l1)))   # /2
+        if not full_size:
+            return d
         return F.interpolate(d, size=(int(x.shape[2]), int(x.shape[3])), mode="bilinear", align_corners=True)
+
+
+def _labels_kernel():
+    """The compiled kernel of :func:`labels_from_half` (numba, imported on first use)."""
+    global _LABELS_KERNEL
+    if _LABELS_KERNEL is None:
+        import numba as nb
+        import numpy as np
+
+        @nb.njit(cache=True)
+        def kernel(logits, rows, cols, out_h, out_w, lut):
+            h, w, c = logits.shape
+            one = np.float32(1.0)
+            sy = np.float32((h - 1) / (out_h - 1)) if out_h > 1 else np.float32(0.0)
+            sx = np.float32((w - 1) / (out_w - 1)) if out_w > 1 else np.float32(0.0)
+            x0s = np.empty(cols.size, np.int64)
+            x1s = np.empty(cols.size, np.int64)
+            axs = np.empty(cols.size, np.float32)
+            for j in range(cols.size):
+                fx = sx * np.float32(cols[j])
+                x0 = min(int(fx), w - 1)
+                x0s[j], x1s[j], axs[j] = x0, min(x0 + 1, w - 1), fx - np.float32(x0)
+            out = np.empty((rows.size, cols.size), np.uint8)
+            for i in range(rows.size):
+                fy = sy * np.float32(rows[i])
+                y0 = min(int(fy), h - 1)
+                y1 = min(y0 + 1, h - 1)
+                ay = fy - np.float32(y0)
+                by = one - ay
+                for j in range(cols.size):
+                    x0, x1, ax = x0s[j], x1s[j], axs[j]
+                    bx = one - ax
+                    best = -np.inf
+                    arg = 0
+                    for k in range(c):
+                        v = (by * (bx * logits[y0, x0, k] + ax * logits[y0, x1, k])
+                             + ay * (bx * logits[y1, x0, k] + ax * logits[y1, x1, k]))
+                        if v > best:
+                            best, arg = v, k
+                    out[i, j] = lut[arg]
+            return out
+        _LABELS_KERNEL = kernel
+    return _LABELS_KERNEL
+
+
+_LABELS_KERNEL = None
+
+
+def labels_from_half(half, net_size: tuple[int, int], out_size: tuple[int, int], lut):
+    """The label map at ``out_size`` (width, height) that lt-segment's post-processing makes, from
+    one image's half-resolution logits ``half`` (C, h, w) (``ESPNetv2.forward(x, full_size=False)``):
+    bilinear up-sampling (align_corners) to ``net_size``, argmax, ``lut`` (channel -> trainId), then
+    ``cv2.INTER_NEAREST`` to ``out_size`` -- computed only at the network pixels that the nearest
+    resize picks, without the full-size logits (20 floats per pixel written and read again)."""
+    import cv2
+    import numpy as np
+
+    (net_w, net_h), (out_w, out_h) = net_size, out_size
+    # cv2's own nearest mapping, read off index images (one per axis).
+    cols = cv2.resize(np.arange(net_w, dtype=np.float32)[None, :], (out_w, 1), interpolation=cv2.INTER_NEAREST)[0]
+    rows = cv2.resize(np.arange(net_h, dtype=np.float32)[:, None], (1, out_h), interpolation=cv2.INTER_NEAREST)[:, 0]
+    hwc = np.ascontiguousarray(np.asarray(half, dtype=np.float32).transpose(1, 2, 0))
+    return _labels_kernel()(hwc, rows.astype(np.int64), cols.astype(np.int64), int(net_h), int(net_w),
+                            np.asarray(lut, dtype=np.uint8))
 
 
 # -- checkpoints -----------------------------------------------------------------------------------
@@ -343,6 +416,177 @@ def fuse_batchnorm(model: "ESPNetv2") -> "ESPNetv2":
         elif isinstance(mod, SeqCBR):
             mod.cbr = nn.Sequential(fuse_conv_bn_eval(mod.cbr[0], mod.cbr[1]), mod.cbr[2])
     return model
+
+
+# -- the CPU inference graph -----------------------------------------------------------------------
+#
+# The same arithmetic as ESPNetv2 (BatchNorm folded), rearranged for one CPU core; see
+# docs/results/espnetv2_speed.md for what each change measured. Built from a loaded model by
+# :func:`optimize_for_cpu`; the plain graph stays what ``load_espnetv2`` returns.
+
+class FastConv(nn.Module):
+    """A convolution run through oneDNN directly on CPU float32 input. torch sends single-threaded
+    1x1 convolutions to its im2col path instead (and channels-last input through two layout copies),
+    which measured 1.5-2x slower than oneDNN on ESPNetv2's grouped 1x1 convolutions."""
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
+        self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach().clone(), requires_grad=False)
+        self.stride, self.padding = tuple(conv.stride), tuple(conv.padding)
+        self.dilation, self.groups = tuple(conv.dilation), int(conv.groups)
+
+        k = tuple(conv.kernel_size)
+        # A 1x1 convolution of a channels-last map is one matrix product (N*H*W, C_in) x (C_in, C_out):
+        # for the few-channel inputs (the RGB reinforcement, the decoder's 10 channels) oneDNN measured
+        # several times slower than MKL's product.
+        self.matmul = k == (1, 1) and self.groups == 1 and self.stride == (1, 1) and self.padding == (0, 0)
+
+    def forward(self, x):
+        if x.device.type == "cpu" and x.dtype == torch.float32 and not torch.jit.is_tracing():
+            if self.matmul and x.is_contiguous(memory_format=torch.channels_last):
+                n, c, h, w = x.shape
+                flat = x.permute(0, 2, 3, 1).reshape(n * h * w, c)
+                wt = self.weight.view(self.weight.shape[0], c).t()
+                out = torch.addmm(self.bias, flat, wt) if self.bias is not None else torch.mm(flat, wt)
+                return out.view(n, h, w, -1).permute(0, 3, 1, 2)
+            return torch.ops.aten.mkldnn_convolution(x, self.weight, self.bias, list(self.padding), list(self.stride),
+                                                     list(self.dilation), self.groups)
+        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
+
+
+def _scaled_conv(conv, scale, shift) -> nn.Conv2d:
+    """``conv`` followed by the per-channel affine ``y * scale + shift``, as one convolution."""
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                    conv.dilation, conv.groups, bias=True)
+    with torch.no_grad():
+        out.weight.copy_(conv.weight * scale.view(-1, 1, 1, 1))
+        bias = conv.bias if conv.bias is not None else torch.zeros_like(shift)
+        out.bias.copy_(bias * scale + shift)
+    return out
+
+
+def _pooled_by_two(conv: nn.Conv2d) -> nn.Conv2d:
+    """A stride-1 3x3 depthwise convolution (padding 1) followed by 2x2 average pooling, as one
+    4x4 depthwise convolution of stride 2 (padding 1): the same sums, a quarter of the outputs and
+    no full-size intermediate (the s = 2.0 pyramid stage works at twice the input size)."""
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, 4, stride=2, padding=1, groups=conv.groups,
+                    bias=conv.bias is not None)
+    with torch.no_grad():
+        k = conv.weight
+        w = torch.zeros(k.shape[0], k.shape[1], 4, 4, dtype=k.dtype)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                w[:, :, dy:dy + 3, dx:dx + 3] += k / 4.0
+        out.weight.copy_(w)
+        if conv.bias is not None:
+            out.bias.copy_(conv.bias)
+    return out
+
+
+def _avg_pool(x, size):
+    """Adaptive average pooling; plain ``avg_pool2d`` (the same windows, faster) when the size divides."""
+    h, w = int(x.shape[2]), int(x.shape[3])
+    if h % size[0] == 0 and w % size[1] == 0:
+        kh, kw = h // size[0], w // size[1]
+        return x if (kh, kw) == (1, 1) else F.avg_pool2d(x, (kh, kw))
+    return F.adaptive_avg_pool2d(x, size)
+
+
+def _bn_affine(bn: nn.BatchNorm2d):
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return scale.detach(), (bn.bias - bn.running_mean * scale).detach()
+
+
+class FastPyrPool(nn.Module):
+    """:class:`EfficientPyrPool` without its concatenation and channel shuffle.
+
+    The shuffle makes group a of the grouped 3x3 merge convolution read channel a of every pyramid
+    stage, so that convolution is a sum over the stages of one depthwise 3x3 convolution each (its
+    weights ``[:, b]``). The BatchNorm of the concatenation is folded into each stage's depthwise
+    convolution (bilinear resampling and average pooling have weights summing to 1, so a per-channel
+    affine commutes with them); its PReLU is applied per stage; the final 1x1 convolution takes the
+    BatchNorm that follows it. In channels-last memory the shuffle alone was a 5-way strided copy of
+    the 50 channels at half the input resolution: the most expensive single operation of the network."""
+
+    def __init__(self, pool: EfficientPyrPool):
+        super().__init__()
+        n = len(PYRAMID_SCALES)
+        self.last = pool.last
+        self.projection_layer = pool.projection_layer        # SeqCBR, BatchNorm already folded
+        bn50, prelu50 = pool.merge_layer[0].br[0], pool.merge_layer[0].br[1]
+        scale, shift = _bn_affine(bn50)
+        merge = pool.merge_layer[2].cbr            # (conv 50 -> 10, groups 10) [+ BN folded] -> PReLU
+        conv3, act3 = merge[0], merge[-1]
+        if isinstance(merge[1], nn.BatchNorm2d):
+            s3, t3 = _bn_affine(merge[1])
+            conv3 = _scaled_conv(conv3, s3, t3)
+        stages, acts, merges = [], [], []
+        for b, stage in enumerate(pool.stages):
+            sl = slice(b * PROJ, (b + 1) * PROJ)
+            conv = _scaled_conv(stage, scale[sl], shift[sl])
+            if PYRAMID_SCALES[b] == 2.0:
+                conv = _pooled_by_two(conv)
+            stages.append(FastConv(conv))
+            act = nn.PReLU(PROJ)
+            with torch.no_grad():
+                act.weight.copy_(prelu50.weight[sl])
+            acts.append(act)
+            dw = nn.Conv2d(PROJ, PROJ, 3, padding=1, groups=PROJ, bias=b == 0)
+            with torch.no_grad():
+                dw.weight.copy_(conv3.weight[:, b:b + 1])
+                if b == 0 and conv3.bias is not None:
+                    dw.bias.copy_(conv3.bias)
+                elif b == 0:
+                    dw.bias.zero_()
+            merges.append(FastConv(dw))
+        self.stages, self.acts, self.merges = nn.ModuleList(stages), nn.ModuleList(acts), nn.ModuleList(merges)
+        self.merge_act = act3
+        last = pool.merge_layer[3]
+        if not pool.last:
+            s4, t4 = _bn_affine(pool.br.br[0])
+            last = _scaled_conv(last, s4, t4)
+            self.out_act = pool.br.br[1]
+        self.out_conv = FastConv(last)
+
+    def forward(self, x):
+        x = self.projection_layer(x)
+        h, w = int(x.shape[2]), int(x.shape[3])
+        total = None
+        for scale, stage, act, merge in zip(PYRAMID_SCALES, self.stages, self.acts, self.merges):
+            hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
+            if scale > 1.0:
+                y = F.interpolate(x, size=(hs, ws), mode="bilinear", align_corners=True)
+                y = stage(y) if scale == 2.0 else _avg_pool(stage(y), (h, w))   # 2.0: pooled in the conv
+            elif scale < 1.0:
+                y = stage(_avg_pool(x, (hs, ws)))
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=True)
+            else:
+                y = stage(x)
+            y = merge(act(y))
+            total = y if total is None else total.add_(y)
+        out = self.out_conv(self.merge_act(total))
+        return out if self.last else self.out_act(out)
+
+
+def optimize_for_cpu(model: "ESPNetv2") -> "ESPNetv2":
+    """The inference graph of an eval-mode ESPNetv2, changed in place: BatchNorm folded
+    (:func:`fuse_batchnorm`), the pyramid poolings as :class:`FastPyrPool`, every convolution as
+    :class:`FastConv`, channels-last memory. The same function as the plain graph up to float
+    rounding (tests/test_segment_speed.py); its state dict no longer has the checkpoint's keys."""
+    fuse_batchnorm(model)
+    for name in ("bu_dec_l1", "bu_dec_l2", "bu_dec_l3", "bu_dec_l4"):
+        setattr(model, name, FastPyrPool(getattr(model, name)))
+
+    def swap(parent):
+        for key, child in parent.named_children():
+            if isinstance(child, nn.Conv2d):
+                setattr(parent, key, FastConv(child))
+            else:
+                swap(child)
+    swap(model)
+    model.optimized = True
+    return model.to(memory_format=torch.channels_last).eval()
 
 
 def sidecar(input_size: tuple[int, int]) -> dict:

@@ -552,18 +552,26 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
     RGB resized as uint8 (INTER_LINEAR), / 255, ImageNet mean/std; ``native`` and the other
     aspect-keeping scales stretch to the nearest multiple of 16. BatchNorms are folded into the
     convolutions at load (``fuse``) and the network runs in channels-last memory order: the same
-    labels up to float rounding, faster on CPUs.
+    labels up to float rounding, faster on CPUs. On the CPU, ``optimized`` (default) runs the
+    inference graph of :func:`~toolkit.segment.espnetv2.optimize_for_cpu` (no channel shuffle,
+    oneDNN convolutions); ``optimized=False, fuse=False, channels_last=False`` is the network
+    exactly as specified (for checking).
     """
 
     kind = "espnetv2"
 
     def __init__(self, weights, device: str = "cpu", input_scale: str = "train",
-                 input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True):
+                 input_size: tuple[int, int] | None = None, fuse: bool = True, channels_last: bool = True,
+                 optimized: bool = True):
         self._torch = require_torch("the ESPNetv2 segmenter")
-        from .espnetv2 import MEAN_RGB, SIZE_MULTIPLE, STD_RGB, TRAIN_SIZE, load_espnetv2
+        from .espnetv2 import MEAN_RGB, SIZE_MULTIPLE, STD_RGB, TRAIN_SIZE, load_espnetv2, optimize_for_cpu
 
         self.device = _torch_device(self._torch, device)
-        self.module, self.info = load_espnetv2(weights, self.device, fuse=fuse)
+        self.optimized = bool(optimized and self.device == "cpu")
+        self.module, self.info = load_espnetv2(weights, self.device, fuse=fuse and not self.optimized)
+        if self.optimized:
+            optimize_for_cpu(self.module)
+            fuse = channels_last = True
         self.fused = fuse
         self.channels_last = channels_last
         if channels_last:
@@ -580,17 +588,34 @@ class ESPNetv2Segmenter(_TorchForward, NetworkSegmenter):
             x = torch.from_numpy(batch).to(self.device)
             if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
-            out = self.module(x).float().cpu()
+            # The optimized graph stops before the final up-sampling: finish() does it, for labels
+            # only at the pixels the label map needs.
+            out = (self.module(x, full_size=False) if self.optimized else self.module(x)).float().cpu()
             if self.channels_last:
                 # The channels-last output as an (N, C, h, w) view of its NHWC memory: no copy here,
                 # and the (h, w, C) transpose that post-processing makes is contiguous already.
                 return out.permute(0, 2, 3, 1).contiguous().numpy().transpose(0, 3, 1, 2)
             return out.contiguous().numpy()
 
+    def finish(self, output, frame, geom, probabilities):
+        if output.shape[-2:] == (geom.padded[1], geom.padded[0]):
+            return super().finish(output, frame, geom, probabilities)
+        from .espnetv2 import labels_from_half
+
+        if probabilities or geom.valid != geom.padded:
+            torch = self._torch
+            full = torch.nn.functional.interpolate(torch.from_numpy(np.ascontiguousarray(output))[None],
+                                                   size=(geom.padded[1], geom.padded[0]), mode="bilinear",
+                                                   align_corners=True)[0].numpy()
+            return super().finish(full, frame, geom, probabilities)
+        lut = channel_train_ids(self.config.classes, output.shape[0], self.label_set, self.where)
+        return Segmentation(labels_from_half(output, geom.padded, frame.size, lut))
+
     def describe(self) -> dict:
         d = super().describe()
         d.update(weights=self.info.path, width=self.info.width, channels=list(self.info.channels),
-                 parameters=self.info.parameters, device=self.device, fused_batchnorm=self.fused, channels_last=self.channels_last)
+                 parameters=self.info.parameters, device=self.device, fused_batchnorm=self.fused, channels_last=self.channels_last,
+                 optimized=self.optimized)
         return d
 
 
