@@ -1,0 +1,118 @@
+"""The ground-truth-free block cleaners of toolkit/cleaning/smoothing.py (issue 19, part 4)."""
+
+import numpy as np
+import pytest
+
+from toolkit.cleaning.smoothing import (SmoothOptions, VoxelNeighbourhood, cloud_arrays, smooth_labels,
+                                        smooth_scores)
+from toolkit.errors import InputError
+from toolkit.histogram import majority_label
+from toolkit.records import PointCloud
+
+ROAD, SIDEWALK, CAR = 0, 1, 13
+
+
+def _street(seed=0, campaigns=3, n=1500, flip=0.25, patch=True):
+    """Road points (z = 0) on 10 x 4 m, seen by ``campaigns`` campaigns. Every point's votes go to
+    road, except: a random ``flip`` share of isolated points voted sidewalk (segmenter noise),
+    and, with ``patch``, campaign 0's points of a 2 x 2 m patch voted car (a car mask spilled
+    over the road in that campaign's images only). Truth: road everywhere."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for c in range(campaigns):
+        xyz = np.c_[rng.uniform(0, 10, n), rng.uniform(0, 4, n), rng.normal(0, 0.01, n)]
+        hist = np.zeros((n, 20), np.uint16)
+        hist[:, ROAD] = 3
+        bad = rng.random(n) < flip
+        hist[bad, ROAD] = 1
+        hist[bad, SIDEWALK] = 3
+        if patch and c == 0:
+            inside = (xyz[:, 0] > 4) & (xyz[:, 0] < 6) & (xyz[:, 1] > 1) & (xyz[:, 1] < 3)
+            hist[inside] = 0
+            hist[inside, CAR] = 4
+        parts.append(PointCloud.from_fields(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], campaign_id=np.full(n, c, np.uint16),
+                                            n_views=hist.sum(axis=1).astype(np.uint16),
+                                            v_count=np.full(n, campaigns, np.uint8),
+                                            gt_label=np.zeros(n, np.uint8), gt_instance=np.zeros(n, np.uint32),
+                                            **{f: hist[:, i] for i, f in enumerate(_hist_fields())}))
+    return PointCloud.concatenate(parts)
+
+
+def _hist_fields():
+    from toolkit.labels import CITYSCAPES
+    return CITYSCAPES.field_names
+
+
+def test_neighbourhood_mean_matches_brute_force():
+    """The voxel-cube weighted mean (itself left out) against an explicit double loop."""
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(0, 2.0, (300, 3))
+    vals = rng.random((300, 4))
+    w = rng.random(300)
+    cell, reach, sigma = 0.5, 1, 0.8
+    nb = VoxelNeighbourhood(xyz, cell, reach, sigma)
+    got, den = nb.mean(vals, w)
+    vox = np.floor(xyz / cell).astype(int)
+    for i in range(0, 300, 7):
+        d = np.abs(vox - vox[i])
+        near = (d <= reach).all(axis=1)
+        near[i] = False
+        k = np.exp(-(d ** 2).sum(axis=1) / (2 * sigma ** 2)) * w * near
+        np.testing.assert_allclose(den[i], k.sum(), rtol=1e-9)
+        np.testing.assert_allclose(got[i], (k[:, None] * vals).sum(axis=0) / k.sum(), rtol=1e-9)
+
+
+def test_smoothing_reads_no_truth_field():
+    """Truth fields removed or scrambled: the same labels, for every mode."""
+    pc = _street()
+    rng = np.random.default_rng(1)
+    scrambled = pc.with_fields(gt_label=rng.integers(0, 19, len(pc)).astype(np.uint8),
+                               gt_instance=rng.integers(0, 9, len(pc)).astype(np.uint32))
+    dropped = pc.drop_fields("gt_label", "gt_instance")
+    for o in (SmoothOptions(), SmoothOptions(campaigns=False, confidence="entropy", iterations=2),
+              SmoothOptions(mode="crf", iterations=3), SmoothOptions(static_only=True, confidence="views")):
+        ref = smooth_labels(**cloud_arrays(pc), options=o)
+        assert np.array_equal(ref, smooth_labels(**cloud_arrays(dropped), options=o))
+        assert np.array_equal(ref, smooth_labels(**cloud_arrays(scrambled), options=o))
+
+
+def test_smoothing_fixes_isolated_noise():
+    pc = _street(patch=False)
+    label = majority_label(pc.histogram())
+    assert (label != ROAD).mean() > 0.2
+    new = smooth_labels(**cloud_arrays(pc), options=SmoothOptions(campaigns=False))
+    assert (new != ROAD).mean() < 0.02
+
+
+def test_other_campaigns_fix_a_one_campaign_patch():
+    """A patch voted car by one campaign only: its own strip's neighbours agree with it (the whole
+    patch is car there), the other campaigns' points at the same place do not."""
+    pc = _street(flip=0.0)
+    a = cloud_arrays(pc)
+    patch = (pc["campaign_id"] == 0) & (majority_label(pc.histogram()) == CAR)
+    assert patch.sum() > 50
+    # own votes at a quarter of the neighbours' mean: two campaigns of road outvote one of car
+    own = smooth_labels(**a, options=SmoothOptions(campaigns=False, self_weight=0.25))
+    pooled = smooth_labels(**a, options=SmoothOptions(campaigns=True, self_weight=0.25))
+    assert (own[patch] == CAR).mean() > 0.9          # one strip alone keeps the patch
+    assert (pooled[patch] == ROAD).mean() > 0.9      # three campaigns vote it away
+    # static_only with the patch seen by one campaign only (v_count 1): the others do not vote there
+    one = a | {"v_count": np.where(patch, 1, 3)}
+    kept = smooth_labels(**one, options=SmoothOptions(static_only=True, self_weight=0.25))
+    assert (kept[patch] == CAR).mean() > 0.9
+
+
+def test_unvoted_points_stay_void_and_options_are_checked():
+    pc = _street(n=200, campaigns=1, patch=False)
+    h = pc.histogram()
+    h[:5] = 0
+    new = smooth_labels(pc.xyz, h, SmoothOptions())
+    assert (new[:5] == 255).all() and (new[5:] != 255).all()
+    q = smooth_scores(pc.xyz, h, SmoothOptions(mode="crf", iterations=2))
+    np.testing.assert_allclose(q[5:].sum(axis=1), 1.0)
+    for bad in (dict(mode="graph"), dict(reach=0), dict(iterations=0), dict(cell=-1.0), dict(confidence="x"),
+                dict(sigma=0.0)):
+        with pytest.raises(InputError):
+            SmoothOptions(**bad).check()
+    with pytest.raises(InputError):
+        smooth_scores(pc.xyz, h, SmoothOptions(static_only=True), group=np.r_[np.zeros(100), np.ones(100)])
