@@ -17,11 +17,14 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import os
+import pickle
 import time
 
 import numpy as np
 
 from toolkit.cleaning.confident import ConfidentCleaner
+from toolkit.cleaning.gtfree import ContextRelabeller
 from toolkit.cleaning.learned import LabelFlipper
 from toolkit.cleaning.smoothing import SmoothOptions, cloud_arrays, smooth_scores
 from toolkit.cleaning.split import TEST, split_from_strips
@@ -60,6 +63,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--max-points", type=int, default=30_000)
     ap.add_argument("--quick", action="store_true", help="only the chosen candidates")
+    ap.add_argument("--cache", default=None, help="directory for the training sample (reused when there)")
     a = ap.parse_args(argv)
     paths = sorted(glob.glob(f"{a.occ}/campaign_*/strip_*.laz"))
     grid = split_from_strips(paths, 0.15, a.seed, 25.0, 4.0)
@@ -96,8 +100,16 @@ def main(argv=None):
     # Supervised baselines, as Table 1 fits them (n_iter 0), on the training tiles' sample.
     specs = _specs(True, 0.5)
     t = time.time()
-    S = collect(paths, [specs["hv"], specs["hv_nb"], GEO_ONLY, specs["gtfree_geo"]], a.max_points, a.seed,
-                protocol="spatial", test_points=2000)
+    cache = None if a.cache is None else f"{a.cache}/gtfree_sample_{a.seed}_{a.max_points}.pkl"
+    if cache and os.path.isfile(cache):
+        with open(cache, "rb") as f:
+            S = pickle.load(f)
+    else:
+        S = collect(paths, [specs["hv"], specs["hv_nb"], GEO_ONLY, specs["gtfree_geo"]], a.max_points, a.seed,
+                    protocol="spatial", test_points=2000)
+        if cache:
+            with open(cache, "wb") as f:
+                pickle.dump(S, f)
     tr, _ = S.indices()
     print(f"training sample {len(tr):,} points ({time.time() - t:.0f} s)", flush=True)
 
@@ -143,8 +155,24 @@ def main(argv=None):
         new = np.where(label == VOID, label, np.argmax(q, axis=1)).astype(np.uint8)
         q_by[name] = q
         score(name, new, note=f"{o.to_dict()} ({time.time() - t:.0f} s)")
+    if a.quick:
+        cands = [("smooth, all campaigns, 3^3 @0.25 m, entropy-weighted", SmoothOptions(cell=0.25, confidence="entropy")),
+                 ("smooth, all campaigns, 5^5 @0.25 m sigma 1, entropy-weighted",
+                  SmoothOptions(cell=0.25, reach=2, sigma=1.0, confidence="entropy")),
+                 ("CRF mean-field, all campaigns, @0.25 m, strength 4, 5 it, entropy-weighted",
+                  SmoothOptions(mode="crf", cell=0.25, iterations=5, confidence="entropy")),
+                 ("CRF mean-field, all campaigns, @0.25 m, strength 2, 5 it, entropy-weighted",
+                  SmoothOptions(mode="crf", cell=0.25, iterations=5, strength=2.0, confidence="entropy")),
+                 ("smooth, all campaigns (static only), 3^3 @0.25 m, entropy-weighted",
+                  SmoothOptions(cell=0.25, confidence="entropy", static_only=True))]
+        for name, o in cands:
+            t = time.time()
+            q = smooth_scores(options=o, **arrays)
+            q_by[name] = q
+            score(name, np.where(label == VOID, label, np.argmax(q, axis=1)).astype(np.uint8),
+                  note=f"{o.to_dict()} ({time.time() - t:.0f} s)")
     # Confident learning with a geometry-only model (shape + v, no votes) of the majority labels.
-    for key, k in (("geometry only", 2), ("nb votes + geometry", 3)):
+    for key, k in (("geometry only", 2),) + ((("nb votes + geometry", 3),) if not a.quick else ()):
         spec = GEO_ONLY if k == 2 else specs["gtfree_geo"]
         cl = ConfidentCleaner(action="flip", random_state=a.seed).fit(S.X[k][tr], S.label[tr], groups=S.group[tr])
         X = feats(spec)
@@ -152,17 +180,24 @@ def main(argv=None):
         score(f"CL flip, {key} model (out-of-fold)", c, kp)
         P = np.zeros((len(X), 19))
         P[:, cl.classes_] = cl.predict_proba(X)
-        results[f"_P_{key}"] = None
         q_by[f"P {key}"] = P
+        if k == 2:
+            Xg = X
+    # Own votes x the geometry model's prior, and self-training (the model refitted on the labels
+    # the first round gave the training points): ContextRelabeller on shape + v only.
+    for rounds in (1, 2):
+        rl = ContextRelabeller(rounds=rounds, random_state=a.seed).fit(S.X[2][tr], S.label[tr], hist=S.hist[tr])
+        c, kp, _ = rl.decide(Xg, label, hist)
+        score(f"own votes x geometry prior{' (self-trained, 2 rounds)' if rounds == 2 else ''}", c, kp)
     # Combinations: the smoothed votes times the geometry model's prior (no truth either).
-    for sm in [n for n in q_by if n.startswith("smooth, all campaigns, 3^3 @0.5 m") or n.startswith("CRF")][:2]:
-        for beta in (0.5, 1.0):
-            P = q_by["P geometry only"]
+    P = q_by["P geometry only"]
+    for sm in [n for n in q_by if not n.startswith("P ")]:
+        if not a.quick and not sm.startswith(("smooth, all campaigns, 3^3 @0.25", "CRF mean-field, all campaigns, strength 4")):
+            continue
+        for beta in (0.3, 1.0):
             sc = np.log(q_by[sm] + 0.05) + beta * np.log(np.clip(P, 1e-4, 1))
             new = np.where(label == VOID, label, np.argmax(sc, axis=1)).astype(np.uint8)
             score(f"{sm} x geometry prior^{beta}", new)
-    results.pop("_P_geometry only", None)
-    results.pop("_P_nb votes + geometry", None)
     with open(a.out, "w") as f:
         json.dump({"base": base, "results": results, "split": grid.to_dict(), "seed": a.seed,
                    "max_points": a.max_points}, f, indent=1)

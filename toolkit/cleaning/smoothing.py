@@ -259,3 +259,34 @@ def cloud_arrays(pc, group=None) -> dict:
         group = np.asarray(pc["campaign_id"], np.int64)
     out["group"] = group
     return out
+
+
+def smooth_strip(item: tuple[str, str], options: dict | None = None, chunk_size: int = 1_000_000,
+                 overwrite: bool = False, creation_date=None) -> dict:
+    """Relabel one strip from its own points (``item = (input, output)``; a pure unit: map it over
+    strips). Chunks are smoothed with the previous and the next chunk as halo; the strip is
+    written again with ``clean_label``, ``keep`` (all kept) and ``clean_action`` (0 keep, 1 flip).
+    Other strips' (campaigns') points are not seen: a single real frame is one strip."""
+    from ..io.atomic import check_writable
+    from ..io.las import LasSource, LasWriter
+    from ..records import PointCloud
+    from .base import ACTION_FLIP, ACTION_KEEP
+    from .neighbourhood import chunks_with_context
+
+    o = SmoothOptions(**(options or {})).check()
+    src_path, out_path = item
+    check_writable(out_path, overwrite)
+    src = LasSource(src_path)
+    flipped = n = 0
+    with LasWriter(out_path, overwrite=overwrite, crs=src.crs, classification_from="clean_label",
+                   creation_date=creation_date) as writer:
+        for pc, ctx in chunks_with_context(src, chunk_size):
+            block = pc if ctx is None else PointCloud(np.concatenate([pc.data, ctx.data]))
+            a = cloud_arrays(block, group=np.zeros(len(block), np.int64))
+            new = smooth_labels(**a, options=o)[:len(pc)]
+            label = majority_label(pc.histogram())
+            action = np.where(new != label, ACTION_FLIP, ACTION_KEEP).astype(np.uint8)
+            writer.write(pc.with_fields(clean_label=new, keep=np.ones(len(pc), np.uint8), clean_action=action))
+            flipped += int((action == ACTION_FLIP).sum())
+            n += len(pc)
+    return {"strip": str(src_path), "out": str(out_path), "points": n, "flipped": flipped}
