@@ -116,3 +116,29 @@ def test_unvoted_points_stay_void_and_options_are_checked():
             SmoothOptions(**bad).check()
     with pytest.raises(InputError):
         smooth_scores(pc.xyz, h, SmoothOptions(static_only=True), group=np.r_[np.zeros(100), np.ones(100)])
+
+
+def test_smooth_strip_writes_the_block_labels(tmp_path):
+    """One strip cleaned as a file: the labels of smooth_labels on its points (one chunk), every
+    field kept, clean_action = flip where the label changed; the same with the truth removed."""
+    from toolkit.cleaning.smoothing import smooth_strip
+    from toolkit.io.las import LasSource, LasWriter
+
+    pc = _street(campaigns=1, n=800, patch=False)
+    outs = []
+    for name, cloud in (("with_truth", pc), ("no_truth", pc.drop_fields("gt_label", "gt_instance"))):
+        src = tmp_path / f"{name}.laz"
+        with LasWriter(src) as w:
+            w.write(cloud)
+        out = tmp_path / f"{name}_clean.laz"
+        o = SmoothOptions(campaigns=False, iterations=2)
+        report = smooth_strip((str(src), str(out)), o.to_dict())
+        back = PointCloud(np.concatenate([c.data for c in LasSource(out).chunks(10_000)]))
+        read = PointCloud(np.concatenate([c.data for c in LasSource(src).chunks(10_000)]))
+        expect = smooth_labels(**cloud_arrays(read, group=np.zeros(len(read), np.int64)), options=o)
+        assert np.array_equal(back["clean_label"], expect)
+        flips = back["clean_label"] != majority_label(back.histogram())
+        assert np.array_equal(back["clean_action"] == 1, flips) and report["flipped"] == flips.sum() > 0
+        assert set(cloud.field_names) <= set(back.field_names)
+        outs.append(back["clean_label"])
+    assert np.array_equal(*outs)
