@@ -142,3 +142,36 @@ def test_smooth_strip_writes_the_block_labels(tmp_path):
         assert set(cloud.field_names) <= set(back.field_names)
         outs.append(back["clean_label"])
     assert np.array_equal(*outs)
+
+
+def test_tiles_with_their_halo_give_the_labels_of_one_block():
+    from toolkit.cleaning.smoothing import smooth_blocks
+    pc = _street(seed=5)
+    a = cloud_arrays(pc)
+    for o in (SmoothOptions(cell=0.25, confidence="entropy"), SmoothOptions(mode="crf", iterations=3, reach=2,
+                                                                            sigma=1.0)):
+        whole = smooth_labels(**a, options=o)
+        tiled = smooth_blocks(a["xyz"], a["hist"], o, tile=1.7, group=a["group"], v_count=a["v_count"],
+                              n_views=a["n_views"])
+        assert np.array_equal(whole, tiled)
+
+
+def test_smooth_campaigns_writes_every_strip(tmp_path):
+    from toolkit.cleaning.smoothing import smooth_campaigns
+    from toolkit.io.las import LasSource, LasWriter
+
+    pc = _street(seed=2, flip=0.0)
+    for c in range(3):
+        p = tmp_path / "in" / f"campaign_{c:02d}" / "strip_000.laz"
+        p.parent.mkdir(parents=True)
+        with LasWriter(p) as w:
+            w.write(pc[pc["campaign_id"] == c].drop_fields("gt_label", "gt_instance"))
+    o = SmoothOptions(cell=0.5, self_weight=0.25)
+    report = smooth_campaigns(tmp_path / "in", tmp_path / "out", o, tile=3.0)
+    back = [PointCloud(np.concatenate([c.data for c in LasSource(tmp_path / "out" / f"campaign_{c:02d}" /
+                                                                  "strip_000.laz").chunks(10 ** 6)])) for c in range(3)]
+    cloud = PointCloud.concatenate(back)
+    expect = smooth_labels(**cloud_arrays(cloud), options=o)   # campaign_id as the groups: the same here
+    assert np.array_equal(cloud["clean_label"], expect)
+    patch = (cloud["campaign_id"] == 0) & (majority_label(cloud.histogram()) == CAR)
+    assert (cloud["clean_label"][patch] == ROAD).mean() > 0.9 and report["flipped"] >= patch.sum() * 0.9

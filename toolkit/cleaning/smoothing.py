@@ -290,3 +290,103 @@ def smooth_strip(item: tuple[str, str], options: dict | None = None, chunk_size:
             flipped += int((action == ACTION_FLIP).sum())
             n += len(pc)
     return {"strip": str(src_path), "out": str(out_path), "points": n, "flipped": flipped}
+
+
+def halo_of(options: SmoothOptions) -> float:
+    """Metres around a block beyond which no point changes its labels: each iteration reaches
+    ``reach`` voxels further, and a border voxel reaches at most one more cell out."""
+    o = options.check()
+    return (o.iterations * o.reach + 1) * o.cell
+
+
+def smooth_campaigns(inputs, out, options: SmoothOptions | None = None, tile: float = 25.0,
+                     overwrite: bool = False, creation_date=None, chunk_size: int = 1_000_000) -> dict:
+    """Relabel the strips of every campaign together (``campaigns=True``: every campaign's points
+    count as neighbours) and write each strip again under ``out`` (``clean_label``, ``keep``,
+    ``clean_action``; every field kept).
+
+    The street is processed in square tiles of ``tile`` metres with a halo of
+    :func:`halo_of` metres, so the labels are those of one block over everything (tests check
+    it) while the neighbourhood structures stay bounded by one tile. The inputs' coordinates,
+    votes, ``n_views`` and ``v_count`` are held in memory (about 70 bytes per point), which suits
+    the simulator's presets, not a 1e9-point campaign (streaming tiles from disk is left to do).
+    A strip's group (its campaign) is its directory. Reads only :data:`READS`.
+    """
+    from ..io.atomic import check_writable
+    from ..io.las import LasSource, LasWriter
+    from ..io.strips import find_strips, output_path
+    from ..labels import CITYSCAPES
+    from .base import ACTION_FLIP, ACTION_KEEP
+
+    o = (options or SmoothOptions()).check()
+    if not tile > 0:
+        raise InputError("tile", f"{tile} is not a positive length", "use e.g. 25 (metres)")
+    items = find_strips(inputs)
+    if not items:
+        raise InputError(str(inputs), "no strips", "pass lt-transfer / lt-occupancy output")
+    targets = [output_path(out, rel) for rel, _ in items]
+    for t in targets:
+        check_writable(t, overwrite)
+    dirs = {d: i for i, d in enumerate(sorted({str(p.parent) for _, p in items}))}
+    xyz, hist, n_views, v_count, group, sizes = [], [], [], [], [], []
+    for _, p in items:
+        src = LasSource(p)
+        missing = [f for f in CITYSCAPES.field_names if f not in src.extra_names]
+        if missing:
+            raise InputError(p, f"no label histogram (missing {missing[0]} ...)", "run lt-transfer first")
+        k = 0
+        for pc in src.chunks(chunk_size):
+            xyz.append(pc.xyz)
+            hist.append(pc.histogram())
+            n_views.append(np.asarray(pc["n_views"]) if "n_views" in pc else hist[-1][:, :K].sum(axis=1))
+            v_count.append(np.asarray(pc["v_count"]) if "v_count" in pc else np.full(len(pc), -1))
+            k += len(pc)
+        group.append(np.full(k, dirs[str(p.parent)], np.int64))
+        sizes.append(k)
+    xyz, hist = np.concatenate(xyz), np.concatenate(hist)
+    n_views, v_count, group = np.concatenate(n_views), np.concatenate(v_count), np.concatenate(group)
+    if o.static_only and (v_count < 0).any():
+        raise InputError(items[0][1], "static_only needs v_count on every strip", "run lt-occupancy first")
+    new = smooth_blocks(xyz, hist, o, tile, group=group, v_count=None if (v_count < 0).any() else v_count,
+                        n_views=n_views)
+    flipped = 0
+    start = 0
+    for (_, p), target, k in zip(items, targets, sizes):
+        src = LasSource(p)
+        mine = new[start:start + k]
+        at = 0
+        with LasWriter(target, overwrite=overwrite, crs=src.crs, classification_from="clean_label",
+                       creation_date=creation_date) as writer:
+            for pc in src.chunks(chunk_size):
+                lab = mine[at:at + len(pc)]
+                action = np.where(lab != majority_label(pc.histogram()), ACTION_FLIP, ACTION_KEEP).astype(np.uint8)
+                writer.write(pc.with_fields(clean_label=lab, keep=np.ones(len(pc), np.uint8), clean_action=action))
+                flipped += int((action == ACTION_FLIP).sum())
+                at += len(pc)
+        start += k
+    return {"out": str(out), "strips": len(items), "points": int(len(new)), "flipped": flipped,
+            "options": o.to_dict(), "tile": tile}
+
+
+def smooth_blocks(xyz, hist, options: SmoothOptions, tile: float, group=None, v_count=None,
+                  n_views=None) -> np.ndarray:
+    """:func:`smooth_labels` over square tiles of ``tile`` metres, each with its halo
+    (:func:`halo_of`): the labels of one block over all points, in bounded pieces."""
+    xyz = np.asarray(xyz, np.float64)
+    out = majority_label(hist)
+    if not len(xyz):
+        return out
+    halo = halo_of(options)
+    ij = np.floor(xyz[:, :2] / tile).astype(np.int64)
+    keys, inv = np.unique(ij, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    pick = lambda a, m: None if a is None else np.asarray(a)[m]
+    for t, (i, j) in enumerate(keys):
+        lo = np.array([i, j]) * tile - halo
+        hi = np.array([i + 1, j + 1]) * tile + halo
+        near = ((xyz[:, :2] >= lo) & (xyz[:, :2] < hi)).all(axis=1)
+        mine = inv[near] == t
+        lab = smooth_labels(xyz[near], np.asarray(hist)[near], options, pick(group, near), pick(v_count, near),
+                            pick(n_views, near))
+        out[np.flatnonzero(near)[mine]] = lab[mine]
+    return out
