@@ -203,5 +203,41 @@ def main(argv=None):
                    "max_points": a.max_points}, f, indent=1)
 
 
+def table_md(paths) -> str:
+    """The page's table from one or more runs' JSON (the same split and test points in each):
+    mean IoU over Table 1's scored classes (>= 2,000 test points), over the classes with test
+    points, Table 1's "all" figure (classes with truth or prediction), the gain over Original of
+    the first, and the IoU of every class with test points."""
+    rows, sup = {}, None
+    for p in paths:
+        with open(p) as f:
+            d = json.load(f)
+        r = dict(d["results"])
+        sup = r.pop("_support")
+        for k, v in r.items():
+            rows.setdefault(k, v)
+    present = [c for c, n in sup.items() if n > 0]
+    scored = [c for c in present if sup[c] >= 2000]
+    mean = lambda iou, cs: 100 * float(np.mean([iou[c] or 0.0 for c in cs]))
+    base = mean(rows["Original"]["iou"], scored)
+    base_p = mean(rows["Original"]["iou"], present)
+    lines = ["| method | Avg. IoU (≥ 2,000 test pts) | gain | Avg. IoU (classes with test pts) | gain | "
+             "Avg. IoU (all, Table 1's) | flipped % | " + " | ".join(present) + " |",
+             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(present),
+             "| test points | | | | | | | " + " | ".join(f"{sup[c]:,}" + ("" if c in scored else " †") for c in present)
+             + " |"]
+    for k, v in rows.items():
+        iou = v["iou"]
+        a, b = mean(iou, scored), mean(iou, present)
+        lines.append(f"| {k} | {a:.2f} | {a - base:+.2f} | {b:.2f} | {b - base_p:+.2f} | {100 * v['mean_iou']:.2f} | "
+                     f"{100 * v['flipped_share']:.2f} | "
+                     + " | ".join("–" if iou[c] is None else f"{100 * iou[c]:.1f}" for c in present) + " |")
+    return "\n".join(lines) + "\n"
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+    if sys.argv[1:2] == ["--table"]:
+        print(table_md(sys.argv[2:]))
+    else:
+        main()
