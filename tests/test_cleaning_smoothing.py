@@ -92,13 +92,13 @@ def test_other_campaigns_fix_a_one_campaign_patch():
     patch = (pc["campaign_id"] == 0) & (majority_label(pc.histogram()) == CAR)
     assert patch.sum() > 50
     # own votes at a quarter of the neighbours' mean: two campaigns of road outvote one of car
-    own = smooth_labels(**a, options=SmoothOptions(campaigns=False, self_weight=0.25))
-    pooled = smooth_labels(**a, options=SmoothOptions(campaigns=True, self_weight=0.25))
+    own = smooth_labels(**a, options=SmoothOptions(campaigns=False, self_weight=0.25, cell=0.5))
+    pooled = smooth_labels(**a, options=SmoothOptions(campaigns=True, self_weight=0.25, cell=0.5))
     assert (own[patch] == CAR).mean() > 0.9          # one strip alone keeps the patch
     assert (pooled[patch] == ROAD).mean() > 0.9      # three campaigns vote it away
     # static_only with the patch seen by one campaign only (v_count 1): the others do not vote there
     one = a | {"v_count": np.where(patch, 1, 3)}
-    kept = smooth_labels(**one, options=SmoothOptions(static_only=True, self_weight=0.25))
+    kept = smooth_labels(**one, options=SmoothOptions(static_only=True, self_weight=0.25, cell=0.5))
     assert (kept[patch] == CAR).mean() > 0.9
 
 

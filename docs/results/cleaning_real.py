@@ -56,7 +56,7 @@ CLEANERS = [
     ("GT-free smoothing (VoteSmoother, self 0.5)", "gtfree_smooth", dict(method="smooth", **NO_V), False),
     ("GT-free block smoothing (own frame, 3 iterations)", "block_smooth", None, False),
 ]
-BLOCK = SmoothOptions(campaigns=False, iterations=3)
+BLOCK = SmoothOptions(cell=0.5, confidence="none", campaigns=False, iterations=3)   # as measured
 
 
 def with_v_norm(src_dir: Path, out_dir: Path) -> Path:

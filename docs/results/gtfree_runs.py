@@ -37,6 +37,11 @@ from toolkit.labels import CITYSCAPES
 from toolkit.labels import VOID_TRAIN_ID as VOID
 from toolkit.records import PointCloud
 
+def S1(**kw) -> SmoothOptions:
+    """Run 1's candidates: the options as they were measured (0.5 m cells, unweighted, unless set)."""
+    return SmoothOptions(**{"cell": 0.5, "confidence": "none", **kw})
+
+
 GEO_ONLY = FeatureSpec(histogram=False, n_views=False, entropy=False, v_norm=True, geometry=True, cell=0.5)
 
 
@@ -126,26 +131,26 @@ def main(argv=None):
     cands = []
     if not a.quick:
         cands += [("smooth, own strip, 3^3 @0.5 m, self 0.5 (= today's GT-free smoothing)",
-                   SmoothOptions(campaigns=False))]
+                   S1(campaigns=False))]
         for cell in (0.25, 0.5, 1.0):
-            cands.append((f"smooth, own strip, 3^3 @{cell} m", SmoothOptions(cell=cell, campaigns=False)))
-        cands += [("smooth, own strip, 5^5 @0.5 m, sigma 1", SmoothOptions(reach=2, sigma=1.0, campaigns=False)),
-                  ("smooth, own strip, entropy-weighted", SmoothOptions(confidence="entropy", campaigns=False)),
-                  ("smooth, own strip, views-weighted", SmoothOptions(confidence="views", campaigns=False)),
-                  ("smooth, own strip, 3 iterations", SmoothOptions(iterations=3, campaigns=False)),
-                  ("smooth, own strip, self 0", SmoothOptions(self_weight=0.0, campaigns=False)),
-                  ("smooth, own strip, self 1", SmoothOptions(self_weight=1.0, campaigns=False)),
-                  ("CRF mean-field, own strip, strength 4, 5 it", SmoothOptions(mode="crf", iterations=5,
+            cands.append((f"smooth, own strip, 3^3 @{cell} m", S1(cell=cell, campaigns=False)))
+        cands += [("smooth, own strip, 5^5 @0.5 m, sigma 1", S1(reach=2, sigma=1.0, campaigns=False)),
+                  ("smooth, own strip, entropy-weighted", S1(confidence="entropy", campaigns=False)),
+                  ("smooth, own strip, views-weighted", S1(confidence="views", campaigns=False)),
+                  ("smooth, own strip, 3 iterations", S1(iterations=3, campaigns=False)),
+                  ("smooth, own strip, self 0", S1(self_weight=0.0, campaigns=False)),
+                  ("smooth, own strip, self 1", S1(self_weight=1.0, campaigns=False)),
+                  ("CRF mean-field, own strip, strength 4, 5 it", S1(mode="crf", iterations=5,
                                                                                  campaigns=False)),
-                  ("smooth, all campaigns, 3^3 @0.5 m", SmoothOptions()),
-                  ("smooth, all campaigns, static only", SmoothOptions(static_only=True)),
-                  ("smooth, all campaigns, entropy-weighted", SmoothOptions(confidence="entropy")),
-                  ("smooth, all campaigns, views-weighted", SmoothOptions(confidence="views")),
-                  ("smooth, all campaigns, 3 iterations", SmoothOptions(iterations=3)),
-                  ("smooth, all campaigns, 3^3 @0.25 m", SmoothOptions(cell=0.25)),
-                  ("smooth, all campaigns, 5^5 @0.5 m sigma 1", SmoothOptions(reach=2, sigma=1.0)),
-                  ("CRF mean-field, all campaigns, strength 4, 5 it", SmoothOptions(mode="crf", iterations=5)),
-                  ("CRF mean-field, all campaigns, strength 8, 5 it", SmoothOptions(mode="crf", iterations=5,
+                  ("smooth, all campaigns, 3^3 @0.5 m", S1()),
+                  ("smooth, all campaigns, static only", S1(static_only=True)),
+                  ("smooth, all campaigns, entropy-weighted", S1(confidence="entropy")),
+                  ("smooth, all campaigns, views-weighted", S1(confidence="views")),
+                  ("smooth, all campaigns, 3 iterations", S1(iterations=3)),
+                  ("smooth, all campaigns, 3^3 @0.25 m", S1(cell=0.25)),
+                  ("smooth, all campaigns, 5^5 @0.5 m sigma 1", S1(reach=2, sigma=1.0)),
+                  ("CRF mean-field, all campaigns, strength 4, 5 it", S1(mode="crf", iterations=5)),
+                  ("CRF mean-field, all campaigns, strength 8, 5 it", S1(mode="crf", iterations=5,
                                                                                      strength=8.0)),
                   ]
     q_by = {}

@@ -53,10 +53,10 @@ class SmoothOptions:
     """How to relabel a block of points from its neighbourhood (see the module docstring)."""
 
     mode: str = "mean"
-    cell: float = 0.5
+    cell: float = 0.25             # the defaults are the measured choice (docs/results/gtfree.md)
     reach: int = 1                 # neighbourhood half-width in voxels (1: 3 x 3 x 3)
     sigma: float | None = None     # distance weighting: Gaussian sigma [voxels]; None: uniform
-    confidence: str = "none"       # neighbour weights: none | entropy | views
+    confidence: str = "entropy"    # neighbour weights: none | entropy | views
     self_weight: float = 0.5       # mean: weight of the point's own votes against the neighbours' mean
     iterations: int = 1
     strength: float = 4.0          # crf: pairwise weight
