@@ -39,7 +39,7 @@ from toolkit.io.las import LasSource, LasWriter
 SOURCES = ("kitti", "nuscenes")
 NO_V = dict(v_norm=False, n_iter=0, protocol="spatial")
 CLEANERS = [
-    # (name, slug, TrainOptions keywords or None for the block smoother, needs v_norm = 1 frames)
+    # (name, slug, TrainOptions keywords or the block smoother's SmoothOptions, needs v_norm = 1 frames)
     ("Entropy (zero-entropy filter)", "entropy", dict(method="entropy", **NO_V), False),
     ("Removed (h)", "removed_h", dict(method="remove", **NO_V), False),
     ("Flipped (h)", "flipped_h", dict(method="flip", **NO_V), False),
@@ -54,9 +54,11 @@ CLEANERS = [
     ("GT-free confident learning +geo, flip (no v)", "gtfree_cl_geo_flip",
      dict(method="confident", geometry=True, action="flip", **NO_V), False),
     ("GT-free smoothing (VoteSmoother, self 0.5)", "gtfree_smooth", dict(method="smooth", **NO_V), False),
-    ("GT-free block smoothing (own frame, 3 iterations)", "block_smooth", None, False),
+    ("GT-free block smoothing (own frame, 0.5 m, 3 iterations)", "block_smooth",
+     SmoothOptions(cell=0.5, confidence="none", campaigns=False, iterations=3), False),
+    ("GT-free block smoothing, SmoothOptions() (0.25 m, entropy-weighted)", "block_smooth_default", SmoothOptions(),
+     False),
 ]
-BLOCK = SmoothOptions(cell=0.5, confidence="none", campaigns=False, iterations=3)   # as measured
 
 
 def with_v_norm(src_dir: Path, out_dir: Path) -> Path:
@@ -95,7 +97,7 @@ def main(argv=None):
     timings = {}
     todo = [c for c in CLEANERS if not a.only or c[1] in a.only]
     need = [(slug, TrainOptions(max_points=a.max_points, seed=a.seed, **kw)) for _, slug, kw, _ in todo
-            if kw is not None and not (models / f"{slug}.json").is_file()]
+            if isinstance(kw, dict) and not (models / f"{slug}.json").is_file()]
     t = time.time()
     if need:
         # One sample of the simulated strips for every model (what `lt-clean train` samples, once).
@@ -119,11 +121,11 @@ def main(argv=None):
             if needs_v:
                 tr = with_v_norm(tr, a.work / "v1" / src)
             out = a.work / "clean" / slug / src
-            if kw is None:
+            if isinstance(kw, SmoothOptions):       # the block smoother: a frame is one strip
                 for p in sorted(tr.glob("*/*.laz")):
                     target = out / p.parent.name / p.name
                     target.parent.mkdir(parents=True, exist_ok=True)
-                    smooth_strip((str(p), str(target)), BLOCK.to_dict(), overwrite=True)
+                    smooth_strip((str(p), str(target)), kw.to_dict(), overwrite=True)
             else:
                 apply(tr, model, out, ApplyOptions(unknown="keep"), overwrite=True)
             shutil.copy(a.real / f"{src}_transfer" / "transfer.json", out / "transfer.json")
