@@ -97,3 +97,23 @@ def test_segmenter_plain_option_runs_the_specified_graph():
     b = plain.segment([frame], probabilities=True)[0]
     assert (a.labels == b.labels).mean() >= 0.999
     np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-4)
+
+
+@pytest.mark.parametrize("out_size", [(1242, 375), (100, 37), (256, 128)])
+def test_labels_from_half_logits_match_upsampling_then_argmax(out_size):
+    import cv2
+
+    from toolkit.segment.models import channel_train_ids
+
+    rng = np.random.default_rng(3)
+    half = rng.normal(size=(20, 32, 64)).astype(np.float32)
+    lut = channel_train_ids("train_ids", 20)
+    full = torch.nn.functional.interpolate(torch.from_numpy(half)[None], size=(64, 128), mode="bilinear",
+                                           align_corners=True)[0].numpy()
+    expected = cv2.resize(lut[full.argmax(0)], out_size, interpolation=cv2.INTER_NEAREST)
+    got = espnetv2.labels_from_half(half, (128, 64), out_size, lut)
+    assert got.shape == expected.shape == (out_size[1], out_size[0])
+    assert (got == expected).mean() >= 0.9999 and (got == 255).any()
+    # Channel-last memory (what the segmenter hands over) gives the same map.
+    hwc = np.ascontiguousarray(half.transpose(1, 2, 0))
+    assert (espnetv2.labels_from_half(hwc.transpose(2, 0, 1), (128, 64), out_size, lut) == got).all()
