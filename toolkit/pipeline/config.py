@@ -56,7 +56,7 @@ DEFAULTS: dict = {
     "dataset": "",                 # an existing dataset directory; empty when `simulate` makes one
     "seed": 0,
     # Strips between the stages (occupancy, cluster, clean): "las" (uncompressed, no LAZ coding
-    # cost, ~15x the bytes) or "laz"; the export's tiles are LAZ either way, byte for byte the same.
+    # cost, ~13x the bytes) or "laz"; the export's tiles are LAZ either way, byte for byte the same.
     "intermediate": "las",
     "execution": {"scheduler": "auto", "workers": 1},
     "simulate": _stage_table(PIPELINE_SIMULATE, {"enabled": False}, drop=("seed", "workers")),
@@ -84,7 +84,7 @@ _EXAMPLE = '''# lt-pipeline configuration. Paths are relative to this file.
 out_dir = "pipeline_out"        # every stage writes into out_dir/NN_stage/
 dataset = ""                    # an existing dataset (directory with dataset.toml) ...
 seed = 0                        # ... or let the simulator make one (enable [simulate])
-intermediate = "las"            # strips between the stages: las (uncompressed: faster, ~15x the bytes) | laz
+intermediate = "las"            # strips between the stages: las (uncompressed: faster, ~13x the bytes) | laz
 
 [execution]
 scheduler = "auto"              # auto | sync | local | tcp://host:8786 (an existing Dask cluster)
