@@ -80,3 +80,53 @@ def test_realism_report_on_the_real_scans(tmp_path):
     assert (tmp_path / "realism.png").is_file() and (tmp_path / "realism.md").is_file() and r["distances"]
     t = r["transfer"]
     assert 0.0 <= t["sim_to_real"]["mean_iou"] <= 1.0 and t["real_to_real"]["mean_iou"] > 0.2
+
+
+def test_velodyne_beams_hit_flat_ground_on_their_rings():
+    from toolkit.simulate.lidar import HDL64_BEAMS, Scanner, Velodyne
+    from toolkit.simulate.raycast import World
+    v = Velodyne("v", (0.0, 0.0, 1.73))
+    assert len(v.beams) == 64 and max(v.beams) == 2.0 and v.edge_stride == 64 and v.steps_per_turn == 2000
+    i = np.arange(64 * 2000)
+    d = v.pulse_directions(i, i / v.pulse_rate)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    el = np.degrees(np.arcsin(d[:, 2]))
+    assert np.allclose(el, np.array(HDL64_BEAMS)[i % 64])
+    az = np.degrees(np.arctan2(d[::64, 1], d[::64, 0])) % 360
+    assert np.allclose(np.diff(az)[:100], 360 / 2000)
+    # Cast against a flat ground: each downward beam meets it at h / sin(-elevation).
+    b = S.MeshBuilder()
+    b.rect_z(-200, 200, -200, 200, 0.0, S.ROAD)
+    world = World(b.build(), [])
+    down = el < -1.0
+    o = np.tile([0.0, 0.0, 1.73], (int(down.sum()), 1))
+    h = world.cast(o, d[down], np.zeros(int(down.sum())))
+    assert np.allclose(h.t, 1.73 / np.sin(np.radians(-el[down])), rtol=1e-4)
+    # The profile scanner's hook is its old direction function, bit for bit.
+    s = Scanner("left", (-0.9, 0.45, 1.4), 45.0)
+    t = np.linspace(0, 0.1, 999)
+    assert np.array_equal(s.pulse_directions(np.arange(999), t), s.directions_body(t)) and s.edge_stride == 1
+
+
+def test_road_crossfall_lowers_the_gutters():
+    lay = S.StreetLayout(length=40.0, road_roughness=0.01, road_crossfall=0.025)
+    m = S.build_static_scene(lay, 2)
+    v = m.vertices[np.unique(m.triangles[m.label == S.ROAD])]
+    crown, gutter = v[np.abs(v[:, 1]) < 0.6, 2].mean(), v[np.abs(v[:, 1]) > 5.0, 2].mean()
+    assert 0.10 < crown - gutter < 0.20                 # 0.01 + 2.5 % of 5.5 m = 0.1475 m
+    assert realistic(PRESETS["small"]).layout.road_crossfall == 0.025 and PRESETS["small"].layout.road_crossfall == 0
+
+
+def test_supported_mean_leaves_out_tiny_classes():
+    xyz = np.zeros((160, 3))
+    lab = np.array([0] * 100 + [2] * 50 + [5] * 10, np.uint8)
+    c = R.Cloud("a", xyz, lab, np.zeros((160, len(R.FEATURES)), np.float32))
+
+    class Road:
+        def predict(self, X):
+            return np.zeros(len(X), np.int64)
+    s = R.score(Road(), c)
+    # road IoU 100/160, building and pole 0: the mean counts three classes, the supported mean two
+    assert s["support"] == {"road": 100, "building": 50, "pole": 10}
+    assert np.isclose(s["mean_iou"], (100 / 160) / 3) and np.isclose(s["mean_iou_supported"], (100 / 160) / 2)
+    assert set(R.REAL_LABEL_SET) == {0, 1, 2, 4, 5, 7, 8, 9, 11, 12, 13, 18}

@@ -47,6 +47,10 @@ SIM_CLASSES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 18)
 FEATURES = ("planarity", "linearity", "verticality", "height_spread", "height_in_cube", "height_above_ground",
             "density")
 HDL64_ELEVATION = (-24.9, 2.0)   # degrees: the HDL-64E's vertical field of view
+# The trainIds SemanticKITTI's label set can give (its README's table) among the simulator's: a
+# geometry model meant for such data is trained on these only (no wall, no traffic light class).
+REAL_LABEL_SET = tuple(sorted(set(SEMANTICKITTI_TO_TRAINID.values()) & set(SIM_CLASSES)))
+MIN_SUPPORT = 50                 # test points a class needs to count in the "supported" mean
 
 
 @dataclass
@@ -149,6 +153,46 @@ def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
     return np.concatenate(xyz), np.concatenate(lab), np.concatenate(org)
 
 
+
+KITTI_VELODYNE_HEIGHT = 1.73     # m: the KITTI car's HDL-64E above the road
+
+
+def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0,
+                     every: float = 1.0, scanner=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """One rotating multi-beam sweep (:class:`toolkit.simulate.lidar.Velodyne`, HDL-64E style, on
+    the van's roof at the KITTI car's 1.73 m) every ``every`` seconds over ``seconds`` of one
+    campaign (default: the middle of the drive): per sweep street-frame points, trainIds and the
+    sensor position at the sweep's middle. The preset's range noise and edge mixing apply."""
+    from .simulate.campaign import setup_campaign
+    from .simulate.lidar import Velodyne, scan
+    from .simulate.motion import BODY_HEIGHT
+    setup = setup_campaign(cfg, seed, campaign)
+    sc = scanner or Velodyne("velodyne", (0.0, 0.0, KITTI_VELODYNE_HEIGHT - BODY_HEIGHT), max_range=cfg.max_range)
+    span = 1.0 / sc.rotation_rate
+    t0 = max(0.0, 0.5 * (setup.duration - seconds)) if start is None else float(start)
+    t1 = min(setup.duration - span, t0 + seconds)
+    out = []
+    for k, ts in enumerate(np.arange(t0, t1 + 1e-9, every)):
+        rng = np.random.default_rng([int(seed), 0x7E10, k])
+        parts = list(scan(setup.world, setup.drive, sc, float(ts), float(ts) + span, cfg.noise.label_policy,
+                          cfg.noise.range, rng, edge_mix=cfg.edge_mix))
+        if not parts:
+            continue
+        xyz = np.concatenate([q["xyz"] for q in parts])
+        lab = np.concatenate([q["label"] for q in parts]).astype(np.uint8)
+        org = np.concatenate([q["origin"] for q in parts])
+        out.append((xyz, lab, org[len(org) // 2]))
+    if not out:
+        raise InputError("simulator", "no laser returns in the chosen span", "scan a longer span")
+    return out
+
+
+def concat_clouds(name: str, clouds: list[Cloud]) -> Cloud:
+    """Clouds prepared one by one (each sweep its own density and features) as one training set."""
+    return Cloud(name, np.concatenate([c.xyz for c in clouds]), np.concatenate([c.label for c in clouds]),
+                 np.concatenate([c.X for c in clouds]))
+
+
 def _present(label, classes=SIM_CLASSES) -> list[int]:
     u = np.unique(label)
     return [int(c) for c in u if c in classes]
@@ -181,17 +225,21 @@ def _balanced(label, cap: int, rng) -> np.ndarray:
     return np.sort(np.concatenate(idx))
 
 
-def train_geometry_model(cloud: Cloud, cap: int = 5_000, seed: int = 0, n_estimators: int = 60):
-    """LightGBM multiclass on the shape features (classes the simulator has; at most ``cap`` points
-    per class, weights n_c^-0.5)."""
+def train_geometry_model(cloud: Cloud, cap: int = 5_000, seed: int = 0, n_estimators: int = 60,
+                         classes=SIM_CLASSES, balance: str = "sqrt"):
+    """LightGBM multiclass on the shape features of the points of ``classes`` (at most ``cap``
+    points per class; weights n_c^-0.5 with ``balance="sqrt"``, n_c^-1 — every class the same
+    total weight, no prior from the training street's class shares — with ``"full"``)."""
     from lightgbm import LGBMClassifier
-    ok = np.isin(cloud.label, SIM_CLASSES)
+    if balance not in ("sqrt", "full"):
+        raise InputError("balance", f"unknown class balance {balance!r}", "use 'sqrt' or 'full'")
+    ok = np.isin(cloud.label, classes)
     X, y = cloud.X[ok], cloud.label[ok]
     rng = np.random.default_rng(seed)
     pick = _balanced(y, cap, rng)
     X, y = X[pick], y[pick]
     _, inv, counts = np.unique(y, return_inverse=True, return_counts=True)
-    w = counts[inv].astype(np.float64) ** -0.5
+    w = counts[inv].astype(np.float64) ** (-0.5 if balance == "sqrt" else -1.0)
     m = LGBMClassifier(objective="multiclass", n_estimators=n_estimators, learning_rate=0.1, num_leaves=31,
                        max_depth=8, min_child_samples=20, subsample=0.8, subsample_freq=1, colsample_bytree=0.8,
                        verbose=-1, n_jobs=1, random_state=seed)
@@ -199,39 +247,94 @@ def train_geometry_model(cloud: Cloud, cap: int = 5_000, seed: int = 0, n_estima
     return m
 
 
-def score(model, cloud: Cloud, mask=None) -> dict:
-    """Mean IoU over the classes present in ``cloud`` (among the simulator's), per-class IoU."""
+def confusion(model, cloud: Cloud, mask=None) -> np.ndarray:
+    """19 x 19 confusion (rows truth, columns prediction) over the points of the simulator's classes."""
     ok = np.isin(cloud.label, SIM_CLASSES) if mask is None else mask & np.isin(cloud.label, SIM_CLASSES)
     truth = cloud.label[ok].astype(np.int64)
-    pred = np.asarray(model.predict(cloud.X[ok]), np.int64)
-    cm = np.bincount(truth * 19 + pred, minlength=19 * 19).reshape(19, 19)
+    pred = np.asarray(model.predict(cloud.X[ok]), np.int64) if ok.any() else np.zeros(0, np.int64)
+    return np.bincount(truth * 19 + pred, minlength=19 * 19).reshape(19, 19)
+
+
+def score(model, cloud: Cloud, mask=None, min_support: int = MIN_SUPPORT) -> dict:
+    """Mean IoU over the classes present in ``cloud`` (among the simulator's), per-class IoU and
+    support; ``mean_iou_supported`` over the classes with at least ``min_support`` points."""
+    cm = confusion(model, cloud, mask)
     iou = iou_from_confusion(cm)
-    present = _present(truth)
+    support = cm.sum(axis=1)
+    present = [c for c in SIM_CLASSES if support[c] > 0]
     per = {CITYSCAPES.names[c]: float(np.nan_to_num(iou[c])) for c in present}
+    sup = {CITYSCAPES.names[c]: int(support[c]) for c in present}
+    big = [per[CITYSCAPES.names[c]] for c in present if support[c] >= min_support]
     return {"mean_iou": float(np.mean(list(per.values()))) if per else float("nan"), "iou": per,
-            "points": int(ok.sum()), "classes": len(present)}
+            "support": sup, "mean_iou_supported": float(np.mean(big)) if big else float("nan"),
+            "points": int(support.sum()), "classes": len(present)}
 
 
-def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0) -> dict:
-    """sim -> real and real -> real (first scan trains, last scan tests; and a disjoint-space
-    version: the first scan's forward half (x > 0) trains, the last scan's rear half tests)."""
-    test = real[-1]
-    rear = test.xyz[:, 0] < 0
-    sim_model = train_geometry_model(sim, seed=seed)
-    out = {"test_scan": test.name, "sim_to_real": score(sim_model, test),
-           "sim_to_real_rear_half": score(sim_model, test, rear)}
+def _mean_scores(runs: list[dict], names: list[str]) -> dict:
+    """The mean of several :func:`score` results (per class over the runs where it occurs)."""
+    classes = sorted({c for r in runs for c in r["iou"]}, key=CITYSCAPES.names.index)
+    return {"mean_iou": float(np.mean([r["mean_iou"] for r in runs])),
+            "mean_iou_supported": float(np.nanmean([r["mean_iou_supported"] for r in runs])),
+            "iou": {c: float(np.mean([r["iou"][c] for r in runs if c in r["iou"]])) for c in classes},
+            "support": {c: int(sum(r["support"].get(c, 0) for r in runs)) for c in classes},
+            "classes": int(np.mean([r["classes"] for r in runs])), "runs": dict(zip(names, runs))}
+
+
+def _half(c: Cloud, front: bool) -> Cloud:
+    sel = c.xyz[:, 0] > 0 if front else c.xyz[:, 0] < 0
+    return Cloud(c.name + (" x>0" if front else " x<0"), c.xyz[sel], c.label[sel], c.X[sel])
+
+
+def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0, classes=REAL_LABEL_SET,
+                    balance: str = "full") -> dict:
+    """sim -> real: a model trained on ``sim`` tested on every real scan (the mean over them), and
+    on every scan's rear half (x < 0); real -> real: trained on one scan, tested on each other
+    one (the mean over the ordered pairs), and a disjoint-space version (one scan's front half
+    x > 0 trains, another's rear half tests). Both train on ``classes`` with ``balance``."""
+    sim_model = train_geometry_model(sim, seed=seed, classes=classes, balance=balance)
+    names = [c.name for c in real]
+    out = {"test_scans": names, "classes_trained": [CITYSCAPES.names[c] for c in classes], "balance": balance,
+           "sim_to_real": _mean_scores([score(sim_model, c) for c in real], names),
+           "sim_to_real_rear_half": _mean_scores([score(sim_model, c, c.xyz[:, 0] < 0) for c in real], names)}
+    cm = sum(confusion(sim_model, c) for c in real)
+    out["sim_to_real_confusion"] = cm.tolist()
     if len(real) > 1:
-        r0 = real[0]
-        out["real_train_scan"] = r0.name
-        out["real_to_real"] = score(train_geometry_model(r0, seed=seed), test)
-        fwd = Cloud(r0.name + " x>0", r0.xyz[r0.xyz[:, 0] > 0], r0.label[r0.xyz[:, 0] > 0], r0.X[r0.xyz[:, 0] > 0])
-        out["real_to_real_disjoint_half"] = score(train_geometry_model(fwd, seed=seed), test, rear)
+        full = [train_geometry_model(c, seed=seed, classes=classes, balance=balance) for c in real]
+        front = [train_geometry_model(_half(c, True), seed=seed, classes=classes, balance=balance) for c in real]
+        pairs = [(i, j) for i in range(len(real)) for j in range(len(real)) if i != j]
+        pn = [f"{names[i]}->{names[j]}" for i, j in pairs]
+        out["real_to_real"] = _mean_scores([score(full[i], real[j]) for i, j in pairs], pn)
+        out["real_to_real_disjoint_half"] = _mean_scores(
+            [score(front[i], real[j], real[j].xyz[:, 0] < 0) for i, j in pairs], pn)
     out["sim_self"] = score(sim_model, sim)
     return out
 
 
+SCANNERS = ("velodyne", "profile")
+
+
+def simulated_cloud(cfg, seed: int = 7, seconds: float = 8.0, scanner: str = "velodyne", voxel: float = 0.1,
+                    cell: float = 0.5, max_range: float = 25.0, every: float = 1.0) -> Cloud:
+    """The simulated street as the realism check sees it: ``"velodyne"`` — one HDL-64E-style sweep
+    every ``every`` s, each cut, thinned and featured on its own like a real scan; ``"profile"`` —
+    the campaign's two profile scanners over ``seconds``, cut around each pulse's scanner position
+    (lifted to the HDL-64E's 1.73 m), thinned and featured as one cloud."""
+    label = f"{cfg.name} (seed {seed}, {seconds:g} s, {scanner})"
+    if scanner == "velodyne":
+        sweeps = simulated_sweeps(cfg, seed, seconds, every=every)
+        return concat_clouds(label, [prepare(f"sweep {k}", x, lab, o, voxel, cell, max_range)
+                                     for k, (x, lab, o) in enumerate(sweeps)])
+    if scanner != "profile":
+        raise InputError("scanner", f"unknown scanner {scanner!r}", f"use one of {', '.join(SCANNERS)}")
+    sxyz, slab, sorg = simulated_points(cfg, seed, seconds)
+    # The HDL-64E sits 1.73 m above the road, the profile scanners at 1.45 m + the van's body.
+    sorg = sorg + np.array([0.0, 0.0, max(0.0, KITTI_VELODYNE_HEIGHT - float(np.median(sorg[:, 2])))])
+    return prepare(label, sxyz, slab, sorg, voxel, cell, max_range)
+
+
 def realism_report(real_dir, out_dir, cfg, seed: int = 7, seconds: float = 8.0, voxel: float = 0.1,
-                   cell: float = 0.5, max_range: float = 25.0, overwrite: bool = False) -> dict:
+                   cell: float = 0.5, max_range: float = 25.0, overwrite: bool = False, scanner: str = "velodyne",
+                   balance: str = "full", classes=REAL_LABEL_SET) -> dict:
     """Compare ``cfg``'s simulated street with the real scans; write realism.json/.md/.png."""
     from .io.atomic import check_writable
     out_dir = Path(out_dir)
@@ -239,18 +342,15 @@ def realism_report(real_dir, out_dir, cfg, seed: int = 7, seconds: float = 8.0, 
     for p in paths:
         check_writable(p, overwrite)
     real = [prepare(n, xyz, lab, None, voxel, cell, max_range) for n, xyz, lab in read_semantickitti(real_dir)]
-    sxyz, slab, sorg = simulated_points(cfg, seed, seconds)
-    # The HDL-64E sits 1.73 m above the road, the profile scanners at 1.45 m + the van's body.
-    sorg = sorg + np.array([0.0, 0.0, max(0.0, 1.73 - float(np.median(sorg[:, 2])))])
-    sim = prepare(f"{cfg.name} (seed {seed}, {seconds:g} s)", sxyz, slab, sorg, voxel, cell, max_range)
+    sim = simulated_cloud(cfg, seed, seconds, scanner, voxel, cell, max_range)
     dist = compare(real, sim)
-    transfer = transfer_scores(real, sim, seed)
-    result = {"preset": cfg.name, "seed": seed, "seconds": seconds, "voxel": voxel, "cell": cell,
+    transfer = transfer_scores(real, sim, seed, classes=classes, balance=balance)
+    result = {"preset": cfg.name, "seed": seed, "seconds": seconds, "scanner": scanner, "voxel": voxel, "cell": cell,
               "max_range": max_range, "layout": _layout_flags(cfg), "real_scans": [c.name for c in real],
               "real_points": [len(c.label) for c in real], "sim_points": len(sim.label),
               "distances": dist, "transfer": transfer}
     out_dir.mkdir(parents=True, exist_ok=True)
-    plot_distributions(real, sim, paths[2], title=f"real (SemanticKITTI) vs simulated ({cfg.name})")
+    plot_distributions(real, sim, paths[2], title=f"real (SemanticKITTI) vs simulated ({cfg.name}, {scanner})")
     write_text_atomic(paths[0], json.dumps(result, indent=1), overwrite=True)
     write_text_atomic(paths[1], realism_markdown(result), overwrite=True)
     result["written"] = [str(p) for p in paths]
@@ -264,29 +364,46 @@ def _layout_flags(cfg) -> dict:
 
 def realism_markdown(r: dict) -> str:
     t = r["transfer"]
+    scans = ", ".join(r["real_scans"])
     lines = ["# Simulator realism on real geometry", "",
-             f"Simulated: preset `{r['preset']}`, seed {r['seed']}, one campaign's two profile scanners over "
-             f"{r['seconds']:g} s of the street ({r['sim_points']:,} points after thinning). Real: SemanticKITTI scans "
-             f"{', '.join(r['real_scans'])} ({', '.join(f'{n:,}' for n in r['real_points'])} points after thinning). "
+             f"Simulated: preset `{r['preset']}`, seed {r['seed']}, {r['seconds']:g} s of one campaign seen by "
+             + ("one HDL-64E-style rotating sweep a second (each sweep cut, thinned and featured on its own)"
+                if r.get("scanner", "profile") == "velodyne" else "its two profile scanners")
+             + f" ({r['sim_points']:,} points after thinning). Real: SemanticKITTI scans "
+             f"{scans} ({', '.join(f'{n:,}' for n in r['real_points'])} points after thinning). "
              f"Both thinned to one point per {100 * r['voxel']:g} cm voxel, {r['max_range']:g} m around the sensor, "
              f"features over 3 x 3 x 3 voxels of {r['cell']:g} m.", "",
              "## Geometry-only classifier (shape features, no label histogram)", "",
-             "| trained on | tested on | mean IoU % | classes |", "|---|---|---:|---:|"]
-    rows = [("simulated street", t["test_scan"], t["sim_to_real"]),
-            ("simulated street", f"{t['test_scan']}, rear half (x < 0)", t["sim_to_real_rear_half"])]
+             f"Trained on the classes {', '.join(t['classes_trained'])} (class weights: {t['balance']}). sim → real: "
+             f"the simulated street's model on each real scan, the mean over the scans; real → real: trained on one "
+             f"scan, tested on each other one, the mean over the ordered pairs. Mean IoU over the classes present in "
+             f"the test scan; *supported*: only classes with at least {MIN_SUPPORT} test points.", "",
+             "| trained on | tested on | mean IoU % | supported mean IoU % | classes |", "|---|---|---:|---:|---:|"]
+    rows = [("simulated street", "each real scan", t["sim_to_real"]),
+            ("simulated street", "each real scan's rear half (x < 0)", t["sim_to_real_rear_half"])]
     if "real_to_real" in t:
-        rows += [(f"real scan {t['real_train_scan']}", t["test_scan"], t["real_to_real"]),
-                 (f"real scan {t['real_train_scan']}, front half", f"{t['test_scan']}, rear half",
-                  t["real_to_real_disjoint_half"])]
-    rows.append(("simulated street", "simulated street (training points)", t["sim_self"]))
-    for a, b, s in rows:
-        lines.append(f"| {a} | {b} | {100 * s['mean_iou']:.1f} | {s['classes']} |")
+        rows += [("a real scan", "each other real scan", t["real_to_real"]),
+                 ("a real scan's front half", "each other scan's rear half", t["real_to_real_disjoint_half"])]
+    sim_self = ("simulated street", "simulated street (training points)", t["sim_self"])
+    for a, b, s in rows + [sim_self]:
+        lines.append(f"| {a} | {b} | {100 * s['mean_iou']:.1f} | {100 * s['mean_iou_supported']:.1f} | {s['classes']} |")
     classes = sorted({c for _, _, s in rows for c in s["iou"]}, key=CITYSCAPES.names.index)
-    lines += ["", "Per class (IoU %):", "", "| class | " + " | ".join(f"{a} → {b}" for a, b, _ in rows) + " |",
-              "|---|" + "---:|" * len(rows)]
+    lines += ["", "Per class (IoU %; test points summed over the test scans or pairs):", "",
+              "| class | test points (sim → real) | " + " | ".join(f"{a} → {b}" for a, b, _ in rows) + " |",
+              "|---|---:|" + "---:|" * len(rows)]
     for c in classes:
-        lines.append(f"| {c} | " + " | ".join(f"{100 * s['iou'][c]:.1f}" if c in s["iou"] else "–"
-                                             for _, _, s in rows) + " |")
+        lines.append(f"| {c} | {t['sim_to_real']['support'].get(c, 0):,} | "
+                     + " | ".join(f"{100 * s['iou'][c]:.1f}" if c in s["iou"] else "–" for _, _, s in rows) + " |")
+    cm = np.asarray(t.get("sim_to_real_confusion", []))
+    if cm.size:
+        cols = [c for c in SIM_CLASSES if cm[:, c].sum() > 0 or cm[c].sum() > 0]
+        lines += ["", "sim → real confusion over the real scans (% of each true class's points; rows truth, "
+                  "columns prediction):", "", "| truth \\ predicted | " + " | ".join(CITYSCAPES.names[c] for c in cols)
+                  + " |", "|---|" + "---:|" * len(cols)]
+        for c in cols:
+            if cm[c].sum():
+                lines.append(f"| {CITYSCAPES.names[c]} | " + " | ".join(f"{100 * cm[c, d] / cm[c].sum():.0f}"
+                                                                       for d in cols) + " |")
     lines += ["", "## Feature distributions: Kolmogorov-Smirnov statistic real vs simulated (0 same, 1 disjoint)", "",
               "| class | real pts | sim pts | " + " | ".join(FEATURES) + " |", "|---|---:|---:|" + "---:|" * len(FEATURES)]
     for c, d in r["distances"].items():

@@ -10,7 +10,9 @@
 ``--realism REAL_DIR`` writes no dataset: it scans ``--realism-seconds`` of one campaign of the
 preset's street (shortened to ``--realism-length`` metres) and compares its shape features with
 the labelled real scans in REAL_DIR (SemanticKITTI layout): realism.json / .md / .png in --out
-(see toolkit/realism.py).
+(see toolkit/realism.py). ``--realism-scanner velodyne`` (the default) scans the simulated
+street with an HDL-64E-style rotating sensor, as the real scans were; ``profile`` with the
+preset's own two profile scanners.
 
 ``--noise`` items (comma-separated, applied left to right on the defaults): ``none``, ``all``,
 ``NAME=VALUE``, ``NAME=on``, ``NAME=off``; names: confusion, boundary, small_objects, spill,
@@ -56,6 +58,9 @@ def build_parser():
                         "writing a dataset; the report goes to --out")
     p.add_argument("--realism-seconds", type=float, default=8.0, help="--realism: seconds of one campaign scanned")
     p.add_argument("--realism-length", type=float, default=120.0, help="--realism: street length [m] (0: the preset's)")
+    p.add_argument("--realism-scanner", choices=("velodyne", "profile"), default="velodyne",
+                   help="--realism: how the simulated street is scanned: velodyne = an HDL-64E-style rotating sweep "
+                        "a second (the real scans' sensor), profile = the preset's two profile scanners")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     return p
 
@@ -80,13 +85,15 @@ def _realism(args, cfg) -> int:
         raise InputError("--realism-seconds", f"{args.realism_seconds} is not positive", "use e.g. 8")
     if args.realism_length:
         cfg = short_config(cfg, args.realism_length)
-    r = realism_report(args.realism, args.out, cfg, args.seed, args.realism_seconds, overwrite=args.overwrite)
+    r = realism_report(args.realism, args.out, cfg, args.seed, args.realism_seconds, overwrite=args.overwrite,
+                       scanner=args.realism_scanner)
     t = r["transfer"]
     if args.json:
         print(json.dumps(r, indent=1))
     elif not args.quiet:
         rr = t.get("real_to_real", {}).get("mean_iou", float("nan"))
-        print(f"{cfg.name}: sim->real mIoU {100 * t['sim_to_real']['mean_iou']:.1f} %, real->real {100 * rr:.1f} %, "
+        print(f"{cfg.name} ({args.realism_scanner}): sim->real mIoU {100 * t['sim_to_real']['mean_iou']:.1f} %, "
+              f"real->real {100 * rr:.1f} % (means over the real scans), "
               f"mean KS {mean_ks(r):.3f}; report {r['written'][1]}")
     return 0
 

@@ -85,7 +85,7 @@ PRESETS = {
 # What :func:`realistic` switches on (measured against real SemanticKITTI geometry with
 # ``lt-simulate --realism``; docs/results/realism.md).
 REALISTIC_LAYOUT = {"facade_detail": True, "furniture": 6.0, "hedges": 0.6, "terrain_roughness": 0.08,
-                    "road_roughness": 0.04}
+                    "road_roughness": 0.04, "road_crossfall": 0.025}
 REALISTIC_RANGE_NOISE = 0.02     # m, sigma: an HDL-64E's range noise is about 2 cm
 REALISTIC_EDGE_MIX = 0.5
 

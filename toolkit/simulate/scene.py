@@ -202,6 +202,8 @@ class StreetLayout:
     hedges: float = 0.0              # share of the open garden edges with a hedge; bushes in the gardens
     terrain_roughness: float = 0.0   # m: amplitude of bumps of the gardens' ground (a 1 m heightfield)
     road_roughness: float = 0.0      # m: bumps of the road surface and a camber of that size to the gutters
+    road_crossfall: float = 0.0      # share (0.025 = 2.5 %, the usual design value): the road falls by this
+                                     # much per metre from the crown to the gutters (on top of the camber above)
 
     def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
         """True where x lies within ``half`` metres of a crossing's centre line."""
@@ -247,16 +249,18 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
     cross_cut = [(xc - ROAD_HALF, xc + ROAD_HALF) for xc in layout.crossings]
     corner_cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
     # Road (with faint lane markings painted in the photos, see cameras.py).
+    camber = layout.road_roughness + layout.road_crossfall * ROAD_HALF if layout.road_roughness > 0 else 0.0
     if layout.road_roughness > 0:
         _rough_ground(b, _detail_rng(seed, 5, 1.0), x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, layout.road_roughness,
-                      label=ROAD, camber=layout.road_roughness, floor=-3.0 * layout.road_roughness)
+                      label=ROAD, camber=camber, floor=-3.0 * layout.road_roughness)
     else:
         b.rect_z(x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, ROAD)
     for side in (-1.0, 1.0):
         for p, q in _intervals(x0, x1, cross_cut):
             yi, yo = side * ROAD_HALF, side * SIDEWALK_OUT
             # Curb face (sidewalk class, as in Cityscapes) and the sidewalk surface.
-            b.quad([[p, yi, 0.0], [q, yi, 0.0], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
+            zb = -camber if camber else 0.0
+            b.quad([[p, yi, zb], [q, yi, zb], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
             b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
         for p, q in _intervals(x0, x1, corner_cut):
             yi, yo = side * SIDEWALK_OUT, side * (FACADE + 6.0)
