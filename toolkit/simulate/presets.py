@@ -50,7 +50,16 @@ class SimConfig:
     edge_mix: float = 0.0               # share of depth-edge pulses returning a mixed range (lidar.scan)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        # Layout options added after datasets were published are written only when set, so a
+        # preset's truth.json keeps its bytes.
+        for k in LATER_LAYOUT_KEYS:
+            if not d["layout"].get(k):
+                d["layout"].pop(k, None)
+        return d
+
+
+LATER_LAYOUT_KEYS = ("road_crossfall",)
 
 
 PRESETS = {
