@@ -2,8 +2,11 @@
 
 Real geometry: labelled Velodyne scans in the SemanticKITTI layout (``velodyne/NNNNNN.bin`` float32
 x, y, z, reflectance; ``labels/NNNNNN.label`` uint32, semantic id in the low 16 bits), mapped to
-Cityscapes trainIds (:data:`SEMANTICKITTI_TO_TRAINID`). Simulated geometry: one campaign's two
-profile scanners over a stretch of a preset's street, cast directly (:func:`simulated_points`).
+Cityscapes trainIds (:data:`SEMANTICKITTI_TO_TRAINID`). Simulated geometry (:func:`simulated_cloud`):
+by default one sweep a second of an HDL-64E-style rotating scanner on the van
+(:class:`toolkit.simulate.lidar.Velodyne`, :func:`simulated_sweeps`), each sweep cut, thinned and
+featured on its own like a real scan; or (``scanner="profile"``) one campaign's two profile scanners
+over a stretch of a preset's street, cast directly (:func:`simulated_points`) and featured as one cloud.
 
 The two scanners sample space differently (a rotating 64-beam HDL-64E at one place against two
 profile scanners driven along the street), so both clouds are first limited to what an HDL-64E
@@ -19,9 +22,12 @@ density (log of the thinned points in the cube).
 :func:`compare` gives per feature and class the Kolmogorov-Smirnov statistic (0: the same
 distribution, 1: disjoint) and the 1-D Wasserstein distance between real and simulated values;
 :func:`transfer_scores` trains a geometry-only LightGBM classifier (these features, no label
-histogram) on the simulated points and applies it to a real scan (sim -> real), next to one
-trained on another real scan (real -> real), mean IoU over the classes present in the test scan
-that the simulator has. :func:`realism_report` writes all of it (JSON, Markdown, a figure).
+histogram; the classes of SemanticKITTI's label set, :data:`REAL_LABEL_SET`, equal class weights)
+on the simulated points and applies it to every real scan (sim -> real, the mean over the scans),
+next to models trained on one real scan and tested on each other one (real -> real, the mean over
+the ordered pairs): mean IoU over the classes present in the test scan that the simulator has,
+and over those with at least :data:`MIN_SUPPORT` points. :func:`realism_report` writes all of it
+(JSON, Markdown with the sim -> real confusion, a figure).
 """
 
 from __future__ import annotations
