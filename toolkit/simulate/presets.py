@@ -50,7 +50,16 @@ class SimConfig:
     edge_mix: float = 0.0               # share of depth-edge pulses returning a mixed range (lidar.scan)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        # Layout options added after datasets were published are written only when set, so a
+        # preset's truth.json keeps its bytes.
+        for k in LATER_LAYOUT_KEYS:
+            if not d["layout"].get(k):
+                d["layout"].pop(k, None)
+        return d
+
+
+LATER_LAYOUT_KEYS = ("road_crossfall",)
 
 
 PRESETS = {
@@ -85,7 +94,7 @@ PRESETS = {
 # What :func:`realistic` switches on (measured against real SemanticKITTI geometry with
 # ``lt-simulate --realism``; docs/results/realism.md).
 REALISTIC_LAYOUT = {"facade_detail": True, "furniture": 6.0, "hedges": 0.6, "terrain_roughness": 0.08,
-                    "road_roughness": 0.04}
+                    "road_roughness": 0.04, "road_crossfall": 0.025}
 REALISTIC_RANGE_NOISE = 0.02     # m, sigma: an HDL-64E's range noise is about 2 cm
 REALISTIC_EDGE_MIX = 0.5
 
