@@ -552,3 +552,129 @@ def _voxel_groups(keys_sorted, pts_sorted, group_start, probe_b):
         s = e
     group_start[g] = n
     return g
+
+
+# -- one view's occlusion inputs in one pass (core._decide's fused path) ---------------------------
+@numba.njit(cache=True)
+def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin, xmax, ymin, ymax, near, far,
+                            margin, origin, inv_v, group_level, ego_r2, qidx, qkeys, okeys, ego_d):
+    """One pass over a view's candidates: the queries (in the image and the depth limits), the
+    occluders (queries, and points in the frustum widened by ``margin``: the test of
+    ``views._frustum_kernel``) as level-0 voxel keys, and the distances to ``C`` of the occluders
+    nearer than ``sqrt(ego_r2)`` (for ``core.ego_margin``).
+
+    Writes ``qidx`` (query indices), ``qkeys`` (their cell keys of level ``group_level``),
+    ``okeys`` (occluder voxel keys, runs of equal consecutive keys written once) and ``ego_d``.
+    Returns (queries, occluders, occluder keys written, ego distances, keys in range)."""
+    nq = 0
+    n_occ = 0
+    nk = 0
+    ne = 0
+    ok = True
+    lim = COORD_BIAS
+    last = np.int64(-1)
+    gl = np.int64(group_level)
+    for i in range(pts.shape[0]):
+        q = valid[i] and depth[i] >= min_depth and depth[i] <= max_depth
+        dx = pts[i, 0] - C[0]
+        dy = pts[i, 1] - C[1]
+        dz = pts[i, 2] - C[2]
+        if not q:
+            zc = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+            if not (zc > near and zc <= far):
+                continue
+            xc = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
+            yc = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
+            if not ((xc >= xmin * zc - margin) and (xc <= xmax * zc + margin) and
+                    (yc >= ymin * zc - margin) and (yc <= ymax * zc + margin)):
+                continue
+        n_occ += 1
+        fi = np.floor((pts[i, 0] - origin[0]) * inv_v)
+        fj = np.floor((pts[i, 1] - origin[1]) * inv_v)
+        fk = np.floor((pts[i, 2] - origin[2]) * inv_v)
+        if not (fi >= -lim and fi < lim and fj >= -lim and fj < lim and fk >= -lim and fk < lim):
+            ok = False
+            fi = fj = fk = 0.0
+        ci = np.int64(fi)
+        cj = np.int64(fj)
+        ck = np.int64(fk)
+        key = pack_key(0, ci, cj, ck)
+        if key != last:
+            okeys[nk] = key
+            nk += 1
+            last = key
+        if q:
+            qidx[nq] = i
+            qkeys[nq] = pack_key(gl, ci >> gl, cj >> gl, ck >> gl)
+            nq += 1
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < ego_r2:
+            ego_d[ne] = np.sqrt(d2)
+            ne += 1
+    return nq, n_occ, nk, ne, ok
+
+
+@numba.njit(cache=True)
+def _group_keys(keys, idx, order, group_start):
+    """Groups of equal ``keys`` (any order) without sorting: a hash of the distinct keys, then a
+    stable counting sort. ``order`` gets ``idx`` grouped (group g is ``order[group_start[g]:
+    group_start[g + 1]]``, members in their input order). Returns the number of groups."""
+    n = keys.shape[0]
+    if n == 0:
+        group_start[0] = 0
+        return 0
+    runs = 1
+    for i in range(1, n):
+        if keys[i] != keys[i - 1]:
+            runs += 1
+    size = 16
+    while size < 2 * runs:
+        size *= 2
+    table = np.full(size, EMPTY_KEY, dtype=np.int64)
+    gid_of = np.empty(size, dtype=np.int64)
+    gid = np.empty(n, dtype=np.int64)
+    mask = np.int64(size - 1)
+    ng = 0
+    for i in range(n):
+        key = keys[i]
+        if i > 0 and key == keys[i - 1]:
+            gid[i] = gid[i - 1]
+            continue
+        s = _slot(key, mask)
+        while True:
+            cur = table[s]
+            if cur == key:
+                gid[i] = gid_of[s]
+                break
+            if cur == EMPTY_KEY:
+                table[s] = key
+                gid_of[s] = ng
+                gid[i] = ng
+                ng += 1
+                break
+            s = (s + 1) & mask
+    count = np.zeros(ng + 1, dtype=np.int64)
+    for i in range(n):
+        count[gid[i] + 1] += 1
+    for g in range(ng):
+        count[g + 1] += count[g]
+    for g in range(ng + 1):
+        group_start[g] = count[g]
+    for i in range(n):
+        g = gid[i]
+        order[count[g]] = idx[i]
+        count[g] += 1
+    return ng
+
+
+@numba.njit(cache=True)
+def _queries_far(valid, depth, min_depth, max_depth):
+    """(number of queries, their largest depth) of a view: points in the image and the depth limits."""
+    nq = 0
+    far = -np.inf
+    for i in range(depth.shape[0]):
+        if valid[i] and depth[i] >= min_depth and depth[i] <= max_depth:
+            nq += 1
+            if depth[i] > far:
+                far = depth[i]
+    return nq, far

@@ -26,6 +26,7 @@ Two layers:
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Iterable
@@ -37,10 +38,10 @@ from ..geometry import Camera, Pose
 from ..histogram import summary_fields
 from ..labels import CITYSCAPES, NUM_BINS
 from ..records import PointCloud
-from ._kernels import _gather_rows3, _vote, _vote_projected, _vote_rows
-from .occlusion import TRACERS, occluded, zbuffer_visible
+from ._kernels import _gather_rows3, _queries_far, _view_queries_occluders, _vote, _vote_projected, _vote_rows
+from .occlusion import TRACERS, occluded, occluded_pyramid_grouped_keys, zbuffer_visible
 from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask, time_slice
-from .voxels import VoxelGrid
+from .voxels import VoxelGrid, cell_indices
 
 OCCLUSION_MODES = ("raytrace", "zbuffer", "none")
 SOFT_FIELD_NAMES = tuple("p" + n for n in CITYSCAPES.field_names)   # phist_road ... phist_void
@@ -198,10 +199,18 @@ def ego_margin(occluders: np.ndarray, centre, opts: "TransferOptions") -> float:
     0.0
     """
     pts = np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
-    gap, reach = float(opts.ego_gap), float(opts.ego_reach)
-    if not len(pts) or not gap > 0:
+    if not len(pts):
         return 0.0
-    d = np.linalg.norm(pts - np.asarray(centre, dtype=np.float64).reshape(1, 3), axis=1)
+    return _ego_margin_of_distances(np.linalg.norm(pts - np.asarray(centre, dtype=np.float64).reshape(1, 3), axis=1),
+                                    opts)
+
+
+def _ego_margin_of_distances(d: np.ndarray, opts: "TransferOptions") -> float:
+    """:func:`ego_margin` from the occluders' distances to the camera centre (at least those under
+    ``ego_reach + ego_gap``; farther ones do not matter)."""
+    gap, reach = float(opts.ego_gap), float(opts.ego_reach)
+    if not len(d) or not gap > 0:
+        return 0.0
     d = np.sort(d[d < reach + gap])
     if not len(d) or not d[0] < gap:
         return 0.0
@@ -337,6 +346,9 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
     the transfer (:func:`accumulate_view`) and :func:`occlusion_decisions` (``lt-render --color
     occlusion``) call it.
     """
+    if (_FUSED and opts.occlusion == "raytrace" and opts.tracer == "pyramid" and opts.edge_px <= 0
+            and grid_origin is not None and len(xyz)):
+        return _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline)
     query = proj.valid & (proj.depth >= opts.min_depth) & (proj.depth <= opts.max_range)
     qidx = np.flatnonzero(query)
     if opts.occlusion == "none" or not len(qidx):
@@ -371,6 +383,70 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
                                      0.5 * (cam.fx + cam.fy), 1e6, int(opts.edge_px), opts.edge_tol, opts.edge_tol_rel)
         blocked |= near_edge
     return qidx, blocked
+
+
+# The one-pass path of _decide (pyramid tracer, no silhouette guard, a given grid origin); the same
+# decisions as the generic path below it, which tests check by switching this off.
+_FUSED = True
+_SCRATCH = threading.local()
+
+
+def _scratch(n: int):
+    """Per-thread work arrays of at least ``n`` entries (queries, their cell keys, occluder keys,
+    ego distances), kept between views so a view allocates none of them."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or len(buf[0]) < n:
+        m = max(n, 1 << 16)
+        m = m + m // 4
+        buf = _SCRATCH.buf = (np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64),
+                              np.empty(m, np.float64))
+    return buf
+
+
+def _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline):
+    """:func:`_decide` for the pyramid tracer in one compiled pass over the candidates (queries,
+    occluder voxel keys, the queries' cell keys, the distances the ego margin needs), a grid
+    built from those keys and the grouped tracer fed with them: no occluder mask, no gathered
+    occluders, no second cell-index pass, no sort of the queries."""
+    valid = np.ascontiguousarray(proj.valid, dtype=np.bool_)
+    depth = np.ascontiguousarray(proj.depth, dtype=np.float64)
+    nq, far = _queries_far(valid, depth, float(opts.min_depth), float(opts.max_range))
+    if not nq:
+        return np.zeros(0, dtype=np.int64), None
+    b = _bounds(cam)
+    diag = np.sqrt(3.0) * opts.voxel_size
+    margin = float(diag) * float(np.sqrt(1.0 + np.max(np.abs(b)) ** 2))     # as views.frustum_mask widens
+    reach = float(opts.ego_reach) + float(opts.ego_gap)
+    ego_r2 = reach * reach * (1.0 + 1e-9) if opts.ego_margin else -1.0
+    qidx, qkeys, okeys, ego_d = _scratch(len(xyz))
+    pts = np.ascontiguousarray(xyz, dtype=np.float64)
+    origin = np.ascontiguousarray(grid_origin, dtype=np.float64)
+    nq, n_occ, nk, ne, ok = _view_queries_occluders(
+        pts, valid, depth, float(opts.min_depth), float(opts.max_range),
+        np.ascontiguousarray(pose.R, dtype=np.float64), np.ascontiguousarray(pose.t, dtype=np.float64),
+        float(b[0]), float(b[1]), float(b[2]), float(b[3]), 1e-6, float(far) + margin, margin,
+        origin, 1.0 / float(opts.voxel_size), int(opts.trace_group_level), ego_r2, qidx, qkeys, okeys, ego_d)
+    if not ok:
+        cell_indices(pts, origin, opts.voxel_size)          # raises the grid's range error
+    if st is not None:
+        st.occluders = int(n_occ)
+    grid = VoxelGrid.from_keys(okeys[:nk], opts.voxel_size, origin, levels=opts.levels)
+    if st is not None:
+        st.grid_bytes = grid.nbytes
+    margin_rel, near_rel = opts.margins_for(baseline)
+    camera_margin = opts.camera_margin
+    if opts.ego_margin:
+        camera_margin = max(camera_margin, _ego_margin_of_distances(ego_d[:ne], opts))
+    if st is not None:
+        st.camera_margin = max(st.camera_margin, camera_margin)
+    q = qidx[:nq].copy()
+    if opts.trace_per_voxel:
+        blocked = occluded_pyramid_grouped_keys(grid, pts, q, qkeys[:nq], pose.t, opts.margin_m, margin_rel,
+                                                opts.far_level, opts.near, camera_margin, near_rel)
+    else:
+        blocked = occluded(grid, pts[q], pose.t, opts.margin_m, margin_rel, opts.tracer, opts.far_level, opts.near,
+                           camera_margin, near_rel=near_rel)
+    return q, np.asarray(blocked, dtype=np.bool_)
 
 
 @dataclass

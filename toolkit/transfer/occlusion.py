@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MissingDependencyError
-from ._kernels import (_depth_test, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
+from ._kernels import (_depth_test, _group_keys, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
                        _trace_grouped, _trace_grouped_extremes, _trace_grouped_fps, _trace_pulled, _trace_segments, _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
@@ -120,6 +120,32 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
         sizes = np.diff(group_start[:ng + 1])
         return out, float(sizes[refined].sum()) / n
     return out
+
+
+def occluded_pyramid_grouped_keys(grid: VoxelGrid, points: np.ndarray, qidx: np.ndarray, qkeys: np.ndarray,
+                                  centre: np.ndarray, margin: float, margin_rel: float = 0.0, far_level: int = 0,
+                                  near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0) -> np.ndarray:
+    """:func:`occluded_pyramid_grouped` with six probes for the queries ``points[qidx]`` whose cell
+    keys (any level, :func:`~toolkit.transfer._kernels.pack_key`) are given: what ``core._decide``'s
+    one-pass kernel hands over. Groups come from a hash of the keys (no sort, no gather of the
+    queries); the decisions are those of :func:`occluded_pyramid_grouped` (its probes do not
+    depend on the order of a cell's points). Returns (len(qidx),) bool in ``qidx`` order."""
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
+    cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
+    n = len(qidx)
+    if not n:
+        return np.zeros(0, dtype=np.bool_)
+    order = np.empty(n, dtype=np.int64)
+    group_start = np.empty(n + 1, dtype=np.int64)
+    ng = _group_keys(np.ascontiguousarray(qkeys, dtype=np.int64), np.ascontiguousarray(qidx, dtype=np.int64),
+                     order, group_start)
+    out = np.empty(len(pts), dtype=np.bool_)
+    refined = np.empty(ng, dtype=np.bool_)
+    _trace_grouped_extremes(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
+                            1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+                            int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
+    return out[qidx]
 
 
 def segments_blocked_pyramid(grid: VoxelGrid, starts: np.ndarray, end: np.ndarray, far_level: int = 0,

@@ -98,6 +98,12 @@ class VoxelGrid:
         ijk = np.ascontiguousarray(ijk, dtype=np.int64).reshape(-1, 3)
         packed = np.empty(len(ijk), dtype=np.int64)
         _pack_level(ijk, 0, packed)
+        return cls.from_keys(packed, voxel_size, origin, levels)
+
+    @classmethod
+    def from_keys(cls, packed: np.ndarray, voxel_size: float, origin: np.ndarray, levels: int = 5) -> "VoxelGrid":
+        """Grid of packed level-0 voxel keys (any order, repeats allowed), e.g. what
+        ``core._decide``'s one-pass kernel writes; the same grid as :meth:`from_cells` of their cells."""
         keys0 = sorted_unique(packed)
         per_level = [keys0]
         for level in range(1, int(levels) + 1):
