@@ -615,9 +615,9 @@ def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin,
 
 
 @numba.njit(cache=True)
-def _group_keys(keys, idx, order, group_start):
-    """Groups of equal ``keys`` (any order) without sorting: a hash of the distinct keys, then a
-    stable counting sort. ``order`` gets ``idx`` grouped (group g is ``order[group_start[g]:
+def _group_keys(keys, idx, max_groups, order, group_start):
+    """Groups of equal ``keys`` (any order) without sorting: a hash of the distinct keys (at most
+    ``max_groups`` of them when > 0: it sizes the table), then a stable counting sort. ``order`` gets ``idx`` grouped (group g is ``order[group_start[g]:
     group_start[g + 1]]``, members in their input order). Returns the number of groups."""
     n = keys.shape[0]
     if n == 0:
@@ -627,6 +627,8 @@ def _group_keys(keys, idx, order, group_start):
     for i in range(1, n):
         if keys[i] != keys[i - 1]:
             runs += 1
+    if max_groups > 0 and max_groups < runs:
+        runs = max_groups          # a bound on the distinct keys (the grid's cells of their level)
     size = 16
     while size < 2 * runs:
         size *= 2

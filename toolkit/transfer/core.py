@@ -442,7 +442,8 @@ def _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline):
     q = qidx[:nq].copy()
     if opts.trace_per_voxel:
         blocked = occluded_pyramid_grouped_keys(grid, pts, q, qkeys[:nq], pose.t, opts.margin_m, margin_rel,
-                                                opts.far_level, opts.near, camera_margin, near_rel)
+                                                opts.far_level, opts.near, camera_margin, near_rel,
+                                                group_level=int(opts.trace_group_level))
     else:
         blocked = occluded(grid, pts[q], pose.t, opts.margin_m, margin_rel, opts.tracer, opts.far_level, opts.near,
                            camera_margin, near_rel=near_rel)

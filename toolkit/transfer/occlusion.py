@@ -124,9 +124,11 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
 
 def occluded_pyramid_grouped_keys(grid: VoxelGrid, points: np.ndarray, qidx: np.ndarray, qkeys: np.ndarray,
                                   centre: np.ndarray, margin: float, margin_rel: float = 0.0, far_level: int = 0,
-                                  near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0) -> np.ndarray:
+                                  near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0,
+                                  group_level: int = 2) -> np.ndarray:
     """:func:`occluded_pyramid_grouped` with six probes for the queries ``points[qidx]`` whose cell
-    keys (any level, :func:`~toolkit.transfer._kernels.pack_key`) are given: what ``core._decide``'s
+    keys of level ``group_level`` (:func:`~toolkit.transfer._kernels.pack_key`; the queries must be
+    occupied in ``grid``, so its cells of that level bound the groups) are given: what ``core._decide``'s
     one-pass kernel hands over. Groups come from a hash of the keys (no sort, no gather of the
     queries); the decisions are those of :func:`occluded_pyramid_grouped` (its probes do not
     depend on the order of a cell's points). Returns (len(qidx),) bool in ``qidx`` order."""
@@ -138,8 +140,9 @@ def occluded_pyramid_grouped_keys(grid: VoxelGrid, points: np.ndarray, qidx: np.
         return np.zeros(0, dtype=np.bool_)
     order = np.empty(n, dtype=np.int64)
     group_start = np.empty(n + 1, dtype=np.int64)
+    bound = grid.counts[group_level] if 0 <= group_level <= grid.levels else 0
     ng = _group_keys(np.ascontiguousarray(qkeys, dtype=np.int64), np.ascontiguousarray(qidx, dtype=np.int64),
-                     order, group_start)
+                     int(bound), order, group_start)
     out = np.empty(len(pts), dtype=np.bool_)
     refined = np.empty(ng, dtype=np.bool_)
     _trace_grouped_extremes(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
