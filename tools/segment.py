@@ -27,6 +27,7 @@ the exit status is 2 when any image failed.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -79,6 +80,12 @@ def build_parser():
     p.add_argument("--probabilities", action="store_true",
                    help="also write <label>.npy: float16 (H, W, 20) class probabilities in histogram-bin order")
     p.add_argument("--previews", action="store_true", help="also write preview/<label>.png in Cityscapes colours")
+    p.add_argument("--confidence", action=argparse.BooleanOptionalAction, default=_default("confidence"),
+                   help="write confidence/<label>.png: 8-bit, 255 x the largest class probability per pixel, what "
+                        "lt-transfer --min-confidence reads (default: on; --no-confidence: labels only)")
+    p.add_argument("--flip", action=argparse.BooleanOptionalAction, default=_default("flip"),
+                   help="test-time flip: also segment each photo mirrored left-right and average the class "
+                        "probabilities (twice the network time; default: %(default)s)")
     p.add_argument("--report", type=Path, default=None, help="write the run's JSON report here")
     add_execution_options(p)
     p.add_argument("--block", type=int, default=_default("block"),

@@ -27,7 +27,7 @@ from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
 from toolkit.progress import log
 from toolkit.transfer import TransferOptions, load_options
-from toolkit.transfer.core import OCCLUSION_MODES
+from toolkit.transfer.core import FILTER_CLASSES, OCCLUSION_MODES
 from toolkit.transfer.occlusion import TRACERS
 from toolkit.transfer.stage import CoverageError
 
@@ -73,6 +73,17 @@ def build_parser():
     p.add_argument("--edge-px", type=int, default=_d("edge_px"), help="silhouette guard: no vote for a point with a "
                    "surface nearer by more than 0.5 m + 10 %% of its depth within this many pixels (segmenter masks "
                    "bleed over silhouettes; 0: off)")
+    p.add_argument("--min-confidence", type=float, default=_d("min_confidence"),
+                   help="vote filter: drop a view's vote where the segmenter's confidence (largest class probability, "
+                   "lt-segment's confidence/<label>.png or the .npy probabilities) is below this, for the classes "
+                   "of --filter-classes (0: off; default %(default)s, docs/results/precision_real.md)")
+    p.add_argument("--filter-classes", choices=FILTER_CLASSES, default=_d("filter_classes"),
+                   help="which votes --min-confidence and --bleed-px filter: things (person, rider, car, truck, bus, train, "
+                   "motorcycle, bicycle) or all (default %(default)s)")
+    p.add_argument("--bleed-px", type=int, default=_d("bleed_px"),
+                   help="label-bleed guard: drop a vote where a point nearer by more than 0.5 m + 10 %% of its depth "
+                   "lies within this many pixels with the same label (the point took the label of the object in "
+                   "front of it; 0: off; default %(default)s)")
     p.add_argument("--min-depth", type=float, default=_d("min_depth"), help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=_d("max_range"), help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=_d("time_window"),

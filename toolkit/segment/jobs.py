@@ -8,7 +8,15 @@ Outputs per image, all written atomically (a killed run leaves whole files or no
 * ``<label>.npy`` (``probabilities=True``) — float16 (H, W, 20) per-class probabilities in
   histogram-bin order (bins 0..18 = trainIds, 19 = void), rows summing to ~1, ``np.save`` format
   (read with ``np.load(path, allow_pickle=False)``), for soft voting in the transfer;
-* ``<label dir>/preview/<label name>`` (``previews=True``) — the map in Cityscapes colours.
+* ``<label dir>/preview/<label name>`` (``previews=True``) — the map in Cityscapes colours;
+* ``<label dir>/confidence/<label name>`` (``confidence=True``) — the network's confidence in each
+  pixel's label: an 8-bit grey PNG of ``round(255 * p)``, ``p`` the largest class probability at
+  the pixel (after the multi-scale and flip averaging: the probability of the pixel's label where
+  labels are the argmax of those averages, as with ``--scales`` and ``--flip``), so 255 = certain; the transfer's ``min_confidence`` reads it (:func:`read_confidence`). 1/255 steps: a
+  threshold given to two decimals means the same pixels as on the float probabilities.
+
+``flip=True`` (test-time augmentation) also segments every photo mirrored left-right and averages
+the two class probabilities (mirrored back) before the labels are taken (:class:`FlipAveraged`).
 
 :func:`segment_jobs` is a pure function over a list of :class:`SegmentJob` and a serialisable
 :class:`~toolkit.segment.models.ModelSpec`, so a scheduler can map it over chunks of images:
@@ -21,6 +29,8 @@ go on.
 
 >>> probability_path("labels/0001.png").as_posix(), preview_path("labels/0001.png").as_posix()
 ('labels/0001.npy', 'labels/preview/0001.png')
+>>> confidence_path("labels/0001.png").as_posix()
+'labels/confidence/0001.png'
 """
 
 from __future__ import annotations
@@ -38,13 +48,15 @@ import numpy as np
 from ..dataset import open_dataset
 from ..errors import InputError, ToolkitError
 from ..io.atomic import atomic_path
-from ..io.images import colorize, write_label_image, write_rgb
+from ..io.images import check_image_file, colorize, write_label_image, write_rgb
+from ..labels import CITYSCAPES
 from ..progress import log, progress
 from .models import Frame, ModelSpec, Segmentation, Segmenter
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 PROBABILITY_DTYPE = np.float16
 PREVIEW_DIR = "preview"
+CONFIDENCE_DIR = "confidence"
 
 
 def probability_path(label_path) -> Path:
@@ -56,6 +68,37 @@ def preview_path(label_path) -> Path:
     """Where the colour preview of a label PNG goes: ``preview/`` beside it, same name."""
     label_path = Path(label_path)
     return label_path.parent / PREVIEW_DIR / label_path.name
+
+
+def confidence_path(label_path) -> Path:
+    """Where the confidence PNG of a label PNG goes: ``confidence/`` beside it, same name."""
+    label_path = Path(label_path)
+    return label_path.parent / CONFIDENCE_DIR / label_path.name
+
+
+def confidence_image(probs: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 ``round(255 * max class probability)`` of (H, W, 20) probabilities."""
+    p = np.asarray(probs, dtype=np.float32).max(axis=2)
+    return np.clip(np.floor(p * np.float32(255.0) + np.float32(0.5)), 0, 255).astype(np.uint8)
+
+
+def read_confidence(path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """A confidence PNG written by lt-segment as (H, W) uint8 (255 = certain); InputError if it is
+    missing, not 8-bit grey, or not ``size`` (width, height) when given."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "confidence image not found", "run lt-segment (it writes confidence/ beside the labels)")
+    check_image_file(path, "confidence image")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2 or img.dtype != np.uint8:
+        what = "cannot be decoded" if img is None else f"is {img.dtype} with shape {img.shape}"
+        raise InputError(path, f"confidence image {what}, need 8-bit grey", "rerun lt-segment --overwrite")
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise InputError(path, f"confidence image is {img.shape[1]}x{img.shape[0]}, the label image is "
+                         f"{size[0]}x{size[1]}", "rerun lt-segment --overwrite")
+    return img
 
 
 def read_probabilities(path) -> np.ndarray:
@@ -219,11 +262,12 @@ def _check_unique_labels(jobs: Sequence[SegmentJob]) -> None:
         seen[key] = j.image
 
 
-def is_done(job: SegmentJob, probabilities: bool = False, previews: bool = False) -> bool:
+def is_done(job: SegmentJob, probabilities: bool = False, previews: bool = False, confidence: bool = False) -> bool:
     """Every requested output of ``job`` exists (the label PNG is written last)."""
     label = Path(job.label)
     return (label.is_file() and (not probabilities or probability_path(label).is_file())
-            and (not previews or preview_path(label).is_file()))
+            and (not previews or preview_path(label).is_file())
+            and (not confidence or confidence_path(label).is_file()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -237,7 +281,6 @@ def read_photo(job: SegmentJob) -> Frame:
     path = Path(job.image)
     if not path.is_file():
         raise InputError(path, "image not found", "check the image list / --images")
-    from ..io.images import check_image_file
     check_image_file(path, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None or img.size == 0:
@@ -259,16 +302,57 @@ def write_probabilities(path, probs: np.ndarray, overwrite: bool = True) -> None
         Path(tmp).write_bytes(buf.getvalue())
 
 
-def write_outputs(job: SegmentJob, result: Segmentation, probabilities: bool, previews: bool) -> None:
+def write_outputs(job: SegmentJob, result: Segmentation, probabilities: bool, previews: bool,
+                  confidence: bool = False) -> None:
     """Write the outputs of one image (the label PNG last)."""
     label = Path(job.label)
+    if (probabilities or confidence) and result.probabilities is None:
+        raise AssertionError("segmenter returned no probabilities")
     if probabilities:
-        if result.probabilities is None:
-            raise AssertionError("segmenter returned no probabilities")
         write_probabilities(probability_path(label), result.probabilities)
+    if confidence:
+        write_label_image(confidence_path(label), confidence_image(result.probabilities))
     if previews:
         write_rgb(preview_path(label), colorize(result.labels))
     write_label_image(label, result.labels)
+
+
+# ---------------------------------------------------------------------------------------------
+# Test-time flip
+# ---------------------------------------------------------------------------------------------
+
+class FlipAveraged(Segmenter):
+    """A segmenter's class probabilities averaged over the photo and its left-right mirror image
+    (mirrored back); labels = the argmax bin of the average (bin 19 -> 255). Works over any
+    segmenter that returns probabilities (a network at one size or several); a street scene is
+    left-right symmetric in its statistics, so the mirror image is a second, nearly independent
+    look at every pixel, and a pixel the two looks disagree on gets a low confidence."""
+
+    kind = "flip"
+
+    def __init__(self, base: Segmenter, label_set=CITYSCAPES):
+        if getattr(base, "kind", "") == "labels":
+            raise InputError("--flip", "averages a network's probabilities; label images made elsewhere have none",
+                             "drop --flip with --model labels")
+        self.base = base
+        self.label_set = getattr(base, "label_set", label_set)
+
+    def segment(self, frames: Sequence[Frame], probabilities: bool = False) -> list[Segmentation]:
+        mirrored = [Frame(np.ascontiguousarray(f.bgr[:, ::-1]), f.focal, f.name) for f in frames]
+        plain = self.base.segment(list(frames), probabilities=True)
+        flipped = self.base.segment(mirrored, probabilities=True)
+        out = []
+        for a, b in zip(plain, flipped):
+            total = np.add(a.probabilities, b.probabilities[:, ::-1], dtype=np.float32)
+            total *= np.float32(0.5)
+            labels = self.label_set.train_ids[total.argmax(axis=-1)].astype(np.uint8)
+            out.append(Segmentation(labels, total if probabilities else None))
+        return out
+
+    def describe(self) -> dict:
+        d = dict(self.base.describe())
+        d["flip"] = True
+        return d
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,16 +383,20 @@ def _segment_isolating(segmenter: Segmenter, ready, probabilities: bool, fail):
 
 def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch: int = 1,
                  probabilities: bool = False, previews: bool = False, overwrite: bool = False,
-                 show_progress: bool = True) -> SegmentReport:
+                 show_progress: bool = True, confidence: bool = False, flip: bool = False) -> SegmentReport:
     """Segment ``jobs`` with ``model`` (a built segmenter, or a spec to build one in this process).
 
     Images already done are skipped unless ``overwrite``. Per-image problems (unreadable photo,
     missing pass-through label, ...) are logged as one line and listed in the report.
+    ``confidence``: also write the confidence PNG; ``flip``: average with the mirrored photo
+    (:class:`FlipAveraged`).
     """
     if batch < 1:
         raise InputError("--batch", f"must be >= 1, got {batch}", "")
     segmenter = model.build() if isinstance(model, ModelSpec) else model
-    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews)]
+    if flip and not isinstance(segmenter, FlipAveraged):
+        segmenter = FlipAveraged(segmenter)
+    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews, confidence)]
     failed: list[tuple[str, str]] = []
     segmented = 0
     start = time.perf_counter()
@@ -328,9 +416,9 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
                 except ToolkitError as exc:
                     fail(job, exc)
             if ready:
-                for job, result in _segment_isolating(segmenter, ready, probabilities, fail):
+                for job, result in _segment_isolating(segmenter, ready, probabilities or confidence, fail):
                     try:
-                        write_outputs(job, result, probabilities, previews)
+                        write_outputs(job, result, probabilities, previews, confidence)
                         segmented += 1
                     except ToolkitError as exc:
                         fail(job, exc)
@@ -341,7 +429,8 @@ def segment_jobs(model: Segmenter | ModelSpec, jobs: Sequence[SegmentJob], batch
             bar.close()
     return SegmentReport(segmenter.describe(), total=len(jobs), segmented=segmented, skipped=len(jobs) - len(pending),
                          failed=tuple(failed), seconds=time.perf_counter() - start,
-                         outputs={"labels": True, "probabilities": probabilities, "previews": previews})
+                         outputs={"labels": True, "probabilities": probabilities, "previews": previews,
+                                  "confidence": confidence})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -372,7 +461,8 @@ def segmenter_for(spec: ModelSpec) -> Segmenter:
 
 
 def segment_block(jobs: Sequence[SegmentJob], spec: ModelSpec, batch: int = 1, probabilities: bool = False,
-                  previews: bool = False, overwrite: bool = False, threads: int | None = 1) -> SegmentReport:
+                  previews: bool = False, overwrite: bool = False, threads: int | None = 1,
+                  confidence: bool = False, flip: bool = False) -> SegmentReport:
     """One task: segment ``jobs`` with this process's model for ``spec``; writes the outputs, returns the report.
 
     ``threads``: torch CPU threads for this process (None: leave torch's setting).
@@ -382,12 +472,12 @@ def segment_block(jobs: Sequence[SegmentJob], spec: ModelSpec, batch: int = 1, p
 
         require_torch().set_num_threads(max(1, int(threads)))
     return segment_jobs(segmenter_for(spec), list(jobs), batch=batch, probabilities=probabilities,
-                        previews=previews, overwrite=overwrite, show_progress=False)
+                        previews=previews, overwrite=overwrite, show_progress=False, confidence=confidence, flip=flip)
 
 
 def segment_in_blocks(spec: ModelSpec, jobs: Sequence[SegmentJob], executor, block: int = 16, batch: int = 1,
                       probabilities: bool = False, previews: bool = False, overwrite: bool = False,
-                      threads: int | None = 1) -> SegmentReport:
+                      threads: int | None = 1, confidence: bool = False, flip: bool = False) -> SegmentReport:
     """:func:`segment_block` mapped over blocks of ``block`` images on ``executor``; one merged report.
 
     Images already done are left out before the blocks are cut, so a rerun's tasks are all work.
@@ -395,13 +485,14 @@ def segment_in_blocks(spec: ModelSpec, jobs: Sequence[SegmentJob], executor, blo
     if block < 1:
         raise InputError("--block", f"must be >= 1, got {block}", "pass a positive number of images per task")
     jobs = list(jobs)
-    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews)]
+    pending = [j for j in jobs if overwrite or not is_done(j, probabilities, previews, confidence)]
     blocks = [pending[i:i + block] for i in range(0, len(pending), block)]
     start = time.perf_counter()
     parts = executor.map(segment_block, blocks, desc="segment", unit="block", spec=spec, batch=batch,
-                         probabilities=probabilities, previews=previews, overwrite=overwrite, threads=threads)
+                         probabilities=probabilities, previews=previews, overwrite=overwrite, threads=threads,
+                         confidence=confidence, flip=flip)
     return SegmentReport(parts[0].model if parts else {"kind": spec.kind, "path": spec.path}, total=len(jobs),
                          segmented=sum(p.segmented for p in parts), skipped=len(jobs) - len(pending),
                          failed=tuple(f for p in parts for f in p.failed), seconds=time.perf_counter() - start,
                          outputs={"labels": True, "probabilities": probabilities, "previews": previews,
-                                  "blocks": len(blocks)})
+                                  "confidence": confidence, "blocks": len(blocks)})

@@ -49,7 +49,11 @@ class SegmentOptions:
       folder of photos and ``input_scale="focal"``: the photos' fx [px].
     Outputs:
       ``probabilities`` — also ``<label>.npy`` (float16 (H, W, 20)); ``previews`` — also
-      ``preview/<label>.png`` in Cityscapes colours.
+      ``preview/<label>.png`` in Cityscapes colours; ``confidence`` — also ``confidence/<label>.png``
+      (8-bit, 255 x the largest class probability; on by default: the transfer's ``min_confidence``
+      reads it; ``--no-confidence`` off).
+    Test-time augmentation: ``flip`` — also segment every photo mirrored left-right and average the
+      class probabilities (twice the network time).
     Execution: ``block`` — images per Dask task (each worker loads the model once).
     Dataset: ``campaigns`` — only these campaigns (empty: all).
     TorchScript / ONNX conventions (override the model's JSON sidecar): ``model_config`` (the
@@ -82,6 +86,8 @@ class SegmentOptions:
     classes: str = ""
     labels_from: str = ""
     label_kind: str = "auto"
+    confidence: bool = True
+    flip: bool = False
 
     def __post_init__(self):
         # Plain, JSON-able values whatever the caller passed (paths as text, lists as tuples, None as unset).
@@ -186,8 +192,11 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
     if options.block < 1:
         raise InputError("--block", f"must be >= 1, got {options.block}", "pass a positive number of images per task")
     spec = model_spec(options)
+    if options.flip and spec.kind == "labels":
+        raise InputError("--flip", "averages a network's probabilities; label images made elsewhere have none",
+                         "drop --flip with --model labels")
     kwargs = dict(batch=options.batch, probabilities=options.probabilities, previews=options.previews,
-                  overwrite=overwrite)
+                  overwrite=overwrite, confidence=options.confidence, flip=options.flip)
     with _lock(dataset, out, jobs, options, overwrite):
         if executor is None or executor.mode == "sync":
             if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
@@ -208,6 +217,6 @@ def _lock(dataset, out, jobs, options: SegmentOptions, overwrite: bool):
     locked when every label exists already (a read-only dataset that is done stays usable)."""
     if out is not None:
         return output_lock(out, "lt-segment")
-    if not overwrite and all(is_done(j, options.probabilities, options.previews) for j in jobs):
+    if not overwrite and all(is_done(j, options.probabilities, options.previews, options.confidence) for j in jobs):
         return contextlib.nullcontext()
     return output_lock(dataset.root, "lt-segment", where="--dataset", sweep=False)

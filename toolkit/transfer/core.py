@@ -43,6 +43,9 @@ from .views import BLOCK, block_bounds, candidates, frustum_bounds, frustum_mask
 from .voxels import VoxelGrid
 
 OCCLUSION_MODES = ("raytrace", "zbuffer", "none")
+FILTER_CLASSES = ("things", "all")
+#: Cityscapes' object ("thing") classes, the bins ``filter_classes="things"`` filters.
+THING_CLASSES = ("person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle")
 SOFT_FIELD_NAMES = tuple("p" + n for n in CITYSCAPES.field_names)   # phist_road ... phist_void
 
 
@@ -100,6 +103,22 @@ class TransferOptions:
         the decisions of tracing every point on the bench street, the KITTI frames and the
         nuScenes rig (tests), ~3x fewer ray steps on the bench street. False: trace every point
         (the exact reference; ``lt-transfer --exact-trace``).
+    filter_classes : the votes the two filters below look at: ``things`` (Cityscapes' object
+        classes person, rider, car, truck, bus, train, motorcycle, bicycle — small, rare, where a
+        wrong vote costs a training set most and where masks spill over silhouettes) or ``all``.
+        A filtered point keeps its other views' votes; with none left it gets no vote (coverage
+        shows it).
+    min_confidence : confidence filter (0: off): a vote is dropped where the segmenter's
+        confidence at the pixel (the largest class probability: ``lt-segment``'s
+        ``confidence/<label>.png``, else the ``.npy`` probabilities, see
+        :func:`~toolkit.segment.jobs.read_confidence`) is below ``min_confidence``. A view without
+        confidence votes unfiltered (the transfer warns).
+    bleed_px : label-bleed guard (0: off): a vote is dropped where a surface nearer by more than
+        ``edge_tol + edge_tol_rel * depth`` lies within ``bleed_px`` pixels and carries the *same*
+        label (the point took the label of the object in front of it: a segmenter's mask spilling
+        over a silhouette); the surfaces are the view's other voting points. Unlike ``edge_px``, a
+        point whose label differs from the nearer object's keeps its vote. With ``filter_classes``
+        ``all`` a slanted surface (far road above near road in the image) counts as a jump too.
     """
 
     occlusion: str = "raytrace"
@@ -129,6 +148,10 @@ class TransferOptions:
     edge_px: int = 0
     edge_tol: float = 0.5
     edge_tol_rel: float = 0.1
+    # -- vote filters (docs/results/precision_real.md) --
+    min_confidence: float = 0.0
+    filter_classes: str = "things"
+    bleed_px: int = 0
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:
@@ -153,6 +176,20 @@ class TransferOptions:
             raise InputError("--levels", f"must be 0..7, got {self.levels}", "")
         if int(self.chunk_size) < 1:
             raise InputError("--chunk-size", f"must be >= 1, got {self.chunk_size}", "")
+        if isinstance(self.min_confidence, bool) or not 0 <= self.min_confidence < 1:
+            raise InputError("--min-confidence", f"must be in [0, 1), got {self.min_confidence!r}",
+                             "give the smallest class probability a vote needs, e.g. 0.8 (0: no filter)")
+        if self.filter_classes not in FILTER_CLASSES:
+            raise InputError("--filter-classes", f"unknown choice {self.filter_classes!r}",
+                             f"use one of {', '.join(FILTER_CLASSES)}")
+        if isinstance(self.bleed_px, bool) or int(self.bleed_px) != self.bleed_px or not 0 <= self.bleed_px <= 64:
+            raise InputError("--bleed-px", f"must be a whole number of pixels 0..64, got {self.bleed_px!r}",
+                             "e.g. 6 (0: off)")
+
+    @property
+    def filters_votes(self) -> bool:
+        """Whether a vote filter (``min_confidence``, ``bleed_px``) is on."""
+        return self.min_confidence > 0 or self.bleed_px > 0
 
     def grid_origin(self, mins) -> np.ndarray:
         """Every view's grid starts on this lattice (``mins`` floored to a top-level cell), so the
@@ -236,7 +273,9 @@ def scanner_baseline(centre, times: np.ndarray | None = None, trajectory=None, s
 @dataclass
 class View:
     """One exposure: camera, camera -> world pose, label bins (H, W) uint8 0..19, optional
-    probabilities (H, W, 20) in bin order, optional exposure time (for time windows)."""
+    probabilities (H, W, 20) in bin order, optional exposure time (for time windows), optional
+    confidence (H, W): uint8 0..255 (255 x the largest class probability, ``lt-segment``'s
+    ``confidence/`` PNG) or floats in [0, 1] (stored as that uint8)."""
 
     camera: Camera
     pose: Pose
@@ -245,6 +284,7 @@ class View:
     time: float | None = None
     name: str = ""
     baseline: float | None = None      # camera <-> scanner distance of its points (TransferOptions.parallax)
+    confidence: np.ndarray | None = None
 
     def __post_init__(self):
         lab = np.asarray(self.labels)
@@ -270,6 +310,19 @@ class View:
             if p.shape != (self.camera.height, self.camera.width, NUM_BINS):
                 raise InputError(where, f"probabilities have shape {p.shape}, need "
                                  f"({self.camera.height}, {self.camera.width}, {NUM_BINS})", "write (H, W, 20) in bin order")
+        if self.confidence is not None:
+            conf = np.asarray(self.confidence)
+            if conf.shape != (self.camera.height, self.camera.width):
+                raise InputError(where, f"confidence image is {conf.shape[1] if conf.ndim == 2 else '?'}x"
+                                 f"{conf.shape[0]}, the camera's images are {self.camera.width}x{self.camera.height}",
+                                 "segment the images at their own size")
+            if conf.dtype != np.uint8:
+                if conf.size and not (np.nanmin(conf) >= 0 and np.nanmax(conf) <= 1):
+                    raise InputError(where, "confidence must be uint8 0..255 or floats in [0, 1]",
+                                     "pass 255 x the largest class probability as uint8")
+                conf = np.floor(np.nan_to_num(conf.astype(np.float32), nan=0.0) * np.float32(255) + np.float32(0.5))
+                conf = conf.astype(np.uint8)
+            self.confidence = np.ascontiguousarray(conf)
 
 
 def as_view(item) -> View:
@@ -307,9 +360,13 @@ class ViewStats:
     grid_bytes: int = 0
     camera_margin: float = 0.0   # the largest camera margin a view used (TransferOptions.ego_margin)
     seconds: dict = field(default_factory=lambda: {"project": 0.0, "occlusion": 0.0, "vote": 0.0})
+    unsure: int = 0           # votes dropped below min_confidence
+    bled: int = 0             # votes dropped by the bleed guard (bleed_px)
+    no_confidence: int = 0    # views that had no confidence although min_confidence asked for it
 
     def add(self, other: "ViewStats") -> None:
-        for k in ("window", "candidates", "in_image", "occluded", "votes", "occluders"):
+        for k in ("window", "candidates", "in_image", "occluded", "votes", "occluders", "unsure", "bled",
+                  "no_confidence"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.grid_bytes = max(self.grid_bytes, other.grid_bytes)
         self.camera_margin = max(self.camera_margin, other.camera_margin)
@@ -432,6 +489,91 @@ def occlusion_decisions(points, camera: Camera, pose: Pose, opts: TransferOption
     return Decisions(in_image, hidden)
 
 
+THING_BINS = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], dtype=np.int64)
+
+
+def _filters(opts: TransferOptions, view: View) -> bool:
+    """Whether a vote filter applies to ``view`` (then the fused no-occlusion pass is not used)."""
+    return opts.bleed_px > 0 or (opts.min_confidence > 0 and (view.confidence is not None or view.probs is not None))
+
+
+def confidence_at(view: View, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
+    """uint8 confidence (255 x the largest class probability) at pixels ``rows``, ``cols`` of
+    ``view``: its confidence image, else the largest of its probabilities; None without either."""
+    if view.confidence is not None:
+        return view.confidence[rows, cols]
+    if view.probs is not None:
+        p = np.asarray(view.probs[rows, cols], dtype=np.float32).max(axis=1)
+        return np.clip(np.floor(p * np.float32(255) + np.float32(0.5)), 0, 255).astype(np.uint8)
+    return None
+
+
+def bleeding(rows: np.ndarray, cols: np.ndarray, depth: np.ndarray, bins: np.ndarray, px: int,
+             tol: float, tol_rel: float, chosen: np.ndarray | None = None) -> np.ndarray:
+    """Which of a view's votes (pixels ``rows``, ``cols``, camera ``depth``, label ``bins``) have a
+    vote of the same label within ``px`` pixels (a disc) nearer by more than ``tol + tol_rel *
+    depth``: their label is the nearer object's (``TransferOptions.bleed_px``). ``chosen``: only
+    votes of these labels are asked about (a bool mask over the votes; None: all).
+
+    >>> rows, cols = np.array([5, 5, 5]), np.array([5, 7, 20])
+    >>> bleeding(rows, cols, np.array([10.0, 20.0, 20.0]), np.array([13, 13, 13]), 3, 0.5, 0.1).tolist()
+    [False, True, False]
+    """
+    import cv2
+
+    n = len(rows)
+    out = np.zeros(n, dtype=np.bool_)
+    if n < 2 or px <= 0:
+        return out
+    r0, c0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - r0 + 1, int(cols.max()) - c0 + 1
+    rr, cc = rows - r0, cols - c0
+    z = np.asarray(depth, dtype=np.float32)
+    need = z - np.float32(tol) - np.float32(tol_rel) * z
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(px) + 1, 2 * int(px) + 1))
+    for b in np.unique(bins if chosen is None else bins[chosen]):
+        sel = np.flatnonzero(bins == b)
+        if len(sel) < 2:
+            continue
+        nearest = np.full((h, w), np.inf, dtype=np.float32)
+        np.minimum.at(nearest, (rr[sel], cc[sel]), z[sel])
+        nearest = cv2.erode(nearest, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=float(np.inf))
+        out[sel] = nearest[rr[sel], cc[sel]] < need[sel]
+    return out
+
+
+def vote_filter(qidx: np.ndarray, proj, view: View, opts: TransferOptions, st: ViewStats | None = None) -> np.ndarray:
+    """Which of the votes ``qidx`` (indices into ``proj``, a view's visible points) survive the vote
+    filters ``min_confidence`` and ``bleed_px`` (a bool mask over ``qidx``)."""
+    keep = np.ones(len(qidx), dtype=np.bool_)
+    if not len(qidx):
+        return keep
+    rows = np.floor(proj.v[qidx] + 0.5).astype(np.intp)
+    cols = np.floor(proj.u[qidx] + 0.5).astype(np.intp)
+    bins = view.labels[rows, cols]
+    chosen = np.isin(bins, THING_BINS) if opts.filter_classes == "things" else None
+    if opts.bleed_px > 0:
+        bled = bleeding(rows, cols, proj.depth[qidx], bins, int(opts.bleed_px), opts.edge_tol, opts.edge_tol_rel,
+                        chosen)
+        keep &= ~bled
+        if st is not None:
+            st.bled += int(bled.sum())
+    if opts.min_confidence > 0:
+        conf = confidence_at(view, rows, cols)
+        if conf is None:
+            if st is not None:
+                st.no_confidence += 1
+        else:
+            low = conf.astype(np.float64) < 255.0 * opts.min_confidence - 1e-9
+            if chosen is not None:
+                low &= chosen
+            low &= keep
+            keep &= ~low
+            if st is not None:
+                st.unsure += int(low.sum())
+    return keep
+
+
 def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np.ndarray,
                     phist: np.ndarray | None = None, grid_origin: np.ndarray | None = None,
                     rows: np.ndarray | None = None) -> ViewStats:
@@ -444,9 +586,10 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
         return st
     cam, pose = view.camera, view.pose
     t0 = time.perf_counter()
-    if opts.occlusion == "none" and phist is None:          # one fused pass: project, test and vote
+    if opts.occlusion == "none" and phist is None and not _filters(opts, view):   # one fused pass: project, test, vote
         n_votes = cam.project_votes(xyz, pose, view.labels, hist, opts.min_depth, opts.max_range, rows=rows)
         st.in_image = st.votes = int(n_votes)
+        st.no_confidence = int(opts.min_confidence > 0)
         st.seconds["project"] += time.perf_counter() - t0
         return st
     proj = cam.project(xyz, pose)
@@ -457,6 +600,8 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
     if blocked is not None:
         st.occluded = int(blocked.sum())
         qidx = qidx[~blocked]
+    if opts.filters_votes:
+        qidx = qidx[vote_filter(qidx, proj, view, opts, st)]
     t2 = time.perf_counter()
     st.seconds["occlusion"] += t2 - t1
     if rows is None:
@@ -509,7 +654,7 @@ def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, v
     bounds = _bounds(view.camera)
     widen = np.sqrt(3.0) * opts.voxel_size * float(np.sqrt(1.0 + np.max(np.abs(bounds)) ** 2)) + 1e-6
     idx = candidates(blocks.lo, blocks.hi, blocks.start, lo, hi, view.camera, view.pose, opts.max_range, widen, bounds)
-    if opts.occlusion == "none" and phist is None:
+    if opts.occlusion == "none" and phist is None and not _filters(opts, view):
         # The fused kernel reads the candidates in place: no gather of their coordinates.
         st = ViewStats(window=hi - lo, candidates=len(idx))
         t0 = time.perf_counter()
@@ -517,6 +662,7 @@ def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, v
             n_votes = view.camera.project_votes(xyz, view.pose, view.labels, hist, opts.min_depth, opts.max_range,
                                                 index=idx, rows=row_map)
             st.in_image = st.votes = int(n_votes)
+        st.no_confidence = int(opts.min_confidence > 0)
         st.seconds["project"] += time.perf_counter() - t0
         return st
     sub = np.empty((len(idx), 3))

@@ -120,7 +120,30 @@ def check_campaign(ds: Dataset, campaign: Campaign, soft: bool = False,
     return out
 
 
-def _load_view(ds: Dataset, campaign: Campaign, im: ImageRecord, soft: bool) -> View:
+def _load_confidence(label_path: Path, cam) -> np.ndarray | None:
+    """A view's confidence (uint8, 255 x the largest class probability): ``confidence/<label>.png``
+    as lt-segment writes it, else from the ``.npy`` probabilities beside the label, else None."""
+    from ..segment.jobs import confidence_image, confidence_path, read_confidence
+
+    path = confidence_path(label_path)
+    if path.is_file():
+        return read_confidence(path, (cam.width, cam.height))
+    p = soft_path_for(label_path)
+    if p.is_file():
+        try:
+            probs = np.load(p, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(p, f"cannot read probabilities ({exc})", "write a float16 (H, W, 20) .npy") from None
+        if probs.shape != (cam.height, cam.width, NUM_BINS) or probs.dtype.kind != "f":
+            raise InputError(p, f"probabilities have shape {probs.shape} {probs.dtype}, need "
+                             f"({cam.height}, {cam.width}, {NUM_BINS}) float", "write them in bin order at image size")
+        return confidence_image(probs)
+    return None
+
+
+def _load_view(ds: Dataset, campaign: Campaign, im: ImageRecord, soft: bool, confidence: bool = False) -> View:
+    """One image as a :class:`View`; ``soft``: with its probabilities; ``confidence``: with its
+    confidence image where one exists (:func:`_load_confidence`)."""
     cam = ds.cameras[im.camera]
     label_path = campaign.label_path_for(im)
     bins = read_label_image(label_path, (cam.width, cam.height), ds.label_set)
@@ -135,7 +158,8 @@ def _load_view(ds: Dataset, campaign: Campaign, im: ImageRecord, soft: bool) -> 
             raise InputError(p, f"probabilities have shape {probs.shape} {probs.dtype}, need "
                              f"({cam.height}, {cam.width}, {NUM_BINS}) float", "write them in bin order at image size")
     pose = cam.pose_at(campaign.trajectory, im.time)
-    return View(cam, pose, bins, probs, time=im.time + cam.time_offset, name=str(label_path))
+    conf = _load_confidence(label_path, cam) if confidence else None
+    return View(cam, pose, bins, probs, time=im.time + cam.time_offset, name=str(label_path), confidence=conf)
 
 
 class _Unsorted(Exception):
@@ -296,6 +320,10 @@ def _summary(campaign, strip, out_path, opts, stats, tally, mode, window_peak, s
                     "labels_io": round(stats["labels_io"], 4), **{k: round(v, 4) for k, v in seconds.items()}},
         "options": asdict(opts),
     }
+    if opts.filters_votes:     # the vote filters' share (keys only when a filter is on: old reports unchanged)
+        summary["votes_unsure"] = stats["view"].unsure
+        summary["votes_bled"] = stats["view"].bled
+        summary["views_without_confidence"] = stats["view"].no_confidence
     if tally.time_not_finite:
         summary["points_time_not_finite"] = tally.time_not_finite
     if tally.points and not tally.seen:
@@ -347,7 +375,7 @@ def _run_image(ds, campaign, im, t, window: _Window, opts, origin, stats, lo_hi=
     if hi <= lo:
         return
     t0 = time.perf_counter()
-    view = _load_view(ds, campaign, im, opts.soft)
+    view = _load_view(ds, campaign, im, opts.soft, confidence=opts.min_confidence > 0)
     view.baseline = scanner_baseline(view.pose.t, window.t[lo:hi], campaign.trajectory)
     stats["labels_io"] += time.perf_counter() - t0
     st = accumulate_range(window.xyz, lo, hi, window.blocks, view, opts, window.hist, window.phist, origin)
