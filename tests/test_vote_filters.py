@@ -173,11 +173,11 @@ def _hist(out: Path):
 
 def test_confidence_filter_changes_exactly_the_filtered_votes(street, tmp_path):
     ds = _copy(street, tmp_path)
-    base = toolkit.transfer.run(ds, tmp_path / "base", TransferOptions())
+    base = toolkit.transfer.run(ds, tmp_path / "base", TransferOptions(min_confidence=0.0, bleed_px=0))
     for path in _labels(ds):
         bins = read_label_image(path)
         write_label_image(confidence_path(path), np.where(bins == CAR, 0, 255).astype(np.uint8))
-    opts = TransferOptions(min_confidence=0.5)
+    opts = TransferOptions(min_confidence=0.5, bleed_px=0)
     filt = toolkit.transfer.run(ds, tmp_path / "filt", opts)
     hb, hf = _hist(tmp_path / "base"), _hist(tmp_path / "filt")
     dropped = 0
@@ -196,13 +196,19 @@ def test_confidence_filter_changes_exactly_the_filtered_votes(street, tmp_path):
     assert all(np.array_equal(hb[n], h) for n, h in _hist(tmp_path / "sure").items())
 
 
-def test_missing_confidence_votes_unfiltered_and_warns(street, tmp_path):
-    base = toolkit.transfer.run(street, tmp_path / "base", TransferOptions())
-    rep = toolkit.transfer.run(street, tmp_path / "filt", TransferOptions(min_confidence=0.8, occlusion="none"))
-    none = toolkit.transfer.run(street, tmp_path / "none", TransferOptions(occlusion="none"))
-    assert rep.warnings and "no confidence" in rep.warnings[0] and "lt-segment" in rep.warnings[0]
+def test_missing_confidence_votes_unfiltered_and_a_mix_warns(street, tmp_path):
+    """Exact label images (no confidence anywhere): the filter has nothing to read, the votes are
+    the unfiltered ones and the summary says so; a strip whose images are partly without: a warning."""
+    opts = TransferOptions(occlusion="none", bleed_px=0)
+    rep = toolkit.transfer.run(street, tmp_path / "filt", opts)
+    toolkit.transfer.run(street, tmp_path / "none", dataclasses.replace(opts, min_confidence=0.0))
     assert all(np.array_equal(a, b) for a, b in zip(_hist(tmp_path / "none").values(), _hist(tmp_path / "filt").values()))
-    assert base.strips and not base.warnings
+    assert not rep.warnings and all(s["views_without_confidence"] == s["images_used"] > 0 for s in rep.strips)
+    ds = _copy(street, tmp_path)
+    first = _labels(ds)[0]
+    write_label_image(confidence_path(first), np.full(read_label_image(first).shape, 255, np.uint8))
+    mixed = toolkit.transfer.run(ds, tmp_path / "mixed", opts)
+    assert mixed.warnings and "have no confidence" in mixed.warnings[0] and "lt-segment" in mixed.warnings[0]
 
 
 def _car_scores(out: Path):
@@ -236,13 +242,13 @@ def test_filters_win_back_car_precision_from_bleeding_masks(street, tmp_path):
         edge[:-1] |= spoiled[1:] != spoiled[:-1]
         dist = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 5)
         write_label_image(confidence_path(path), np.clip(255 * (0.4 + dist / 6.0), 0, 255).astype(np.uint8))
-    runs = {"default": TransferOptions(), "conf": TransferOptions(min_confidence=0.8),
-            "bleed": TransferOptions(bleed_px=4), "both": TransferOptions(min_confidence=0.8, bleed_px=4)}
+    runs = {"off": TransferOptions(min_confidence=0.0, bleed_px=0), "conf": TransferOptions(min_confidence=0.8, bleed_px=0),
+            "bleed": TransferOptions(min_confidence=0.0, bleed_px=4), "both": TransferOptions(min_confidence=0.8, bleed_px=4)}
     scores = {}
     for name, opts in runs.items():
         toolkit.transfer.run(ds, tmp_path / name, opts)
         scores[name] = _car_scores(tmp_path / name)
-    p0, n0 = scores["default"]
+    p0, n0 = scores["off"]
     assert p0 < 0.9                                               # the spoiling costs car precision
     for name in ("conf", "bleed", "both"):
         p, n = scores[name]
@@ -290,3 +296,32 @@ def test_lt_segment_refuses_flip_for_label_images(tmp_path, capsys):
               str(labels), "--flip", "-q"])
     err = [line for line in capsys.readouterr().err.strip().splitlines() if line]
     assert rc == 2 and len(err) == 1 and err[0].startswith("error: --flip") and "drop --flip" in err[0], err
+
+
+# -- real frames (KITTI object 000000-000002, ESPNetv2) ------------------------------------------
+
+@pytest.mark.slow
+def test_the_default_filters_raise_precision_on_real_kitti_frames_at_85_percent_coverage(tmp_path):
+    """The default transfer against the same transfer with every vote filter off, scored on the
+    KITTI boxes (lt-evaluate --boxes): car and person precision rise, coverage stays >= 85 %.
+    One segmentation (ESPNetv2 s = 2.0 at 1024x512, one pass, confidence PNGs as lt-segment writes)."""
+    from conftest import shared_path
+    from toolkit import evaluation, importers, segment
+
+    src = shared_path("kitti_object", "training")
+    weights = shared_path("espnetv2_cityscapes", "espnetv2_s_2.0_city_1024x512.pth")
+    ds = tmp_path / "kitti"
+    importers.run("kitti-object", src, ds, importers.ImportOptions(name="kitti"))
+    segment.run(ds, segment.SegmentOptions(weights=str(weights), input_size="1024x512", threads=1))
+    assert len(list((ds / "labels" / "confidence").glob("*.png"))) == 3
+    default = TransferOptions()
+    assert default.min_confidence > 0
+    scores = {}
+    for name, opts in (("off", dataclasses.replace(default, min_confidence=0.0, bleed_px=0)), ("default", default)):
+        toolkit.transfer.run(ds, tmp_path / name, opts)
+        scores[name] = evaluation.run(tmp_path / name, tmp_path / f"{name}_score", dataset=ds, boxes=True).original
+    off, on = scores["off"], scores["default"]
+    for cls in ("car", "person"):
+        assert on.classes[cls]["precision"] > off.classes[cls]["precision"] + 0.05, (cls, on.classes, off.classes)
+        assert on.classes[cls]["iou"] > off.classes[cls]["iou"], cls
+    assert on.coverage >= 0.85 and on.coverage >= off.coverage - 0.08, (on.coverage, off.coverage)

@@ -104,8 +104,24 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
                                overwrite=True)
         cards[name] = json.loads(json.dumps(score.to_dict()))
         cards[name]["segment"] = load_json(out / f"{name}_segment.json", "segment report")
-        topts[name] = load_json(out / f"{name}_transfer" / "transfer.json", "transfer report")["options"]
+        treport = load_json(out / f"{name}_transfer" / "transfer.json", "transfer report")
+        topts[name] = treport["options"]
+        cards[name]["vote_filters"] = {k: sum(int(s.get(k, 0)) for s in treport["strips"])
+                                       for k in ("votes", "votes_unsure", "votes_bled")}
     return cards, commands, topts
+
+
+def _filter_line(counts: dict | None, opts: dict) -> str:
+    """What the transfer's vote filters (min_confidence, bleed_px) dropped, in votes."""
+    if not opts.get("min_confidence") and not opts.get("bleed_px"):
+        return "off"
+    if not counts:
+        return "not recorded"
+    kept = counts["votes"]
+    total = kept + counts["votes_unsure"] + counts["votes_bled"]
+    return (f"{counts['votes_unsure']:,} votes below min_confidence {opts.get('min_confidence')} and "
+            f"{counts['votes_bled']:,} bled votes (bleed_px {opts.get('bleed_px')}) of {opts.get('filter_classes')} "
+            f"classes dropped, {kept:,} of {total:,} votes kept (docs/results/precision_real.md)")
 
 
 def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
@@ -129,7 +145,9 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
                 + (f" ({m['parameters']:,} parameters)" if "parameters" in m else "")
                 + f", input scale {m.get('input_scale', '?')}"
                 + (f", input size {size[0]}×{size[1]}" if isinstance(size, list) and len(size) == 2 else "")
-                + "".join(f", {k} {m[k]}" for k in ("scales", "input_sizes") if m.get(k)))
+                + "".join(f", {k} {m[k]}" for k in ("scales", "input_sizes") if m.get(k))
+                + (", left-right flip averaged" if m.get("flip") else "")
+                + (", confidence/ PNGs written" if card.get("segment", {}).get("outputs", {}).get("confidence") else ""))
         models.setdefault(text, []).append(name)
     goals = []
     for label, (cls, key, goal) in GOALS.items():
@@ -153,6 +171,7 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
         f"- segmentation: `lt-segment {_shown(args.segment_args)}` — "
         + "; ".join(f"{t} ({', '.join(n)})" for t, n in models.items()),
         *[f"- transfer ({n}): {t}" for n, t in transfer.items()],
+        *[f"- vote filters ({n}): " + _filter_line(cards[n].get("vote_filters"), topts[n]) for n in topts],
         f"- goals (issue 15, pooled): " + "; ".join(goals), "",
         summary_table(per_frame, pooled=total), "",
         "Points are counted once per frame (a nuScenes point seen by two cameras is one point); the last column "

@@ -19,7 +19,10 @@ the camera's fx matches Cityscapes' 1131 px; fx from each image's camera in the 
 --scales LIST runs several of these (entries WxH or a scale name) and averages the class
 probabilities at the photo's size. Without any of them the model's default is used: ESPNetv2
 1024x512 and native fused (chosen in docs/results/espnetv2_input_size.md; --input-size 1024x512 is
-one pass, about half the time), ESPNet 1024x512.
+one pass, about half the time), ESPNet 1024x512. Each size's probabilities are also averaged
+with the photo mirrored left-right (--flip, on by default; --no-flip halves the network time), and
+confidence/<label>.png (255 x the largest class probability) is written beside every label for
+lt-transfer --min-confidence (docs/results/precision_real.md; --no-confidence: labels only).
 
 Images already done are skipped unless --overwrite; an unreadable image is reported and skipped;
 the exit status is 2 when any image failed.

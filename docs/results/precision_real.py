@@ -34,11 +34,13 @@ SOURCES = ("kitti", "nuscenes")
 
 # (row name, decision options, filter options): decisions differ only in edge_px.
 FILTERS = [("none", {}, {})]
-FILTERS += [(f"things conf >= {t}", {}, {"min_confidence": t}) for t in (0.5, 0.6, 0.7, 0.8, 0.85, 0.9)]
-FILTERS += [(f"all conf >= {t}", {}, {"min_confidence": t, "filter_classes": "all"}) for t in (0.4, 0.5, 0.6)]
-FILTERS += [(f"bleed {px} px", {}, {"bleed_px": px}) for px in (4, 8, 12)]
+FILTERS += [(f"things conf >= {t}", {}, {"min_confidence": t}) for t in (0.5, 0.6, 0.7, 0.8, 0.9)]
+FILTERS += [(f"all conf >= {t}", {}, {"min_confidence": t, "filter_classes": "all"}) for t in (0.4, 0.5)]
+FILTERS += [(f"things bleed {px} px", {}, {"bleed_px": px}) for px in (4, 8, 12)]
+FILTERS += [(f"all bleed {px} px", {}, {"bleed_px": px, "filter_classes": "all"}) for px in (4, 8)]
 FILTERS += [(f"edge {px} px", {"edge_px": px}, {}) for px in (3, 6)]
-FILTERS += [(f"bleed 8 px + things conf >= {t}", {}, {"bleed_px": 8, "min_confidence": t}) for t in (0.7, 0.8, 0.9)]
+FILTERS += [(f"things bleed {px} px + conf >= {t}", {}, {"bleed_px": px, "min_confidence": t})
+            for px in (4, 8) for t in (0.6, 0.7, 0.8, 0.9)]
 FILTERS += [(f"edge 3 px + things conf >= {t}", {"edge_px": 3}, {"min_confidence": t}) for t in (0.7, 0.8)]
 
 

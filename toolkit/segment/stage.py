@@ -53,7 +53,8 @@ class SegmentOptions:
       (8-bit, 255 x the largest class probability; on by default: the transfer's ``min_confidence``
       reads it; ``--no-confidence`` off).
     Test-time augmentation: ``flip`` — also segment every photo mirrored left-right and average the
-      class probabilities (twice the network time).
+      class probabilities (twice the network time; on by default, chosen on the real frames in
+      docs/results/precision_real.md; False: one look per input size).
     Execution: ``block`` — images per Dask task (each worker loads the model once).
     Dataset: ``campaigns`` — only these campaigns (empty: all).
     TorchScript / ONNX conventions (override the model's JSON sidecar): ``model_config`` (the
@@ -87,7 +88,7 @@ class SegmentOptions:
     labels_from: str = ""
     label_kind: str = "auto"
     confidence: bool = True
-    flip: bool = False
+    flip: bool = True
 
     def __post_init__(self):
         # Plain, JSON-able values whatever the caller passed (paths as text, lists as tuples, None as unset).

@@ -108,12 +108,14 @@ class TransferOptions:
         wrong vote costs a training set most and where masks spill over silhouettes) or ``all``.
         A filtered point keeps its other views' votes; with none left it gets no vote (coverage
         shows it).
-    min_confidence : confidence filter (0: off): a vote is dropped where the segmenter's
+    min_confidence : confidence filter (default 0.8; 0: off): a vote is dropped where the segmenter's
         confidence at the pixel (the largest class probability: ``lt-segment``'s
         ``confidence/<label>.png``, else the ``.npy`` probabilities, see
         :func:`~toolkit.segment.jobs.read_confidence`) is below ``min_confidence``. A view without
-        confidence votes unfiltered (the transfer warns).
-    bleed_px : label-bleed guard (0: off): a vote is dropped where a surface nearer by more than
+        confidence (label images made elsewhere, the simulator's exact ones) votes unfiltered: the
+        strip's summary counts such views, and the transfer warns when a strip mixes views with and
+        without. Chosen on the real frames: docs/results/precision_real.md.
+    bleed_px : label-bleed guard (default 8 px; 0: off): a vote is dropped where a surface nearer by more than
         ``edge_tol + edge_tol_rel * depth`` lies within ``bleed_px`` pixels and carries the *same*
         label (the point took the label of the object in front of it: a segmenter's mask spilling
         over a silhouette); the surfaces are the view's other voting points. Unlike ``edge_px``, a
@@ -149,9 +151,9 @@ class TransferOptions:
     edge_tol: float = 0.5
     edge_tol_rel: float = 0.1
     # -- vote filters (docs/results/precision_real.md) --
-    min_confidence: float = 0.0
+    min_confidence: float = 0.8
     filter_classes: str = "things"
-    bleed_px: int = 0
+    bleed_px: int = 8
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:

@@ -119,10 +119,10 @@ def coverage_warnings(results: list[dict]) -> None:
             warn(f"{name}: no point got a label ({why})")
         if r.get("points_time_not_finite"):
             warn(f"{name}: {r['points_time_not_finite']:,} points have a non-finite gps_time and stay unlabelled")
-        if r.get("views_without_confidence"):
-            warn(f"{name}: {r['views_without_confidence']:,} image(s) have no confidence (confidence/<label>.png or "
-                 "<label>.npy), so min_confidence kept all their votes; rerun lt-segment (it writes confidence/) "
-                 "or pass --min-confidence 0")
+        if 0 < r.get("views_without_confidence", 0) < r["images_used"]:   # some images have it, some not
+            warn(f"{name}: {r['views_without_confidence']:,} of its {r['images_used']:,} images have no confidence "
+                 "(confidence/<label>.png or <label>.npy), so min_confidence kept all their votes; rerun lt-segment "
+                 "(it writes confidence/) or pass --min-confidence 0")
 
 
 def totals(results: list[dict]) -> dict:
