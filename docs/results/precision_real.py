@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.dataset import open_dataset
-from toolkit.evaluation_boxes import BoxScore, boxes_for_campaign, campaign_views, count_boxes
+from toolkit.evaluation_boxes import BoxScore, boxes_for_campaign, campaign_views, count_boxes, short_name
 from toolkit.io.las import LasSource
 from toolkit.labels import CITYSCAPES, NUM_BINS
 from toolkit.transfer.core import TransferOptions, occlusion_decisions, scanner_baseline, vote_filter
@@ -68,7 +68,7 @@ def frames(root: Path, decision: TransferOptions):
                                               exposure_time=ti, baseline=b)
                     idx = np.flatnonzero(dec.voted)
                     seen.append((view, idx, view.camera.project(xyz[idx], view.pose)))
-                yield f"{src} {Path(strip).stem[-24:]}", xyz, t, views, boxes[j], seen
+                yield f"{src} {short_name(Path(strip).name)}", xyz, t, views, boxes[j], seen
 
 
 def score_filter(strips, opts: TransferOptions) -> dict:

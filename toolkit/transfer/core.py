@@ -591,7 +591,7 @@ def accumulate_view(xyz: np.ndarray, view: View, opts: TransferOptions, hist: np
     if opts.occlusion == "none" and phist is None and not _filters(opts, view):   # one fused pass: project, test, vote
         n_votes = cam.project_votes(xyz, pose, view.labels, hist, opts.min_depth, opts.max_range, rows=rows)
         st.in_image = st.votes = int(n_votes)
-        st.no_confidence = int(opts.min_confidence > 0)
+        st.no_confidence = int(opts.min_confidence > 0 and n_votes > 0)
         st.seconds["project"] += time.perf_counter() - t0
         return st
     proj = cam.project(xyz, pose)
@@ -664,7 +664,7 @@ def accumulate_range(xyz: np.ndarray, lo: int, hi: int, blocks: Blocks | None, v
             n_votes = view.camera.project_votes(xyz, view.pose, view.labels, hist, opts.min_depth, opts.max_range,
                                                 index=idx, rows=row_map)
             st.in_image = st.votes = int(n_votes)
-        st.no_confidence = int(opts.min_confidence > 0)
+            st.no_confidence = int(opts.min_confidence > 0 and st.votes > 0)
         st.seconds["project"] += time.perf_counter() - t0
         return st
     sub = np.empty((len(idx), 3))
