@@ -208,8 +208,10 @@ def _wall_and_box_scene():
 @pytest.mark.parametrize("mode", ["raytrace", "zbuffer"])
 def test_occlusion_keeps_box_label_off_the_wall(mode):
     cam, pts, truth, labels = _wall_and_box_scene()
-    none = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none")
-    hist = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion=mode)
+    # the occlusion alone: the bleed guard (on by default) would keep the box's label off the wall too
+    none = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none", bleed_px=0)
+    hist = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion=mode, bleed_px=0)
+    assert (transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none")[len(pts) - 1600:].sum(1) > 0).all()
     seen_none = none.sum(1) > 0
     seen = hist.sum(1) > 0
     wrong_none = ((none.argmax(1) != truth) & seen_none).sum()
