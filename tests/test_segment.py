@@ -649,7 +649,8 @@ def test_segment_run_is_the_cli_without_argv(tmp_path, model_file):
     rep = segment.run(b, opts, report=tmp_path / "rep.json")
     assert isinstance(rep, segment.SegmentReport) and (rep.total, rep.segmented, rep.failed) == (3, 3, ())
     assert json.loads((tmp_path / "rep.json").read_text())["segmented"] == 3
-    files = lambda root: {p.name: p.read_bytes() for p in sorted((root / "c1" / "labels").glob("*"))}  # noqa: E731
+    files = lambda root: {p.name: p.read_bytes() for p in sorted((root / "c1" / "labels").glob("*"))  # noqa: E731
+                          if p.is_file()}                       # labels and probabilities (not confidence/)
     assert files(a) == files(b) and len(files(a)) == 6
     again = segment.run(b, opts)                               # done images are skipped
     assert (again.segmented, again.skipped) == (0, 3)
@@ -691,6 +692,6 @@ def test_pipeline_segment_stage_writes_into_its_own_directory(tmp_path, model_fi
     assert ds.campaigns[0].labels_dir == stage / "labels" / "c1"
     assert [im.path for im in ds.campaigns[0].images] == [im.path.resolve() for im in open_dataset(src).campaigns[0].images]
     assert cli(["--dataset", str(ref), "--model", "torchscript", "--weights", str(model), "--probabilities", "-q"]) == 0
-    made = {p.name: p.read_bytes() for p in sorted((stage / "labels" / "c1").glob("*"))}
-    assert made == {p.name: p.read_bytes() for p in sorted((ref / "c1" / "labels").glob("*"))} and len(made) == 6
+    made = {p.name: p.read_bytes() for p in sorted((stage / "labels" / "c1").glob("*")) if p.is_file()}
+    assert made == {p.name: p.read_bytes() for p in sorted((ref / "c1" / "labels").glob("*")) if p.is_file()} and len(made) == 6
     assert "3 segmented" in (tmp_path / "out" / "logs" / "segment.log").read_text()

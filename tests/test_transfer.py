@@ -42,7 +42,9 @@ def transferred(street, tmp_path_factory) -> dict:
     out = {}
     for mode in ("none", "zbuffer", "raytrace"):
         dest = tmp_path_factory.mktemp(f"out_{mode}")
-        assert tool.run(["--dataset", str(street), "--out", str(dest), "--occlusion", mode, "-q", "--overwrite"]) == 0
+        # the occlusion modes alone (the bleed guard, on by default, also keeps thing labels off what lies behind)
+        assert tool.run(["--dataset", str(street), "--out", str(dest), "--occlusion", mode, "--bleed-px", "0", "-q",
+                         "--overwrite"]) == 0
         out[mode] = json.loads((dest / "transfer.json").read_text())
         out[mode]["dir"] = dest
     return out

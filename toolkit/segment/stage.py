@@ -27,7 +27,7 @@ from ..io.lock import output_lock
 from .jobs import SegmentReport, is_done, jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
 from .models import ModelSpec, detect_model_kind, parse_scales, parse_size
 
-__all__ = ["SegmentOptions", "SegmentReport", "input_choice", "model_spec", "run"]
+__all__ = ["SegmentOptions", "SegmentReport", "flip_choice", "input_choice", "model_spec", "run"]
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,10 @@ class SegmentOptions:
       (8-bit, 255 x the largest class probability; on by default: the transfer's ``min_confidence``
       reads it; ``--no-confidence`` off).
     Test-time augmentation: ``flip`` — also segment every photo mirrored left-right and average the
-      class probabilities (twice the network time; on by default, chosen on the real frames in
-      docs/results/precision_real.md; False: one look per input size).
+      class probabilities (twice the network time). None (default): on for ESPNetv2 at its default
+      input (no ``input_size`` / ``input_scale`` / ``scales`` given: the fused scales), where it was
+      measured (docs/results/precision_real.md), off otherwise; label images made elsewhere are
+      never flipped. True / False: as said (True with ``model="labels"`` is refused).
     Execution: ``block`` — images per Dask task (each worker loads the model once).
     Dataset: ``campaigns`` — only these campaigns (empty: all).
     TorchScript / ONNX conventions (override the model's JSON sidecar): ``model_config`` (the
@@ -88,7 +90,7 @@ class SegmentOptions:
     labels_from: str = ""
     label_kind: str = "auto"
     confidence: bool = True
-    flip: bool = True
+    flip: bool | None = None
 
     def __post_init__(self):
         # Plain, JSON-able values whatever the caller passed (paths as text, lists as tuples, None as unset).
@@ -121,6 +123,14 @@ def input_choice(options: SegmentOptions) -> tuple[str | None, tuple[int, int] |
             raise InputError("--scales", "lists the input sizes itself", "drop --input-size / --input-scale")
         return None, None, parse_scales(options.scales)
     return scale, size, ()
+
+
+def flip_choice(options: SegmentOptions, spec: ModelSpec) -> bool:
+    """Whether to average a left-right flip (``SegmentOptions.flip``; None: on for ESPNetv2 at its
+    default input, the configuration measured on the real frames)."""
+    if options.flip is not None:
+        return bool(options.flip)
+    return spec.kind == "espnetv2" and not (options.input_size or options.input_scale or options.scales)
 
 
 def model_spec(options: SegmentOptions) -> ModelSpec:
@@ -197,7 +207,7 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
         raise InputError("--flip", "averages a network's probabilities; label images made elsewhere have none",
                          "drop --flip with --model labels")
     kwargs = dict(batch=options.batch, probabilities=options.probabilities, previews=options.previews,
-                  overwrite=overwrite, confidence=options.confidence, flip=options.flip)
+                  overwrite=overwrite, confidence=options.confidence, flip=flip_choice(options, spec))
     with _lock(dataset, out, jobs, options, overwrite):
         if executor is None or executor.mode == "sync":
             if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
