@@ -408,8 +408,8 @@ def test_ground_truth_directory_gives_the_same_accuracy_as_the_field(street, tra
     toml.write_text(toml.read_text().replace('ground_truth = "field:gt_label"', 'ground_truth = "gt"'))
     assert open_dataset(ds).campaigns[0].ground_truth_path(Path("strip_000.laz")) == ds / "gt" / "strip_000.laz"
     out = tmp_path / "out"
-    assert tool.run(["--dataset", str(ds), "--out", str(out), "--occlusion", "raytrace", "-q"]) == 0
-    report = json.loads((out / "transfer.json").read_text())
+    assert tool.run(["--dataset", str(ds), "--out", str(out), "--occlusion", "raytrace", "--bleed-px", "0", "-q"]) == 0
+    report = json.loads((out / "transfer.json").read_text())           # the fixture's options
     ok = correct = 0
     for s in report["strips"]:
         pc = read_points(out / "c0" / s["strip"])
