@@ -23,7 +23,9 @@ from toolkit.transfer.core import TransferOptions, occlusion_decisions
 from tools import render, transfer
 
 # Not the defaults: a render that ignored the transfer's options would show other decisions.
-OPTIONS = ["--far-level", "1", "--near", "1.0", "--margin-rel", "0.05"]
+# The occlusion decisions alone: the vote filters (--bleed-px, --min-confidence) act after them and are
+# no occlusion, so lt-render --color occlusion does not show them.
+OPTIONS = ["--far-level", "1", "--near", "1.0", "--margin-rel", "0.05", "--bleed-px", "0"]
 
 
 def _one_image(dataset, dest, index):
@@ -84,7 +86,7 @@ def test_occlusion_decisions_match_the_transfer_per_view(street):
     src = LasSource(camp.strips[0])
     cloud = src.read()
     for mode in ("raytrace", "zbuffer"):
-        opts = TransferOptions(occlusion=mode, far_level=1, trace_per_voxel=mode == "raytrace")
+        opts = TransferOptions(occlusion=mode, far_level=1, trace_per_voxel=mode == "raytrace", bleed_px=0)
         origin = opts.grid_origin(src.header.mins)
         for im in camp.images[::5]:
             view = _load_view(ds, camp, im, False)
