@@ -72,7 +72,7 @@ def test_render_shows_the_transfers_decisions_on_the_street(street, tmp_path):
     np.testing.assert_array_equal(hidden_o, hidden_t)
     # A TOML config of lt-transfer gives the same options as its transfer.json.
     cfg = tmp_path / "transfer.toml"
-    cfg.write_text("[transfer]\nfar_level = 1\nnear = 1.0\nmargin_rel = 0.05\n")
+    cfg.write_text("[transfer]\nfar_level = 1\nnear = 1.0\nmargin_rel = 0.05\nbleed_px = 0\n")
     assert transfer.options_from_file(cfg) == transfer.options_from_file(tmp_path / "t" / "transfer.json")
 
 
