@@ -42,7 +42,9 @@ def transferred(street, tmp_path_factory) -> dict:
     out = {}
     for mode in ("none", "zbuffer", "raytrace"):
         dest = tmp_path_factory.mktemp(f"out_{mode}")
-        assert tool.run(["--dataset", str(street), "--out", str(dest), "--occlusion", mode, "-q", "--overwrite"]) == 0
+        # the occlusion modes alone (the bleed guard, on by default, also keeps thing labels off what lies behind)
+        assert tool.run(["--dataset", str(street), "--out", str(dest), "--occlusion", mode, "--bleed-px", "0", "-q",
+                         "--overwrite"]) == 0
         out[mode] = json.loads((dest / "transfer.json").read_text())
         out[mode]["dir"] = dest
     return out
@@ -208,8 +210,10 @@ def _wall_and_box_scene():
 @pytest.mark.parametrize("mode", ["raytrace", "zbuffer"])
 def test_occlusion_keeps_box_label_off_the_wall(mode):
     cam, pts, truth, labels = _wall_and_box_scene()
-    none = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none")
-    hist = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion=mode)
+    # the occlusion alone: the bleed guard (on by default) would keep the box's label off the wall too
+    none = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none", bleed_px=0)
+    hist = transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion=mode, bleed_px=0)
+    assert (transfer_labels(pts, [(cam, Pose.identity(), labels)], occlusion="none")[len(pts) - 1600:].sum(1) > 0).all()
     seen_none = none.sum(1) > 0
     seen = hist.sum(1) > 0
     wrong_none = ((none.argmax(1) != truth) & seen_none).sum()
@@ -404,8 +408,8 @@ def test_ground_truth_directory_gives_the_same_accuracy_as_the_field(street, tra
     toml.write_text(toml.read_text().replace('ground_truth = "field:gt_label"', 'ground_truth = "gt"'))
     assert open_dataset(ds).campaigns[0].ground_truth_path(Path("strip_000.laz")) == ds / "gt" / "strip_000.laz"
     out = tmp_path / "out"
-    assert tool.run(["--dataset", str(ds), "--out", str(out), "--occlusion", "raytrace", "-q"]) == 0
-    report = json.loads((out / "transfer.json").read_text())
+    assert tool.run(["--dataset", str(ds), "--out", str(out), "--occlusion", "raytrace", "--bleed-px", "0", "-q"]) == 0
+    report = json.loads((out / "transfer.json").read_text())           # the fixture's options
     ok = correct = 0
     for s in report["strips"]:
         pc = read_points(out / "c0" / s["strip"])

@@ -27,7 +27,7 @@ from ..io.lock import output_lock
 from .jobs import SegmentReport, is_done, jobs_for_dataset, jobs_for_folder, segment_in_blocks, segment_jobs
 from .models import ModelSpec, detect_model_kind, parse_scales, parse_size
 
-__all__ = ["SegmentOptions", "SegmentReport", "input_choice", "model_spec", "run"]
+__all__ = ["SegmentOptions", "SegmentReport", "flip_choice", "input_choice", "model_spec", "run"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,14 @@ class SegmentOptions:
       folder of photos and ``input_scale="focal"``: the photos' fx [px].
     Outputs:
       ``probabilities`` — also ``<label>.npy`` (float16 (H, W, 20)); ``previews`` — also
-      ``preview/<label>.png`` in Cityscapes colours.
+      ``preview/<label>.png`` in Cityscapes colours; ``confidence`` — also ``confidence/<label>.png``
+      (8-bit, 255 x the largest class probability; on by default: the transfer's ``min_confidence``
+      reads it; ``--no-confidence`` off).
+    Test-time augmentation: ``flip`` — also segment every photo mirrored left-right and average the
+      class probabilities (twice the network time). None (default): on for ESPNetv2 at its default
+      input (no ``input_size`` / ``input_scale`` / ``scales`` given: the fused scales), where it was
+      measured (docs/results/precision_real.md), off otherwise; label images made elsewhere are
+      never flipped. True / False: as said (True with ``model="labels"`` is refused).
     Execution: ``block`` — images per Dask task (each worker loads the model once).
     Dataset: ``campaigns`` — only these campaigns (empty: all).
     TorchScript / ONNX conventions (override the model's JSON sidecar): ``model_config`` (the
@@ -82,6 +89,8 @@ class SegmentOptions:
     classes: str = ""
     labels_from: str = ""
     label_kind: str = "auto"
+    confidence: bool = True
+    flip: bool | None = None
 
     def __post_init__(self):
         # Plain, JSON-able values whatever the caller passed (paths as text, lists as tuples, None as unset).
@@ -114,6 +123,14 @@ def input_choice(options: SegmentOptions) -> tuple[str | None, tuple[int, int] |
             raise InputError("--scales", "lists the input sizes itself", "drop --input-size / --input-scale")
         return None, None, parse_scales(options.scales)
     return scale, size, ()
+
+
+def flip_choice(options: SegmentOptions, spec: ModelSpec) -> bool:
+    """Whether to average a left-right flip (``SegmentOptions.flip``; None: on for ESPNetv2 at its
+    default input, the configuration measured on the real frames)."""
+    if options.flip is not None:
+        return bool(options.flip)
+    return spec.kind == "espnetv2" and not (options.input_size or options.input_scale or options.scales)
 
 
 def model_spec(options: SegmentOptions) -> ModelSpec:
@@ -186,8 +203,11 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
     if options.block < 1:
         raise InputError("--block", f"must be >= 1, got {options.block}", "pass a positive number of images per task")
     spec = model_spec(options)
+    if options.flip and spec.kind == "labels":
+        raise InputError("--flip", "averages a network's probabilities; label images made elsewhere have none",
+                         "drop --flip with --model labels")
     kwargs = dict(batch=options.batch, probabilities=options.probabilities, previews=options.previews,
-                  overwrite=overwrite)
+                  overwrite=overwrite, confidence=options.confidence, flip=flip_choice(options, spec))
     with _lock(dataset, out, jobs, options, overwrite):
         if executor is None or executor.mode == "sync":
             if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
@@ -208,6 +228,6 @@ def _lock(dataset, out, jobs, options: SegmentOptions, overwrite: bool):
     locked when every label exists already (a read-only dataset that is done stays usable)."""
     if out is not None:
         return output_lock(out, "lt-segment")
-    if not overwrite and all(is_done(j, options.probabilities, options.previews) for j in jobs):
+    if not overwrite and all(is_done(j, options.probabilities, options.previews, options.confidence) for j in jobs):
         return contextlib.nullcontext()
     return output_lock(dataset.root, "lt-segment", where="--dataset", sweep=False)
