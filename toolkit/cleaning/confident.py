@@ -22,6 +22,10 @@ from .base import GIVEN_LABEL_PARAMS as DEFAULT_PARAMS  # noqa: F401  (the name 
 from .base import VOID, GivenLabelModel, given_labels, probability_of
 from .learned import _fast
 
+# cleanlab's constants (cleanlab.internal.constants): fuzzy comparison, and the floor of a confident threshold.
+FLOAT_TOLERANCE = 1e-6
+CONFIDENT_THRESHOLD_FLOOR = 2e-6
+
 
 def _cleanlab():
     try:
@@ -33,12 +37,28 @@ def _cleanlab():
 
 
 def confident_issues(label_index: np.ndarray, proba: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(issue mask, suggested class index) by the confident-joint rule (see module docstring)."""
-    above = proba >= thresholds[None, :]
-    masked = np.where(above, proba, -1.0)
-    best = np.argmax(masked, axis=1)
-    any_above = above.any(axis=1)
-    issue = any_above & (best != label_index)
+    """(issue mask, suggested class index) by cleanlab's confident-learning rule (see module docstring).
+
+    As ``cleanlab.filter.find_label_issues(filter_by="confident_learning")``: the classes whose
+    probability reaches their threshold (thresholds clipped below at cleanlab's 2e-6) are the
+    confident ones; the guess is the only confident class, or the most probable class when two or
+    more are confident; an issue is a guess other than the label — except where the label is the
+    most probable class anyway (cleanlab's ``_reduce_issues``). Without that last step a class the
+    model never learnt (its threshold, the mean probability of its own points, near 0) is
+    "confident" on almost every point and would be suggested wherever a label falls short of its
+    own threshold.
+    """
+    proba = np.asarray(proba, np.float64)
+    label_index = np.asarray(label_index, np.int64)
+    t = np.maximum(np.asarray(thresholds, np.float64), CONFIDENT_THRESHOLD_FLOOR)
+    above = proba >= t[None, :] - FLOAT_TOLERANCE
+    n_above = above.sum(axis=1)
+    top = np.argmax(proba, axis=1)
+    best = np.where(n_above > 1, top, np.argmax(above, axis=1))
+    rows = np.arange(len(label_index))
+    own = proba[rows, np.minimum(label_index, proba.shape[1] - 1)] + FLOAT_TOLERANCE
+    label_is_top = own >= proba.max(axis=1)
+    issue = (n_above > 0) & (best != label_index) & ~label_is_top
     return issue, best
 
 

@@ -21,6 +21,8 @@ most 8 deep so the compiled inference (:mod:`.inference`) can use its fast compl
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 from scipy.stats import loguniform, uniform
 
@@ -57,14 +59,29 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
 # Cheaper LightGBM (issue 20, part 5), the same columns and methods: 63 histogram bins instead
 # of 255 and column-wise histograms fixed (no layout test per fit) for every fit; without a search
 # (n_iter = 0), early stopping on a stratified 10 % of the training points (patience 10 rounds,
-# at most n_estimators; the multiclass task at learning rate 0.1 instead of 0.05), and the round
-# count it found is what the out-of-fold fits of the tuned variants use; with a search, the
-# cross-validated candidates see at most SEARCH_SAMPLE points and only the best is refitted on all.
-# FAST = False restores the earlier setting (lt-bench / the measurement in docs/results).
-FAST = False  # off: with the GT-free cleaners (confident learning, relabel) early stopping broke their known answers (tests); see docs/results/demo_setup.md
+# at most n_estimators; the multiclass task at learning rate 0.15 instead of 0.05 on half the rows
+# per round), and the round count it found is what the out-of-fold fits of the tuned variants use;
+# with a search, the cross-validated candidates see at most SEARCH_SAMPLE points and only the best
+# is refitted on all. It was off once because confident learning then missed its planted labels:
+# that was the confident cleaner's rule for new points, which lacked cleanlab's last step (see
+# confident.confident_issues), not the LightGBM setting. ``lightgbm_setting(False)`` restores the
+# earlier setting (lt-bench's cleaning_training case measures both in one run).
+FAST = True
 FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
+FAST_MULTICLASS = {"learning_rate": 0.15, "subsample": 0.5}
 EARLY_STOPPING = {"validation": 0.1, "patience": 10}
 SEARCH_SAMPLE = 20_000
+
+
+@contextlib.contextmanager
+def lightgbm_setting(fast: bool):
+    """Within the block, the cheaper LightGBM setting (``fast``) or the earlier one."""
+    global FAST
+    before, FAST = FAST, bool(fast)
+    try:
+        yield
+    finally:
+        FAST = before
 
 
 def _fast(params: dict) -> dict:
@@ -130,7 +147,7 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         # Parameters given by the caller are used as they are; the cheaper setting replaces defaults only.
         fast = FAST and not params
         if fast and objective == "multiclass":
-            fixed["learning_rate"] = 0.1
+            fixed.update(FAST_MULTICLASS)
         if fast:
             fixed = _fast(fixed)
         base.set_params(**fixed)
