@@ -100,7 +100,8 @@ def test_every_goal_names_a_case_that_exists():
         assert hasattr(importlib.import_module(module), func), (module, func)
     # Goal keys are the Measurement names the cases return; check the ones we can name statically.
     names = {"projection_histogram", "tracer_pyramid_vs_open3d", "occupancy_counting", "cleaning_inference",
-             "streamed_strip_peak_rss", "dask_2_workers", "transfer_end_to_end", "segmentation_espnetv2"}
+             "streamed_strip_peak_rss", "dask_2_workers", "transfer_end_to_end", "segmentation_espnetv2",
+             "cleaning_training"}
     assert set(GOALS) == names
     assert len(CASES) == len(set(CASES))
 

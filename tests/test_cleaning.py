@@ -677,3 +677,15 @@ def test_stage_calls_take_one_options_object_and_the_creation_date(tmp_path):
     for s in (0, 1):
         assert LasSource(tmp_path / "out" / "c0" / f"s{s}.las").header.creation_date == day
     assert os.environ.get("SOURCE_DATE_EPOCH") == env           # nothing process-wide was set
+
+
+def test_lightgbm_setting_switches_and_restores():
+    import toolkit.cleaning.learned as learned
+    before = learned.FAST
+    with learned.lightgbm_setting(not before):
+        assert learned.FAST is (not before)
+        assert ("max_bin" in learned._fast({})) is (not before)
+    assert learned.FAST is before
+    with pytest.raises(RuntimeError), learned.lightgbm_setting(False):
+        raise RuntimeError("restored after an error too")
+    assert learned.FAST is before

@@ -155,3 +155,65 @@ def bench_inference(scale: float = 1.0) -> Measurement:
                                                                  "lightgbm_points_per_s", "max_abs_difference",
                                                                  "same_decisions")},
                           "remove_or_flip": rof})
+
+
+def _table1_sample(n: int, seed: int = 5):
+    """A Table 1 sample from planted noise: the demo's feature sets (histogram + v_norm, with the
+    neighbourhood, with local shape; each also with the tuned variants' derived columns), test
+    tiles of 25 m along the street (every 5th) and tile groups for the cross-validation."""
+    from ..cleaning.synthetic import planted_noise
+    from ..cleaning.table1 import _specs
+    from ..cleaning.training import Sample, features_for_specs
+    d = planted_noise(n, seed=seed)
+    specs = _specs(True, 0.5)
+    keys = ["hv", "hvd", "hv_nb", "hvd_nb", "hv_nb_geo", "hvd_nb_geo"]
+    X = features_for_specs(d.cloud, [specs[k] for k in keys])
+    tile = np.floor(d.cloud.xyz[:, 0] / 25.0).astype(np.int64)
+    hist = d.cloud.histogram()
+    return Sample(X, hist, d.label, d.truth, d.cloud.xyz[:, :2].astype(np.float64), tile % 5 == 2, tile), keys, specs
+
+
+def _table1_fits(sample, keys, specs, seed: int = 0) -> dict:
+    """Every learned Table 1 column of the demo (Removed, Flipped, both tuned, both remove-or-flip
+    per feature set; LightGBM defaults, n_iter = 0): test mean IoU per column."""
+    from ..cleaning.learned import RemoveOrFlip
+    from ..cleaning.training import fit_cleaner
+    idx = {k: i for i, k in enumerate(keys)}
+    out = {}
+    for plain, tuned, suffix in (("hv", "hvd", ""), ("hv_nb", "hvd_nb", " +nb"), ("hv_nb_geo", "hvd_nb_geo", " +nb +geo")):
+        fitted = {}
+        for name, method, key, kw in ((f"Removed{suffix}", "remove", plain, {}), (f"Flipped{suffix}", "flip", plain, {}),
+                                      (f"Removed tuned{suffix}", "remove", tuned, {"tuned": True}),
+                                      (f"Flipped tuned{suffix}", "flip", tuned, {"tuned": True})):
+            model, report = fit_cleaner(method, sample, specs[key], idx[key], seed=seed, n_iter=0, **kw)
+            fitted[name] = model.estimator
+            out[name] = report["test"]["mean_iou"]
+        for t, key in (("", plain), (" tuned", tuned)):
+            est = RemoveOrFlip.from_models(fitted[f"Removed{t}{suffix}"], fitted[f"Flipped{t}{suffix}"], tune=bool(t))
+            _, report = fit_cleaner("remove-or-flip", sample, specs[key], idx[key], seed=seed, n_iter=0, estimator=est)
+            out[f"Remove-or-flip{t}{suffix}"] = report["test"]["mean_iou"]
+    return out
+
+
+def bench_training(scale: float = 1.0) -> Measurement:
+    """lt-bench case: CPU seconds of the demo's learned Table 1 columns (18 columns: Removed,
+    Flipped, their tuned variants and both remove-or-flip, on three feature sets; n_iter = 0) with
+    the cheaper LightGBM setting (``learned.FAST``) against the earlier one, same sample, same run.
+    The rate is tables per CPU-hour (ratio = earlier CPU-s / cheaper CPU-s); ``extra`` holds every
+    column's test mean IoU under both settings and the largest loss."""
+    from ..cleaning.learned import lightgbm_setting
+    n = max(6000, int(30_000 * scale))
+    sample, keys, specs = _table1_sample(n)
+    cpu, miou = {}, {}
+    for fast in (False, True):
+        with lightgbm_setting(fast):
+            c0 = time.process_time()
+            miou[fast] = _table1_fits(sample, keys, specs)
+            cpu[fast] = time.process_time() - c0
+    loss = max(miou[False][k] - miou[True][k] for k in miou[False])
+    return Measurement("cleaning_training", "tables/CPU-h", 3600.0 / cpu[True], 3600.0 / cpu[False],
+                       "the earlier LightGBM setting (255 bins, 100 rounds, multiclass at learning rate 0.05)",
+                       goal=">= 4x the earlier setting, same columns",
+                       extra={"points": n, "cpu_s_cheaper": cpu[True], "cpu_s_earlier": cpu[False],
+                              "test_mean_iou_cheaper": miou[True], "test_mean_iou_earlier": miou[False],
+                              "largest_mean_iou_loss": loss, "threads": 1})

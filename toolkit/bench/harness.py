@@ -58,6 +58,7 @@ GOALS = {
     "transfer_end_to_end": ("ratio", ">=", 10.0),
     "occupancy_counting": ("ours", ">=", 40e6),
     "cleaning_inference": ("extra.slowest_points_per_s", ">=", 1e6),
+    "cleaning_training": ("ratio", ">=", 4.0),
     "streamed_strip_peak_rss": ("extra.projected_peak_mb_1e8_points", "<=", 4096.0),
     "dask_2_workers": ("extra.identical_results", "==", True),
 }
@@ -74,6 +75,7 @@ CASES = [
     ("toolkit.bench.occupancy", "bench_counting"),
     ("toolkit.bench.features", "bench_geometry_features"),
     ("toolkit.bench.cleaning", "bench_inference"),
+    ("toolkit.bench.cleaning", "bench_training"),
     ("toolkit.bench.storage", "bench_laz_io"),
     ("toolkit.bench.workers", "bench_dask_workers"),
     ("toolkit.bench.storage", "bench_streamed_strip_memory"),
