@@ -5,7 +5,7 @@ preset     street       campaigns laser        cameras             meant for
 ========== ============ ========= ============ =================== ===================================
 tiny       50 m         2         2 x 12 kHz   2 x 256x192, 5 m    tests (seconds)
 small      200 m + 1 x  3         2 x 60 kHz   2 x 512x384, 4 m    a fuller demo (about a minute, 2 cores)
-demo       100 m + 1 x  3         2 x 40 kHz   2 x 512x384, 4 m    `make demo` (seconds)
+demo       70 m + 1 x   3         2 x 25 kHz   2 x 512x384, 5 m    `make demo` (seconds)
 benchmark  900 m + 3 x  14        2 x 80 kHz   2 x 640x480, 5 m    ~1e7 points per campaign (minutes)
 ========== ============ ========= ============ =================== ===================================
 
@@ -58,11 +58,12 @@ PRESETS = {
     "small": SimConfig(name="small", layout=StreetLayout(length=200.0, crossings=(100.0,)), campaigns=3,
                        speed=10.0, pulse_rate=60_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
                        focal=340.0, trigger_distance=4.0),
-    # `make demo`'s street: the small preset's sensors on half its length, 2/3 of its pulse rate
-    # (about a third of its points and half its images), so the whole chain stays under two minutes.
-    "demo": SimConfig(name="demo", layout=StreetLayout(length=100.0, crossings=(50.0,)), campaigns=3,
-                      speed=10.0, pulse_rate=40_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
-                      focal=340.0, trigger_distance=4.0),
+    # `make demo`'s street: the small preset's sensors on 70 m of its length, 5/12 of its pulse rate and
+    # an image every 5 m (about a sixth of its points and a third of its images), so that the whole
+    # chain can fit in two minutes of an idle 2-core machine (README, "What make demo does").
+    "demo": SimConfig(name="demo", layout=StreetLayout(length=70.0, crossings=(35.0,)), campaigns=3,
+                      speed=10.0, pulse_rate=25_000.0, line_rate=50.0, max_range=100.0, image_size=(512, 384),
+                      focal=340.0, trigger_distance=5.0),
     "benchmark": SimConfig(name="benchmark", campaigns=14, speed=10.0, pulse_rate=80_000.0, line_rate=100.0, max_range=120.0,
                            strip_seconds=20.0, image_size=(640, 480), focal=425.0, trigger_distance=5.0,
                            photo_format="jpg",
