@@ -59,8 +59,8 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
 # Cheaper LightGBM (issue 20, part 5), the same columns and methods: 63 histogram bins instead
 # of 255 and column-wise histograms fixed (no layout test per fit) for every fit; without a search
 # (n_iter = 0), early stopping on a stratified 10 % of the training points (patience 10 rounds,
-# at most n_estimators; the multiclass task at learning rate 0.15 instead of 0.05 on half the rows
-# per round), and the round count it found is what the out-of-fold fits of the tuned variants use;
+# at most n_estimators; 40 rounds of 15 leaves at learning rate 0.3 instead of 100 of 31 at 0.1
+# (binary) / 0.05 (multiclass), the multiclass task on half the rows per round), and the round count it found is what the out-of-fold fits of the tuned variants use;
 # with a search, the cross-validated candidates see at most SEARCH_SAMPLE points and only the best
 # is refitted on all. It was off once because confident learning then missed its planted labels:
 # that was the confident cleaner's rule for new points, which lacked cleanlab's last step (see
@@ -68,7 +68,11 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
 # earlier setting (lt-bench's cleaning_training case measures both in one run).
 FAST = True
 FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
-FAST_MULTICLASS = {"learning_rate": 0.15, "subsample": 0.5}
+# Without a search: fewer, smaller trees at a larger step (measured, lt-bench cleaning_training: with
+# 100 rounds of 31 leaves the early stopping hardly stopped, and boosting plus the trees' own
+# inference on both splits was the cost).
+FAST_BINARY = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15}
+FAST_MULTICLASS = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "subsample": 0.5}
 EARLY_STOPPING = {"validation": 0.1, "patience": 10}
 SEARCH_SAMPLE = 20_000
 
@@ -146,8 +150,8 @@ def search_booster(X, y, objective: str, scoring: str, n_iter: int, cv: int, ran
         fixed = dict(params or (DEFAULT_MULTICLASS_PARAMS if objective == "multiclass" else {"max_depth": 8}))
         # Parameters given by the caller are used as they are; the cheaper setting replaces defaults only.
         fast = FAST and not params
-        if fast and objective == "multiclass":
-            fixed.update(FAST_MULTICLASS)
+        if fast:
+            fixed.update(FAST_MULTICLASS if objective == "multiclass" else FAST_BINARY)
         if fast:
             fixed = _fast(fixed)
         base.set_params(**fixed)
