@@ -327,13 +327,13 @@ def test_the_default_filters_raise_precision_on_real_kitti_frames_at_85_percent_
     assert on.coverage >= 0.85 and on.coverage >= off.coverage - 0.08, (on.coverage, off.coverage)
 
 
-def test_flip_is_on_by_default_only_where_it_was_measured():
+def test_flip_is_off_by_default_and_on_when_asked():
     from toolkit.segment.stage import SegmentOptions, flip_choice, model_spec
     from toolkit.segment.models import ModelSpec
 
     v2 = ModelSpec("espnetv2", "w.pth")
-    assert flip_choice(SegmentOptions(), v2)                                      # ESPNetv2, its fused default
-    assert not flip_choice(SegmentOptions(input_size="1024x512"), v2)            # a size chosen: as measured, off
+    assert not flip_choice(SegmentOptions(), v2)                                  # ESPNetv2, its fused default: off
+    assert not flip_choice(SegmentOptions(input_size="1024x512"), v2)
     assert flip_choice(SegmentOptions(input_size="1024x512", flip=True), v2)
     assert not flip_choice(SegmentOptions(flip=False), v2)
     assert not flip_choice(SegmentOptions(), ModelSpec("torchscript", "m.pt"))

@@ -20,8 +20,8 @@ the camera's fx matches Cityscapes' 1131 px; fx from each image's camera in the 
 probabilities at the photo's size. Without any of them the model's default is used: ESPNetv2
 1024x512 and native fused (chosen in docs/results/espnetv2_input_size.md; --input-size 1024x512 is
 one pass, about half the time), ESPNet 1024x512. Each size's probabilities are also averaged
-with the photo mirrored left-right (--flip; on by default for ESPNetv2 at its default input, where it
-was measured; --no-flip halves the network time), and
+with the photo mirrored left-right with --flip (off by default: on the real frames it gained
+person IoU and lost car IoU at twice the network time, docs/results/precision_real.md), and
 confidence/<label>.png (255 x the largest class probability) is written beside every label for
 lt-transfer --min-confidence (docs/results/precision_real.md; --no-confidence: labels only).
 
@@ -89,8 +89,7 @@ def build_parser():
                         "lt-transfer --min-confidence reads (default: on; --no-confidence: labels only)")
     p.add_argument("--flip", action=argparse.BooleanOptionalAction, default=_default("flip"),
                    help="test-time flip: also segment each photo mirrored left-right and average the class "
-                        "probabilities (twice the network time; default: on for ESPNetv2 at its default input "
-                        "size, where it was measured, off otherwise)")
+                        "probabilities (twice the network time; default: off; docs/results/precision_real.md)")
     p.add_argument("--report", type=Path, default=None, help="write the run's JSON report here")
     add_execution_options(p)
     p.add_argument("--block", type=int, default=_default("block"),

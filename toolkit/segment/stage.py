@@ -53,10 +53,10 @@ class SegmentOptions:
       (8-bit, 255 x the largest class probability; on by default: the transfer's ``min_confidence``
       reads it; ``--no-confidence`` off).
     Test-time augmentation: ``flip`` — also segment every photo mirrored left-right and average the
-      class probabilities (twice the network time). None (default): on for ESPNetv2 at its default
-      input (no ``input_size`` / ``input_scale`` / ``scales`` given: the fused scales), where it was
-      measured (docs/results/precision_real.md), off otherwise; label images made elsewhere are
-      never flipped. True / False: as said (True with ``model="labels"`` is refused).
+      class probabilities (twice the network time). None (default): off. On the real frames the
+      flip gained person IoU (+4.1) but lost car IoU (-2.0) at twice the network time
+      (docs/results/precision_real.md), so it is the user's choice, not a default; label images
+      made elsewhere are never flipped. True / False: as said (True with ``model="labels"`` is refused).
     Execution: ``block`` — images per Dask task (each worker loads the model once).
     Dataset: ``campaigns`` — only these campaigns (empty: all).
     TorchScript / ONNX conventions (override the model's JSON sidecar): ``model_config`` (the
@@ -126,11 +126,11 @@ def input_choice(options: SegmentOptions) -> tuple[str | None, tuple[int, int] |
 
 
 def flip_choice(options: SegmentOptions, spec: ModelSpec) -> bool:
-    """Whether to average a left-right flip (``SegmentOptions.flip``; None: on for ESPNetv2 at its
-    default input, the configuration measured on the real frames)."""
+    """Whether to average a left-right flip (``SegmentOptions.flip``; None: off — on the four real
+    frames it traded car IoU for person IoU at twice the network time, docs/results/precision_real.md)."""
     if options.flip is not None:
         return bool(options.flip)
-    return spec.kind == "espnetv2" and not (options.input_size or options.input_scale or options.scales)
+    return False
 
 
 def model_spec(options: SegmentOptions) -> ModelSpec:
