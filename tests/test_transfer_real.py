@@ -45,7 +45,8 @@ def nuscenes_rig():
 
 def test_kitti_votes_where_kittis_formula_puts_points_in_the_image(kitti_frame):
     frame, pc, cal, labels, _ = kitti_frame
-    hist = transfer_labels(pc.xyz, [(cal.camera, cal.pose, labels)], occlusion="none")
+    # the bleed guard (a vote filter after projection) is off: this checks the projection alone
+    hist = transfer_labels(pc.xyz, [(cal.camera, cal.pose, labels)], occlusion="none", bleed_px=0)
     u, v, depth = cal.project_matrix(pc.xyz)
     w, h = cal.camera.width, cal.camera.height
     inside = (depth >= 0.5) & (depth <= 80) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)

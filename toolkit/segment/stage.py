@@ -206,8 +206,12 @@ def run(dataset=None, options: SegmentOptions | None = None, *, images=None, out
     if options.flip and spec.kind == "labels":
         raise InputError("--flip", "averages a network's probabilities; label images made elsewhere have none",
                          "drop --flip with --model labels")
+    # Label images made elsewhere carry no probabilities: a confidence PNG of them would say 255
+    # everywhere and claim a certainty nobody measured, so they get none (the transfer then votes
+    # unfiltered, as documented for views without one).
+    confidence = options.confidence and spec.kind != "labels"
     kwargs = dict(batch=options.batch, probabilities=options.probabilities, previews=options.previews,
-                  overwrite=overwrite, confidence=options.confidence, flip=flip_choice(options, spec))
+                  overwrite=overwrite, confidence=confidence, flip=flip_choice(options, spec))
     with _lock(dataset, out, jobs, options, overwrite):
         if executor is None or executor.mode == "sync":
             if options.threads is not None and spec.kind in ("espnetv2", "espnet", "torchscript"):
@@ -228,6 +232,7 @@ def _lock(dataset, out, jobs, options: SegmentOptions, overwrite: bool):
     locked when every label exists already (a read-only dataset that is done stays usable)."""
     if out is not None:
         return output_lock(out, "lt-segment")
-    if not overwrite and all(is_done(j, options.probabilities, options.previews, options.confidence) for j in jobs):
+    confidence = options.confidence and options.model != "labels"
+    if not overwrite and all(is_done(j, options.probabilities, options.previews, confidence) for j in jobs):
         return contextlib.nullcontext()
     return output_lock(dataset.root, "lt-segment", where="--dataset", sweep=False)

@@ -128,17 +128,22 @@ def _load_confidence(label_path: Path, cam) -> np.ndarray | None:
     path = confidence_path(label_path)
     if path.is_file():
         return read_confidence(path, (cam.width, cam.height))
-    p = soft_path_for(label_path)
-    if p.is_file():
-        try:
-            probs = np.load(p, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(p, f"cannot read probabilities ({exc})", "write a float16 (H, W, 20) .npy") from None
-        if probs.shape != (cam.height, cam.width, NUM_BINS) or probs.dtype.kind != "f":
-            raise InputError(p, f"probabilities have shape {probs.shape} {probs.dtype}, need "
-                             f"({cam.height}, {cam.width}, {NUM_BINS}) float", "write them in bin order at image size")
-        return confidence_image(probs)
+    if soft_path_for(label_path).is_file():
+        return confidence_image(_load_probabilities(label_path, cam))
     return None
+
+
+def _load_probabilities(label_path: Path, cam) -> np.ndarray:
+    """The float (H, W, 20) probabilities beside a label image (memory-mapped), checked."""
+    p = soft_path_for(label_path)
+    try:
+        probs = np.load(p, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(p, f"cannot read probabilities ({exc})", "write a float16 (H, W, 20) .npy") from None
+    if probs.shape != (cam.height, cam.width, NUM_BINS) or probs.dtype.kind != "f":
+        raise InputError(p, f"probabilities have shape {probs.shape} {probs.dtype}, need "
+                         f"({cam.height}, {cam.width}, {NUM_BINS}) float", "write them in bin order at image size")
+    return probs
 
 
 def _load_view(ds: Dataset, campaign: Campaign, im: ImageRecord, soft: bool, confidence: bool = False) -> View:
@@ -147,16 +152,7 @@ def _load_view(ds: Dataset, campaign: Campaign, im: ImageRecord, soft: bool, con
     cam = ds.cameras[im.camera]
     label_path = campaign.label_path_for(im)
     bins = read_label_image(label_path, (cam.width, cam.height), ds.label_set)
-    probs = None
-    if soft:
-        p = soft_path_for(label_path)
-        try:
-            probs = np.load(p, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(p, f"cannot read probabilities ({exc})", "write a float16 (H, W, 20) .npy") from None
-        if probs.shape != (cam.height, cam.width, NUM_BINS) or probs.dtype.kind != "f":
-            raise InputError(p, f"probabilities have shape {probs.shape} {probs.dtype}, need "
-                             f"({cam.height}, {cam.width}, {NUM_BINS}) float", "write them in bin order at image size")
+    probs = _load_probabilities(label_path, cam) if soft else None
     pose = cam.pose_at(campaign.trajectory, im.time)
     conf = _load_confidence(label_path, cam) if confidence else None
     return View(cam, pose, bins, probs, time=im.time + cam.time_offset, name=str(label_path), confidence=conf)
