@@ -175,3 +175,41 @@ def test_smooth_campaigns_writes_every_strip(tmp_path):
     assert np.array_equal(cloud["clean_label"], expect)
     patch = (cloud["campaign_id"] == 0) & (majority_label(cloud.histogram()) == CAR)
     assert (cloud["clean_label"][patch] == ROAD).mean() > 0.9 and report["flipped"] >= patch.sum() * 0.9
+
+
+def _write_campaign_strips(root, pc):
+    from toolkit.io.las import LasWriter
+    for c in range(3):
+        p = root / f"campaign_{c:02d}" / "strip_000.laz"
+        p.parent.mkdir(parents=True)
+        with LasWriter(p) as w:
+            w.write(pc[pc["campaign_id"] == c].drop_fields("gt_label", "gt_instance"))
+
+
+def test_lt_clean_smooth_is_the_library_call_and_refuses_bad_input(tmp_path, capsys):
+    """`lt-clean smooth` writes what smooth_campaigns writes for the same options; a second run
+    without --overwrite and a bad cell are exit 2 with one error line, nothing half-written."""
+    from toolkit.cleaning.smoothing import smooth_campaigns
+    from toolkit.io.las import LasSource
+    from tools import clean as clean_tool
+
+    _write_campaign_strips(tmp_path / "in", _street(seed=4, flip=0.1))
+    assert clean_tool.run(["smooth", "--in", str(tmp_path / "in"), "--out", str(tmp_path / "cli"),
+                           "--smooth-cell", "0.5", "-q"]) == 0
+    smooth_campaigns(tmp_path / "in", tmp_path / "lib", SmoothOptions(cell=0.5), tile=25.0)
+    for c in range(3):
+        rel = f"campaign_{c:02d}/strip_000.laz"
+        a = np.concatenate([x["clean_label"] for x in LasSource(tmp_path / "cli" / rel).chunks(10 ** 6)])
+        b = np.concatenate([x["clean_label"] for x in LasSource(tmp_path / "lib" / rel).chunks(10 ** 6)])
+        assert np.array_equal(a, b) and len(a) == 1500
+    capsys.readouterr()
+    before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cli").rglob("*.laz"))
+    assert clean_tool.run(["smooth", "--in", str(tmp_path / "in"), "--out", str(tmp_path / "cli"), "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "--overwrite" in err[0], err
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cli").rglob("*.laz")) == before
+    assert clean_tool.run(["smooth", "--in", str(tmp_path / "in"), "--out", str(tmp_path / "bad"),
+                           "--smooth-cell", "-1", "-q"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cell" in err[0], err
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").rglob("*.laz"))

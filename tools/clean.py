@@ -8,6 +8,7 @@
     lt-clean apply --model models/flip.json --in occ/ --out cleaned/ --workers 2
     lt-clean table --in occ/ --out table/                                   # the paper's Table 1 layout
     lt-clean calibrate --in occ/                                            # our start vs the paper's
+    lt-clean smooth --in occ/ --out cleaned/                                # no ground truth, no model
 
 Methods: entropy (threshold, 0 = single-peak histograms only; --per-class: only where it raises
 the IoU on the training split), remove (LightGBM binary: is the majority right?), flip (LightGBM
@@ -20,6 +21,11 @@ default) holds out whole tiles of ``--tile`` metres along the street (every camp
 ``--protocol random`` is the paper's random 15 % of the sampled points (optimistic: test points
 lie beside training points). ``table`` runs both by default (``--protocol both``).
 ``apply`` writes the strips again (same layout) with clean_label, keep and clean_action.
+``smooth`` does the same without a model or any truth: every point's votes are smoothed with its
+neighbours' in 0.25 m voxels (``--smooth-cell``) across every campaign given, weighted by their
+entropy (the measured GT-free choice, docs/results/gtfree.md; ``--smooth-mode crf`` for the
+mean-field variant, ``--own-strip`` for neighbours from the point's own strip only), in
+``--tile`` metre blocks.
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ from pathlib import Path
 
 from toolkit import cleaning
 from toolkit.cleaning import ApplyOptions, CalibrateOptions, TableOptions, TrainOptions
+from toolkit.cleaning.smoothing import MODES as SMOOTH_MODES
+from toolkit.cleaning.smoothing import SmoothOptions
 from toolkit.cleaning.stage import METHODS
 from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
@@ -35,7 +43,7 @@ from toolkit.parallel import executor_from_args
 from ._options import (add_chunk_size, add_execution_options, add_inputs, add_out, add_seed, make_parser,
                        nonneg_int, options_from_args, positive_int, run_tool)
 
-COMMANDS = ("train", "apply", "table", "calibrate")
+COMMANDS = ("train", "apply", "table", "calibrate", "smooth")
 
 
 def _default(name: str, cls=TrainOptions):
@@ -45,7 +53,8 @@ def _default(name: str, cls=TrainOptions):
 def build_parser():
     p = make_parser("lt-clean", "Train label-noise cleaners on ground truth, apply them to strips, or produce the "
                                 "paper's Table 1 layout.")
-    p.add_argument("command", choices=COMMANDS, help="train a model, apply one, make Table 1, or print the calibration")
+    p.add_argument("command", choices=COMMANDS, help="train a model, apply one, make Table 1, print the calibration, "
+                                                     "or smooth the labels without ground truth")
     add_inputs(p, help="strips or directories of strips")
     add_out(p, required=False, help="apply: output strip directory; table: report directory; calibrate: where "
                                     "calibration.json goes")
@@ -91,6 +100,12 @@ def build_parser():
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")
     p.add_argument("--no-geometry", action="store_true", help="table: skip the local-shape (+geo) columns")
     p.add_argument("--no-tuned", action="store_true", help="table: skip the tuned columns (a third of the fits)")
+    p.add_argument("--smooth-mode", choices=SMOOTH_MODES, default=default_of(SmoothOptions, "mode"),
+                   help="smooth: weighted neighbour mean or mean-field CRF")
+    p.add_argument("--smooth-cell", type=float, default=default_of(SmoothOptions, "cell"),
+                   help="smooth: neighbourhood voxel edge [m] (3x3x3 voxels)")
+    p.add_argument("--own-strip", action="store_true",
+                   help="smooth: neighbours from the point's own strip only (default: every campaign given)")
     add_chunk_size(p, default=_default("chunk_size"))
     p.add_argument("--dask", action="store_true",
                    help="train (remove / flip): fit with lightgbm's Dask estimator on the cluster of --workers / "
@@ -116,6 +131,8 @@ def options(args):
                                  protocol=args.protocol or _default("protocol", TableOptions),
                                  neighbourhood=not args.no_neighbourhood, gt_free=not args.no_gt_free,
                                  geometry=not args.no_geometry, tuned=not args.no_tuned)
+    if args.command == "smooth":
+        return SmoothOptions(mode=args.smooth_mode, cell=args.smooth_cell, campaigns=not args.own_strip).check()
     return options_from_args(CalibrateOptions, args, classes=classes)
 
 
@@ -127,6 +144,9 @@ def main(args) -> int:
         report = cleaning.apply(args.inputs, args.model, args.out, opts, executor=ex, overwrite=args.overwrite)
     elif args.command == "table":
         report = cleaning.table(args.inputs, args.out, opts, executor=ex, overwrite=args.overwrite)
+    elif args.command == "smooth":
+        report = cleaning.smooth(args.inputs, args.out, opts, tile=args.tile or 25.0, chunk_size=args.chunk_size,
+                                 overwrite=args.overwrite)
     else:
         report = cleaning.calibrate(args.inputs, args.out, opts, executor=ex, overwrite=args.overwrite)
     for line in report.lines():

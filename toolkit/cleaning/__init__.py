@@ -15,14 +15,15 @@ Cleaners are scikit-learn estimators (``BaseEstimator``: parameters in ``__init_
 * :mod:`.table1` — the paper's Table 1 layout in one call; :mod:`.calibration` — our start vs the paper's;
 * :mod:`.base` — the scikit-learn base every cleaner shares; :mod:`.training` — sampling strips,
   fitting and scoring one method; :mod:`.dask_fit` — LightGBM's Dask estimator over strips;
+* :mod:`.smoothing` — no ground truth: votes smoothed over the voxel neighbourhood of every campaign;
 * :mod:`.stage` — the stage as library calls: :func:`train`, :func:`apply`, :func:`table`,
-  :func:`calibrate`, each with its options object (what ``lt-clean`` and the pipeline run).
+  :func:`calibrate`, :func:`smooth`, each with its options object (what ``lt-clean`` and the pipeline run).
 """
 
 from .base import ACTION_FLIP, ACTION_KEEP, ACTION_REMOVE
 from .stage import (ApplyOptions, ApplyReport, CalibrateOptions, CalibrationReport, TableOptions,
-                    TableReport, TrainOptions, TrainReport, apply, calibrate, table, train)
+                    TableReport, TrainOptions, TrainReport, apply, calibrate, smooth, table, train)
 
-__all__ = ["ACTION_KEEP", "ACTION_FLIP", "ACTION_REMOVE", "train", "apply", "table", "calibrate", "TrainOptions",
+__all__ = ["ACTION_KEEP", "ACTION_FLIP", "ACTION_REMOVE", "train", "apply", "table", "calibrate", "smooth", "TrainOptions",
            "ApplyOptions", "TableOptions", "CalibrateOptions", "TrainReport", "ApplyReport", "TableReport",
            "CalibrationReport"]

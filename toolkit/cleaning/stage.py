@@ -373,6 +373,25 @@ def apply(inputs, model, out, options: ApplyOptions | None = None, *, executor=N
     return ApplyReport(str(out), len(results), **total)
 
 
+def smooth(inputs, out, options=None, *, tile: float = 25.0, chunk_size: int = 1_000_000,
+           overwrite: bool = False, creation_date=None) -> ApplyReport:
+    """Relabel every strip of ``inputs`` without ground truth from its voxel neighbourhood across
+    all campaigns (:func:`.smoothing.smooth_campaigns`, ``options``: a
+    :class:`~.smoothing.SmoothOptions`, None: the measured defaults of docs/results/gtfree.md);
+    strips under ``out`` with clean_label, keep and clean_action, like :func:`apply`."""
+    from .smoothing import SmoothOptions, smooth_campaigns
+    o = (options or SmoothOptions()).check()
+    if out is None:
+        raise InputError("--out", "smooth needs an output directory", "pass --out DIR")
+    if not (isinstance(chunk_size, int) and chunk_size > 0):
+        raise InputError("--chunk-size", f"{chunk_size!r} is not a positive number of points", "use e.g. 1000000")
+    with output_lock(out, "lt-clean smooth"):
+        done = smooth_campaigns(inputs, out, o, tile=tile, overwrite=overwrite, creation_date=creation_date,
+                                chunk_size=chunk_size)
+    return ApplyReport(str(out), done["strips"], done["points"], done["points"] - done["flipped"],
+                       done["flipped"], 0)
+
+
 def check_known_classes(model, path, chunk_size: int) -> None:
     """Refuse a strip holding majority classes the model never saw, before anything is written."""
     known = np.asarray(model.input_classes, np.uint8)
