@@ -18,7 +18,7 @@ from toolkit.errors import InputError  # noqa: E402
 from toolkit.segment.espnet import ESPNet, ESPNetC, inspect_state_dict, load_espnet  # noqa: E402
 from toolkit.segment.models import ESPNetSegmenter, Frame  # noqa: E402
 
-pytestmark = pytest.mark.shared_data
+pytestmark = [pytest.mark.shared_data, pytest.mark.usefixtures("one_torch_thread")]
 
 IMAGES = {
     "kitti_000000": ("kitti_object", "training", "image_2", "000000.png"),
@@ -28,16 +28,6 @@ IMAGES = {
 }
 # Two images per variant in the default run (one KITTI, one nuScenes); the rest with -m slow.
 FAST = {"kitti_000000", "nuscenes_CAM_FRONT"}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    # `make test` runs two workers on two cores; torch's default of one thread per core would
-    # oversubscribe them, and its spinning threads are slow on busy cores.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def weights(variant: str, q: int):

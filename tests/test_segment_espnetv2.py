@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import warnings
 
 import cv2
 import numpy as np
@@ -25,7 +24,7 @@ from toolkit.segment.models import (ESPNetv2Segmenter, Frame, ModelSpec, MultiSc
                                     OnnxSegmenter, TorchScriptSegmenter, detect_model_kind, parse_scales)
 from toolkit.segment.jobs import jobs_for_folder  # noqa: E402
 
-pytestmark = pytest.mark.shared_data
+pytestmark = [pytest.mark.shared_data, pytest.mark.usefixtures("one_torch_thread")]
 
 IMAGES = {
     "kitti_000000": ("kitti_object", "training", "image_2", "000000.png"),
@@ -40,14 +39,6 @@ SIZES = ("1024x512", "native")
 FAST = {("2.0", "kitti_000000", "1024x512"), ("2.0", "kitti_000000", "native"), ("2.0", "nuscenes_CAM_FRONT", "1024x512"),
         ("1.5", "kitti_000002", "native"), ("1.5", "nuscenes_CAM_BACK", "1024x512")}
 PARAMETERS = {"2.0": 789_242, "1.5": 468_362}     # the README's table
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def weights(width: str):

@@ -14,13 +14,7 @@ torch = pytest.importorskip("torch")
 from conftest import shared_path  # noqa: E402
 from toolkit.segment import espnetv2  # noqa: E402
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _random_model(width: float, seed: int):
