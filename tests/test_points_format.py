@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from toolkit.bench.storage import CHAIN_CONFIG
 from toolkit.errors import InputError
 from toolkit.io.las import LasSource, write_points
 from toolkit.io.strips import (POINTS_FORMAT_FILE, declare_points_format, declared_points_format, find_strips,
@@ -112,29 +113,6 @@ def test_config_takes_intermediate_las_or_laz(tmp_path):
     assert load_config(cfg)["intermediate"] == "laz"
 
 
-_CHAIN = """
-out_dir = "{name}"
-seed = 3
-intermediate = "{fmt}"
-[execution]
-scheduler = "sync"
-[simulate]
-enabled = true
-preset = "tiny"
-campaigns = 2
-[cluster]
-k = 8
-[clean]
-table = false
-n_iter = 2
-max_points = 20000
-[render]
-enabled = false
-[report]
-enabled = false
-"""
-
-
 @pytest.mark.slow
 def test_pipeline_with_las_intermediates_exports_the_same_bytes(tmp_path):
     """The whole tiny chain twice, intermediate LAZ vs LAS: every file of the export identical, the
@@ -142,7 +120,8 @@ def test_pipeline_with_las_intermediates_exports_the_same_bytes(tmp_path):
     env = dict(os.environ, SOURCE_DATE_EPOCH="1700000000")
     repo = Path(__file__).resolve().parents[1]
     for fmt in ("laz", "las"):
-        (tmp_path / f"{fmt}.toml").write_text(_CHAIN.format(name=f"out_{fmt}", fmt=fmt))
+        # the chain lt-bench's storage_passes case measures, on the tiny preset
+        (tmp_path / f"{fmt}.toml").write_text(CHAIN_CONFIG.format(out=f"out_{fmt}", fmt=fmt, preset="tiny"))
         done = subprocess.run([sys.executable, "-m", "tools.pipeline", str(tmp_path / f"{fmt}.toml"), "-q"],
                               cwd=repo, env=env, capture_output=True, text=True)
         assert done.returncode == 0, done.stderr

@@ -122,7 +122,7 @@ def bench_streamed_strip_memory(scale: float = 1.0) -> Measurement:
 
 # The chain the storage case runs: lt-pipeline's stages from the transfer to the export on the
 # simulator's tiny preset (2 campaigns), the renders and the report left out (no point passes).
-_CHAIN_CONFIG = """
+CHAIN_CONFIG = """
 out_dir = "{out}"
 seed = 3
 intermediate = "{fmt}"
@@ -158,7 +158,7 @@ def _run_chain(root: Path, fmt: str, preset: str) -> dict:
 
     repo = Path(__file__).resolve().parents[2]
     config = root / f"{fmt}.toml"
-    config.write_text(_CHAIN_CONFIG.format(out=f"out_{fmt}", fmt=fmt, preset=preset))
+    config.write_text(CHAIN_CONFIG.format(out=f"out_{fmt}", fmt=fmt, preset=preset))
     env = dict(os.environ, SOURCE_DATE_EPOCH="1700000000", NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1",
                PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     done = subprocess.run([sys.executable, "-m", "tools.pipeline", str(config), "-q"], cwd=repo, env=env,
