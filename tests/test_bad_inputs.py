@@ -368,6 +368,9 @@ _TRANSFER_OPTIONS = {
     "images_per_task_negative": lambda d: ["--images-per-task", "-1"],
     "chunk_size_zero": lambda d: ["--chunk-size", "0"],
     "campaign_unknown": lambda d: ["--campaign", "c9"],
+    "min_confidence_two": lambda d: ["--min-confidence", "2"],
+    "bleed_px_negative": lambda d: ["--bleed-px", "-1"],
+    "config_filter_classes_unknown": lambda d: ["--config", _config(d, 'filter_classes = "some"\n')],
 }
 for _name, _args in _TRANSFER_OPTIONS.items():
     case(f"transfer_{_name}")(lambda world, d, a=_args: _transfer(world.dataset, d, *a(d)))
@@ -614,6 +617,10 @@ _PIPELINE_TYPES = {
     "render_width_float": "[render]\nwidth = 1.5\n",
     "report_view_points_text": '[report]\nview_points = "x"\n',
     "report_view_points_negative": "[report]\nview_points = -1\n",
+    "transfer_min_confidence_text": '[transfer]\nmin_confidence = "high"\n',
+    "transfer_bleed_px_negative": "[transfer]\nbleed_px = -2\n",
+    "segment_flip_text": '[segment]\nenabled = true\nmodel = "labels"\nlabels_from = "x"\nflip = "yes"\n',
+    "intermediate_unknown": 'intermediate = "zip"\n',
 }
 for _name, _text in _PIPELINE_TYPES.items():
     case(f"pipeline_{_name}")(lambda world, d, t=_text: _pipeline(world, d, t))
@@ -716,6 +723,20 @@ for _tool, _argv in _CONFIG_TOOLS.items():
     case(f"config_unknown_key_{_tool}")(_unknown_key)
 
 
+# -- lt-clean smooth (the GT-free cleaner) -------------------------------------------------------------
+
+case("clean_smooth_cell_negative")(lambda world, d: ("clean", ["smooth", "--in", world.transfer, "--out", d / "out",
+                                                                "--smooth-cell", "-1", "-q"], d / "out"))
+case("clean_smooth_no_out")(lambda world, d: ("clean", ["smooth", "--in", world.transfer, "-q"], d / "out"))
+
+
+@case("clean_smooth_output_exists")
+def _(world, d):
+    (d / "out").mkdir()
+    assert run_tool("clean", ["smooth", "--in", world.transfer, "--out", d / "out", "-q"], cwd=d).rc == 0
+    return "clean", ["smooth", "--in", world.transfer, "--out", d / "out", "-q"], d / "out"
+
+
 # -- a legitimate run that labels nothing: warned, and refused with --min-coverage -------------------------
 
 @case("transfer_far_points_min_coverage")
@@ -745,6 +766,8 @@ FAST = {
     "pipeline_execution_scheduler_unknown", "pipeline_export_rgb_unknown", "pipeline_occupancy_tile_not_a_voxel_multiple",
     "import_kitti_object_velodyne_empty", "import_nuscenes_sweep_empty", "import_kitti_odometry_velodyne_empty",
     "import_kitti_object_velodyne_truncated", "config_unknown_key_segment", "config_unknown_key_import_",
+    "transfer_min_confidence_two", "pipeline_intermediate_unknown", "clean_smooth_cell_negative",
+    "clean_smooth_output_exists",
 }
 
 
