@@ -93,7 +93,8 @@ class EESP(nn.Module):
         expanded = self.conv_1x1_exp(self.br_after_cat(torch.cat(branches, 1)))
         if self.stride == 2:
             return expanded
-        if expanded.shape == x.shape:
+        residual = getattr(self, "_static", None)
+        if residual if residual is not None else expanded.shape == x.shape:
             expanded = expanded + x
         return self.module_act(expanded)
 
@@ -114,8 +115,13 @@ class DownSampler(nn.Module):
         reused by the next level: the same values as pooling ``image`` from the start each time)."""
         pooled = self.avg(x)
         out = torch.cat([pooled, self.eesp(x)], 1)
-        h = pooled.shape[2]
         levels = pyramid if pyramid is not None else []
+        static = getattr(self, "_static", None)       # (number of pools), see set_static_shapes
+        if static is not None:
+            while len(levels) < static:
+                levels.append(F.avg_pool2d(levels[-1] if levels else image, 3, stride=2, padding=1))
+            return self.act(out + self.inp_reinf(levels[static - 1]))
+        h = pooled.shape[2]
         k = 0
         while True:      # as specified: pool at least once, until the heights match
             if k == len(levels):
@@ -124,6 +130,7 @@ class DownSampler(nn.Module):
             k += 1
             if reinforced.shape[2] == h:
                 break
+        self._pools_seen = k
         if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
             reinforced = reinforced.contiguous(memory_format=torch.channels_last)
         return self.act(out + self.inp_reinf(reinforced))
@@ -176,8 +183,7 @@ class Shuffle(nn.Module):
         self.groups = groups
 
     def forward(self, x):
-        n, c, h, w = x.shape
-        return x.view(n, self.groups, c // self.groups, h, w).transpose(1, 2).reshape(n, c, h, w)
+        return x.unflatten(1, (self.groups, -1)).transpose(1, 2).flatten(1, 2)
 
 
 # Set while exporting to ONNX: adaptive average pooling to sizes that do not divide the input has
@@ -225,7 +231,7 @@ class EfficientPyrPool(nn.Module):
 
     def forward(self, x):
         x = self.projection_layer(x)
-        h, w = int(x.shape[2]), int(x.shape[3])
+        h, w = getattr(self, "_static", None) or (int(x.shape[2]), int(x.shape[3]))
         outs = []
         for scale, stage in zip(PYRAMID_SCALES, self.stages):
             hs, ws = max(int(math.ceil(h * scale)), 5), max(int(math.ceil(w * scale)), 5)
@@ -282,6 +288,9 @@ class ESPNetv2(nn.Module):
     def forward(self, x, full_size: bool = True):
         """20 logits at the input's resolution; ``full_size=False``: at half of it, before the final
         bilinear up-sampling (:func:`labels_from_half` finishes a label map from those)."""
+        static = getattr(self, "_static", None)
+        if static is not None and not isinstance(x, torch.fx.Proxy) and tuple(x.shape[2:]) != static:
+            raise ValueError(f"this ESPNetv2 is fixed to {static[1]}x{static[0]} (set_static_shapes); got {x.shape[3]}x{x.shape[2]}")
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
         pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
@@ -301,7 +310,7 @@ class ESPNetv2(nn.Module):
         d = self.bu_dec_l4(self.bu_br_l4(_up2(d) + self.merge_enc_dec_l4(l1)))   # /2
         if not full_size:
             return d
-        return F.interpolate(d, size=(int(x.shape[2]), int(x.shape[3])), mode="bilinear", align_corners=True)
+        return F.interpolate(d, size=static or (int(x.shape[2]), int(x.shape[3])), mode="bilinear", align_corners=True)
 
 
 def _labels_kernel():
@@ -652,3 +661,33 @@ def load_espnetv2(path, device: str = "cpu", fuse: bool = False):
         fuse_batchnorm(model)
     model.to(device)
     return model, CheckpointInfo(str(path), width, channels, n_params, subnormals)
+
+
+def set_static_shapes(model: "ESPNetv2", size: tuple[int, int]) -> "ESPNetv2":
+    """Fix the shape-dependent choices of the plain graph for one network size (width, height), so
+    that ``torch.fx`` can trace it (int8 quantization): the residual of each EESP, the number of
+    image poolings of each DownSampler, the size of each pyramid pooling and of the output. Found by
+    running the model once at that size; the model computes the same afterwards, at that size only."""
+    w, h = int(size[0]), int(size[1])
+    found = {}
+
+    def pre(mod, args):
+        found[mod] = tuple(int(v) for v in args[0].shape)
+
+    hooks = [m.register_forward_pre_hook(pre) for m in model.modules() if isinstance(m, (EESP, EfficientPyrPool))]
+    try:
+        with torch.no_grad():
+            model(torch.zeros(1, 3, h, w), full_size=True)
+    finally:
+        for hk in hooks:
+            hk.remove()
+    for mod in model.modules():
+        if isinstance(mod, EESP) and mod.stride == 1:
+            mod._static = found[mod][1] == mod.conv_1x1_exp.conv.out_channels
+        elif isinstance(mod, DownSampler):
+            mod._static = mod._pools_seen
+        elif isinstance(mod, EfficientPyrPool):
+            _, _, ph, pw = found[mod]
+            mod._static = (ph, pw)
+    model._static = (h, w)
+    return model
