@@ -224,6 +224,9 @@ def bench_segmentation_espnetv2(scale: float = 1.0):
                        "ESPNetv2 as specified (BatchNorm separate, NCHW), bare forward at 1024 x 512",
                        ">= 3 images/s per core at 1024 x 512",
                        extra={"model": "ESPNetv2 s=2.0", "weights": "authors' Cityscapes" if found else "random (same cost)",
+                              # The fastest path measured (int8, ONNX Runtime, OpenVINO, torch.compile were slower
+                              # here: docs/results/espnetv2_speed.md), so the one this case times.
+                              "path": "fp32 optimize_for_cpu, half-size logits + label kernel",
                               "photo_size": list(KITTI_PHOTO_SIZE), "photo_format": "PNG", "network_size": [w, h],
                               "threads": 1, "images": repeats, "cpu_seconds_per_image": e2e_cpu,
                               "optimized_network_images_per_s": 1.0 / net_cpu,
