@@ -290,7 +290,8 @@ class ESPNetv2(nn.Module):
         bilinear up-sampling (:func:`labels_from_half` finishes a label map from those)."""
         static = getattr(self, "_static", None)
         if static is not None and not isinstance(x, torch.fx.Proxy) and tuple(x.shape[2:]) != static:
-            raise ValueError(f"this ESPNetv2 is fixed to {static[1]}x{static[0]} (set_static_shapes); got {x.shape[3]}x{x.shape[2]}")
+            raise ValueError(f"this ESPNetv2 is fixed to {static[1]}x{static[0]} (set_static_shapes); "
+                             f"got {x.shape[3]}x{x.shape[2]}")
         enc = self.base_net
         l1 = enc.level1(x)                       # /2
         pyramid: list = []                       # the image pooled 1, 2, 3, 4 times, shared by the levels
