@@ -1,0 +1,213 @@
+"""Object consistency after the transfer: one label per compact object (``TransferOptions.objects``).
+
+A car or a person is one rigid thing: its points should carry one label. The votes of single
+pixels do not know that — a mask that covers only half of a car, a pixel of the wall behind a
+person's shoulder, a vote the confidence filter dropped — so the transferred labels of one
+object come out mixed, and a stray thing vote lands on the road beside it. This pass groups the
+points into objects and decides each object from all of its votes:
+
+1. **ground** — a point lies on the ground when it is less than ``ground_height`` above the lowest
+   point of the ``ground_cell`` metre grid cells around it (a 3 x 3 block: a car's body never
+   fills a block, so some ground or its lowest rim is always in it);
+2. **objects** — the other points are linked when they are closer than ``max(link, link_rel * r)``,
+   ``r`` the range from the scanner (a rotating scan's rings spread with range: 1.33 degrees
+   between the rings of a 32-beam sensor are 0.4 m at 17 m, ``link_rel`` 0.025 rad links them;
+   a profile scanner's dense strips link at ``link``); an object is a connected component
+   (scipy's ``connected_components`` on the neighbour graph of a k-d tree);
+3. **decision** — an object whose summed votes give one thing class (person, rider, car, truck,
+   bus, train, motorcycle, bicycle) at least ``share`` of all its class votes, and whose extent
+   fits that class (:data:`MAX_EXTENT`: a cluster larger than any car is a wall, a hedge or
+   several objects, never one car), is that class: every point of it, the ones without a vote
+   included, takes the class;
+4. **stray thing votes** — a ground point whose majority is a thing class with no object of that
+   class within ``stray_reach`` metres (horizontally) loses its thing votes (a car's label on the
+   road two metres before it); the feet of a person and the wheels' contact points stay, they
+   lie under their object.
+
+``evidence`` may give the votes the decision sums (e.g. the votes before the confidence filter:
+many concordant low-confidence votes on one compact object are strong evidence even where each
+single pixel is not); the points' own histograms decide otherwise.
+
+>>> xyz = np.array([[x, 0.0, z] for x in np.arange(10.0, 14.0, 0.2) for z in (0.5, 1.0)]
+...                + [[x, y, 0.0] for x in np.arange(5.0, 20.0, 0.5) for y in np.arange(-5.0, 5.0, 0.5)])
+>>> hist = np.zeros((len(xyz), 20), np.uint16)
+>>> hist[:30, 13] = 1                         # 30 of the car's 40 points voted car
+>>> hist[30:35, 2] = 1                        # 5 voted building (the mask missed them)
+>>> res = object_labels(xyz, hist, scanner=np.zeros(3))
+>>> int((res.label[:40] == 13).sum()), res.promoted
+(40, 10)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..labels import CITYSCAPES, NUM_BINS, VOID_TRAIN_ID
+
+THING_CLASSES = ("person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle")
+THING_BINS = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], dtype=np.int64)
+#: Largest horizontal extent and height [m] of one object of a thing class (generous: a long
+#: estate car with its mirrors, a person with a bag; an articulated bus, a tram).
+MAX_EXTENT = {"person": (1.6, 2.3), "rider": (2.6, 2.5), "car": (6.5, 2.6), "truck": (20.0, 4.5),
+              "bus": (20.0, 4.5), "train": (60.0, 5.0), "motorcycle": (2.8, 2.2), "bicycle": (2.5, 2.2)}
+
+
+@dataclass(frozen=True)
+class ObjectParams:
+    """The parameters of :func:`object_labels` (``TransferOptions.objects_*`` fields)."""
+
+    ground_cell: float = 1.0
+    ground_height: float = 0.25
+    link: float = 0.3
+    link_rel: float = 0.025
+    share: float = 0.5
+    stray_reach: float = 1.0
+    min_points: int = 3
+
+
+@dataclass
+class ObjectResult:
+    """What the pass decided: the final ``label`` per point (trainIds, 255 none), ``hist`` (the
+    votes with stray thing votes removed), ``forced`` (points whose label the object decided),
+    the object id of each point (-1 ground), and counts."""
+
+    label: np.ndarray
+    hist: np.ndarray
+    forced: np.ndarray
+    object_id: np.ndarray
+    objects: int = 0
+    thing_objects: int = 0
+    promoted: int = 0          # points whose label changed to their object's class (unvoted included)
+    filled: int = 0            # of those, points without a vote
+    stray: int = 0             # ground points whose thing votes were dropped
+
+    def summary(self) -> dict:
+        return {"objects": self.objects, "thing_objects": self.thing_objects, "objects_promoted": self.promoted,
+                "objects_filled": self.filled, "objects_stray": self.stray}
+
+
+def ground_mask(xyz: np.ndarray, cell: float = 1.0, height: float = 0.25) -> np.ndarray:
+    """Points less than ``height`` above the lowest point of the 3 x 3 block of ``cell`` grid cells around them."""
+    from scipy import ndimage
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if not len(xyz):
+        return np.zeros(0, bool)
+    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell).astype(np.int64)
+    shape = ij.max(axis=0) + 1
+    low = np.full(tuple(int(s) for s in shape), np.inf)
+    np.minimum.at(low, (ij[:, 0], ij[:, 1]), xyz[:, 2])
+    low = ndimage.minimum_filter(low, size=3, mode="constant", cval=np.inf)
+    return xyz[:, 2] - low[ij[:, 0], ij[:, 1]] < height
+
+
+def link_components(xyz: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Connected components of the points, two linked when closer than the larger of their radii."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    if not n:
+        return np.zeros(0, np.int64)
+    tree = cKDTree(xyz)
+    rows, cols = [], []
+    # Links from each point within its own radius (the larger radius of a pair links it).
+    for lo in range(0, n, 200_000):
+        hi = min(n, lo + 200_000)
+        nbrs = tree.query_ball_point(xyz[lo:hi], radius[lo:hi])
+        lens = np.fromiter((len(a) for a in nbrs), np.int64, hi - lo)
+        rows.append(np.repeat(np.arange(lo, hi), lens))
+        cols.append(np.fromiter((j for a in nbrs for j in a), np.int64, int(lens.sum())))
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
+    return connected_components(graph, directed=True, connection="weak")[1].astype(np.int64)
+
+
+def object_labels(xyz: np.ndarray, hist: np.ndarray, scanner=None, evidence: np.ndarray | None = None,
+                  params: ObjectParams | None = None) -> ObjectResult:
+    """Object-consistent labels of one scan or strip (see the module docstring).
+
+    xyz : (n, 3) points; hist : (n, 20) their votes; scanner : (3,) scanner position or (n, 3) per
+    point (the range ``r`` of the link radius); None: the link radius is ``link`` everywhere.
+    evidence : (n, 20) the votes the objects are decided by (None: ``hist``).
+    """
+    p = params or ObjectParams()
+    xyz = np.asarray(xyz, dtype=np.float64)
+    hist = np.array(hist, copy=True)
+    n = len(xyz)
+    ev = hist if evidence is None else np.asarray(evidence)
+    label = _majority(hist)
+    forced = np.zeros(n, bool)
+    object_id = np.full(n, -1, np.int64)
+    if not n:
+        return ObjectResult(label, hist, forced, object_id)
+    ground = ground_mask(xyz, p.ground_cell, p.ground_height)
+    idx = np.flatnonzero(~ground)
+    if scanner is None:
+        radius = np.full(len(idx), p.link)
+    else:
+        s = np.asarray(scanner, dtype=np.float64)
+        s = s[idx] if s.ndim == 2 else s.reshape(1, 3)
+        radius = np.maximum(p.link, p.link_rel * np.linalg.norm(xyz[idx] - s, axis=1))
+    comp = link_components(xyz[idx], radius)
+    object_id[idx] = comp
+    n_obj = int(comp.max()) + 1 if len(comp) else 0
+    votes = np.zeros((n_obj, NUM_BINS - 1), np.float64)          # class votes per object (void left out)
+    np.add.at(votes, comp, ev[idx, :NUM_BINS - 1].astype(np.float64))
+    size = np.bincount(comp, minlength=n_obj)
+    lo = np.full((n_obj, 3), np.inf)
+    hi = np.full((n_obj, 3), -np.inf)
+    np.minimum.at(lo, comp, xyz[idx])
+    np.maximum.at(hi, comp, xyz[idx])
+    span = hi - lo
+    total = votes.sum(axis=1)
+    thing_votes = votes[:, THING_BINS]
+    best = THING_BINS[np.argmax(thing_votes, axis=1)] if n_obj else np.zeros(0, np.int64)
+    best_votes = thing_votes.max(axis=1) if n_obj else np.zeros(0)
+    fits = np.zeros(n_obj, bool)
+    for name, (horiz, height) in MAX_EXTENT.items():
+        b = CITYSCAPES.index(name)
+        sel = best == b
+        fits[sel] = (np.hypot(span[sel, 0], span[sel, 1]) <= horiz) & (span[sel, 2] <= height)
+    thing = (size >= p.min_points) & (total > 0) & (best_votes >= p.share * total) & (best_votes > 0) & fits
+    cls_of = np.where(thing, best, -1)
+    member_cls = cls_of[comp]
+    chosen = idx[member_cls >= 0]
+    new = member_cls[member_cls >= 0].astype(np.uint8)
+    changed = label[chosen] != new
+    unvoted = hist[chosen, :NUM_BINS - 1].sum(axis=1) == 0
+    label[chosen] = new
+    forced[chosen] = True
+    # Stray thing votes on the ground: no object of that class within stray_reach.
+    gidx = np.flatnonzero(ground)
+    glabel = label[gidx]
+    is_thing_g = np.isin(glabel, THING_BINS)
+    stray = 0
+    if is_thing_g.any():
+        from scipy.spatial import cKDTree
+
+        cand = gidx[is_thing_g]
+        keep_c = np.zeros(len(cand), bool)
+        for b in np.unique(label[cand]):
+            members = idx[member_cls == b]
+            sel = label[cand] == b
+            if len(members):
+                d, _ = cKDTree(xyz[members, :2]).query(xyz[cand[sel], :2], distance_upper_bound=p.stray_reach)
+                keep_c[np.flatnonzero(sel)[np.isfinite(d)]] = True
+        drop = cand[~keep_c]
+        stray = len(drop)
+        if stray:
+            hist[np.ix_(drop, THING_BINS)] = 0
+            label[drop] = _majority(hist[drop])
+    return ObjectResult(label, hist, forced, object_id, n_obj, int(thing.sum()), int(changed.sum()),
+                        int((changed & unvoted).sum()), stray)
+
+
+def _majority(hist: np.ndarray) -> np.ndarray:
+    classes = np.asarray(hist)[:, :NUM_BINS - 1]
+    label = np.argmax(classes, axis=1).astype(np.uint8)
+    label[classes.max(axis=1) == 0] = VOID_TRAIN_ID
+    return label
