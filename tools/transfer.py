@@ -22,6 +22,8 @@ the same as with one task per strip.
 
 from __future__ import annotations
 
+import argparse
+
 from toolkit import transfer
 from toolkit.options import default_of
 from toolkit.parallel import executor_from_args
@@ -84,6 +86,13 @@ def build_parser():
                    help="label-bleed guard: drop a vote where a point nearer by more than 0.5 m + 10 %% of its depth "
                    "lies within this many pixels with the same label (the point took the label of the object in "
                    "front of it; 0: off; default %(default)s)")
+    p.add_argument("--objects", action=argparse.BooleanOptionalAction, default=_d("objects"),
+                   help="object consistency after the transfer: each compact off-ground object whose points mostly "
+                   "carry one thing class (car, person, ...) takes it on all its points, stray thing votes on the "
+                   "ground are dropped (default off; docs/results/objects_real.md)")
+    p.add_argument("--objects-evidence", choices=("unfiltered", "votes"), default=_d("objects_evidence"),
+                   help="what decides an object: its votes before the vote filters (unfiltered: a second pass "
+                   "without --min-confidence / --bleed-px) or the kept votes (default %(default)s)")
     p.add_argument("--min-depth", type=float, default=_d("min_depth"), help="minimum depth of a vote [m]")
     p.add_argument("--max-range", type=float, default=_d("max_range"), help="maximum depth of a vote [m]")
     p.add_argument("--time-window", type=float, default=_d("time_window"),

@@ -122,6 +122,11 @@ class TransferOptions:
         over a silhouette); the surfaces are the view's other voting points. Unlike ``edge_px``, a
         point whose label differs from the nearer object's keeps its vote. With ``filter_classes``
         ``all`` a slanted surface (far road above near road in the image) counts as a jump too.
+    objects, objects_evidence : object consistency after the transfer (off by default;
+        :mod:`toolkit.transfer.objects`): every compact off-ground object whose points mostly carry
+        one thing class takes that class on all its points, and stray thing votes on the ground are
+        dropped. ``objects_evidence``: ``unfiltered`` decides the objects by the votes before the
+        vote filters (a second pass without them), ``votes`` by the kept votes.
     """
 
     occlusion: str = "raytrace"
@@ -155,6 +160,9 @@ class TransferOptions:
     min_confidence: float = 0.8
     filter_classes: str = "things"
     bleed_px: int = 8
+    # -- object consistency after the transfer (toolkit/transfer/objects.py, docs/results/objects_real.md) --
+    objects: bool = False
+    objects_evidence: str = "unfiltered"
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:

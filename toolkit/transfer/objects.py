@@ -33,7 +33,7 @@ single pixel is not); the points' own histograms decide otherwise.
 >>> hist = np.zeros((len(xyz), 20), np.uint16)
 >>> hist[:30, 13] = 1                         # 30 of the car's 40 points voted car
 >>> hist[30:35, 2] = 1                        # 5 voted building (the mask missed them)
->>> res = object_labels(xyz, hist, scanner=np.zeros(3))
+>>> res = object_labels(xyz, hist)
 >>> int((res.label[:40] == 13).sum()), res.promoted
 (40, 10)
 """
@@ -60,8 +60,10 @@ class ObjectParams:
 
     ground_cell: float = 1.0
     ground_height: float = 0.25
-    link: float = 0.3
-    link_rel: float = 0.025
+    link: float = 0.25
+    link_knn: int = 8
+    link_factor: float = 1.5
+    link_max: float = 1.0
     share: float = 0.5
     stray_reach: float = 1.0
     min_points: int = 3
@@ -103,6 +105,18 @@ def ground_mask(xyz: np.ndarray, cell: float = 1.0, height: float = 0.25) -> np.
     return xyz[:, 2] - low[ij[:, 0], ij[:, 1]] < height
 
 
+def link_radius(xyz: np.ndarray, p: "ObjectParams") -> np.ndarray:
+    """Each point's link radius: ``link_factor`` x the distance to its ``link_knn``-th nearest
+    neighbour, within ``[link, link_max]`` (the scan's own spacing where the point lies)."""
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    if n <= p.link_knn:
+        return np.full(n, p.link)
+    d, _ = cKDTree(xyz).query(xyz, k=int(p.link_knn) + 1)
+    return np.clip(p.link_factor * d[:, -1], p.link, p.link_max)
+
+
 def link_components(xyz: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Connected components of the points, two linked when closer than the larger of their radii."""
     from scipy.sparse import coo_matrix
@@ -126,12 +140,11 @@ def link_components(xyz: np.ndarray, radius: np.ndarray) -> np.ndarray:
     return connected_components(graph, directed=True, connection="weak")[1].astype(np.int64)
 
 
-def object_labels(xyz: np.ndarray, hist: np.ndarray, scanner=None, evidence: np.ndarray | None = None,
+def object_labels(xyz: np.ndarray, hist: np.ndarray, evidence: np.ndarray | None = None,
                   params: ObjectParams | None = None) -> ObjectResult:
     """Object-consistent labels of one scan or strip (see the module docstring).
 
-    xyz : (n, 3) points; hist : (n, 20) their votes; scanner : (3,) scanner position or (n, 3) per
-    point (the range ``r`` of the link radius); None: the link radius is ``link`` everywhere.
+    xyz : (n, 3) points; hist : (n, 20) their votes.
     evidence : (n, 20) the votes the objects are decided by (None: ``hist``).
     """
     p = params or ObjectParams()
@@ -146,33 +159,34 @@ def object_labels(xyz: np.ndarray, hist: np.ndarray, scanner=None, evidence: np.
         return ObjectResult(label, hist, forced, object_id)
     ground = ground_mask(xyz, p.ground_cell, p.ground_height)
     idx = np.flatnonzero(~ground)
-    if scanner is None:
-        radius = np.full(len(idx), p.link)
-    else:
-        s = np.asarray(scanner, dtype=np.float64)
-        s = s[idx] if s.ndim == 2 else s.reshape(1, 3)
-        radius = np.maximum(p.link, p.link_rel * np.linalg.norm(xyz[idx] - s, axis=1))
+    radius = link_radius(xyz[idx], p)
     comp = link_components(xyz[idx], radius)
     object_id[idx] = comp
     n_obj = int(comp.max()) + 1 if len(comp) else 0
-    votes = np.zeros((n_obj, NUM_BINS - 1), np.float64)          # class votes per object (void left out)
-    np.add.at(votes, comp, ev[idx, :NUM_BINS - 1].astype(np.float64))
+    # Each object's thing class: the thing label most of its points carry (by their own votes, or
+    # by ``evidence``); it decides the object when at least ``share`` of the object's points carry it.
+    own = label[idx] if evidence is None else _majority(ev[idx])
     size = np.bincount(comp, minlength=n_obj)
+    is_thing = np.isin(own, THING_BINS)
+    pair = comp[is_thing] * NUM_BINS + own[is_thing].astype(np.int64)
+    uniq, cnt = np.unique(pair, return_counts=True)
+    best = np.full(n_obj, -1, np.int64)
+    best_n = np.zeros(n_obj, np.int64)
+    order = np.lexsort((-cnt, uniq // NUM_BINS))          # per object, the largest count first
+    first = np.unique(uniq[order] // NUM_BINS, return_index=True)[1]
+    top = order[first]
+    best[uniq[top] // NUM_BINS] = uniq[top] % NUM_BINS
+    best_n[uniq[top] // NUM_BINS] = cnt[top]
     lo = np.full((n_obj, 3), np.inf)
     hi = np.full((n_obj, 3), -np.inf)
     np.minimum.at(lo, comp, xyz[idx])
     np.maximum.at(hi, comp, xyz[idx])
     span = hi - lo
-    total = votes.sum(axis=1)
-    thing_votes = votes[:, THING_BINS]
-    best = THING_BINS[np.argmax(thing_votes, axis=1)] if n_obj else np.zeros(0, np.int64)
-    best_votes = thing_votes.max(axis=1) if n_obj else np.zeros(0)
     fits = np.zeros(n_obj, bool)
     for name, (horiz, height) in MAX_EXTENT.items():
-        b = CITYSCAPES.index(name)
-        sel = best == b
+        sel = best == CITYSCAPES.index(name)
         fits[sel] = (np.hypot(span[sel, 0], span[sel, 1]) <= horiz) & (span[sel, 2] <= height)
-    thing = (size >= p.min_points) & (total > 0) & (best_votes >= p.share * total) & (best_votes > 0) & fits
+    thing = (best >= 0) & (size >= p.min_points) & (best_n >= p.share * size) & fits
     cls_of = np.where(thing, best, -1)
     member_cls = cls_of[comp]
     chosen = idx[member_cls >= 0]
@@ -192,7 +206,7 @@ def object_labels(xyz: np.ndarray, hist: np.ndarray, scanner=None, evidence: np.
         cand = gidx[is_thing_g]
         keep_c = np.zeros(len(cand), bool)
         for b in np.unique(label[cand]):
-            members = idx[member_cls == b]
+            members = idx[label[idx] == b]         # off-ground points of that class (own votes or object)
             sel = label[cand] == b
             if len(members):
                 d, _ = cKDTree(xyz[members, :2]).query(xyz[cand[sel], :2], distance_upper_bound=p.stray_reach)
@@ -211,3 +225,82 @@ def _majority(hist: np.ndarray) -> np.ndarray:
     label = np.argmax(classes, axis=1).astype(np.uint8)
     label[classes.max(axis=1) == 0] = VOID_TRAIN_ID
     return label
+
+
+EVIDENCE = ("unfiltered", "votes")
+
+
+def check_options(opts) -> None:
+    """The object options of a :class:`~toolkit.transfer.core.TransferOptions` (one error line)."""
+    from ..errors import InputError
+
+    if not isinstance(opts.objects, bool):
+        raise InputError("--objects", f"expected true or false, got {opts.objects!r}", "write true or false")
+    if opts.objects_evidence not in EVIDENCE:
+        raise InputError("--objects-evidence", f"unknown choice {opts.objects_evidence!r}",
+                         f"use one of {', '.join(EVIDENCE)}")
+
+
+def object_votes(hist: np.ndarray, label: np.ndarray, forced: np.ndarray) -> tuple[np.ndarray, int]:
+    """``hist`` with the votes an object adds: a forced point whose majority is not its object's
+    class gets just enough votes of that class to make it the majority (one more than its top
+    class; a point without a vote gets one). Returns (new hist, votes added)."""
+    from ..histogram import HIST_MAX
+
+    out = np.array(hist, copy=True)
+    idx = np.flatnonzero(forced & (label != VOID_TRAIN_ID))
+    if not len(idx):
+        return out, 0
+    cls = label[idx].astype(np.int64)
+    rows = out[idx, :NUM_BINS - 1].astype(np.int64)
+    top = rows.max(axis=1)
+    have = rows[np.arange(len(idx)), cls]
+    need = np.where(have >= top, 0, top + 1 - have)              # ties go to the object's class
+    need = np.where(top == 0, 1, need)
+    # the majority rule breaks ties by the lowest bin: raise to a strict majority where needed
+    tie = (have + need == top) & (np.argmax(rows, axis=1) < cls)
+    need = need + tie
+    new = np.minimum(have + need, HIST_MAX)
+    out[idx, cls] = new.astype(out.dtype)
+    return out, int((new - have).sum())
+
+
+def apply_to_strip(path, opts, evidence_path=None, creation_date=None) -> dict:
+    """Rewrite one transferred strip (``<out>/<campaign>/<strip>.laz``) with object-consistent
+    votes: stray thing votes dropped, object votes added (:func:`object_votes`); the result
+    fields (``label``, ``n_views``, ``entropy``, ``never_seen``) follow. ``evidence_path``: the same
+    strip transferred without the vote filters (``objects_evidence = "unfiltered"``). Returns
+    the counts for the strip's summary."""
+    from ..errors import InputError
+    from ..histogram import summary_fields
+    from ..io.las import LasSource, LasWriter
+    from ..labels import CITYSCAPES
+
+    src = LasSource(path)
+    cloud = src.read()
+    hist = cloud.histogram()
+    evidence = None
+    if evidence_path is not None:
+        ev = LasSource(evidence_path).read()
+        if len(ev) != len(cloud):
+            raise InputError(evidence_path, f"{len(ev)} points, the strip has {len(cloud)}",
+                             "rerun lt-transfer (the evidence pass reads the same strip)")
+        evidence = ev.histogram()
+    res = object_labels(cloud.xyz, hist, evidence)
+    new_hist, added = object_votes(res.hist, res.label, res.forced)
+    fields = {name: new_hist[:, i] for i, name in enumerate(CITYSCAPES.field_names)}
+    fields.update(summary_fields(new_hist))
+    out = cloud.with_fields(**fields)
+    with LasWriter(path, overwrite=True, offset=src.header.offsets, scale=float(np.min(src.header.scales)),
+                   crs=src.crs, creation_date=creation_date) as writer:
+        for s in range(0, max(len(out), 1), int(opts.chunk_size)):
+            writer.write(out[s:s + int(opts.chunk_size)])
+    seen = out["n_views"] > 0
+    counts = {**res.summary(), "object_votes": added, "seen": int(seen.sum()),
+              "seen_share": float(seen.mean()) if len(out) else 0.0}
+    if "gt_label" in out:
+        ok = seen & (out["gt_label"] != VOID_TRAIN_ID) & (out["label"] != VOID_TRAIN_ID)
+        counts["gt_points_seen"] = int(ok.sum())
+        if ok.any():
+            counts["gt_accuracy_seen"] = float((out["label"][ok] == out["gt_label"][ok]).mean())
+    return counts

@@ -30,6 +30,8 @@ from ..io.lock import output_lock
 from ..options import options_from_mapping
 from ..progress import log, recorded_warnings, reset_warnings, warn
 from .core import TransferOptions
+from .objects import apply_to_strip
+from .objects import check_options as check_object_options
 from .strip import check_campaign, check_strip_fields, run_strips, strip_tasks
 
 TOTAL_KEYS = ("points", "images_used", "votes", "seen", "occluded")
@@ -162,6 +164,7 @@ def run(dataset, out, options: TransferOptions | None = None, *, executor=None, 
         raise InputError("options", f"expected TransferOptions, got {type(opts).__name__}",
                          "build them with TransferOptions(...) or toolkit.transfer.load_options")
     check_run_options(images_per_task, min_coverage)
+    check_object_options(opts)
     out = Path(out)
     with output_lock(out, "lt-transfer"):
         reset_warnings()
@@ -180,6 +183,8 @@ def run(dataset, out, options: TransferOptions | None = None, *, executor=None, 
                     raise OutputExistsError(str(path))
         results = run_strips(executor if executor is not None else Executor("sync"), tasks,
                              images_per_task=images_per_task or None)
+        if opts.objects:
+            _object_pass(ds, out, opts, tasks, results, executor, images_per_task, creation_date)
         for r in results:     # timings stay out of the output (identical runs, identical bytes); -v logs them
             log.info("%s/%s: %s s", r["campaign"], r["strip"], r.pop("seconds", {}))
         coverage_warnings(results)
@@ -190,6 +195,46 @@ def run(dataset, out, options: TransferOptions | None = None, *, executor=None, 
     if report.seen_share < min_coverage:
         raise CoverageError(report, min_coverage)
     return report
+
+
+def _object_pass(ds, out: Path, opts: TransferOptions, tasks, results, executor, images_per_task, creation_date):
+    """Object consistency on the written strips (``TransferOptions.objects``, :mod:`.objects`).
+
+    With ``objects_evidence = "unfiltered"`` and a vote filter on, the strips are transferred once
+    more without the filters into a temporary folder inside ``out`` (the evidence the objects are
+    decided by); it is removed afterwards. Each strip's summary gets the pass's counts, and its
+    ``seen`` / accuracy follow the new labels."""
+    import shutil
+    from dataclasses import replace
+
+    from ..io.atomic import TMP_PREFIX
+    from ..parallel import Executor
+    from .strip import strip_tasks
+
+    evidence = {}
+    tmp = out / f"{TMP_PREFIX}objects-evidence"
+    try:
+        if opts.objects_evidence == "unfiltered" and opts.filters_votes:
+            raw = replace(opts, min_confidence=0.0, bleed_px=0, objects=False)
+            keep = {(t.campaign, t.strip) for t in tasks}
+            raw_tasks = [t for t in strip_tasks(ds, tmp, raw, True, creation_date=creation_date)
+                         if (t.campaign, t.strip) in keep]
+            run_strips(executor if executor is not None else Executor("sync"), raw_tasks,
+                       images_per_task=images_per_task or None)
+            evidence = {(t.campaign, t.strip): t.out_path for t in raw_tasks}
+        by_output = {str(t.out_path): t for t in tasks}
+        for r in results:
+            t = by_output.get(str(r["output"]))
+            if t is None:
+                continue
+            counts = apply_to_strip(t.out_path, opts, evidence.get((t.campaign, t.strip)), creation_date)
+            r["objects"] = {k: v for k, v in counts.items() if k not in ("seen", "seen_share", "gt_points_seen",
+                                                                         "gt_accuracy_seen")}
+            for k in ("seen", "seen_share", "gt_points_seen", "gt_accuracy_seen"):
+                if k in counts:
+                    r[k] = counts[k]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 class CoverageError(InputError):
