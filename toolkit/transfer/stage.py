@@ -200,9 +200,10 @@ def run(dataset, out, options: TransferOptions | None = None, *, executor=None, 
 def _object_pass(ds, out: Path, opts: TransferOptions, tasks, results, executor, images_per_task, creation_date):
     """Object consistency on the written strips (``TransferOptions.objects``, :mod:`.objects`).
 
-    With ``objects_evidence = "unfiltered"`` and a vote filter on, the strips are transferred once
-    more without the filters into a temporary folder inside ``out`` (the evidence the objects are
-    decided by); it is removed afterwards. Each strip's summary gets the pass's counts, and its
+    With ``objects_evidence = "unfiltered"``, the strips where the confidence filter dropped votes
+    are transferred once more without it (the bleed guard stays: a bled vote is the nearer
+    object's label) into a temporary folder inside ``out``: the evidence the objects are decided
+    by; it is removed afterwards. Each strip's summary gets the pass's counts, and its
     ``seen`` / accuracy follow the new labels."""
     import shutil
     from dataclasses import replace
@@ -214,9 +215,12 @@ def _object_pass(ds, out: Path, opts: TransferOptions, tasks, results, executor,
     evidence = {}
     tmp = out / f"{TMP_PREFIX}objects-evidence"
     try:
-        if opts.objects_evidence == "unfiltered" and opts.filters_votes:
-            raw = replace(opts, min_confidence=0.0, bleed_px=0, objects=False)
-            keep = {(t.campaign, t.strip) for t in tasks}
+        # Only the confidence filter's votes are evidence the kept votes lack: a bled vote is the
+        # nearer object's label, not this object's. Strips where it dropped nothing need no pass.
+        unsure = {str(r["output"]) for r in results if r.get("votes_unsure", 0) > 0}
+        if opts.objects_evidence == "unfiltered" and unsure:
+            raw = replace(opts, min_confidence=0.0, objects=False)
+            keep = {(t.campaign, t.strip) for t in tasks if str(t.out_path) in unsure}
             raw_tasks = [t for t in strip_tasks(ds, tmp, raw, True, creation_date=creation_date)
                          if (t.campaign, t.strip) in keep]
             run_strips(executor if executor is not None else Executor("sync"), raw_tasks,
