@@ -108,7 +108,28 @@ def run_sources(args) -> tuple[dict, list[str], dict]:
         topts[name] = treport["options"]
         cards[name]["vote_filters"] = {k: sum(int(s.get(k, 0)) for s in treport["strips"])
                                        for k in ("votes", "votes_unsure", "votes_bled")}
+        cards[name]["objects"] = object_counts(treport)
     return cards, commands, topts
+
+
+OBJECT_KEYS = ("objects", "thing_objects", "objects_promoted", "objects_filled", "objects_stray", "object_votes")
+
+
+def object_counts(treport: dict) -> dict | None:
+    """The object pass's counts summed over a transfer report's strips (None: the pass was off)."""
+    rows = [s["objects"] for s in treport.get("strips", []) if isinstance(s.get("objects"), dict)]
+    return {k: sum(int(r.get(k, 0)) for r in rows) for k in OBJECT_KEYS} if rows else None
+
+
+def _object_line(counts: dict | None, opts: dict) -> str:
+    if not opts.get("objects"):
+        return "off"
+    if not counts:
+        return "not recorded"
+    return (f"{counts['thing_objects']:,} of {counts['objects']:,} off-ground objects decided as a thing class "
+            f"(evidence: {opts.get('objects_evidence')} votes); {counts['objects_promoted']:,} points took their "
+            f"object's class ({counts['objects_filled']:,} of them without a vote of their own), "
+            f"{counts['objects_stray']:,} stray thing labels on the ground dropped (docs/results/objects_real.md)")
 
 
 def _filter_line(counts: dict | None, opts: dict) -> str:
@@ -172,6 +193,7 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
         + "; ".join(f"{t} ({', '.join(n)})" for t, n in models.items()),
         *[f"- transfer ({n}): {t}" for n, t in transfer.items()],
         *[f"- vote filters ({n}): " + _filter_line(cards[n].get("vote_filters"), topts[n]) for n in topts],
+        *[f"- object consistency ({n}): " + _object_line(cards[n].get("objects"), topts[n]) for n in topts],
         f"- goals (issue 15, pooled): " + "; ".join(goals), "",
         summary_table(per_frame, pooled=total), "",
         "Points are counted once per frame (a nuScenes point seen by two cameras is one point); the last column "
@@ -180,7 +202,10 @@ def markdown(cards: dict, commands: list[str], topts: dict, args) -> str:
         f"{total.classes.get('person', {}).get('truth_points', 0):,} person points pooled — and boxes are partial: "
         "an object the label file does not box (KITTI boxes only what it annotates; unboxed cars count as "
         "background) makes its correct votes false positives, so precision here is a lower bound. The issue's goals "
-        "were set on held-out frames that are not in `../shared`.", "",
+        "were set on held-out frames that are not in `../shared`."
+        + (" With object consistency on, a point that took its object's class holds that object's vote in its "
+           "histogram and counts as voted (in n_views and the coverage)." if any(o.get("objects") for o in topts.values())
+           else ""), "",
         total.markdown("Pooled over the four frames").replace("## ", "## ", 1), "",
         "## Commands", "", "```sh", *commands, "```", ""]
     return "\n".join(lines)
@@ -211,6 +236,10 @@ def main(argv=None) -> int:
         run = load_json(record, "run record")
         args.segment_args, args.commit, args.run_date = run["segment_args"], run["commit"], run["date"]
         cards, commands, topts = run["cards"], run["commands"], run["transfer_options"]
+        for name, card in cards.items():      # records written before the object pass existed
+            report = args.out / f"{name}_transfer" / "transfer.json"
+            if "objects" not in card and report.is_file():
+                card["objects"] = object_counts(load_json(report, "transfer report"))
     else:
         args.commit = _commit()
         args.run_date = f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
