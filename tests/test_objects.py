@@ -122,6 +122,7 @@ def test_the_stage_pass_keeps_the_street_accuracy(street, tmp_path, evidence):
 
     base = toolkit.transfer.run(street, tmp_path / "base", TransferOptions(objects=False))
     obj = toolkit.transfer.run(street, tmp_path / "obj", TransferOptions(objects=True, objects_evidence=evidence))
+    assert TransferOptions().objects is False                   # an option: the defaults are unchanged
     assert obj.total["points"] == base.total["points"]
     assert obj.total["gt_accuracy_seen"] >= base.total["gt_accuracy_seen"] - 0.002
     assert obj.total["seen"] >= base.total["seen"]

@@ -89,7 +89,7 @@ def build_parser():
     p.add_argument("--objects", action=argparse.BooleanOptionalAction, default=_d("objects"),
                    help="object consistency after the transfer: each compact off-ground object whose points mostly "
                    "carry one thing class (car, person, ...) takes it on all its points, stray thing votes on the "
-                   "ground are dropped (default on; --no-objects: off; docs/results/objects_real.md)")
+                   "ground are dropped (default off; docs/results/objects_real.md)")
     p.add_argument("--objects-evidence", choices=("unfiltered", "votes"), default=_d("objects_evidence"),
                    help="what decides an object: its votes before the confidence filter (unfiltered: a second pass "
                    "without --min-confidence where it dropped votes) or the kept votes (default %(default)s)")
