@@ -142,3 +142,29 @@ def test_bad_object_options_are_refused(tmp_path):
     # refused before the dataset is opened
     with pytest.raises(InputError, match="objects-evidence"):
         toolkit.transfer.run(tmp_path / "none", tmp_path / "x", TransferOptions(objects_evidence="maybe"))
+
+
+def test_make_real_page_sums_the_object_counts():
+    from tools.real_frames import _object_line, object_counts
+
+    rep = {"strips": [{"objects": {"objects": 10, "thing_objects": 2, "objects_promoted": 30, "objects_filled": 20,
+                                   "objects_stray": 1, "object_votes": 35}},
+                      {"objects": {"objects": 5, "thing_objects": 1, "objects_promoted": 4, "objects_filled": 0,
+                                   "objects_stray": 2, "object_votes": 4}}]}
+    counts = object_counts(rep)
+    assert counts == {"objects": 15, "thing_objects": 3, "objects_promoted": 34, "objects_filled": 20,
+                      "objects_stray": 3, "object_votes": 39}
+    line = _object_line(counts, {"objects": True, "objects_evidence": "unfiltered"})
+    assert "3 of 15" in line and "34 points" in line and "(20 of them" in line
+    assert object_counts({"strips": [{}]}) is None and _object_line(None, {"objects": False}) == "off"
+
+
+def test_lt_transfer_reads_the_object_flags():
+    from tools import transfer as tool
+    from tools._options import options_from_args
+
+    args = tool.build_parser().parse_args(["--dataset", "d", "--out", "o", "--objects", "--objects-evidence", "votes"])
+    opts = options_from_args(TransferOptions, args)
+    assert opts.objects is True and opts.objects_evidence == "votes"
+    assert options_from_args(TransferOptions, tool.build_parser().parse_args(["--dataset", "d", "--out", "o"])).objects \
+        is False
