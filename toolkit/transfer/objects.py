@@ -9,22 +9,24 @@ points into objects and decides each object from all of its votes:
 1. **ground** — a point lies on the ground when it is less than ``ground_height`` above the lowest
    point of the ``ground_cell`` metre grid cells around it (a 3 x 3 block: a car's body never
    fills a block, so some ground or its lowest rim is always in it);
-2. **objects** — the other points are linked when they are closer than ``max(link, link_rel * r)``,
-   ``r`` the range from the scanner (a rotating scan's rings spread with range: 1.33 degrees
-   between the rings of a 32-beam sensor are 0.4 m at 17 m, ``link_rel`` 0.025 rad links them;
-   a profile scanner's dense strips link at ``link``); an object is a connected component
+2. **objects** — the other points are linked when closer than ``link_factor`` (1.5) x the distance
+   to their ``link_knn``-th (8th) nearest neighbour, within ``[link, link_max]`` (0.25–1 m): the
+   scan's own spacing where the point lies, so a 32-beam sweep's rings 0.4 m apart at 17 m link
+   and a dense profile strip links at 0.25 m, without knowing the sensor (a fixed range-scaled
+   radius merged a KITTI car with the hedge behind it); an object is a connected component
    (scipy's ``connected_components`` on the neighbour graph of a k-d tree);
-3. **decision** — an object whose summed votes give one thing class (person, rider, car, truck,
-   bus, train, motorcycle, bicycle) at least ``share`` of all its class votes, and whose extent
-   fits that class (:data:`MAX_EXTENT`: a cluster larger than any car is a wall, a hedge or
-   several objects, never one car), is that class: every point of it, the ones without a vote
-   included, takes the class;
-4. **stray thing votes** — a ground point whose majority is a thing class with no object of that
-   class within ``stray_reach`` metres (horizontally) loses its thing votes (a car's label on the
-   road two metres before it); the feet of a person and the wheels' contact points stay, they
-   lie under their object.
+3. **decision** — an object is decided by the thing class (person, rider, car, truck, bus, train,
+   motorcycle, bicycle) most of its points carry: when at least ``share`` (half) of the object's
+   points carry it and the object's extent fits that class (:data:`MAX_EXTENT`: a cluster larger
+   than any car is a wall, a hedge or several objects, never one car), every point of it, the
+   ones without a vote included, takes the class. Counting points, not votes, keeps a pole that
+   a person hides (a few bled votes, the rest unvoted) from becoming a person;
+4. **stray thing votes** — a ground point whose majority is a thing class with no off-ground point
+   of that class within ``stray_reach`` metres (horizontally) loses its thing votes (a car's label
+   on the road two metres before it); the feet of a person and the wheels' contact points stay,
+   they lie under their object.
 
-``evidence`` may give the votes the decision sums (e.g. the votes before the confidence filter:
+``evidence`` may give the votes the objects are decided by (e.g. the votes before the confidence filter:
 many concordant low-confidence votes on one compact object are strong evidence even where each
 single pixel is not); the points' own histograms decide otherwise.
 
@@ -56,7 +58,7 @@ MAX_EXTENT = {"person": (1.6, 2.3), "rider": (2.6, 2.5), "car": (6.5, 2.6), "tru
 
 @dataclass(frozen=True)
 class ObjectParams:
-    """The parameters of :func:`object_labels` (``TransferOptions.objects_*`` fields)."""
+    """The parameters of :func:`object_labels` (fixed; lt-transfer --objects uses these defaults)."""
 
     ground_cell: float = 1.0
     ground_height: float = 0.25
@@ -195,7 +197,7 @@ def object_labels(xyz: np.ndarray, hist: np.ndarray, evidence: np.ndarray | None
     unvoted = hist[chosen, :NUM_BINS - 1].sum(axis=1) == 0
     label[chosen] = new
     forced[chosen] = True
-    # Stray thing votes on the ground: no object of that class within stray_reach.
+    # Stray thing votes on the ground: no off-ground point of that class within stray_reach.
     gidx = np.flatnonzero(ground)
     glabel = label[gidx]
     is_thing_g = np.isin(glabel, THING_BINS)
