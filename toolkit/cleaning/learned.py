@@ -228,10 +228,42 @@ def mean_iou_of(cm: np.ndarray, ids, present=None) -> float:
     return float(np.nan_to_num(iou, nan=0.0)[use].mean())
 
 
+def _mean_iou_many(cms: np.ndarray, ids, present=None) -> np.ndarray:
+    """:func:`mean_iou_of` of each of ``m`` confusion matrices (m, 19, 19) at once (m,)."""
+    ids = np.asarray(ids, np.int64)
+    cm = np.asarray(cms, dtype=np.float64)
+    tp = np.diagonal(cm, axis1=1, axis2=2)
+    denom = cm.sum(axis=1) + cm.sum(axis=2) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(denom > 0, tp / np.where(denom > 0, denom, 1), np.nan)[:, ids]
+    use = ~np.isnan(iou)
+    if present is not None:
+        use |= np.isin(ids, np.asarray(present, np.int64))[None, :]
+    n = use.sum(axis=1)
+    total = np.where(use, np.nan_to_num(iou, nan=0.0), 0.0).sum(axis=1)
+    return np.where(n > 0, total / np.maximum(n, 1), 0.0)
+
+
+def _first_improvement(scores, best: float, skip=None) -> tuple[int | None, float]:
+    """The sequential scan of a coordinate-ascent step over precomputed ``scores``: the index of
+    the last candidate that beat the running best by more than 1e-12, and that best."""
+    pick = None
+    for i, s in enumerate(scores):
+        if skip is not None and skip(i):
+            continue
+        if s > best + 1e-12:
+            best, pick = float(s), i
+    return pick, best
+
+
 def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int = 2) -> np.ndarray:
     """Per-majority-class removal thresholds (19,) that maximise the mean IoU over ``ids`` of the
     kept points (a point is kept when ``p_ok >= thresholds[label]``); one global threshold first,
     then, with ``per_class``, coordinate ascent over the classes (0 = that class is never filtered).
+
+    Every candidate threshold of a step is scored at once: a point with ``p_ok`` is kept by the
+    first ``searchsorted(THRESHOLD_GRID, p_ok, "right")`` grid values, so the confusion matrices
+    of all candidates are reverse cumulative sums of one count per (grid step, truth, label).
 
     >>> p = np.array([0.9, 0.2, 0.8, 0.3]); label = np.array([0, 0, 1, 1]); truth = np.array([0, 1, 1, 0])
     >>> bool(tune_thresholds(p, label, truth, [0, 1])[0] > 0.2)
@@ -239,8 +271,16 @@ def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int
     """
     p_ok = np.asarray(p_ok, np.float64)
     label, truth = np.asarray(label, np.int64), np.asarray(truth, np.int64)
+    g = len(THRESHOLD_GRID)
     present = np.unique(truth[truth < K_CLASSES])
-    scores = [mean_iou_of(_confusion19(truth, label, p_ok >= t), ids, present) for t in THRESHOLD_GRID]
+    ok = (truth < K_CLASSES) & (label < K_CLASSES)
+    # kept_by[i]: how many grid thresholds keep point i (those t with t <= p_ok[i])
+    kept_by = np.searchsorted(THRESHOLD_GRID, p_ok, side="right")
+    kk = K_CLASSES * K_CLASSES
+    counts = np.bincount(kept_by[ok] * kk + truth[ok] * K_CLASSES + label[ok], minlength=(g + 1) * kk)
+    counts = counts.reshape(g + 1, K_CLASSES, K_CLASSES)
+    cms = np.cumsum(counts[::-1], axis=0)[::-1][1:]          # cms[k]: points with kept_by > k
+    scores = _mean_iou_many(cms, ids, present)
     thr = np.full(K_CLASSES, THRESHOLD_GRID[int(np.argmax(scores))])
     if not per_class:
         return thr
@@ -248,19 +288,20 @@ def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int
     cm = _confusion19(truth, label, keep)
     best = mean_iou_of(cm, ids, present)
     present = [c for c in np.unique(label) if c < K_CLASSES]
+    # per class: its points' truth counts kept at each grid threshold, (g, 19)
+    column = {}
+    for c in present:
+        sel = (label == c) & (truth < K_CLASSES)
+        h = np.bincount(kept_by[sel] * K_CLASSES + truth[sel], minlength=(g + 1) * K_CLASSES)
+        column[c] = np.cumsum(h.reshape(g + 1, K_CLASSES)[::-1], axis=0)[::-1][1:]
     for _ in range(passes):
         changed = False
         for c in present:
-            sel = label == c
-            tc, pc = truth[sel], p_ok[sel]
-            base = cm.copy()
-            base[:, c] = 0
-            for t in THRESHOLD_GRID:
-                trial = base.copy()
-                trial[:, c] = np.bincount(tc[(pc >= t) & (tc < K_CLASSES)], minlength=K_CLASSES)
-                score = mean_iou_of(trial, ids, present)
-                if score > best + 1e-12:
-                    best, thr[c], cm, changed = score, t, trial, True
+            trials = np.repeat(cm[None], g, axis=0)
+            trials[:, :, c] = column[c]
+            pick, best = _first_improvement(_mean_iou_many(trials, ids, present), best)
+            if pick is not None:
+                thr[c], cm, changed = THRESHOLD_GRID[pick], trials[pick], True
         if not changed:
             break
     return thr
@@ -268,27 +309,44 @@ def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int
 
 def tune_bias(proba, classes, truth, ids, passes: int = 2) -> np.ndarray:
     """Per-class offsets (len(classes),) added to log-probabilities before the argmax, chosen by
-    coordinate ascent on the mean IoU over ``ids`` (0 everywhere = the plain argmax)."""
+    coordinate ascent on the mean IoU over ``ids`` (0 everywhere = the plain argmax).
+
+    The candidates of one class are scored at once: with the other offsets fixed, a row goes to
+    class j at offset v exactly when ``logp[j] + v`` beats the best other class (ties to the
+    lower index, as ``argmax``), so one maximum over the other classes serves every v."""
     logp = np.log(np.clip(np.asarray(proba, np.float64), 1e-9, 1.0))
     classes = np.asarray(classes, np.int64)
     truth = np.asarray(truth, np.int64)
     bias = np.zeros(len(classes))
+    n, k = logp.shape
+    ok = truth < K_CLASSES
+    t_ok = truth[ok]
 
-    def score(b):
-        return mean_iou_of(_confusion19(truth, classes[np.argmax(logp + b, axis=1)]), ids)
+    def confusion(pred_index):          # (m, n) class indices -> (m, 19, 19)
+        pred = classes[pred_index]
+        m = len(pred_index)
+        valid = ok[None, :] & (pred < K_CLASSES)
+        key = (np.arange(m)[:, None] * (K_CLASSES * K_CLASSES) + truth[None, :] * K_CLASSES + pred)[valid]
+        return np.bincount(key, minlength=m * K_CLASSES * K_CLASSES).reshape(m, K_CLASSES, K_CLASSES)
 
-    best = score(bias)
+    best = float(_mean_iou_many(confusion(np.argmax(logp + bias, axis=1)[None]), ids)[0])
     for _ in range(passes):
         changed = False
-        for j in range(len(classes)):
-            for v in BIAS_GRID:
-                if v == bias[j]:
-                    continue
-                trial = bias.copy()
-                trial[j] = v
-                s = score(trial)
-                if s > best + 1e-12:
-                    best, bias, changed = s, trial, True
+        for j in range(k):
+            others = logp + bias
+            others[:, j] = -np.inf
+            a = np.argmax(others, axis=1)
+            top = others[np.arange(n), a]
+            lj = logp[:, j][None, :] + BIAS_GRID[:, None]                  # (v, n)
+            wins = (lj > top[None, :]) | ((lj == top[None, :]) & (j < a)[None, :])
+            if k == 1:
+                wins[:] = True
+            scores = _mean_iou_many(confusion(np.where(wins, j, a[None, :])), ids)
+            pick, best = _first_improvement(scores, best, skip=lambda i, j=j: BIAS_GRID[i] == bias[j])
+            if pick is not None:
+                bias = bias.copy()
+                bias[j] = BIAS_GRID[pick]
+                changed = True
         if not changed:
             break
     return bias
