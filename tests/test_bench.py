@@ -107,7 +107,7 @@ def test_every_goal_names_a_case_that_exists():
 
 
 def test_projection_arithmetic():
-    from toolkit.bench.harness import ALL_LAZ_PASSES, POINT_PASSES
+    from toolkit.bench.harness import ALL_LAZ_PASSES, POINT_PASSES, TRANSFER_LAZ_PASSES
     results = [
         {"case": "segmentation", "status": "ok", "ours": 2.0, "unit": "images/s",     # ESPNet: never used
          "extra": {"model": "ESPNet", "photo_size": [2452, 2056]}},
@@ -118,7 +118,7 @@ def test_projection_arithmetic():
         {"case": "projection_histogram", "status": "ok", "ours": 1e9, "unit": "point-views/s"},  # never used
         {"case": "occupancy_counting", "status": "ok", "ours": 5e7, "unit": "points/s"},
         {"case": "cleaning_inference", "status": "ok", "ours": 2e6, "unit": "points/s",
-         "extra": {"remove_or_flip": {"points_per_s": 1e6}}},
+         "extra": {"remove_or_flip": {"points_per_s": 1e6}, "remove_or_flip_pipeline": {"points_per_s": 5e5}}},
         {"case": "icp_tile", "status": "ok", "ours": 0.5, "unit": "tiles/s"},
         {"case": "laz_read", "status": "ok", "ours": 2e6, "unit": "points/s", "baseline": 2e7,
          "extra": {"laz_write_points_per_s": 1e6, "laz_read_cpu_points_per_s": 4e6, "laz_write_cpu_points_per_s": 2e6,
@@ -129,28 +129,35 @@ def test_projection_arithmetic():
     ]
     p = projected_campaign_hours(results, points=1e9, images=1e4, cores=16)
     cs = p["core_seconds"]
-    # Every stage's passes: 13 before, now the transfer's LAZ strips (read by align and occupancy)
-    # and the export's tiles compressed, the rest LAS.
-    assert [sum(v[i] for v in POINT_PASSES.values()) for i in range(4)] == [4, 2, 4, 3]
+    # Every stage's passes: 13 before, now only the raw strips' read and the export's tiles
+    # compressed, the rest LAS (the transfer's strips included); 4 + 2 while the transfer wrote LAZ.
+    assert [sum(v[i] for v in POINT_PASSES.values()) for i in range(4)] == [1, 1, 7, 4]
+    assert [sum(v[i] for v in TRANSFER_LAZ_PASSES.values()) for i in range(4)] == [4, 2, 4, 3]
     assert sum(map(sum, ALL_LAZ_PASSES.values())) == 13 == sum(map(sum, POINT_PASSES.values()))
     a = p["assumptions"]
-    assert (a["laz_reads"], a["laz_writes"], a["las_reads"], a["las_writes"]) == (4, 2, 4, 3)
-    assert a["laz_passes"]["occupancy"] == {"reads": 2, "writes": 0} and a["las_passes"]["cluster"] == {"reads": 2, "writes": 1}
+    assert (a["laz_reads"], a["laz_writes"], a["las_reads"], a["las_writes"]) == (1, 1, 7, 4)
+    assert a["laz_passes"]["occupancy"] == {"reads": 0, "writes": 0} and a["las_passes"]["cluster"] == {"reads": 2, "writes": 1}
     assert a["laz_passes_before"] == {"reads": 8, "writes": 5}
     assert cs["segment"] == pytest.approx(1e4 / 4.0)             # lt-bench's own ESPNetv2, not ESPNet
     assert cs["transfer"] == pytest.approx(1e9 * 6.0 / 1e7)   # views of the transfer case's own street
     assert cs["occupancy"] == pytest.approx(1e9 / 5e7)
-    assert cs["clean"] == pytest.approx(1e9 / 1e6)              # the pipeline's method, features included
+    assert cs["clean"] == pytest.approx(1e9 / 5e5)    # the pipeline's method with its default features
     assert cs["icp"] == pytest.approx(1e9 / 1e6 / 0.5)          # 1000 tiles of 1e6 points, 2 CPU-s each
-    assert cs["laz_io"] == pytest.approx(1e9 * (4 / 4e6 + 2 / 2e6))   # CPU-time rates
-    assert cs["las_io"] == pytest.approx(1e9 * (4 / 4e7 + 3 / 2e7))
-    total = 2500 + 600 + 20 + 1000 + 2000 + 2000 + 250
+    assert cs["laz_io"] == pytest.approx(1e9 * (1 / 4e6 + 1 / 2e6))   # CPU-time rates
+    assert cs["las_io"] == pytest.approx(1e9 * (7 / 4e7 + 4 / 2e7))
+    total = 2500 + 600 + 20 + 2000 + 2000 + 750 + 375
     assert p["core_hours"] == pytest.approx(total / 3600) and p["dominant"] == "segment"
     assert p["hours_on_cores"] == pytest.approx(total / 16 / 3600)
     assert p["goal_met"] is (total / 16 / 3600 < 0.25) and p["missing"] == []
     assert a["views_per_point"] == 6.0 and a["views_per_point_source"].startswith("measured on the transfer case")
     assert a["views_per_point_measured"] == {"transfer_street": 6.0, "simulator_tiny": 3.0}
     assert a["segmentation"]["photo_size"] == [1242, 375] and a["segmentation"]["model"] == "ESPNetv2 s=2.0"
+    # the transfer rate is lt-transfer's default path (a case timing another one leaves a missing entry)
+    assert a["transfer_path"]["is_default"], a["transfer_path"]
+    other = [dict(r, extra={**r["extra"], "default_path": {"occlusion": "zbuffer"}}) if r["case"] == "transfer_end_to_end"
+             else r for r in results]
+    o = projected_campaign_hours(other)
+    assert o["goal_met"] is None and o["missing"][0].startswith("transfer: the case times")
     assert any("k-means" in x for x in a["not_included"])
     # Given views per point win; without the end-to-end transfer the transfer is missing (never the
     # projection kernel's rate), and no goal is claimed; without ESPNetv2, ESPNet does not stand in.
@@ -160,15 +167,19 @@ def test_projection_arithmetic():
     assert q["missing"] == ["segment: case segmentation_espnetv2 not measured",
                             "transfer: case transfer_end_to_end not measured"]
     assert q["assumptions"]["views_per_point_source"] == "given" and q["goal_met"] is None
-    # Without the remove-or-flip figure the plain inference rate is used; wall LAZ rates without CPU
+    # Without the pipeline-feature figure the histogram-feature one; without both the plain inference
+    # rate; wall LAZ rates without CPU
     # ones, and the LAS read rate is the case's baseline.
     plain = [dict(r, extra={}) if r["case"] in ("cleaning_inference",) else r for r in results]
     plain = [dict(r, extra={"laz_write_points_per_s": 1e6, "las_write_points_per_s": 1e7}) if r["case"] == "laz_read"
              else r for r in plain]
     r = projected_campaign_hours(plain)
     assert r["core_seconds"]["clean"] == pytest.approx(1e9 / 2e6)
-    assert r["core_seconds"]["laz_io"] == pytest.approx(1e9 * (4 / 2e6 + 2 / 1e6))
-    assert r["core_seconds"]["las_io"] == pytest.approx(1e9 * (4 / 2e7 + 3 / 1e7))
+    assert r["core_seconds"]["laz_io"] == pytest.approx(1e9 * (1 / 2e6 + 1 / 1e6))
+    assert r["core_seconds"]["las_io"] == pytest.approx(1e9 * (7 / 2e7 + 4 / 1e7))
+    hist_only = [dict(r, extra={"remove_or_flip": {"points_per_s": 1e6}}) if r["case"] == "cleaning_inference" else r
+                 for r in results]
+    assert projected_campaign_hours(hist_only)["core_seconds"]["clean"] == pytest.approx(1e9 / 1e6)
     # Pass counts can be given (e.g. every pass compressed, as before).
     before = projected_campaign_hours(results, laz_reads=8, laz_writes=5, las_reads=0, las_writes=0)
     assert before["core_seconds"]["laz_io"] == pytest.approx(1e9 * (8 / 4e6 + 5 / 2e6))

@@ -526,58 +526,15 @@ def test_tuned_thresholds_never_worse_than_the_fixed_rule_on_the_data_they_see(r
     assert len(np.unique(thr[:6])) > 1                          # per class, not one global value
 
 
-def _loop_thresholds(p_ok, label, truth, ids, passes=2):
-    """The per-class threshold search written as the plain loop (one confusion per candidate)."""
-    from toolkit.cleaning.learned import THRESHOLD_GRID, _confusion19, mean_iou_of
-    present = np.unique(truth[truth < 19])
-    scores = [mean_iou_of(_confusion19(truth, label, p_ok >= t), ids, present) for t in THRESHOLD_GRID]
-    thr = np.full(19, THRESHOLD_GRID[int(np.argmax(scores))])
-    cm = _confusion19(truth, label, p_ok >= thr[np.minimum(label, 18)])
-    best = mean_iou_of(cm, ids, present)
-    present = [c for c in np.unique(label) if c < 19]
-    for _ in range(passes):
-        changed = False
-        for c in present:
-            tc, pc = truth[label == c], p_ok[label == c]
-            base = cm.copy()
-            base[:, c] = 0
-            for t in THRESHOLD_GRID:
-                trial = base.copy()
-                trial[:, c] = np.bincount(tc[(pc >= t) & (tc < 19)], minlength=19)
-                score = mean_iou_of(trial, ids, present)
-                if score > best + 1e-12:
-                    best, thr[c], cm, changed = score, t, trial, True
-        if not changed:
-            break
-    return thr
-
-
-def _loop_bias(proba, classes, truth, ids, passes=2):
-    """The per-class offset search written as the plain loop (one argmax per candidate)."""
-    from toolkit.cleaning.learned import BIAS_GRID, _confusion19, mean_iou_of
-    logp = np.log(np.clip(proba, 1e-9, 1.0))
-    bias = np.zeros(len(classes))
-    score = lambda b: mean_iou_of(_confusion19(truth, classes[np.argmax(logp + b, axis=1)]), ids)
-    best = score(bias)
-    for _ in range(passes):
-        changed = False
-        for j in range(len(classes)):
-            for v in BIAS_GRID:
-                if v == bias[j]:
-                    continue
-                trial = bias.copy()
-                trial[j] = v
-                s = score(trial)
-                if s > best + 1e-12:
-                    best, bias, changed = s, trial, True
-        if not changed:
-            break
-    return bias
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_vectorised_rule_searches_choose_what_the_plain_loops_choose(seed):
-    from toolkit.cleaning.learned import tune_bias, tune_thresholds
+    from toolkit.cleaning.learned import lightgbm_setting, tune_bias, tune_thresholds
+
+    def both(func, *args):          # the earlier setting runs the plain loops of before issue 20
+        with lightgbm_setting(True):
+            fast = func(*args)
+        with lightgbm_setting(False):
+            return fast, func(*args)
     rng = np.random.default_rng(seed)
     n = 3000
     truth = rng.integers(0, 8, n)
@@ -586,15 +543,15 @@ def test_vectorised_rule_searches_choose_what_the_plain_loops_choose(seed):
     # probabilities on a coarse grid, so ties with the thresholds and between classes occur
     p = np.round(np.clip((label == truth) * 0.5 + rng.random(n) * np.where(label < 3, 0.6, 1.0), 0, 1) * 20) / 20
     ids = [0, 1, 2, 3, 5, 7]
-    thr = tune_thresholds(p, label, truth, ids)
-    assert np.array_equal(thr, _loop_thresholds(p, label, truth, ids))
+    thr, loop = both(tune_thresholds, p, label, truth, ids)
+    assert np.array_equal(thr, loop)
     assert len(np.unique(thr[:8])) > 1
     classes = np.array([0, 1, 2, 3, 5, 6, 7])
     t = np.where(np.isin(truth, classes), truth, 0)
     raw = rng.random((n, len(classes))) + 2.0 * (classes[None, :] == t[:, None]) * (rng.random(n) < 0.6)[:, None]
     proba = np.round(raw / raw.sum(1, keepdims=True), 2)          # rounded: ties between classes
-    bias = tune_bias(proba, classes, t, ids)
-    assert np.array_equal(bias, _loop_bias(proba, classes, t, ids))
+    bias, loop = both(tune_bias, proba, classes, t, ids)
+    assert np.array_equal(bias, loop)
     assert np.any(bias != 0)
 
 

@@ -102,7 +102,34 @@ def _bench_models():
     return _MODELS
 
 
-def bench_remove_or_flip(n: int, models: dict, campaigns: int = 3) -> dict:
+def pipeline_spec():
+    """The features lt-pipeline's applied remove-or-flip model uses by default: the histogram,
+    v_norm, the neighbourhood aggregates and the local shape (``[clean]`` neighbourhood and
+    geometry on)."""
+    from ..features import FeatureSpec
+    from ..pipeline.config import DEFAULTS
+    c = DEFAULTS["clean"]
+    return FeatureSpec(neighbourhood=bool(c["neighbourhood"]), geometry=bool(c["geometry"] and c["neighbourhood"]))
+
+
+def _pipeline_models():
+    """Remove-or-flip on :func:`pipeline_spec`'s features (n_iter 0, as the pipeline trains without a
+    search: LightGBM's defaults with the cheaper setting), trained once per process."""
+    if "pipeline" not in _MODELS:
+        from ..cleaning.learned import LabelFlipper, NoiseRemover, RemoveOrFlip
+        from ..cleaning.synthetic import planted_noise
+        from ..features import point_features
+        spec = pipeline_spec()
+        train = planted_noise(40_000, seed=0)
+        X = point_features(train.cloud, spec)
+        rem = NoiseRemover(n_iter=0, random_state=0).fit(X, train.label, train.truth)
+        flip = LabelFlipper(n_iter=0, random_state=0).fit(X, train.truth)
+        _MODELS["pipeline"] = {"spec": spec, "train": train, "X": X,
+                               "remove_or_flip": RemoveOrFlip.from_models(rem, flip)}
+    return _MODELS["pipeline"]
+
+
+def bench_remove_or_flip(n: int, models: dict, campaigns: int = 3, spec=None) -> dict:
     """Points/s per core of what ``lt-clean apply`` does per chunk with the pipeline's method,
     remove-or-flip: features from the point record (``point_features``) and both models' decisions
     (one distinct-row pass for both), on transfer-like points (planted-noise vote histograms,
@@ -114,15 +141,18 @@ def bench_remove_or_flip(n: int, models: dict, campaigns: int = 3) -> dict:
     v = d.cloud["v_norm"]
     cloud = d.cloud.with_fields(v_norm=(np.round(v * campaigns) / campaigns).astype(v.dtype))
     rof = models["remove_or_flip"]
-    spec = models["train"].spec
-    rof.decide(models["train"].X[:2000], models["train"].label[:2000])   # compiled kernels loaded
+    spec = spec or models["train"].spec
+    train_X = models.get("X", models["train"].X)
+    rof.decide(train_X[:2000], models["train"].label[:2000])   # compiled kernels loaded
+    point_features(cloud[:2000], spec)
     c0 = time.process_time()
     X = point_features(cloud, spec)
     c1 = time.process_time()
     clean, keep, action = rof.decide(X, d.label)
     c2 = time.process_time()
     trees = {"remove": rof.remover_.forest_.num_trees, "flip": rof.flipper_.forest_.num_trees}
-    return {"points": n, "points_per_s": n / (c2 - c0), "features_points_per_s": n / (c1 - c0),
+    return {"points": n, "features": list(spec.names()), "points_per_s": n / (c2 - c0),
+            "features_points_per_s": n / (c1 - c0),
             "decisions_points_per_s": n / (c2 - c1), "distinct_rows": int(len(unique_rows(X)[0])),
             "trees": trees, "flip_classes": int(rof.flipper_.forest_.num_class),
             "kept_share": float(np.mean(keep))}
@@ -143,6 +173,8 @@ def bench_inference(scale: float = 1.0) -> Measurement:
     unique = benchmark(booster, rng.random((max(20_000, n // 5), train.X.shape[1])).astype(np.float32),
                        repeats=1, threads=1, rows="uniform random rows, all distinct")
     rof = bench_remove_or_flip(n, models)
+    pipe = _pipeline_models()
+    rof_pipe = bench_remove_or_flip(n, pipe, spec=pipe["spec"])
     return Measurement("cleaning_inference", "points/s", real["compiled_points_per_s"], real["lightgbm_points_per_s"],
                        "LightGBM Booster.predict (1 thread)", goal=">= 1 M points/s per core (all-distinct rows too)",
                        extra={k: real[k] for k in ("rows", "points", "distinct_rows", "trees", "threads",
@@ -154,7 +186,7 @@ def bench_inference(scale: float = 1.0) -> Measurement:
                                                                  "compiled_scalar_direct_points_per_s",
                                                                  "lightgbm_points_per_s", "max_abs_difference",
                                                                  "same_decisions")},
-                          "remove_or_flip": rof})
+                          "remove_or_flip": rof, "remove_or_flip_pipeline": rof_pipe})
 
 
 def _table1_sample(n: int, seed: int = 5):
@@ -173,7 +205,7 @@ def _table1_sample(n: int, seed: int = 5):
     return Sample(X, hist, d.label, d.truth, d.cloud.xyz[:, :2].astype(np.float64), tile % 5 == 2, tile), keys, specs
 
 
-def _table1_fits(sample, keys, specs, seed: int = 0) -> dict:
+def _table1_fits(sample, keys, specs, seed: int = 0, only: str | None = None) -> dict:
     """Every learned Table 1 column of the demo (Removed, Flipped, both tuned, both remove-or-flip
     per feature set; LightGBM defaults, n_iter = 0): test mean IoU per column."""
     from ..cleaning.learned import RemoveOrFlip
@@ -181,6 +213,8 @@ def _table1_fits(sample, keys, specs, seed: int = 0) -> dict:
     idx = {k: i for i, k in enumerate(keys)}
     out = {}
     for plain, tuned, suffix in (("hv", "hvd", ""), ("hv_nb", "hvd_nb", " +nb"), ("hv_nb_geo", "hvd_nb_geo", " +nb +geo")):
+        if only is not None and suffix != only:
+            continue
         fitted = {}
         for name, method, key, kw in ((f"Removed{suffix}", "remove", plain, {}), (f"Flipped{suffix}", "flip", plain, {}),
                                       (f"Removed tuned{suffix}", "remove", tuned, {"tuned": True}),
@@ -204,6 +238,9 @@ def bench_training(scale: float = 1.0) -> Measurement:
     from ..cleaning.learned import lightgbm_setting
     n = max(6000, int(30_000 * scale))
     sample, keys, specs = _table1_sample(n)
+    # Imports and compiled kernels loaded outside the timing (else the first setting pays them).
+    small = sample.take(np.flatnonzero(np.isin(sample.group, np.unique(sample.group)[:8])))
+    _table1_fits(small, keys[:2], specs, only="")
     cpu, miou = {}, {}
     for fast in (False, True):
         with lightgbm_setting(fast):

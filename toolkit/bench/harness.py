@@ -201,18 +201,21 @@ def run_cases(names=None, repeats: int = 3, scale: float = 1.0, cases=None, thre
 
 # Point-file passes over the whole campaign per pipeline stage, as lt-pipeline runs with its default
 # ``intermediate = "las"``: (LAZ reads, LAZ writes, LAS reads, LAS writes). The evaluations and the
-# training sample touch only the ground-truth subset and are left out. The transfer names its
-# strips ``.laz`` itself (toolkit/transfer/strip.py), so it and the stages reading its output
-# (align, occupancy) still pay LAZ; occupancy, cluster and clean write uncompressed LAS; the
-# export reads LAS and writes the LAZ tiles.
+# training sample touch only the ground-truth subset and are left out. The campaign's raw strips
+# are LAZ (one compressed read, by the transfer); the transfer writes its strips in the declared
+# intermediate format like the later stages (being switched to it, issue 20 item 4: counted as
+# LAS here), so align and occupancy read LAS; the export reads LAS and writes the LAZ tiles:
+# one compressed read and one compressed write in all.
 POINT_PASSES = {
-    "transfer": (1, 1, 0, 0),   # raw strips in, strips with hist_* out
-    "align": (1, 0, 0, 0),      # sample_strip: one voxel sample per strip (ICP runs on the samples)
-    "occupancy": (2, 0, 0, 1),  # bucket_strip reads; write_strip replays and writes v_count / v_norm
+    "transfer": (1, 0, 0, 1),   # raw LAZ strips in, strips with hist_* out
+    "align": (0, 0, 1, 0),      # sample_strip: one voxel sample per strip (ICP runs on the samples)
+    "occupancy": (0, 0, 2, 1),  # bucket_strip reads; write_strip replays and writes v_count / v_norm
     "cluster": (0, 0, 2, 1),    # a bounded sample per strip, then the assignment pass
     "clean": (0, 0, 1, 1),      # apply_strip
     "export": (0, 1, 1, 0),     # the training tiles
 }
+#: The passes while the transfer still wrote LAZ (storage_passes.md, 18 Dec: 4 + 2 LAZ, 4 + 3 LAS).
+TRANSFER_LAZ_PASSES = {**POINT_PASSES, "transfer": (1, 1, 0, 0), "align": (1, 0, 0, 0), "occupancy": (2, 0, 0, 1)}
 #: (LAZ reads, LAZ writes) per stage: the compressed passes of :data:`POINT_PASSES`.
 LAZ_PASSES = {k: (v[0], v[1]) for k, v in POINT_PASSES.items()}
 #: Every pass compressed: the chain before intermediate strips were LAS (8 reads + 5 writes).
@@ -243,6 +246,19 @@ def _views_per_point(rate: dict, given: float | None) -> tuple[float, str, dict]
     return 4.0, "assumed (nothing measured)", measured
 
 
+def _transfer_default_path(result: dict | None) -> dict:
+    """Which transfer path the projection's rate is (the case's headline: ray tracing with
+    per-voxel probes) and whether that is lt-transfer's default (``TransferOptions()``): a faster
+    default path the case does not time would make the projection pessimistic, a slower one optimistic."""
+    from ..transfer.core import TransferOptions
+    d = TransferOptions()
+    measured = {"occlusion": "raytrace", "trace_per_voxel": True}
+    if result and isinstance(result.get("extra", {}).get("default_path"), dict):
+        measured = result["extra"]["default_path"]        # a case that records its own path
+    default = {k: getattr(d, k) for k in measured if hasattr(d, k)}
+    return {"measured": measured, "default": default, "is_default": measured == default}
+
+
 def projected_campaign_hours(results: list[dict], points: float = 1e9, images: float = 1e4,
                              views_per_point: float | None = None, cores: int = 16,
                              laz_reads: int | None = None, laz_writes: int | None = None,
@@ -260,7 +276,10 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
     measured); ICP ``points / tile_points`` tiles at the ``icp_tile`` case's CPU seconds per tile;
     point I/O over :data:`POINT_PASSES`: LAZ ``points * (reads / read_rate + writes / write_rate)``
     and the same for the uncompressed LAS passes (CPU-time rates when measured).
-    ``views_per_point``: measured on the transfer case's street unless given. Linear in cores:
+    The transfer's rate must be lt-transfer's default path (``assumptions.transfer_path``; a case
+    timing another path is listed under ``missing``, so no goal is claimed on it); the cleaning's is
+    remove-or-flip with the pipeline's default features (neighbourhood and local shape) where the
+    inference case measures it. ``views_per_point``: measured on the transfer case's street unless given. Linear in cores:
     every stage is a map over independent strips / tiles / chunks / image blocks.
 
     >>> r = [{"case": "segmentation_espnetv2", "status": "ok", "ours": 10.0},
@@ -290,11 +309,15 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
 
     seg = rate.get("segmentation_espnetv2", {})
     use("segment", "segmentation_espnetv2", images)
+    default_path = _transfer_default_path(rate.get("transfer_end_to_end"))
     use("transfer", "transfer_end_to_end", points * views)
     use("occupancy", "occupancy_counting", points)
-    rof = rate.get("cleaning_inference", {}).get("extra", {}).get("remove_or_flip", {})
+    ci = rate.get("cleaning_inference", {}).get("extra", {})
+    rof = ci.get("remove_or_flip_pipeline") or ci.get("remove_or_flip", {})
     if rof.get("points_per_s"):
-        use("clean", "cleaning_inference", points, rof["points_per_s"], " (remove-or-flip, features included)")
+        what = (" (remove-or-flip, the pipeline's default features incl. neighbourhood and local shape)"
+                if ci.get("remove_or_flip_pipeline") else " (remove-or-flip, histogram features included)")
+        use("clean", "cleaning_inference", points, rof["points_per_s"], what)
     else:
         use("clean", "cleaning_inference", points)
     use("icp", "icp_tile", points / tile_points, what=f" ({points / tile_points:.4g} tiles of {tile_points:.3g} points)")
@@ -317,6 +340,9 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
             missing.append("las_io: case laz_read without LAS rates")
     if "laz_io" not in parts:
         missing.append("laz_io: case laz_read not measured")
+    if "transfer" in parts and not default_path["is_default"]:
+        missing.append(f"transfer: the case times {default_path['measured']}, lt-transfer's default is "
+                       f"{default_path['default']}")
     assumptions = {
         "points": points, "images": images, "views_per_point": views, "views_per_point_source": views_source,
         "views_per_point_measured": views_measured, "cores": cores,
@@ -328,6 +354,7 @@ def projected_campaign_hours(results: list[dict], points: float = 1e9, images: f
         "laz_passes_before": {"reads": sum(r for r, _ in ALL_LAZ_PASSES.values()),
                               "writes": sum(w for _, w in ALL_LAZ_PASSES.values())},
         "icp_tile_points": tile_points,
+        "transfer_path": default_path,
         "rates": "per core: CPU seconds of one single-threaded process where the case measures them",
         "scaling": "linear in cores (stages are maps over independent strips / tiles / chunks / image blocks)",
         "not_included": [

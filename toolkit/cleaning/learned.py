@@ -71,8 +71,12 @@ FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
 # Without a search: fewer, smaller trees at a larger step (measured, lt-bench cleaning_training: with
 # 100 rounds of 31 leaves the early stopping hardly stopped, and boosting plus the trees' own
 # inference on both splits was the cost).
-FAST_BINARY = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15}
-FAST_MULTICLASS = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "subsample": 0.5}
+# Trees at most 4 deep (15 leaves fit): the compiled forest walks complete trees, so a 15-leaf tree
+# grown leaf-wise to depth 8 costs the inference 256 slots where depth 4 costs 16; the binary task
+# also on half the rows and 80 % of the columns per round, as the multiclass one.
+FAST_BINARY = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "max_depth": 4, "subsample": 0.5,
+               "subsample_freq": 1, "colsample_bytree": 0.8}
+FAST_MULTICLASS = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "max_depth": 4, "subsample": 0.5}
 EARLY_STOPPING = {"validation": 0.1, "patience": 10}
 SEARCH_SAMPLE = 20_000
 
@@ -271,6 +275,8 @@ def tune_thresholds(p_ok, label, truth, ids, per_class: bool = True, passes: int
     """
     p_ok = np.asarray(p_ok, np.float64)
     label, truth = np.asarray(label, np.int64), np.asarray(truth, np.int64)
+    if not FAST:
+        return _tune_thresholds_loop(p_ok, label, truth, ids, per_class, passes)
     g = len(THRESHOLD_GRID)
     present = np.unique(truth[truth < K_CLASSES])
     ok = (truth < K_CLASSES) & (label < K_CLASSES)
@@ -317,6 +323,8 @@ def tune_bias(proba, classes, truth, ids, passes: int = 2) -> np.ndarray:
     logp = np.log(np.clip(np.asarray(proba, np.float64), 1e-9, 1.0))
     classes = np.asarray(classes, np.int64)
     truth = np.asarray(truth, np.int64)
+    if not FAST:
+        return _tune_bias_loop(logp, classes, truth, ids, passes)
     bias = np.zeros(len(classes))
     n, k = logp.shape
     ok = truth < K_CLASSES
@@ -347,6 +355,59 @@ def tune_bias(proba, classes, truth, ids, passes: int = 2) -> np.ndarray:
                 bias = bias.copy()
                 bias[j] = BIAS_GRID[pick]
                 changed = True
+        if not changed:
+            break
+    return bias
+
+
+def _tune_thresholds_loop(p_ok, label, truth, ids, per_class: bool = True, passes: int = 2) -> np.ndarray:
+    """:func:`tune_thresholds` as it was before issue 20: one confusion matrix per candidate (the
+    earlier setting, ``lightgbm_setting(False)``, runs it; the same choices)."""
+    present = np.unique(truth[truth < K_CLASSES])
+    scores = [mean_iou_of(_confusion19(truth, label, p_ok >= t), ids, present) for t in THRESHOLD_GRID]
+    thr = np.full(K_CLASSES, THRESHOLD_GRID[int(np.argmax(scores))])
+    if not per_class:
+        return thr
+    cm = _confusion19(truth, label, p_ok >= thr[np.minimum(label, K_CLASSES - 1)])
+    best = mean_iou_of(cm, ids, present)
+    present = [c for c in np.unique(label) if c < K_CLASSES]
+    for _ in range(passes):
+        changed = False
+        for c in present:
+            sel = label == c
+            tc, pc = truth[sel], p_ok[sel]
+            base = cm.copy()
+            base[:, c] = 0
+            for t in THRESHOLD_GRID:
+                trial = base.copy()
+                trial[:, c] = np.bincount(tc[(pc >= t) & (tc < K_CLASSES)], minlength=K_CLASSES)
+                score = mean_iou_of(trial, ids, present)
+                if score > best + 1e-12:
+                    best, thr[c], cm, changed = score, t, trial, True
+        if not changed:
+            break
+    return thr
+
+
+def _tune_bias_loop(logp, classes, truth, ids, passes: int = 2) -> np.ndarray:
+    """:func:`tune_bias` as it was before issue 20: one argmax and confusion per candidate."""
+    bias = np.zeros(len(classes))
+
+    def score(b):
+        return mean_iou_of(_confusion19(truth, classes[np.argmax(logp + b, axis=1)]), ids)
+
+    best = score(bias)
+    for _ in range(passes):
+        changed = False
+        for j in range(len(classes)):
+            for v in BIAS_GRID:
+                if v == bias[j]:
+                    continue
+                trial = bias.copy()
+                trial[j] = v
+                s = score(trial)
+                if s > best + 1e-12:
+                    best, bias, changed = s, trial, True
         if not changed:
             break
     return bias
