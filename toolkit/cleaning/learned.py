@@ -58,14 +58,17 @@ DEFAULT_MULTICLASS_PARAMS = {"n_estimators": 100, "num_leaves": 31, "max_depth":
 
 # Cheaper LightGBM (issue 20, part 5), the same columns and methods: 63 histogram bins instead
 # of 255 and column-wise histograms fixed (no layout test per fit) for every fit; without a search
-# (n_iter = 0), early stopping on a stratified 10 % of the training points (patience 10 rounds,
-# at most n_estimators; 40 rounds of 15 leaves at learning rate 0.3 instead of 100 of 31 at 0.1
-# (binary) / 0.05 (multiclass), the multiclass task on half the rows per round), and the round count it found is what the out-of-fold fits of the tuned variants use;
-# with a search, the cross-validated candidates see at most SEARCH_SAMPLE points and only the best
-# is refitted on all. It was off once because confident learning then missed its planted labels:
-# that was the confident cleaner's rule for new points, which lacked cleanlab's last step (see
+# (n_iter = 0), early stopping on a stratified 10 % of the training points (patience 10 rounds)
+# of at most 40 rounds of 15-leaf trees at most 4 deep at learning rate 0.3 (instead of 100 rounds
+# of 31 leaves at 0.1 (binary) / 0.05 (multiclass)), each round on half the rows; the round count
+# it found is what the out-of-fold fits of the tuned variants use, on 2 folds instead of 3; the
+# tuned rules' searches score all candidates of a step at once. With a search, the
+# cross-validated candidates see at most SEARCH_SAMPLE points and only the best is refitted on
+# all. It was off once because confident learning then missed its planted labels: that was the
+# confident cleaner's rule for new points, which lacked cleanlab's last step (see
 # confident.confident_issues), not the LightGBM setting. ``lightgbm_setting(False)`` restores the
-# earlier setting (lt-bench's cleaning_training case measures both in one run).
+# earlier setting and code (lt-bench's cleaning_training case measures both in one run;
+# docs/results/clean_cost.md).
 FAST = True
 FAST_PARAMS = {"max_bin": 63, "force_col_wise": True}
 # Without a search: fewer, smaller trees at a larger step (measured, lt-bench cleaning_training: with
@@ -78,6 +81,10 @@ FAST_BINARY = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "max_
                "subsample_freq": 1, "colsample_bytree": 0.8}
 FAST_MULTICLASS = {"learning_rate": 0.3, "n_estimators": 40, "num_leaves": 15, "max_depth": 4, "subsample": 0.5}
 EARLY_STOPPING = {"validation": 0.1, "patience": 10}
+# The tuned rules' out-of-fold probabilities on 2 folds of whole tiles instead of ``cv`` (3): each
+# point's probability from a model of the other half (measured, lt-bench cleaning_training, 7 500
+# points: with 3 folds the out-of-fold fits were the largest cost left, 3.68x in all).
+OOF_FOLDS = 2
 SEARCH_SAMPLE = 20_000
 
 
@@ -431,6 +438,8 @@ def out_of_fold(X, y, objective: str, params: dict, cv: int, random_state, n_job
     k = int(np.max(y)) + 1
     out = np.zeros(len(y)) if objective == "binary" else np.zeros((len(y), k))
     _, counts = np.unique(y, return_counts=True)
+    if FAST:
+        cv = min(cv, OOF_FOLDS)
     folds = cv_splitter(int(max(2, min(cv, counts.min()))), seed, groups)
     for tr, te in folds.split(X, y, groups):
         m = LGBMClassifier(objective=objective, verbose=-1, n_jobs=n_jobs, random_state=seed, **(params or {}))
