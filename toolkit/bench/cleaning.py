@@ -234,7 +234,8 @@ def bench_training(scale: float = 1.0) -> Measurement:
     Flipped, their tuned variants and both remove-or-flip, on three feature sets; n_iter = 0) with
     the cheaper LightGBM setting (``learned.FAST``) against the earlier one, same sample, same run.
     The rate is tables per CPU-hour (ratio = earlier CPU-s / cheaper CPU-s); ``extra`` holds every
-    column's test mean IoU under both settings and the largest loss."""
+    column's test mean IoU under both settings and the largest loss. Imports and compiled kernels
+    are loaded by a small fit before either setting is timed."""
     from ..cleaning.learned import lightgbm_setting
     n = max(6000, int(30_000 * scale))
     sample, keys, specs = _table1_sample(n)
@@ -249,7 +250,8 @@ def bench_training(scale: float = 1.0) -> Measurement:
             cpu[fast] = time.process_time() - c0
     loss = max(miou[False][k] - miou[True][k] for k in miou[False])
     return Measurement("cleaning_training", "tables/CPU-h", 3600.0 / cpu[True], 3600.0 / cpu[False],
-                       "the earlier LightGBM setting (255 bins, 100 rounds, multiclass at learning rate 0.05)",
+                       "the earlier setting (255 bins, 100 rounds of 31 leaves, multiclass at learning rate 0.05, "
+                       "3-fold out-of-fold fits, plain-loop rule searches)",
                        goal=">= 4x the earlier setting, same columns",
                        extra={"points": n, "cpu_s_cheaper": cpu[True], "cpu_s_earlier": cpu[False],
                               "test_mean_iou_cheaper": miou[True], "test_mean_iou_earlier": miou[False],
