@@ -526,6 +526,35 @@ def test_tuned_thresholds_never_worse_than_the_fixed_rule_on_the_data_they_see(r
     assert len(np.unique(thr[:6])) > 1                          # per class, not one global value
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vectorised_rule_searches_choose_what_the_plain_loops_choose(seed):
+    from toolkit.cleaning.learned import lightgbm_setting, tune_bias, tune_thresholds
+
+    def both(func, *args):          # the earlier setting runs the plain loops of before issue 20
+        with lightgbm_setting(True):
+            fast = func(*args)
+        with lightgbm_setting(False):
+            return fast, func(*args)
+    rng = np.random.default_rng(seed)
+    n = 3000
+    truth = rng.integers(0, 8, n)
+    label = np.where(rng.random(n) < 0.7, truth, rng.integers(0, 9, n))
+    label[:20] = 255                                              # points without a label
+    # probabilities on a coarse grid, so ties with the thresholds and between classes occur
+    p = np.round(np.clip((label == truth) * 0.5 + rng.random(n) * np.where(label < 3, 0.6, 1.0), 0, 1) * 20) / 20
+    ids = [0, 1, 2, 3, 5, 7]
+    thr, loop = both(tune_thresholds, p, label, truth, ids)
+    assert np.array_equal(thr, loop)
+    assert len(np.unique(thr[:8])) > 1
+    classes = np.array([0, 1, 2, 3, 5, 6, 7])
+    t = np.where(np.isin(truth, classes), truth, 0)
+    raw = rng.random((n, len(classes))) + 2.0 * (classes[None, :] == t[:, None]) * (rng.random(n) < 0.6)[:, None]
+    proba = np.round(raw / raw.sum(1, keepdims=True), 2)          # rounded: ties between classes
+    bias, loop = both(tune_bias, proba, classes, t, ids)
+    assert np.array_equal(bias, loop)
+    assert np.any(bias != 0)
+
+
 @pytest.fixture(scope="module")
 def tuned(planted):
     d, tr, te = planted
