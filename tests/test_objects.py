@@ -122,7 +122,7 @@ def test_the_stage_pass_keeps_the_street_accuracy(street, tmp_path, evidence):
 
     base = toolkit.transfer.run(street, tmp_path / "base", TransferOptions(objects=False))
     obj = toolkit.transfer.run(street, tmp_path / "obj", TransferOptions(objects=True, objects_evidence=evidence))
-    assert TransferOptions().objects is False                   # an option: the defaults are unchanged
+    assert TransferOptions().objects == "frames"                # on by default for frame campaigns only
     assert obj.total["points"] == base.total["points"]
     assert obj.total["gt_accuracy_seen"] >= base.total["gt_accuracy_seen"] - 0.002
     assert obj.total["seen"] >= base.total["seen"]
@@ -166,5 +166,27 @@ def test_lt_transfer_reads_the_object_flags():
     args = tool.build_parser().parse_args(["--dataset", "d", "--out", "o", "--objects", "--objects-evidence", "votes"])
     opts = options_from_args(TransferOptions, args)
     assert opts.objects is True and opts.objects_evidence == "votes"
-    assert options_from_args(TransferOptions, tool.build_parser().parse_args(["--dataset", "d", "--out", "o"])).objects \
-        is False
+    def parsed(*extra):
+        return options_from_args(TransferOptions, tool.build_parser().parse_args(["--dataset", "d", "--out", "o",
+                                                                                   *extra])).objects
+    assert parsed() == "frames"                                  # the default: single-scan frame campaigns only
+    assert parsed("--objects", "off") is False and parsed("--no-objects") is False
+    assert parsed("--objects", "frames") == "frames" and parsed("--objects", "on") is True
+
+
+def test_the_default_runs_the_pass_on_frame_campaigns_only():
+    from types import SimpleNamespace
+
+    from toolkit.transfer.objects import applies_to
+
+    frames, strip = SimpleNamespace(is_frames=True), SimpleNamespace(is_frames=False)
+    default = TransferOptions()
+    assert applies_to(default, frames) and not applies_to(default, strip)
+    assert applies_to(TransferOptions(objects=True), strip)
+    assert not applies_to(TransferOptions(objects=False), frames)
+    from toolkit.errors import InputError
+    from toolkit.transfer.objects import check_options
+
+    check_options(default)
+    with pytest.raises(InputError, match="--objects"):
+        check_options(TransferOptions(objects="sometimes"))

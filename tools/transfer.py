@@ -44,6 +44,15 @@ def _d(name):
     return default_of(TransferOptions, name)
 
 
+def _objects_choice(text: str):
+    """--objects on|off|frames (also true/false, yes/no) to the option's value."""
+    value = {"on": True, "true": True, "yes": True, "off": False, "false": False, "no": False,
+             "frames": "frames"}.get(str(text).lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected on, off or frames, got {text!r}")
+    return value
+
+
 def build_parser():
     p = make_parser("lt-transfer", "Transfer image labels to the strips' points: per-point 20-bin label histograms, "
                     "majority label, entropy, with occlusion by voxel ray tracing (or a z-buffer).")
@@ -86,10 +95,14 @@ def build_parser():
                    help="label-bleed guard: drop a vote where a point nearer by more than 0.5 m + 10 %% of its depth "
                    "lies within this many pixels with the same label (the point took the label of the object in "
                    "front of it; 0: off; default %(default)s)")
-    p.add_argument("--objects", action=argparse.BooleanOptionalAction, default=_d("objects"),
+    p.add_argument("--objects", type=_objects_choice, nargs="?", const=True, default=_d("objects"),
+                   metavar="on|off|frames",
                    help="object consistency after the transfer: each compact off-ground object whose points mostly "
                    "carry one thing class (car, person, ...) takes it on all its points, stray thing votes on the "
-                   "ground are dropped (default off; docs/results/objects_real.md)")
+                   "ground are dropped; frames: only for single-scan frame campaigns (lt-import's KITTI / nuScenes), "
+                   "whose strips are small (default %(default)s; docs/results/objects_real.md)")
+    p.add_argument("--no-objects", dest="objects", action="store_const", const=False,
+                   help="the same as --objects off")
     p.add_argument("--objects-evidence", choices=("unfiltered", "votes"), default=_d("objects_evidence"),
                    help="what decides an object: its votes before the confidence filter (unfiltered: a second pass "
                    "without --min-confidence where it dropped votes) or the kept votes (default %(default)s)")

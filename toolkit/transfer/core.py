@@ -122,7 +122,9 @@ class TransferOptions:
         over a silhouette); the surfaces are the view's other voting points. Unlike ``edge_px``, a
         point whose label differs from the nearer object's keeps its vote. With ``filter_classes``
         ``all`` a slanted surface (far road above near road in the image) counts as a jump too.
-    objects, objects_evidence : object consistency after the transfer (off by default, ``lt-transfer --objects``;
+    objects, objects_evidence : object consistency after the transfer (``lt-transfer --objects on|off|frames``;
+        default ``frames``: on for ``kind = "frames"`` campaigns, whose strips are single scans, off
+        for trajectory strips, which the pass would read whole into memory;
         :mod:`toolkit.transfer.objects`, docs/results/objects_real.md): every compact off-ground
         object whose points mostly carry one thing class takes that class on all its points, and
         stray thing votes on the ground are dropped. ``objects_evidence``: ``unfiltered`` decides
@@ -162,7 +164,7 @@ class TransferOptions:
     filter_classes: str = "things"
     bleed_px: int = 8
     # -- object consistency after the transfer (toolkit/transfer/objects.py, docs/results/objects_real.md) --
-    objects: bool = False
+    objects: bool | str = "frames"
     objects_evidence: str = "unfiltered"
 
     def __post_init__(self):

@@ -232,12 +232,20 @@ def _majority(hist: np.ndarray) -> np.ndarray:
 EVIDENCE = ("unfiltered", "votes")
 
 
+def applies_to(opts, campaign) -> bool:
+    """Whether the object pass runs on ``campaign``'s strips: ``objects`` true, or ``"frames"`` and a
+    ``kind = "frames"`` campaign (single scans: the pass holds a whole strip in memory, which a
+    long trajectory strip would not bound)."""
+    return opts.objects is True or (opts.objects == "frames" and campaign.is_frames)
+
+
 def check_options(opts) -> None:
     """The object options of a :class:`~toolkit.transfer.core.TransferOptions` (one error line)."""
     from ..errors import InputError
 
-    if not isinstance(opts.objects, bool):
-        raise InputError("--objects", f"expected true or false, got {opts.objects!r}", "write true or false")
+    if not (isinstance(opts.objects, bool) or opts.objects == "frames"):
+        raise InputError("--objects", f"expected true, false or \"frames\", got {opts.objects!r}",
+                         "write true, false or \"frames\" (on for single-scan frame campaigns only)")
     if opts.objects_evidence not in EVIDENCE:
         raise InputError("--objects-evidence", f"unknown choice {opts.objects_evidence!r}",
                          f"use one of {', '.join(EVIDENCE)}")

@@ -212,6 +212,12 @@ def _object_pass(ds, out: Path, opts: TransferOptions, tasks, results, executor,
     from ..parallel import Executor
     from .strip import strip_tasks
 
+    from .objects import applies_to
+
+    on = {c.index for c in ds.campaigns if applies_to(opts, c)}
+    tasks = [t for t in tasks if t.campaign in on]
+    if not tasks:
+        return
     evidence = {}
     tmp = out / f"{TMP_PREFIX}objects-evidence"
     try:
