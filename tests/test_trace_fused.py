@@ -129,3 +129,101 @@ def test_fused_path_refuses_points_beyond_the_key_range_like_the_grid():
     opts2 = replace(opts, trace_per_voxel=False)
     with pytest.raises(InputError, match="km from the grid origin"):
         occlusion_decisions(xyz, cam, Pose.identity(), opts2, grid_origin=np.zeros(3))
+
+
+# -- the probes without a sort (occlusion._probe_cells) and split into child cells -------------------
+def _street_view(street, every=4):
+    from toolkit.dataset import open_dataset
+    from toolkit.io.las import LasSource
+    from toolkit.transfer.strip import _load_view
+
+    ds = open_dataset(street)
+    camp = ds.campaigns[0]
+    src = LasSource(camp.strips[0])
+    cloud = src.read()
+    return cloud, src, [_load_view(ds, camp, im, False) for im in camp.images[::every]]
+
+
+def test_unsplit_probe_cells_are_the_sorted_kernel_bit_for_bit(rng):
+    from test_transfer import boxes_on_plane
+    from toolkit.transfer.occlusion import occluded_pyramid_grouped, occluded_pyramid_grouped_keys
+
+    pts = boxes_on_plane(rng, 60000, 0.03)
+    pts = pts[rng.permutation(len(pts))]                 # any order: the probes must not depend on it
+    grid = VoxelGrid.from_points(pts, 0.1, levels=5)
+    centre = np.array([0.4, -0.3, 2.4])
+    qidx = np.flatnonzero(rng.random(len(pts)) < 0.7)
+    for level in (0, 1, 2, 3):
+        keys = np.empty(len(qidx), np.int64)
+        _pack_level(cell_indices(pts[qidx], grid.origin, 0.1), level, keys)
+        sorted_kernel = occluded_pyramid_grouped(grid, pts[qidx], centre, 0.2, 0.03, 2, 2.0, group_level=level,
+                                                 probes=6)
+        got = occluded_pyramid_grouped_keys(grid, pts, qidx, keys, centre, 0.2, 0.03, 2, 2.0, group_level=level)
+        np.testing.assert_array_equal(got, sorted_kernel)
+        assert 0.05 < got.mean() < 0.95
+
+
+def test_a_cell_whose_probes_differ_is_split_and_its_children_probed():
+    from toolkit.transfer.occlusion import occluded_pyramid, occluded_pyramid_grouped_keys
+
+    # A wall of voxels at x = 5.0-5.1 m, z < 0.1 hides the lower level-1 cells (20 cm) of a
+    # level-2 cell (40 cm) at x = 8.0-8.4 from a camera at x = 2, z = 0 (rays from z < 0.198 meet
+    # it): the cell's probes differ; split, each child's probes agree.
+    wall = np.array([[50, j, 0] for j in range(-8, 12)])
+    grid0 = VoxelGrid.from_cells(wall, 0.1, np.zeros(3), levels=3)
+    g = np.arange(0.01, 0.4, 0.035)
+    cell = np.array([[8.05, y, z] for y in g for z in g])
+    centre = np.array([2.0, 0.2, 0.0])
+    grid = VoxelGrid.from_points(np.vstack([grid0.cells0() * 0.1 + 0.05, cell]), 0.1, np.zeros(3), levels=3)
+    exact = occluded_pyramid(grid, cell, centre, 0.2)
+    assert exact.any() and not exact.all()
+    qidx = np.arange(len(cell), dtype=np.int64)
+    keys = np.empty(len(cell), np.int64)
+    _pack_level(cell_indices(cell, grid.origin, 0.1), 2, keys)
+    for split in (None, 1, 0):
+        got = occluded_pyramid_grouped_keys(grid, cell, qidx, keys, centre, 0.2, group_level=2, split_level=split)
+        np.testing.assert_array_equal(got, exact)
+
+
+def _exact_agreement(xyz, cam, pose, opts, **kw):
+    a = occlusion_decisions(xyz, cam, pose, opts, **kw)
+    b = occlusion_decisions(xyz, cam, pose, replace(opts, trace_per_voxel=False), **kw)
+    c = occlusion_decisions(xyz, cam, pose, replace(opts, trace_split_level=None), **kw)
+    assert (a.in_image == b.in_image).all() and (a.in_image == c.in_image).all()
+    q = a.in_image
+    return int((a.hidden == b.hidden)[q].sum()), int((a.hidden == c.hidden)[q].sum()), int(q.sum())
+
+
+def test_split_probes_agree_with_the_exact_tracer_on_the_street(street):
+    cloud, src, views = _street_view(street, 3)
+    opts = TransferOptions()
+    assert opts.trace_split_level is not None                     # the default splits
+    same = same_unsplit = total = 0
+    for v in views:
+        s, u, n = _exact_agreement(cloud.xyz, v.camera, v.pose, opts, grid_origin=opts.grid_origin(src.header.mins),
+                                   times=cloud["gps_time"], exposure_time=v.time, baseline=10.0)
+        same, same_unsplit, total = same + s, same_unsplit + u, total + n
+    assert total > 10_000 and same / total >= 0.999 and same_unsplit / total >= 0.999
+
+
+@pytest.mark.shared_data
+def test_split_probes_agree_with_the_exact_tracer_on_real_frames():
+    from toolkit.geometry import kitti, nuscenes
+    from toolkit.transfer.core import scanner_baseline
+
+    opts = TransferOptions()
+    same = same_unsplit = total = 0
+    for frame in kitti.frames(shared_path("kitti_object", "training")):
+        cal = kitti.read_calib(frame.calib)
+        xyz = kitti.read_velodyne(frame.velodyne).xyz
+        s, u, n = _exact_agreement(xyz, cal.camera, cal.pose, opts, baseline=scanner_baseline(cal.pose.t))
+        assert n > 10_000 and s / n >= 0.999, (frame.frame, s / n)
+        same, same_unsplit, total = same + s, same_unsplit + u, total + n
+    calib = shared_path("nuscenes_sample", "calib.json")
+    xyz = nuscenes.read_sweep(nuscenes.sweep_path(calib)).xyz
+    for c in nuscenes.read_calib(calib).values():
+        s, u, n = _exact_agreement(xyz, c.camera, c.pose, opts, baseline=scanner_baseline(c.pose.t))
+        same, same_unsplit, total = same + s, same_unsplit + u, total + n
+    assert same / total >= 0.999
+    # Measured: splitting changed no decision on these frames (the label quality of real_frames.md).
+    assert same_unsplit / total >= 0.9999

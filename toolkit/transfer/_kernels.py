@@ -554,16 +554,29 @@ def _voxel_groups(keys_sorted, pts_sorted, group_start, probe_b):
     return g
 
 
+@numba.njit(cache=True, inline="always")
+def group_level_of(d2, group_level, group_rel, voxel):
+    """The probe-cell level of a query ``sqrt(d2)`` metres from the camera: ``group_level``, made
+    finer while its cell edge exceeds ``group_rel`` x that distance (``group_rel`` <= 0: fixed)."""
+    lv = np.int64(group_level)
+    if group_rel > 0.0:
+        lim = group_rel * np.sqrt(d2)
+        while lv > 0 and voxel * float(np.int64(1) << lv) > lim:
+            lv -= 1
+    return lv
+
+
 # -- one view's occlusion inputs in one pass (core._decide's fused path) ---------------------------
 @numba.njit(cache=True)
 def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin, xmax, ymin, ymax, near, far,
-                            margin, origin, inv_v, group_level, ego_r2, qidx, qkeys, okeys, ego_d):
+                            margin, origin, inv_v, group_level, ego_r2, qidx, qkeys, okeys, ego_d, group_rel=0.0):
     """One pass over a view's candidates: the queries (in the image and the depth limits), the
     occluders (queries, and points in the frustum widened by ``margin``: the test of
     ``views._frustum_kernel``) as level-0 voxel keys, and the distances to ``C`` of the occluders
     nearer than ``sqrt(ego_r2)`` (for ``core.ego_margin``).
 
-    Writes ``qidx`` (query indices), ``qkeys`` (their cell keys of level ``group_level``),
+    Writes ``qidx`` (query indices), ``qkeys`` (their cell keys of level ``group_level``, finer
+    near the camera with ``group_rel`` > 0: :func:`group_level_of`),
     ``okeys`` (occluder voxel keys, runs of equal consecutive keys written once) and ``ego_d``.
     Returns (queries, occluders, occluder keys written, ego distances, keys in range)."""
     nq = 0
@@ -574,6 +587,7 @@ def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin,
     lim = COORD_BIAS
     last = np.int64(-1)
     gl = np.int64(group_level)
+    voxel = 1.0 / inv_v
     for i in range(pts.shape[0]):
         q = valid[i] and depth[i] >= min_depth and depth[i] <= max_depth
         dx = pts[i, 0] - C[0]
@@ -603,11 +617,12 @@ def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin,
             okeys[nk] = key
             nk += 1
             last = key
+        d2 = dx * dx + dy * dy + dz * dz
         if q:
             qidx[nq] = i
-            qkeys[nq] = pack_key(gl, ci >> gl, cj >> gl, ck >> gl)
+            lv = group_level_of(d2, gl, group_rel, voxel)
+            qkeys[nq] = pack_key(lv, ci >> lv, cj >> lv, ck >> lv)
             nq += 1
-        d2 = dx * dx + dy * dy + dz * dz
         if d2 < ego_r2:
             ego_d[ne] = np.sqrt(d2)
             ne += 1
@@ -680,3 +695,191 @@ def _queries_far(valid, depth, min_depth, max_depth):
             if depth[i] > far:
                 far = depth[i]
     return nq, far
+
+
+# -- probes per cell without sorting the queries (occlusion.occluded_pyramid_grouped_keys) ----------
+@numba.njit(cache=True, inline="always")
+def _lex_less_at(pts, i, ext, g, q, a):
+    """Point i before the probe ``ext[g, q]`` comparing axis a first, then the next two axes."""
+    for r in range(3):
+        b = (a + r) % 3
+        if pts[i, b] < ext[g, q, b]:
+            return True
+        if pts[i, b] > ext[g, q, b]:
+            return False
+    return False
+
+
+@numba.njit(cache=True, inline="always")
+def _lex_more_at(pts, i, ext, g, q, a):
+    for r in range(3):
+        b = (a + r) % 3
+        if pts[i, b] > ext[g, q, b]:
+            return True
+        if pts[i, b] < ext[g, q, b]:
+            return False
+    return False
+
+
+@numba.njit(cache=True)
+def _group_ids(keys, max_groups, gid):
+    """The group of each of ``keys`` (any order; equal keys, one group), numbered in order of
+    first appearance, from a hash of the distinct keys (at most ``max_groups`` of them when > 0:
+    it sizes the table). Returns the number of groups."""
+    n = keys.shape[0]
+    if n == 0:
+        return 0
+    runs = 1
+    for i in range(1, n):
+        if keys[i] != keys[i - 1]:
+            runs += 1
+    if max_groups > 0 and max_groups < runs:
+        runs = max_groups
+    tsize = 16
+    while tsize < 2 * runs:
+        tsize *= 2
+    table = np.full(tsize, EMPTY_KEY, dtype=np.int64)
+    gid_of = np.empty(tsize, dtype=np.int64)
+    mask = np.int64(tsize - 1)
+    ng = 0
+    for n_ in range(n):
+        key = keys[n_]
+        if n_ > 0 and key == keys[n_ - 1]:
+            gid[n_] = gid[n_ - 1]
+            continue
+        s = _slot(key, mask)
+        while True:
+            cur = table[s]
+            if cur == key:
+                gid[n_] = gid_of[s]
+                break
+            if cur == EMPTY_KEY:
+                table[s] = key
+                gid_of[s] = ng
+                gid[n_] = ng
+                ng += 1
+                break
+            s = (s + 1) & mask
+    return ng
+
+
+@numba.njit(cache=True)
+def _group_probes(idx, gid, pts, probe, ext, size):
+    """One pass over the queries ``idx`` (in input order) and their groups ``gid``: each group's
+    size and its six probes (``probe[g]``: the members extreme along -x, +x, -y, +y, -z, +z,
+    lexicographic ties, the first in input order on equal points: those of
+    :func:`_trace_grouped_extremes`; ``ext`` their coordinates); a row per group."""
+    size[:] = 0
+    for n_ in range(idx.shape[0]):
+        i = idx[n_]
+        g = gid[n_]
+        size[g] += 1
+        if size[g] == 1:
+            for q in range(6):
+                probe[g, q] = i
+                ext[g, q, 0] = pts[i, 0]
+                ext[g, q, 1] = pts[i, 1]
+                ext[g, q, 2] = pts[i, 2]
+            continue
+        for a in range(3):
+            if _lex_less_at(pts, i, ext, g, 2 * a, a):
+                probe[g, 2 * a] = i
+                ext[g, 2 * a, 0] = pts[i, 0]
+                ext[g, 2 * a, 1] = pts[i, 1]
+                ext[g, 2 * a, 2] = pts[i, 2]
+            if _lex_more_at(pts, i, ext, g, 2 * a + 1, a):
+                probe[g, 2 * a + 1] = i
+                ext[g, 2 * a + 1, 0] = pts[i, 0]
+                ext[g, 2 * a + 1, 1] = pts[i, 1]
+                ext[g, 2 * a + 1, 2] = pts[i, 2]
+
+
+@numba.njit(cache=True, parallel=True)
+def _trace_probes(table, top, pts, probe, size, ng, centre, origin, inv_v, margin, margin_rel, camera_margin,
+                  far_level, near, near_rel, answer):
+    """Per group of more than six members: its probes traced (each distinct one once, stopping at
+    the first that differs); ``answer[g]`` 0 all free, 1 all blocked, 2 they differ or the group
+    has at most six members (its members are traced one by one)."""
+    mask = np.int64(len(table) - 1)
+    for g in numba.prange(ng):
+        if size[g] <= 6:
+            answer[g] = 2
+            continue
+        i0 = probe[g, 0]
+        a = _trace_point(table, mask, top, pts[i0, 0], pts[i0, 1], pts[i0, 2], centre, origin, inv_v, margin,
+                         margin_rel, camera_margin, far_level, near, near_rel)
+        res = np.int8(1 if a else 0)
+        for q in range(1, 6):
+            i = probe[g, q]
+            dup = False
+            for r in range(q):
+                if probe[g, r] == i:
+                    dup = True
+            if dup:
+                continue
+            if _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v, margin,
+                            margin_rel, camera_margin, far_level, near, near_rel) != a:
+                res = np.int8(2)
+                break
+        answer[g] = res
+
+
+@numba.njit(cache=True, parallel=True)
+def _answer_queries(table, top, pts, idx, gid, answer, centre, origin, inv_v, margin, margin_rel, camera_margin,
+                    far_level, near, near_rel, out):
+    """Each query's decision in input order: its group's answer, or its own trace where the
+    group's probes differ (or the group is small); queries of groups answered 3 (split into
+    their child cells by the caller) are left alone."""
+    mask = np.int64(len(table) - 1)
+    for n in numba.prange(idx.shape[0]):
+        a = answer[gid[n]]
+        if a == 3:
+            continue
+        if a == 2:
+            i = idx[n]
+            out[n] = _trace_point(table, mask, top, pts[i, 0], pts[i, 1], pts[i, 2], centre, origin, inv_v, margin,
+                                  margin_rel, camera_margin, far_level, near, near_rel)
+        else:
+            out[n] = a == 1
+
+
+@numba.njit(cache=True)
+def _split_queries(pts, idx, keys, gid, answer, size, origin, inv_v, finest, sel, members, child):
+    """The queries of the groups whose probes differ (``answer`` 2, more than six members, cells
+    coarser than level ``finest``; their answer becomes 3): positions ``sel`` in ``idx``, point
+    indices ``members`` and the keys of their child cells ``child`` (one level finer; the cell
+    indices as :func:`_view_queries_occluders` computes them). Returns how many."""
+    for n in range(idx.shape[0]):
+        g = gid[n]
+        if answer[g] == 2 and size[g] > 6 and ((keys[n] >> 60) & 7) > finest:
+            answer[g] = 3
+    m = 0
+    for n in range(idx.shape[0]):
+        if answer[gid[n]] != 3:
+            continue
+        i = idx[n]
+        lv = ((keys[n] >> 60) & 7) - 1
+        ci = np.int64(np.floor((pts[i, 0] - origin[0]) * inv_v))
+        cj = np.int64(np.floor((pts[i, 1] - origin[1]) * inv_v))
+        ck = np.int64(np.floor((pts[i, 2] - origin[2]) * inv_v))
+        sel[m] = n
+        members[m] = i
+        child[m] = pack_key(lv, ci >> lv, cj >> lv, ck >> lv)
+        m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _query_keys(pts, C, origin, inv_v, group_level, group_rel, keys):
+    """The probe-cell keys :func:`_view_queries_occluders` gives queries ``pts`` seen from ``C``."""
+    gl = np.int64(group_level)
+    voxel = 1.0 / inv_v
+    for i in range(pts.shape[0]):
+        dx = pts[i, 0] - C[0]
+        dy = pts[i, 1] - C[1]
+        dz = pts[i, 2] - C[2]
+        ci = np.int64(np.floor((pts[i, 0] - origin[0]) * inv_v))
+        cj = np.int64(np.floor((pts[i, 1] - origin[1]) * inv_v))
+        ck = np.int64(np.floor((pts[i, 2] - origin[2]) * inv_v))
+        lv = group_level_of(dx * dx + dy * dy + dz * dz, gl, group_rel, voxel)
+        keys[i] = pack_key(lv, ci >> lv, cj >> lv, ck >> lv)

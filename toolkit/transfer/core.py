@@ -104,6 +104,17 @@ class TransferOptions:
         the decisions of tracing every point on the bench street, the KITTI frames and the
         nuScenes rig (tests), ~3x fewer ray steps on the bench street. False: trace every point
         (the exact reference; ``lt-transfer --exact-trace``).
+    trace_split_level : with ``trace_per_voxel``, a cell whose probes differ is split into its child
+        cells, each probed the same way, down to this pyramid level (default 1: 20 cm), and only
+        the cells of that level whose probes differ are traced point by point; None: every point
+        of a cell whose probes differ is traced (~20 % more rays on the bench street).
+    trace_group_rel : with ``trace_per_voxel``, a query's probe cell is made finer than
+        ``trace_group_level`` while its edge exceeds ``trace_group_rel`` x the query's distance
+        from the camera (default 0.015: 40 cm cells from 26.7 m, 20 cm from 13.3 m, voxels
+        nearer; 0: ``trace_group_level`` everywhere). Near the camera a cell spans a wide angle
+        and thin shadows slip between its probes: on the tests' simulator street 40 cm cells
+        everywhere matched the exact tracer in 99.48 % of the decisions, these 99.92 %
+        (docs/results/transfer_speed.md).
     filter_classes : the votes the two filters below look at: ``things`` (Cityscapes' object
         classes person, rider, car, truck, bus, train, motorcycle, bicycle — small, rare, where a
         wrong vote costs a training set most and where masks spill over silhouettes) or ``all``.
@@ -155,6 +166,9 @@ class TransferOptions:
     min_confidence: float = 0.8
     filter_classes: str = "things"
     bleed_px: int = 8
+    # -- tracing less (docs/results/transfer_speed.md) --
+    trace_split_level: int | None = 1
+    trace_group_rel: float = 0.015
 
     def __post_init__(self):
         if self.occlusion not in OCCLUSION_MODES:
@@ -430,7 +444,8 @@ def _decide(xyz: np.ndarray, proj, cam: Camera, pose: Pose, opts: TransferOption
             st.camera_margin = max(st.camera_margin, camera_margin)
         blocked = occluded(grid, xyz[qidx], pose.t, opts.margin_m, margin_rel, opts.tracer,
                            opts.far_level, opts.near, camera_margin, per_voxel=opts.trace_per_voxel,
-                           near_rel=near_rel, group_level=opts.trace_group_level)
+                           near_rel=near_rel, group_level=opts.trace_group_level,
+                           split_level=opts.trace_split_level, group_rel=opts.trace_group_rel)
     else:
         visible = zbuffer_visible(proj.u, proj.v, proj.depth, np.flatnonzero(occ), qidx, cam.width, cam.height,
                                   0.5 * (cam.fx + cam.fy), opts.footprint_m, opts.zbuffer_radius,
@@ -484,7 +499,8 @@ def _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline):
         pts, valid, depth, float(opts.min_depth), float(opts.max_range),
         np.ascontiguousarray(pose.R, dtype=np.float64), np.ascontiguousarray(pose.t, dtype=np.float64),
         float(b[0]), float(b[1]), float(b[2]), float(b[3]), 1e-6, float(far) + margin, margin,
-        origin, 1.0 / float(opts.voxel_size), int(opts.trace_group_level), ego_r2, qidx, qkeys, okeys, ego_d)
+        origin, 1.0 / float(opts.voxel_size), int(opts.trace_group_level), ego_r2, qidx, qkeys, okeys, ego_d,
+        float(opts.trace_group_rel) if opts.trace_per_voxel else 0.0)
     if not ok:
         cell_indices(pts, origin, opts.voxel_size)          # raises the grid's range error
     if st is not None:
@@ -502,7 +518,8 @@ def _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline):
     if opts.trace_per_voxel:
         blocked = occluded_pyramid_grouped_keys(grid, pts, q, qkeys[:nq], pose.t, opts.margin_m, margin_rel,
                                                 opts.far_level, opts.near, camera_margin, near_rel,
-                                                group_level=int(opts.trace_group_level))
+                                                group_level=int(opts.trace_group_level),
+                                                split_level=opts.trace_split_level)
     else:
         blocked = occluded(grid, pts[q], pose.t, opts.margin_m, margin_rel, opts.tracer, opts.far_level, opts.near,
                            camera_margin, near_rel=near_rel)

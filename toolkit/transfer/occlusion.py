@@ -34,7 +34,8 @@ import numpy as np
 
 from ..errors import MissingDependencyError
 from ._kernels import (_depth_test, _group_keys, _groups_of_sorted, _pack_level, _pack_rows_kernel, _splat_min_depth,
-                       _trace_grouped, _trace_grouped_extremes, _trace_grouped_fps, _trace_pulled, _trace_segments, _voxel_groups)
+                       _answer_queries, _group_ids, _group_probes, _query_keys, _split_queries, _trace_grouped, _trace_grouped_extremes, _trace_grouped_fps,
+                       _trace_probes, _trace_pulled, _trace_segments, _voxel_groups)
 from .voxels import VoxelGrid, cell_indices, unpack_keys
 
 TRACERS = ("pyramid", "open3d")
@@ -125,30 +126,57 @@ def occluded_pyramid_grouped(grid: VoxelGrid, points: np.ndarray, centre: np.nda
 def occluded_pyramid_grouped_keys(grid: VoxelGrid, points: np.ndarray, qidx: np.ndarray, qkeys: np.ndarray,
                                   centre: np.ndarray, margin: float, margin_rel: float = 0.0, far_level: int = 0,
                                   near: float = 0.0, camera_margin: float = 0.0, near_rel: float = 0.0,
-                                  group_level: int = 2) -> np.ndarray:
+                                  group_level: int = 2, split_level: int | None = None) -> np.ndarray:
     """:func:`occluded_pyramid_grouped` with six probes for the queries ``points[qidx]`` whose cell
     keys of level ``group_level`` (:func:`~toolkit.transfer._kernels.pack_key`; the queries must be
     occupied in ``grid``, so its cells of that level bound the groups) are given: what ``core._decide``'s
     one-pass kernel hands over. Groups come from a hash of the keys (no sort, no gather of the
     queries); the decisions are those of :func:`occluded_pyramid_grouped` (its probes do not
-    depend on the order of a cell's points). Returns (len(qidx),) bool in ``qidx`` order."""
+    depend on the order of a cell's points). ``split_level`` (< ``group_level``; None: off): a cell
+    whose probes differ is split into its child cells, each probed the same way, down to that
+    level, where the cells whose probes differ are traced point by point (fewer rays, decisions
+    no longer exactly those of :func:`occluded_pyramid_grouped`). Returns (len(qidx),) bool in
+    ``qidx`` order."""
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     centre = np.ascontiguousarray(centre, dtype=np.float64).reshape(3)
     cell_indices(centre[None], grid.origin, grid.voxel_size, where="camera centre")  # range check
-    n = len(qidx)
-    if not n:
+    if not len(qidx):
         return np.zeros(0, dtype=np.bool_)
-    order = np.empty(n, dtype=np.int64)
-    group_start = np.empty(n + 1, dtype=np.int64)
-    bound = grid.counts[group_level] if 0 <= group_level <= grid.levels else 0
-    ng = _group_keys(np.ascontiguousarray(qkeys, dtype=np.int64), np.ascontiguousarray(qidx, dtype=np.int64),
-                     int(bound), order, group_start)
-    out = np.empty(len(pts), dtype=np.bool_)
-    refined = np.empty(ng, dtype=np.bool_)
-    _trace_grouped_extremes(grid.table, grid.levels, pts, order, group_start[:ng + 1], centre, grid.origin,
-                            1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
-                            int(min(far_level, grid.levels)), float(near), float(near_rel), out, refined)
-    return out[qidx]
+    args = (centre, grid.origin, 1.0 / grid.voxel_size, float(margin), float(margin_rel), float(camera_margin),
+            int(min(far_level, grid.levels)), float(near), float(near_rel))
+    finest = 7 if split_level is None else int(max(0, split_level))
+    return _probe_cells(grid, pts, np.ascontiguousarray(qidx, dtype=np.int64),
+                        np.ascontiguousarray(qkeys, dtype=np.int64), finest, args)
+
+
+def _probe_cells(grid: VoxelGrid, pts: np.ndarray, qidx: np.ndarray, qkeys: np.ndarray, finest: int,
+                 args: tuple) -> np.ndarray:
+    """The decisions of :func:`occluded_pyramid_grouped_keys` for the queries ``pts[qidx]`` (their
+    cell keys ``qkeys``, any levels): one pass groups them, one picks each cell's six probes, the
+    probes are traced, one pass gives every query its cell's answer or traces it; cells coarser
+    than ``finest`` whose probes differ are split into their child cells instead."""
+    n = len(qidx)
+    gid = np.empty(n, dtype=np.int64)
+    ng = _group_ids(qkeys, 0, gid)
+    probe = np.empty((ng, 6), dtype=np.int64)
+    ext = np.empty((ng, 6, 3), dtype=np.float64)
+    size = np.empty(ng, dtype=np.int64)
+    _group_probes(qidx, gid, pts, probe, ext, size)
+    answer = np.empty(ng, dtype=np.int8)
+    _trace_probes(grid.table, grid.levels, pts, probe, size, ng, *args, answer)
+    m = 0
+    if finest < 7:
+        sel = np.empty(n, dtype=np.int64)
+        members = np.empty(n, dtype=np.int64)
+        child = np.empty(n, dtype=np.int64)
+        m = _split_queries(pts, qidx, qkeys, gid, answer, size, grid.origin, args[2], int(finest), sel, members, child)
+        if m:
+            sub = _probe_cells(grid, pts, members[:m], child[:m], finest, args)
+    out = np.empty(n, dtype=np.bool_)
+    _answer_queries(grid.table, grid.levels, pts, qidx, gid, answer, *args, out)
+    if m:
+        out[sel[:m]] = sub
+    return out
 
 
 def segments_blocked_pyramid(grid: VoxelGrid, starts: np.ndarray, end: np.ndarray, far_level: int = 0,
@@ -291,17 +319,25 @@ class Open3DTracer:
 
 def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: float, margin_rel: float = 0.0,
              tracer: str = "pyramid", far_level: int = 0, near: float = 0.0, camera_margin: float = 0.0,
-             per_voxel: bool = False, near_rel: float = 0.0, group_level: int = 0) -> np.ndarray:
+             per_voxel: bool = False, near_rel: float = 0.0, group_level: int = 0,
+             split_level: int | None = None, group_rel: float = 0.0) -> np.ndarray:
     """Occlusion of ``points`` seen from ``centre`` with the chosen tracer (see module docstring).
 
     ``per_voxel``: trace probes per cell instead of every point: with the pyramid tracer per cell
     of ``group_level`` (:func:`occluded_pyramid_grouped`, the cell's extreme points along x, y,
-    z), with Open3D two probes per voxel (:func:`occluded_by_voxel`).
+    z; :func:`occluded_pyramid_grouped_keys`, with ``split_level`` as there), with Open3D two
+    probes per voxel (:func:`occluded_by_voxel`).
     """
     if tracer == "pyramid":
         if per_voxel:
-            return occluded_pyramid_grouped(grid, points, centre, margin, margin_rel, far_level, near, camera_margin,
-                                            near_rel, group_level=group_level, probes=6)
+            pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+            cell_indices(pts, grid.origin, grid.voxel_size)        # range check
+            keys = np.empty(len(pts), dtype=np.int64)
+            _query_keys(pts, np.ascontiguousarray(centre, dtype=np.float64).reshape(3), grid.origin,
+                        1.0 / grid.voxel_size, int(group_level), float(group_rel), keys)
+            return occluded_pyramid_grouped_keys(grid, pts, np.arange(len(pts), dtype=np.int64), keys, centre, margin,
+                                                 margin_rel, far_level, near, camera_margin, near_rel,
+                                                 int(group_level), split_level)
 
         def trace(p):
             return occluded_pyramid(grid, p, centre, margin, margin_rel, far_level, near, camera_margin, near_rel)
