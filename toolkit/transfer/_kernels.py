@@ -555,13 +555,14 @@ def _voxel_groups(keys_sorted, pts_sorted, group_start, probe_b):
 
 
 @numba.njit(cache=True, inline="always")
-def group_level_of(d2, group_level, group_rel, voxel):
+def group_level_of(d2, group_level, group_rel, voxel, floor):
     """The probe-cell level of a query ``sqrt(d2)`` metres from the camera: ``group_level``, made
-    finer while its cell edge exceeds ``group_rel`` x that distance (``group_rel`` <= 0: fixed)."""
+    finer (down to level ``floor``) while its cell edge exceeds ``group_rel`` x that distance
+    (``group_rel`` <= 0: fixed)."""
     lv = np.int64(group_level)
     if group_rel > 0.0:
         lim = group_rel * np.sqrt(d2)
-        while lv > 0 and voxel * float(np.int64(1) << lv) > lim:
+        while lv > floor and voxel * float(np.int64(1) << lv) > lim:
             lv -= 1
     return lv
 
@@ -569,7 +570,8 @@ def group_level_of(d2, group_level, group_rel, voxel):
 # -- one view's occlusion inputs in one pass (core._decide's fused path) ---------------------------
 @numba.njit(cache=True)
 def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin, xmax, ymin, ymax, near, far,
-                            margin, origin, inv_v, group_level, ego_r2, qidx, qkeys, okeys, ego_d, group_rel=0.0):
+                            margin, origin, inv_v, group_level, ego_r2, qidx, qkeys, okeys, ego_d, group_rel=0.0,
+                            group_floor=0):
     """One pass over a view's candidates: the queries (in the image and the depth limits), the
     occluders (queries, and points in the frustum widened by ``margin``: the test of
     ``views._frustum_kernel``) as level-0 voxel keys, and the distances to ``C`` of the occluders
@@ -620,7 +622,7 @@ def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin,
         d2 = dx * dx + dy * dy + dz * dz
         if q:
             qidx[nq] = i
-            lv = group_level_of(d2, gl, group_rel, voxel)
+            lv = group_level_of(d2, gl, group_rel, voxel, group_floor)
             qkeys[nq] = pack_key(lv, ci >> lv, cj >> lv, ck >> lv)
             nq += 1
         if d2 < ego_r2:
@@ -870,7 +872,7 @@ def _split_queries(pts, idx, keys, gid, answer, size, origin, inv_v, finest, sel
 
 
 @numba.njit(cache=True)
-def _query_keys(pts, C, origin, inv_v, group_level, group_rel, keys):
+def _query_keys(pts, C, origin, inv_v, group_level, group_rel, group_floor, keys):
     """The probe-cell keys :func:`_view_queries_occluders` gives queries ``pts`` seen from ``C``."""
     gl = np.int64(group_level)
     voxel = 1.0 / inv_v
@@ -881,5 +883,5 @@ def _query_keys(pts, C, origin, inv_v, group_level, group_rel, keys):
         ci = np.int64(np.floor((pts[i, 0] - origin[0]) * inv_v))
         cj = np.int64(np.floor((pts[i, 1] - origin[1]) * inv_v))
         ck = np.int64(np.floor((pts[i, 2] - origin[2]) * inv_v))
-        lv = group_level_of(dx * dx + dy * dy + dz * dz, gl, group_rel, voxel)
+        lv = group_level_of(dx * dx + dy * dy + dz * dz, gl, group_rel, voxel, group_floor)
         keys[i] = pack_key(lv, ci >> lv, cj >> lv, ck >> lv)

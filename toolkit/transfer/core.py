@@ -109,12 +109,12 @@ class TransferOptions:
         the cells of that level whose probes differ are traced point by point; None: every point
         of a cell whose probes differ is traced (~20 % more rays on the bench street).
     trace_group_rel : with ``trace_per_voxel``, a query's probe cell is made finer than
-        ``trace_group_level`` while its edge exceeds ``trace_group_rel`` x the query's distance
-        from the camera (default 0.015: 40 cm cells from 26.7 m, 20 cm from 13.3 m, voxels
-        nearer; 0: ``trace_group_level`` everywhere). Near the camera a cell spans a wide angle
-        and thin shadows slip between its probes: on the tests' simulator street 40 cm cells
-        everywhere matched the exact tracer in 99.48 % of the decisions, these 99.92 %
-        (docs/results/transfer_speed.md).
+        ``trace_group_level`` (down to ``trace_split_level``) while its edge exceeds
+        ``trace_group_rel`` x the query's distance from the camera (default 0.015: 40 cm cells
+        from 26.7 m, 20 cm nearer; 0: ``trace_group_level`` everywhere). Near the camera a cell
+        spans a wide angle and thin shadows slip between its probes: on the tests' simulator
+        street 40 cm cells everywhere matched the exact tracer in 99.47 % of the decisions, these
+        99.91 %; on the bench street 99.97 % at the same cost        (docs/results/transfer_speed.md).
     filter_classes : the votes the two filters below look at: ``things`` (Cityscapes' object
         classes person, rider, car, truck, bus, train, motorcycle, bicycle — small, rare, where a
         wrong vote costs a training set most and where masks spill over silhouettes) or ``all``.
@@ -500,7 +500,8 @@ def _decide_fused(xyz, proj, cam, pose, opts, grid_origin, st, baseline):
         np.ascontiguousarray(pose.R, dtype=np.float64), np.ascontiguousarray(pose.t, dtype=np.float64),
         float(b[0]), float(b[1]), float(b[2]), float(b[3]), 1e-6, float(far) + margin, margin,
         origin, 1.0 / float(opts.voxel_size), int(opts.trace_group_level), ego_r2, qidx, qkeys, okeys, ego_d,
-        float(opts.trace_group_rel) if opts.trace_per_voxel else 0.0)
+        float(opts.trace_group_rel) if opts.trace_per_voxel else 0.0,
+        0 if opts.trace_split_level is None else int(max(opts.trace_split_level, 0)))
     if not ok:
         cell_indices(pts, origin, opts.voxel_size)          # raises the grid's range error
     if st is not None:

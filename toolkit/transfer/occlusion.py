@@ -334,7 +334,8 @@ def occluded(grid: VoxelGrid, points: np.ndarray, centre: np.ndarray, margin: fl
             cell_indices(pts, grid.origin, grid.voxel_size)        # range check
             keys = np.empty(len(pts), dtype=np.int64)
             _query_keys(pts, np.ascontiguousarray(centre, dtype=np.float64).reshape(3), grid.origin,
-                        1.0 / grid.voxel_size, int(group_level), float(group_rel), keys)
+                        1.0 / grid.voxel_size, int(group_level), float(group_rel),
+                        0 if split_level is None else int(max(split_level, 0)), keys)
             return occluded_pyramid_grouped_keys(grid, pts, np.arange(len(pts), dtype=np.int64), keys, centre, margin,
                                                  margin_rel, far_level, near, camera_margin, near_rel,
                                                  int(group_level), split_level)
