@@ -4,6 +4,7 @@ NUMBA_NUM_THREADS=1, nice -n 10).
     python docs/results/transfer_speed.py street DIR        # cache lt-bench's 250 m street (scale 0.25 headline)
     python docs/results/transfer_speed.py profile DIR [cprofile]
     python docs/results/transfer_speed.py naive DIR OUT.json  # bench.transfer._transfer_vs_naive_at on it
+    python docs/results/transfer_speed.py agree DIR [JSON]    # default vs exact tracer, 4 views; JSON: option overrides
 """
 import io
 import json
@@ -24,6 +25,25 @@ def main() -> None:
         pickle.dump(bt._drive_prefix(250.0, 250.0, bt.NAIVE_VIEW_SAMPLE), open(path, "wb"), protocol=5)
         return
     xyz, t, views, m = pickle.load(open(path, "rb"))
+    if cmd == "agree":
+        from dataclasses import replace
+        from toolkit.transfer.core import occlusion_decisions
+        opts = replace(TransferOptions(), **(json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}))
+        origin = opts.grid_origin(xyz.min(axis=0))
+        same = total = 0
+        cpu = [0.0, 0.0]
+        for v in views[1::4]:
+            kw = dict(grid_origin=origin, times=t, exposure_time=v.time, baseline=20.0)
+            c0 = time.process_time()
+            exact = occlusion_decisions(xyz, v.camera, v.pose, replace(opts, trace_per_voxel=False), **kw)
+            c1 = time.process_time()
+            got = occlusion_decisions(xyz, v.camera, v.pose, opts, **kw)
+            cpu[0] += c1 - c0
+            cpu[1] += time.process_time() - c1
+            same += int((got.hidden == exact.hidden)[exact.in_image].sum())
+            total += int(exact.in_image.sum())
+        print(f"decisions {total} identical {same / total:.6f} cpu exact {cpu[0]:.2f}s probes {cpu[1]:.2f}s")
+        return
     if cmd == "naive":
         row = bt._transfer_vs_naive_at(xyz, t, views, m, 250.0)
         json.dump(row, open(sys.argv[3], "w"), indent=1, default=float)

@@ -232,7 +232,8 @@ def _decision_agreement(xyz, t, views, opts: TransferOptions, n_views: int = 4) 
         q = pts[query]
         args = (opts.margin_m, opts.margin_rel)
         per_voxel = occluded(grid, q, v.pose.t, *args, "pyramid", opts.far_level, opts.near, per_voxel=True,
-                             group_level=opts.trace_group_level)
+                             group_level=opts.trace_group_level, split_level=opts.trace_split_level,
+                             group_rel=opts.trace_group_rel)
         per_point = occluded(grid, q, v.pose.t, *args, "pyramid", opts.far_level, opts.near)
         o3d = Open3DTracer(grid, v.pose.t, opts.far_level).occluded(q, v.pose.t, *args, opts.near)
         same_point += int((per_voxel == per_point).sum())

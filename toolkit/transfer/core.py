@@ -114,7 +114,7 @@ class TransferOptions:
         from 26.7 m, 20 cm nearer; 0: ``trace_group_level`` everywhere). Near the camera a cell
         spans a wide angle and thin shadows slip between its probes: on the tests' simulator
         street 40 cm cells everywhere matched the exact tracer in 99.47 % of the decisions, these
-        99.91 %; on the bench street 99.97 % at the same cost        (docs/results/transfer_speed.md).
+        99.91 %; on the bench street 99.97 % at the same cost (docs/results/transfer_speed.md).
     filter_classes : the votes the two filters below look at: ``things`` (Cityscapes' object
         classes person, rider, car, truck, bus, train, motorcycle, bicycle — small, rare, where a
         wrong vote costs a training set most and where masks spill over silhouettes) or ``all``.

@@ -157,7 +157,11 @@ def _probe_cells(grid: VoxelGrid, pts: np.ndarray, qidx: np.ndarray, qkeys: np.n
     than ``finest`` whose probes differ are split into their child cells instead."""
     n = len(qidx)
     gid = np.empty(n, dtype=np.int64)
-    ng = _group_ids(qkeys, 0, gid)
+    # The queries are occupied, so the grid's cells of their levels bound the groups (and size
+    # the hash table: sized by the key runs alone it can be many times the cells, out of cache).
+    present = np.flatnonzero(np.bincount((qkeys >> 60) & 7, minlength=8))
+    bound = int(sum(grid.counts[lv] for lv in present)) if present.max() <= grid.levels else 0
+    ng = _group_ids(qkeys, bound, gid)
     probe = np.empty((ng, 6), dtype=np.int64)
     ext = np.empty((ng, 6, 3), dtype=np.float64)
     size = np.empty(ng, dtype=np.int64)
