@@ -164,7 +164,7 @@ def _agreement(xyz, views, opts, **kw):
     same = total = 0
     for cam, pose, extra in views:
         a = occlusion_decisions(xyz, cam, pose, opts, **kw, **extra)
-        b = occlusion_decisions(xyz, cam, pose, replace(opts, trace_per_voxel=True), **kw, **extra)
+        b = occlusion_decisions(xyz, cam, pose, replace(opts, trace_per_voxel=False), **kw, **extra)
         assert (a.in_image == b.in_image).all()
         same += int((a.hidden == b.hidden)[a.in_image].sum())
         total += int(a.in_image.sum())

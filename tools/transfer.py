@@ -118,6 +118,12 @@ def build_parser():
                    help="probes per cell (the default; kept for old configs)")
     p.add_argument("--trace-group-level", type=int, default=_d("trace_group_level"),
                    help="pyramid level of the probe cells (0: two probes per voxel)")
+    p.add_argument("--trace-split-level", type=int, default=_d("trace_split_level"),
+                   help="a probe cell whose probes disagree is split down to this level before every point is "
+                   "traced (default %(default)s: 20 cm cells)")
+    p.add_argument("--trace-group-rel", type=float, default=_d("trace_group_rel"),
+                   help="largest probe cell as a share of its distance from the camera (default %(default)s: "
+                   "finer cells near the camera, where one cell spans many pixels)")
     p.add_argument("--zbuffer-tolerance", type=float, default=_d("zbuffer_tol"), help="zbuffer: depth tolerance [m]")
     p.add_argument("--soft", action="store_true", default=_d("soft"), help="also sum per-class probabilities "
                    "(<label stem>.npy, float16 H x W x 20) into phist_* fields")
