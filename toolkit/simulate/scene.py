@@ -204,6 +204,14 @@ class StreetLayout:
     road_roughness: float = 0.0      # m: bumps of the road surface and a camber of that size to the gutters
     road_crossfall: float = 0.0      # share (0.025 = 2.5 %, the usual design value): the road falls by this
                                      # much per metre from the crown to the gutters (on top of the camber above)
+    foliage: float = 0.0             # > 0: hedges and bushes are opaque foliage surfaces with relief at several
+                                     # scales and irregular tops (:func:`_foliage_hedge`) instead of porous
+                                     # boxes and ellipsoids, and this share of the sidewalk's outer edge is
+                                     # lined by such a hedge (the front hedges of a residential street)
+    kerb_follows_road: bool = False  # the kerb stands CURB above the (cambered) gutter, not above z = 0, and the
+                                     # sidewalk rises 2 % away from it: sidewalk and road crown about level
+    terrain_relief: float = 0.0      # m: unevenness of the gardens' ground at the scale of metres (slopes,
+                                     # mounds, hollows; may lie below the sidewalk), on top of terrain_roughness
 
     def occupied(self, x: np.ndarray, half: float = 7.0) -> np.ndarray:
         """True where x lies within ``half`` metres of a crossing's centre line."""
@@ -249,7 +257,7 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
     cross_cut = [(xc - ROAD_HALF, xc + ROAD_HALF) for xc in layout.crossings]
     corner_cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
     # Road (with faint lane markings painted in the photos, see cameras.py).
-    camber = layout.road_roughness + layout.road_crossfall * ROAD_HALF if layout.road_roughness > 0 else 0.0
+    camber = road_camber(layout)
     if layout.road_roughness > 0:
         _rough_ground(b, _detail_rng(seed, 5, 1.0), x0, x1, -ROAD_HALF, ROAD_HALF, 0.0, layout.road_roughness,
                       label=ROAD, camber=camber, floor=-3.0 * layout.road_roughness)
@@ -260,13 +268,21 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
             yi, yo = side * ROAD_HALF, side * SIDEWALK_OUT
             # Curb face (sidewalk class, as in Cityscapes) and the sidewalk surface.
             zb = -camber if camber else 0.0
-            b.quad([[p, yi, zb], [q, yi, zb], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
-            b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
+            if layout.kerb_follows_road:
+                # The kerb stands CURB above the gutter; the sidewalk rises 2 % away from it.
+                zi, zo = sidewalk_z(layout, ROAD_HALF), sidewalk_z(layout, SIDEWALK_OUT)
+                b.quad([[p, yi, zb], [q, yi, zb], [q, yi, zi], [p, yi, zi]], SIDEWALK)
+                b.quad([[p, yi, zi], [q, yi, zi], [q, yo, zo], [p, yo, zo]], SIDEWALK)
+            else:
+                b.quad([[p, yi, zb], [q, yi, zb], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
+                b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
         for p, q in _intervals(x0, x1, corner_cut):
             yi, yo = side * SIDEWALK_OUT, side * (FACADE + 6.0)
-            if layout.terrain_roughness > 0:
-                _rough_ground(b, _detail_rng(seed, 1, side), p, q, min(yi, yo), max(yi, yo), 0.10,
-                              layout.terrain_roughness)
+            zg = sidewalk_z(layout, SIDEWALK_OUT) - 0.02 if layout.kerb_follows_road else 0.10
+            if layout.terrain_roughness > 0 or layout.terrain_relief > 0:
+                _rough_ground(b, _detail_rng(seed, 1, side), p, q, min(yi, yo), max(yi, yo), zg,
+                              layout.terrain_roughness, relief=layout.terrain_relief,
+                              relief_rng=_detail_rng(seed, 8, side) if layout.terrain_relief > 0 else None)
             else:
                 b.rect_z(p, q, min(yi, yo), max(yi, yo), 0.10, TERRAIN)
         for xc in layout.crossings:
@@ -281,11 +297,16 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
             # Traffic lights at the corners.
             for xl in (xc - ROAD_HALF - 0.6, xc + ROAD_HALF + 0.6):
                 inst = ids()
-                base = [xl, side * (ROAD_HALF + 0.6), CURB]
-                b.cylinder(base, 0.07, 3.4, POLE, inst)
+                zs = min(float(sidewalk_z(layout, ROAD_HALF + 0.6)), CURB)
+                base = [xl, side * (ROAD_HALF + 0.6), zs]
+                b.cylinder(base, 0.07, 3.4 + (CURB - zs), POLE, inst)
                 b.box([xl, side * (ROAD_HALF + 0.6) - side * 0.0, CURB + 3.0], [0.3, 0.3, 0.9], LIGHT, ids())
         _buildings(b, ids, rng, layout, side, x0, x1, _detail_rng(seed, 2, side) if layout.facade_detail else None)
-        _garden_edges(b, ids, rng, layout, side, x0, x1, _detail_rng(seed, 3, side) if layout.hedges > 0 else None)
+        frng = _detail_rng(seed, 6, side) if layout.foliage > 0 else None
+        _garden_edges(b, ids, rng, layout, side, x0, x1, _detail_rng(seed, 3, side) if layout.hedges > 0 else None,
+                      frng)
+        if frng is not None:
+            _front_hedges(b, ids, _detail_rng(seed, 7, side), frng, layout, side, x0, x1)
         _trees(b, ids, rng, layout, side)
         _poles_and_signs(b, ids, rng, layout, side)
         if layout.furniture > 0:
@@ -298,10 +319,28 @@ def _detail_rng(seed: int, what: int, side: float) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), 0xDE7A, what, int(side > 0)]))
 
 
+SIDEWALK_SLOPE = 0.02                # the sidewalk's rise away from the kerb (kerb_follows_road)
+
+
+def road_camber(layout: "StreetLayout") -> float:
+    """How far the road's gutters lie below its crown (m; 0 for a flat road)."""
+    return layout.road_roughness + layout.road_crossfall * ROAD_HALF if layout.road_roughness > 0 else 0.0
+
+
+def sidewalk_z(layout: "StreetLayout", y) -> np.ndarray:
+    """Height of the sidewalk's surface at lateral distance |y| from the centre line."""
+    y = np.abs(np.asarray(y, dtype=np.float64))
+    if not layout.kerb_follows_road:
+        return np.full(y.shape, CURB)
+    return CURB - road_camber(layout) + SIDEWALK_SLOPE * (y - ROAD_HALF)
+
+
 def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int = TERRAIN, camber: float = 0.0,
-                  floor: float = -0.05):
+                  floor: float = -0.05, relief: float = 0.0, relief_rng=None):
     """Ground as a triangulated heightfield: smooth bumps of about ``amp`` metres (never below
-    ``z + floor``), lowered by ``camber`` towards |y| = max(|y0|, |y1|)."""
+    ``z + floor``), lowered by ``camber`` towards |y| = max(|y0|, |y1|); ``relief``: a further
+    smooth unevenness of that standard deviation over about 8 m (drawn from ``relief_rng``; it
+    may go 2.5 ``relief`` below ``z``)."""
     nx, ny = max(2, int(np.ceil((x1 - x0) / step)) + 1), max(2, int(np.ceil((y1 - y0) / step)) + 1)
     xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
     coarse = rng.normal(0.0, 1.0, (nx // 4 + 2, ny // 4 + 2))
@@ -309,6 +348,8 @@ def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int 
     field = zoom(coarse, ((nx + 3) / coarse.shape[0], (ny + 3) / coarse.shape[1]), order=1)[:nx, :ny]
     h = z + amp * (0.7 * field + 0.3 * rng.normal(0.0, 1.0, (nx, ny)))
     h = np.maximum(h, z + floor)
+    if relief > 0:
+        h = np.maximum(h + _field(relief_rng, (nx, ny), (8.0 / step,), (relief,)), z - 2.5 * relief)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     if camber:
         h = h - camber * np.abs(Y) / max(abs(y0), abs(y1))
@@ -317,6 +358,86 @@ def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int 
     a = (i * ny + j).ravel()
     tri = np.concatenate([np.stack([a, a + ny, a + ny + 1], 1), np.stack([a, a + ny + 1, a + 1], 1)])
     b.add(v, tri, label)
+
+
+def _field(rng, shape, cells, amps) -> np.ndarray:
+    """A random relief on a grid of ``shape``: the sum of smooth fields, each of about ``cells``
+    grid cells per bump (bilinearly upsampled normal noise; 1 or less: noise per vertex) and
+    standard deviation ``amp``."""
+    from scipy.ndimage import zoom
+    out = np.zeros(shape)
+    for cell, amp in zip(cells, amps):
+        if cell <= 1:
+            out += amp * rng.normal(0.0, 1.0, shape)
+            continue
+        coarse = rng.normal(0.0, 1.0, tuple(max(2, int(np.ceil(n / cell)) + 2) for n in shape))
+        f = zoom(coarse, tuple((n + 2 * cell) / c for n, c in zip(shape, coarse.shape)), order=1)
+        out += amp * f[:shape[0], :shape[1]] / max(float(f.std()), 1e-9)
+    return out
+
+
+def _grid_triangles(nx: int, nu: int) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(nu - 1), indexing="ij")
+    a = (i * nu + j).ravel()
+    return np.concatenate([np.stack([a, a + nu, a + nu + 1], 1), np.stack([a, a + nu + 1, a + 1], 1)])
+
+
+FOLIAGE_STEP = 0.15                  # m: grid of the foliage surfaces (finer than the 10 cm thinning's neighbourhoods)
+FOLIAGE_RELIEF = ((8.0, 0.12), (2.5, 0.06), (1.0, 0.035))   # (grid cells per bump, m): the relief's scales
+
+
+def _foliage_hedge(b, frng, p, q, w0, hw, hh, side, inst, ground: float = 0.1):
+    """An opaque hedge along x in [p, q]: its street face at |y| = ``w0``, ``hw`` deep, about ``hh``
+    high with a top that rises and falls along it; front, rounded top and back carry a relief of
+    several scales (leaf clusters, gaps, twigs) along their normals. All vegetation."""
+    r = min(0.25, 0.4 * hw, 0.4 * hh)
+    a = np.linspace(0.0, np.pi / 2, 4)
+    # Cross-section (w into the hedge, z up) and its outward normals: up the front, over the top, down the back.
+    prof = np.concatenate([[[0.0, 0.0]], np.stack([r - r * np.cos(a), hh - r + r * np.sin(a)], 1),
+                           np.stack([hw - r + r * np.sin(a), hh - r + r * np.cos(a)], 1), [[hw, 0.0]]])
+    seg = np.linalg.norm(np.diff(prof, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    u = np.linspace(0.0, s[-1], max(4, int(np.ceil(s[-1] / FOLIAGE_STEP)) + 1))
+    w, z = np.interp(u, s, prof[:, 0]), np.interp(u, s, prof[:, 1])
+    tw, tz = np.gradient(w), np.gradient(z)
+    nw, nz = -tz, tw                                       # the tangent turned outwards (front: -w)
+    norm = np.maximum(np.hypot(nw, nz), 1e-9)
+    nw, nz = nw / norm, nz / norm
+    xs = np.linspace(p, q, max(2, int(np.ceil((q - p) / FOLIAGE_STEP)) + 1))
+    top = 1.0 + _field(frng, (len(xs), 1), (20.0,), (0.15,))[:, 0]      # the top rises and falls (15 %)
+    rel = _field(frng, (len(xs), len(u)), *zip(*FOLIAGE_RELIEF))
+    W = w[None, :] + nw[None, :] * rel
+    Z = z[None, :] * np.clip(top, 0.6, 1.4)[:, None] + nz[None, :] * rel
+    X = np.broadcast_to(xs[:, None], W.shape)
+    v = np.stack([X.ravel(), side * (w0 + W.ravel()), ground + np.maximum(Z.ravel(), -0.05)], axis=1)
+    b.add(v, _grid_triangles(len(xs), len(u)), VEGETATION, inst)
+
+
+def _foliage_bush(b, frng, centre, radii, inst):
+    """An opaque bush: an ellipsoid of ``radii`` whose radius carries a relief of several scales."""
+    rings, segments = 12, 20
+    th = np.linspace(0.0, np.pi, rings + 1)
+    ph = np.linspace(0.0, 2 * np.pi, segments + 1)
+    T, P = np.meshgrid(th, ph, indexing="ij")
+    scale = 1.0 + _field(frng, T.shape, (4.0, 1.0), (0.12, 0.05))
+    scale[:, -1] = scale[:, 0]                              # closed along the seam
+    unit = np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], axis=-1)
+    v = (unit * np.clip(scale, 0.6, 1.4)[..., None] * np.asarray(radii, float)).reshape(-1, 3) + np.asarray(centre)
+    b.add(v, _grid_triangles(rings + 1, segments + 1), VEGETATION, inst)
+
+
+def _front_hedges(b, ids, hrng, frng, layout, side, x0, x1):
+    """Hedges along the sidewalk's outer edge (a share ``layout.foliage`` of it, in runs of 4-25 m)."""
+    cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
+    x = x0
+    while x < x1:
+        run = hrng.uniform(4.0, 25.0)
+        if hrng.random() < layout.foliage:
+            hh, hw = hrng.uniform(0.8, 2.2), hrng.uniform(0.5, 1.3)
+            for p, q in _intervals(x, min(x + run, x1), cut):
+                if q - p > 1.0:
+                    _foliage_hedge(b, frng, p, q, SIDEWALK_OUT + hrng.uniform(0.0, 0.3), hw, hh, side, ids())
+        x += run + hrng.uniform(0.0, 3.0)
 
 
 def _facade_detail(b, drng, p, q, yf, side, height, ground, inst, albedo):
@@ -359,11 +480,13 @@ def _furniture(b, ids, drng, layout, side):
             r, h = drng.uniform(0.06, 0.12), drng.uniform(0.7, 1.1)
             y = side * (ROAD_HALF + drng.uniform(0.25, 0.5))
             for k in range(int(drng.integers(2, 7))):
-                b.cylinder([x + 1.3 * k, y, CURB], r, h, POLE, ids(), segments=8)
+                zs = float(sidewalk_z(layout, y))
+                b.cylinder([x + 1.3 * k, y, zs], r, h, POLE, ids(), segments=8)
         else:
             y = side * drng.choice([ROAD_HALF + drng.uniform(0.3, 0.7), SIDEWALK_OUT - drng.uniform(0.2, 0.5)])
             h = drng.uniform(1.9, 3.3)
-            b.cylinder([x, y, CURB], drng.uniform(0.03, 0.06), h, POLE, ids(), segments=6)
+            zs = min(float(sidewalk_z(layout, y)), CURB)
+            b.cylinder([x, y, zs], drng.uniform(0.03, 0.06), h + (CURB - zs), POLE, ids(), segments=6)
             for k in range(int(drng.integers(1, 3))):
                 size = drng.uniform(0.35, 0.9)
                 tall = size * drng.choice([0.5, 1.0, 1.4])
@@ -402,7 +525,7 @@ def _buildings(b, ids, rng, layout, side, x0, x1, drng=None):
         x += gap
 
 
-def _garden_edges(b, ids, rng, layout, side, x0, x1, drng=None):
+def _garden_edges(b, ids, rng, layout, side, x0, x1, drng=None, frng=None):
     x = x0
     corner_cut = [(xc - ROAD_HALF - 3.0, xc + ROAD_HALF + 3.0) for xc in layout.crossings]
     while x < x1:
@@ -426,15 +549,23 @@ def _garden_edges(b, ids, rng, layout, side, x0, x1, drng=None):
                 wh = layout.wall_height
                 b.box([(p + q) / 2, side * GARDEN_EDGE, 0.1 + wh / 2], [q - p, 0.25, wh], WALL, ids())
             elif drng is not None and drng.random() < layout.hedges:
-                # A hedge: a porous block of foliage (the laser enters it like a crown).
+                # A hedge: a porous block of foliage (the laser enters it like a crown), or with
+                # ``foliage`` an opaque one with relief.
                 hh, hw = drng.uniform(0.8, 1.8), drng.uniform(0.6, 1.2)
-                b.box([(p + q) / 2, side * (GARDEN_EDGE - hw / 2 + 0.2), 0.1 + hh / 2], [q - p, hw, hh],
-                      VEGETATION, ids(), crown=True)
+                if frng is not None:
+                    _foliage_hedge(b, frng, p, q, GARDEN_EDGE + 0.2 - hw, hw, hh, side, ids())
+                else:
+                    b.box([(p + q) / 2, side * (GARDEN_EDGE - hw / 2 + 0.2), 0.1 + hh / 2], [q - p, hw, hh],
+                          VEGETATION, ids(), crown=True)
             if drng is not None and drng.random() < layout.hedges:
                 for xb in drng.uniform(p, q, int(drng.integers(1, 4))):
                     r = drng.uniform(0.4, 1.0)
-                    b.ellipsoid([xb, side * drng.uniform(GARDEN_EDGE + 0.6, FACADE - 0.4), 0.1 + 0.6 * r],
-                                [r, r * drng.uniform(0.7, 1.2), 0.7 * r], VEGETATION, ids(), rng=drng, crown=True)
+                    centre = [xb, side * drng.uniform(GARDEN_EDGE + 0.6, FACADE - 0.4), 0.1 + 0.6 * r]
+                    radii = [r, r * drng.uniform(0.7, 1.2), 0.7 * r]
+                    if frng is not None:
+                        _foliage_bush(b, frng, centre, radii, ids())
+                    else:
+                        b.ellipsoid(centre, radii, VEGETATION, ids(), rng=drng, crown=True)
         x += run + rng.uniform(1.0, 4.0)
 
 
@@ -457,14 +588,16 @@ def _poles_and_signs(b, ids, rng, layout, side):
     while x < layout.length:
         if not layout.occupied(np.array([x]), ROAD_HALF + 2.0)[0]:
             inst = ids()
-            b.cylinder([x, y, CURB], 0.09, 6.5, POLE, inst)
+            zs = min(float(sidewalk_z(layout, y)), CURB)
+            b.cylinder([x, y, zs], 0.09, 6.5 + (CURB - zs), POLE, inst)
             # Lamp arm reaching over the road (pole class, as in Cityscapes).
             b.box([x, y - side * 0.8, CURB + 6.4], [0.12, 1.6, 0.12], POLE, inst)
         x += layout.pole_spacing * rng.uniform(0.85, 1.15)
     x = rng.uniform(5.0, layout.sign_spacing)
     while x < layout.length:
         if not layout.occupied(np.array([x]), ROAD_HALF + 2.0)[0]:
-            b.cylinder([x, y, CURB], 0.04, 2.3, POLE, ids(), segments=6)
+            zs = min(float(sidewalk_z(layout, y)), CURB)
+            b.cylinder([x, y, zs], 0.04, 2.3 + (CURB - zs), POLE, ids(), segments=6)
             facing = rng.choice([0.0, np.pi])
             b.box([x, y, CURB + 2.55], [0.03, 0.65, 0.65], SIGN, ids(), yaw=facing)
         x += layout.sign_spacing * rng.uniform(0.8, 1.2)
