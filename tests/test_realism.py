@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import shared_path
@@ -130,3 +132,54 @@ def test_supported_mean_leaves_out_tiny_classes():
     assert s["support"] == {"road": 100, "building": 50, "pole": 10}
     assert np.isclose(s["mean_iou"], (100 / 160) / 3) and np.isclose(s["mean_iou_supported"], (100 / 160) / 2)
     assert set(R.REAL_LABEL_SET) == {0, 1, 2, 4, 5, 7, 8, 9, 11, 12, 13, 18}
+
+
+def test_foliage_hedges_are_opaque_rough_vegetation_and_plain_scenes_do_not_change():
+    lay = S.StreetLayout(length=60.0, crossings=(30.0,), hedges=0.6, terrain_roughness=0.08, road_roughness=0.04)
+    plain = S.build_static_scene(lay, 4)
+    leafy = S.build_static_scene(replace(lay, foliage=1.0), 4)
+    assert np.array_equal(S.build_static_scene(lay, 4).vertices, plain.vertices)    # deterministic
+    veg = leafy.label == S.VEGETATION
+    assert veg.sum() > 5 * (plain.label == S.VEGETATION).sum()
+    # The front hedges line the sidewalk's outer edge (|y| 8 m): opaque to the laser (no crown flag).
+    v = leafy.vertices[np.unique(leafy.triangles[veg & ~leafy.crown])]
+    front = v[(np.abs(np.abs(v[:, 1]) - S.SIDEWALK_OUT) < 0.15) & (v[:, 2] > 0.5)]
+    assert len(front) > 100
+    # Their faces carry relief: the street-facing vertices scatter about the face by centimetres.
+    assert 0.02 < np.std(np.abs(front[:, 1]) - S.SIDEWALK_OUT) < 0.3
+    # Cast a flat ray fan at 1 m height against a lone hedge: every ray stops on it (opaque).
+    from toolkit.simulate.raycast import World
+    b = S.MeshBuilder()
+    S._foliage_hedge(b, np.random.default_rng(0), 0.0, 10.0, 5.0, 1.0, 1.6, 1.0, 1)
+    world = World(b.build(), [])
+    o = np.stack([np.linspace(2, 8, 50), np.zeros(50), np.full(50, 1.0)], 1)
+    h = world.cast(o, np.tile([0.0, 1.0, 0.0], (50, 1)), np.zeros(50), porosity=1.0)
+    assert h.hit.all() and np.all((h.t > 4.2) & (h.t < 5.8)) and h.t.std() > 0.01
+
+
+def test_kerb_follows_the_cambered_road():
+    lay = S.StreetLayout(length=40.0, road_roughness=0.04, road_crossfall=0.025, kerb_follows_road=True)
+    m = S.build_static_scene(lay, 2)
+    camber = S.road_camber(lay)
+    side = m.vertices[np.unique(m.triangles[m.label == S.SIDEWALK])]
+    inner = side[np.abs(np.abs(side[:, 1]) - S.ROAD_HALF) < 1e-9, 2]
+    # The kerb face runs from the gutter up CURB; the surface then rises 2 % to the outer edge.
+    assert np.isclose(inner.min(), -camber) and np.isclose(inner.max(), S.CURB - camber)
+    outer = side[np.abs(np.abs(side[:, 1]) - S.SIDEWALK_OUT) < 1e-9, 2]
+    assert np.allclose(outer, S.CURB - camber + 0.02 * (S.SIDEWALK_OUT - S.ROAD_HALF))
+    # Poles reach down to the lowered sidewalk (no gap under their bases).
+    poles = m.vertices[np.unique(m.triangles[m.label == S.POLE])]
+    assert poles[:, 2].min() < S.CURB - camber + 0.05
+    assert S.sidewalk_z(S.StreetLayout(), 7.0) == S.CURB
+
+
+def test_checkerboard_tiles_split_a_scan_into_disjoint_halves():
+    rng = np.random.default_rng(2)
+    xyz = rng.uniform(-25, 25, (2000, 3))
+    c = R.Cloud("a", xyz, np.zeros(2000, np.uint8), np.zeros((2000, len(R.FEATURES)), np.float32))
+    a, b = R._tiles(c, 0), R._tiles(c, 1)
+    assert not (a & b).any() and (a | b).all() and 0.35 < a.mean() < 0.65
+    # Two points in the same 8 m square share a colour; neighbouring squares differ.
+    two = R.Cloud("b", np.array([[0.5, 0.5, 0], [7.5, 7.5, 0], [8.5, 0.5, 0]]), np.zeros(3, np.uint8),
+                  np.zeros((3, len(R.FEATURES)), np.float32))
+    assert R._tiles(two, 0).tolist() == [True, True, False]

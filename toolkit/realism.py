@@ -291,6 +291,19 @@ def _half(c: Cloud, front: bool) -> Cloud:
     return Cloud(c.name + (" x>0" if front else " x<0"), c.xyz[sel], c.label[sel], c.X[sel])
 
 
+TILE = 8.0                       # m: the checkerboard of the spatially disjoint real -> real protocol
+
+
+def _tiles(c: Cloud, parity: int, tile: float = TILE) -> np.ndarray:
+    """The points of ``c`` on the black (parity 0) or white (1) squares of a ``tile``-metre checkerboard."""
+    ij = np.floor(c.xyz[:, :2] / tile).astype(np.int64)
+    return (ij.sum(axis=1) & 1) == parity
+
+
+def _subset(c: Cloud, mask: np.ndarray, tag: str) -> Cloud:
+    return Cloud(c.name + tag, c.xyz[mask], c.label[mask], c.X[mask])
+
+
 def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0, classes=REAL_LABEL_SET,
                     balance: str = "full") -> dict:
     """sim -> real: a model trained on ``sim`` tested on every real scan (the mean over them), and
@@ -312,6 +325,16 @@ def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0, classes=REAL_L
         out["real_to_real"] = _mean_scores([score(full[i], real[j]) for i, j in pairs], pn)
         out["real_to_real_disjoint_half"] = _mean_scores(
             [score(front[i], real[j], real[j].xyz[:, 0] < 0) for i, j in pairs], pn)
+        # Spatially disjoint: train on one scan's black squares of an 8 m checkerboard, test on
+        # another scan's white ones (and the reverse): the scans are 0.1 s apart, so the
+        # whole-scan pairs test on the places (and objects) the model was trained on.
+        tiled = [[train_geometry_model(_subset(c, _tiles(c, par), f" tiles {par}"), seed=seed, classes=classes,
+                                       balance=balance) for par in (0, 1)] for c in real]
+        tn = [f"{names[i]}[{par}]->{names[j]}[{1 - par}]" for i, j in pairs for par in (0, 1)]
+        out["real_to_real_tiles"] = _mean_scores(
+            [score(tiled[i][par], real[j], _tiles(real[j], 1 - par)) for i, j in pairs for par in (0, 1)], tn)
+        out["sim_to_real_tiles"] = _mean_scores(
+            [score(sim_model, real[j], _tiles(real[j], 1 - par)) for i, j in pairs for par in (0, 1)], tn)
     out["sim_self"] = score(sim_model, sim)
     return out
 
@@ -390,6 +413,11 @@ def realism_markdown(r: dict) -> str:
     if "real_to_real" in t:
         rows += [("a real scan", "each other real scan", t["real_to_real"]),
                  ("a real scan's front half", "each other scan's rear half", t["real_to_real_disjoint_half"])]
+    if "real_to_real_tiles" in t:
+        rows += [("simulated street", f"each real scan's squares of one colour ({TILE:g} m checkerboard)",
+                  t["sim_to_real_tiles"]),
+                 ("a real scan's squares of one colour", "each other scan's squares of the other colour",
+                  t["real_to_real_tiles"])]
     sim_self = ("simulated street", "simulated street (training points)", t["sim_self"])
     for a, b, s in rows + [sim_self]:
         lines.append(f"| {a} | {b} | {100 * s['mean_iou']:.1f} | {100 * s['mean_iou_supported']:.1f} | {s['classes']} |")

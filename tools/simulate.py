@@ -51,8 +51,9 @@ def build_parser():
                    help="processes for strips and image batches (0: one per core, at most 4; tiny: 1); any number "
                         "gives the same files")
     p.add_argument("--realistic", action="store_true",
-                   help="add the detail real streets have: façade relief, street furniture, hedges and bushes, "
-                        "bumpy gardens, 2 cm range noise, mixed points at depth edges")
+                   help="add the detail real streets have: façade relief, street furniture, opaque hedges and bushes "
+                        "with relief (front hedges along the sidewalk), bumpy gardens, a cambered road with the kerb "
+                        "above its gutter, 2 cm range noise, mixed points at depth edges")
     p.add_argument("--realism", type=Path, default=None, metavar="REAL_DIR",
                    help="compare the street's geometry with labelled real scans (SemanticKITTI layout) instead of "
                         "writing a dataset; the report goes to --out")

@@ -210,6 +210,8 @@ class StreetLayout:
                                      # lined by such a hedge (the front hedges of a residential street)
     kerb_follows_road: bool = False  # the kerb stands CURB above the (cambered) gutter, not above z = 0, and the
                                      # sidewalk rises 2 % away from it: sidewalk and road crown about level
+    verges: float = 0.0              # share of the street (runs of 5-30 m) with a grass verge (terrain, 1-2.2 m
+                                     # wide) between the kerb and the footway (with kerb_follows_road)
     terrain_relief: float = 0.0      # m: unevenness of the gardens' ground at the scale of metres (slopes,
                                      # mounds, hollows; may lie below the sidewalk), on top of terrain_roughness
 
@@ -272,7 +274,16 @@ def build_static_scene(layout: StreetLayout, seed: int) -> Mesh:
                 # The kerb stands CURB above the gutter; the sidewalk rises 2 % away from it.
                 zi, zo = sidewalk_z(layout, ROAD_HALF), sidewalk_z(layout, SIDEWALK_OUT)
                 b.quad([[p, yi, zb], [q, yi, zb], [q, yi, zi], [p, yi, zi]], SIDEWALK)
-                b.quad([[p, yi, zi], [q, yi, zi], [q, yo, zo], [p, yo, zo]], SIDEWALK)
+                verges = _verges(_detail_rng(seed, 9, side), layout, p, q) if layout.verges > 0 else []
+                for a, c in _intervals(p, q, [(u, w) for u, w, _ in verges]):
+                    b.quad([[a, yi, zi], [c, yi, zi], [c, yo, zo], [a, yo, zo]], SIDEWALK)
+                for a, c, wv in verges:
+                    # A grass verge between the kerb and the footway (a little below the kerb's top).
+                    ym = side * (ROAD_HALF + wv)
+                    zm = float(sidewalk_z(layout, ROAD_HALF + wv))
+                    _rough_ground(b, _detail_rng(seed, 10, side * (1 + a)), a, c, min(yi, ym), max(yi, ym),
+                                  0.0, 0.03, step=0.5, floor=-0.05, slope=(zi - 0.04, zm - 0.04, yi, ym))
+                    b.quad([[a, ym, zm], [c, ym, zm], [c, yo, zo], [a, yo, zo]], SIDEWALK)
             else:
                 b.quad([[p, yi, zb], [q, yi, zb], [q, yi, CURB], [p, yi, CURB]], SIDEWALK)
                 b.rect_z(p, q, min(yi, yo), max(yi, yo), CURB, SIDEWALK)
@@ -336,7 +347,7 @@ def sidewalk_z(layout: "StreetLayout", y) -> np.ndarray:
 
 
 def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int = TERRAIN, camber: float = 0.0,
-                  floor: float = -0.05, relief: float = 0.0, relief_rng=None):
+                  floor: float = -0.05, relief: float = 0.0, relief_rng=None, slope=None):
     """Ground as a triangulated heightfield: smooth bumps of about ``amp`` metres (never below
     ``z + floor``), lowered by ``camber`` towards |y| = max(|y0|, |y1|); ``relief``: a further
     smooth unevenness of that standard deviation over about 8 m (drawn from ``relief_rng``; it
@@ -350,6 +361,10 @@ def _rough_ground(b, rng, x0, x1, y0, y1, z, amp, step: float = 1.0, label: int 
     h = np.maximum(h, z + floor)
     if relief > 0:
         h = np.maximum(h + _field(relief_rng, (nx, ny), (8.0 / step,), (relief,)), z - 2.5 * relief)
+    if slope is not None:
+        # A ground that runs from height za at y = ya to zb at y = yb (linear across).
+        za, zb, ya, yb = slope
+        h = h + (za + (zb - za) * (ys[None, :] - ya) / (yb - ya))
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     if camber:
         h = h - camber * np.abs(Y) / max(abs(y0), abs(y1))
@@ -383,7 +398,7 @@ def _grid_triangles(nx: int, nu: int) -> np.ndarray:
 
 
 FOLIAGE_STEP = 0.15                  # m: grid of the foliage surfaces (finer than the 10 cm thinning's neighbourhoods)
-FOLIAGE_RELIEF = ((8.0, 0.12), (2.5, 0.06), (1.0, 0.035))   # (grid cells per bump, m): the relief's scales
+FOLIAGE_RELIEF = ((8.0, 0.15), (2.5, 0.10), (1.0, 0.05))   # (grid cells per bump, m): the relief's scales
 
 
 def _foliage_hedge(b, frng, p, q, w0, hw, hh, side, inst, ground: float = 0.1):
@@ -426,17 +441,36 @@ def _foliage_bush(b, frng, centre, radii, inst):
     b.add(v, _grid_triangles(rings + 1, segments + 1), VEGETATION, inst)
 
 
+def _verges(vrng, layout, p, q) -> list[tuple[float, float, float]]:
+    """(start, end, width) of the grass verges along the sidewalk interval [p, q]."""
+    out, x = [], p
+    while x < q:
+        run = vrng.uniform(5.0, 30.0)
+        width = vrng.uniform(1.0, 2.2)
+        if vrng.random() < layout.verges and min(x + run, q) - x > 1.0:
+            out.append((x, min(x + run, q), width))
+        x += run + vrng.uniform(0.0, 2.0)
+    return out
+
+
 def _front_hedges(b, ids, hrng, frng, layout, side, x0, x1):
-    """Hedges along the sidewalk's outer edge (a share ``layout.foliage`` of it, in runs of 4-25 m)."""
+    """Hedges along the sidewalk's outer edge (a share ``layout.foliage`` of it, in runs of 4-25 m);
+    of the other runs the same share gets a loose row of bushes in the front yard."""
     cut = [(xc - ROAD_HALF - 2.5, xc + ROAD_HALF + 2.5) for xc in layout.crossings]
     x = x0
     while x < x1:
         run = hrng.uniform(4.0, 25.0)
-        if hrng.random() < layout.foliage:
-            hh, hw = hrng.uniform(0.8, 2.2), hrng.uniform(0.5, 1.3)
-            for p, q in _intervals(x, min(x + run, x1), cut):
-                if q - p > 1.0:
-                    _foliage_hedge(b, frng, p, q, SIDEWALK_OUT + hrng.uniform(0.0, 0.3), hw, hh, side, ids())
+        hedge = hrng.random() < layout.foliage
+        hh, hw = hrng.uniform(0.8, 2.2), hrng.uniform(0.5, 1.3)
+        for p, q in _intervals(x, min(x + run, x1), cut):
+            if hedge and q - p > 1.0:
+                _foliage_hedge(b, frng, p, q, SIDEWALK_OUT + hrng.uniform(0.0, 0.3), hw, hh, side, ids())
+            elif not hedge and hrng.random() < layout.foliage:
+                # Shrubs instead: a loose row of bushes in the front yard.
+                for xb in np.arange(p + hrng.uniform(0.3, 1.5), q - 0.3, hrng.uniform(1.2, 3.0)):
+                    r = hrng.uniform(0.4, 1.1)
+                    _foliage_bush(b, frng, [xb, side * (SIDEWALK_OUT + r + hrng.uniform(0.1, 1.0)), 0.1 + 0.5 * r],
+                                  [r, r * hrng.uniform(0.7, 1.2), 0.8 * r], ids())
         x += run + hrng.uniform(0.0, 3.0)
 
 

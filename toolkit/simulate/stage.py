@@ -34,7 +34,8 @@ class SimulateOptions:
     e.g. ``none``, ``all``, ``none,label_policy=0.7``, ``capture_time=off,boundary=3`` (see
     :func:`toolkit.simulate.noise.parse_noise`); ``workers`` — processes for strips and image batches
     (0: one per core, at most 4; tiny: 1; any number gives the same files; unused when an executor
-    is given); ``realistic`` — façade relief, street furniture, hedges and bushes, bumpy gardens,
+    is given); ``realistic`` — façade relief, street furniture, opaque hedges and bushes with relief, bumpy
+    gardens, a cambered road with the kerb above its gutter,
     2 cm range noise, mixed points at depth edges (:func:`toolkit.simulate.presets.realistic`).
     """
 
