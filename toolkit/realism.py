@@ -164,16 +164,24 @@ KITTI_VELODYNE_HEIGHT = 1.73     # m: the KITTI car's HDL-64E above the road
 
 
 def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0,
-                     every: float = 1.0, scanner=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                     every: float = 1.0, scanner=None, lean: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """One rotating multi-beam sweep (:class:`toolkit.simulate.lidar.Velodyne`, HDL-64E style, on
     the van's roof at the KITTI car's 1.73 m) every ``every`` seconds over ``seconds`` of one
     campaign (default: the middle of the drive): per sweep street-frame points, trainIds and the
-    sensor position at the sweep's middle. The preset's range noise and edge mixing apply."""
+    sensor position at the sweep's middle. The preset's range noise and edge mixing apply. With
+    ``lean`` (default) the points are turned into the frame of a sensor on a car that leans with
+    its lane's cross slope (a cambered road's; none on a flat one), as a real scan's are."""
     from .simulate.campaign import setup_campaign
     from .simulate.lidar import Velodyne, scan
     from .simulate.motion import BODY_HEIGHT
+    from .simulate.scene import ROAD_HALF, road_camber
     setup = setup_campaign(cfg, seed, campaign)
     sc = scanner or Velodyne("velodyne", (0.0, 0.0, KITTI_VELODYNE_HEIGHT - BODY_HEIGHT), max_range=cfg.max_range)
+    # The van keeps level in the simulator; on a cambered road (right of the crown) a real car's
+    # left wheels stand higher: it rolls by the cross slope, atan(camber / half width).
+    roll = float(np.arctan(road_camber(cfg.layout) / ROAD_HALF)) if lean else 0.0
+    c, s_ = np.cos(-roll), np.sin(-roll)
+    roll_matrix = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])     # street -> sensor: undo the roll
     span = 1.0 / sc.rotation_rate
     t0 = max(0.0, 0.5 * (setup.duration - seconds)) if start is None else float(start)
     t1 = min(setup.duration - span, t0 + seconds)
@@ -187,7 +195,12 @@ def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
         xyz = np.concatenate([q["xyz"] for q in parts])
         lab = np.concatenate([q["label"] for q in parts]).astype(np.uint8)
         org = np.concatenate([q["origin"] for q in parts])
-        out.append((xyz, lab, org[len(org) // 2]))
+        o = org[len(org) // 2]
+        if roll:
+            # The sensor's frame (as a real scan's points are): a car on a cambered road leans
+            # with the lane's cross slope, so the street beyond looks tilted to its sensor.
+            xyz = o + (xyz - o) @ roll_matrix.T
+        out.append((xyz, lab, o))
     if not out:
         raise InputError("simulator", "no laser returns in the chosen span", "scan a longer span")
     return out

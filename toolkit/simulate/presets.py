@@ -56,10 +56,14 @@ class SimConfig:
         for k in LATER_LAYOUT_KEYS:
             if not d["layout"].get(k):
                 d["layout"].pop(k, None)
+        for k in LATER_TRAFFIC_KEYS:
+            if not d["traffic"].get(k):
+                d["traffic"].pop(k, None)
         return d
 
 
-LATER_LAYOUT_KEYS = ("road_crossfall",)
+LATER_LAYOUT_KEYS = ("road_crossfall", "foliage", "kerb_follows_road", "verges", "terrain_relief")
+LATER_TRAFFIC_KEYS = ("car_shapes",)
 
 
 PRESETS = {

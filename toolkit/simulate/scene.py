@@ -639,17 +639,51 @@ def _poles_and_signs(b, ids, rng, layout, side):
 
 # -- objects that differ between campaigns ---------------------------------------------------
 
-def car_mesh(instance: int, rng, length: float | None = None) -> Mesh:
-    """A car in its own frame (x forward, origin on the ground below its centre)."""
+def car_mesh(instance: int, rng, length: float | None = None, shaped: bool = False) -> Mesh:
+    """A car in its own frame (x forward, origin on the ground below its centre). ``shaped``: a
+    side profile with bonnet, sloped windscreen and rear window, tumblehome and ground clearance,
+    of several kinds (hatchbacks and saloons 1.40-1.55 m high, one in six a van or estate up to
+    2 m; :func:`_shaped_car`) instead of two boxes; it draws the same numbers from ``rng``."""
     b = MeshBuilder()
     L = length or rng.uniform(3.9, 4.9)
     W, H = rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
     colour = tuple(int(c) for c in rng.integers(20, 230, 3))
+    if shaped:
+        return _shaped_car(b, instance, np.random.default_rng([int(instance), 0xCA7]), L, W, colour)
     b.box([0, 0, 0.25 + 0.35], [L, W, 0.7], CAR, instance, albedo=colour)
     b.box([-0.1 * L, 0, 0.95 + (H - 0.95) / 2], [0.55 * L, W * 0.92, H - 0.95], CAR, instance, albedo=colour)
     for sx in (-0.32 * L, 0.32 * L):
         for sy in (-W / 2 + 0.1, W / 2 - 0.1):
             b.box([sx, sy, 0.3], [0.6, 0.22, 0.6], CAR, instance, albedo=(25, 25, 25))
+    return b.build()
+
+
+def _shaped_car(b, instance, srng, L, W, colour) -> Mesh:
+    van = srng.random() < 1 / 6
+    H = srng.uniform(1.75, 2.0) if van else srng.uniform(1.40, 1.55)
+    L = srng.uniform(4.5, 5.2) if van else L
+    clear, belt = srng.uniform(0.15, 0.22), srng.uniform(0.85, 1.0)
+    # Side profile (x, z), front at +x, around the car: bumpers, bonnet, windscreen, roof, rear window.
+    if van:
+        prof = [(-L / 2, clear), (L / 2, clear), (L / 2, 0.7), (0.42 * L, belt), (0.3 * L, H), (-L / 2 + 0.05, H),
+                (-L / 2, belt)]
+    else:
+        rear = srng.uniform(0.0, 0.15) * L          # 0: a hatchback's steep rear window
+        prof = [(-L / 2, clear), (L / 2, clear), (L / 2, 0.65), (0.45 * L, 0.8), (0.22 * L, belt),
+                (0.08 * L, H), (-0.25 * L + rear / 2, H), (-0.4 * L + rear, belt), (-L / 2, 0.8)]
+    prof = np.asarray(prof)
+    n = len(prof)
+    half = np.where(prof[:, 1] > belt + 0.05, W / 2 - 0.12, W / 2)     # the glasshouse leans in
+    v = np.concatenate([np.stack([prof[:, 0], -half, prof[:, 1]], 1), np.stack([prof[:, 0], half, prof[:, 1]], 1),
+                        [[prof[:, 0].mean(), -W / 2, prof[:, 1].mean()], [prof[:, 0].mean(), W / 2, prof[:, 1].mean()]]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    tri = np.concatenate([np.stack([i, j, j + n], 1), np.stack([i, j + n, i + n], 1),       # the skin around
+                          np.stack([np.full(n, 2 * n), j, i], 1), np.stack([np.full(n, 2 * n + 1), i + n, j + n], 1)])
+    b.add(v, tri, CAR, instance, albedo=colour)
+    for sx in (-0.32 * L, 0.32 * L):
+        for sy in (-W / 2 + 0.12, W / 2 - 0.12):
+            b.box([sx, sy, 0.31], [0.62, 0.22, 0.62], CAR, instance, albedo=(25, 25, 25))
     return b.build()
 
 
@@ -760,6 +794,7 @@ class Traffic:
     # objects over sidewalk, so their votes mix with the sidewalk's (figure 9: bicycle predictions
     # that are sidewalk). Each campaign parks its own.
     bicycle_racks: float = 0.0       # per 100 m, 2-5 bicycles 0.7 m apart each
+    car_shapes: bool = False         # cars with a real car's profile and sizes (vans too; car_mesh(shaped=True))
     follower_lanes: tuple = (1.75,)  # street-frame y of their lanes (one drawn per car)
     follower_gap: tuple = (6.0, 14.0)      # m behind the van when it passes a random x (uniform)
     follower_speed: tuple = (0.85, 1.0)    # their speed over the van's mean speed (uniform)
@@ -814,7 +849,7 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
             inst = (campaign + 1) * CAMPAIGN_BASE + 50_000 + j
             car_rng, flip, dx = np.random.default_rng(int(new_seeds[i])), new_flip[i], new_jitter[i]
             status = "parked (this campaign only)"
-        parked.append(place(car_mesh(inst, car_rng), x + dx, y + 0.05 * np.sign(y), np.pi if flip else 0.0))
+        parked.append(place(car_mesh(inst, car_rng, shaped=traffic.car_shapes), x + dx, y + 0.05 * np.sign(y), np.pi if flip else 0.0))
         table[inst] = {"class": "car", "kind": "parked", "note": status}
     moving = []
     next_id = (campaign + 1) * CAMPAIGN_BASE
@@ -834,11 +869,11 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
 
     for _ in range(count(traffic.oncoming_cars)):
         next_id += 1
-        add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), LANE + rng.uniform(-0.3, 0.3),
+        add(car_mesh(next_id, rng, shaped=traffic.car_shapes), [next_id], ["car"], rng.uniform(0, length), LANE + rng.uniform(-0.3, 0.3),
             -rng.uniform(7.0, 13.0), "car")
     for _ in range(count(traffic.cars_ahead)):
         next_id += 1
-        add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), -LANE + rng.uniform(-0.2, 0.2),
+        add(car_mesh(next_id, rng, shaped=traffic.car_shapes), [next_id], ["car"], rng.uniform(0, length), -LANE + rng.uniform(-0.2, 0.2),
             rng.uniform(13.0, 16.0), "car")
     for _ in range(count(traffic.persons)):
         next_id += 1
@@ -859,7 +894,7 @@ def campaign_objects(layout: StreetLayout, traffic: Traffic, seed: int, campaign
         for _ in range(count(traffic.followers)):
             next_id += 1
             lane = float(traffic.follower_lanes[int(rng.integers(len(traffic.follower_lanes)))])
-            add(car_mesh(next_id, rng), [next_id], ["car"], rng.uniform(0, length), lane + rng.uniform(-0.2, 0.2),
+            add(car_mesh(next_id, rng, shaped=traffic.car_shapes), [next_id], ["car"], rng.uniform(0, length), lane + rng.uniform(-0.2, 0.2),
                 van_speed * rng.uniform(*traffic.follower_speed), "follower", dx=-rng.uniform(*traffic.follower_gap))
     if traffic.bicycle_racks > 0:
         # Drawn last, so presets without racks keep their exact scenes.
