@@ -68,6 +68,7 @@ def test_realistic_keeps_the_presets_and_adds_detail():
     cfg = realistic(PRESETS["small"])
     assert PRESETS["small"].layout.furniture == 0 and not PRESETS["small"].layout.facade_detail
     assert cfg.layout.facade_detail and cfg.noise.range >= 0.02 and cfg.edge_mix > 0
+    assert cfg.layout.foliage > 0 and cfg.layout.kerb_follows_road and not PRESETS["small"].layout.foliage
     rough = S.build_static_scene(S.StreetLayout(length=60.0, road_roughness=0.04, terrain_roughness=0.08), 1)
     road = rough.vertices[np.unique(rough.triangles[rough.label == S.ROAD])]
     assert road[:, 2].std() > 0.01 and road[:, 2].min() < -0.03
@@ -183,3 +184,25 @@ def test_checkerboard_tiles_split_a_scan_into_disjoint_halves():
     two = R.Cloud("b", np.array([[0.5, 0.5, 0], [7.5, 7.5, 0], [8.5, 0.5, 0]]), np.zeros(3, np.uint8),
                   np.zeros((3, len(R.FEATURES)), np.float32))
     assert R._tiles(two, 0).tolist() == [True, True, False]
+
+
+def test_lean_levels_the_lane_and_shaped_cars_have_real_sizes():
+    lay = realistic(PRESETS["small"]).layout
+    M = R.lean_matrix(lay)
+    assert np.array_equal(R.lean_matrix(PRESETS["small"].layout), np.eye(3))
+    # The right half of the cambered road (z rising towards the crown) is level in the car's frame.
+    y = np.linspace(-5.0, -0.5, 10)
+    road = np.stack([np.zeros(10), y, S.road_camber(lay) * (1 + y / S.ROAD_HALF)], 1)
+    assert np.ptp((road @ M.T)[:, 2]) < 1e-3 and np.ptp(road[:, 2]) > 0.1
+    assert realistic(PRESETS["small"]).traffic.car_shapes and not PRESETS["small"].traffic.car_shapes
+    heights, vans = [], 0
+    for k in range(60):
+        a, b = np.random.default_rng(k), np.random.default_rng(k)
+        m = S.car_mesh(1000 + k, a, shaped=True)
+        S.car_mesh(1000 + k, b)
+        assert a.random() == b.random()                 # the same draws from the shared stream
+        body = m.vertices
+        heights.append(body[:, 2].max())
+        vans += body[:, 2].max() > 1.7
+    heights = np.array(heights)
+    assert heights.min() >= 1.40 and heights.max() <= 2.0 and 3 <= vans <= 20

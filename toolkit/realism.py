@@ -163,6 +163,18 @@ def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
 KITTI_VELODYNE_HEIGHT = 1.73     # m: the KITTI car's HDL-64E above the road
 
 
+def lean_matrix(layout) -> np.ndarray:
+    """Street frame -> the frame of a car in the right lane of ``layout``'s road (3 x 3, about x).
+
+    The van keeps level in the simulator; on a cambered road a real car right of the crown has
+    its left wheels higher: it rolls by the cross slope, atan(camber / half width), and its
+    sensor sees the street tilted the other way. Identity for a flat road."""
+    from .simulate.scene import ROAD_HALF, road_camber
+    roll = float(np.arctan(road_camber(layout) / ROAD_HALF))
+    c, s = np.cos(roll), np.sin(roll)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])      # Rx(-roll)
+
+
 def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0,
                      every: float = 1.0, scanner=None, lean: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """One rotating multi-beam sweep (:class:`toolkit.simulate.lidar.Velodyne`, HDL-64E style, on
@@ -174,14 +186,10 @@ def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
     from .simulate.campaign import setup_campaign
     from .simulate.lidar import Velodyne, scan
     from .simulate.motion import BODY_HEIGHT
-    from .simulate.scene import ROAD_HALF, road_camber
     setup = setup_campaign(cfg, seed, campaign)
     sc = scanner or Velodyne("velodyne", (0.0, 0.0, KITTI_VELODYNE_HEIGHT - BODY_HEIGHT), max_range=cfg.max_range)
-    # The van keeps level in the simulator; on a cambered road (right of the crown) a real car's
-    # left wheels stand higher: it rolls by the cross slope, atan(camber / half width).
-    roll = float(np.arctan(road_camber(cfg.layout) / ROAD_HALF)) if lean else 0.0
-    c, s_ = np.cos(-roll), np.sin(-roll)
-    roll_matrix = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])     # street -> sensor: undo the roll
+    roll_matrix = lean_matrix(cfg.layout)
+    roll = lean and not np.array_equal(roll_matrix, np.eye(3))
     span = 1.0 / sc.rotation_rate
     t0 = max(0.0, 0.5 * (setup.duration - seconds)) if start is None else float(start)
     t1 = min(setup.duration - span, t0 + seconds)

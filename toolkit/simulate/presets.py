@@ -99,15 +99,18 @@ PRESETS = {
 # What :func:`realistic` switches on (measured against real SemanticKITTI geometry with
 # ``lt-simulate --realism``; docs/results/realism.md).
 REALISTIC_LAYOUT = {"facade_detail": True, "furniture": 6.0, "hedges": 0.6, "terrain_roughness": 0.08,
-                    "road_roughness": 0.04, "road_crossfall": 0.025}
+                    "road_roughness": 0.04, "road_crossfall": 0.025, "foliage": 0.7, "kerb_follows_road": True}
+REALISTIC_TRAFFIC = {"car_shapes": True}
 REALISTIC_RANGE_NOISE = 0.02     # m, sigma: an HDL-64E's range noise is about 2 cm
 REALISTIC_EDGE_MIX = 0.5
 
 
 def realistic(cfg: SimConfig) -> SimConfig:
-    """``cfg`` with the street detail real streets have (façade relief, street furniture, hedges and
-    bushes, bumpy gardens), range noise of a real scanner and mixed points at depth edges."""
+    """``cfg`` with the street detail real streets have (façade relief, street furniture, opaque hedges
+    and bushes with relief, front hedges, bumpy gardens, a cambered road with the kerb above its
+    gutter, cars of real shapes and sizes), range noise of a real scanner and mixed points at depth edges."""
     return replace(cfg, name=cfg.name + "+realistic", layout=replace(cfg.layout, **REALISTIC_LAYOUT),
+                   traffic=replace(cfg.traffic, **REALISTIC_TRAFFIC),
                    noise=replace(cfg.noise, range=max(cfg.noise.range, REALISTIC_RANGE_NOISE)),
                    edge_mix=REALISTIC_EDGE_MIX)
 
