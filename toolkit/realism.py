@@ -26,8 +26,12 @@ histogram; the classes of SemanticKITTI's label set, :data:`REAL_LABEL_SET`, equ
 on the simulated points and applies it to every real scan (sim -> real, the mean over the scans),
 next to models trained on one real scan and tested on each other one (real -> real, the mean over
 the ordered pairs): mean IoU over the classes present in the test scan that the simulator has,
-and over those with at least :data:`MIN_SUPPORT` points. :func:`realism_report` writes all of it
-(JSON, Markdown with the sim -> real confusion, a figure).
+and over those with at least :data:`MIN_SUPPORT` points. The three scans lie within 1.4 m of each
+other, so real -> real is also scored spatially disjoint (train on one colour of an 8 m
+checkerboard of one scan, test on the other colour of another; sim -> real on the same test
+squares). The simulated sweeps are turned into the frame of a car leaning with its lane's cross
+slope (:func:`lean_matrix`), as a real scan's points are in its sensor's frame.
+:func:`realism_report` writes all of it (JSON, Markdown with the sim -> real confusion, a figure).
 """
 
 from __future__ import annotations
@@ -417,7 +421,8 @@ def realism_markdown(r: dict) -> str:
     scans = ", ".join(r["real_scans"])
     lines = ["# Simulator realism on real geometry", "",
              f"Simulated: preset `{r['preset']}`, seed {r['seed']}, {r['seconds']:g} s of one campaign seen by "
-             + ("one HDL-64E-style rotating sweep a second (each sweep cut, thinned and featured on its own)"
+             + ("one HDL-64E-style rotating sweep a second (each sweep cut, thinned and featured on its own, in "
+                "the frame of a car leaning with its lane's cross slope)"
                 if r.get("scanner", "profile") == "velodyne" else "its two profile scanners")
              + f" ({r['sim_points']:,} points after thinning). Real: SemanticKITTI scans "
              f"{scans} ({', '.join(f'{n:,}' for n in r['real_points'])} points after thinning). "
