@@ -26,8 +26,12 @@ histogram; the classes of SemanticKITTI's label set, :data:`REAL_LABEL_SET`, equ
 on the simulated points and applies it to every real scan (sim -> real, the mean over the scans),
 next to models trained on one real scan and tested on each other one (real -> real, the mean over
 the ordered pairs): mean IoU over the classes present in the test scan that the simulator has,
-and over those with at least :data:`MIN_SUPPORT` points. :func:`realism_report` writes all of it
-(JSON, Markdown with the sim -> real confusion, a figure).
+and over those with at least :data:`MIN_SUPPORT` points. The three scans lie within 1.4 m of each
+other, so real -> real is also scored spatially disjoint (train on one colour of an 8 m
+checkerboard of one scan, test on the other colour of another; sim -> real on the same test
+squares). The simulated sweeps are turned into the frame of a car leaning with its lane's cross
+slope (:func:`lean_matrix`), as a real scan's points are in its sensor's frame.
+:func:`realism_report` writes all of it (JSON, Markdown with the sim -> real confusion, a figure).
 """
 
 from __future__ import annotations
@@ -163,17 +167,33 @@ def simulated_points(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
 KITTI_VELODYNE_HEIGHT = 1.73     # m: the KITTI car's HDL-64E above the road
 
 
+def lean_matrix(layout) -> np.ndarray:
+    """Street frame -> the frame of a car in the right lane of ``layout``'s road (3 x 3, about x).
+
+    The van keeps level in the simulator; on a cambered road a real car right of the crown has
+    its left wheels higher: it rolls by the cross slope, atan(camber / half width), and its
+    sensor sees the street tilted the other way. Identity for a flat road."""
+    from .simulate.scene import ROAD_HALF, road_camber
+    roll = float(np.arctan(road_camber(layout) / ROAD_HALF))
+    c, s = np.cos(roll), np.sin(roll)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])      # Rx(-roll)
+
+
 def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | None = None, campaign: int = 0,
-                     every: float = 1.0, scanner=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                     every: float = 1.0, scanner=None, lean: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """One rotating multi-beam sweep (:class:`toolkit.simulate.lidar.Velodyne`, HDL-64E style, on
     the van's roof at the KITTI car's 1.73 m) every ``every`` seconds over ``seconds`` of one
     campaign (default: the middle of the drive): per sweep street-frame points, trainIds and the
-    sensor position at the sweep's middle. The preset's range noise and edge mixing apply."""
+    sensor position at the sweep's middle. The preset's range noise and edge mixing apply. With
+    ``lean`` (default) the points are turned into the frame of a sensor on a car that leans with
+    its lane's cross slope (a cambered road's; none on a flat one), as a real scan's are."""
     from .simulate.campaign import setup_campaign
     from .simulate.lidar import Velodyne, scan
     from .simulate.motion import BODY_HEIGHT
     setup = setup_campaign(cfg, seed, campaign)
     sc = scanner or Velodyne("velodyne", (0.0, 0.0, KITTI_VELODYNE_HEIGHT - BODY_HEIGHT), max_range=cfg.max_range)
+    roll_matrix = lean_matrix(cfg.layout)
+    roll = lean and not np.array_equal(roll_matrix, np.eye(3))
     span = 1.0 / sc.rotation_rate
     t0 = max(0.0, 0.5 * (setup.duration - seconds)) if start is None else float(start)
     t1 = min(setup.duration - span, t0 + seconds)
@@ -187,7 +207,12 @@ def simulated_sweeps(cfg, seed: int = 7, seconds: float = 8.0, start: float | No
         xyz = np.concatenate([q["xyz"] for q in parts])
         lab = np.concatenate([q["label"] for q in parts]).astype(np.uint8)
         org = np.concatenate([q["origin"] for q in parts])
-        out.append((xyz, lab, org[len(org) // 2]))
+        o = org[len(org) // 2]
+        if roll:
+            # The sensor's frame (as a real scan's points are): a car on a cambered road leans
+            # with the lane's cross slope, so the street beyond looks tilted to its sensor.
+            xyz = o + (xyz - o) @ roll_matrix.T
+        out.append((xyz, lab, o))
     if not out:
         raise InputError("simulator", "no laser returns in the chosen span", "scan a longer span")
     return out
@@ -291,6 +316,19 @@ def _half(c: Cloud, front: bool) -> Cloud:
     return Cloud(c.name + (" x>0" if front else " x<0"), c.xyz[sel], c.label[sel], c.X[sel])
 
 
+TILE = 8.0                       # m: the checkerboard of the spatially disjoint real -> real protocol
+
+
+def _tiles(c: Cloud, parity: int, tile: float = TILE) -> np.ndarray:
+    """The points of ``c`` on the black (parity 0) or white (1) squares of a ``tile``-metre checkerboard."""
+    ij = np.floor(c.xyz[:, :2] / tile).astype(np.int64)
+    return (ij.sum(axis=1) & 1) == parity
+
+
+def _subset(c: Cloud, mask: np.ndarray, tag: str) -> Cloud:
+    return Cloud(c.name + tag, c.xyz[mask], c.label[mask], c.X[mask])
+
+
 def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0, classes=REAL_LABEL_SET,
                     balance: str = "full") -> dict:
     """sim -> real: a model trained on ``sim`` tested on every real scan (the mean over them), and
@@ -312,6 +350,16 @@ def transfer_scores(real: list[Cloud], sim: Cloud, seed: int = 0, classes=REAL_L
         out["real_to_real"] = _mean_scores([score(full[i], real[j]) for i, j in pairs], pn)
         out["real_to_real_disjoint_half"] = _mean_scores(
             [score(front[i], real[j], real[j].xyz[:, 0] < 0) for i, j in pairs], pn)
+        # Spatially disjoint: train on one scan's black squares of an 8 m checkerboard, test on
+        # another scan's white ones (and the reverse): the scans are 0.1 s apart, so the
+        # whole-scan pairs test on the places (and objects) the model was trained on.
+        tiled = [[train_geometry_model(_subset(c, _tiles(c, par), f" tiles {par}"), seed=seed, classes=classes,
+                                       balance=balance) for par in (0, 1)] for c in real]
+        tn = [f"{names[i]}[{par}]->{names[j]}[{1 - par}]" for i, j in pairs for par in (0, 1)]
+        out["real_to_real_tiles"] = _mean_scores(
+            [score(tiled[i][par], real[j], _tiles(real[j], 1 - par)) for i, j in pairs for par in (0, 1)], tn)
+        out["sim_to_real_tiles"] = _mean_scores(
+            [score(sim_model, real[j], _tiles(real[j], 1 - par)) for i, j in pairs for par in (0, 1)], tn)
     out["sim_self"] = score(sim_model, sim)
     return out
 
@@ -373,7 +421,8 @@ def realism_markdown(r: dict) -> str:
     scans = ", ".join(r["real_scans"])
     lines = ["# Simulator realism on real geometry", "",
              f"Simulated: preset `{r['preset']}`, seed {r['seed']}, {r['seconds']:g} s of one campaign seen by "
-             + ("one HDL-64E-style rotating sweep a second (each sweep cut, thinned and featured on its own)"
+             + ("one HDL-64E-style rotating sweep a second (each sweep cut, thinned and featured on its own, in "
+                "the frame of a car leaning with its lane's cross slope)"
                 if r.get("scanner", "profile") == "velodyne" else "its two profile scanners")
              + f" ({r['sim_points']:,} points after thinning). Real: SemanticKITTI scans "
              f"{scans} ({', '.join(f'{n:,}' for n in r['real_points'])} points after thinning). "
@@ -390,6 +439,11 @@ def realism_markdown(r: dict) -> str:
     if "real_to_real" in t:
         rows += [("a real scan", "each other real scan", t["real_to_real"]),
                  ("a real scan's front half", "each other scan's rear half", t["real_to_real_disjoint_half"])]
+    if "real_to_real_tiles" in t:
+        rows += [("simulated street", f"each real scan's squares of one colour ({TILE:g} m checkerboard)",
+                  t["sim_to_real_tiles"]),
+                 ("a real scan's squares of one colour", "each other scan's squares of the other colour",
+                  t["real_to_real_tiles"])]
     sim_self = ("simulated street", "simulated street (training points)", t["sim_self"])
     for a, b, s in rows + [sim_self]:
         lines.append(f"| {a} | {b} | {100 * s['mean_iou']:.1f} | {100 * s['mean_iou_supported']:.1f} | {s['classes']} |")
