@@ -60,3 +60,35 @@ def test_a_crashed_stage_leaves_no_finished_marker(tmp_path):
     assert [r.status for r in recs] == ["skipped", "ran"]
     marker = json.loads((tmp_path / "02_double" / MARKER).read_text())
     assert marker["stage"] == "double" and len(marker["outputs_hash"]) == 40
+
+
+def _burn(_) -> float:
+    """About 0.4 s of CPU in the calling process; returns the CPU seconds it used."""
+    import time
+    c0 = time.process_time()
+    x = 0
+    while time.process_time() - c0 < 0.4:
+        x += 1
+    return time.process_time() - c0
+
+
+def test_stage_cpu_seconds_count_the_workers_of_a_cluster_that_outlives_the_stage(tmp_path):
+    """lt-pipeline keeps one Dask cluster for all stages: its workers never end with a stage, yet
+    each stage's cpu_seconds holds what they spent on it (and not what they spent on other stages)."""
+    from toolkit.parallel import Executor
+
+    burned = {}
+
+    def work(name):
+        def func(ctx):
+            burned[name] = sum(ctx.executor.map(_burn, range(4)))
+            return {}
+        return func
+
+    with Executor("local", workers=2, lazy=True) as ex:
+        recs = run_stages([Stage("a", work("a")), Stage("b", work("b"))], tmp_path, {}, executor=ex)
+        assert ex.client is not None            # still alive after both stages
+    for r in recs:
+        assert r.cpu_seconds >= 0.9 * burned[r.name] >= 1.4
+    # the second stage ran on warm workers: it is not charged with the first one's work
+    assert recs[1].cpu_seconds < burned["a"] + burned["b"]

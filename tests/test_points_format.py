@@ -116,7 +116,7 @@ def test_config_takes_intermediate_las_or_laz(tmp_path):
 @pytest.mark.slow
 def test_pipeline_with_las_intermediates_exports_the_same_bytes(tmp_path):
     """The whole tiny chain twice, intermediate LAZ vs LAS: every file of the export identical, the
-    intermediate strips .las from the occupancy on, the same points in every stage."""
+    intermediate strips .las from the transfer on, the same points in every stage."""
     env = dict(os.environ, SOURCE_DATE_EPOCH="1700000000")
     repo = Path(__file__).resolve().parents[1]
     for fmt in ("laz", "las"):
@@ -127,13 +127,30 @@ def test_pipeline_with_las_intermediates_exports_the_same_bytes(tmp_path):
         assert done.returncode == 0, done.stderr
     a, b = tmp_path / "out_laz", tmp_path / "out_las"
     assert hash_tree(a / "10_export") == hash_tree(b / "10_export")
-    for stage in ("05_occupancy", "06_cluster", "08_clean/points"):
+    for stage in ("03_transfer", "05_occupancy", "06_cluster", "08_clean/points"):
         la, lb = [p for _, p in find_strips(a / stage)], [p for _, p in find_strips(b / stage)]
         assert {p.suffix for p in la} == {".laz"} and {p.suffix for p in lb} == {".las"}
         for x, y in zip(la, lb):
             dx, dy = LasSource(x).read().data, LasSource(y).read().data
             assert all(np.array_equal(dx[f], dy[f], equal_nan=True) for f in dx.dtype.names)
-    assert {p.suffix for _, p in find_strips(b / "03_transfer")} == {".laz"}     # the transfer names its own
+    # the transfer's strips follow the declaration too (strip_output_path): one LAZ read (the
+    # simulator's strips) and one LAZ write (the export's tiles) in the whole LAS chain
+    assert {p.suffix for _, p in find_strips(b / "03_transfer")} == {".las"}
     ev_a = json.loads((a / "09_evaluate_clean" / "evaluation.json").read_text())
     ev_b = json.loads((b / "09_evaluate_clean" / "evaluation.json").read_text())
     assert ev_a["original"]["mean_iou"] == ev_b["original"]["mean_iou"]
+
+
+def test_transfer_names_its_strips_in_the_declared_format(tmp_path):
+    """strip_output_path (the transfer's outputs, and the box scorecard's look-up of them) takes the
+    output directory's declared format, else .laz as before."""
+    from types import SimpleNamespace
+
+    from toolkit.transfer.strip import strip_output_path
+
+    campaign = SimpleNamespace(index=0, name="campaign_00")
+    assert strip_output_path(tmp_path, campaign, Path("strips/strip_000.laz")) == tmp_path / "campaign_00" / "strip_000.laz"
+    declare_points_format(tmp_path, ".las")
+    assert strip_output_path(tmp_path, campaign, Path("strips/strip_000.laz")) == tmp_path / "campaign_00" / "strip_000.las"
+    declare_points_format(tmp_path, ".laz")
+    assert strip_output_path(tmp_path, campaign, Path("a/strip_001.las")) == tmp_path / "campaign_00" / "strip_001.laz"

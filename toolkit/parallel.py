@@ -13,6 +13,13 @@ Results come back in the order of the inputs, so a stage gives the same output h
 workers run it. Tasks should write their own outputs and return small summaries: nothing
 gathers all points on one worker.
 
+``with executor:`` nests: an embedded cluster starts at the first ``with`` (or, for a ``lazy``
+executor, at the first :meth:`Executor.map` inside it) and lives until the outermost ``with``
+ends, so stages that each open the executor they are given share one cluster and its warm
+workers (imports, compiled kernels, caches). ``lt-pipeline`` runs all its stages on one lazy
+executor: a rerun whose stages are all up to date starts no cluster at all. Without any ``with``,
+each :meth:`Executor.map` call starts and stops a cluster of its own.
+
 >>> with Executor("sync") as ex:
 ...     ex.map(abs, [-1, 2, -3])
 [1, 2, 3]
@@ -39,12 +46,18 @@ def default_workers() -> int:
 class Executor:
     """Maps a function over independent work items (see module docstring)."""
 
-    def __init__(self, scheduler: str | None = None, workers: int | None = None, memory_limit: str = "auto"):
+    def __init__(self, scheduler: str | None = None, workers: int | None = None, memory_limit: str = "auto",
+                 lazy: bool = False, lifetime: str = "this stage"):
         self.scheduler = (scheduler or "auto").strip()
         self.workers = int(workers) if workers else None
         self.memory_limit = memory_limit
+        # lazy: entering does not start the cluster, the first map does (and it stays until the
+        # outermost exit); lifetime: what the dashboard line says the cluster lives for.
+        self.lazy = lazy
+        self.lifetime = lifetime
         self._client = None
         self._cluster = None
+        self._depth = 0
 
     @property
     def mode(self) -> str:
@@ -57,9 +70,18 @@ class Executor:
         return "remote"
 
     def __enter__(self) -> "Executor":
-        mode = self.mode
-        if mode == "sync":
+        self._depth += 1
+        if self.mode == "sync" or self._client is not None or (self.lazy and self._depth == 1):
             return self
+        try:
+            self._start()
+        except BaseException:
+            self._depth -= 1
+            raise
+        return self
+
+    def _start(self) -> None:
+        mode = self.mode
         try:
             from distributed import Client, LocalCluster
         except ImportError:  # pragma: no cover - dask is a dependency
@@ -89,14 +111,16 @@ class Executor:
                                  "start it (dask scheduler) or check the address") from None
         link = getattr(self._client, "dashboard_link", None)
         if link and verbosity() >= 1:
-            # Only with -v: the embedded cluster (and its dashboard) ends with the stage.
-            print(f"Dask dashboard: {link} (while this stage runs)", file=sys.stderr)
-        return self
+            # Only with -v: the embedded cluster (and its dashboard) ends with the outermost `with`.
+            print(f"Dask dashboard: {link} (while {self.lifetime} runs)", file=sys.stderr)
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self._depth = max(0, self._depth - 1)
+        if self._depth == 0:
+            self.close()
 
     def close(self) -> None:
+        """Stop the embedded cluster (or disconnect) now, however deeply the executor is entered."""
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -117,9 +141,12 @@ class Executor:
         """``[func(item, **kwargs) for item in items]``, possibly on Dask, in input order."""
         items = list(items)
         if self._client is None:
-            if self.mode != "sync":
+            if self.mode != "sync" and self._depth > 0:      # a lazy executor's first map
+                self._start()
+            elif self.mode != "sync":
                 with self:
                     return self.map(func, items, desc, unit, **kwargs)
+        if self._client is None:
             return [func(item, **kwargs) for item in progress(items, desc=desc, unit=unit)]
         from distributed import as_completed
 

@@ -486,9 +486,10 @@ STAGE_CHECKS = {"align": check_align, "occupancy": check_occupancy, "evaluate": 
 
 
 #: Stages that write strips, and where (relative to their directory): they write them in the
-#: config's ``intermediate`` format. Not the transfer: it names its outputs ``<strip stem>.laz``
-#: itself (toolkit/transfer/strip.py:strip_output_path), so its strips stay LAZ.
-POINT_STAGE_DIRS = {"align": (".",), "occupancy": (".",), "cluster": (".",), "clean": ("points",)}
+#: config's ``intermediate`` format — the transfer too (strip_output_path reads the declaration),
+#: so only the simulator's / importer's input strips and the export's tiles are LAZ.
+POINT_STAGE_DIRS = {"transfer": (".",), "align": (".",), "occupancy": (".",), "cluster": (".",),
+                    "clean": ("points",)}
 
 
 def build_stages(cfg: dict) -> list[Stage]:
@@ -550,7 +551,14 @@ def _run(args, cfg: dict, out: Path) -> int:
     cfg["_config_file"] = str(args.config_file)
     started = time.time()
     cfg["_creation_date"] = _output_date(out, started)
-    records = run_stages(build_stages(cfg), out, cfg, force=args.force)
+    from toolkit.parallel import Executor
+
+    # One executor for the whole run: its Dask cluster starts at the first stage that maps work
+    # (none when every stage is up to date) and serves every later stage with warm workers,
+    # instead of a cluster (worker start, imports, compiled kernels) per stage.
+    ex = cfg["execution"]
+    with Executor(ex["scheduler"], ex["workers"], lazy=True, lifetime="lt-pipeline") as executor:
+        records = run_stages(build_stages(cfg), out, cfg, executor=executor, force=args.force)
     write_text_atomic(out / "provenance.json", json.dumps(provenance(cfg, records, started), indent=2, default=str))
     for r in records:
         why = f"  ({r.summary['reason']})" if r.status == "n/a" else ""

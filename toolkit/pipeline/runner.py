@@ -149,12 +149,28 @@ class StageRecord:
 
 
 def cpu_seconds() -> float:
-    """CPU time so far of this process plus its terminated, waited-for children (the worker
-    processes of a stage's embedded Dask cluster end with the stage, so they are counted)."""
+    """CPU time so far of this process, its terminated, waited-for children and its live
+    descendants (the worker processes of the run's Dask cluster, which now lives across stages,
+    are read through psutil; a stage's share is the difference of two readings)."""
     total = 0.0
     for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
         r = resource.getrusage(who)
         total += r.ru_utime + r.ru_stime
+    try:
+        import psutil       # a dependency of dask.distributed
+    except ImportError:     # pragma: no cover
+        return total
+    try:
+        children = psutil.Process().children(recursive=True)
+    except psutil.Error:    # pragma: no cover
+        return total
+    for child in children:
+        try:
+            t = child.cpu_times()
+        except psutil.Error:            # ended between the listing and the reading
+            continue
+        # its own time and that of its own children it waited for (a live grandchild is listed itself)
+        total += t.user + t.system + t.children_user + t.children_system
     return total
 
 

@@ -51,6 +51,7 @@ from ..io.atomic import TMP_PREFIX, atomic_path
 from ..io.images import read_label_image
 from ..io.las import LasSource, LasWriter
 from ..io.names import check_unique_outputs, safe_component
+from ..io.strips import declared_points_format
 from ..labels import NUM_BINS, VOID_TRAIN_ID
 from ..records import PointCloud
 from .core import Blocks, TransferOptions, View, ViewStats, accumulate_range, result_fields, scanner_baseline
@@ -69,11 +70,13 @@ class StripTask:
 
 
 def strip_output_path(out_dir, campaign: Campaign, strip: Path) -> Path:
-    """``<out>/<campaign name>/<strip stem>.laz`` (both names checked: one plain path component each)."""
+    """``<out>/<campaign name>/<strip stem>.laz`` (both names checked: one plain path component each);
+    ``.las`` where ``out_dir`` declares that format (:func:`toolkit.io.strips.declare_points_format`:
+    the pipeline's uncompressed intermediates)."""
     where = f"campaigns[{campaign.index}]"
     folder = safe_component(campaign.name, f"{where}.name", "campaign name")
     stem = safe_component(Path(strip).stem, f"{where}.strips: {Path(strip).name!r}", "strip file name")
-    return Path(out_dir) / folder / (stem + ".laz")
+    return Path(out_dir) / folder / (stem + (declared_points_format(out_dir) or ".laz"))
 
 
 def soft_path_for(label_path: Path) -> Path:
