@@ -1,21 +1,27 @@
-"""Issue 19 part 3: cleaners trained on a simulated preset, applied to the real frames, scored on the boxes.
+"""Issue 19 part 3: every sim-trained learned cleaner of Table 1 on the real frames, scored on the boxes.
 
-    PYTHONPATH=. python docs/results/cleaning_real.py --sim OCC_DIR --real REAL_OUT --work WORK \
-        [--md docs/results/cleaning_real.md] [--seed 7] [--max-points 30000]
+    PYTHONPATH=. nice -n 10 python docs/results/cleaning_real.py --sim OCC_DIR --real REAL_OUT --work WORK \
+        [--md OUT.md] [--seed 7] [--max-points 30000] [--test-points 20000] [--only SLUG ...] [--train-only]
 
-OCC_DIR: lt-occupancy output of a simulated preset (hist_*, v_norm, gt_label), e.g. the `small` preset.
-REAL_OUT: the working directory of `make real` (`python -m tools.real_frames --out REAL_OUT`):
-its `kitti/`, `nuscenes/` datasets and their `*_transfer/` outputs. For every cleaner: train it on
-the simulated strips (`toolkit.cleaning.train`, the spatial protocol, `--n-iter 0`; models kept
-in WORK/models and reused), apply it to each real transfer (`toolkit.cleaning.apply`,
-`--unknown keep`), score with `toolkit.evaluation.run(boxes=True)` (what `lt-evaluate --boxes`
-runs: original and cleaned against the boxes), and write one table of car / person IoU and
-coverage, original against cleaned, per source and pooled.
+OCC_DIR: lt-occupancy output of a simulated preset (hist_*, v_norm, gt_label), e.g. the `small`
+preset. REAL_OUT: the working directory of `make real` (`python -m tools.real_frames --out
+REAL_OUT`): its `kitti/`, `nuscenes/` datasets and their `*_transfer/` outputs.
 
-v_norm: a single real frame is one campaign (lt-occupancy skips frames campaigns), so it has no
-v_norm. The main rows use models trained **without** v (`--no-v`); one row applies a model
-trained with v to the frames with v_norm set to 1 (every point "seen by every campaign there
-is"), to show what that constant does.
+1. Training (once; models kept in WORK/models and reused): one spatial-split sample of the
+   simulated strips (`toolkit.cleaning.training.collect`, `max_points` training points and
+   `test_points` test-tile points, seed 7) with the columns of every model, then the Table 1
+   methods as `lt-clean table` fits them (`fit_cleaner`, no hyper-parameter search, `--n-iter 0`):
+   Removed, Flipped, Remove-or-flip, plain and tuned, on the histogram (+nb, +nb +geo) without v,
+   and the plain three with v (h + v). Each model carries its simulated spatial-test scores and the
+   training feature profile (`toolkit.cleaning.model_io.feature_profile`).
+2. Simulator check of the thing-vote guard (`ApplyOptions(guard="things")`): the spatial test
+   split's mean IoU (the paper's 14 classes) with and without it, per model.
+3. Real frames: every model through `toolkit.cleaning.apply` (`--unknown keep`; with guard off and
+   on), each cleaned strip scored by `toolkit.evaluation_boxes.score_strip` (what `lt-evaluate
+   --boxes` maps over strips): car / person IoU, precision, recall and coverage, per frame and
+   pooled. A model trained with v is refused on the frames (no campaign count): its row says so.
+
+Writes WORK/cleaning_real.json (every count) and, with --md, the tables.
 """
 
 from __future__ import annotations
@@ -23,61 +29,130 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from toolkit import evaluation
-from toolkit.cleaning import ApplyOptions, TrainOptions, apply
-from toolkit.cleaning.training import collect, fit_cleaner
-from toolkit.cleaning.smoothing import SmoothOptions, smooth_strip
-from toolkit.evaluation_boxes import BoxCounts, BoxScore
-from toolkit.io.las import LasSource, LasWriter
+from toolkit.cleaning import ApplyOptions, apply
+from toolkit.cleaning.learned import RemoveOrFlip
+from toolkit.cleaning.model_io import feature_profile, load_model
+from toolkit.cleaning.training import collect, evaluate_decision, fit_cleaner
+from toolkit.errors import InputError
+from toolkit.evaluation import EvaluateOptions, _boxes_plan
+from toolkit.evaluation_boxes import BoxCounts, BoxScore, score_strip
+from toolkit.features import FeatureSpec
 
 SOURCES = ("kitti", "nuscenes")
-NO_V = dict(v_norm=False, n_iter=0, protocol="spatial")
-CLEANERS = [
-    # (name, slug, TrainOptions keywords or the block smoother's SmoothOptions, needs v_norm = 1 frames)
-    ("Entropy (zero-entropy filter)", "entropy", dict(method="entropy", **NO_V), False),
-    ("Removed (h)", "removed_h", dict(method="remove", **NO_V), False),
-    ("Flipped (h)", "flipped_h", dict(method="flip", **NO_V), False),
-    ("Remove-or-flip (h)", "rof_h", dict(method="remove-or-flip", **NO_V), False),
-    ("Flipped +nb (h)", "flipped_nb", dict(method="flip", neighbourhood=True, **NO_V), False),
-    ("Flipped +nb +geo (h)", "flipped_nb_geo", dict(method="flip", neighbourhood=True, geometry=True, **NO_V), False),
-    ("Remove-or-flip +nb +geo (h)", "rof_nb_geo", dict(method="remove-or-flip", neighbourhood=True, geometry=True,
-                                                       **NO_V), False),
-    ("Flipped (h + v), frames with v_norm = 1", "flipped_hv", dict(method="flip", v_norm=True, n_iter=0,
-                                                                    protocol="spatial"), True),
-    ("GT-free confident learning (no v)", "gtfree_cl", dict(method="confident", **NO_V), False),
-    ("GT-free confident learning +geo, flip (no v)", "gtfree_cl_geo_flip",
-     dict(method="confident", geometry=True, action="flip", **NO_V), False),
-    ("GT-free smoothing (VoteSmoother, self 0.5)", "gtfree_smooth", dict(method="smooth", **NO_V), False),
-    ("GT-free block smoothing (own frame, 0.5 m, 3 iterations)", "block_smooth",
-     SmoothOptions(cell=0.5, confidence="none", campaigns=False, iterations=3), False),
-    ("GT-free block smoothing, SmoothOptions() (0.25 m, entropy-weighted)", "block_smooth_default", SmoothOptions(),
-     False),
-]
+SPECS = {
+    "h": FeatureSpec(v_norm=False),
+    "hd": FeatureSpec(v_norm=False, derived=True),
+    "h_nb": FeatureSpec(v_norm=False, neighbourhood=True),
+    "hd_nb": FeatureSpec(v_norm=False, neighbourhood=True, derived=True),
+    "h_nb_geo": FeatureSpec(v_norm=False, neighbourhood=True, geometry=True),
+    "hd_nb_geo": FeatureSpec(v_norm=False, neighbourhood=True, derived=True, geometry=True),
+    "hv": FeatureSpec(v_norm=True),
+    "hv_nb": FeatureSpec(v_norm=True, neighbourhood=True),
+    "hv_nb_geo": FeatureSpec(v_norm=True, neighbourhood=True, geometry=True),
+}
+METHODS = (("Removed", "remove"), ("Flipped", "flip"), ("Remove-or-flip", "remove-or-flip"))
 
 
-def with_v_norm(src_dir: Path, out_dir: Path) -> Path:
-    """A copy of a transfer output with v_count = 1, v_norm = 1 on every point (and its transfer.json)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for p in sorted(src_dir.glob("*/*.laz")):
-        target = out_dir / p.parent.name / p.name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        src = LasSource(p)
-        with LasWriter(target, overwrite=True, crs=src.crs) as w:
-            for pc in src.chunks(1_000_000):
-                w.write(pc.with_fields(v_count=np.ones(len(pc), np.uint8), v_norm=np.ones(len(pc), np.float32)))
-    shutil.copy(src_dir / "transfer.json", out_dir / "transfer.json")
-    return out_dir
+def cleaners() -> list[dict]:
+    """Table 1's learned columns: (h) without v, plain and tuned, x (none, +nb, +nb +geo); (h + v) plain."""
+    out = []
+    groups = [("(h)", "", "h", "hd"), ("(h)", " +nb", "h_nb", "hd_nb"), ("(h)", " +nb +geo", "h_nb_geo", "hd_nb_geo")]
+    for feat, suffix, plain, tuned in groups:
+        for is_tuned, key in ((False, plain), (True, tuned)):
+            for name, method in METHODS:
+                t = " tuned" if is_tuned else ""
+                out.append({"name": f"{name} {feat}{t}{suffix}", "method": method, "spec": key, "tuned": is_tuned,
+                            "slug": f"{method.replace('-', '')}_{key}{'_t' if is_tuned else ''}"})
+    for suffix, key in (("", "hv"), (" +nb", "hv_nb"), (" +nb +geo", "hv_nb_geo")):
+        for name, method in METHODS:
+            out.append({"name": f"{name} (h + v){suffix}", "method": method, "spec": key, "tuned": False,
+                        "slug": f"{method.replace('-', '')}_{key}"})
+    return out
 
 
-def counts_of(score_dir: Path) -> dict:
-    card = json.loads((score_dir / "scorecard.json").read_text())
-    return card
+def train_models(sim: list[str], models: Path, todo: list[dict], a) -> dict:
+    """Fit every model of ``todo`` that is not in ``models`` yet on one sample; returns the
+    simulated spatial-test scores per slug (guard off / on)."""
+    keys = list(dict.fromkeys(c["spec"] for c in todo))
+    t = time.time()
+    sample = collect(sim, [SPECS[k] for k in keys], a.max_points, a.seed, protocol="spatial",
+                     test_points=a.test_points, need_truth=True)
+    print(f"sample: {len(sample):,} points, {int(sample.test.sum()):,} in test tiles ({time.time() - t:.0f} s)",
+          flush=True)
+    idx = {k: i for i, k in enumerate(keys)}
+    tr, te = sample.indices(0.15, a.seed)
+    fitted, sim_scores = {}, {}
+    order = sorted(todo, key=lambda c: c["method"] == "remove-or-flip")     # the parts before their combination
+    for c in order:
+        kw = {"tuned": True} if c["tuned"] else {}
+        t = time.time()
+        if c["method"] == "remove-or-flip":
+            parts = [fitted.get((m, c["spec"], c["tuned"])) for m in ("remove", "flip")]
+            est = (RemoveOrFlip.from_models(parts[0].estimator, parts[1].estimator, tune=c["tuned"])
+                   if all(parts) else None)
+            model, report = fit_cleaner("remove-or-flip", sample, SPECS[c["spec"]], idx[c["spec"]], seed=a.seed,
+                                        n_iter=0, estimator=est, **({} if est is not None else kw))
+        else:
+            model, report = fit_cleaner(c["method"], sample, SPECS[c["spec"]], idx[c["spec"]], seed=a.seed,
+                                        n_iter=0, **kw)
+            fitted[(c["method"], c["spec"], c["tuned"])] = model
+        model.info["strips"] = sim
+        model.info["feature_profile"] = feature_profile(sample.X[idx[c["spec"]]][tr], model.features)
+        model.save(models / c["slug"], overwrite=True)
+        X = sample.X[idx[c["spec"]]][te]
+        scores = {}
+        for guard in ("none", "things"):
+            clean, keep, _ = model.decide(sample.hist[te], X, unknown="keep", guard=guard)
+            r = evaluate_decision(sample.truth[te], sample.label[te], sample.hist[te], clean, keep)
+            scores[guard] = {"original_mean_iou": r["original_mean_iou"], "mean_iou": r["mean_iou"],
+                             "removed_share": r["removed_share"], "flipped_share": r["flipped_share"]}
+        sim_scores[c["slug"]] = scores
+        print(f"trained {c['slug']}: sim spatial test mIoU {100 * scores['none']['original_mean_iou']:.2f} -> "
+              f"{100 * scores['none']['mean_iou']:.2f} (guard {100 * scores['things']['mean_iou']:.2f}) "
+              f"({time.time() - t:.0f} s)", flush=True)
+    return sim_scores
+
+
+def score_source(real: Path, src: str, cleaned: Path | None) -> dict:
+    """{frame: {"original": counts, "cleaned": counts}} of one source; ``cleaned``: the cleaned transfer."""
+    tr = real / f"{src}_transfer"
+    plan = _boxes_plan([tr], EvaluateOptions(), real / src, True)
+    out = {}
+    for item, name in zip(plan["items"], plan["names"]):
+        path = item[0] if cleaned is None else str(cleaned / Path(item[0]).relative_to(tr))
+        r = score_strip(path, *item[1:], min_depth=plan["min_depth"], max_range=plan["max_range"],
+                        time_window=plan["window"])
+        out[f"{src} {name.split('/')[-1]}"] = r
+    return out
+
+
+def run_real(real: Path, work: Path, models: Path, todo: list[dict], guards: tuple[str, ...]) -> dict:
+    rows = {}
+    for c in todo:
+        for guard in guards:
+            if guard != "none" and c["method"] == "remove":
+                continue     # the guard holds flips only; a remover never flips
+            t = time.time()
+            key = c["slug"] + ("" if guard == "none" else f"+{guard}")
+            per, refused = {}, None
+            for src in SOURCES:
+                out = work / "clean" / key / src
+                try:
+                    rep = apply(real / f"{src}_transfer", models / c["slug"], out,
+                                ApplyOptions(unknown="keep", guard=guard), overwrite=True)
+                except InputError as exc:
+                    refused = str(exc)
+                    break
+                per.update({k: {**v, "apply": rep.to_dict()} for k, v in score_source(real, src, out).items()})
+            rows[key] = {"name": c["name"] + ("" if guard == "none" else f", guard {guard}"), "slug": c["slug"],
+                         "guard": guard, "frames": per if refused is None else {}, "refused": refused}
+            print(f"{key}: {'refused: ' + refused if refused else 'scored'} ({time.time() - t:.0f} s)", flush=True)
+    return rows
 
 
 def main(argv=None):
@@ -88,94 +163,97 @@ def main(argv=None):
     ap.add_argument("--md", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--max-points", type=int, default=30_000)
+    ap.add_argument("--test-points", type=int, default=20_000)
     ap.add_argument("--only", nargs="*", default=None, help="slugs of the cleaners to run")
+    ap.add_argument("--train-only", action="store_true")
     a = ap.parse_args(argv)
     sim = sorted(glob.glob(f"{a.sim}/campaign_*/strip_*.laz"))
     models = a.work / "models"
     models.mkdir(parents=True, exist_ok=True)
-    rows = {}
-    timings = {}
-    todo = [c for c in CLEANERS if not a.only or c[1] in a.only]
-    need = [(slug, TrainOptions(max_points=a.max_points, seed=a.seed, **kw)) for _, slug, kw, _ in todo
-            if isinstance(kw, dict) and not (models / f"{slug}.json").is_file()]
-    t = time.time()
+    todo = [c for c in cleaners() if not a.only or c["slug"] in a.only]
+    result_path = a.work / "cleaning_real.json"
+    result = json.loads(result_path.read_text()) if result_path.is_file() else {"sim": {}, "rows": {}}
+    need = [c for c in todo if not (models / f"{c['slug']}.json").is_file()]
     if need:
-        # One sample of the simulated strips for every model (what `lt-clean train` samples, once).
-        specs = list(dict.fromkeys(o.feature_spec(has_v=True) for _, o in need))
-        sample = collect(sim, specs, a.max_points, a.seed, protocol="spatial", test_points=5000,
-                         need_truth=True)
-        for slug, o in need:
-            spec = o.feature_spec(has_v=True)
-            kwargs = {"action": o.action} if o.method == "confident" else {}
-            model, _ = fit_cleaner(o.method, sample, spec, specs.index(spec), seed=a.seed, n_iter=0, **kwargs)
-            model.info["strips"] = sim
-            model.save(models / slug, overwrite=True)
-            print(f"trained {slug} ({time.time() - t:.0f} s)", flush=True)
-    timings["training (all models, one sample)"] = round(time.time() - t, 1)
-    for name, slug, kw, needs_v in todo:
-        model = models / slug
-        t = time.time()
-        per = {}
-        for src in SOURCES:
-            tr = a.real / f"{src}_transfer"
-            if needs_v:
-                tr = with_v_norm(tr, a.work / "v1" / src)
-            out = a.work / "clean" / slug / src
-            if isinstance(kw, SmoothOptions):       # the block smoother: a frame is one strip
-                for p in sorted(tr.glob("*/*.laz")):
-                    target = out / p.parent.name / p.name
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    smooth_strip((str(p), str(target)), kw.to_dict(), overwrite=True)
-            else:
-                apply(tr, model, out, ApplyOptions(unknown="keep"), overwrite=True)
-            shutil.copy(a.real / f"{src}_transfer" / "transfer.json", out / "transfer.json")
-            score = a.work / "score" / slug / src
-            evaluation.run(out, score, dataset=a.real / src, boxes=True, overwrite=True)
-            per[src] = counts_of(score)
-        timings[slug] = round(time.time() - t, 1)
-        rows[name] = per
-        print(name, timings[slug], flush=True)
-    (a.work / "cleaning_real.json").write_text(json.dumps({"rows": rows, "timings": timings}, indent=1))
+        # remove-or-flip is fitted from its remover and flipper: refit those with it
+        slugs = {c["slug"] for c in need}
+        parts = {(m, c["spec"], c["tuned"]) for c in need if c["method"] == "remove-or-flip" for m in ("remove", "flip")}
+        need += [c for c in cleaners() if (c["method"], c["spec"], c["tuned"]) in parts and c["slug"] not in slugs]
+        result["sim"].update(train_models(sim, models, need, a))
+        result_path.write_text(json.dumps(result, indent=1))
+    if a.train_only:
+        return
+    real_orig = {}
+    for src in SOURCES:
+        real_orig.update(score_source(a.real, src, None))
+    result["original"] = {k: v["original"] for k, v in real_orig.items()}
+    result["rows"].update(run_real(a.real, a.work, models, todo, ("none", "things")))
+    result_path.write_text(json.dumps(result, indent=1))
     if a.md is not None:
-        a.md.write_text(markdown(rows, timings, a))
+        a.md.write_text(markdown(result))
         print(f"wrote {a.md}")
 
 
-def _score(cards: list[dict], which: str) -> BoxScore:
+# -- tables ---------------------------------------------------------------------------------------
+
+def _score(counts: list[dict]) -> BoxScore:
     total = None
-    for c in cards:
-        counts = BoxCounts.from_dict(c[which]["counts"])
-        total = counts if total is None else total + counts
+    for c in counts:
+        bc = BoxCounts.from_dict(c)
+        total = bc if total is None else total + bc
     return BoxScore.from_counts(total)
 
 
-def _cell(before: BoxScore, after: BoxScore, cls: str) -> str:
-    b = before.classes.get(cls, {}).get("iou")
-    c = after.classes.get(cls, {}).get("iou")
-    if b is None or c is None:
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _fig(s: BoxScore, cls: str, key: str):
+    return s.classes.get(cls, {}).get(key)
+
+
+def _change(b: BoxScore, c: BoxScore, cls: str) -> str:
+    vb, vc = _fig(b, cls, "iou"), _fig(c, cls, "iou")
+    if vb is None and vc is None:
         return "–"
-    return f"{100 * b:.1f} → {100 * c:.1f} ({100 * (c - b):+.1f})"
+    if vb is None or vc is None:
+        return f"{_pct(vb)} → {_pct(vc)}"
+    d = 100 * (vc - vb)
+    return f"{_pct(vb)} → {_pct(vc)} ({'**' if d < -0.05 else ''}{d:+.1f}{'**' if d < -0.05 else ''})"
 
 
-def _cov(before: BoxScore, after: BoxScore) -> str:
-    return f"{100 * before.coverage:.1f} → {100 * after.coverage:.1f}"
-
-
-def markdown(rows: dict, timings: dict, a) -> str:
-    head = ("| cleaner (trained on the simulated preset) | " + " | ".join(
-        f"{src} car IoU % | {src} person IoU %" for src in SOURCES)
-        + " | pooled car IoU % | pooled person IoU % | pooled coverage % |")
-    lines = [head, "|---|" + "---:|" * (2 * len(SOURCES) + 3)]
-    for name, per in rows.items():
+def markdown(result: dict) -> str:
+    frames = list(result["original"])
+    orig = _score(list(result["original"].values()))
+    sim = result["sim"]
+    head = ("| cleaner (trained on the simulated small preset) | sim spatial test mIoU % | pooled car IoU % "
+            "| car P / R % | pooled person IoU % | person P / R % | coverage % |")
+    lines = [head, "|---|---:|---:|---:|---:|---:|---:|",
+             f"| transferred labels (no cleaner) | – | {_pct(_fig(orig, 'car', 'iou'))} | "
+             f"{_pct(_fig(orig, 'car', 'precision'))} / {_pct(_fig(orig, 'car', 'recall'))} | "
+             f"{_pct(_fig(orig, 'person', 'iou'))} | {_pct(_fig(orig, 'person', 'precision'))} / "
+             f"{_pct(_fig(orig, 'person', 'recall'))} | {_pct(orig.coverage)} |"]
+    per_frame = ["| cleaner | " + " | ".join(f"{f} car / person IoU %" for f in frames) + " |",
+                 "|---|" + "---:|" * len(frames)]
+    for key, row in result["rows"].items():
+        s = sim.get(row["slug"], {}).get(row["guard"], {})
+        sim_cell = (f"{100 * s['original_mean_iou']:.2f} → {100 * s['mean_iou']:.2f}" if s else "–")
+        if row["refused"]:
+            lines.append(f"| {row['name']} | {sim_cell} | refused: {row['refused'].split(':')[-1].strip()[:90]} "
+                         "| | | | |")
+            continue
+        c = _score([row["frames"][f]["cleaned"] for f in frames])
+        lines.append(f"| {row['name']} | {sim_cell} | {_change(orig, c, 'car')} | "
+                     f"{_pct(_fig(c, 'car', 'precision'))} / {_pct(_fig(c, 'car', 'recall'))} | "
+                     f"{_change(orig, c, 'person')} | {_pct(_fig(c, 'person', 'precision'))} / "
+                     f"{_pct(_fig(c, 'person', 'recall'))} | {_pct(orig.coverage)} → {_pct(c.coverage)} |")
         cells = []
-        for src in SOURCES:
-            card = per[src]
-            o, c = _score([card], "original"), _score([card], "cleaned")
-            cells += [_cell(o, c, "car"), _cell(o, c, "person")]
-        o, c = _score(list(per.values()), "original"), _score(list(per.values()), "cleaned")
-        cells += [_cell(o, c, "car"), _cell(o, c, "person"), _cov(o, c)]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        for f in frames:
+            b, a = _score([result["original"][f]]), _score([row["frames"][f]["cleaned"]])
+            cells.append(f"{_change(b, a, 'car')} / {_change(b, a, 'person')}")
+        per_frame.append(f"| {row['name']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\nPer frame (before → after, change; – where the frame has no truth points of "\
+        "the class and the cleaner predicts none):\n\n" + "\n".join(per_frame) + "\n"
 
 
 if __name__ == "__main__":

@@ -59,12 +59,17 @@ class CleaningModel:
         return self.spec.names() if self.method != "entropy" else ()
 
     # -- deciding -------------------------------------------------------------------------------
-    def decide(self, hist: np.ndarray, X: np.ndarray | None, unknown: str = "error", where: str = "points"):
+    def decide(self, hist: np.ndarray, X: np.ndarray | None, unknown: str = "error", where: str = "points",
+               guard: str = "none"):
         """(clean_label, keep, action) for points with histograms ``hist`` and features ``X``.
 
         ``unknown``: what to do with points whose majority label the model never saw in
         training: "error" (default), "keep" them as they are, or "remove" them.
+        ``guard``: "things" never flips a unanimous thing-class vote (:func:`guarded_points`:
+        a point whose every vote is person, rider, car, ... keeps that label); "none" (default).
         """
+        if guard not in GUARDS:
+            raise InputError("--guard", f"unknown guard {guard!r}", f"use one of {', '.join(GUARDS)}")
         label = majority_label(hist)
         known = np.isin(label, np.asarray(self.input_classes, np.uint8)) | (label == VOID)
         if not known.all():
@@ -87,6 +92,11 @@ class CleaningModel:
             clean = np.where(none, VOID, clean)
             keep = keep | none
             action = np.where(none, ACTION_KEEP, action)
+        if guard == "things":
+            held = guarded_points(hist) & (action == ACTION_FLIP)
+            if held.any():
+                clean = np.where(held, label, clean)
+                action = np.where(held, ACTION_KEEP, action)
         if not known.all():
             if unknown == "keep":
                 clean = np.where(known, clean, label)
@@ -165,6 +175,79 @@ class CleaningModel:
         }
         write_text_atomic(json_path, json.dumps(side, indent=1), overwrite=True)
         return json_path
+
+
+GUARDS = ("none", "things")
+
+
+def guarded_points(hist: np.ndarray) -> np.ndarray:
+    """Points whose votes are unanimous for a thing class (Cityscapes' person, rider, car, truck,
+    bus, train, motorcycle, bicycle): the votes the guard never lets a cleaner flip.
+
+    After the transfer's vote filters a thing-class vote on a real frame is one the segmentation
+    was confident of (``--min-confidence``) away from an object edge (``--bleed-px``); a model
+    trained on simulated streets, where such votes come from many views, cannot judge one that
+    comes from a single camera (docs/results/cleaning_real.md).
+
+    >>> h = np.zeros((3, 20), np.uint16); h[0, 13] = 2; h[1, 13] = 1; h[1, 0] = 1; h[2, 0] = 3
+    >>> guarded_points(h).tolist()
+    [True, False, False]
+    """
+    from ..transfer.core import THING_CLASSES
+    hist = np.asarray(hist)
+    things = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], np.int64)
+    total = hist[:, :19].sum(axis=1)
+    return (total > 0) & (hist[:, things].max(axis=1) == total)
+
+
+# -- the training feature profile and the domain check ------------------------------------------
+
+PROFILE_QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
+#: A feature is out of domain when more than this share of the input lies outside the central
+#: 98 % of the training values (1 %-99 % quantiles; in-domain data: about 2 %).
+OUTSIDE_WARN = 0.5
+
+
+def feature_profile(X: np.ndarray, names) -> dict:
+    """Per feature column the training quantiles (``PROFILE_QUANTILES``) and the mean, saved in a
+    model's ``info["feature_profile"]`` for :func:`outside_counts`."""
+    X = np.asarray(X, np.float64)
+    q = np.quantile(X, PROFILE_QUANTILES, axis=0) if len(X) else np.zeros((len(PROFILE_QUANTILES), X.shape[1]))
+    return {"quantiles": list(PROFILE_QUANTILES), "rows": int(len(X)),
+            "features": {str(n): {"q": [float(v) for v in q[:, j]], "mean": float(X[:, j].mean()) if len(X) else 0.0}
+                         for j, n in enumerate(names)}}
+
+
+def outside_counts(profile: dict | None, X: np.ndarray, names) -> dict:
+    """{feature: points outside the training's 1 %-99 % range} of a block of rows (additive)."""
+    if not profile or X is None:
+        return {}
+    out = {}
+    for j, n in enumerate(names):
+        f = profile.get("features", {}).get(n)
+        if f is None or len(f.get("q", [])) != len(PROFILE_QUANTILES):
+            continue
+        lo, hi = f["q"][1], f["q"][-2]
+        col = X[:, j]
+        # Inclusive at both ends: a feature that is constant on the training rows (lo == hi) is
+        # in domain where the input has that value.
+        out[n] = int(((col < lo) | (col > hi)).sum())
+    return out
+
+
+def domain_warning(profile: dict | None, outside: dict, points: int, where: str) -> str | None:
+    """One line naming the features where more than ``OUTSIDE_WARN`` of the input lies outside
+    the training's central 98 % (None: in domain, or no profile)."""
+    if not profile or not points:
+        return None
+    far = sorted(((v / points, k) for k, v in outside.items() if v / points > OUTSIDE_WARN), reverse=True)
+    if not far:
+        return None
+    feats = profile["features"]
+    text = ", ".join(f"{k} {100 * s:.0f} % outside [{feats[k]['q'][1]:.3g}, {feats[k]['q'][-2]:.3g}]"
+                     for s, k in far[:4]) + (f" and {len(far) - 4} more" if len(far) > 4 else "")
+    return (f"{where}: the input is far outside the model's training data ({text}; 1-99 % of the training "
+            f"points): its decisions here are extrapolation; check them against truth or use a GT-free cleaner")
 
 
 def _jsonable(obj):
@@ -418,15 +501,20 @@ def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
 
 
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
-                unknown: str = "error", creation_date=None) -> dict:
-    """Clean one strip: ``item = (input path, output path)``; returns a small summary.
-    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default)."""
+                unknown: str = "error", creation_date=None, guard: str = "none") -> dict:
+    """Clean one strip: ``item = (input path, output path)``; returns a small summary (with
+    ``outside``: per feature the points outside the training profile's 1 %-99 % range).
+    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default);
+    ``guard``: see :meth:`CleaningModel.decide`."""
     src_path, out_path = Path(item[0]), Path(item[1])
     check_writable(out_path, overwrite)
     model = _load_model_cached(str(Path(model_path).resolve()), *_stamp(model_path))
     spec = model.spec
     counts = np.zeros(3, np.int64)
     n = 0
+    profile = model.info.get("feature_profile") if isinstance(model.info, dict) else None
+    outside: dict = {}
+    decided = 0
     src = LasSource(src_path)
     if model.method == "entropy":
         blocks = ((pc, None) for pc in src.chunks(chunk_size))
@@ -437,9 +525,15 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
         for pc, X in blocks:
             if model.method == "entropy" and not all(f in pc for f in CITYSCAPES.field_names):
                 raise InputError(src_path, "no label histogram (hist_* fields)", "run lt-transfer first")
-            clean, keep, action = model.decide(pc.histogram(), X, unknown=unknown, where=str(src_path))
+            hist = pc.histogram()
+            clean, keep, action = model.decide(hist, X, unknown=unknown, where=str(src_path), guard=guard)
             writer.write(pc.with_fields(clean_label=clean, keep=keep.astype(np.uint8), clean_action=action))
             counts += np.bincount(action, minlength=3)[:3]
             n += len(pc)
+            voted = majority_label(hist) != VOID     # the points a cleaner decides on
+            for k, v in outside_counts(profile, None if X is None else X[voted], model.features).items():
+                outside[k] = outside.get(k, 0) + v
+            decided += int(voted.sum())
     return {"strip": str(src_path), "out": str(out_path), "points": n, "unchanged": int(counts[ACTION_KEEP]),
-            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE])}
+            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE]), "outside": outside,
+            "decided": decided}

@@ -105,10 +105,14 @@ class TrainOptions:
 @dataclass(frozen=True)
 class ApplyOptions:
     """Options of :func:`apply`. unknown: points whose majority class the model never saw —
-    error (refused before anything is written), keep them, or remove them."""
+    error (refused before anything is written), keep them, or remove them. guard: ``things``
+    never flips a point whose votes are unanimous for a thing class (person, rider, car, truck,
+    bus, train, motorcycle, bicycle; :func:`~.model_io.guarded_points`), ``none`` lets the model
+    flip every point."""
 
     unknown: str = "error"
     chunk_size: int = 1_000_000
+    guard: str = "none"
 
 
 @dataclass(frozen=True)
@@ -192,10 +196,14 @@ class ApplyReport:
     unchanged: int
     flipped: int
     removed: int
+    outside: dict = field(default_factory=dict)   # per feature: decided points outside the training's 1-99 %
+    decided: int = 0                              # points with a vote (the ones the model decides on)
+    domain_warning: str | None = None             # the line warned when the input is far outside
 
     def to_dict(self) -> dict:
         return {"out": self.out, "strips": self.strips, "points": self.points, "unchanged": self.unchanged,
-                "flipped": self.flipped, "removed": self.removed}
+                "flipped": self.flipped, "removed": self.removed, "outside": self.outside, "decided": self.decided,
+                "domain_warning": self.domain_warning}
 
     def lines(self) -> list[str]:
         n = max(self.points, 1)
@@ -311,6 +319,10 @@ def train(inputs, out, options: TrainOptions | None = None, *, executor=None, ov
     model, report = fit_cleaner(o.method, sample, spec, 0, o.test_size, o.seed, o.n_iter,
                                 None if o.classes is None else list(o.classes), **kwargs)
     model.info["strips"] = [str(p) for p in paths]
+    if o.method != "entropy":      # what apply's domain check compares its input with
+        from .model_io import feature_profile
+        model.info["feature_profile"] = feature_profile(sample.X[0][sample.indices(o.test_size, o.seed)[0]],
+                                                        model.features)
     path = model.save(out, overwrite=overwrite)
     splits = {name: {k: v for k, v in r.items() if k != "evaluation"} for name, r in report.items()}
     return TrainReport(str(path), o.method, o.protocol, len(sample), splits)
@@ -350,10 +362,13 @@ def _train_dask(o: TrainOptions, out, overwrite: bool, ex, paths, spec) -> Train
 def apply(inputs, model, out, options: ApplyOptions | None = None, *, executor=None, overwrite: bool = False,
           creation_date=None) -> ApplyReport:
     """Clean every point of the strips ``inputs`` with the saved ``model``; strips under ``out``."""
-    from .model_io import apply_strip, load_model
+    from .model_io import GUARDS, apply_strip, domain_warning, load_model
+    from ..progress import warn
     o = options or ApplyOptions()
     if model is None or out is None:
         raise InputError("--model/--out", "apply needs --model and --out", "pass both")
+    if o.guard not in GUARDS:
+        raise InputError("--guard", f"unknown guard {o.guard!r}", f"use one of {', '.join(GUARDS)}")
     model_path = _sidecar(model)
     with output_lock(out, "lt-clean apply"):
         loaded = load_model(model_path)  # validate before any work
@@ -362,15 +377,26 @@ def apply(inputs, model, out, options: ApplyOptions | None = None, *, executor=N
             target = output_path(out, rel)
             check_writable(target, overwrite)
             items.append((str(path), str(target)))
+        if loaded.method != "entropy" and loaded.spec.v_norm:   # v must be measured, never faked
+            for path, _ in items:
+                check_campaign_count(path, o.chunk_size)
         if o.unknown == "error":      # every strip's classes before the first output is written
             for path, _ in items:
                 check_known_classes(loaded, path, o.chunk_size)
         with _opened(executor) as ex:
             results = ex.map(apply_strip, items, desc="cleaning", unit="strip", model_path=str(model_path),
                              chunk_size=o.chunk_size, overwrite=overwrite, unknown=o.unknown,
-                             creation_date=creation_date)
-    total = {k: sum(r[k] for r in results) for k in ("points", "unchanged", "flipped", "removed")}
-    return ApplyReport(str(out), len(results), **total)
+                             creation_date=creation_date, guard=o.guard)
+    total = {k: sum(r[k] for r in results) for k in ("points", "unchanged", "flipped", "removed", "decided")}
+    outside: dict = {}
+    for r in results:
+        for k, v in r.get("outside", {}).items():
+            outside[k] = outside.get(k, 0) + v
+    line = domain_warning(loaded.info.get("feature_profile") if isinstance(loaded.info, dict) else None, outside,
+                          total["decided"], f"lt-clean apply {model_path.name}")
+    if line:
+        warn(line)
+    return ApplyReport(str(out), len(results), **total, outside=outside, domain_warning=line)
 
 
 def smooth(inputs, out, options=None, *, tile: float = 25.0, chunk_size: int = 1_000_000,
@@ -390,6 +416,29 @@ def smooth(inputs, out, options=None, *, tile: float = 25.0, chunk_size: int = 1
                                 chunk_size=chunk_size)
     return ApplyReport(str(out), done["strips"], done["points"], done["points"] - done["flipped"],
                        done["flipped"], 0)
+
+
+def check_campaign_count(path, chunk_size: int) -> None:
+    """Refuse a strip without a measured campaign count for a model that uses v_norm.
+
+    v_norm (the share of campaigns that saw a point's voxel, lt-occupancy) is what separates
+    parked from moving objects; a strip of one campaign or a single frame has none, and one
+    occupancy over a single campaign has v_norm = 1 everywhere. Either way the feature carries
+    no information, and a value made up for it is outside what the model learnt (a flipper
+    trained with v turned every car of the real frames into road with v_norm = 1:
+    docs/results/cleaning_real.md)."""
+    src = LasSource(path)
+    fix = "apply a model trained without v (lt-clean train --no-v), or a GT-free cleaner (lt-clean smooth)"
+    if "v_norm" not in src.extra_names:
+        raise InputError(path, "the model uses v_norm (in how many campaigns a voxel was seen) and this strip has "
+                         "none (one campaign or single frames: lt-occupancy needs two or more)", fix)
+    if "v_count" not in src.extra_names:
+        return
+    for pc in src.chunks(chunk_size):
+        if (pc["v_count"] > 1).any() or (pc["v_norm"] < 1).any():
+            return
+    raise InputError(path, "the model uses v_norm and this strip's occupancy counted a single campaign "
+                     "(v_count = 1, v_norm = 1 on every point): the campaign count means nothing here", fix)
 
 
 def check_known_classes(model, path, chunk_size: int) -> None:
