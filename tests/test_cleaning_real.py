@@ -21,8 +21,8 @@ from conftest import shared_path
 from toolkit import cleaning, evaluation, simulate, transfer
 from toolkit.cleaning import ApplyOptions, TrainOptions
 from toolkit.cleaning.base import ACTION_FLIP, ACTION_KEEP
-from toolkit.cleaning.model_io import (OUTSIDE_WARN, domain_warning, feature_profile, guarded_points,
-                                       outside_counts)
+from toolkit.cleaning.model_io import (DOMAIN_WARN, domain_counts, domain_distances, domain_warning,
+                                       feature_profile, guarded_points)
 from toolkit.dataset import open_dataset
 from toolkit.errors import InputError
 from toolkit.io.las import LasWriter
@@ -69,22 +69,56 @@ def test_the_guard_keeps_unanimous_thing_votes_and_nothing_else():
         model.decide(hist, X, guard="cars")
 
 
-def test_the_domain_check_counts_points_outside_the_training_range():
+class _ToCar(_AlwaysRoad):
+    """Flips every point to car, or removes it (odd rows)."""
+
+    def decide(self, X, label, hist=None):
+        n = len(label)
+        new = np.full(n, CAR, np.uint8)
+        keep = np.arange(n) % 2 == 0
+        action = np.where(~keep, 2, np.where(new != label, ACTION_FLIP, ACTION_KEEP)).astype(np.uint8)
+        return np.where(keep, new, 255).astype(np.uint8), keep, action
+
+
+def test_the_strict_guard_also_holds_flips_to_an_unvoted_thing_class_and_removals():
+    model = _model()
+    model.estimator = _ToCar()
+    hist = np.zeros((4, 20), np.uint16)
+    hist[0, ROAD] = 2                      # road, no car vote: flip to car held by strict only
+    hist[1, PERSON] = 1                    # unanimous person: removal held by both guards
+    hist[2, ROAD], hist[2, CAR] = 2, 1     # a car vote among road votes: the flip to car stays
+    hist[3, ROAD] = 1                      # removal of a stuff point: stays
+    X = np.zeros((4, len(model.features)), np.float32)
+    clean, keep, _ = model.decide(hist, X, guard="things")
+    assert clean.tolist() == [CAR, PERSON, CAR, 255] and keep.tolist() == [True, True, True, False]
+    clean, keep, action = model.decide(hist, X, guard="strict")
+    assert clean.tolist() == [ROAD, PERSON, CAR, 255] and keep.tolist() == [True, True, True, False]
+    assert action.tolist() == [ACTION_KEEP, ACTION_KEEP, ACTION_FLIP, 2]
+
+
+def test_the_domain_check_measures_how_far_the_input_lies_from_the_training():
     rng = np.random.default_rng(0)
-    train = np.column_stack([rng.uniform(0, 1, 10_000), np.full(10_000, 2.0)]).astype(np.float32)
-    prof = feature_profile(train, ["a", "b"])
-    assert prof["features"]["a"]["q"][1] == pytest.approx(0.01, abs=0.005)
-    inside = np.column_stack([rng.uniform(0.02, 0.98, 100), np.full(100, 2.0)]).astype(np.float32)
-    assert outside_counts(prof, inside, ["a", "b"]) == {"a": 0, "b": 0}     # a constant is in range at its value
-    assert domain_warning(prof, {"a": 0, "b": 0}, 100, "x") is None
-    shifted = inside + np.float32(5.0)
-    counts = outside_counts(prof, shifted, ["a", "b"])
-    assert counts == {"a": 100, "b": 100}
-    line = domain_warning(prof, counts, 100, "where")
-    assert line.startswith("where: ") and "a 100 % outside" in line and "\n" not in line
-    half = int(OUTSIDE_WARN * 100)
-    assert domain_warning(prof, {"a": half}, 100, "x") is None              # at the limit: no warning
-    assert domain_warning(None, counts, 100, "x") is None                   # a model without a profile
+    # a continuous feature and a discrete one (a view count: most training rows see many views)
+    train = np.column_stack([rng.uniform(0, 1, 20_000), rng.integers(1, 13, 20_000)]).astype(np.float32)
+    prof = feature_profile(train, ["a", "n"])
+    same = np.column_stack([rng.uniform(0, 1, 5000), rng.integers(1, 13, 5000)]).astype(np.float32)
+    d = domain_distances(prof, domain_counts(prof, same, ["a", "n"]))
+    assert d["a"] < 0.05 and d["n"] < 0.05                       # the same distribution: sampling noise only
+    assert domain_warning(prof, domain_counts(prof, same, ["a", "n"]), "x") is None
+    # every input row at the smallest training value (one view), the continuous one shifted out
+    shifted = np.column_stack([rng.uniform(5, 6, 5000), np.ones(5000)]).astype(np.float32)
+    counts = domain_counts(prof, shifted, ["a", "n"])
+    d = domain_distances(prof, counts)
+    assert d["a"] == pytest.approx(1.0, abs=1e-3)                 # disjoint (but for the training maximum)
+    share_one = float((train[:, 1] == 1).mean())                 # about 1/12 of the training rows
+    assert d["n"] == pytest.approx(1 - share_one, abs=1e-6)
+    line = domain_warning(prof, counts, "where")
+    assert line.startswith("where: ") and "a 1.00" in line and "n 0.9" in line and "\n" not in line
+    # counts of two blocks add up to the counts of both
+    both = domain_counts(prof, np.vstack([same, shifted]), ["a", "n"])
+    assert both["n"] == (np.asarray(domain_counts(prof, same, ["a", "n"])["n"]) + counts["n"]).tolist()
+    assert domain_warning(None, counts, "x") is None              # a model without a profile
+    assert 0 < DOMAIN_WARN < 1
 
 
 def _strip(path, n=200, v_count=None, v_norm=None):
@@ -196,5 +230,5 @@ def test_the_domain_check_warns_that_real_frames_lie_outside_the_simulated_train
                                                                                    tmp_path, capsys):
     report = cleaning.apply(kitti_frames / "t", sim_models["flip_h"], tmp_path / "out", ApplyOptions(unknown="keep"))
     assert report.domain_warning is not None and "n_views" in report.domain_warning
-    assert report.outside["n_views"] > OUTSIDE_WARN * report.decided
+    assert report.domain["n_views"] > DOMAIN_WARN
     assert f"warning: {report.domain_warning}" in capsys.readouterr().err

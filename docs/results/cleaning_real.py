@@ -36,7 +36,10 @@ import numpy as np
 
 from toolkit.cleaning import ApplyOptions, apply
 from toolkit.cleaning.learned import RemoveOrFlip
-from toolkit.cleaning.model_io import feature_profile, load_model
+from toolkit.cleaning.model_io import domain_counts, domain_distances, feature_profile, load_model
+from toolkit.cleaning.neighbourhood import strip_features
+from toolkit.histogram import majority_label
+from toolkit.labels import VOID_TRAIN_ID
 from toolkit.cleaning.training import collect, evaluate_decision, fit_cleaner
 from toolkit.errors import InputError
 from toolkit.evaluation import EvaluateOptions, _boxes_plan
@@ -106,7 +109,7 @@ def train_models(sim: list[str], models: Path, todo: list[dict], a) -> dict:
         model.save(models / c["slug"], overwrite=True)
         X = sample.X[idx[c["spec"]]][te]
         scores = {}
-        for guard in ("none", "things"):
+        for guard in GUARDS:
             clean, keep, _ = model.decide(sample.hist[te], X, unknown="keep", guard=guard)
             r = evaluate_decision(sample.truth[te], sample.label[te], sample.hist[te], clean, keep)
             scores[guard] = {"original_mean_iou": r["original_mean_iou"], "mean_iou": r["mean_iou"],
@@ -116,6 +119,54 @@ def train_models(sim: list[str], models: Path, todo: list[dict], a) -> dict:
               f"{100 * scores['none']['mean_iou']:.2f} (guard {100 * scores['things']['mean_iou']:.2f}) "
               f"({time.time() - t:.0f} s)", flush=True)
     return sim_scores
+
+
+GUARDS = ("none", "things", "strict")
+
+
+def sim_guard_scores(sim: list[str], models: Path, todo: list[dict], guards, a) -> dict:
+    """The simulated spatial test split's mean IoU of every saved model under each guard (the
+    same sample as the training: same strips, specs, seed and budgets)."""
+    keys = list(dict.fromkeys(c["spec"] for c in cleaners()))
+    sample = collect(sim, [SPECS[k] for k in keys], a.max_points, a.seed, protocol="spatial",
+                     test_points=a.test_points, need_truth=True)
+    idx = {k: i for i, k in enumerate(keys)}
+    tr, te = sample.indices(0.15, a.seed)
+    out = {}
+    for c in todo:
+        model = load_model(models / c["slug"])
+        # the training profile again (the models trained before the binned profile carry quantiles)
+        model.info["feature_profile"] = feature_profile(sample.X[idx[c["spec"]]][tr], model.features)
+        model.save(models / c["slug"], overwrite=True)
+        X = sample.X[idx[c["spec"]]][te]
+        out[c["slug"]] = {"domain_test": domain_distances(model.info["feature_profile"], domain_counts(
+            model.info["feature_profile"], X, model.features))}
+        for guard in guards:
+            clean, keep, _ = model.decide(sample.hist[te], X, unknown="keep", guard=guard)
+            r = evaluate_decision(sample.truth[te], sample.label[te], sample.hist[te], clean, keep)
+            out[c["slug"]][guard] = {k: r[k] for k in ("original_mean_iou", "mean_iou", "removed_share",
+                                                       "flipped_share")}
+        print(c["slug"], {g: round(100 * v["mean_iou"], 2) for g, v in out[c["slug"]].items() if g in GUARDS},
+              flush=True)
+    return out
+
+
+def real_domain(real: Path, models: Path) -> dict:
+    """Per no-v feature set and source: the total-variation distance of every feature between the
+    frames' decided points and the training profile (the model of that feature set, Flipped)."""
+    out = {}
+    for key in ("h", "h_nb", "h_nb_geo"):
+        model = load_model(models / f"flip_{key}")
+        prof = model.info.get("feature_profile")
+        for src in SOURCES:
+            counts: dict = {}
+            for p in sorted((real / f"{src}_transfer").glob("*/*.laz")):
+                for pc, X in strip_features(p, model.spec):
+                    voted = majority_label(pc.histogram()) != VOID_TRAIN_ID
+                    for k, v in domain_counts(prof, X[voted], model.features).items():
+                        counts[k] = (np.asarray(counts[k]) + v).tolist() if k in counts else v
+            out.setdefault(key, {})[src] = domain_distances(prof, counts)
+    return out
 
 
 def score_source(real: Path, src: str, cleaned: Path | None) -> dict:
@@ -135,8 +186,6 @@ def run_real(real: Path, work: Path, models: Path, todo: list[dict], guards: tup
     rows = {}
     for c in todo:
         for guard in guards:
-            if guard != "none" and c["method"] == "remove":
-                continue     # the guard holds flips only; a remover never flips
             t = time.time()
             key = c["slug"] + ("" if guard == "none" else f"+{guard}")
             per, refused = {}, None
@@ -166,6 +215,10 @@ def main(argv=None):
     ap.add_argument("--test-points", type=int, default=20_000)
     ap.add_argument("--only", nargs="*", default=None, help="slugs of the cleaners to run")
     ap.add_argument("--train-only", action="store_true")
+    ap.add_argument("--guards", nargs="+", choices=GUARDS, default=list(GUARDS), help="apply's guards to measure")
+    ap.add_argument("--md-only", action="store_true", help="write --md from WORK/cleaning_real.json (no run)")
+    ap.add_argument("--sim-guards", action="store_true",
+                    help="score the saved models under every guard on the simulated spatial test split again")
     a = ap.parse_args(argv)
     sim = sorted(glob.glob(f"{a.sim}/campaign_*/strip_*.laz"))
     models = a.work / "models"
@@ -181,13 +234,23 @@ def main(argv=None):
         need += [c for c in cleaners() if (c["method"], c["spec"], c["tuned"]) in parts and c["slug"] not in slugs]
         result["sim"].update(train_models(sim, models, need, a))
         result_path.write_text(json.dumps(result, indent=1))
+    if a.md_only:
+        a.md.write_text(markdown(result))
+        return
+    if a.sim_guards:
+        for slug, scores in sim_guard_scores(sim, models, todo, GUARDS, a).items():
+            result["sim"].setdefault(slug, {}).update(scores)
+        result_path.write_text(json.dumps(result, indent=1))
+    if a.sim_guards or "domain" not in result:
+        result["domain"] = real_domain(a.real, models)
+        result_path.write_text(json.dumps(result, indent=1))
     if a.train_only:
         return
     real_orig = {}
     for src in SOURCES:
         real_orig.update(score_source(a.real, src, None))
     result["original"] = {k: v["original"] for k, v in real_orig.items()}
-    result["rows"].update(run_real(a.real, a.work, models, todo, ("none", "things")))
+    result["rows"].update(run_real(a.real, a.work, models, todo, tuple(a.guards)))
     result_path.write_text(json.dumps(result, indent=1))
     if a.md is not None:
         a.md.write_text(markdown(result))

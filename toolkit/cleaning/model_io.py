@@ -65,8 +65,10 @@ class CleaningModel:
 
         ``unknown``: what to do with points whose majority label the model never saw in
         training: "error" (default), "keep" them as they are, or "remove" them.
-        ``guard``: "things" never flips a unanimous thing-class vote (:func:`guarded_points`:
-        a point whose every vote is person, rider, car, ... keeps that label); "none" (default).
+        ``guard``: "things" never flips or removes a unanimous thing-class vote
+        (:func:`guarded_points`: a point whose every vote is person, rider, car, ... keeps that
+        label); "strict" also never flips a point to a thing class it got no vote for; "none"
+        (default): the model decides every point (:func:`guard_decisions`).
         """
         if guard not in GUARDS:
             raise InputError("--guard", f"unknown guard {guard!r}", f"use one of {', '.join(GUARDS)}")
@@ -92,11 +94,8 @@ class CleaningModel:
             clean = np.where(none, VOID, clean)
             keep = keep | none
             action = np.where(none, ACTION_KEEP, action)
-        if guard == "things":
-            held = guarded_points(hist) & (action == ACTION_FLIP)
-            if held.any():
-                clean = np.where(held, label, clean)
-                action = np.where(held, ACTION_KEEP, action)
+        if guard != "none":
+            clean, keep, action = guard_decisions(hist, label, clean, keep, action, guard)
         if not known.all():
             if unknown == "keep":
                 clean = np.where(known, clean, label)
@@ -177,7 +176,24 @@ class CleaningModel:
         return json_path
 
 
-GUARDS = ("none", "things")
+GUARDS = ("none", "things", "strict")
+
+
+def guard_decisions(hist, label, clean, keep, action, guard: str):
+    """``(clean, keep, action)`` with the decisions ``guard`` forbids undone (the majority label
+    kept): "things" — any flip or removal of a unanimous thing-class vote (:func:`guarded_points`);
+    "strict" — also a flip to a thing class the point got no vote for."""
+    from ..transfer.core import THING_CLASSES
+    held = guarded_points(hist) & (action != ACTION_KEEP)
+    if guard == "strict":
+        things = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], np.int64)
+        target = np.minimum(clean.astype(np.int64), hist.shape[1] - 1)
+        unvoted = hist[np.arange(len(hist)), target] == 0
+        held |= (action == ACTION_FLIP) & np.isin(clean, things) & unvoted
+    if not held.any():
+        return clean, keep, action
+    return (np.where(held, label, clean).astype(np.uint8), keep | held,
+            np.where(held, ACTION_KEEP, action).astype(np.uint8))
 
 
 def guarded_points(hist: np.ndarray) -> np.ndarray:
@@ -202,52 +218,70 @@ def guarded_points(hist: np.ndarray) -> np.ndarray:
 
 # -- the training feature profile and the domain check ------------------------------------------
 
-PROFILE_QUANTILES = (0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0)
-#: A feature is out of domain when more than this share of the input lies outside the central
-#: 98 % of the training values (1 %-99 % quantiles; in-domain data: about 2 %).
-OUTSIDE_WARN = 0.5
+PROFILE_LEVELS = 21          # quantile levels 0, 5, ..., 100 % whose distinct values are the bin edges
+#: A feature is out of domain when the total-variation distance between the input's and the
+#: training's binned distributions exceeds this (0: the same distribution, 1: disjoint).
+DOMAIN_WARN = 0.5
 
 
 def feature_profile(X: np.ndarray, names) -> dict:
-    """Per feature column the training quantiles (``PROFILE_QUANTILES``) and the mean, saved in a
-    model's ``info["feature_profile"]`` for :func:`outside_counts`."""
+    """Per feature column the training distribution as a histogram over its own quantiles
+    (``edges``: the distinct values of the 0, 5, ..., 100 % quantiles; ``share``: the training
+    rows per bin of :func:`_bins`), saved in a model's ``info["feature_profile"]`` for the
+    domain check (:func:`domain_counts`, :func:`domain_distances`)."""
     X = np.asarray(X, np.float64)
-    q = np.quantile(X, PROFILE_QUANTILES, axis=0) if len(X) else np.zeros((len(PROFILE_QUANTILES), X.shape[1]))
-    return {"quantiles": list(PROFILE_QUANTILES), "rows": int(len(X)),
-            "features": {str(n): {"q": [float(v) for v in q[:, j]], "mean": float(X[:, j].mean()) if len(X) else 0.0}
-                         for j, n in enumerate(names)}}
+    feats = {}
+    for j, n in enumerate(names):
+        col = X[:, j]
+        edges = np.unique(np.quantile(col, np.linspace(0, 1, PROFILE_LEVELS))) if len(col) else np.zeros(1)
+        counts = np.bincount(_bins(edges, col), minlength=len(edges) + 1)
+        feats[str(n)] = {"edges": [float(e) for e in edges],
+                         "share": [float(c) / max(len(col), 1) for c in counts]}
+    return {"rows": int(len(X)), "features": feats}
 
 
-def outside_counts(profile: dict | None, X: np.ndarray, names) -> dict:
-    """{feature: points outside the training's 1 %-99 % range} of a block of rows (additive)."""
+def _bins(edges, values) -> np.ndarray:
+    """Bin of each value: 0 below the first edge, k for [edge k-1, edge k), the last from the
+    last edge on (a value equal to an edge starts that edge's bin, so a discrete value that
+    holds many training rows keeps its own bin)."""
+    return np.searchsorted(np.asarray(edges, np.float64), np.asarray(values, np.float64), side="right")
+
+
+def domain_counts(profile: dict | None, X: np.ndarray | None, names) -> dict:
+    """{feature: input rows per training bin} of a block of rows (additive over blocks)."""
     if not profile or X is None:
         return {}
     out = {}
     for j, n in enumerate(names):
         f = profile.get("features", {}).get(n)
-        if f is None or len(f.get("q", [])) != len(PROFILE_QUANTILES):
+        if not f or "edges" not in f:
             continue
-        lo, hi = f["q"][1], f["q"][-2]
-        col = X[:, j]
-        # Inclusive at both ends: a feature that is constant on the training rows (lo == hi) is
-        # in domain where the input has that value.
-        out[n] = int(((col < lo) | (col > hi)).sum())
+        out[n] = np.bincount(_bins(f["edges"], X[:, j]), minlength=len(f["edges"]) + 1).tolist()
     return out
 
 
-def domain_warning(profile: dict | None, outside: dict, points: int, where: str) -> str | None:
-    """One line naming the features where more than ``OUTSIDE_WARN`` of the input lies outside
-    the training's central 98 % (None: in domain, or no profile)."""
-    if not profile or not points:
-        return None
-    far = sorted(((v / points, k) for k, v in outside.items() if v / points > OUTSIDE_WARN), reverse=True)
+def domain_distances(profile: dict | None, counts: dict) -> dict:
+    """{feature: total-variation distance between the input's counts and the training shares}."""
+    out = {}
+    for n, c in counts.items():
+        f = (profile or {}).get("features", {}).get(n)
+        c = np.asarray(c, np.float64)
+        if not f or c.sum() == 0 or len(f["share"]) != len(c):
+            continue
+        out[n] = float(0.5 * np.abs(c / c.sum() - np.asarray(f["share"])).sum())
+    return out
+
+
+def domain_warning(profile: dict | None, counts: dict, where: str) -> str | None:
+    """One line naming the features whose input distribution is farther than ``DOMAIN_WARN``
+    (total variation) from the training one (None: in domain, or a model without a profile)."""
+    far = sorted(((d, k) for k, d in domain_distances(profile, counts).items() if d > DOMAIN_WARN), reverse=True)
     if not far:
         return None
-    feats = profile["features"]
-    text = ", ".join(f"{k} {100 * s:.0f} % outside [{feats[k]['q'][1]:.3g}, {feats[k]['q'][-2]:.3g}]"
-                     for s, k in far[:4]) + (f" and {len(far) - 4} more" if len(far) > 4 else "")
-    return (f"{where}: the input is far outside the model's training data ({text}; 1-99 % of the training "
-            f"points): its decisions here are extrapolation; check them against truth or use a GT-free cleaner")
+    text = ", ".join(f"{k} {d:.2f}" for d, k in far[:4]) + (f" and {len(far) - 4} more" if len(far) > 4 else "")
+    return (f"{where}: the input's features are far from the model's training data (total-variation distance "
+            f"{text}; 0 = same distribution, 1 = disjoint): its decisions here are extrapolation; check them "
+            f"against truth, keep --guard on, or use a GT-free cleaner (lt-clean smooth)")
 
 
 def _jsonable(obj):
@@ -503,7 +537,7 @@ def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
                 unknown: str = "error", creation_date=None, guard: str = "none") -> dict:
     """Clean one strip: ``item = (input path, output path)``; returns a small summary (with
-    ``outside``: per feature the points outside the training profile's 1 %-99 % range).
+    ``domain``: per feature the decided points per bin of the training profile, :func:`domain_counts`).
     ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default);
     ``guard``: see :meth:`CleaningModel.decide`."""
     src_path, out_path = Path(item[0]), Path(item[1])
@@ -513,7 +547,7 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
     counts = np.zeros(3, np.int64)
     n = 0
     profile = model.info.get("feature_profile") if isinstance(model.info, dict) else None
-    outside: dict = {}
+    rows: dict = {}       # per feature: decided points per bin of the training profile
     decided = 0
     src = LasSource(src_path)
     if model.method == "entropy":
@@ -531,9 +565,9 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
             counts += np.bincount(action, minlength=3)[:3]
             n += len(pc)
             voted = majority_label(hist) != VOID     # the points a cleaner decides on
-            for k, v in outside_counts(profile, None if X is None else X[voted], model.features).items():
-                outside[k] = outside.get(k, 0) + v
+            for k, v in domain_counts(profile, None if X is None else X[voted], model.features).items():
+                rows[k] = (np.asarray(rows[k]) + v).tolist() if k in rows else v
             decided += int(voted.sum())
     return {"strip": str(src_path), "out": str(out_path), "points": n, "unchanged": int(counts[ACTION_KEEP]),
-            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE]), "outside": outside,
+            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE]), "domain": rows,
             "decided": decided}

@@ -106,9 +106,10 @@ class TrainOptions:
 class ApplyOptions:
     """Options of :func:`apply`. unknown: points whose majority class the model never saw —
     error (refused before anything is written), keep them, or remove them. guard: ``things``
-    never flips a point whose votes are unanimous for a thing class (person, rider, car, truck,
-    bus, train, motorcycle, bicycle; :func:`~.model_io.guarded_points`), ``none`` lets the model
-    flip every point."""
+    never flips or removes a point whose votes are unanimous for a thing class (person, rider,
+    car, truck, bus, train, motorcycle, bicycle; :func:`~.model_io.guarded_points`), ``strict``
+    also never flips a point to a thing class it got no vote for, ``none`` lets the model decide
+    every point (docs/results/cleaning_real.md)."""
 
     unknown: str = "error"
     chunk_size: int = 1_000_000
@@ -196,13 +197,13 @@ class ApplyReport:
     unchanged: int
     flipped: int
     removed: int
-    outside: dict = field(default_factory=dict)   # per feature: decided points outside the training's 1-99 %
+    domain: dict = field(default_factory=dict)    # per feature: total-variation distance input vs training
     decided: int = 0                              # points with a vote (the ones the model decides on)
-    domain_warning: str | None = None             # the line warned when the input is far outside
+    domain_warning: str | None = None             # the line warned when the input is far from the training
 
     def to_dict(self) -> dict:
         return {"out": self.out, "strips": self.strips, "points": self.points, "unchanged": self.unchanged,
-                "flipped": self.flipped, "removed": self.removed, "outside": self.outside, "decided": self.decided,
+                "flipped": self.flipped, "removed": self.removed, "domain": self.domain, "decided": self.decided,
                 "domain_warning": self.domain_warning}
 
     def lines(self) -> list[str]:
@@ -362,7 +363,7 @@ def _train_dask(o: TrainOptions, out, overwrite: bool, ex, paths, spec) -> Train
 def apply(inputs, model, out, options: ApplyOptions | None = None, *, executor=None, overwrite: bool = False,
           creation_date=None) -> ApplyReport:
     """Clean every point of the strips ``inputs`` with the saved ``model``; strips under ``out``."""
-    from .model_io import GUARDS, apply_strip, domain_warning, load_model
+    from .model_io import GUARDS, apply_strip, domain_distances, domain_warning, load_model
     from ..progress import warn
     o = options or ApplyOptions()
     if model is None or out is None:
@@ -388,15 +389,16 @@ def apply(inputs, model, out, options: ApplyOptions | None = None, *, executor=N
                              chunk_size=o.chunk_size, overwrite=overwrite, unknown=o.unknown,
                              creation_date=creation_date, guard=o.guard)
     total = {k: sum(r[k] for r in results) for k in ("points", "unchanged", "flipped", "removed", "decided")}
-    outside: dict = {}
+    counts: dict = {}
     for r in results:
-        for k, v in r.get("outside", {}).items():
-            outside[k] = outside.get(k, 0) + v
-    line = domain_warning(loaded.info.get("feature_profile") if isinstance(loaded.info, dict) else None, outside,
-                          total["decided"], f"lt-clean apply {model_path.name}")
+        for k, v in r.get("domain", {}).items():
+            counts[k] = (np.asarray(counts[k]) + v).tolist() if k in counts else v
+    profile = loaded.info.get("feature_profile") if isinstance(loaded.info, dict) else None
+    line = domain_warning(profile, counts, f"lt-clean apply {model_path.name}")
     if line:
         warn(line)
-    return ApplyReport(str(out), len(results), **total, outside=outside, domain_warning=line)
+    return ApplyReport(str(out), len(results), **total, domain=domain_distances(profile, counts),
+                       domain_warning=line)
 
 
 def smooth(inputs, out, options=None, *, tile: float = 25.0, chunk_size: int = 1_000_000,
