@@ -232,3 +232,21 @@ def test_the_domain_check_warns_that_real_frames_lie_outside_the_simulated_train
     assert report.domain_warning is not None and "n_views" in report.domain_warning
     assert report.domain["n_views"] > DOMAIN_WARN
     assert f"warning: {report.domain_warning}" in capsys.readouterr().err
+
+
+def test_the_auto_guard_guards_only_input_far_from_the_training():
+    model = _model()
+    rng = np.random.default_rng(2)
+    names = model.features
+    train = rng.uniform(0, 1, (5000, len(names))).astype(np.float32)
+    model.info["feature_profile"] = feature_profile(train, names)
+    hist = np.zeros((200, 20), np.uint16)
+    hist[:, PERSON] = 1                                       # unanimous person votes: the guard holds them
+    near = rng.uniform(0, 1, (200, len(names))).astype(np.float32)
+    far = near + np.float32(3.0)
+    assert model.auto_guard(hist, near) == "none" and model.auto_guard(hist, far) == "strict"
+    assert (model.decide(hist, near, guard="auto")[0] == ROAD).all()          # in domain: the model decides
+    assert (model.decide(hist, far, guard="auto")[0] == PERSON).all()         # far: guarded
+    model.info = {}
+    assert model.auto_guard(hist, far) == "none"                              # no profile: nothing to compare
+    assert ApplyOptions().guard == "auto"

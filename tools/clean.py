@@ -96,9 +96,10 @@ def build_parser():
     p.add_argument("--classes", nargs="+", default=None, help="classes of the mean IoU (None: the paper's 14)")
     p.add_argument("--unknown", choices=("error", "keep", "remove"), default=_default("unknown", ApplyOptions),
                    help="apply: points whose majority class the model never saw")
-    p.add_argument("--guard", choices=("none", "things", "strict"), default=_default("guard", ApplyOptions),
+    p.add_argument("--guard", choices=("auto", "strict", "things", "none"), default=_default("guard", ApplyOptions),
                    help="apply: things = never flip or remove a point whose votes are unanimous for a thing class "
-                        "(person, car, ...); strict = also never flip a point to a thing class it got no vote for "
+                        "(person, car, ...); strict = also never flip a point to a thing class it got no vote for; "
+                        "auto = strict on points far from the model's training data, else none "
                         "(measured on real frames: docs/results/cleaning_real.md)")
     p.add_argument("--no-neighbourhood", action="store_true", help="table: skip the neighbourhood columns")
     p.add_argument("--no-gt-free", action="store_true", help="table: skip the GT-free column")

@@ -285,38 +285,109 @@ def _change(b: BoxScore, c: BoxScore, cls: str) -> str:
     return f"{_pct(vb)} → {_pct(vc)} ({'**' if d < -0.05 else ''}{d:+.1f}{'**' if d < -0.05 else ''})"
 
 
-def markdown(result: dict) -> str:
+def _frame(name: str) -> str:
+    return "nuScenes keyframe" if name.startswith("nuscenes") else name.replace("kitti", "KITTI")
+
+
+def _after(result, slug, guard, cls, key="iou", frames=None):
+    row = result["rows"].get(slug if guard == "none" else f"{slug}+{guard}")
+    if row is None:
+        return None, "(not run)"
+    if row["refused"]:
+        return None, "refused"
+    frames = frames or list(result["original"])
+    s = _score([row["frames"][f]["cleaned"] for f in frames])
+    return s, (_pct(s.coverage) if cls == "coverage" else _pct(_fig(s, cls, key)))
+
+
+def _bold_if_lower(before, text):
+    try:
+        return f"**{text}**" if before is not None and float(text) < 100 * before - 0.05 else text
+    except ValueError:
+        return text
+
+
+def markdown(result: dict, default_guard: str = "things") -> str:
     frames = list(result["original"])
     orig = _score(list(result["original"].values()))
     sim = result["sim"]
-    head = ("| cleaner (trained on the simulated small preset) | sim spatial test mIoU % | pooled car IoU % "
-            "| car P / R % | pooled person IoU % | person P / R % | coverage % |")
-    lines = [head, "|---|---:|---:|---:|---:|---:|---:|",
-             f"| transferred labels (no cleaner) | – | {_pct(_fig(orig, 'car', 'iou'))} | "
-             f"{_pct(_fig(orig, 'car', 'precision'))} / {_pct(_fig(orig, 'car', 'recall'))} | "
-             f"{_pct(_fig(orig, 'person', 'iou'))} | {_pct(_fig(orig, 'person', 'precision'))} / "
-             f"{_pct(_fig(orig, 'person', 'recall'))} | {_pct(orig.coverage)} |"]
-    per_frame = ["| cleaner | " + " | ".join(f"{f} car / person IoU %" for f in frames) + " |",
-                 "|---|" + "---:|" * len(frames)]
-    for key, row in result["rows"].items():
-        s = sim.get(row["slug"], {}).get(row["guard"], {})
-        sim_cell = (f"{100 * s['original_mean_iou']:.2f} → {100 * s['mean_iou']:.2f}" if s else "–")
-        if row["refused"]:
-            lines.append(f"| {row['name']} | {sim_cell} | refused: {row['refused'].split(':')[-1].strip()[:90]} "
-                         "| | | | |")
+    guards = [g for g in GUARDS if any(k.endswith(f"+{g}") for k in result["rows"])]
+    guards = ["none"] + guards
+    md = []
+    # A: pooled IoU under every guard
+    gl = " / ".join(guards)
+    md += [f"| cleaner (trained on the simulated small preset) | sim spatial test mIoU % ({gl}) "
+           f"| pooled car IoU % ({gl}) | pooled person IoU % ({gl}) | pooled coverage % ({gl}) |",
+           "|---|---:|---:|---:|---:|",
+           f"| transferred labels (no cleaner) | {100 * next(iter(sim.values()))['none']['original_mean_iou']:.2f} "
+           f"| {_pct(_fig(orig, 'car', 'iou'))} | {_pct(_fig(orig, 'person', 'iou'))} | {_pct(orig.coverage)} |"]
+    for c in cleaners():
+        slug = c["slug"]
+        if slug not in sim and not any(r["slug"] == slug for r in result["rows"].values()):
             continue
-        c = _score([row["frames"][f]["cleaned"] for f in frames])
-        lines.append(f"| {row['name']} | {sim_cell} | {_change(orig, c, 'car')} | "
-                     f"{_pct(_fig(c, 'car', 'precision'))} / {_pct(_fig(c, 'car', 'recall'))} | "
-                     f"{_change(orig, c, 'person')} | {_pct(_fig(c, 'person', 'precision'))} / "
-                     f"{_pct(_fig(c, 'person', 'recall'))} | {_pct(orig.coverage)} → {_pct(c.coverage)} |")
+        simc = " / ".join(f"{100 * sim[slug][g]['mean_iou']:.2f}" if g in sim.get(slug, {}) else "–" for g in guards)
+        refused = result["rows"].get(slug, {}).get("refused")
+        if refused:
+            md.append(f"| {c['name']} | {simc} | refused (no v_norm on the frames) | refused | – |")
+            continue
+        cells = []
+        for cls, before in (("car", _fig(orig, "car", "iou")), ("person", _fig(orig, "person", "iou")),
+                            ("coverage", None)):
+            cells.append(" / ".join(_bold_if_lower(before, _after(result, slug, g, cls)[1]) for g in guards))
+        md.append(f"| {c['name']} | {simc} | " + " | ".join(cells) + " |")
+    # B: precision / recall with the default guard and without
+    md += ["", f"Precision and recall, pooled (guard none → {default_guard}):", "",
+           "| cleaner | car P % | car R % | person P % | person R % |", "|---|---:|---:|---:|---:|",
+           f"| transferred labels | {_pct(_fig(orig, 'car', 'precision'))} | {_pct(_fig(orig, 'car', 'recall'))} | "
+           f"{_pct(_fig(orig, 'person', 'precision'))} | {_pct(_fig(orig, 'person', 'recall'))} |"]
+    for c in cleaners():
+        row = result["rows"].get(c["slug"])
+        if row is None or row["refused"]:
+            continue
+        cells = []
+        for cls in ("car", "person"):
+            for key in ("precision", "recall"):
+                cells.append(" → ".join(_after(result, c["slug"], g, cls, key)[1] for g in ("none", default_guard)))
+        md.append(f"| {c['name']} | " + " | ".join(cells) + " |")
+    # C: per frame, the default guard
+    md += ["", f"Per frame, car / person IoU % after cleaning with guard none → {default_guard} (before: "
+           + "; ".join(f"{_frame(f)} {_pct(_fig(_score([result['original'][f]]), 'car', 'iou'))} / "
+                       f"{_pct(_fig(_score([result['original'][f]]), 'person', 'iou'))}" for f in frames)
+           + "; – : no truth points of the class and none predicted):", "",
+           "| cleaner | " + " | ".join(_frame(f) for f in frames) + " |", "|---|" + "---:|" * len(frames)]
+    for c in cleaners():
+        row = result["rows"].get(c["slug"])
+        if row is None or row["refused"]:
+            continue
         cells = []
         for f in frames:
-            b, a = _score([result["original"][f]]), _score([row["frames"][f]["cleaned"]])
-            cells.append(f"{_change(b, a, 'car')} / {_change(b, a, 'person')}")
-        per_frame.append(f"| {row['name']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n\nPer frame (before → after, change; – where the frame has no truth points of "\
-        "the class and the cleaner predicts none):\n\n" + "\n".join(per_frame) + "\n"
+            b = _score([result["original"][f]])
+            parts = []
+            for cls in ("car", "person"):
+                parts.append(" → ".join(_bold_if_lower(_fig(b, cls, "iou"), _after(result, c["slug"], g, cls,
+                                                                                    frames=[f])[1])
+                                        for g in ("none", default_guard)))
+            cells.append(" / ".join(parts))
+        md.append(f"| {c['name']} | " + " | ".join(cells) + " |")
+    # D: the domain check
+    dom = result.get("domain")
+    if dom:
+        feats = list(dict.fromkeys(k for key in dom.values() for src in key.values() for k in src))
+        show = [f for f in feats if not f.startswith(("h_", "nb_h_"))]
+        test = {k: sim.get(f"flip_{k}", {}).get("domain_test", {}) for k in dom}
+        md += ["", "Domain check: total-variation distance of each feature between the points a model decides on "
+               "and its simulated training points (0: the same distribution, 1: disjoint; warned above "
+               "0.5), for the simulated test tiles and the real frames (the Flipped model of each feature set; "
+               "the 19 h_* and nb_h_* histogram shares: their largest):", "",
+               "| features | data | " + " | ".join(show) + " | largest h_* | largest nb_h_* |",
+               "|---|---|" + "---:|" * (len(show) + 2)]
+        for key, per in dom.items():
+            for src, d in [("sim test tiles", test[key])] + list(per.items()):
+                hs = [v for k, v in d.items() if k.startswith("h_")]
+                nbs = [v for k, v in d.items() if k.startswith("nb_h_")]
+                md.append(f"| {key} | {src} | " + " | ".join(f"{d[f]:.2f}" if f in d else "" for f in show)
+                          + f" | {max(hs):.2f} | " + (f"{max(nbs):.2f}" if nbs else "") + " |")
+    return "\n".join(md) + "\n"
 
 
 if __name__ == "__main__":

@@ -67,11 +67,14 @@ class CleaningModel:
         training: "error" (default), "keep" them as they are, or "remove" them.
         ``guard``: "things" never flips or removes a unanimous thing-class vote
         (:func:`guarded_points`: a point whose every vote is person, rider, car, ... keeps that
-        label); "strict" also never flips a point to a thing class it got no vote for; "none"
-        (default): the model decides every point (:func:`guard_decisions`).
+        label); "strict" also never flips a point to a thing class it got no vote for; "auto":
+        "strict" where these points' features are far from the training data (:meth:`auto_guard`),
+        else none; "none" (default): the model decides every point (:func:`guard_decisions`).
         """
         if guard not in GUARDS:
             raise InputError("--guard", f"unknown guard {guard!r}", f"use one of {', '.join(GUARDS)}")
+        if guard == "auto":
+            guard = self.auto_guard(hist, X)
         label = majority_label(hist)
         known = np.isin(label, np.asarray(self.input_classes, np.uint8)) | (label == VOID)
         if not known.all():
@@ -106,6 +109,17 @@ class CleaningModel:
                 keep = keep & known
                 action = np.where(known, action, ACTION_REMOVE)
         return clean.astype(np.uint8), keep.astype(bool), action.astype(np.uint8)
+
+    def auto_guard(self, hist: np.ndarray, X: np.ndarray | None) -> str:
+        """``AUTO_GUARD`` when the voted points' features lie far from the training profile (a
+        feature's total-variation distance above ``DOMAIN_WARN``), else "none" (also for a model
+        without a profile: nothing to compare with)."""
+        profile = self.info.get("feature_profile") if isinstance(self.info, dict) else None
+        if not profile or X is None or not len(X):
+            return "none"
+        voted = majority_label(hist) != VOID
+        far = domain_warning(profile, domain_counts(profile, X[voted], self.features), "")
+        return AUTO_GUARD if far else "none"
 
     # -- saving ---------------------------------------------------------------------------------
     def boosters(self) -> dict:
@@ -176,7 +190,9 @@ class CleaningModel:
         return json_path
 
 
-GUARDS = ("none", "things", "strict")
+GUARDS = ("none", "things", "strict", "auto")
+#: The guard "auto" takes on input far from the training data (docs/results/cleaning_real.md).
+AUTO_GUARD = "strict"
 
 
 def guard_decisions(hist, label, clean, keep, action, guard: str):

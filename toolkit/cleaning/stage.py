@@ -108,12 +108,14 @@ class ApplyOptions:
     error (refused before anything is written), keep them, or remove them. guard: ``things``
     never flips or removes a point whose votes are unanimous for a thing class (person, rider,
     car, truck, bus, train, motorcycle, bicycle; :func:`~.model_io.guarded_points`), ``strict``
-    also never flips a point to a thing class it got no vote for, ``none`` lets the model decide
-    every point (docs/results/cleaning_real.md)."""
+    also never flips a point to a thing class it got no vote for, ``auto`` (default) is ``strict``
+    on a block of points whose features lie far from the model's training data (the domain
+    check) and ``none`` elsewhere, ``none`` lets the model decide every point
+    (docs/results/cleaning_real.md)."""
 
     unknown: str = "error"
     chunk_size: int = 1_000_000
-    guard: str = "none"
+    guard: str = "auto"
 
 
 @dataclass(frozen=True)
