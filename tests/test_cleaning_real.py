@@ -202,7 +202,7 @@ def test_a_sim_trained_flipper_does_not_lower_car_or_person_iou_on_real_frames(s
     cleaning.apply(kitti_frames / "t", sim_models["flip_h"], out, ApplyOptions(unknown="keep"))
     shutil.copy(kitti_frames / "t" / "transfer.json", out / "transfer.json")
     for f, cls in zip(FRAMES, ("person", "car")):        # each frame on its own: one truth object each
-        strip = out / "kitti" / f"{f}.laz"
+        strip = next(out.rglob(f"{f}.laz"))
         evaluation.run(strip, tmp_path / f, dataset=kitti_frames / "ds", boxes=True)
         card = json.loads((tmp_path / f / "scorecard.json").read_text())
         before, after = card["original"]["classes"][cls], card["cleaned"]["classes"][cls]

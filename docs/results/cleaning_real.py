@@ -2,6 +2,7 @@
 
     PYTHONPATH=. nice -n 10 python docs/results/cleaning_real.py --sim OCC_DIR --real REAL_OUT --work WORK \
         [--md OUT.md] [--seed 7] [--max-points 30000] [--test-points 20000] [--only SLUG ...] [--train-only]
+        [--guards none auto] [--sim-guards] [--guard-after] [--md-only]
 
 OCC_DIR: lt-occupancy output of a simulated preset (hist_*, v_norm, gt_label), e.g. the `small`
 preset. REAL_OUT: the working directory of `make real` (`python -m tools.real_frames --out
@@ -14,12 +15,15 @@ REAL_OUT`): its `kitti/`, `nuscenes/` datasets and their `*_transfer/` outputs.
    Removed, Flipped, Remove-or-flip, plain and tuned, on the histogram (+nb, +nb +geo) without v,
    and the plain three with v (h + v). Each model carries its simulated spatial-test scores and the
    training feature profile (`toolkit.cleaning.model_io.feature_profile`).
-2. Simulator check of the thing-vote guard (`ApplyOptions(guard="things")`): the spatial test
-   split's mean IoU (the paper's 14 classes) with and without it, per model.
-3. Real frames: every model through `toolkit.cleaning.apply` (`--unknown keep`; with guard off and
-   on), each cleaned strip scored by `toolkit.evaluation_boxes.score_strip` (what `lt-evaluate
-   --boxes` maps over strips): car / person IoU, precision, recall and coverage, per frame and
-   pooled. A model trained with v is refused on the frames (no campaign count): its row says so.
+2. `--sim-guards`: the spatial test split's mean IoU (the paper's 14 classes) of every saved model
+   under each guard of `ApplyOptions.guard` (none, things, strict, auto), the training feature
+   profile refreshed from the same sample, and the domain table (total-variation distance of every
+   feature, simulated test tiles and real frames against the training points).
+3. Real frames: every model through `toolkit.cleaning.apply` (`--unknown keep`, `--guards`), each
+   cleaned strip scored by `toolkit.evaluation_boxes.score_strip` (what `lt-evaluate --boxes` maps
+   over strips): car / person IoU, precision, recall and coverage, per frame and pooled. A model
+   trained with v is refused on the frames (no campaign count): its row says so. `--guard-after`
+   adds the guard-auto rows from the guard-none decisions (:func:`guard_after`).
 
 Writes WORK/cleaning_real.json (every count) and, with --md, the tables.
 """
@@ -121,7 +125,7 @@ def train_models(sim: list[str], models: Path, todo: list[dict], a) -> dict:
     return sim_scores
 
 
-GUARDS = ("none", "things", "strict")
+GUARDS = ("none", "things", "strict", "auto")
 
 
 def sim_guard_scores(sim: list[str], models: Path, todo: list[dict], guards, a) -> dict:
@@ -182,7 +186,8 @@ def score_source(real: Path, src: str, cleaned: Path | None) -> dict:
     return out
 
 
-def run_real(real: Path, work: Path, models: Path, todo: list[dict], guards: tuple[str, ...]) -> dict:
+def run_real(real: Path, work: Path, models: Path, todo: list[dict], guards: tuple[str, ...],
+             save=lambda rows: None) -> dict:
     rows = {}
     for c in todo:
         for guard in guards:
@@ -201,7 +206,42 @@ def run_real(real: Path, work: Path, models: Path, todo: list[dict], guards: tup
             rows[key] = {"name": c["name"] + ("" if guard == "none" else f", guard {guard}"), "slug": c["slug"],
                          "guard": guard, "frames": per if refused is None else {}, "refused": refused}
             print(f"{key}: {'refused: ' + refused if refused else 'scored'} ({time.time() - t:.0f} s)", flush=True)
+            save(rows)
     return rows
+
+
+def guard_after(real: Path, work: Path, todo: list[dict], guard: str, name: str, save) -> None:
+    """Rows ``<slug>+<name>``: ``guard`` applied to each model's own decisions on the frames (the
+    guard-none outputs in WORK/clean/<slug>: :func:`~toolkit.cleaning.model_io.guard_decisions` is a
+    pure function of the histogram and the decisions, so this equals applying the model with that
+    guard, without computing the features again). ``auto`` on the frames is ``strict``: every frame is
+    one chunk and far from the training data (the domain table)."""
+    from toolkit.cleaning.model_io import guard_decisions
+    from toolkit.io.las import LasSource, LasWriter
+    rows = {}
+    for c in todo:
+        t = time.time()
+        src_dir = work / "clean" / c["slug"]
+        if not src_dir.is_dir():
+            continue
+        per = {}
+        for src in SOURCES:
+            out = work / "clean" / f"{c['slug']}+{name}" / src
+            for p in sorted((src_dir / src).glob("*/*.laz")):
+                target = out / p.parent.name / p.name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                s_ = LasSource(p)
+                with LasWriter(target, overwrite=True, crs=s_.crs, classification_from="clean_label") as w:
+                    for pc in s_.chunks(1_000_000):
+                        hist = pc.histogram()
+                        clean, keep, action = guard_decisions(hist, majority_label(hist), pc["clean_label"],
+                                                              pc["keep"].astype(bool), pc["clean_action"], guard)
+                        w.write(pc.with_fields(clean_label=clean, keep=keep.astype(np.uint8), clean_action=action))
+            per.update(score_source(real, src, out))
+        rows[f"{c['slug']}+{name}"] = {"name": f"{c['name']}, guard {name}", "slug": c["slug"], "guard": name,
+                                       "frames": per, "refused": None, "from": f"guard-none decisions + {guard}"}
+        print(f"{c['slug']}+{name}: scored ({time.time() - t:.0f} s)", flush=True)
+        save(rows)
 
 
 def main(argv=None):
@@ -216,6 +256,8 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None, help="slugs of the cleaners to run")
     ap.add_argument("--train-only", action="store_true")
     ap.add_argument("--guards", nargs="+", choices=GUARDS, default=list(GUARDS), help="apply's guards to measure")
+    ap.add_argument("--guard-after", action="store_true",
+                    help="rows with guard auto from the guard-none outputs in WORK/clean (see guard_after)")
     ap.add_argument("--md-only", action="store_true", help="write --md from WORK/cleaning_real.json (no run)")
     ap.add_argument("--sim-guards", action="store_true",
                     help="score the saved models under every guard on the simulated spatial test split again")
@@ -250,7 +292,13 @@ def main(argv=None):
     for src in SOURCES:
         real_orig.update(score_source(a.real, src, None))
     result["original"] = {k: v["original"] for k, v in real_orig.items()}
-    result["rows"].update(run_real(a.real, a.work, models, todo, tuple(a.guards)))
+    def save(rows):      # after every row: a long run that is stopped keeps what it measured
+        result["rows"].update(rows)
+        result_path.write_text(json.dumps(result, indent=1))
+    if a.guard_after:
+        guard_after(a.real, a.work, todo, "strict", "auto", save)
+    else:
+        run_real(a.real, a.work, models, todo, tuple(a.guards), save)
     result_path.write_text(json.dumps(result, indent=1))
     if a.md is not None:
         a.md.write_text(markdown(result))
@@ -369,6 +417,15 @@ def markdown(result: dict, default_guard: str = "things") -> str:
                                         for g in ("none", default_guard)))
             cells.append(" / ".join(parts))
         md.append(f"| {c['name']} | " + " | ".join(cells) + " |")
+    # E: what each guard costs on the simulator's spatial split
+    sg = [g for g in GUARDS if any(g in v for v in sim.values())]
+    md += ["", "The guards on the simulator's spatial test split (mean IoU %, the paper's 14 classes; original "
+           f"{100 * next(iter(sim.values()))['none']['original_mean_iou']:.2f}):", "",
+           "| cleaner | " + " | ".join(f"guard {g}" for g in sg) + " |", "|---|" + "---:|" * len(sg)]
+    for c in cleaners():
+        if c["slug"] in sim:
+            md.append(f"| {c['name']} | " + " | ".join(f"{100 * sim[c['slug']][g]['mean_iou']:.2f}"
+                                                       if g in sim[c["slug"]] else "–" for g in sg) + " |")
     # D: the domain check
     dom = result.get("domain")
     if dom:
