@@ -432,7 +432,8 @@ def check_campaign_count(path, chunk_size: int) -> None:
     trained with v turned every car of the real frames into road with v_norm = 1:
     docs/results/cleaning_real.md)."""
     src = LasSource(path)
-    fix = "apply a model trained without v (lt-clean train --no-v), or a GT-free cleaner (lt-clean smooth)"
+    fix = ("run lt-occupancy first (it needs two or more campaigns), or apply a model trained without v "
+           "(lt-clean train --no-v) or a GT-free cleaner (lt-clean smooth)")
     if "v_norm" not in src.extra_names:
         raise InputError(path, "the model uses v_norm (in how many campaigns a voxel was seen) and this strip has "
                          "none (one campaign or single frames: lt-occupancy needs two or more)", fix)
