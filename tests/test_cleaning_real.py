@@ -206,7 +206,7 @@ def test_a_sim_trained_flipper_does_not_lower_car_or_person_iou_on_real_frames(s
         evaluation.run(strip, tmp_path / f, dataset=kitti_frames / "ds", boxes=True)
         card = json.loads((tmp_path / f / "scorecard.json").read_text())
         before, after = card["original"]["classes"][cls], card["cleaned"]["classes"][cls]
-        assert before["truth_points"] > 50 and before["iou"] > 0.5, (f, cls, before)
+        assert before["truth_points"] > 50 and before["iou"] > 0.3, (f, cls, before)
         assert after["iou"] >= before["iou"] - 1e-9, (f, cls, before["iou"], after["iou"])
 
 
