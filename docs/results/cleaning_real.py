@@ -355,7 +355,7 @@ def _bold_if_lower(before, text):
         return text
 
 
-def markdown(result: dict, default_guard: str = "things") -> str:
+def markdown(result: dict, default_guard: str = "auto") -> str:
     frames = list(result["original"])
     orig = _score(list(result["original"].values()))
     sim = result["sim"]
