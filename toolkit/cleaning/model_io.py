@@ -59,12 +59,22 @@ class CleaningModel:
         return self.spec.names() if self.method != "entropy" else ()
 
     # -- deciding -------------------------------------------------------------------------------
-    def decide(self, hist: np.ndarray, X: np.ndarray | None, unknown: str = "error", where: str = "points"):
+    def decide(self, hist: np.ndarray, X: np.ndarray | None, unknown: str = "error", where: str = "points",
+               guard: str = "none"):
         """(clean_label, keep, action) for points with histograms ``hist`` and features ``X``.
 
         ``unknown``: what to do with points whose majority label the model never saw in
         training: "error" (default), "keep" them as they are, or "remove" them.
+        ``guard``: "things" never flips or removes a unanimous thing-class vote
+        (:func:`guarded_points`: a point whose every vote is person, rider, car, ... keeps that
+        label); "strict" also never flips a point to a thing class it got no vote for; "auto":
+        "strict" where these points' features are far from the training data (:meth:`auto_guard`),
+        else none; "none" (default): the model decides every point (:func:`guard_decisions`).
         """
+        if guard not in GUARDS:
+            raise InputError("--guard", f"unknown guard {guard!r}", f"use one of {', '.join(GUARDS)}")
+        if guard == "auto":
+            guard = self.auto_guard(hist, X)
         label = majority_label(hist)
         known = np.isin(label, np.asarray(self.input_classes, np.uint8)) | (label == VOID)
         if not known.all():
@@ -87,6 +97,8 @@ class CleaningModel:
             clean = np.where(none, VOID, clean)
             keep = keep | none
             action = np.where(none, ACTION_KEEP, action)
+        if guard != "none":
+            clean, keep, action = guard_decisions(hist, label, clean, keep, action, guard)
         if not known.all():
             if unknown == "keep":
                 clean = np.where(known, clean, label)
@@ -97,6 +109,17 @@ class CleaningModel:
                 keep = keep & known
                 action = np.where(known, action, ACTION_REMOVE)
         return clean.astype(np.uint8), keep.astype(bool), action.astype(np.uint8)
+
+    def auto_guard(self, hist: np.ndarray, X: np.ndarray | None) -> str:
+        """``AUTO_GUARD`` when the voted points' features lie far from the training profile (a
+        feature's total-variation distance above ``DOMAIN_WARN``), else "none" (also for a model
+        without a profile: nothing to compare with)."""
+        profile = self.info.get("feature_profile") if isinstance(self.info, dict) else None
+        if not profile or X is None or not len(X):
+            return "none"
+        voted = majority_label(hist) != VOID
+        far = domain_warning(profile, domain_counts(profile, X[voted], self.features), "")
+        return AUTO_GUARD if far else "none"
 
     # -- saving ---------------------------------------------------------------------------------
     def boosters(self) -> dict:
@@ -165,6 +188,116 @@ class CleaningModel:
         }
         write_text_atomic(json_path, json.dumps(side, indent=1), overwrite=True)
         return json_path
+
+
+GUARDS = ("none", "things", "strict", "auto")
+#: The guard "auto" takes on input far from the training data (docs/results/cleaning_real.md).
+AUTO_GUARD = "strict"
+
+
+def guard_decisions(hist, label, clean, keep, action, guard: str):
+    """``(clean, keep, action)`` with the decisions ``guard`` forbids undone (the majority label
+    kept): "things" — any flip or removal of a unanimous thing-class vote (:func:`guarded_points`);
+    "strict" — also a flip to a thing class the point got no vote for."""
+    from ..transfer.core import THING_CLASSES
+    held = guarded_points(hist) & (action != ACTION_KEEP)
+    if guard == "strict":
+        things = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], np.int64)
+        target = np.minimum(clean.astype(np.int64), hist.shape[1] - 1)
+        unvoted = hist[np.arange(len(hist)), target] == 0
+        held |= (action == ACTION_FLIP) & np.isin(clean, things) & unvoted
+    if not held.any():
+        return clean, keep, action
+    return (np.where(held, label, clean).astype(np.uint8), keep | held,
+            np.where(held, ACTION_KEEP, action).astype(np.uint8))
+
+
+def guarded_points(hist: np.ndarray) -> np.ndarray:
+    """Points whose votes are unanimous for a thing class (Cityscapes' person, rider, car, truck,
+    bus, train, motorcycle, bicycle): the votes the guard never lets a cleaner flip.
+
+    After the transfer's vote filters a thing-class vote on a real frame is one the segmentation
+    was confident of (``--min-confidence``) away from an object edge (``--bleed-px``); a model
+    trained on simulated streets, where such votes come from many views, cannot judge one that
+    comes from a single camera (docs/results/cleaning_real.md).
+
+    >>> h = np.zeros((3, 20), np.uint16); h[0, 13] = 2; h[1, 13] = 1; h[1, 0] = 1; h[2, 0] = 3
+    >>> guarded_points(h).tolist()
+    [True, False, False]
+    """
+    from ..transfer.core import THING_CLASSES
+    hist = np.asarray(hist)
+    things = np.array([CITYSCAPES.index(n) for n in THING_CLASSES], np.int64)
+    total = hist[:, :19].sum(axis=1)
+    return (total > 0) & (hist[:, things].max(axis=1) == total)
+
+
+# -- the training feature profile and the domain check ------------------------------------------
+
+PROFILE_LEVELS = 21          # quantile levels 0, 5, ..., 100 % whose distinct values are the bin edges
+#: A feature is out of domain when the total-variation distance between the input's and the
+#: training's binned distributions exceeds this (0: the same distribution, 1: disjoint).
+DOMAIN_WARN = 0.5
+
+
+def feature_profile(X: np.ndarray, names) -> dict:
+    """Per feature column the training distribution as a histogram over its own quantiles
+    (``edges``: the distinct values of the 0, 5, ..., 100 % quantiles; ``share``: the training
+    rows per bin of :func:`_bins`), saved in a model's ``info["feature_profile"]`` for the
+    domain check (:func:`domain_counts`, :func:`domain_distances`)."""
+    X = np.asarray(X, np.float64)
+    feats = {}
+    for j, n in enumerate(names):
+        col = X[:, j]
+        edges = np.unique(np.quantile(col, np.linspace(0, 1, PROFILE_LEVELS))) if len(col) else np.zeros(1)
+        counts = np.bincount(_bins(edges, col), minlength=len(edges) + 1)
+        feats[str(n)] = {"edges": [float(e) for e in edges],
+                         "share": [float(c) / max(len(col), 1) for c in counts]}
+    return {"rows": int(len(X)), "features": feats}
+
+
+def _bins(edges, values) -> np.ndarray:
+    """Bin of each value: 0 below the first edge, k for [edge k-1, edge k), the last from the
+    last edge on (a value equal to an edge starts that edge's bin, so a discrete value that
+    holds many training rows keeps its own bin)."""
+    return np.searchsorted(np.asarray(edges, np.float64), np.asarray(values, np.float64), side="right")
+
+
+def domain_counts(profile: dict | None, X: np.ndarray | None, names) -> dict:
+    """{feature: input rows per training bin} of a block of rows (additive over blocks)."""
+    if not profile or X is None:
+        return {}
+    out = {}
+    for j, n in enumerate(names):
+        f = profile.get("features", {}).get(n)
+        if not f or "edges" not in f:
+            continue
+        out[n] = np.bincount(_bins(f["edges"], X[:, j]), minlength=len(f["edges"]) + 1).tolist()
+    return out
+
+
+def domain_distances(profile: dict | None, counts: dict) -> dict:
+    """{feature: total-variation distance between the input's counts and the training shares}."""
+    out = {}
+    for n, c in counts.items():
+        f = (profile or {}).get("features", {}).get(n)
+        c = np.asarray(c, np.float64)
+        if not f or c.sum() == 0 or len(f["share"]) != len(c):
+            continue
+        out[n] = float(0.5 * np.abs(c / c.sum() - np.asarray(f["share"])).sum())
+    return out
+
+
+def domain_warning(profile: dict | None, counts: dict, where: str) -> str | None:
+    """One line naming the features whose input distribution is farther than ``DOMAIN_WARN``
+    (total variation) from the training one (None: in domain, or a model without a profile)."""
+    far = sorted(((d, k) for k, d in domain_distances(profile, counts).items() if d > DOMAIN_WARN), reverse=True)
+    if not far:
+        return None
+    text = ", ".join(f"{k} {d:.2f}" for d, k in far[:4]) + (f" and {len(far) - 4} more" if len(far) > 4 else "")
+    return (f"{where}: the input's features are far from the model's training data (total-variation distance "
+            f"{text}; 0 = same distribution, 1 = disjoint): its decisions here are extrapolation; check them "
+            f"against truth, keep --guard on, or use a GT-free cleaner (lt-clean smooth)")
 
 
 def _jsonable(obj):
@@ -418,15 +551,20 @@ def _load_model_cached(model_path: str, *stamp) -> CleaningModel:
 
 
 def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_000, overwrite: bool = False,
-                unknown: str = "error", creation_date=None) -> dict:
-    """Clean one strip: ``item = (input path, output path)``; returns a small summary.
-    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default)."""
+                unknown: str = "error", creation_date=None, guard: str = "none") -> dict:
+    """Clean one strip: ``item = (input path, output path)``; returns a small summary (with
+    ``domain``: per feature the decided points per bin of the training profile, :func:`domain_counts`).
+    ``creation_date`` (a ``datetime.date``) goes into the LAS header (None: the writer's default);
+    ``guard``: see :meth:`CleaningModel.decide`."""
     src_path, out_path = Path(item[0]), Path(item[1])
     check_writable(out_path, overwrite)
     model = _load_model_cached(str(Path(model_path).resolve()), *_stamp(model_path))
     spec = model.spec
     counts = np.zeros(3, np.int64)
     n = 0
+    profile = model.info.get("feature_profile") if isinstance(model.info, dict) else None
+    rows: dict = {}       # per feature: decided points per bin of the training profile
+    decided = 0
     src = LasSource(src_path)
     if model.method == "entropy":
         blocks = ((pc, None) for pc in src.chunks(chunk_size))
@@ -437,9 +575,15 @@ def apply_strip(item: tuple[str, str], model_path: str, chunk_size: int = 1_000_
         for pc, X in blocks:
             if model.method == "entropy" and not all(f in pc for f in CITYSCAPES.field_names):
                 raise InputError(src_path, "no label histogram (hist_* fields)", "run lt-transfer first")
-            clean, keep, action = model.decide(pc.histogram(), X, unknown=unknown, where=str(src_path))
+            hist = pc.histogram()
+            clean, keep, action = model.decide(hist, X, unknown=unknown, where=str(src_path), guard=guard)
             writer.write(pc.with_fields(clean_label=clean, keep=keep.astype(np.uint8), clean_action=action))
             counts += np.bincount(action, minlength=3)[:3]
             n += len(pc)
+            voted = majority_label(hist) != VOID     # the points a cleaner decides on
+            for k, v in domain_counts(profile, None if X is None else X[voted], model.features).items():
+                rows[k] = (np.asarray(rows[k]) + v).tolist() if k in rows else v
+            decided += int(voted.sum())
     return {"strip": str(src_path), "out": str(out_path), "points": n, "unchanged": int(counts[ACTION_KEEP]),
-            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE])}
+            "flipped": int(counts[ACTION_FLIP]), "removed": int(counts[ACTION_REMOVE]), "domain": rows,
+            "decided": decided}
