@@ -46,7 +46,9 @@ def test_kitti_frame_scorecard_equals_an_independent_count(tmp_path):
     ds = tmp_path / "ds"
     assert import_tool.run(["kitti-object", str(root), "--frames", "000002", "--out", str(ds), "-q"]) == 0
     shutil.copyfile(png, ds / "labels" / "000002.png")       # the label map lt-segment would write
-    assert transfer_tool.run(["--dataset", str(ds), "--out", str(tmp_path / "t"), "--occlusion", "none", "--bleed-px", "0", "-q"]) == 0
+    # No occlusion, no filters, no object pass: every in-image point votes (coverage 1).
+    assert transfer_tool.run(["--dataset", str(ds), "--out", str(tmp_path / "t"), "--occlusion", "none", "--bleed-px", "0",
+                              "--objects", "off", "-q"]) == 0
     assert evaluate_tool.run(["--in", str(tmp_path / "t"), "--dataset", str(ds), "--boxes",
                               "--out", str(tmp_path / "s"), "-q"]) == 0
     got = json.loads((tmp_path / "s" / "scorecard.json").read_text())["original"]
