@@ -457,8 +457,10 @@ def test_apply_strip_entropy_model_and_missing_histogram(tmp_path):
 def test_lt_clean_table(tmp_path, capsys):
     from tools.clean import run as clean
     _write_planted(tmp_path / "in", n=5000)
+    # 5,000 planted points leave every class under the default 2,000 test points of --min-support
+    # (no class scored, Avg. IoU undefined): score them all here.
     assert clean(["table", "--in", str(tmp_path / "in"), "--out", str(tmp_path / "t"), "--n-iter", "1",
-                  "--max-points", "8000", "-q"]) == 0
+                  "--max-points", "8000", "--min-support", "0", "-q"]) == 0
     res = json.loads((tmp_path / "t" / "table1.json").read_text())
     cols = res["columns"]
     for learned in ("Removed", "Flipped", "Remove-or-flip"):

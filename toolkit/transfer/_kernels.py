@@ -633,45 +633,16 @@ def _view_queries_occluders(pts, valid, depth, min_depth, max_depth, R, C, xmin,
 
 @numba.njit(cache=True)
 def _group_keys(keys, idx, max_groups, order, group_start):
-    """Groups of equal ``keys`` (any order) without sorting: a hash of the distinct keys (at most
-    ``max_groups`` of them when > 0: it sizes the table), then a stable counting sort. ``order`` gets ``idx`` grouped (group g is ``order[group_start[g]:
-    group_start[g + 1]]``, members in their input order). Returns the number of groups."""
+    """Groups of equal ``keys`` (any order) without sorting: :func:`_group_ids` (a hash of the
+    distinct keys), then a stable counting sort. ``order`` gets ``idx`` grouped (group g is
+    ``order[group_start[g]:group_start[g + 1]]``, members in their input order). Returns the number
+    of groups."""
     n = keys.shape[0]
     if n == 0:
         group_start[0] = 0
         return 0
-    runs = 1
-    for i in range(1, n):
-        if keys[i] != keys[i - 1]:
-            runs += 1
-    if max_groups > 0 and max_groups < runs:
-        runs = max_groups          # a bound on the distinct keys (the grid's cells of their level)
-    size = 16
-    while size < 2 * runs:
-        size *= 2
-    table = np.full(size, EMPTY_KEY, dtype=np.int64)
-    gid_of = np.empty(size, dtype=np.int64)
     gid = np.empty(n, dtype=np.int64)
-    mask = np.int64(size - 1)
-    ng = 0
-    for i in range(n):
-        key = keys[i]
-        if i > 0 and key == keys[i - 1]:
-            gid[i] = gid[i - 1]
-            continue
-        s = _slot(key, mask)
-        while True:
-            cur = table[s]
-            if cur == key:
-                gid[i] = gid_of[s]
-                break
-            if cur == EMPTY_KEY:
-                table[s] = key
-                gid_of[s] = ng
-                gid[i] = ng
-                ng += 1
-                break
-            s = (s + 1) & mask
+    ng = _group_ids(keys, max_groups, gid)
     count = np.zeros(ng + 1, dtype=np.int64)
     for i in range(n):
         count[gid[i] + 1] += 1
