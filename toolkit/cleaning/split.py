@@ -23,11 +23,17 @@ sampled more densely than the training area (enough test points per class to sco
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from ..errors import InputError
+
+# A street's rare classes (a rider, a traffic light) often have fewer points in a sample than the
+# search has folds; scikit-learn then spreads them unstratified and warns on every fit, which
+# floods a pipeline's output with a line the user can do nothing about.
+warnings.filterwarnings("ignore", message="The least populated class in y has only", category=UserWarning)
 
 TRAIN, TEST, BUFFER = 0, 1, -1
 PROTOCOLS = ("spatial", "random")
