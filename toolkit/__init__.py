@@ -22,7 +22,14 @@ Data flows one way through the subpackages (``docs/architecture.md`` has the imp
 ``viz`` and ``tools`` sit on top and import from here, never the reverse.
 """
 
+import warnings as _warnings
+
 from ._version import __version__
+
+# numba tries its TBB threading layer first and warns in every worker process when the installed
+# TBB is older than it needs; it then falls back to OpenMP / workqueue by itself, so the line tells
+# a user nothing they can act on. Filtered here because every process of a run imports toolkit.
+_warnings.filterwarnings("ignore", message="The TBB threading layer requires TBB version")
 
 #: public name -> "module" (a stage module) or "module:attribute"
 _API = {
