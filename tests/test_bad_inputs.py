@@ -371,6 +371,11 @@ _TRANSFER_OPTIONS = {
     "min_confidence_two": lambda d: ["--min-confidence", "2"],
     "bleed_px_negative": lambda d: ["--bleed-px", "-1"],
     "config_filter_classes_unknown": lambda d: ["--config", _config(d, 'filter_classes = "some"\n')],
+    "objects_unknown": lambda d: ["--objects", "sometimes"],
+    "config_objects_unknown": lambda d: ["--config", _config(d, 'objects = "sometimes"\n')],
+    "config_objects_evidence_unknown": lambda d: ["--config", _config(d, 'objects_evidence = "hearsay"\n')],
+    "trace_split_level_nine": lambda d: ["--trace-split-level", "9"],
+    "trace_group_rel_two": lambda d: ["--trace-group-rel", "2"],
 }
 for _name, _args in _TRANSFER_OPTIONS.items():
     case(f"transfer_{_name}")(lambda world, d, a=_args: _transfer(world.dataset, d, *a(d)))
@@ -414,6 +419,12 @@ def _sidecar_edit(func):
         m.write_text(json.dumps(data))
         return _apply(world, d, m)
     return make
+
+
+@case("clean_apply_guard_unknown")
+def _(world, d):
+    tool, args, out = _apply(world, d, world.model)
+    return tool, [*args, "--config", _config(d, 'guard = "sometimes"\n')], out
 
 
 def _booster_path(m: Path) -> Path:
@@ -767,7 +778,8 @@ FAST = {
     "import_kitti_object_velodyne_empty", "import_nuscenes_sweep_empty", "import_kitti_odometry_velodyne_empty",
     "import_kitti_object_velodyne_truncated", "config_unknown_key_segment", "config_unknown_key_import_",
     "transfer_min_confidence_two", "pipeline_intermediate_unknown", "clean_smooth_cell_negative",
-    "clean_smooth_output_exists",
+    "clean_smooth_output_exists", "transfer_objects_unknown", "transfer_config_objects_unknown",
+    "clean_apply_guard_unknown",
 }
 
 
